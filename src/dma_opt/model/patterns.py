@@ -1,0 +1,134 @@
+r"""Activation patterns: enumeration, levels and toggle counts (``model.md`` sections 2 and 6).
+
+For ``P`` identical units with ``N`` motor units each, the force law depends only on the multiset
+of counts, so the distinct patterns number ``C(N + P, P)`` (210 for N=6, P=4).  There are
+``N P + 1`` activation levels, ``(N + 1)^P`` ordered patterns and ``2^(N P)`` solenoid states.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+from math import comb
+
+import numpy as np
+
+from dma_opt.errors import ParameterError, PatternError
+
+
+def _positive_int(name: str, value: int, minimum: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ParameterError(f"{name} must be an integer >= {minimum} but is {value!r}")
+    return int(value)
+
+
+def n_distinct_patterns(n_motor_units: int, n_units: int) -> int:
+    """``C(N + P, P)``: distinct patterns of identical units."""
+    return comb(n_motor_units + n_units, n_units)
+
+
+def enumerate_patterns(
+    n_motor_units: int | Sequence[int],
+    n_units: int | None = None,
+    *,
+    ordered: bool = False,
+    level: int | None = None,
+) -> np.ndarray:
+    """All activation patterns as a lexicographically sorted integer array.
+
+    Parameters
+    ----------
+    n_motor_units : int or sequence of int
+        Motor units per unit ``N`` (identical units), or the activatable count of each unit
+        (heterogeneous units; implies ``ordered=True``).
+    n_units : int
+        Number of units ``P`` (required with a single ``n_motor_units``).
+    ordered : bool
+        False (identical units): one pattern per multiset of counts, written in non-increasing order,
+        ``C(N+P, P)`` rows.  True: every ordered pattern, ``prod_i (N_i + 1)`` rows.
+    level : int, optional
+        Keep only patterns with this activation level (total active motor units).
+
+    Returns
+    -------
+    ndarray of int, shape (n_patterns, P)
+    """
+    if np.ndim(n_motor_units) == 1:
+        sizes = [_positive_int(f"n_motor_units[{i}]", int(v), 0) for i, v in enumerate(n_motor_units)]  # type: ignore[union-attr]
+        if n_units is not None and n_units != len(sizes):
+            raise ParameterError(f"n_units = {n_units} but {len(sizes)} unit sizes were given")
+        pats = np.array(list(itertools.product(*[range(s + 1) for s in sizes])), dtype=np.int64)
+    else:
+        N = _positive_int("n_motor_units", n_motor_units, 0)  # type: ignore[arg-type]
+        if n_units is None:
+            raise ParameterError("n_units is required with a single n_motor_units")
+        P = _positive_int("n_units", n_units)
+        if ordered:
+            pats = np.array(list(itertools.product(range(N + 1), repeat=P)), dtype=np.int64)
+        else:
+            combos = itertools.combinations_with_replacement(range(N, -1, -1), P)
+            pats = np.array(list(combos), dtype=np.int64)
+    pats = pats.reshape(-1, pats.shape[-1] if pats.ndim == 2 else 0)
+    if level is not None:
+        lv = _positive_int("level", level, 0)
+        pats = pats[pats.sum(axis=1) == lv]
+    order = np.lexsort(pats.T[::-1])
+    return pats[order]
+
+
+def activation_level(pattern: np.ndarray | Sequence[int]) -> np.ndarray | int:
+    """Total number of active motor units (sum over the last axis, or over a boolean mask)."""
+    arr = np.asarray(pattern)
+    if arr.dtype == bool:
+        lv = arr.sum(axis=(-1, -2))
+    else:
+        lv = arr.sum(axis=-1)
+    return int(lv) if np.ndim(lv) == 0 else lv
+
+
+def canonical(pattern: np.ndarray | Sequence[int]) -> np.ndarray:
+    """The pattern with its counts in non-increasing order (identical units commute)."""
+    arr = np.asarray(pattern)
+    return -np.sort(-arr, axis=-1)
+
+
+def toggle_count(
+    a: np.ndarray | Sequence[int],
+    b: np.ndarray | Sequence[int],
+    *,
+    identical: bool = True,
+) -> np.ndarray | int:
+    """Least number of solenoid toggles that turn pattern ``a`` into pattern ``b``.
+
+    For count patterns of identical units the units may be renumbered, and the least number of
+    toggles over all orderings is the L1 distance of the sorted counts (``model.md`` section 6).
+    With ``identical=False`` counts are compared in place; boolean masks count differing solenoids.
+    """
+    x, y = np.asarray(a), np.asarray(b)
+    if x.shape[-1] != y.shape[-1]:
+        raise PatternError(
+            f"patterns must have the same number of units but have {x.shape[-1]} and {y.shape[-1]}"
+        )
+    if x.dtype == bool or y.dtype == bool:
+        if x.dtype != y.dtype or x.shape[-2:] != y.shape[-2:]:
+            raise PatternError("boolean patterns must both be boolean masks of the same shape")
+        t = (x ^ y).sum(axis=(-1, -2))
+    else:
+        if identical:
+            x, y = np.sort(x, axis=-1), np.sort(y, axis=-1)
+        t = np.abs(x - y).sum(axis=-1)
+    return int(t) if np.ndim(t) == 0 else t
+
+
+def parse_pattern(text: str, name: str = "pattern") -> np.ndarray:
+    """Parse ``"4,0,1,3"`` (or ``"4 0 1 3"`` / ``"[4 0 1 3]"``) into an integer array."""
+    cleaned = text.strip().strip("[]()").replace(",", " ").split()
+    if not cleaned:
+        raise PatternError(f"{name} must list counts such as 4,0,1,3 but is {text!r}")
+    try:
+        vals = [int(v) for v in cleaned]
+    except ValueError:
+        raise PatternError(
+            f"{name} must list integer counts such as 4,0,1,3 but is {text!r}"
+        ) from None
+    return np.array(vals, dtype=np.int64)

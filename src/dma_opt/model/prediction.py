@@ -1,0 +1,102 @@
+r"""The canonical discrete-time prediction model shared by every controller (``model.md`` sec. 6).
+
+Semi-implicit Euler with the chain force taken at the start of the step:
+
+.. math::
+    a_t &= \big(s(x_t) + \textstyle\sum_c \sigma_c F_c(\lambda_c(x_t); p_{c,t}) + d - c\,v_t\big)/m \\
+    v_{t+1} &= v_t + \Delta t\, a_t, \qquad x_{t+1} = x_t + \Delta t\, v_{t+1}
+
+For the return-spring load this is ``v_{t+1} = v_t + dt/m (k_r (x_r - x_t) - F_t + d - c v_t)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from dma_opt.errors import ParameterError, PatternError
+from dma_opt.model.chain import ArrayLike, Chain
+from dma_opt.model.loads import Load
+
+
+class PredictionModel:
+    """Discrete-time model ``(x, v) -> (x+, v+)`` for one pattern per chain.
+
+    Parameters
+    ----------
+    chains : Chain or sequence of Chain
+        The chain (return spring) or chains A and B (antagonistic), matching ``load.n_chains``.
+    load : ReturnSpringLoad or AntagonisticLoad
+        The load.
+    dt : float
+        Step length in s, > 0.
+    disturbance : float
+        Constant disturbance force ``d`` in N assumed over the horizon.
+    """
+
+    def __init__(
+        self,
+        chains: Chain | Sequence[Chain],
+        load: Load,
+        dt: float,
+        disturbance: float = 0.0,
+    ) -> None:
+        self.chains: tuple[Chain, ...] = (chains,) if isinstance(chains, Chain) else tuple(chains)
+        if len(self.chains) != load.n_chains:
+            raise ParameterError(
+                f"chains: the load needs {load.n_chains} chain(s) but {len(self.chains)} given"
+            )
+        if not np.isfinite(dt) or dt <= 0:
+            raise ParameterError(f"dt must be > 0 (seconds) but is {dt!r}")
+        if not np.isfinite(disturbance):
+            raise ParameterError(f"disturbance must be finite but is {disturbance!r}")
+        self.load = load
+        self.dt = float(dt)
+        self.disturbance = float(disturbance)
+
+    def _patterns(self, patterns: ArrayLike | Sequence[ArrayLike]) -> list[ArrayLike]:
+        if len(self.chains) == 1:
+            return [patterns]  # type: ignore[list-item]
+        if len(patterns) != len(self.chains):  # type: ignore[arg-type]
+            raise PatternError(
+                f"patterns must give one pattern per chain ({len(self.chains)}) "
+                f"but gives {len(patterns)}"  # type: ignore[arg-type]
+            )
+        return list(patterns)  # type: ignore[arg-type]
+
+    def net_force(
+        self, x: ArrayLike, v: ArrayLike, patterns: ArrayLike | Sequence[ArrayLike]
+    ) -> np.ndarray | float:
+        """Total force on the mass at ``(x, v)`` with the given pattern(s)."""
+        x = np.asarray(x, dtype=float)
+        total = self.load.spring_force(x) + self.disturbance - self.load.damping * np.asarray(v)
+        for chain, sign, length, p in zip(
+            self.chains, self.load.signs, self.load.chain_lengths(x), self._patterns(patterns),
+            strict=True,
+        ):
+            total = total + sign * chain.force(np.maximum(length, 0.0), p)
+        return total
+
+    def step(
+        self, x: ArrayLike, v: ArrayLike, patterns: ArrayLike | Sequence[ArrayLike]
+    ) -> tuple[np.ndarray | float, np.ndarray | float]:
+        """One step of the canonical model; returns ``(x_next, v_next)``."""
+        a = self.net_force(x, v, patterns) / self.load.mass
+        v1 = np.asarray(v, dtype=float) + self.dt * a
+        x1 = np.asarray(x, dtype=float) + self.dt * v1
+        if np.ndim(x1) == 0:
+            return float(x1), float(v1)
+        return x1, v1
+
+    def rollout(
+        self, x0: float, v0: float, plan: Sequence[ArrayLike] | Sequence[Sequence[ArrayLike]]
+    ) -> np.ndarray:
+        """States ``(x_t, v_t)`` for t = 0..T under a plan of T patterns (per chain); (T+1, 2)."""
+        out = np.empty((len(plan) + 1, 2))
+        out[0] = (x0, v0)
+        x, v = float(x0), float(v0)
+        for t, p in enumerate(plan):
+            x, v = self.step(x, v, p)  # type: ignore[assignment]
+            out[t + 1] = (x, v)
+        return out
