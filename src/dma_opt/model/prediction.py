@@ -57,6 +57,8 @@ class PredictionModel:
 
     def _patterns(self, patterns: ArrayLike | Sequence[ArrayLike]) -> list[ArrayLike]:
         if len(self.chains) == 1:
+            if isinstance(patterns, tuple) and len(patterns) == 1:
+                return [patterns[0]]  # one pattern per chain, given as a 1-tuple
             return [patterns]  # type: ignore[list-item]
         if len(patterns) != len(self.chains):  # type: ignore[arg-type]
             raise PatternError(

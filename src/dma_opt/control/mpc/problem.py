@@ -1,0 +1,319 @@
+r"""The canonical hybrid MPC problem (``model.md`` section 6) and its reference evaluation.
+
+State ``(x_t, v_t)``, one pattern per chain and step, horizon ``T``, step ``dt``; prediction by
+:class:`dma_opt.model.prediction.PredictionModel` (semi-implicit Euler, force at the start of the
+step).  Cost (``l1``; ``quadratic`` squares the two state terms):
+
+.. math::
+    J = \sum_{t=1}^{T} \big(q_x |x_t - x^{ref}_t| + q_v |v_t|\big)
+      + \sum_{t=0}^{T-1} \big(r_{level} \textstyle\sum_i p_{t,i}
+      + r_{toggle} \textstyle\sum_i |p_{t,i} - p_{t-1,i}|\big)
+
+``p_{-1}`` is the pattern applied now; for identical units counts are compared sorted (the least
+number of toggles over orderings).  Constraints: ``x_min <= x_t <= x_max`` for t = 1..T; no pull-out,
+``max(x_t, x_{t+1}) <= ult(p_t)`` for t = 0..T-1 (antagonistic chain B: ``D - min(x_t, x_{t+1}) <=
+ult(q_t)``); counts within the healthy motor units; optionally ``level(p_t) <= max_level`` and a
+minimum dwell: a pattern, once applied, stays for at least ``min_dwell`` steps before it changes
+(``held`` says how many steps ``p_{-1}`` has been applied already).
+
+Every formulation and solver in :mod:`dma_opt.control.mpc` solves exactly this problem, and
+:func:`evaluate_plan` is the reference every one of them is checked against.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from dma_opt.errors import InfeasibleError, ParameterError, PatternError
+from dma_opt.model.pattern_sets import chain_patterns
+from dma_opt.model.prediction import PredictionModel
+
+Status = Literal["optimal", "time_limit", "infeasible", "error"]
+
+
+@dataclass(frozen=True)
+class MPCSettings:
+    """Settings of the canonical MPC problem.
+
+    Attributes
+    ----------
+    horizon : int
+        Number of steps ``T`` (>= 1).
+    q_x, q_v : float
+        Weights on position error and velocity (>= 0).
+    r_level, r_toggle : float
+        Weights on active motor units and on solenoid toggles (>= 0).
+    cost : {"l1", "quadratic"}
+        Absolute values (MILP) or squares (MIQP) on the state terms.
+    reference : float
+        Position reference ``x_ref`` in m (a per-step reference may be given to the problem).
+    x_min, x_max : float
+        Position bounds for t = 1..T, in m.
+    pullout : bool
+        Enforce the no-pull-out constraint.
+    min_dwell : int
+        Least number of steps a pattern is held before it changes (1: no constraint).
+    max_level : int or None
+        Largest activation level allowed per chain.
+    time_limit : float or None
+        Wall-clock limit per solve in s (None: none).
+    mip_gap : float
+        Relative optimality gap at which a solve stops and counts as optimal.
+    """
+
+    horizon: int = 10
+    q_x: float = 100.0
+    q_v: float = 1.0
+    r_level: float = 0.01
+    r_toggle: float = 0.01
+    cost: Literal["l1", "quadratic"] = "l1"
+    reference: float = 0.090
+    x_min: float = 0.076
+    x_max: float = 0.100
+    pullout: bool = True
+    min_dwell: int = 1
+    max_level: int | None = None
+    time_limit: float | None = None
+    mip_gap: float = 1e-4
+
+    def __post_init__(self) -> None:
+        if isinstance(self.horizon, bool) or not isinstance(self.horizon, (int, np.integer)):
+            raise ParameterError(f"horizon must be an integer >= 1 but is {self.horizon!r}")
+        if self.horizon < 1:
+            raise ParameterError(f"horizon must be >= 1 but is {self.horizon}")
+        for name in ("q_x", "q_v", "r_level", "r_toggle"):
+            v = getattr(self, name)
+            if not np.isfinite(v) or v < 0:
+                raise ParameterError(f"{name} must be a finite number >= 0 but is {v!r}")
+        if self.cost not in ("l1", "quadratic"):
+            raise ParameterError(f"cost must be 'l1' or 'quadratic' but is {self.cost!r}")
+        for name in ("reference", "x_min", "x_max"):
+            if not np.isfinite(getattr(self, name)):
+                raise ParameterError(f"{name} must be finite but is {getattr(self, name)!r}")
+        if self.x_min >= self.x_max:
+            raise ParameterError(
+                f"x_min = {self.x_min} must be below x_max = {self.x_max} (contradictory bounds)"
+            )
+        if isinstance(self.min_dwell, bool) or int(self.min_dwell) != self.min_dwell or self.min_dwell < 1:
+            raise ParameterError(f"min_dwell must be an integer >= 1 but is {self.min_dwell!r}")
+        if self.max_level is not None and self.max_level < 0:
+            raise ParameterError(f"max_level must be >= 0 or None but is {self.max_level!r}")
+        if self.time_limit is not None and not self.time_limit > 0:
+            raise ParameterError(f"time_limit must be > 0 or None but is {self.time_limit!r}")
+        if not self.mip_gap >= 0:
+            raise ParameterError(f"mip_gap must be >= 0 but is {self.mip_gap!r}")
+
+
+@dataclass(frozen=True)
+class MPCProblem:
+    """One instance of the canonical problem: model, settings and the current situation.
+
+    Attributes
+    ----------
+    model : PredictionModel
+        Chains, load, step and assumed disturbance.
+    settings : MPCSettings
+        Weights, bounds and constraints.
+    x0, v0 : float
+        Current state.
+    previous : tuple of ndarray
+        Pattern applied now, one per chain (``p_{-1}``).
+    held : int
+        Steps for which ``previous`` has already been applied (for the dwell constraint).
+    reference : ndarray, shape (T,)
+        Position reference for t = 1..T (defaults to ``settings.reference``).
+    """
+
+    model: PredictionModel
+    settings: MPCSettings
+    x0: float
+    v0: float
+    previous: tuple[np.ndarray, ...]
+    held: int = 10**9
+    reference: np.ndarray = field(default=None)  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.x0) and np.isfinite(self.v0)):
+            raise ParameterError(f"state (x0, v0) must be finite but is ({self.x0}, {self.v0})")
+        chains = self.model.chains
+        prev = self.previous
+        if len(chains) == 1 and not isinstance(prev, tuple):
+            prev = (np.asarray(prev),)
+        if len(prev) != len(chains):
+            raise PatternError(
+                f"previous must give one pattern per chain ({len(chains)}) but gives {len(prev)}"
+            )
+        prev_c = tuple(np.asarray(c.counts(p), dtype=np.int64) for c, p in zip(chains, prev, strict=True))
+        object.__setattr__(self, "previous", prev_c)
+        T = self.settings.horizon
+        ref = self.reference
+        if ref is None:
+            ref = np.full(T, self.settings.reference)
+        ref = np.asarray(ref, dtype=float)
+        if ref.ndim == 0:
+            ref = np.full(T, float(ref))
+        if ref.shape != (T,) or not np.all(np.isfinite(ref)):
+            raise ParameterError(f"reference must be finite with shape ({T},) but has {ref.shape}")
+        object.__setattr__(self, "reference", ref)
+        if self.held < 0:
+            raise ParameterError(f"held must be >= 0 but is {self.held}")
+
+    @property
+    def horizon(self) -> int:
+        """Horizon ``T``."""
+        return self.settings.horizon
+
+    def pattern_sets(self) -> list[np.ndarray]:
+        """The candidate patterns of each chain (canonical rows, level cap applied)."""
+        return [chain_patterns(c, self.settings.max_level) for c in self.model.chains]
+
+
+@dataclass(frozen=True)
+class PlanEvaluation:
+    """The cost and feasibility of one plan, by direct simulation of the prediction model."""
+
+    objective: float
+    states: np.ndarray  # (T+1, 2)
+    feasible: bool
+    violation: str  # "" when feasible, else the first constraint violated
+
+
+def _toggles(chain_identical: bool, a: np.ndarray, b: np.ndarray) -> int:
+    if chain_identical:
+        a, b = np.sort(a), np.sort(b)
+    return int(np.abs(a - b).sum())
+
+
+def evaluate_plan(problem: MPCProblem, plan: Sequence[np.ndarray | Sequence[np.ndarray]]) -> PlanEvaluation:
+    """Simulate ``plan`` (T patterns, or T tuples of one pattern per chain) and price it exactly.
+
+    This is the reference definition of the objective and the constraints.
+    """
+    s = problem.settings
+    T = s.horizon
+    chains = problem.model.chains
+    nc = len(chains)
+    if len(plan) != T:
+        raise ParameterError(f"plan must have {T} steps (the horizon) but has {len(plan)}")
+    steps: list[tuple[np.ndarray, ...]] = []
+    for t, p in enumerate(plan):
+        pt = (p,) if nc == 1 and not (isinstance(p, tuple)) else tuple(p)  # type: ignore[arg-type]
+        if len(pt) != nc:
+            raise PatternError(f"plan[{t}] must give {nc} pattern(s) but gives {len(pt)}")
+        steps.append(tuple(np.asarray(c.counts(q), dtype=np.int64) for c, q in zip(chains, pt, strict=True)))
+    states = problem.model.rollout(problem.x0, problem.v0, steps)
+    J = 0.0
+    for t in range(1, T + 1):
+        ex = states[t, 0] - problem.reference[t - 1]
+        vv = states[t, 1]
+        if s.cost == "l1":
+            J += s.q_x * abs(ex) + s.q_v * abs(vv)
+        else:
+            J += s.q_x * ex * ex + s.q_v * vv * vv
+    prev = problem.previous
+    for t in range(T):
+        for c, chain in enumerate(chains):
+            J += s.r_level * int(steps[t][c].sum())
+            J += s.r_toggle * _toggles(chain.identical, steps[t][c], (prev if t == 0 else steps[t - 1])[c])
+    violation = ""
+    x = states[:, 0]
+    for t in range(1, T + 1):
+        if x[t] < s.x_min - 1e-12 or x[t] > s.x_max + 1e-12:
+            violation = f"position bound at step {t}: x = {x[t]:.6g} outside [{s.x_min}, {s.x_max}]"
+            break
+    if not violation and s.pullout:
+        load = problem.model.load
+        for t in range(T):
+            for c, chain in enumerate(chains):
+                ult = float(chain.ultimate_length(steps[t][c]))
+                lens = [load.chain_lengths(x[t])[c], load.chain_lengths(x[t + 1])[c]]
+                if max(lens) > ult + 1e-12:
+                    violation = f"pull-out of chain {c} at step {t}: length {max(lens):.6g} > ultimate {ult:.6g}"
+                    break
+            if violation:
+                break
+    if not violation and s.max_level is not None:
+        for t in range(T):
+            for c in range(nc):
+                if int(steps[t][c].sum()) > s.max_level:
+                    violation = f"level cap at step {t}: {int(steps[t][c].sum())} > {s.max_level}"
+    if not violation and s.min_dwell > 1:
+        # run length of the pattern in force before each step
+        seq = [prev] + steps
+        run = problem.held
+        for t in range(T):
+            same = all(_toggles(ch.identical, seq[t + 1][c], seq[t][c]) == 0 for c, ch in enumerate(chains))
+            if same:
+                run += 1
+            else:
+                if run < s.min_dwell:
+                    violation = f"dwell at step {t}: pattern changed after {run} < {s.min_dwell} steps"
+                    break
+                run = 1
+    return PlanEvaluation(float(J), states, violation == "", violation)
+
+
+@dataclass(frozen=True)
+class MPCResult:
+    """What every MPC solve returns (never None).
+
+    Attributes
+    ----------
+    plan : ndarray, shape (T, n_chains, P)
+        The patterns (counts) per step and chain.
+    states : ndarray, shape (T+1, 2)
+        Predicted ``(x, v)``.
+    objective : float
+        Cost of the plan (``inf`` if none found).
+    bound : float
+        Best proven lower bound on the optimum.
+    gap : float
+        ``(objective - bound) / max(|objective|, 1e-9)``.
+    status : {"optimal", "time_limit", "infeasible", "error"}
+        Outcome.
+    solve_time_s : float
+        Wall-clock time of the solve.
+    nodes : int
+        Search or branch-and-bound nodes explored.
+    message : str
+        Why infeasible (the constraint that cannot be met), or solver remarks.
+    solver : str
+        Which formulation/backend produced it.
+    """
+
+    plan: np.ndarray
+    states: np.ndarray
+    objective: float
+    bound: float
+    gap: float
+    status: Status
+    solve_time_s: float
+    nodes: int = 0
+    message: str = ""
+    solver: str = ""
+
+    @property
+    def first(self) -> tuple[np.ndarray, ...]:
+        """The patterns to apply now (one per chain)."""
+        if self.plan.size == 0:
+            raise InfeasibleError(f"no plan to apply: {self.status}: {self.message}")
+        return tuple(self.plan[0])
+
+    def to_dict(self) -> dict:
+        """JSON-ready summary (the keys of ``dma-opt mpc step --json``)."""
+        return {
+            "patterns": self.plan.tolist(),
+            "states": self.states.tolist(),
+            "objective": self.objective,
+            "bound": self.bound,
+            "gap": self.gap,
+            "status": self.status,
+            "solve_time_s": self.solve_time_s,
+            "nodes": self.nodes,
+            "message": self.message,
+            "solver": self.solver,
+        }
