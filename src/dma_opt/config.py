@@ -1,0 +1,377 @@
+"""Configuration: one TOML file with tables ``[unit]``, ``[chain]``, ``[plant]``, ``[mpc]``.
+
+Parsed at this edge into frozen, typed objects.  Every key is optional: the built-in default is the
+default actuator of ``model.md`` section 5 (assumed values, not the paper's).  Unknown keys, wrong
+types and impossible values are :class:`~dma_opt.errors.ConfigError` naming the key and the file::
+
+    [unit]                 # one actuation unit (UnitParams); each lobe value a number or a list
+    n_motor_units = 6
+    stiffness = 105.0      # N/m per lobe
+    rest_active = 0.019    # m
+    rest_inactive = 0.023  # m (mechanical stop)
+    holding_force = 0.5    # N per active lobe (pull-out)
+    failed = [false, false, false, false, false, false]
+
+    [chain]
+    n_units = 4
+    # per-unit overrides of [unit], e.g. a failed motor unit on unit 2:
+    # [[chain.units]]            (one table per unit, in order; keys as in [unit])
+
+    [plant]
+    load = "return_spring"       # or "antagonistic"
+    mass = 0.5                   # kg
+    return_stiffness = 100.0     # N/m   (return_spring)
+    return_length = 0.100        # m     (return_spring)
+    fixture_distance = 0.190     # m     (antagonistic)
+    damping = 0.0                # N s/m
+    disturbance = 0.0            # N, constant
+    control_period = 0.01        # s
+    switch_on_time = 0.030       # s
+    switch_off_time = 0.015      # s
+
+    [mpc]                        # MPCSettings fields, plus the solver name
+    solver = "search"
+    horizon = 10
+    ...
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from dma_opt.control.mpc.problem import MPCSettings
+from dma_opt.errors import ConfigError, DmaOptError
+from dma_opt.model.chain import Chain
+from dma_opt.model.loads import AntagonisticLoad, Load, ReturnSpringLoad
+from dma_opt.model.prediction import PredictionModel
+from dma_opt.model.unit import UnitParams
+
+_UNIT_KEYS: dict[str, tuple[type, ...]] = {
+    "n_motor_units": (int,),
+    "stiffness": (float, int, list),
+    "rest_active": (float, int, list),
+    "rest_inactive": (float, int, list),
+    "holding_force": (float, int, list),
+    "failed": (list,),
+}
+_CHAIN_KEYS: dict[str, tuple[type, ...]] = {"n_units": (int,), "units": (list,)}
+_PLANT_KEYS: dict[str, tuple[type, ...]] = {
+    "load": (str,),
+    "mass": (float, int),
+    "return_stiffness": (float, int),
+    "return_length": (float, int),
+    "fixture_distance": (float, int),
+    "damping": (float, int),
+    "disturbance": (float, int),
+    "control_period": (float, int),
+    "switch_on_time": (float, int),
+    "switch_off_time": (float, int),
+}
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """The load, the control period and the solenoid timing.
+
+    Attributes
+    ----------
+    load : {"return_spring", "antagonistic"}
+        Which load the actuator drives (paper Figure 7 or Figure 13).
+    mass, return_stiffness, return_length, fixture_distance, damping : float
+        Load parameters (see :mod:`dma_opt.model.loads`).
+    disturbance : float
+        Constant disturbance force in N.
+    control_period : float
+        Controller sample time in s.
+    switch_on_time, switch_off_time : float
+        Solenoid switching delays in s.
+    """
+
+    load: str = "return_spring"
+    mass: float = 0.5
+    return_stiffness: float = 100.0
+    return_length: float = 0.100
+    fixture_distance: float = 0.190
+    damping: float = 0.0
+    disturbance: float = 0.0
+    control_period: float = 0.01
+    switch_on_time: float = 0.030
+    switch_off_time: float = 0.015
+
+    def __post_init__(self) -> None:
+        if self.load not in ("return_spring", "antagonistic"):
+            raise ConfigError(
+                f"plant.load must be 'return_spring' or 'antagonistic' but is {self.load!r}"
+            )
+        for name in ("control_period",):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"plant.{name} must be > 0 (seconds) but is {v!r}")
+        for name in ("switch_on_time", "switch_off_time", "damping"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ConfigError(f"plant.{name} must be >= 0 but is {v!r}")
+        if not math.isfinite(self.disturbance):
+            raise ConfigError(f"plant.disturbance must be finite but is {self.disturbance!r}")
+
+    @property
+    def dwell_steps(self) -> int:
+        """Control periods a switched solenoid needs: ``ceil(max(on, off) / period)``, >= 1."""
+        slowest = max(self.switch_on_time, self.switch_off_time)
+        return max(1, math.ceil(slowest / self.control_period - 1e-9))
+
+
+@dataclass(frozen=True)
+class Config:
+    """A whole configuration: actuator, plant and MPC.
+
+    Attributes
+    ----------
+    unit : UnitParams
+        The unit of ``[unit]`` (every unit unless ``units`` overrides).
+    n_units : int
+        Units per chain.
+    units : tuple of UnitParams or None
+        Per-unit parameters when units differ (``[[chain.units]]``).
+    plant : PlantConfig
+        Load and timing.
+    mpc : MPCSettings
+        The canonical MPC problem's settings.
+    mpc_solver : str
+        Name of the MPC solver (``"search"`` or a backend name).
+    source : str
+        Where the configuration came from (a path or ``"<default>"``).
+    """
+
+    unit: UnitParams = field(default_factory=UnitParams)
+    n_units: int = 4
+    units: tuple[UnitParams, ...] | None = None
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    mpc: MPCSettings = field(default_factory=lambda: MPCSettings(min_dwell=3))
+    mpc_solver: str = "search"
+    source: str = "<default>"
+
+    def chain(self) -> Chain:
+        """The chain of the configuration (chain A of an antagonistic pair)."""
+        if self.units is not None:
+            return Chain(list(self.units))
+        return Chain(self.unit, n_units=self.n_units)
+
+    def chains(self) -> tuple[Chain, ...]:
+        """One chain per chain of the load (two identical chains for the antagonistic pair)."""
+        c = self.chain()
+        return (c,) if self.plant.load == "return_spring" else (c, self.chain())
+
+    def load(self) -> Load:
+        """The load object."""
+        p = self.plant
+        if p.load == "return_spring":
+            return ReturnSpringLoad(p.mass, p.return_stiffness, p.return_length, p.damping)
+        return AntagonisticLoad(p.mass, p.fixture_distance, p.damping)
+
+    def prediction_model(self) -> PredictionModel:
+        """The canonical prediction model at the control period with the constant disturbance."""
+        return PredictionModel(
+            self.chains(), self.load(), self.plant.control_period, self.plant.disturbance
+        )
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        """The configuration as TOML-ready tables."""
+        def unit_dict(u: UnitParams) -> dict[str, Any]:
+            d: dict[str, Any] = {}
+            for f in fields(UnitParams):
+                v = getattr(u, f.name)
+                d[f.name] = list(v) if isinstance(v, tuple) else v
+            return d
+
+        chain: dict[str, Any] = {"n_units": self.n_units}
+        if self.units is not None:
+            chain["units"] = [unit_dict(u) for u in self.units]
+        mpc = {f.name: getattr(self.mpc, f.name) for f in fields(MPCSettings)}
+        mpc = {"solver": self.mpc_solver, **mpc}
+        return {
+            "unit": unit_dict(self.unit),
+            "chain": chain,
+            "plant": {f.name: getattr(self.plant, f.name) for f in fields(PlantConfig)},
+            "mpc": mpc,
+        }
+
+    def to_toml(self) -> str:
+        """The configuration as a TOML document (what ``dma-opt config show`` prints)."""
+        return dumps_toml(self.to_dict())
+
+
+# --- TOML output ----------------------------------------------------------------------------
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        if math.isnan(v):
+            return "nan"
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise ConfigError(f"cannot write a value of type {type(v).__name__} to TOML")
+
+
+def dumps_toml(tables: dict[str, dict[str, Any]]) -> str:
+    """Write tables of scalars and lists (and arrays of tables one level down) as TOML."""
+    out: list[str] = []
+    for name, table in tables.items():
+        out.append(f"[{name}]")
+        subtables = []
+        for k, v in table.items():
+            if v is None:
+                out.append(f"# {k} is unset")
+            elif isinstance(v, list) and v and isinstance(v[0], dict):
+                subtables.append((k, v))
+            else:
+                out.append(f"{k} = {_toml_value(v)}")
+        for k, rows in subtables:
+            for row in rows:
+                out.append("")
+                out.append(f"[[{name}.{k}]]")
+                out.extend(f"{kk} = {_toml_value(vv)}" for kk, vv in row.items() if vv is not None)
+        out.append("")
+    return "\n".join(out)
+
+
+# --- parsing --------------------------------------------------------------------------------
+def _check_table(
+    table: Any, name: str, allowed: dict[str, tuple[type, ...]], src: str
+) -> dict[str, Any]:
+    if not isinstance(table, dict):
+        raise ConfigError(f"{src}: [{name}] must be a table but is {type(table).__name__}")
+    out: dict[str, Any] = {}
+    for key, value in table.items():
+        if key not in allowed:
+            raise ConfigError(
+                f"{src}: unknown key '{name}.{key}'; known keys: {', '.join(sorted(allowed))}"
+            )
+        types = allowed[key]
+        ok = isinstance(value, types) and not (isinstance(value, bool) and bool not in types)
+        if not ok:
+            want = " or ".join(t.__name__ for t in types)
+            raise ConfigError(
+                f"{src}: '{name}.{key}' must be {want} but is {type(value).__name__} ({value!r})"
+            )
+        if isinstance(value, int) and not isinstance(value, bool) and float in types:
+            value = float(value)
+        out[key] = value
+    return out
+
+
+def _unit_from(table: dict[str, Any], where: str, src: str, base: UnitParams | None) -> UnitParams:
+    t = _check_table(table, where, _UNIT_KEYS, src)
+    kwargs: dict[str, Any] = {}
+    if base is not None:
+        kwargs = {f.name: getattr(base, f.name) for f in fields(UnitParams)}
+        if "n_motor_units" in t and t["n_motor_units"] != base.n_motor_units:
+            kwargs["failed"] = None  # a different size cannot inherit the failure mask
+    for k, v in t.items():
+        kwargs[k] = tuple(v) if isinstance(v, list) else v
+    try:
+        return UnitParams(**kwargs)
+    except DmaOptError as exc:
+        raise ConfigError(f"{src}: [{where}]: {exc}") from None
+
+
+def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> Config:
+    """Build a :class:`Config` from parsed TOML tables, validating every key."""
+    allowed_tables = {"unit", "chain", "plant", "mpc"}
+    for key in data:
+        if key not in allowed_tables:
+            raise ConfigError(
+                f"{source}: unknown table or key '{key}'; known tables: "
+                + ", ".join(sorted(allowed_tables))
+            )
+    unit = _unit_from(data.get("unit", {}), "unit", source, None)
+    chain_t = _check_table(data.get("chain", {}), "chain", _CHAIN_KEYS, source)
+    units: tuple[UnitParams, ...] | None = None
+    n_units = chain_t.get("n_units", 4)
+    if n_units < 1:
+        raise ConfigError(f"{source}: 'chain.n_units' must be >= 1 but is {n_units}")
+    if "units" in chain_t:
+        rows = chain_t["units"]
+        if "n_units" in chain_t and len(rows) != n_units:
+            raise ConfigError(
+                f"{source}: 'chain.n_units' = {n_units} but {len(rows)} [[chain.units]] tables"
+            )
+        units = tuple(
+            _unit_from(r, f"chain.units[{i}]", source, unit) for i, r in enumerate(rows)
+        )
+        n_units = len(units)
+    plant_t = _check_table(data.get("plant", {}), "plant", _PLANT_KEYS, source)
+    try:
+        plant = PlantConfig(**plant_t)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+    mpc_allowed: dict[str, tuple[type, ...]] = {"solver": (str,)}
+    for f in fields(MPCSettings):
+        mpc_allowed[f.name] = {
+            "horizon": (int,), "min_dwell": (int,), "max_level": (int,), "pullout": (bool,),
+            "cost": (str,),
+        }.get(f.name, (float, int))
+    mpc_t = _check_table(data.get("mpc", {}), "mpc", mpc_allowed, source)
+    solver = mpc_t.pop("solver", "search")
+    mpc_t.setdefault("min_dwell", plant.dwell_steps)
+    try:
+        mpc = MPCSettings(**mpc_t)
+    except DmaOptError as exc:
+        raise ConfigError(f"{source}: [mpc]: {exc}") from None
+    cfg = Config(unit=unit, n_units=n_units, units=units, plant=plant, mpc=mpc,
+                 mpc_solver=solver, source=source)
+    try:
+        cfg.chain()
+        cfg.load()
+    except DmaOptError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+    return cfg
+
+
+def default_config() -> Config:
+    """The built-in default actuator and plant (``model.md`` section 5)."""
+    return config_from_dict({}, "<default>")
+
+
+def load_config(path: str | os.PathLike[str] | None) -> Config:
+    """Read a TOML configuration file, or return the default configuration for ``None``."""
+    if path is None:
+        return default_config()
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"config file {str(p)!r} does not exist")
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    return config_from_dict(data, str(p))
+
+
+def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
+    """Write ``text`` to ``path`` atomically (temporary file in the same folder, then rename)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", dir=p.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, p)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return p
