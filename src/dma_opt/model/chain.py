@@ -34,19 +34,26 @@ from dma_opt.model.unit import UnitClass, UnitParams
 ArrayLike = float | Sequence[float] | np.ndarray
 
 
+def _where(name: str, arr: np.ndarray, flat_index: int) -> str:
+    if arr.ndim == 0:
+        return name
+    return name + "[" + ", ".join(str(int(i)) for i in np.unravel_index(flat_index, arr.shape)) + "]"
+
+
 def _check_lengths(length: ArrayLike, name: str = "length") -> np.ndarray:
-    arr = np.asarray(length, dtype=float)
+    try:
+        arr = np.asarray(length, dtype=float)
+    except (TypeError, ValueError):
+        raise ParameterError(f"{name} must be a number or an array of numbers but is {length!r}") from None
     if arr.size and not np.all(np.isfinite(arr)):
-        bad = np.flatnonzero(~np.isfinite(arr.ravel()))[0]
+        bad = int(np.flatnonzero(~np.isfinite(arr.ravel()))[0])
         raise ParameterError(
-            f"{name} must be finite but {name}{list(np.unravel_index(bad, arr.shape))} "
-            f"= {arr.ravel()[bad]}"
+            f"{name} must be finite (a length in metres) but {_where(name, arr, bad)} = {arr.ravel()[bad]}"
         )
     if arr.size and np.any(arr < 0):
-        bad = np.flatnonzero(arr.ravel() < 0)[0]
+        bad = int(np.flatnonzero(arr.ravel() < 0)[0])
         raise ParameterError(
-            f"{name} must be >= 0 (a length in metres) but "
-            f"{name}{list(np.unravel_index(bad, arr.shape))} = {arr.ravel()[bad]}"
+            f"{name} must be >= 0 (a length in metres) but {_where(name, arr, bad)} = {arr.ravel()[bad]}"
         )
     return arr
 
