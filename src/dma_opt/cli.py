@@ -266,3 +266,4 @@ def _cmd_plot_force_length(args: argparse.Namespace) -> int:
     out = save_figure(fig, args.out)
     print(f"wrote {out}")
     return 0
+

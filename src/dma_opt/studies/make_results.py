@@ -14,6 +14,7 @@ from pathlib import Path
 
 # module name -> sub-folder of results/
 STUDIES: dict[str, str] = {
+    "paper_model": "model",
 }
 
 
