@@ -25,6 +25,7 @@ from __future__ import annotations
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -119,29 +120,71 @@ class ChainTable:
         if f.size and (np.any(f < 0) or not np.all(np.isfinite(f))):
             raise ParameterError(f"force must be finite and >= 0 but includes {f.min()}")
         shp = f.shape
-        ff = f.reshape(1, -1, 1, 1)  # (1, n, 1, 1)
-        r = self.unit_rest[:, None]  # (B, 1, P, N)
-        lines = r + (ff - self.unit_breaks[:, None]) / self.unit_stiff[:, None]
-        out = lines.min(axis=-1)  # (B, n, P)
+        rows = np.broadcast_to(f.reshape(1, -1), (self.n_patterns, f.size))
+        out = self._unit_lengths_rows(np.ascontiguousarray(rows))
         return out.reshape((self.n_patterns, *shp, out.shape[-1]))
 
     def force(self, length: ArrayLike) -> np.ndarray:
         """Exact chain force at chain lengths ``length``; shape (B, *length.shape)."""
         ell = _check_lengths(length)
-        shp = ell.shape
-        x = ell.reshape(1, -1, 1)
-        lines = self.breaks_force[:, None] + self.slopes[:, None] * (
-            x - self.breaks_length[:, None]
-        )
-        out = np.maximum(lines.max(axis=-1), 0.0)
-        return out.reshape((self.n_patterns, *shp))
+        x = ell.ravel()
+        out = np.empty((self.n_patterns, x.size))
+        for b, (bl, bf, last) in enumerate(self._rows):
+            # convex: the interpolant (flat beyond the last breakpoint) or the last line, whichever
+            # is larger, is the force law everywhere (both are exact on their own side)
+            np.maximum(np.interp(x, bl, bf, left=0.0), bf[-1] + last * (x - bl[-1]), out=out[b])
+        return out.reshape((self.n_patterns, *ell.shape))
+
+    @cached_property
+    def _rows(self) -> list[tuple[np.ndarray, np.ndarray, float]]:
+        """Per pattern: the valid chain breakpoints (lengths, forces) and the last slope."""
+        rows = []
+        for b in range(self.n_patterns):
+            q = int(np.isfinite(self.breaks_length[b]).sum())
+            rows.append((self.breaks_length[b, :q].copy(), self.breaks_force[b, :q].copy(),
+                         float(self.slopes[b, q - 1])))
+        return rows
+
+    @cached_property
+    def _unit_rows(self) -> list[list[tuple[np.ndarray, np.ndarray, float, float, float]]]:
+        """Per pattern and unit, the inverse law as ``g(F) = r_last + (F - phi_last)/K_last - h(F)``.
+
+        ``h`` (the gap between the last segment's line and the concave ``g``) is convex, >= 0 and
+        exactly 0 beyond the last breakpoint, so linear interpolation of ``h`` with a flat right
+        end is exact everywhere.  Returns (distinct breakpoint forces, h at them, r_last,
+        phi_last, 1/K_last).
+        """
+        out = []
+        for b in range(self.n_patterns):
+            units = []
+            for i in range(self.unit_rest.shape[1]):
+                ub = self.unit_breaks[b, i]
+                fb, idx = np.unique(ub, return_index=True)
+                rb = self.unit_rest[b, i, idx]
+                inv_k = 1.0 / float(self.unit_stiff[b, i, -1])
+                h = rb[-1] + inv_k * (fb - fb[-1]) - rb
+                units.append((fb, h, float(rb[-1]), float(fb[-1]), inv_k))
+            out.append(units)
+        return out
+
+    def _unit_lengths_rows(self, f: np.ndarray) -> np.ndarray:
+        """``g_i(F)`` for forces ``f`` of shape (B, n) (each row its own pattern); (B, n, P)."""
+        B, n = f.shape
+        P = self.unit_rest.shape[1]
+        out = np.empty((B, n, P))
+        for b in range(B):
+            for i, (fb, h, r_last, f_last, inv_k) in enumerate(self._unit_rows[b]):
+                out[b, :, i] = (r_last + inv_k * (f[b] - f_last)) - np.interp(f[b], fb, h)
+        return out
 
     def segment_index(self, length: ArrayLike) -> np.ndarray:
         """Index ``q`` of the table segment holding each length (-1 while slack)."""
         ell = _check_lengths(length)
-        shp = ell.shape
-        idx = (self.breaks_length[:, None, :] <= ell.reshape(1, -1, 1)).sum(axis=-1) - 1
-        return idx.reshape((self.n_patterns, *shp))
+        x = ell.ravel()
+        idx = np.empty((self.n_patterns, x.size), dtype=np.int64)
+        for b, (bl, _, _) in enumerate(self._rows):
+            idx[b] = np.searchsorted(bl, x, side="right") - 1
+        return idx.reshape((self.n_patterns, *ell.shape))
 
     def stiffness(self, length: ArrayLike) -> np.ndarray:
         """Chain stiffness ``dF/dL`` (right derivative; 0 while slack); shape (B, *length.shape)."""
@@ -159,10 +202,7 @@ class ChainTable:
         """
         ell = _check_lengths(length)
         f = self.force(ell)  # (B, *shp)
-        lines = self.unit_rest[:, None] + (
-            f.reshape(self.n_patterns, -1, 1, 1) - self.unit_breaks[:, None]
-        ) / self.unit_stiff[:, None]
-        taut = lines.min(axis=-1)  # (B, n, P)
+        taut = self._unit_lengths_rows(f.reshape(self.n_patterns, -1))  # (B, n, P)
         slack_unit = self.unit_rest[:, :, 0]  # (B, P)
         l0 = self.slack_length[:, None, None]
         scaled = slack_unit[:, None, :] * (ell.reshape(1, -1, 1) / l0)
@@ -211,11 +251,7 @@ class ChainTable:
 
     def _lengths_at_forces_rowwise(self, forces: np.ndarray) -> np.ndarray:
         """``L_b(F_{b,j})`` for a (B, J) array of forces, each row with its own pattern."""
-        ff = forces[:, :, None, None]  # (B, J, 1, 1)
-        lines = self.unit_rest[:, None] + (ff - self.unit_breaks[:, None]) / self.unit_stiff[
-            :, None
-        ]
-        return lines.min(axis=-1).sum(axis=-1)
+        return self._unit_lengths_rows(np.ascontiguousarray(forces, dtype=float)).sum(axis=-1)
 
     def ultimate_length(self) -> np.ndarray:
         """Largest chain length with no active lobe above its holding force (pull-out); (B,)."""
