@@ -29,7 +29,7 @@ class UnitClass(IntEnum):
     """
 
     ZERO = 0
-    I = 1  # noqa: E741 - the paper's name
+    I = 1
     II = 2
     III = 3
 
