@@ -1,0 +1,187 @@
+r"""The closed-loop harness every controller is judged with, and open-loop simulation.
+
+:func:`run_closed_loop` samples the true plant (:class:`~dma_opt.sim.plant.Plant`) every
+``control_period``: at ``t_k = k * control_period`` (k = 0, 1, ... while ``t_k < t_final``) it
+builds a :class:`~dma_opt.sim.protocol.Measurement` (exact position, velocity or None, the patterns
+commanded at the previous instant and the effective ones now), calls ``controller.step`` and
+commands the returned pattern(s) through the solenoid delays; the plant then runs exactly (every
+event located) until the next instant.  ``controller.reset()`` is called once first.
+
+Per control step a :class:`~dma_opt.sim.trajectory.ControlStep` is recorded with the commanded and
+effective counts, the wall time of ``step`` and a copy of ``controller.last_info`` when the
+controller has that attribute (e.g. the MPC's solve time and status).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from dma_opt.errors import ParameterError
+from dma_opt.model.chain import Chain
+from dma_opt.model.loads import Load
+from dma_opt.sim.disturbance import Disturbance
+from dma_opt.sim.plant import Plant, normalize_patterns
+from dma_opt.sim.protocol import Controller, Measurement
+from dma_opt.sim.trajectory import ControlStep, Trajectory
+
+
+def _check_times(t_final: float, control_period: float) -> tuple[float, float]:
+    try:
+        tf = float(t_final)
+        cp = float(control_period)
+    except (TypeError, ValueError):
+        raise ParameterError(
+            f"t_final and control_period must be numbers but are {t_final!r}, {control_period!r}"
+        ) from None
+    if not math.isfinite(tf) or tf < 0:
+        raise ParameterError(f"t_final must be finite and >= 0 (seconds) but is {t_final!r}")
+    if not math.isfinite(cp) or cp <= 0:
+        raise ParameterError(f"control_period must be > 0 (seconds) but is {control_period!r}")
+    return tf, cp
+
+
+def run_closed_loop(
+    chains: Chain | Sequence[Chain],
+    load: Load,
+    controller: Controller,
+    x0: float,
+    v0: float,
+    t_final: float,
+    *,
+    control_period: float = 0.01,
+    disturbance: float | Disturbance | Any = 0.0,
+    switch_on_time: float = 0.030,
+    switch_off_time: float = 0.015,
+    initial_pattern: Any = None,
+    measure_velocity: bool = True,
+    sample_dt: float | None = None,
+    max_events: int = 10_000_000,
+) -> Trajectory:
+    """Simulate ``controller`` in closed loop with the exact plant.
+
+    Parameters
+    ----------
+    chains : Chain or sequence of Chain
+        Chain A (return-spring load) or chains A and B (antagonistic load).
+    load : ReturnSpringLoad or AntagonisticLoad
+        The load.
+    controller : Controller
+        Anything with ``reset()`` and ``step(measurement) -> pattern`` (one pattern for one chain,
+        a tuple of two for the antagonistic load); counts per unit or boolean masks.
+    x0, v0 : float
+        Initial position (m) and velocity (m/s).
+    t_final : float
+        Final time (s), >= 0.
+    control_period : float
+        Time between controller calls (s).
+    disturbance : float, callable of t, or Disturbance
+        Disturbance force (N): constant, step (``StepDisturbance``) and piecewise constant are
+        exact; a callable is sampled at 1 ms cell midpoints (``FunctionDisturbance``).
+    switch_on_time, switch_off_time : float
+        Solenoid delays (s); 0 makes commands act at once.
+    initial_pattern : pattern or tuple, optional
+        Solenoid state at t = 0 (effective and commanded); default all off.
+    measure_velocity : bool
+        Pass the exact velocity to the controller (else ``velocity=None``).
+    sample_dt : float, optional
+        Also record the exact state on a uniform grid (for smooth plots).
+    max_events : int
+        Safety limit on event-loop iterations.
+
+    Returns
+    -------
+    Trajectory
+        Rows at the start, every event, every control instant (kind ``"control"``) and the end;
+        ``trajectory.steps`` holds one :class:`ControlStep` per controller call.
+
+    Raises
+    ------
+    ParameterError
+        Bad times, states or plant parameters.
+    PatternError
+        The controller returned a pattern the actuator cannot realise.
+    """
+    tf, cp = _check_times(t_final, control_period)
+    if not (hasattr(controller, "step") and hasattr(controller, "reset")):
+        raise ParameterError(
+            f"controller must have reset() and step(measurement) but is {type(controller).__name__}"
+        )
+    plant = Plant(chains, load, x0, v0, disturbance=disturbance, switch_on_time=switch_on_time,
+                  switch_off_time=switch_off_time, initial_pattern=initial_pattern,
+                  sample_dt=sample_dt, max_events=max_events)
+    controller.reset()
+    steps: list[ControlStep] = []
+    prev_cmd = plant.commanded_counts
+    k = 0
+    while True:
+        tk = k * cp
+        if tk >= tf and not (k == 0 and tf == 0):
+            break
+        if k > 0:
+            plant.advance(tk)
+            plant.record("control")
+        eff = plant.effective_counts
+        meas = Measurement(t=tk, position=plant.x,
+                           velocity=plant.v if measure_velocity else None,
+                           commanded=prev_cmd, effective=eff)
+        w0 = time.perf_counter()
+        out = controller.step(meas)
+        wall = time.perf_counter() - w0
+        masks = normalize_patterns(plant.chains, out, "controller output")
+        plant.command(masks)
+        cmd = tuple(m.sum(axis=-1) for m in masks)
+        info = getattr(controller, "last_info", None)
+        steps.append(ControlStep(t=tk, x=plant.x, v=plant.v,
+                                 measured_velocity=meas.velocity, commanded=cmd,
+                                 effective=eff, info=copy.deepcopy(info), wall_time=wall))
+        prev_cmd = cmd
+        k += 1
+        if tf == 0:
+            break
+    plant.advance(tf)
+    plant.record("end")
+    return plant.trajectory(steps)
+
+
+def simulate(
+    chains: Chain | Sequence[Chain],
+    load: Load,
+    pattern: Any,
+    x0: float,
+    v0: float,
+    t_final: float,
+    *,
+    disturbance: float | Disturbance | Any = 0.0,
+    sample_dt: float | None = None,
+    max_events: int = 10_000_000,
+) -> Trajectory:
+    """Open-loop simulation with a constant pattern (effective from t = 0; no solenoid delay).
+
+    Parameters
+    ----------
+    chains, load, x0, v0, t_final, disturbance, sample_dt, max_events
+        As in :func:`run_closed_loop`.
+    pattern : pattern or tuple of patterns
+        The pattern(s) held throughout (pull-outs still drop motor units).
+
+    Returns
+    -------
+    Trajectory
+    """
+    tf, _ = _check_times(t_final, 1.0)
+    plant = Plant(chains, load, x0, v0, disturbance=disturbance, initial_pattern=pattern,
+                  sample_dt=sample_dt, max_events=max_events)
+    plant.advance(tf)
+    plant.record("end")
+    return plant.trajectory()
+
+
+def counts_tuple(chains: tuple[Chain, ...], patterns: Any) -> tuple[np.ndarray, ...]:
+    """Counts per unit, one array per chain, of a pattern or tuple of patterns."""
+    return tuple(m.sum(axis=-1) for m in normalize_patterns(chains, patterns))
