@@ -15,6 +15,7 @@ from pathlib import Path
 # module name -> sub-folder of results/
 STUDIES: dict[str, str] = {
     "paper_model": "model",
+    "paper_baseline": "baseline",
 }
 
 

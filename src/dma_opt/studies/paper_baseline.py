@@ -1,0 +1,230 @@
+"""Reproduce the paper's baseline figures (9, 10a-b, 12a-b, 15a-b) and measure them.
+
+Default actuator (four units of six, assumed values of ``model.md`` section 5), exact plant with
+solenoid delays (30 ms on, 15 ms off), control period 10 ms, the position measured alone.
+
+* Return spring: from ``x0 = 0.095 m`` at rest to ``x_ref = 0.090 m`` (the MPC comparison's
+  start and reference); with a disturbance of ``-1.5 N`` for Fig. 12 (it asks the chain to push,
+  which a tension-only chain cannot: the state ends in the Class Zero oscillation).
+* Antagonistic pair (fixtures 0.190 m apart): from 0.090 m to the symmetric point 0.095 m; with
+  ``-1.0 N`` for Fig. 15b.
+
+Writes ``fig*.png``, ``metrics.csv`` / ``metrics.json`` (one row per scenario, the baseline rows
+of the MPC comparison; the ``+dob`` rows add a disturbance observer, which the paper does not
+have) and ``design.json`` (nominal stiffness, gains, poles, controllability ranks).
+Run: ``python -m dma_opt.studies.make_results paper_baseline``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from dma_opt.control.baseline import BaselineController, BaselineSettings
+from dma_opt.control.metrics import trajectory_metrics
+from dma_opt.control.quantize import LookupTable
+from dma_opt.control.sea import (
+    dma_points,
+    linear_pair_points,
+    stiffness_controllability,
+    taut_stiffness,
+)
+from dma_opt.model import default_chain
+from dma_opt.model.chain import Chain
+from dma_opt.model.loads import AntagonisticLoad, ReturnSpringLoad
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One closed-loop run."""
+
+    name: str
+    figure: str
+    load: str  # "return_spring" or "antagonistic"
+    method: str
+    disturbance: float
+    x0: float
+    reference: float
+    estimate_disturbance: bool = False
+
+
+T_FINAL = 3.0
+SCENARIOS = (
+    Scenario("return_I", "fig10a", "return_spring", "I", 0.0, 0.095, 0.090),
+    Scenario("return_II", "fig10b", "return_spring", "II", 0.0, 0.095, 0.090),
+    Scenario("return_I_dist", "fig12a", "return_spring", "I", -1.5, 0.095, 0.090),
+    Scenario("return_II_dist", "fig12b", "return_spring", "II", -1.5, 0.095, 0.090),
+    Scenario("antag_II", "fig15a", "antagonistic", "II", 0.0, 0.090, 0.095),
+    Scenario("antag_II_dist", "fig15b", "antagonistic", "II", -1.0, 0.090, 0.095),
+    Scenario("antag_I", "", "antagonistic", "I", 0.0, 0.090, 0.095),
+    Scenario("antag_I_dist", "", "antagonistic", "I", -1.0, 0.090, 0.095),
+    Scenario("return_II+dob", "", "return_spring", "II", 0.0, 0.095, 0.090, True),
+    Scenario("return_II_dist+dob", "", "return_spring", "II", -1.5, 0.095, 0.090, True),
+    Scenario("return_II_dist0.5+dob", "", "return_spring", "II", 0.5, 0.095, 0.090, True),
+    Scenario("return_II_dist0.5", "", "return_spring", "II", 0.5, 0.095, 0.090),
+    Scenario("antag_II_dist+dob", "", "antagonistic", "II", -1.0, 0.090, 0.095, True),
+)
+
+
+def run_scenario(sc: Scenario, chain: Chain | None = None, table: LookupTable | None = None,
+                 t_final: float = T_FINAL):
+    """Run one scenario; returns ``(trajectory, controller)``."""
+    from dma_opt.sim.closed_loop import run_closed_loop
+
+    chain = chain or default_chain()
+    if sc.load == "return_spring":
+        load: ReturnSpringLoad | AntagonisticLoad = ReturnSpringLoad()
+        chains: tuple[Chain, ...] = (chain,)
+    else:
+        load = AntagonisticLoad()
+        chains = (chain, chain)
+    obs_poles = (-60.0, -70.0, -50.0) if sc.estimate_disturbance else (-60.0, -70.0)
+    settings = BaselineSettings(method=sc.method, reference=sc.reference,  # type: ignore[arg-type]
+                                estimate_disturbance=sc.estimate_disturbance,
+                                observer_poles=obs_poles)
+    tables = None if table is None else tuple(table for _ in chains)
+    ctl = BaselineController(chains, load, settings, tables=tables)
+    traj = run_closed_loop(chains if len(chains) > 1 else chains[0], load, ctl, sc.x0, 0.0,
+                           t_final, disturbance=sc.disturbance, sample_dt=1e-3)
+    return traj, ctl
+
+
+def _phase_plot(ax, traj, ctl, sc: Scenario, metrics, show_estimate: bool = False) -> None:
+    x_mm = traj.x * 1e3
+    v_mm = traj.v * 1e3
+    ax.plot(x_mm, v_mm, lw=0.8, color="C0", label="true state")
+    if show_estimate:
+        h = ctl.history()
+        ax.plot(h["x_hat"] * 1e3, h["v_hat"] * 1e3, ".", ms=2, color="C1", label="observer estimate")
+    ax.plot([sc.x0 * 1e3], [0], "ko", ms=4, label="start")
+    ax.plot([sc.reference * 1e3], [0], "r+", ms=10, mew=2, label="reference")
+    chains = traj.chains
+    if sc.load == "return_spring":
+        lo = float(np.min(chains[0].table(np.array([[6, 6, 6, 6]])).slack_length))
+        ax.axvspan(ax.get_xlim()[0] if ax.get_xlim()[0] < lo * 1e3 else lo * 1e3 - 1, lo * 1e3,
+                   color="0.85", zorder=0, label="no pattern can pull (Class Zero)")
+        ax.axvline(92.0, color="0.6", ls=":", lw=0.8, label="all-off slack length")
+    R = metrics.radius
+    if math.isfinite(R) and R > 0:
+        omega = math.sqrt((traj.load.spring_stiffness + sum(taut_stiffness(c) for c in chains))
+                          / traj.load.mass)
+        th = np.linspace(0, 2 * np.pi, 200)
+        ax.plot((sc.reference + R * np.cos(th)) * 1e3, R * omega * np.sin(th) * 1e3, "r--",
+                lw=0.7, label=f"final neighbourhood R = {R * 1e3:.2f} mm")
+    ax.set_xlabel("position x (mm)")
+    ax.set_ylabel("velocity (mm/s)")
+    ax.grid(alpha=0.3)
+
+
+def _title(sc: Scenario) -> str:
+    load = "return spring" if sc.load == "return_spring" else "antagonistic pair"
+    d = f", disturbance {sc.disturbance:+.1f} N" if sc.disturbance else ""
+    return f"Fig. {sc.figure[3:]}: Method {sc.method}, {load}{d}"
+
+
+def main(out_dir: Path) -> list[Path]:
+    """Run every scenario, write figures and tables; returns the files written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    chain = default_chain()
+    table = LookupTable.build(chain)
+    files: list[Path] = []
+    rows = []
+    runs = {}
+    for sc in SCENARIOS:
+        traj, ctl = run_scenario(sc, chain, table)
+        m = trajectory_metrics(traj, sc.reference, window=0.75)
+        runs[sc.name] = (traj, ctl, m)
+        row = {"scenario": sc.name, "figure": sc.figure, "load": sc.load, "method": sc.method,
+               "disturbance_N": sc.disturbance, "disturbance_observer": sc.estimate_disturbance,
+               "x0": sc.x0, **m.to_dict()}
+        rows.append(row)
+        if sc.figure:
+            fig, ax = plt.subplots(figsize=(6, 4.5))
+            _phase_plot(ax, traj, ctl, sc, m)
+            ax.set_title(_title(sc), fontsize=10)
+            ax.legend(fontsize=7, loc="best")
+            p = out_dir / f"{sc.figure}_{sc.name}.png"
+            fig.tight_layout()
+            fig.savefig(p, dpi=130)
+            plt.close(fig)
+            files.append(p)
+    # Figure 9: the observer's estimate against the true state (Method II, return spring)
+    sc = SCENARIOS[1]
+    traj, ctl, m = runs[sc.name]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    _phase_plot(axes[0], traj, ctl, sc, m, show_estimate=True)
+    axes[0].set_title("Fig. 9a: phase portrait with the SEA observer (Method II)", fontsize=10)
+    axes[0].legend(fontsize=7)
+    h = ctl.history()
+    steps = traj.steps
+    tv = np.array([s.t for s in steps])
+    xv = np.array([s.x for s in steps])
+    vv = np.array([s.v for s in steps])
+    axes[1].plot(tv, (h["x_hat"] - xv) * 1e3, label="x_hat - x (mm)")
+    axes[1].plot(tv, (h["v_hat"] - vv) * 1e3 / 10, label="(v_hat - v) / 10 (mm/s)")
+    axes[1].set_xlabel("time (s)")
+    axes[1].set_title("Fig. 9b: observer error from the position alone", fontsize=10)
+    axes[1].grid(alpha=0.3)
+    axes[1].legend(fontsize=8)
+    fig.tight_layout()
+    p = out_dir / "fig09_observer.png"
+    fig.savefig(p, dpi=130)
+    plt.close(fig)
+    files.append(p)
+    # tables
+    import pandas as pd
+
+    df = pd.DataFrame(rows)
+    p = out_dir / "metrics.csv"
+    df.to_csv(p, index=False, float_format="%.6g")
+    files.append(p)
+    p = out_dir / "metrics.json"
+    p.write_text(json.dumps([{k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                              for k, v in r.items()} for r in rows], indent=1))
+    files.append(p)
+    # design: gains, poles, ranks
+    ret = runs["return_II"][1].design
+    ant = runs["antag_II"][1].design
+    lin = stiffness_controllability(
+        linear_pair_points(0.095, taut_stiffness(chain), np.linspace(0.07, 0.09, 9),
+                           np.linspace(0.10, 0.12, 9)), mass=0.5)
+    dma = stiffness_controllability(dma_points((chain, chain), AntagonisticLoad(), 0.095), 0.5)
+    dma2 = stiffness_controllability(dma_points((chain, chain), AntagonisticLoad(), 0.090), 0.5)
+    cz = stiffness_controllability(dma_points(chain, ReturnSpringLoad(), 0.074), 0.5)
+    design = {
+        "return_spring": ret.to_dict() | {"sea_ranks": list(ret.sea.ranks())},
+        "antagonistic": ant.to_dict() | {"sea_ranks": list(ant.sea.ranks())},
+        "stiffness_controllability_rank_of_3": {
+            "two_linear_springs": lin.rank,
+            "dma_pair_at_0.095m": dma.rank,
+            "dma_pair_at_0.090m": dma2.rank,
+            "return_spring_dma_at_0.074m_class_zero": cz.rank,
+        },
+        "lookup_table": {"patterns": int(table.patterns.shape[0]), "grid_points": int(table.grid.size),
+                         "grid_m": [float(table.grid[0]), float(table.grid[-1])],
+                         "interpolation_error_bound_N": table.interpolation_error_bound()},
+    }
+    p = out_dir / "design.json"
+    p.write_text(json.dumps(design, indent=1))
+    files.append(p)
+    return files
+
+
+if __name__ == "__main__":  # pragma: no cover
+    import sys
+
+    from dma_opt.studies.make_results import results_dir
+
+    out = Path(sys.argv[1]) if len(sys.argv) > 1 else results_dir() / "baseline"
+    for f in main(out):
+        print(f)
