@@ -33,6 +33,15 @@ Closed loop (what every controller is judged with)::
 Open loop: :func:`simulate` (a constant pattern from t = 0), or drive a :class:`Plant` directly
 (``plant.command(pattern)``, ``plant.advance(t)``, ``plant.trajectory()``).
 
+Batched: :func:`simulate_batch` runs many independent constant-pattern trajectories vectorised
+over NumPy arrays (the same closed form and event logic as the scalar plant), returning a
+:class:`BatchResult` on a uniform time grid.
+
+Reference: :func:`dma_opt.sim.reference.reference_simulate` integrates the same plant with
+``scipy.integrate.solve_ivp`` and terminal events (independent check and speed baseline).
+
+Statics: :func:`static_equilibrium` (exact rest position for given patterns).
+
 Switching laws (paper Fig. 8): :class:`ConstantPattern`, :class:`TimeSwitch`,
 :class:`PositionSwitch`, :class:`VelocitySwitch`, :class:`FunctionLaw`.
 
@@ -43,6 +52,7 @@ control instants and disturbance changes are scheduled events.  Only a general f
 disturbance is approximated (piecewise constant).
 """
 
+from dma_opt.sim.batch import BatchResult, simulate_batch
 from dma_opt.sim.closed_loop import run_closed_loop, simulate
 from dma_opt.sim.disturbance import (
     ConstantDisturbance,
@@ -59,9 +69,11 @@ from dma_opt.sim.laws import (
 )
 from dma_opt.sim.plant import Plant, SimulationError
 from dma_opt.sim.protocol import Controller, Measurement
+from dma_opt.sim.statics import static_equilibrium
 from dma_opt.sim.trajectory import ControlStep, Event, Trajectory
 
 __all__ = [
+    "BatchResult",
     "ConstantDisturbance",
     "ConstantPattern",
     "ControlStep",
@@ -80,4 +92,6 @@ __all__ = [
     "VelocitySwitch",
     "run_closed_loop",
     "simulate",
+    "simulate_batch",
+    "static_equilibrium",
 ]

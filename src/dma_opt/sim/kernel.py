@@ -96,7 +96,11 @@ class Piece:
             return e * math.cos(th), e * math.sin(th) / wd
         if self.lam < 0.0:
             g = self.g
-            a = math.exp((g - sigma) * t)
+            gt = g * t
+            if gt < 1.0:  # sinh(gt)/g without cancellation (near critical damping)
+                e = math.exp(-sigma * t)
+                return e * math.cosh(gt), e * math.sinh(gt) / g
+            a = math.exp((g - sigma) * t)  # no overflow for large t
             b = math.exp(-(g + sigma) * t)
             return 0.5 * (a + b), 0.5 * (a - b) / g
         e = math.exp(-sigma * t)
