@@ -108,6 +108,11 @@ def normalize_patterns(
                 f"{name} must give one pattern per chain ({n}, a tuple) but is {patterns!r}"
             )
         items = list(patterns)
+        if any(np.ndim(p) == 0 for p in items):
+            raise PatternError(
+                f"{name} must give one pattern per chain ({n}, a tuple of arrays) but is "
+                f"{patterns!r}"
+            )
     out = []
     for c, (chain, p) in enumerate(zip(chains, items, strict=True)):
         try:
