@@ -1,0 +1,397 @@
+r"""Compiled inner loops of the exact MPC search (numba, ``cache=True``).
+
+Everything here reproduces :func:`dma_opt.control.mpc.problem.evaluate_plan` operation by
+operation: the chain force is the convex piecewise-linear table
+``F(L) = max(0, max_q (Phi_q + S_q (L - L_q)))``, the step is the canonical semi-implicit Euler
+``v+ = v + dt (s(x) + d - c v + sum_c sigma_c F_c) / m``, ``x+ = x + dt v+``, and the position and
+pull-out constraints use the same ``1e-12`` tolerance.
+
+A *joint pattern* is one pattern per chain (the product of the chains' pattern sets); its level
+and toggles are sums over chains.  The search is a depth-first branch and bound over joint
+patterns per step; see :mod:`dma_opt.control.mpc.search` for the method.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numba as nb
+import numpy as np
+
+STATUS_DONE = 0
+STATUS_TIME = 1
+STATUS_NODES = 2
+
+
+@nb.njit(cache=True)
+def _now() -> float:
+    with nb.objmode(t="float64"):
+        t = time.perf_counter()
+    return t
+
+
+@nb.njit(cache=True, inline="always")
+def _chain_force(L: float, bf: np.ndarray, bl: np.ndarray, sl: np.ndarray, nq: int) -> float:
+    best = -np.inf
+    for q in range(nq):
+        val = bf[q] + sl[q] * (L - bl[q])
+        if val > best:
+            best = val
+    if best < 0.0:
+        best = 0.0
+    return best
+
+
+@nb.njit(cache=True)
+def chain_forces(x, kind, D, BF, BL, SL, NQ, NP):
+    """Force of every pattern of every chain at mass position ``x``; (nc, n_max)."""
+    nc = BF.shape[0]
+    out = np.zeros((nc, BF.shape[1]))
+    for c in range(nc):
+        L = x if c == 0 else D - x
+        if L < 0.0:
+            L = 0.0
+        for i in range(NP[c]):
+            out[c, i] = _chain_force(L, BF[c, i], BL[c, i], SL[c, i], NQ[c, i])
+    return out
+
+
+@nb.njit(cache=True, inline="always")
+def _cut_bound(t, x1, v1, j, JI, LVC, xg, vg, lg, GR, CE, k):
+    """max(0, max of the cuts of V_k at the corners of the sample cell holding the child)."""
+    nx = xg.shape[0]
+    nv = vg.shape[0]
+    nl = lg.shape[0]
+    nc = JI.shape[1]
+    ix = np.searchsorted(xg, x1) - 1
+    if ix < 0:
+        ix = 0
+    if ix > nx - 2:
+        ix = nx - 2
+    iv = np.searchsorted(vg, v1) - 1
+    if iv < 0:
+        iv = 0
+    if iv > nv - 2:
+        iv = nv - 2
+    best = 0.0
+    l0 = float(LVC[0, JI[j, 0]])
+    il0 = np.searchsorted(lg, l0) - 1
+    if il0 < 0:
+        il0 = 0
+    if nl > 1 and il0 > nl - 2:
+        il0 = nl - 2
+    dl = 2 if nl > 1 else 1
+    if nc == 1:
+        for a in range(2):
+            for b in range(2):
+                for e in range(dl):
+                    s = ((ix + a) * nv + (iv + b)) * nl + (il0 + e)
+                    val = CE[t, s] + GR[t, s, 0] * x1 + GR[t, s, 1] * v1 \
+                        + GR[t, s, 2] * l0
+                    if val > best:
+                        best = val
+    else:
+        l1 = float(LVC[1, JI[j, 1]])
+        il1 = np.searchsorted(lg, l1) - 1
+        if il1 < 0:
+            il1 = 0
+        if nl > 1 and il1 > nl - 2:
+            il1 = nl - 2
+        for a in range(2):
+            for b in range(2):
+                for e in range(dl):
+                    for f in range(dl):
+                        s = (((ix + a) * nv + (iv + b)) * nl + (il0 + e)) * nl + (il1 + f)
+                        val = CE[t, s] + GR[t, s, 0] * x1 + GR[t, s, 1] * v1 \
+                            + GR[t, s, 2] * l0 + GR[t, s, 3] * l1
+                        if val > best:
+                            best = val
+    return best
+
+
+@nb.njit(cache=True)
+def evaluate_sequence(
+    seq, x0, v0, prev_tog, kind, D, kr, xr, mass, damping, dist, dt, signs,
+    BF, BL, SL, NQ, NP, ULT, JI, JL, TOG, qx, qv, rl, rt, quad, xmin, xmax, pullout, ref,
+    min_dwell, prev_j, held,
+):
+    """Cost, states and feasibility code of one joint-pattern sequence.
+
+    Returns ``(cost, states (T+1, 2), code, step)`` with code 0 feasible, 1 position bound,
+    2 pull-out, 3 dwell, 4 unknown pattern; ``step`` the first violating step.
+    """
+    T = seq.shape[0]
+    nc = JI.shape[1]
+    states = np.zeros((T + 1, 2))
+    states[0, 0] = x0
+    states[0, 1] = v0
+    x = x0
+    v = v0
+    J = 0.0
+    code = 0
+    where = -1
+    pj = prev_j
+    run = held
+    for t in range(T):
+        j = seq[t]
+        if j < 0:
+            return np.inf, states, 4, t
+        if pj >= 0 and j == pj:
+            run += 1
+        else:
+            if run < min_dwell and code == 0:
+                code = 3
+                where = t
+            run = 1
+        F = chain_forces(x, kind, D, BF, BL, SL, NQ, NP)
+        total = (kr * (xr - x) if kind == 0 else 0.0 * x) + dist - damping * v
+        for c in range(nc):
+            total = total + signs[c] * F[c, JI[j, c]]
+        a = total / mass
+        v1 = v + dt * a
+        x1 = x + dt * v1
+        ex = x1 - ref[t]
+        if quad:
+            J += qx * ex * ex + qv * v1 * v1
+        else:
+            J += qx * abs(ex) + qv * abs(v1)
+        if t == 0:
+            tg = prev_tog[j]
+        else:
+            tg = 0
+            for c in range(nc):
+                tg += TOG[c, JI[seq[t - 1], c], JI[j, c]]
+        J += rl * JL[j] + rt * tg
+        if code == 0 and (x1 < xmin - 1e-12 or x1 > xmax + 1e-12):
+            code = 1
+            where = t
+        if code == 0 and pullout:
+            for c in range(nc):
+                L0 = x if c == 0 else D - x
+                L1 = x1 if c == 0 else D - x1
+                Lm = L0 if L0 > L1 else L1
+                if Lm > ULT[c, JI[j, c]] + 1e-12:
+                    code = 2
+                    where = t
+        x = x1
+        v = v1
+        states[t + 1, 0] = x
+        states[t + 1, 1] = v
+        pj = j
+    return J, states, code, where
+
+
+@nb.njit(cache=True)
+def search(
+    x0, v0, prev_tog, prev_j, held,
+    kind, D, kr, xr, mass, damping, dist, dt, signs,
+    BF, BL, SL, NQ, NP, ULT, LVC, JI, JL, TOG,
+    T, qx, qv, rl, rt, quad, xmin, xmax, pullout, min_dwell, ref,
+    xg, vg, lg, GR, CE, use_cuts,
+    inc_seq, inc_val, gap, time_limit, node_limit, dominance, t_start,
+):
+    """Depth-first branch and bound over joint patterns; see ``search.py`` for the method.
+
+    Returns ``(best_seq, best_val, bound, nodes, status, rej (T, 3), deepest)`` where ``rej[t]``
+    counts children rejected at step ``t`` by position bound, pull-out and dwell.
+    """
+    Jn = JI.shape[0]
+    nc = JI.shape[1]
+    CH = np.zeros((T, Jn), dtype=np.int64)
+    LB = np.zeros((T, Jn))
+    X1 = np.zeros((T, Jn))
+    V1 = np.zeros((T, Jn))
+    G1 = np.zeros((T, Jn))
+    cnt = np.zeros(T, dtype=np.int64)
+    ptr = np.zeros(T, dtype=np.int64)
+    nx_ = np.zeros(T + 1)
+    nv_ = np.zeros(T + 1)
+    npj = np.zeros(T + 1, dtype=np.int64)
+    nrun = np.zeros(T + 1, dtype=np.int64)
+    ng = np.zeros(T + 1)
+    path = np.zeros(T, dtype=np.int64)
+    best = inc_seq.copy()
+    inc = inc_val
+    pruned = np.inf
+    rej = np.zeros((T, 3), dtype=np.int64)
+    deepest = -1
+    # per-child scratch
+    lbs = np.zeros(Jn)
+    xs = np.zeros(Jn)
+    vs = np.zeros(Jn)
+    gs = np.zeros(Jn)
+    tots = np.zeros(Jn)
+    csts = np.zeros(Jn)
+    ok = np.zeros(Jn, dtype=np.bool_)
+    idx = np.zeros(Jn, dtype=np.int64)
+
+    nx_[0] = x0
+    nv_[0] = v0
+    npj[0] = prev_j
+    nrun[0] = held
+    ng[0] = 0.0
+    nodes = 0
+    status = STATUS_DONE
+    t = 0
+    expand = True
+    while True:
+        if expand:
+            # ---- expand the node at depth t ----------------------------------------------------
+            nodes += 1
+            if t > deepest:
+                deepest = t
+            x = nx_[t]
+            v = nv_[t]
+            pj = npj[t]
+            run = nrun[t]
+            g = ng[t]
+            k = T - t - 1
+            F = chain_forces(x, kind, D, BF, BL, SL, NQ, NP)
+            base = (kr * (xr - x) if kind == 0 else 0.0 * x) + dist - damping * v
+            tol = gap * abs(inc) if inc < np.inf else 0.0
+            n = 0
+            for j in range(Jn):
+                ok[j] = False
+                if not (pj >= 0 and j == pj) and run < min_dwell:
+                    rej[t, 2] += 1
+                    continue
+                total = base
+                for c in range(nc):
+                    total = total + signs[c] * F[c, JI[j, c]]
+                a = total / mass
+                v1 = v + dt * a
+                x1 = x + dt * v1
+                if x1 < xmin - 1e-12 or x1 > xmax + 1e-12:
+                    rej[t, 0] += 1
+                    continue
+                if pullout:
+                    bad = False
+                    for c in range(nc):
+                        L0 = x if c == 0 else D - x
+                        L1 = x1 if c == 0 else D - x1
+                        Lm = L0 if L0 > L1 else L1
+                        if Lm > ULT[c, JI[j, c]] + 1e-12:
+                            bad = True
+                    if bad:
+                        rej[t, 1] += 1
+                        continue
+                if t == 0:
+                    tg = prev_tog[j]
+                else:
+                    tg = 0
+                    for c in range(nc):
+                        tg += TOG[c, JI[pj, c], JI[j, c]]
+                ex = x1 - ref[t]
+                if quad:
+                    sc = qx * ex * ex + qv * v1 * v1
+                else:
+                    sc = qx * abs(ex) + qv * abs(v1)
+                cst = rl * JL[j] + rt * tg
+                ok[j] = True
+                xs[j] = x1
+                vs[j] = v1
+                tots[j] = total
+                csts[j] = cst
+                gs[j] = g + sc + cst
+                n += 1
+            # ---- dominance at this length (exact: same force, cheaper incl. a switch) --------
+            if dominance and min_dwell <= 1 and n > 1:
+                m = 0
+                for j in range(Jn):
+                    if ok[j]:
+                        idx[m] = j
+                        m += 1
+                order = np.argsort(tots[idx[:m]])
+                srt = idx[:m][order]
+                a0 = 0
+                while a0 < m:
+                    b0 = a0 + 1
+                    fa = tots[srt[a0]]
+                    while b0 < m and tots[srt[b0]] - fa <= 1e-12 * (1.0 + abs(fa)):
+                        b0 += 1
+                    if b0 - a0 > 1:
+                        for qq in range(a0, b0):
+                            q = srt[qq]
+                            for pp in range(a0, b0):
+                                p = srt[pp]
+                                if p == q or not ok[p]:
+                                    continue
+                                tpq = 0
+                                for c in range(nc):
+                                    tpq += TOG[c, JI[p, c], JI[q, c]]
+                                lhs = csts[p] + rt * tpq
+                                if lhs < csts[q] or (lhs == csts[q] and p < q):
+                                    ok[q] = False
+                                    break
+                    a0 = b0
+            # ---- bounds, pruning, ordering ---------------------------------------------------
+            n = 0
+            for j in range(Jn):
+                if not ok[j]:
+                    continue
+                lb = gs[j]
+                if k > 0 and use_cuts:
+                    lb += _cut_bound(t, xs[j], vs[j], j, JI, LVC, xg, vg, lg, GR, CE, k)
+                if lb >= inc - tol:
+                    if lb < pruned:
+                        pruned = lb
+                    continue
+                idx[n] = j
+                lbs[j] = lb
+                n += 1
+            if n > 0:
+                sel = idx[:n].copy()
+                order = np.argsort(lbs[sel])
+                for i in range(n):
+                    jj = sel[order[i]]
+                    CH[t, i] = jj
+                    LB[t, i] = lbs[jj]
+                    X1[t, i] = xs[jj]
+                    V1[t, i] = vs[jj]
+                    G1[t, i] = gs[jj]
+            cnt[t] = n
+            ptr[t] = 0
+            expand = False
+            if (nodes & 63) == 0:
+                if time_limit > 0.0 and _now() - t_start > time_limit:
+                    status = STATUS_TIME
+                    break
+            if node_limit > 0 and nodes >= node_limit:
+                status = STATUS_NODES
+                break
+        # ---- take the next child at depth t ------------------------------------------------------
+        if ptr[t] >= cnt[t]:
+            if t == 0:
+                break
+            t -= 1
+            continue
+        i = ptr[t]
+        ptr[t] += 1
+        lb = LB[t, i]
+        tol = gap * abs(inc) if inc < np.inf else 0.0
+        if lb >= inc - tol:
+            if lb < pruned:
+                pruned = lb
+            ptr[t] = cnt[t]
+            continue
+        j = CH[t, i]
+        path[t] = j
+        if t == T - 1:
+            inc = lb
+            for s in range(T):
+                best[s] = path[s]
+            continue
+        nx_[t + 1] = X1[t, i]
+        nv_[t + 1] = V1[t, i]
+        npj[t + 1] = j
+        nrun[t + 1] = nrun[t] + 1 if (npj[t] >= 0 and j == npj[t]) else 1
+        ng[t + 1] = G1[t, i]
+        t += 1
+        expand = True
+    bound = inc if inc < pruned else pruned
+    if status != STATUS_DONE:
+        for s in range(T):
+            if ptr[s] < cnt[s] and s <= t:
+                if LB[s, ptr[s]] < bound:
+                    bound = LB[s, ptr[s]]
+    return best, inc, bound, nodes, status, rej, deepest

@@ -1,0 +1,561 @@
+r"""Valid lower bounds on the cost-to-go of the canonical MPC problem, for the exact search.
+
+The search (:mod:`dma_opt.control.mpc.search`) needs, at every node, a lower bound on the best cost
+of the remaining ``k`` steps from a state.  This module builds it in three layers.
+
+1. **Per-step convex hull** (:func:`chain_hull`).  For chain ``c`` let
+   ``S_c = {(x, f_p(x), \ell_p) : p feasible at x, x_min <= x <= x_max}`` where ``x`` is the mass
+   position, ``f_p(x)`` the chain force at its length ``\lambda_c(x)`` and ``\ell_p`` the activation
+   level.  Between consecutive breakpoints of every pattern's force law (and every ultimate
+   length, where the feasible set changes) each ``f_p`` is affine in ``x``, so ``S_c`` is a union of
+   segments whose end points are the points at those grid lengths, and
+
+   .. math:: \operatorname{conv} S_c = \operatorname{conv}\{(g, f_p(g), \ell_p)\},
+
+   over the grid ``g`` and the patterns feasible on the interval.  Its facets
+   ``a x + b f + e \ell <= h`` are the tightest convex description of "which force, at which
+   length, at what level": they contain the all-off force from below, the largest force without
+   pull-out (concavified) from above, and the *price of force* (every newton above the all-off
+   force needs active motor units, which cost level and toggle terms).
+
+2. **Tail relaxation** (:class:`TailRelaxation`).  With the pattern replaced by ``(f_c, \ell_c)`` in
+   the hull, the remaining ``k`` steps become a linear program (the dynamics are the same linear
+   map in every mode):
+
+   .. math::
+       V_k(\theta) = \min \sum_{j=0}^{k-1} q_x e^x_j + q_v e^v_j
+                     + \sum_c r_{level} \ell_{c,j} + r_{toggle} \tau_{c,j}
+
+   subject to, for ``j = 0..k-1``,
+   ``v_{j+1} = v_j + \frac{dt}{m}(s(x_j) + \sum_c \sigma_c f_{c,j} + d - c_d v_j)``,
+   ``x_{j+1} = x_j + dt\, v_{j+1}``, ``x_min <= x_{j+1} <= x_max``,
+   ``(x_j, f_{c,j}, \ell_{c,j}) \in \operatorname{conv} S_c``,
+   ``\tau_{c,j} >= |\ell_{c,j} - \ell_{c,j-1}|`` (toggles are at least the level change),
+   ``e^x_j >= \operatorname{dist}(x_{j+1}, [r_{lo}, r_{hi}])`` and ``e^v_j >= |v_{j+1}|`` (``l1``),
+   or tangent lines of the squares (``quadratic``).  The parameters
+   ``\theta = (x_0, v_0, \ell_{c,-1}, r_{lo}, r_{hi}, d)`` enter only right-hand sides.  Every
+   feasible plan is a feasible point of this LP with at most its cost (a reference that varies over
+   the tail is replaced by the interval it spans), so ``V_k`` is a valid lower bound; and because
+   ``\theta`` enters only right-hand sides, ``V_k`` is convex in ``\theta``.
+
+3. **Offline cuts** (:class:`CutTable`).  An optimal dual ``y`` of the LP at a sample ``\theta_s``
+   is dual feasible for every ``\theta`` (the dual feasible set does not depend on right-hand
+   sides), so by weak duality
+
+   .. math:: V_k(\theta) >= V_k(\theta_s) + g_s^\top (\theta - \theta_s),\quad
+             g_s = \textstyle\sum_r y_r\, \partial b_r / \partial \theta,
+
+   for *every* ``\theta``: a global affine minorant.  Cuts are computed once per controller on a
+   grid of samples per remaining-step count ``k`` and evaluated online, for all children at once,
+   by the numba kernel.  A small margin (``1e-8 + 1e-7 |V|``) is subtracted from each cut to absorb
+   the LP solver's dual feasibility tolerance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from dma_opt.errors import MissingExtraError, ParameterError
+from dma_opt.model.chain import Chain
+from dma_opt.model.loads import AntagonisticLoad
+from dma_opt.model.prediction import PredictionModel
+
+from .problem import MPCSettings
+
+__all__ = ["ChainHull", "CutTable", "TailRelaxation", "chain_hull", "build_cut_table"]
+
+
+@dataclass(frozen=True)
+class ChainHull:
+    """Facets ``A @ (x, f, level) <= b`` of the convex hull of one chain's (length, force, level).
+
+    Attributes
+    ----------
+    A : ndarray, shape (n_facets, 3)
+        Facet normals over ``(x, f, level)`` with ``x`` the mass position.
+    b : ndarray, shape (n_facets,)
+        Right-hand sides.
+    n_points : int
+        Number of distinct points the hull was built from.
+    """
+
+    A: np.ndarray
+    b: np.ndarray
+    n_points: int
+
+
+def _chain_length_of_x(load, c: int, x: np.ndarray) -> np.ndarray:
+    return np.asarray(load.chain_lengths(x)[c], dtype=float)
+
+
+def _error_pieces(cost: str, lo: float, hi: float, x_min: float, x_max: float):
+    """A piecewise-linear under-estimator ``psi`` of the position error to ``[lo, hi]``.
+
+    ``l1``: ``psi = dist(x, [lo, hi])`` (exact, kinks at lo and hi).  ``quadratic``: the maximum of
+    tangents of ``dist^2`` (and 0); returns (kink positions, callable).
+    """
+    if cost == "l1":
+        def psi(x):
+            return np.maximum(0.0, np.maximum(lo - x, x - hi))
+        return np.array([lo, hi]), psi
+    span = max(x_max - x_min, 1e-9)
+    ts = span * np.array([0.005, 0.01, 0.02, 0.035, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.45,
+                          0.65, 0.9, 1.2])
+
+    def psi(x):
+        x = np.asarray(x, dtype=float)
+        d_hi = x - hi
+        d_lo = lo - x
+        out = np.zeros_like(x)
+        for t in ts:
+            out = np.maximum(out, 2 * t * d_hi - t * t)
+            out = np.maximum(out, 2 * t * d_lo - t * t)
+        return out
+    # kinks: where consecutive tangents cross (t_a + t_b)/2 beyond each end, and the zero crossings
+    tt = np.concatenate([[0.0], ts])
+    mids = 0.5 * (tt[1:] + tt[:-1])
+    kinks = np.concatenate([[lo, hi], hi + mids, lo - mids])
+    return kinks, psi
+
+
+def chain_hull(
+    chain: Chain,
+    patterns: np.ndarray,
+    load,
+    c: int,
+    x_min: float,
+    x_max: float,
+    pullout: bool,
+    error: tuple[str, float, float] | None = None,
+) -> ChainHull:
+    """Exact convex hull of ``{(x, f_p(x), level_p)}`` over ``x`` in ``[x_min, x_max]``.
+
+    See the module docstring, layer 1.  ``c`` is the chain's index in the load (its length is
+    ``load.chain_lengths(x)[c]``).  Degenerate point sets (one level only, e.g. every motor unit
+    failed) fall back to the box ``f_min(x) <= f <= f_max``, ``level == const`` which is also valid.
+
+    With ``error = (cost, lo, hi)`` a fourth coordinate ``e`` is added, the position error
+    ``psi(x)`` to the reference interval ``[lo, hi]`` (``l1``: the distance, ``quadratic``: a
+    piecewise-linear under-estimator of its square), and the hull is closed upwards in ``e``
+    (facets bounding ``e`` from above are dropped): ``conv(S) + R_+ e``.  Any point with a real
+    error ``e >= psi(x)`` lies in it, and since the error is convex in ``x`` the hull no longer
+    mixes far-apart lengths for free: this is what makes the relaxation tight near the reference.
+    """
+    from scipy.spatial import ConvexHull, QhullError
+
+    tab = chain.table(patterns)
+    ult = tab.ultimate_length() if pullout else np.full(len(patterns), np.inf)
+    bl = tab.breaks_length
+    # grid of mass positions where some force law bends or the feasible set changes
+    cand_len = np.concatenate([bl[np.isfinite(bl)].ravel(), ult[np.isfinite(ult)]])
+    if isinstance(load, AntagonisticLoad) and c == 1:
+        cand_x = load.fixture_distance - cand_len
+    else:
+        cand_x = cand_len
+    extra = [x_min, x_max]
+    psi = None
+    if error is not None:
+        kinks, psi = _error_pieces(error[0], error[1], error[2], x_min, x_max)
+        extra = np.concatenate([extra, kinks])
+    g = np.unique(np.concatenate([cand_x, extra]))
+    g = g[(g >= x_min) & (g <= x_max)]
+    lengths = np.maximum(_chain_length_of_x(load, c, g), 0.0)
+    F = tab.force(lengths)  # (B, G)
+    feas = ult[:, None] >= lengths[None, :]
+    lv = patterns.sum(axis=1).astype(float)
+    X = np.broadcast_to(g, F.shape)[feas]
+    cols = [X, F[feas], np.broadcast_to(lv[:, None], F.shape)[feas]]
+    if psi is not None:
+        cols.append(psi(X))
+    pts = np.column_stack(cols)
+    pts = np.unique(pts, axis=0)
+    if psi is not None:
+        return _upward_hull(pts)
+    if len(pts) == 0:
+        raise ParameterError(
+            f"chain {c}: no pattern is feasible anywhere in [x_min, x_max] = [{x_min}, {x_max}]"
+        )
+    scale = np.array(
+        [1.0 / max(x_max - x_min, 1e-9), 1.0 / max(np.ptp(pts[:, 1]), 1e-9),
+         1.0 / max(np.ptp(pts[:, 2]), 1.0)]
+    )
+    try:
+        h = ConvexHull(pts * scale)
+        A = h.equations[:, :3] * scale
+        b = -h.equations[:, 3]
+        # normalise rows; relax by a hair for round-off (valid: a larger set)
+        nrm = np.linalg.norm(A, axis=1)
+        A = A / nrm[:, None]
+        b = b / nrm
+        b = b + 1e-12 * (1.0 + np.abs(b))
+    except (QhullError, ValueError):
+        fmin = float(pts[:, 1].min())
+        fmax = float(pts[:, 1].max())
+        lmin = float(pts[:, 2].min())
+        lmax = float(pts[:, 2].max())
+        A = np.array([[0, -1.0, 0], [0, 1.0, 0], [0, 0, -1.0], [0, 0, 1.0]])
+        b = np.array([-fmin, fmax, -lmin, lmax]) + 1e-12
+    return ChainHull(A=A, b=b, n_points=len(pts))
+
+
+def _upward_hull(pts: np.ndarray) -> ChainHull:
+    """Facets of ``conv(pts) + R_+ e_last`` (4-D), by hulling the points and their lifts."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    span = np.ptp(pts, axis=0)
+    lift = pts.copy()
+    lift[:, -1] += max(10.0 * span[-1], 1.0)
+    both = np.vstack([pts, lift])
+    scale = 1.0 / np.maximum(np.ptp(both, axis=0), 1e-9)
+    try:
+        h = ConvexHull(both * scale)
+    except (QhullError, ValueError):
+        # degenerate (e.g. a single level): keep only the trivially valid e >= 0
+        A = np.zeros((1, pts.shape[1]))
+        A[0, -1] = -1.0
+        return ChainHull(A=A, b=np.array([1e-12]), n_points=len(pts))
+    A = h.equations[:, :-1] * scale
+    b = -h.equations[:, -1]
+    nrm = np.linalg.norm(A, axis=1)
+    A = A / nrm[:, None]
+    b = b / nrm
+    keep = A[:, -1] <= 1e-9  # drop the lid (facets bounding e from above)
+    A, b = A[keep], b[keep]
+    A[:, -1] = np.minimum(A[:, -1], 0.0)
+    b = b + 1e-12 * (1.0 + np.abs(b))
+    return ChainHull(A=A, b=b, n_points=len(pts))
+
+
+class TailRelaxation:
+    """The LP relaxation ``V_k(theta)`` of the remaining ``k`` steps (module docstring, layer 2).
+
+    Parameters
+    ----------
+    model : PredictionModel
+        Prediction model (chains, load, dt); its ``disturbance`` is only the default ``d``.
+    settings : MPCSettings
+        Weights, bounds, cost form.
+    hulls : sequence of ChainHull
+        One per chain.
+    k : int
+        Number of remaining steps (>= 1).
+
+    Notes
+    -----
+    ``theta = (x0, v0, level_prev_0, ..., level_prev_{nc-1}, r_lo, r_hi, d)``.
+    """
+
+    def __init__(
+        self, model: PredictionModel, settings: MPCSettings, hulls, k: int, aug_hulls=None
+    ) -> None:
+        try:
+            import highspy
+        except ImportError as exc:  # pragma: no cover - highspy is a core dependency
+            raise MissingExtraError("highspy", "core", "the MPC search bounds") from exc
+        if k < 1:
+            raise ParameterError(f"k must be >= 1 but is {k}")
+        self.k = k
+        load = model.load
+        nc = len(model.chains)
+        self.nc = nc
+        self.n_theta = 2 + nc + 3
+        m = load.mass
+        dt = model.dt
+        ks = float(load.spring_stiffness)
+        s0 = float(load.spring_force(0.0))  # s(x) = s0 - ks x
+        cd = float(load.damping)
+        signs = load.signs
+        s = settings
+        quad = s.cost == "quadratic"
+        # column layout per step j
+        per = 2 * nc + 2 + 2 + nc  # f_c, l_c, x, v, ex, ev, tau_c
+        ncol = per * k
+
+        def col(j: int, name: str, c: int = 0) -> int:
+            base = per * j
+            if name == "f":
+                return base + c
+            if name == "l":
+                return base + nc + c
+            off = {"x": 2 * nc, "v": 2 * nc + 1, "ex": 2 * nc + 2, "ev": 2 * nc + 3}
+            if name in off:
+                return base + off[name]
+            return base + 2 * nc + 4 + c  # tau
+
+        cost = np.zeros(ncol)
+        lo = np.full(ncol, -np.inf)
+        hi = np.full(ncol, np.inf)
+        for j in range(k):
+            cost[col(j, "ex")] = s.q_x
+            cost[col(j, "ev")] = s.q_v
+            lo[col(j, "ex")] = 0.0
+            lo[col(j, "ev")] = 0.0
+            lo[col(j, "x")] = s.x_min
+            hi[col(j, "x")] = s.x_max
+            for c in range(nc):
+                cost[col(j, "l", c)] = s.r_level
+                cost[col(j, "tau", c)] = s.r_toggle
+                lo[col(j, "l", c)] = 0.0
+                lo[col(j, "tau", c)] = 0.0
+                lo[col(j, "f", c)] = 0.0
+        rows_i: list[int] = []
+        rows_j: list[int] = []
+        rows_v: list[float] = []
+        rlo: list[float] = []
+        rhi: list[float] = []
+        G: list[np.ndarray] = []  # d(rhs)/d(theta) per row
+        nth = self.n_theta
+        TX, TV = 0, 1
+        TL = 2
+        TRLO, TRHI, TD = 2 + nc, 3 + nc, 4 + nc
+
+        def add(coefs: dict[int, float], lo_: float, hi_: float, g: np.ndarray | None = None) -> None:
+            r = len(rlo)
+            for cc, vv in coefs.items():
+                if vv != 0.0:
+                    rows_i.append(r)
+                    rows_j.append(cc)
+                    rows_v.append(vv)
+            rlo.append(lo_)
+            rhi.append(hi_)
+            G.append(np.zeros(nth) if g is None else g)
+
+        def gvec(**kw: float) -> np.ndarray:
+            g = np.zeros(nth)
+            for key, val in kw.items():
+                idx = {"x": TX, "v": TV, "rlo": TRLO, "rhi": TRHI, "d": TD}.get(key)
+                if idx is None:  # l0, l1
+                    idx = TL + int(key[1:])
+                g[idx] += val
+            return g
+
+        a = dt / m
+        vtangents = np.array([0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.4, 0.8])
+        xtangents = np.array([0.0002, 0.0005, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015,
+                              0.02, 0.03])
+        for j in range(k):
+            # dynamics: v_{j+1} - (1 - a cd) v_j + a ks x_j - a sum_c sigma_c f_c = a (s0 + d)
+            coefs = {col(j, "v"): 1.0}
+            for c in range(nc):
+                coefs[col(j, "f", c)] = -a * signs[c]
+            g = gvec(d=a)
+            rhs = a * s0
+            if j == 0:
+                g = g + gvec(v=1.0 - a * cd, x=-a * ks)
+            else:
+                coefs[col(j - 1, "v")] = -(1.0 - a * cd)
+                coefs[col(j - 1, "x")] = a * ks
+            add(coefs, rhs, rhs, g)
+            # x_{j+1} - x_j - dt v_{j+1} = 0
+            coefs = {col(j, "x"): 1.0, col(j, "v"): -dt}
+            g = None
+            if j == 0:
+                g = gvec(x=1.0)
+            else:
+                coefs[col(j - 1, "x")] = -1.0
+            add(coefs, 0.0, 0.0, g)
+            # hull of each chain at the length x_j (for j >= 1 the hull with the position error
+            # of x_j, priced through ex_{j-1}, when given)
+            for c, hull in enumerate(hulls):
+                if j >= 1 and aug_hulls is not None:
+                    for (ax, af, al, ae), bb in zip(aug_hulls[c].A, aug_hulls[c].b, strict=True):
+                        coefs = {col(j, "f", c): af, col(j, "l", c): al,
+                                 col(j - 1, "x"): ax, col(j - 1, "ex"): ae}
+                        add(coefs, -np.inf, bb, None)
+                for (ax, af, al), bb in zip(hull.A, hull.b, strict=True):
+                    coefs = {col(j, "f", c): af, col(j, "l", c): al}
+                    g = None
+                    if j == 0:
+                        g = gvec(x=-ax)
+                    else:
+                        coefs[col(j - 1, "x")] = ax
+                    add(coefs, -np.inf, bb, g)
+                # toggles: tau >= +-(l_j - l_{j-1})
+                for sgn in (1.0, -1.0):
+                    coefs = {col(j, "tau", c): 1.0, col(j, "l", c): -sgn}
+                    g = None
+                    if j == 0:
+                        g = gvec(**{f"l{c}": -sgn})
+                    else:
+                        coefs[col(j - 1, "l", c)] = sgn
+                    add(coefs, 0.0, np.inf, g)
+            # position error to the reference interval [r_lo, r_hi]
+            if not quad:
+                add({col(j, "ex"): 1.0, col(j, "x"): -1.0}, 0.0, np.inf, gvec(rhi=-1.0))
+                add({col(j, "ex"): 1.0, col(j, "x"): 1.0}, 0.0, np.inf, gvec(rlo=1.0))
+                add({col(j, "ev"): 1.0, col(j, "v"): -1.0}, 0.0, np.inf)
+                add({col(j, "ev"): 1.0, col(j, "v"): 1.0}, 0.0, np.inf)
+            else:
+                # e >= 2 t (x - r_hi) - t^2 and e >= 2 t (r_lo - x) - t^2 (tangents of dist^2)
+                for t in xtangents:
+                    add({col(j, "ex"): 1.0, col(j, "x"): -2 * t}, -t * t, np.inf, gvec(rhi=-2 * t))
+                    add({col(j, "ex"): 1.0, col(j, "x"): 2 * t}, -t * t, np.inf, gvec(rlo=2 * t))
+                for t in vtangents:
+                    add({col(j, "ev"): 1.0, col(j, "v"): -2 * t}, -t * t, np.inf)
+                    add({col(j, "ev"): 1.0, col(j, "v"): 2 * t}, -t * t, np.inf)
+        import scipy.sparse as sp
+
+        nrow = len(rlo)
+        Acsc = sp.csc_matrix((rows_v, (rows_i, rows_j)), shape=(nrow, ncol))
+        self._rlo0 = np.array(rlo)
+        self._rhi0 = np.array(rhi)
+        self._G = np.array(G)
+        self._param_rows = np.flatnonzero(np.any(self._G != 0.0, axis=1)).astype(np.int32)
+        h = highspy.Highs()
+        h.setOptionValue("output_flag", False)
+        h.setOptionValue("presolve", "off")
+        h.passModel(
+            int(ncol), int(nrow), int(Acsc.nnz), 1, 1, 0.0,
+            cost, lo, hi, self._rlo0, self._rhi0,
+            Acsc.indptr.astype(np.int32), Acsc.indices.astype(np.int32), Acsc.data.astype(float),
+            np.zeros(ncol, dtype=np.int32),
+        )
+        self._h = h
+        self._highspy = highspy
+
+    def value(self, theta: np.ndarray) -> tuple[float, np.ndarray | None]:
+        """``(V_k(theta), subgradient)``; ``(inf, None)`` if the relaxation is infeasible."""
+        th = np.asarray(theta, dtype=float)
+        if th.shape != (self.n_theta,):
+            raise ParameterError(f"theta must have shape ({self.n_theta},) but has {th.shape}")
+        shift = self._G[self._param_rows] @ th
+        lo = self._rlo0[self._param_rows] + shift
+        hi = self._rhi0[self._param_rows] + shift
+        h = self._h
+        h.changeRowsBounds(len(self._param_rows), self._param_rows, lo, hi)
+        h.run()
+        st = h.getModelStatus()
+        if st != self._highspy.HighsModelStatus.kOptimal:
+            return np.inf, None
+        val = float(h.getInfo().objective_function_value)
+        y = np.asarray(h.getSolution().row_dual)
+        grad = self._G.T @ y
+        return val, grad
+
+
+@dataclass(frozen=True)
+class CutTable:
+    """Affine minorants of ``V_k`` on a sample grid, for ``k = 1 .. horizon-1``.
+
+    Attributes
+    ----------
+    x_grid, v_grid, l_grid : ndarray
+        Sample coordinates (position, velocity, previous level per chain).
+    grad : ndarray, shape (K, n_samples, n_theta)
+        Cut slopes; row ``k-1`` for ``k`` remaining steps.
+    const : ndarray, shape (K, n_samples)
+        Cut intercepts (margin already subtracted); ``-inf`` where the sample LP was infeasible.
+    n_chains : int
+        Number of chains (previous levels in ``theta``).
+    n_lp : int
+        Number of LPs solved to build the table.
+    interval : tuple of float or None
+        Reference interval ``[lo, hi]`` of the position-error hull the cuts were built with: they
+        are valid only for tails whose references lie in it.  None: valid for any reference.
+    build_time_s : float
+        Wall-clock time spent building the table.
+    """
+
+    x_grid: np.ndarray
+    v_grid: np.ndarray
+    l_grid: np.ndarray
+    grad: np.ndarray
+    const: np.ndarray
+    n_chains: int
+    n_lp: int
+    interval: tuple[float, float] | None = None
+    build_time_s: float = 0.0
+
+    def evaluate(self, k: int, theta: np.ndarray) -> float:
+        """``max_s`` of the cuts of ``V_k`` at ``theta`` (a valid lower bound; 0 for k = 0)."""
+        if k == 0:
+            return 0.0
+        vals = self.const[k - 1] + self.grad[k - 1] @ np.asarray(theta, dtype=float)
+        return float(max(0.0, np.max(vals)))
+
+
+def velocity_span(model: PredictionModel, settings: MPCSettings) -> float:
+    """A velocity scale for the sample grid: ``sqrt(2 a_max (x_max - x_min))``."""
+    load = model.load
+    span = settings.x_max - settings.x_min
+    fmax = 0.0
+    xs = np.linspace(settings.x_min, settings.x_max, 9)
+    for c, chain in enumerate(model.chains):
+        lengths = np.maximum(np.asarray(load.chain_lengths(xs)[c], dtype=float), 0.0)
+        fmax += float(np.max(chain.table(np.array([chain.n_healthy])).force(lengths)))
+    fmax += float(np.max(np.abs(load.spring_force(xs)))) + abs(model.disturbance)
+    return float(np.sqrt(2.0 * fmax / load.mass * span)) + 1e-3
+
+
+def build_cut_table(
+    model: PredictionModel,
+    settings: MPCSettings,
+    hulls,
+    patterns,
+    grid: tuple[int, int, int] = (9, 11, 5),
+    horizon: int | None = None,
+    interval: tuple[float, float] | None = None,
+) -> CutTable:
+    """Solve the tail LP on a grid of samples for every ``k = 1 .. horizon-1`` and keep the cuts.
+
+    The grid is uniform in position, denser near zero velocity (``v = v_max u |u|`` for uniform
+    ``u`` in [-1, 1]) and uniform in the previous level of each chain, at ``r_lo = r_hi =
+    settings.reference`` and ``d = model.disturbance``.  Cuts stay valid at every other parameter.
+
+    With ``interval = (lo, hi)`` every step after the first also uses the hull with the position
+    error to ``[lo, hi]`` (:func:`chain_hull` with ``error``), which is much tighter near the
+    reference; such cuts are valid only for tails whose references lie in ``[lo, hi]``.
+    """
+    import time as _time
+
+    t_build = _time.perf_counter()
+    aug = None
+    if interval is not None:
+        lo_r, hi_r = float(interval[0]), float(interval[1])
+        if not lo_r <= hi_r:
+            raise ParameterError(f"interval must have lo <= hi but is {interval}")
+        aug = [
+            chain_hull(ch, p, model.load, c, settings.x_min, settings.x_max, settings.pullout,
+                       error=(settings.cost, lo_r, hi_r))
+            for c, (ch, p) in enumerate(zip(model.chains, patterns, strict=True))
+        ]
+    T = settings.horizon if horizon is None else horizon
+    nc = len(model.chains)
+    nx, nv, nl = grid
+    if nx < 2 or nv < 2 or nl < 1:
+        raise ParameterError(f"grid must be at least (2, 2, 1) but is {grid}")
+    xg = np.linspace(settings.x_min, settings.x_max, nx)
+    vmax = velocity_span(model, settings)
+    u = np.linspace(-1.0, 1.0, nv)
+    vg = vmax * u * np.abs(u)
+    max_levels = [int(p.sum(axis=1).max()) for p in patterns]
+    lmax = int(max(max_levels)) if len(max_levels) else 0
+    lg = np.unique(np.round(np.linspace(0, lmax, nl))).astype(float) if lmax > 0 else np.zeros(1)
+    nlg = len(lg)
+    n_s = nx * nv * nlg**nc
+    n_theta = 2 + nc + 3
+    K = max(T - 1, 0)
+    grad = np.zeros((K, n_s, n_theta))
+    const = np.full((K, n_s), -np.inf)
+    n_lp = 0
+    ref_lo = settings.reference if interval is None else float(interval[0])
+    ref_hi = settings.reference if interval is None else float(interval[1])
+    d = model.disturbance
+    for k in range(1, T):
+        lp = TailRelaxation(model, settings, hulls, k, aug_hulls=aug)
+        s_idx = 0
+        for ix in range(nx):
+            for iv in range(nv):
+                for il in np.ndindex(*([nlg] * nc)):
+                    theta = np.concatenate([[xg[ix], vg[iv]], lg[list(il)], [ref_lo, ref_hi, d]])
+                    val, g = lp.value(theta)
+                    n_lp += 1
+                    if g is not None and np.all(np.isfinite(g)):
+                        grad[k - 1, s_idx] = g
+                        const[k - 1, s_idx] = val - g @ theta - (1e-8 + 1e-7 * abs(val))
+                    s_idx += 1
+    return CutTable(x_grid=xg, v_grid=vg, l_grid=lg, grad=grad, const=const, n_chains=nc,
+                    n_lp=n_lp, interval=None if interval is None else (ref_lo, ref_hi),
+                    build_time_s=_time.perf_counter() - t_build)

@@ -1,0 +1,407 @@
+r"""The hybrid MPC controller: the canonical problem solved at every control instant.
+
+:class:`HybridMPC` follows the controller protocol (``reset()``, ``step(measurement) ->
+pattern``).  At each instant ``t_k``:
+
+1. **Estimate.**  The position is measured; the velocity is measured or estimated, and a constant
+   disturbance ``d`` is estimated (offset-free MPC) by a current-form observer on the augmented
+   state ``z = (x, v, d)`` that predicts with the exact prediction model and the pattern the plant
+   actually had (``measurement.effective``):
+
+   .. math::
+       \hat z^-_{k} = (f(\hat x_{k-1}, \hat v_{k-1}; p^{eff}, \hat d), \hat d),\qquad
+       \hat z_k = \hat z^-_k + M (y_k - C \hat z^-_k),
+
+   with ``M`` placed on the linearisation (stiffness ``k_s + K_chain/2``), ``C`` the measured
+   components (position, or position and velocity).
+2. **Delay compensation** (``delay_steps = n > 0``): the solenoids act late, so the state is
+   predicted ``n`` steps ahead with the commands already issued (a FIFO of the last ``n``
+   commands), and the problem is solved from there: the pattern commanded now is the one that acts
+   ``n`` steps later.
+3. **Solve** the canonical problem (:mod:`dma_opt.control.mpc.problem`) from that state with the
+   disturbance estimate, the reference over the horizon (a number or a function of time), the
+   previous command and how long it has been held (the minimum dwell), warm-started from the
+   previous plan shifted by one step (its last pattern repeated).
+4. **Deadline mode** (``settings.time_limit``): the solver returns the best plan found with its
+   gap.  When it has no plan at all (time out, or the problem is infeasible, e.g. a disturbance
+   pushed the state out of the bounds), the controller falls back to the Method II quantizer of a
+   PD force law (``fallback="quantizer"``) or holds the all-off pattern (``"hold"``), and records
+   it.
+5. Apply the first pattern, ordered to toggle the fewest solenoids from the previous one.
+
+Failed motor units: :meth:`HybridMPC.set_chains` rebuilds the model and the solver with what is
+left (the pattern sets exclude failed motor units, so a failed one is never commanded).
+
+Every step appends a record to :attr:`HybridMPC.records` (and sets ``last_info``): solve time,
+status, objective, bound, gap, nodes, the estimate, the fallback used.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Callable, Sequence
+from typing import Any, Literal
+
+import numpy as np
+
+from dma_opt.errors import ParameterError
+from dma_opt.model.chain import Chain
+from dma_opt.model.loads import AntagonisticLoad, Load
+from dma_opt.model.prediction import PredictionModel
+from dma_opt.sim.protocol import Measurement
+
+from .problem import MPCProblem, MPCResult, MPCSettings
+
+__all__ = ["HybridMPC", "DisturbanceObserver"]
+
+
+class DisturbanceObserver:
+    r"""Current-form observer of ``(x, v, d)`` on the exact prediction model (module step 1).
+
+    Parameters
+    ----------
+    model : PredictionModel
+        Prediction model (its disturbance is ignored; ``d`` is estimated).
+    poles : tuple of float
+        Discrete observer poles (three, in (0, 1)).
+    measure_velocity : bool
+        Whether the velocity is measured too.
+    estimate_disturbance : bool
+        Estimate ``d`` (else it stays at ``d0``).
+    d0 : float
+        Initial (or fixed) disturbance estimate in N.
+    """
+
+    def __init__(
+        self,
+        model: PredictionModel,
+        poles: tuple[float, float, float] = (0.55, 0.5, 0.6),
+        measure_velocity: bool = False,
+        estimate_disturbance: bool = True,
+        d0: float = 0.0,
+    ) -> None:
+        from scipy.signal import place_poles
+
+        load = model.load
+        m = load.mass
+        dt = model.dt
+        # linearised stiffness: spring plus half the taut chain stiffness of each chain
+        K = float(load.spring_stiffness)
+        for ch in model.chains:
+            full = np.asarray(ch.n_healthy)
+            K += 0.5 * float(ch.stiffness(1.0, full)) if full.sum() > 0 else 0.0
+        c = float(load.damping)
+        A = np.array([
+            [1 - dt * dt * K / m, dt * (1 - dt * c / m), dt * dt / m],
+            [-dt * K / m, 1 - dt * c / m, dt / m],
+            [0.0, 0.0, 1.0],
+        ])
+        n = 3 if estimate_disturbance else 2
+        A = A[:n, :n]
+        C = np.eye(n)[:2] if measure_velocity else np.eye(n)[:1]
+        pl = np.asarray(poles[:n], dtype=float)
+        if np.any(pl <= 0) or np.any(pl >= 1):
+            raise ParameterError(f"poles must lie in (0, 1) but are {poles}")
+        # current form: error e+ = (I - M C) A e = A e - M (C A) e
+        res = place_poles(A.T, (C @ A).T, pl)
+        self.M = res.gain_matrix.T  # (n, n_meas)
+        self.C = C
+        self.n = n
+        self.model = model
+        self.measure_velocity = measure_velocity
+        self.estimate = estimate_disturbance
+        self.d0 = float(d0)
+        self.z = np.zeros(3)
+        self.started = False
+
+    def reset(self) -> None:
+        """Forget the estimate (the next measurement initialises it)."""
+        self.started = False
+        self.z = np.zeros(3)
+
+    def update(self, position: float, velocity: float | None,
+               acting: tuple[np.ndarray, ...] | None) -> np.ndarray:
+        """Fold in a measurement; ``acting`` is the pattern that acted over the last step."""
+        if not self.started:
+            self.z = np.array([position, 0.0 if velocity is None else velocity, self.d0])
+            self.started = True
+            return self.z.copy()
+        x, v, d = self.z
+        if acting is not None:
+            pm = PredictionModel(self.model.chains, self.model.load, self.model.dt, d)
+            x, v = pm.step(x, v, acting if len(acting) > 1 else acting[0])
+        pred = np.array([x, v, d])[: self.n]
+        meas = np.array([position] + ([velocity] if self.measure_velocity else []), dtype=float)
+        innov = meas - self.C @ pred
+        new = pred + self.M @ innov
+        self.z = np.array([new[0], new[1], new[2] if self.n == 3 else self.d0])
+        if velocity is not None and not self.measure_velocity:
+            self.z[1] = velocity
+        return self.z.copy()
+
+
+class HybridMPC:
+    """Mixed-integer MPC over the piecewise class dynamics (see the module docstring).
+
+    Parameters
+    ----------
+    chains : Chain or sequence of Chain
+        The actuator (chain A, or chains A and B for the antagonistic load).
+    load : ReturnSpringLoad or AntagonisticLoad
+        The load.
+    settings : MPCSettings
+        The canonical problem's settings (horizon, weights, bounds, dwell, time limit).
+    solver : str
+        ``"search"`` (default, exact and fast) or a MIP backend name
+        (:func:`dma_opt.control.mpc.make_solver`).
+    solver_options : dict, optional
+        Passed to the solver's constructor.
+    control_period : float
+        Step of the prediction model in s (the control period).
+    reference : float or callable, optional
+        Position reference: a number, or a function of time ``r(t)`` in m (default
+        ``settings.reference``).
+    reference_levels : sequence of float, optional
+        Reference values to prepare cut tables for (a piecewise-constant reference), so no table
+        is built during a step.
+    disturbance : float
+        Known part of the disturbance force (N) added to the estimate.
+    estimate_disturbance : bool
+        Offset-free: estimate a constant disturbance (default True).
+    observer_poles : tuple of float
+        Discrete poles of the estimator.
+    delay_steps : int
+        Solenoid delay to compensate, in control steps (0: none).
+    fallback : {"quantizer", "hold"}
+        What to command when the solver has no plan.
+    """
+
+    def __init__(
+        self,
+        chains: Chain | Sequence[Chain],
+        load: Load,
+        settings: MPCSettings,
+        *,
+        solver: str = "search",
+        solver_options: dict[str, Any] | None = None,
+        control_period: float = 0.01,
+        reference: float | Callable[[float], float] | None = None,
+        reference_levels: Sequence[float] | None = None,
+        disturbance: float = 0.0,
+        estimate_disturbance: bool = True,
+        observer_poles: tuple[float, float, float] = (0.55, 0.5, 0.6),
+        delay_steps: int = 0,
+        fallback: Literal["quantizer", "hold"] = "quantizer",
+    ) -> None:
+        if not isinstance(settings, MPCSettings):
+            raise ParameterError(f"settings must be MPCSettings but is {type(settings).__name__}")
+        if fallback not in ("quantizer", "hold"):
+            raise ParameterError(f"fallback must be 'quantizer' or 'hold' but is {fallback!r}")
+        if isinstance(delay_steps, bool) or int(delay_steps) != delay_steps or delay_steps < 0:
+            raise ParameterError(f"delay_steps must be an integer >= 0 but is {delay_steps!r}")
+        if not math.isfinite(disturbance):
+            raise ParameterError(f"disturbance must be finite but is {disturbance!r}")
+        self.settings = settings
+        self.load = load
+        self.solver_name = solver
+        self.solver_options = dict(solver_options or {})
+        self.control_period = float(control_period)
+        self.delay_steps = int(delay_steps)
+        self.fallback = fallback
+        self.disturbance = float(disturbance)
+        self.estimate_disturbance = bool(estimate_disturbance)
+        self.observer_poles = observer_poles
+        if reference is None:
+            reference = settings.reference
+        if callable(reference):
+            self._ref_fn: Callable[[float], float] = reference
+        else:
+            r = float(reference)
+            self._check_reference(r)
+            self._ref_fn = lambda t, r=r: r
+        self.reference_levels = tuple(float(r) for r in (reference_levels or ()))
+        for r in self.reference_levels:
+            self._check_reference(r)
+        self.set_chains(chains)
+        self.reset()
+
+    # --- construction ------------------------------------------------------------------------
+    def _check_reference(self, r: float) -> None:
+        s = self.settings
+        if not math.isfinite(r) or not (s.x_min <= r <= s.x_max):
+            raise ParameterError(
+                f"reference = {r!r} m lies outside the position bounds [{s.x_min}, {s.x_max}] "
+                "(an unreachable reference)"
+            )
+
+    def set_chains(self, chains: Chain | Sequence[Chain]) -> None:
+        """(Re)build the prediction model and the solver, e.g. after motor units failed.
+
+        The pattern sets of the new chains exclude failed motor units, so none is ever
+        commanded; the warm start and dwell state are kept only if still valid.
+        """
+        from . import make_solver
+
+        chs = (chains,) if isinstance(chains, Chain) else tuple(chains)
+        self.chains = chs
+        self.antagonistic = isinstance(self.load, AntagonisticLoad)
+        self.model = PredictionModel(chs, self.load, self.control_period, 0.0)
+        self.solver = make_solver(self.solver_name, self.model, self.settings,
+                                  **self.solver_options)
+        if self.reference_levels and hasattr(self.solver, "prepare"):
+            levels = sorted(set(self.reference_levels))
+            ivs = [(r, r) for r in levels] + list(zip(levels[:-1], levels[1:], strict=True))
+            self.solver.prepare(ivs)
+        self.observer = DisturbanceObserver(
+            self.model, self.observer_poles, measure_velocity=True,
+            estimate_disturbance=self.estimate_disturbance, d0=0.0,
+        )
+        self._observer_pos = DisturbanceObserver(
+            self.model, self.observer_poles, measure_velocity=False,
+            estimate_disturbance=self.estimate_disturbance, d0=0.0,
+        )
+        self._quantizer = None
+        self._plan: np.ndarray | None = None
+        if hasattr(self, "_previous") and self._previous is not None:
+            # a previous command may now name failed motor units: clip it to what is left
+            self._previous = tuple(
+                np.minimum(np.asarray(p, dtype=np.int64), ch.n_healthy)
+                for p, ch in zip(self._previous, chs, strict=True)
+            )
+            self._held = 0
+
+    def reset(self) -> None:
+        """Forget the estimate, the plan, the dwell counter and the records."""
+        self.observer.reset()
+        self._observer_pos.reset()
+        self._previous: tuple[np.ndarray, ...] | None = None
+        self._held = 10**9
+        self._plan = None
+        self._queue: deque[tuple[np.ndarray, ...]] = deque(maxlen=max(self.delay_steps, 1))
+        self.records: list[dict[str, Any]] = []
+        self.last_info: dict[str, Any] = {}
+
+    # --- helpers -----------------------------------------------------------------------------
+    def reference_at(self, t: float) -> float:
+        """The reference at time ``t`` (checked against the bounds)."""
+        r = float(self._ref_fn(t))
+        self._check_reference(r)
+        return r
+
+    def _fallback_pattern(self, x: float, v: float, d: float, r: float) -> tuple[np.ndarray, ...]:
+        chs = self.chains
+        if self.fallback == "hold":
+            return tuple(np.zeros(ch.n_units, dtype=np.int64) for ch in chs)
+        from dma_opt.control import quantize as qz
+
+        if self._quantizer is None:
+            if self.antagonistic:
+                self._quantizer = qz.PairQuantizer((chs[0], chs[1]), self.load, "II")
+            else:
+                self._quantizer = qz.TableQuantizer(chs[0])
+        # PD force law around the reference: the net force on the mass the actuator should add
+        m = self.load.mass
+        wn = 2 * math.pi * 5.0
+        want = m * (-(wn**2) * (x - r) - 2 * 0.8 * wn * v)
+        spring = float(self.load.spring_force(x)) + d
+        net = want - spring  # what sum_c sigma_c F_c must be
+        x_next = x + self.control_period * v
+        if self.antagonistic:
+            q = self._quantizer.quantize(net, x, self._previous, x_next)
+            return tuple(np.asarray(p, dtype=np.int64) for p in q.patterns)
+        prev = None if self._previous is None else self._previous[0]
+        q = self._quantizer.quantize(-net, x, prev, x_next)
+        return (np.asarray(q.pattern, dtype=np.int64),)
+
+    # --- the protocol ------------------------------------------------------------------------
+    def step(self, measurement: Measurement) -> np.ndarray | tuple[np.ndarray, ...]:
+        """One control instant (module docstring steps 1-5); returns the pattern (or pair)."""
+        s = self.settings
+        x = float(measurement.position)
+        if not math.isfinite(x):
+            raise ParameterError(f"measurement.position must be finite but is {x!r}")
+        vmeas = measurement.velocity
+        if self._previous is None:
+            if measurement.commanded:
+                self._previous = tuple(
+                    np.minimum(np.asarray(p, dtype=np.int64), ch.n_healthy)
+                    for p, ch in zip(measurement.commanded, self.chains, strict=True)
+                )
+            else:
+                self._previous = tuple(np.zeros(ch.n_units, dtype=np.int64) for ch in self.chains)
+        acting = None
+        if measurement.effective:
+            acting = tuple(np.asarray(p, dtype=np.int64) for p in measurement.effective)
+        elif self._previous is not None:
+            acting = self._previous
+        obs = self.observer if vmeas is not None else self._observer_pos
+        z = obs.update(x, None if vmeas is None else float(vmeas), acting if obs.started else None)
+        xh = x
+        vh = float(vmeas) if vmeas is not None else float(z[1])
+        dh = float(z[2]) + self.disturbance if self.estimate_disturbance else self.disturbance
+        t = float(measurement.t)
+        dt = self.control_period
+        # delay compensation: predict with the commands already in flight
+        pm = PredictionModel(self.chains, self.load, dt, dh)
+        xp, vp = xh, vh
+        if self.delay_steps > 0:
+            inflight = list(self._queue)
+            while len(inflight) < self.delay_steps:
+                inflight.insert(0, acting if acting is not None else self._previous)
+            for pats in inflight[-self.delay_steps:]:
+                xp, vp = pm.step(xp, vp, pats if len(pats) > 1 else pats[0])
+        t_eff = t + self.delay_steps * dt
+        T = s.horizon
+        ref = np.array([self.reference_at(t_eff + (i + 1) * dt) for i in range(T)])
+        problem = MPCProblem(pm, s, float(xp), float(vp), self._previous,
+                             held=int(min(self._held, 10**9)), reference=ref)
+        warm = None
+        if self._plan is not None and len(self._plan) == T:
+            warm = np.concatenate([self._plan[1:], self._plan[-1:]], axis=0)
+        result: MPCResult = self.solver.solve(problem, warm)
+        fallback = ""
+        if result.plan.shape[0] > 0:
+            pats = tuple(np.asarray(p, dtype=np.int64) for p in result.plan[0])
+            self._plan = result.plan
+        else:
+            pats = self._fallback_pattern(float(xp), float(vp), dh, float(ref[0]))
+            fallback = f"{self.fallback} ({result.status}: {result.message})"
+            self._plan = None
+        pats = tuple(np.asarray(p, dtype=np.int64)[: ch.n_units]
+                     for p, ch in zip(pats, self.chains, strict=True))
+        from dma_opt.control.quantize import align_pattern
+
+        pats = tuple(align_pattern(pv, p, ch.identical)
+                     for pv, p, ch in zip(self._previous, pats, self.chains, strict=True))
+        same = all(
+            np.array_equal(np.sort(a), np.sort(b)) if ch.identical else np.array_equal(a, b)
+            for a, b, ch in zip(pats, self._previous, self.chains, strict=True)
+        )
+        self._held = self._held + 1 if same else 1
+        self._previous = pats
+        if self.delay_steps > 0:
+            self._queue.append(pats)
+        info = {
+            "t": t,
+            "x_hat": xh,
+            "v_hat": vh,
+            "d_hat": dh,
+            "x_pred": float(xp),
+            "v_pred": float(vp),
+            "reference": float(ref[0]),
+            "status": result.status,
+            "objective": float(result.objective),
+            "bound": float(result.bound),
+            "gap": float(result.gap),
+            "nodes": int(result.nodes),
+            "solve_time_s": float(result.solve_time_s),
+            "solver": result.solver,
+            "message": result.message,
+            "fallback": fallback,
+            "held": int(min(self._held, 10**9)),
+            "pattern": [p.tolist() for p in pats],
+        }
+        self.last_info = info
+        self.records.append(info)
+        return pats if self.antagonistic else pats[0]

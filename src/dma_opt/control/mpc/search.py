@@ -1,0 +1,498 @@
+r"""The fast exact engine: branch and bound over pattern sequences with certified bounds.
+
+The canonical problem (:mod:`dma_opt.control.mpc.problem`) has two states, a deterministic
+prediction and the same linear dynamics in every mode: a pattern only selects the force
+``F_p(x)`` at the current length.  :class:`SearchSolver` exploits that directly.
+
+Method
+------
+Depth-first branch and bound over the joint pattern ``p_t`` (one pattern per chain) of each step
+``t = 0..T-1``.  A node at depth ``t`` is a prefix ``p_0..p_{t-1}`` with its exact cost ``g`` and
+state ``(x_t, v_t)``.  Expanding it evaluates every child pattern at once (compiled, numba):
+
+1. *Feasibility*: ``x_{t+1}`` within bounds, no pull-out (``max(x_t, x_{t+1}) <= ult(p)``), the
+   minimum dwell (a change is only allowed once the current pattern has been held
+   ``min_dwell`` steps), the level cap (in the pattern set).
+2. *Dominance at the current length* (only without a dwell constraint): children with the same
+   force give the same next state.  ``p`` dominates ``q`` if
+   ``c(p) + r_toggle * tog(p, q) <= c(q)``, ``c = r_level * level + r_toggle * tog(prev, .)``:
+   by the triangle inequality of the toggle metric (sorted L1 distance), any completion after
+   ``q`` costs at least as much after ``p``.  This is exact (forces are compared to 1e-12 N).
+3. *Lower bound* ``lb = g + stage(p) + V_{T-t-1}(x_{t+1}, v_{t+1}, level(p))``, ``V_k`` the
+   cuts of the convex relaxation of the remaining ``k`` steps
+   (:mod:`dma_opt.control.mpc.bounds`): hull of (length, force, level) per chain, which prices
+   force in level and toggle terms; affine cuts computed once per solver on a sample grid.
+4. Children with ``lb >= incumbent (1 - mip_gap)`` are pruned, the rest visited in increasing
+   ``lb`` (the first dive is the greedy heuristic).  The warm start, if feasible, is the first
+   incumbent.
+
+The result's ``bound`` is ``min(incumbent, every pruned lb, every unexplored lb)``, a proven lower
+bound on the optimum, and ``gap = (objective - bound) / max(|objective|, 1e-9)``.  With a time
+limit the search stops and reports ``time_limit`` with the best plan found and its gap; a
+completed search without any feasible plan reports ``infeasible`` with the constraints that cut
+every branch.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from itertools import product
+
+import numpy as np
+
+from dma_opt.errors import ParameterError, PatternError
+from dma_opt.model.loads import AntagonisticLoad
+from dma_opt.model.pattern_sets import chain_patterns, toggle_matrix
+from dma_opt.model.prediction import PredictionModel
+
+from .bounds import CutTable, build_cut_table, chain_hull
+from .problem import MPCProblem, MPCResult, MPCSettings
+
+__all__ = ["SearchSolver", "SearchTables"]
+
+_CUT_CACHE: dict[tuple, CutTable] = {}
+
+
+@dataclass(frozen=True)
+class SearchTables:
+    """Precomputed data of one solver: patterns, force tables, toggles, cuts.
+
+    Attributes
+    ----------
+    patterns : list of ndarray
+        Candidate patterns (counts) of each chain.
+    joint : ndarray, shape (J, n_chains)
+        Index of each chain's pattern in every joint pattern.
+    cuts : CutTable or None
+        The offline cuts (None when disabled).
+    build_time_s : float
+        Wall-clock time to build everything (not counted in any solve).
+    """
+
+    patterns: list[np.ndarray]
+    joint: np.ndarray
+    cuts: CutTable | None
+    build_time_s: float
+
+
+def _pad_tables(model: PredictionModel, pats: list[np.ndarray], pullout: bool):
+    nc = len(model.chains)
+    tabs = [ch.table(p) for ch, p in zip(model.chains, pats, strict=True)]
+    nmax = max(len(p) for p in pats)
+    Q = max(t.breaks_length.shape[1] for t in tabs)
+    BF = np.zeros((nc, nmax, Q))
+    BL = np.full((nc, nmax, Q), np.inf)
+    SL = np.ones((nc, nmax, Q))
+    NQ = np.zeros((nc, nmax), dtype=np.int64)
+    NP = np.array([len(p) for p in pats], dtype=np.int64)
+    ULT = np.full((nc, nmax), np.inf)
+    LVC = np.zeros((nc, nmax), dtype=np.int64)
+    TOG = np.zeros((nc, nmax, nmax), dtype=np.int64)
+    for c, (tab, p) in enumerate(zip(tabs, pats, strict=True)):
+        n = len(p)
+        q = np.isfinite(tab.breaks_length).sum(axis=1)
+        for i in range(n):
+            BF[c, i, : q[i]] = tab.breaks_force[i, : q[i]]
+            BL[c, i, : q[i]] = tab.breaks_length[i, : q[i]]
+            SL[c, i, : q[i]] = tab.slopes[i, : q[i]]
+        NQ[c, :n] = q
+        if pullout:
+            ULT[c, :n] = tab.ultimate_length()
+        LVC[c, :n] = p.sum(axis=1)
+        TOG[c, :n, :n] = toggle_matrix(model.chains[c], p)
+    return BF, BL, SL, NQ, NP, ULT, LVC, TOG
+
+
+class SearchSolver:
+    """Exact branch and bound over pattern sequences (see the module docstring).
+
+    Parameters
+    ----------
+    model : PredictionModel
+        The prediction model; its chains fix the pattern sets.
+    settings : MPCSettings
+        The problem settings the solver is built for (horizon, weights, bounds, constraints).
+    cuts : bool
+        Use the offline relaxation cuts as bounds (True); False leaves only the exact prefix cost
+        (a plain enumeration with pruning; for tests and comparison).
+    grid : tuple of int
+        Sample grid of the cuts: positions, velocities, previous levels per chain.
+    dominance : bool
+        Remove children dominated at the current length (exact; only without a dwell constraint).
+    node_limit : int or None
+        Stop after this many node expansions (reported as ``time_limit``).
+
+    Notes
+    -----
+    Building the cuts solves ``(T-1) * n_samples`` small LPs once (about 1 s for the default
+    actuator at T = 10); tables are cached per (model, settings) inside the process.  The numba
+    kernels compile once per machine (``cache=True``); the first solve triggers a warm-up call
+    that is excluded from every reported solve time.
+    """
+
+    name = "search"
+
+    def __init__(
+        self,
+        model: PredictionModel,
+        settings: MPCSettings,
+        *,
+        cuts: bool = True,
+        grid: tuple[int, int, int] = (9, 11, 5),
+        dominance: bool = True,
+        node_limit: int | None = None,
+    ) -> None:
+        if not isinstance(model, PredictionModel):
+            raise ParameterError(f"model must be a PredictionModel but is {type(model).__name__}")
+        if not isinstance(settings, MPCSettings):
+            raise ParameterError(f"settings must be MPCSettings but is {type(settings).__name__}")
+        if node_limit is not None and node_limit < 1:
+            raise ParameterError(f"node_limit must be >= 1 or None but is {node_limit!r}")
+        t0 = time.perf_counter()
+        self.model = model
+        self.settings = settings
+        self.dominance = bool(dominance)
+        self.node_limit = node_limit
+        self.use_cuts = bool(cuts)
+        s = settings
+        self._pats = [chain_patterns(c, s.max_level) for c in model.chains]
+        for c, p in enumerate(self._pats):
+            if len(p) == 0:
+                raise ParameterError(f"chain {c} has no pattern within max_level = {s.max_level}")
+        (self._BF, self._BL, self._SL, self._NQ, self._NP, self._ULT, self._LVC,
+         self._TOG) = _pad_tables(model, self._pats, s.pullout)
+        self._JI = np.array(list(product(*[range(len(p)) for p in self._pats])), dtype=np.int64)
+        self._JL = self._LVC[np.arange(len(model.chains))[None, :], self._JI].sum(axis=1)
+        self._index = [
+            {tuple(int(v) for v in row): i for i, row in enumerate(p)} for p in self._pats
+        ]
+        load = model.load
+        self._kind = 1 if isinstance(load, AntagonisticLoad) else 0
+        self._D = float(load.fixture_distance) if self._kind == 1 else 0.0
+        self._kr = float(getattr(load, "return_stiffness", 0.0))
+        self._xr = float(getattr(load, "return_length", 0.0))
+        self._signs = np.array(load.signs, dtype=float)
+        self._grid = tuple(int(v) for v in grid)
+        self._cut_tables: dict[tuple[float, float] | None, CutTable] = {}
+        self._hulls = None
+        nc = len(model.chains)
+        if self.use_cuts and s.horizon > 1:
+            self._hulls = [
+                chain_hull(ch, p, load, c, s.x_min, s.x_max, s.pullout)
+                for c, (ch, p) in enumerate(zip(model.chains, self._pats, strict=True))
+            ]
+            self.prepare([(s.reference, s.reference)])
+            any_table = next(iter(self._cut_tables.values()))
+            self._xg, self._vg, self._lg = any_table.x_grid, any_table.v_grid, any_table.l_grid
+            n_s = any_table.const.shape[1]
+        else:
+            self._xg = np.linspace(s.x_min, s.x_max, 2)
+            self._vg = np.array([-1.0, 1.0])
+            self._lg = np.zeros(1)
+            n_s = 1
+        self._n_samples = n_s
+        cut_table = self._cut_tables.get((s.reference, s.reference))
+        self.tables = SearchTables(
+            patterns=self._pats, joint=self._JI, cuts=cut_table,
+            build_time_s=time.perf_counter() - t0,
+        )
+        self._warm = False
+
+    # --- cut tables ------------------------------------------------------------------------
+    def _build_table(self, interval: tuple[float, float] | None) -> CutTable:
+        s = self.settings
+        m = self.model
+        key = (repr(m.chains), repr(m.load), m.dt, m.disturbance, s, self._grid, interval)
+        tab = _CUT_CACHE.get(key)
+        if tab is None:
+            tab = build_cut_table(m, s, self._hulls, self._pats, self._grid, interval=interval)
+            _CUT_CACHE[key] = tab
+        self._cut_tables[interval] = tab
+        return tab
+
+    def prepare(self, intervals) -> float:
+        """Build the cut tables for these reference intervals ``(lo, hi)`` ahead of time.
+
+        The search uses, for each tail, the narrowest prepared interval holding the tail's
+        references, else the reference-free table (built on first need, inside that solve's
+        time).  Returns the build time in s.  A no-op without cuts.
+        """
+        if self._hulls is None:
+            return 0.0
+        t0 = time.perf_counter()
+        for lo, hi in intervals:
+            iv = (float(min(lo, hi)), float(max(lo, hi)))
+            if iv not in self._cut_tables:
+                self._build_table(iv)
+        return time.perf_counter() - t0
+
+    def _depth_tables(self, problem: MPCProblem) -> tuple[np.ndarray, np.ndarray]:
+        """Per-depth cut slopes (T, S, 2+nc) and intercepts (T, S) for this problem."""
+        T = problem.horizon
+        nc = len(self.model.chains)
+        S = self._n_samples
+        GR = np.zeros((T, S, 2 + nc))
+        CE = np.full((T, S), -np.inf)
+        if self._hulls is None:
+            return GR, CE
+        ref = problem.reference
+        d = problem.model.disturbance
+        for t in range(T - 1):
+            k = T - t - 1
+            tail = ref[t + 1:]
+            rlo, rhi = float(tail.min()), float(tail.max())
+            best = None
+            for iv, tab in self._cut_tables.items():
+                if iv is not None and iv[0] <= rlo and rhi <= iv[1]:
+                    if best is None or (iv[1] - iv[0]) < (best.interval[1] - best.interval[0]):
+                        best = tab
+            if best is None:
+                best = self._cut_tables.get(None) or self._build_table(None)
+            g = best.grad[k - 1]
+            GR[t] = g[:, : 2 + nc]
+            CE[t] = best.const[k - 1] + g[:, 2 + nc] * rlo + g[:, 3 + nc] * rhi + g[:, 4 + nc] * d
+        return GR, CE
+
+    # --- helpers -----------------------------------------------------------------------------
+    @property
+    def n_joint(self) -> int:
+        """Number of joint patterns (one pattern per chain) the search branches over."""
+        return int(self._JI.shape[0])
+
+    def _joint_index(self, patterns: tuple[np.ndarray, ...]) -> int:
+        """Index of a joint pattern, or -1 if some chain's pattern is not a candidate."""
+        idx = 0
+        mult = 1
+        ids = []
+        for c, (ch, p) in enumerate(zip(self.model.chains, patterns, strict=True)):
+            counts = np.asarray(ch.counts(p), dtype=np.int64)
+            if ch.identical:
+                counts = -np.sort(-counts)
+            i = self._index[c].get(tuple(int(v) for v in counts))
+            if i is None:
+                return -1
+            ids.append(i)
+        for c in range(len(ids) - 1, -1, -1):
+            idx += ids[c] * mult
+            mult *= len(self._pats[c])
+        return idx
+
+    def _prev_toggles(self, prev: tuple[np.ndarray, ...]) -> np.ndarray:
+        out = np.zeros(self.n_joint, dtype=np.int64)
+        for c, (ch, p) in enumerate(zip(self.model.chains, prev, strict=True)):
+            pats = self._pats[c]
+            if ch.identical:
+                d = np.abs(np.sort(pats, axis=1) - np.sort(p)[None, :]).sum(axis=1)
+            else:
+                d = np.abs(pats - p[None, :]).sum(axis=1)
+            out += d[self._JI[:, c]]
+        return out
+
+    def _args(self, problem: MPCProblem):
+        s = self.settings
+        m = problem.model
+        load = m.load
+        return (
+            self._kind, self._D, self._kr, self._xr, float(load.mass), float(load.damping),
+            float(m.disturbance), float(m.dt), self._signs,
+        ), (
+            s.q_x, s.q_v, s.r_level, s.r_toggle, s.cost == "quadratic", s.x_min, s.x_max,
+            s.pullout,
+        )
+
+    def _check(self, problem: MPCProblem) -> None:
+        if problem.settings != self.settings:
+            raise ParameterError(
+                "problem.settings differ from the settings this SearchSolver was built for; "
+                "build a solver per settings"
+            )
+        pm, sm = problem.model, self.model
+        if pm is not sm and (
+            pm.chains != sm.chains and repr(pm.chains) != repr(sm.chains)
+            or pm.load != sm.load or pm.dt != sm.dt
+        ):
+            raise ParameterError(
+                "problem.model differs from the model this SearchSolver was built for "
+                "(only the disturbance may change)"
+            )
+
+    def _warmup(self) -> None:
+        """Run the kernels once on a tiny problem so JIT compilation is never timed."""
+        if self._warm:
+            return
+        from . import _kernels as K
+
+        s = self.settings
+        T = s.horizon
+        nc = len(self.model.chains)
+        dyn, cst = self._args_from_model()
+        seq = np.zeros(T, dtype=np.int64)
+        zero = np.zeros(self.n_joint, dtype=np.int64)
+        ref = np.full(T, s.reference)
+        K.evaluate_sequence(seq, s.x_min, 0.0, zero, *dyn, self._BF, self._BL, self._SL, self._NQ,
+                            self._NP, self._ULT, self._JI, self._JL, self._TOG, *cst, ref,
+                            s.min_dwell, -1, 10**9)
+        CE = np.full((T, self._n_samples), -np.inf)
+        GR = np.zeros((T, self._n_samples, 2 + nc))
+        K.search(s.x_min, 0.0, zero, -1, 10**9, *dyn, self._BF, self._BL, self._SL, self._NQ,
+                 self._NP, self._ULT, self._LVC, self._JI, self._JL, self._TOG, T, *cst,
+                 s.min_dwell, ref, self._xg, self._vg, self._lg, GR, CE, self.use_cuts,
+                 np.full(T, -1, dtype=np.int64), np.inf, s.mip_gap, 0.0, 1, self.dominance,
+                 time.perf_counter())
+        del nc
+        self._warm = True
+
+    def _args_from_model(self):
+        s = self.settings
+        load = self.model.load
+        return (
+            self._kind, self._D, self._kr, self._xr, float(load.mass), float(load.damping),
+            float(self.model.disturbance), float(self.model.dt), self._signs,
+        ), (
+            s.q_x, s.q_v, s.r_level, s.r_toggle, s.cost == "quadratic", s.x_min, s.x_max,
+            s.pullout,
+        )
+
+    def plan_to_joint(self, plan: np.ndarray) -> np.ndarray:
+        """Joint indices of a plan of shape (T, n_chains, P) (-1 for a non-candidate pattern)."""
+        arr = np.asarray(plan)
+        nc = len(self.model.chains)
+        if arr.ndim == 2 and nc == 1:
+            arr = arr[:, None, :]
+        if arr.ndim != 3 or arr.shape[1] != nc:
+            raise PatternError(f"plan must have shape (T, {nc}, P) but has shape {arr.shape}")
+        return np.array([self._joint_index(tuple(row)) for row in arr], dtype=np.int64)
+
+    def joint_to_plan(self, seq: np.ndarray) -> np.ndarray:
+        """Plan array (T, n_chains, P) of a joint-index sequence."""
+        nc = len(self.model.chains)
+        P = max(p.shape[1] for p in self._pats)
+        out = np.zeros((len(seq), nc, P), dtype=np.int64)
+        for t, j in enumerate(seq):
+            for c in range(nc):
+                row = self._pats[c][self._JI[j, c]]
+                out[t, c, : len(row)] = row
+        return out
+
+    def evaluate(self, problem: MPCProblem, plan: np.ndarray) -> tuple[float, np.ndarray, str]:
+        """Cost, states and violation (``""`` if feasible) of a plan, by the compiled kernel."""
+        from . import _kernels as K
+
+        seq = self.plan_to_joint(plan)
+        if len(seq) != problem.horizon:
+            raise ParameterError(f"plan must have {problem.horizon} steps but has {len(seq)}")
+        dyn, cst = self._args(problem)
+        s = self.settings
+        prev_j = self._joint_index(problem.previous)
+        J, states, code, where = K.evaluate_sequence(
+            seq, float(problem.x0), float(problem.v0), self._prev_toggles(problem.previous), *dyn,
+            self._BF, self._BL, self._SL, self._NQ, self._NP, self._ULT, self._JI, self._JL,
+            self._TOG, *cst, problem.reference, s.min_dwell, prev_j, int(problem.held),
+        )
+        msg = ["", f"position bound at step {where}", f"pull-out at step {where}",
+               f"dwell at step {where}", f"pattern outside the candidate set at step {where}"][code]
+        return float(J), states, msg
+
+    # --- the solve ---------------------------------------------------------------------------
+    def solve(self, problem: MPCProblem, warm_start: np.ndarray | None = None) -> MPCResult:
+        """Solve one instance to the settings' ``mip_gap`` (or until ``time_limit``).
+
+        Parameters
+        ----------
+        problem : MPCProblem
+            Built with the same settings and model (the disturbance may differ).
+        warm_start : ndarray, shape (T, n_chains, P), optional
+            A complete plan; if feasible it is the first incumbent.
+
+        Returns
+        -------
+        MPCResult
+            ``optimal`` (gap <= mip_gap), ``time_limit`` (best plan and its gap, or an empty plan
+            if none was found) or ``infeasible`` (message: the constraints that cut every branch).
+        """
+        from . import _kernels as K
+
+        self._check(problem)
+        self._warmup()
+        t0 = time.perf_counter()
+        s = self.settings
+        T = s.horizon
+        nc = len(self.model.chains)
+        dyn, cst = self._args(problem)
+        prev_tog = self._prev_toggles(problem.previous)
+        prev_j = self._joint_index(problem.previous)
+        held = int(min(problem.held, 10**9))
+        inc_seq = np.full(T, -1, dtype=np.int64)
+        inc_val = np.inf
+        if warm_start is not None:
+            ws = self.plan_to_joint(np.asarray(warm_start))
+            if len(ws) == T and np.all(ws >= 0):
+                J, _, code, _ = K.evaluate_sequence(
+                    ws, float(problem.x0), float(problem.v0), prev_tog, *dyn, self._BF, self._BL,
+                    self._SL, self._NQ, self._NP, self._ULT, self._JI, self._JL, self._TOG, *cst,
+                    problem.reference, s.min_dwell, prev_j, held,
+                )
+                if code == 0:
+                    inc_seq, inc_val = ws, float(J)
+        GR, CE = self._depth_tables(problem)
+        tl = float(s.time_limit) if s.time_limit is not None else 0.0
+        # keep a hair below mip_gap so round-off never reports a gap above it
+        gap_eff = 0.999 * s.mip_gap
+        best, val, bound, nodes, status, rej, deepest = K.search(
+            float(problem.x0), float(problem.v0), prev_tog, prev_j, held, *dyn,
+            self._BF, self._BL, self._SL, self._NQ, self._NP, self._ULT, self._LVC, self._JI,
+            self._JL, self._TOG, T, *cst, s.min_dwell, problem.reference,
+            self._xg, self._vg, self._lg, GR, CE, self.use_cuts,
+            inc_seq, inc_val, gap_eff, tl, int(self.node_limit or 0), self.dominance, t0,
+        )
+        elapsed = time.perf_counter() - t0
+        P = max(p.shape[1] for p in self._pats)
+        if np.isfinite(val):
+            plan = self.joint_to_plan(best)
+            _, states, _, _ = K.evaluate_sequence(
+                best, float(problem.x0), float(problem.v0), prev_tog, *dyn, self._BF, self._BL,
+                self._SL, self._NQ, self._NP, self._ULT, self._JI, self._JL, self._TOG, *cst,
+                problem.reference, s.min_dwell, prev_j, held,
+            )
+            bound = float(min(bound, val))
+            gap = (val - bound) / max(abs(val), 1e-9)
+            st = "optimal" if status == K.STATUS_DONE else "time_limit"
+            msg = "" if st == "optimal" else (
+                f"stopped after {nodes} nodes ({'time' if status == K.STATUS_TIME else 'node'} "
+                f"limit) with gap {gap:.3g}"
+            )
+            return MPCResult(plan=plan, states=states, objective=float(val), bound=bound,
+                             gap=float(gap), status=st, solve_time_s=elapsed, nodes=int(nodes),
+                             message=msg, solver=self.name)
+        empty = np.zeros((0, nc, P), dtype=np.int64)
+        states0 = np.array([[problem.x0, problem.v0]])
+        if status == K.STATUS_DONE:
+            msg = self._infeasible_message(problem, rej, deepest, prev_j, held)
+            return MPCResult(plan=empty, states=states0, objective=np.inf, bound=np.inf,
+                             gap=np.inf, status="infeasible", solve_time_s=elapsed,
+                             nodes=int(nodes), message=msg, solver=self.name)
+        return MPCResult(plan=empty, states=states0, objective=np.inf, bound=float(bound),
+                         gap=np.inf, status="time_limit", solve_time_s=elapsed, nodes=int(nodes),
+                         message=f"no feasible plan found within the limit ({nodes} nodes)",
+                         solver=self.name)
+
+    def _infeasible_message(self, problem: MPCProblem, rej: np.ndarray, deepest: int,
+                            prev_j: int, held: int) -> str:
+        s = self.settings
+        if prev_j < 0 and held < s.min_dwell:
+            return (f"dwell: the current pattern must be held {s.min_dwell - held} more step(s) but "
+                    "it is not an allowed pattern (level cap or failed motor units)")
+        t = max(deepest, 0)
+        nb, npo, nd = (int(v) for v in rej[t])
+        parts = []
+        if nb:
+            parts.append(f"position bounds [{s.x_min}, {s.x_max}] ({nb} patterns)")
+        if npo:
+            parts.append(f"pull-out ({npo} patterns)")
+        if nd:
+            parts.append(f"minimum dwell of {s.min_dwell} steps ({nd} patterns)")
+        why = ", ".join(parts) if parts else "no candidate pattern"
+        return (f"infeasible: no plan satisfies the constraints for {s.horizon} steps from "
+                f"x0 = {problem.x0:.6g}, v0 = {problem.v0:.6g}; the deepest prefix reaches step "
+                f"{t} where every pattern violates: {why}")
