@@ -244,7 +244,12 @@ class BaselineController:
         s = self.settings
         self.design = design_baseline(self.chains, load, s)
         if tables is not None and isinstance(tables, LookupTable):
-            tables = (tables,)
+            tables = (tables,) * len(self.chains)  # one table for identical chains (checked)
+        if tables is not None and len(tables) != len(self.chains):
+            raise ParameterError(
+                f"tables must give one LookupTable per chain ({len(self.chains)}) "
+                f"but gives {len(tables)}"
+            )
         if self.antagonistic:
             self.quantizer: object = PairQuantizer(
                 (self.chains[0], self.chains[1]), load, s.method,
