@@ -161,6 +161,58 @@ def _first_turn(x0, v0, m, c, K, F0):  # noqa: ANN001, ANN202
     return out
 
 
+def _crossing(ci, xr, vr, m, cd, K, F0, s, bnd, T, fT):  # noqa: ANN001, ANN202
+    """Root of ``s (x(t) - b)`` on ``[0, T]`` (bracketed, x monotone) for rows ``ci``.
+
+    Undamped oscillator rows start from the analytic root of ``xe + R cos(w t - phi) = b``;
+    all rows are then polished by Newton steps kept inside the bracket (bisection otherwise)."""
+    x0, v0, Kc, F0c, sc, bc = xr[ci], vr[ci], K[ci], F0[ci], s[ci], bnd[ci]
+    lo_t = np.zeros(ci.size)
+    hi_t = T[ci].copy()
+    f_lo = sc * (x0 - bc)
+    f_hi = fT[ci]
+    den = f_hi - f_lo
+    tt = np.where(den != 0, -f_lo / np.where(den != 0, den, 1.0) * hi_t, 0.5 * hi_t)
+    if cd == 0.0:
+        osc = Kc > 0
+        with np.errstate(invalid="ignore", divide="ignore"):
+            w = np.sqrt(np.where(osc, Kc, 1.0) / m)
+            y0 = x0 - np.where(osc, F0c / np.where(osc, Kc, 1.0), 0.0)
+            R = np.hypot(y0, v0 / w)
+            phi = np.arctan2(-v0 / w, y0)  # y = R cos(w t + phi)
+            yb = bc - (x0 - y0)
+            ang = np.arccos(np.clip(yb / np.where(R > 0, R, 1.0), -1.0, 1.0))
+            # x monotone on the piece: w t + phi reaches +ang (s < 0) or -ang (+2 pi) (s > 0)
+            th = np.where(sc < 0, ang - phi, 2 * np.pi - ang - phi)
+            th = np.mod(th, 2 * np.pi)
+            t_an = th / w
+        good = osc & np.isfinite(t_an) & (t_an > 0) & (t_an < hi_t)
+        tt = np.where(good, t_an, tt)
+    tt = np.where((tt > 0) & (tt < hi_t), tt, 0.5 * hi_t)
+    res = hi_t.copy()
+    open_ = np.ones(ci.size, dtype=bool)
+    for _ in range(100):
+        oi = np.flatnonzero(open_)
+        if not oi.size:
+            break
+        xt, vt = _state(tt[oi], x0[oi], v0[oi], m, cd, Kc[oi], F0c[oi])
+        f = sc[oi] * (xt - bc[oi])
+        lo_t[oi] = np.where(f < 0, tt[oi], lo_t[oi])
+        hi_t[oi] = np.where(f >= 0, tt[oi], hi_t[oi])
+        sv = sc[oi] * vt
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tn = np.where(sv > 0, tt[oi] - f / np.where(sv > 0, sv, 1.0), np.nan)
+        bad = ~((tn > lo_t[oi]) & (tn < hi_t[oi]))
+        tn = np.where(bad, 0.5 * (lo_t[oi] + hi_t[oi]), tn)
+        done = (f == 0) | (np.abs(tn - tt[oi]) <= 4 * _EPS * np.maximum(tt[oi], tn)) | (
+            hi_t[oi] - lo_t[oi] <= 4 * _EPS * hi_t[oi]
+        )
+        res[oi] = np.where(f == 0, tt[oi], np.where(done, tn, res[oi]))
+        tt[oi] = tn
+        open_[oi[done]] = False
+    return res
+
+
 def simulate_batch(
     chains: Chain | Sequence[Chain],
     load: Load,
@@ -315,23 +367,23 @@ def simulate_batch(
     n_pull += pullout(all_rows)
     active = np.flatnonzero(t < t_final)
     it = 0
+    n_grid = t_grid.size
     while active.size:
         it += 1
         if it > max_iterations:
             raise ParameterError(f"more than max_iterations = {max_iterations} iterations")
         r = active
         xr, vr, tr = x[r], v[r], t[r]
-        # direction: sign of v, else of the acceleration
+        # direction: sign of v, else (at a turning point or at rest) of the acceleration
         s = np.sign(vr)
-        K1, F01, *_ = segment(r, xr, np.ones(r.size))
-        a0 = F01 - K1 * xr
-        s = np.where(s == 0, np.sign(a0), s)
+        zero = np.flatnonzero(s == 0)
+        if zero.size:
+            K1, F01, *_ = segment(r[zero], xr[zero], np.ones(zero.size))
+            s[zero] = np.sign(F01 - K1 * xr[zero])
         K, F0, lo, hi, lo_pull, hi_pull = segment(r, xr, np.where(s == 0, 1.0, s))
-        t_target = np.minimum(t_grid[np.minimum(k_next[r], t_grid.size - 1)], t_final)
-        h = t_target - tr
+        h = t_final - tr
         tz = _first_turn(xr, vr, m, cd, K, F0)
-        T = np.minimum(h, tz)
-        T = np.where(s == 0, h, T)
+        T = np.where(s == 0, h, np.minimum(h, tz))
         bnd = np.where(s > 0, hi, lo)
         pull_here = np.where(s > 0, hi_pull, lo_pull)
         xT, vT = _state(T, xr, vr, m, cd, K, F0)
@@ -341,55 +393,35 @@ def simulate_batch(
         tau = T.copy()
         ci = np.flatnonzero(cross)
         if ci.size:
-            lo_t = np.zeros(ci.size)
-            hi_t = T[ci].copy()
-            f_lo = s[ci] * (xr[ci] - bnd[ci])
-            f_hi = fT[ci]
-            den = f_hi - f_lo
-            tt = np.where(den != 0, -f_lo / np.where(den != 0, den, 1.0) * hi_t, 0.5 * hi_t)
-            tt = np.where((tt > 0) & (tt < hi_t), tt, 0.5 * hi_t)
-            res = hi_t.copy()
-            open_ = np.ones(ci.size, dtype=bool)
-            for _ in range(100):
-                oi = np.flatnonzero(open_)
-                if not oi.size:
-                    break
-                g = ci[oi]
-                xt, vt = _state(tt[oi], xr[g], vr[g], m, cd, K[g], F0[g])
-                f = s[g] * (xt - bnd[g])
-                lo_t[oi] = np.where(f < 0, tt[oi], lo_t[oi])
-                hi_t[oi] = np.where(f >= 0, tt[oi], hi_t[oi])
-                sv = s[g] * vt
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    tn = np.where(sv > 0, tt[oi] - f / np.where(sv > 0, sv, 1.0), np.nan)
-                bad = ~((tn > lo_t[oi]) & (tn < hi_t[oi]))
-                tn = np.where(bad, 0.5 * (lo_t[oi] + hi_t[oi]), tn)
-                done = (f == 0) | (np.abs(tn - tt[oi]) <= 4 * _EPS * np.maximum(tt[oi], tn)) | (
-                    hi_t[oi] - lo_t[oi] <= 4 * _EPS * hi_t[oi]
-                )
-                res[oi] = np.where(f == 0, tt[oi], np.where(done, hi_t[oi], res[oi]))
-                tt[oi] = tn
-                open_[oi[done]] = False
-            tau[ci] = res
+            tau[ci] = _crossing(ci, xr, vr, m, cd, K, F0, s, bnd, T, fT)
         xn, vn = _state(tau, xr, vr, m, cd, K, F0)
         xn = np.where(cross, bnd, xn)
         turning = ~cross & (T == tz) & (T < h)
         vn = np.where(turning, 0.0, vn)
-        tn_ = np.where(cross & (tau < h), tr + tau, np.where(cross | ~turning, t_target, tr + T))
-        tn_ = np.where(s == 0, t_target, tn_)
+        tn_ = np.where((cross & (tau < h)) | turning, tr + tau, t_final)
+        # --- output samples on the grid inside (t_old, t_new]: evaluate the same piece
+        k_end = np.searchsorted(t_grid, tn_, side="right")
+        kn = k_next[r]
+        cnt = np.maximum(k_end - kn, 0)
+        tot = int(cnt.sum())
+        if tot:
+            grp = np.repeat(np.arange(r.size), cnt)
+            offs = np.arange(tot) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+            ks = kn[grp] + offs
+            xs_, vs_ = _state(t_grid[ks] - tr[grp], xr[grp], vr[grp], m, cd, K[grp], F0[grp])
+            xs[r[grp], ks] = xs_
+            vs[r[grp], ks] = vs_
+            k_next[r] = np.maximum(kn, k_end)
         x[r], v[r], t[r] = xn, vn, tn_
+        # exact values at grid points that coincide with the new state
+        at = (k_end > 0) & (t_grid[np.maximum(k_end - 1, 0)] == tn_)
+        if at.any():
+            xs[r[at], k_end[at] - 1] = xn[at]
+            vs[r[at], k_end[at] - 1] = vn[at]
         n_cross[r] += cross & ~pull_here
         pr = r[cross & pull_here]
         if pr.size:
             n_pull[pr] += pullout(pr)
-        # outputs
-        at = t[r] >= t_target
-        ri = r[at]
-        kk = k_next[ri]
-        ok = kk < t_grid.size
-        xs[ri[ok], kk[ok]] = x[ri[ok]]
-        vs[ri[ok], kk[ok]] = v[ri[ok]]
-        k_next[ri] += 1
         active = active[t[active] < t_final]
     final = tuple(tb.masks.sum(axis=-1) for tb in tabs)
     return BatchResult(t=t_grid, x=xs, v=vs, n_crossings=n_cross, n_pullouts=n_pull,

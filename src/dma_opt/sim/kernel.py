@@ -195,8 +195,6 @@ class Piece:
             if not (lo < tn < hi):
                 tn = 0.5 * (lo + hi)
             if abs(tn - t) <= 4.0 * _EPS * max(t, tn) or hi - lo <= 4.0 * _EPS * hi:
-                # return the bracket end on the far side of b (or the root estimate itself)
-                xn, _ = self.state(tn)
-                return tn if s * (xn - b) >= 0.0 else hi
+                return tn  # converged to a few ulps (x is then snapped to b by the caller)
             t = tn
         return hi  # pragma: no cover - bracket shrinks geometrically, 200 steps never needed
