@@ -1,0 +1,33 @@
+"""``dma-opt baseline``: design, table and run."""
+
+from __future__ import annotations
+
+import json
+
+from dma_opt.cli import main
+from dma_opt.control.quantize import LookupTable
+from dma_opt.model import default_chain
+
+
+def test_design_json(capsys):
+    assert main(["baseline", "design"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["sea_ranks"] == [2, 2]
+    assert len(out["feedback_gain"]) == 2 and len(out["observer_poles"]) == 2
+
+
+def test_table_written_and_loadable(tmp_path, capsys):
+    path = tmp_path / "table.npz"
+    assert main(["baseline", "table", "--points", "200", "--out", str(path)]) == 0
+    tab = LookupTable.load(path, default_chain())
+    assert tab.forces.shape == (210, 200)
+    assert main(["baseline", "table", "--points", "1", "--out", str(path)]) == 2
+    assert "--points" in capsys.readouterr().err
+
+
+def test_run_writes_metrics(tmp_path, capsys):
+    assert main(["baseline", "run", "--method", "II", "--t-final", "0.5",
+                 "--out", str(tmp_path)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["metrics"]["pullouts"] == 0
+    assert {p.name for p in tmp_path.iterdir()} == {"metrics.json", "steps.csv", "phase.png"}
