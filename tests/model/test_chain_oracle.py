@@ -13,6 +13,7 @@ analytic oracle and 1e-5 relative against central finite differences of the orac
 from __future__ import annotations
 
 import math
+import os
 
 import dma_opt_tests_model_oracles as O
 import numpy as np
@@ -25,8 +26,10 @@ from dma_opt.model import Chain, UnitClass, UnitParams
 F_TOL = 1e-12  # N
 L_TOL = 1e-13  # m
 
+# DMA_OPT_MODEL_EXAMPLES=2000 for a long local hunt; CI uses the default (derandomized)
+N_EXAMPLES = int(os.environ.get("DMA_OPT_MODEL_EXAMPLES", "60"))
 SETTINGS = settings(
-    max_examples=60,
+    max_examples=N_EXAMPLES,
     derandomize=True,
     deadline=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
@@ -76,6 +79,9 @@ def cases(draw, identical_lobes: bool = False, max_units: int = 4):
     lengths = [max(0.0, l0 - 0.004) + u * (l_top - max(0.0, l0 - 0.004)) for u in fr]
     mids = [(a + b) / 2 for a, b in zip(kinks, kinks[1:] + [l_top])]
     lengths += [l0, l0 * (1 - 1e-9), l_top] + kinks + mids
+    ult = och.ultimate_length()
+    if math.isfinite(ult):
+        lengths += [ult, ult + 1e-4]
     return make_chain(raws), och, pattern, np.array(lengths), raws, actives
 
 

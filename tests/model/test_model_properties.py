@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import itertools
+import os
 
 import dma_opt_tests_model_oracles as O
 import numpy as np
@@ -21,8 +22,10 @@ from hypothesis import strategies as st
 
 from dma_opt.model import Bundle, Chain, UnitParams, default_chain, enumerate_patterns
 
+# DMA_OPT_MODEL_EXAMPLES=2000 for a long local hunt; CI uses the default (derandomized)
+N_EXAMPLES = int(os.environ.get("DMA_OPT_MODEL_EXAMPLES", "60"))
 SETTINGS = settings(
-    max_examples=60, derandomize=True, deadline=None,
+    max_examples=N_EXAMPLES, derandomize=True, deadline=None,
     suppress_health_check=[HealthCheck.too_slow],
 )
 
@@ -228,3 +231,43 @@ def test_toggle_count_is_min_over_orderings(P, N, data):
     best = min(sum(abs(x - y) for x, y in zip(a, perm)) for perm in itertools.permutations(b))
     assert toggle_count(a, b) == best
     assert toggle_count(a, b, identical=False) == sum(abs(x - y) for x, y in zip(a, b))
+
+
+@SETTINGS
+@given(chain_and_pattern())
+def test_unit_lengths_sum_to_chain_length_and_lobes_to_force(case):
+    # closure: sum_i l_i = L at every length (slack region: the documented scaling convention);
+    # statics: each unit's lobe forces sum to the chain force (1e-12 N)
+    raws, chain, p = case
+    l0 = chain.slack_length(p)
+    x = np.linspace(0.5 * l0, l0 + 0.05, 301)
+    ul = chain.unit_lengths(x, p)
+    np.testing.assert_allclose(ul.sum(axis=-1), x, atol=1e-13, rtol=0)
+    f = chain.force(x, p)
+    lf = chain.lobe_forces(x, p).sum(axis=-1)  # (n, P)
+    np.testing.assert_allclose(lf, np.repeat(f[:, None], len(raws), axis=1), atol=1e-12, rtol=0)
+
+
+def test_chain_patterns_and_toggle_matrix():
+    from dma_opt.model.pattern_sets import chain_patterns, toggle_matrix
+
+    c = default_chain()
+    pats = chain_patterns(c)
+    assert pats.shape == (210, 4)
+    assert len(chain_patterns(c, max_level=8)) == int((pats.sum(axis=1) <= 8).sum())
+    assert np.all(chain_patterns(c, max_level=8).sum(axis=1) <= 8)
+    # heterogeneous (one unit with 2 failed motor units): ordered, 5 * 7^3 patterns
+    het = Chain([UnitParams(failed=(True, True, False, False, False, False))] + [UnitParams()] * 3)
+    hp = chain_patterns(het)
+    assert hp.shape == (5 * 7**3, 4)
+    assert hp[:, 0].max() == 4
+    # toggle matrix against brute force over orderings (identical) and in place (heterogeneous)
+    sub = pats[::17]
+    tm = toggle_matrix(c, sub)
+    for i, a in enumerate(sub):
+        for j, b in enumerate(sub):
+            best = min(sum(abs(x - y) for x, y in zip(a, perm))
+                       for perm in itertools.permutations(b))
+            assert tm[i, j] == best
+    hs = hp[::97]
+    assert np.array_equal(toggle_matrix(het, hs), np.abs(hs[:, None] - hs[None]).sum(-1))
