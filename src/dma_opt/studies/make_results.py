@@ -16,6 +16,7 @@ from pathlib import Path
 STUDIES: dict[str, str] = {
     "paper_model": "model",
     "paper_baseline": "baseline",
+    "paper_sim": "sim",
 }
 
 
