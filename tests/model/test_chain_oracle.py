@@ -175,13 +175,10 @@ def test_slack_point_carries_no_force(case):
     assert chain.force(l0 * (1 + 1e-9), pattern) > 0.0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="model bug reported to the lead: padded lobes (units with fewer motor units than the "
-    "widest) add collinear chain breakpoints near k * 1 m of force; at L = L0 their line gives "
-    "F = +3.6e-15 N by cancellation, so the units read Class I instead of Class 0",
-)
 def test_slack_point_with_padded_lobes():
+    # regression: padded lobes (k = 0, in units with fewer motor units than the widest) used to
+    # add collinear chain breakpoints near k * 1 m of force; at L = L0 their line gave
+    # F = +3.6e-15 N by cancellation, so the units read Class I instead of Class 0
     # unit 0 has 1 motor unit, unit 1 has 2: unit 0 gets one padding lobe (k = 0)
     chain = Chain([
         UnitParams(n_motor_units=1, stiffness=20.0, rest_active=0.015625,

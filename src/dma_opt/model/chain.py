@@ -316,7 +316,7 @@ class Chain:
             self._fh[i, :n] = u.f_hold
             self._failed[i, :n] = u.failed_mask
             self._valid[i, :n] = True
-        # padded lobes: zero stiffness, resting beyond every real lobe (harmless breakpoints)
+        # padded lobes: zero stiffness, resting beyond every real lobe (no chain breakpoints)
         pad_rest = float(self._lo[self._valid].max()) + 1.0
         self._la[~self._valid] = pad_rest
         self._lo[~self._valid] = pad_rest
@@ -463,7 +463,7 @@ class Chain:
         lb = np.sum(k[:, :, None, :] * np.maximum(0.0, rest[..., :, None] - rest[..., None, :]), -1)
 
         # chain breakpoints: union of unit breakpoint forces, deduplicated per row
-        phi = np.sort(ub.reshape(B, P * N), axis=-1)
+        phi = np.sort(np.where(self._valid[None], ub, 0.0).reshape(B, P * N), axis=-1)
         new = np.ones_like(phi, dtype=bool)
         new[:, 1:] = phi[:, 1:] > phi[:, :-1]
         nq = new.sum(axis=1)
