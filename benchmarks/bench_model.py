@@ -38,7 +38,7 @@ from dma_opt.model import default_chain, enumerate_patterns
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _load_oracles():  # noqa: ANN202 - a module
+def _load_oracles():  # returns the oracle module
     name = "dma_opt_tests_model_oracles"
     if name in sys.modules:
         return sys.modules[name]
@@ -65,8 +65,9 @@ def max_of_lines(tab, lengths: np.ndarray) -> np.ndarray:
     return np.maximum(lines.max(axis=-1), 0.0)
 
 
-def vectorised_bisection(k: np.ndarray, rest: np.ndarray, lengths: np.ndarray,
-                         n_outer: int = 64, n_inner: int = 64) -> np.ndarray:
+def vectorised_bisection(
+    k: np.ndarray, rest: np.ndarray, lengths: np.ndarray, n_outer: int = 64, n_inner: int = 64
+) -> np.ndarray:
     """Chain force by nested bisection, vectorised over pairs.
 
     ``k``, ``rest``: (S, P, N) lobe stiffness and rest length for each sampled pair; ``lengths``
@@ -167,41 +168,68 @@ def table_md(r: dict) -> str:
     rate_exact = ne / r["exact_s"]
     rows = [
         ("exact: ChainTable.force (steady)", r["exact_s"], rate_exact, "measured", 0.0),
-        ("exact: Chain.table + force (cold)", r["exact_cold_s"], ne / r["exact_cold_s"],
-         "measured", 0.0),
-        ("exact: max-of-lines, same table", r["lines_s"], ne / r["lines_s"], "measured",
-         r["lines_err"]),
-        ("root finding: nested brentq (oracle)", r["brentq_per_eval_s"] * ne,
-         1.0 / r["brentq_per_eval_s"], f"extrapolated from {r['brentq_pairs']} pairs",
-         r["brentq_err"]),
-        ("root finding: vectorised bisection", r["bisect_per_eval_s"] * ne,
-         1.0 / r["bisect_per_eval_s"], f"extrapolated from {r['bisect_pairs']} pairs",
-         r["bisect_err"]),
+        (
+            "exact: Chain.table + force (cold)",
+            r["exact_cold_s"],
+            ne / r["exact_cold_s"],
+            "measured",
+            0.0,
+        ),
+        (
+            "exact: max-of-lines, same table",
+            r["lines_s"],
+            ne / r["lines_s"],
+            "measured",
+            r["lines_err"],
+        ),
+        (
+            "root finding: nested brentq (oracle)",
+            r["brentq_per_eval_s"] * ne,
+            1.0 / r["brentq_per_eval_s"],
+            f"extrapolated from {r['brentq_pairs']} pairs",
+            r["brentq_err"],
+        ),
+        (
+            "root finding: vectorised bisection",
+            r["bisect_per_eval_s"] * ne,
+            1.0 / r["bisect_per_eval_s"],
+            f"extrapolated from {r['bisect_pairs']} pairs",
+            r["bisect_err"],
+        ),
     ]
     out = [
-        f"Workload: {r['B']} patterns x {r['n']} lengths = {ne:.3g} pattern-length evaluations "
-        "(default actuator, N=6, P=4, L in [0.07, 0.11] m).",
+        (
+            f"Workload: {r['B']} patterns x {r['n']} lengths = {ne:.3g} pattern-length "
+            "evaluations (default actuator, N=6, P=4, L in [0.07, 0.11] m)."
+        ),
         "",
-        f"Table build (Chain.table of all {r['B']} patterns): {r['build_s'] * 1e3:.2f} ms; "
-        f"first force call in the process (one-time warm-up and per-pattern interpolation rows): {r['first_s'] * 1e3:.1f} ms. "
-        f"One scalar call `Chain.force(0.09, [4, 0, 1, 3])` (cached table): "
-        f"{r['scalar_call_s'] * 1e6:.1f} us.",
+        (
+            f"Table build (Chain.table of all {r['B']} patterns): {r['build_s'] * 1e3:.2f} ms; "
+            "first force call in the process (one-time warm-up and per-pattern interpolation "
+            f"rows): {r['first_s'] * 1e3:.1f} ms. One scalar call "
+            f"`Chain.force(0.09, [4, 0, 1, 3])` (cached table): {r['scalar_call_s'] * 1e6:.1f} us."
+        ),
         "",
-        "| method | time for the workload (s) | evaluations / s | speed-up of exact | how | "
-        "max abs diff from exact (N) |",
+        (
+            "| method | time for the workload (s) | evaluations / s | speed-up of exact | how | "
+            "max abs diff from exact (N) |"
+        ),
         "|---|---:|---:|---:|---|---:|",
     ]
     for name, t, rate, how, err in rows:
-        out.append(f"| {name} | {t:.4g} | {rate:.3g} | {rate_exact / rate:.3g}x | {how} | "
-                   f"{err:.2g} |")
+        out.append(
+            f"| {name} | {t:.4g} | {rate:.3g} | {rate_exact / rate:.3g}x | {how} | {err:.2g} |"
+        )
     tgt1 = rate_exact >= 1e7
     tgt2 = min(rate_exact * r["brentq_per_eval_s"], rate_exact * r["bisect_per_eval_s"]) >= 100
     out += [
         "",
-        f"Targets (issue 2): >= 1e7 evaluations/s: {'met' if tgt1 else 'NOT met'} "
-        f"({rate_exact:.3g}/s); >= 100x root finding: {'met' if tgt2 else 'NOT met'} "
-        f"({rate_exact * r['brentq_per_eval_s']:.3g}x the brentq oracle, "
-        f"{rate_exact * r['bisect_per_eval_s']:.3g}x vectorised bisection).",
+        (
+            f"Targets (issue 2): >= 1e7 evaluations/s: {'met' if tgt1 else 'NOT met'} "
+            f"({rate_exact:.3g}/s); >= 100x root finding: {'met' if tgt2 else 'NOT met'} "
+            f"({rate_exact * r['brentq_per_eval_s']:.3g}x the brentq oracle, "
+            f"{rate_exact * r['bisect_per_eval_s']:.3g}x vectorised bisection)."
+        ),
     ]
     return "\n".join(out)
 

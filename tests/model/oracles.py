@@ -76,9 +76,7 @@ class OUnit:
             return 0
         if not any(self.active):
             return 1
-        inactive_loaded = any(
-            (not on) and length > o for o, on in zip(self.l_o, self.active)
-        )
+        inactive_loaded = any((not on) and length > o for o, on in zip(self.l_o, self.active))
         return 3 if inactive_loaded else 2
 
     def critical_force(self) -> float | None:
@@ -119,8 +117,12 @@ class OChain:
         f_hi = (length - l0) / inv
         f_hi = f_hi * (1 + 1e-9) + 1e-12
         return brentq(
-            lambda f: self.length_at_force(f) - length, 0.0, f_hi,
-            xtol=_XTOL, rtol=_RTOL, maxiter=500,
+            lambda f: self.length_at_force(f) - length,
+            0.0,
+            f_hi,
+            xtol=_XTOL,
+            rtol=_RTOL,
+            maxiter=500,
         )
 
     def unit_lengths(self, length: float) -> list[float]:
@@ -150,6 +152,7 @@ class OChain:
 
     def ultimate_length(self) -> float:
         """Largest L with every active lobe at most its holding force: brentq on L."""
+
         def excess(length: float) -> float:
             f = self.force(length)
             worst = -math.inf
@@ -169,7 +172,12 @@ class OChain:
 
 
 def paper_matrix_unit_lengths(
-    length: float, counts: list[int], n: list[int], k: list[float], l_a: float, l_o: float,
+    length: float,
+    counts: list[int],
+    n: list[int],
+    k: list[float],
+    l_a: float,
+    l_o: float,
     max_iter: int = 50,
 ) -> tuple[np.ndarray, list[int]]:
     r"""Unit lengths from the paper's Eqs. (9)-(12) with the closure row, classes iterated.
@@ -194,8 +202,10 @@ def paper_matrix_unit_lengths(
     for _ in range(max_iter):
         ka = np.array([0.0 if c == 1 else counts[i] * k[i] for i, c in enumerate(cls)])
         kin = np.array(
-            [n[i] * k[i] if c == 1 else ((n[i] - counts[i]) * k[i] if c == 3 else 0.0)
-             for i, c in enumerate(cls)]
+            [
+                n[i] * k[i] if c == 1 else ((n[i] - counts[i]) * k[i] if c == 3 else 0.0)
+                for i, c in enumerate(cls)
+            ]
         )
         kt = ka + kin
         A = np.zeros((P, P))
@@ -225,7 +235,7 @@ def paper_matrix_force(
     length: float, counts: list[int], n: list[int], k: list[float], l_a: float, l_o: float
 ) -> float:
     """Chain force from the matrix-form unit lengths: unit 0's law in its class (Eq. 4)."""
-    ell, cls = paper_matrix_unit_lengths(length, counts, n, k, l_a, l_o)
+    ell, _ = paper_matrix_unit_lengths(length, counts, n, k, l_a, l_o)
     m, nn, kk, l0 = counts[0], n[0], k[0], ell[0]
     return kk * (m * max(0.0, l0 - l_a) + (nn - m) * max(0.0, l0 - l_o))
 

@@ -173,6 +173,10 @@ def test_slack_point_carries_no_force(case):
     assert chain.force(l0, pattern) == 0.0
     assert np.all(chain.unit_classes(l0, pattern) == UnitClass.ZERO)
     assert chain.force(l0 * (1 + 1e-9), pattern) > 0.0
+    assert chain.stiffness(l0, pattern) == pytest.approx(
+        och.stiffness(och.slack_length * (1 + 1e-9)), rel=1e-9
+    )
+    assert chain.stiffness(l0 * (1 - 1e-9), pattern) == 0.0
 
 
 def test_slack_point_with_padded_lobes():
@@ -180,12 +184,16 @@ def test_slack_point_with_padded_lobes():
     # add collinear chain breakpoints near k * 1 m of force; at L = L0 their line gave
     # F = +3.6e-15 N by cancellation, so the units read Class I instead of Class 0
     # unit 0 has 1 motor unit, unit 1 has 2: unit 0 gets one padding lobe (k = 0)
-    chain = Chain([
-        UnitParams(n_motor_units=1, stiffness=20.0, rest_active=0.015625,
-                   rest_inactive=0.01953125),
-        UnitParams(n_motor_units=2, stiffness=20.0, rest_active=0.015625,
-                   rest_inactive=0.0234375),
-    ])
+    chain = Chain(
+        [
+            UnitParams(
+                n_motor_units=1, stiffness=20.0, rest_active=0.015625, rest_inactive=0.01953125
+            ),
+            UnitParams(
+                n_motor_units=2, stiffness=20.0, rest_active=0.015625, rest_inactive=0.0234375
+            ),
+        ]
+    )
     l0 = chain.slack_length([0, 0])
     assert l0 == 0.01953125 + 0.0234375  # both inactive: slack at the stops (exact in binary)
     assert chain.force(l0, [0, 0]) == 0.0
@@ -236,9 +244,17 @@ def paper_cases(draw):
 @settings(max_examples=150, derandomize=True, deadline=None)
 @given(paper_cases())
 def test_paper_matrix_form_agrees_when_taut(case):
-    P, n, k, l_a, l_o, counts, fr = case
-    units = [UnitParams(n_motor_units=ni, stiffness=ki, rest_active=l_a, rest_inactive=l_o,
-                        holding_force=math.inf) for ni, ki in zip(n, k)]
+    _, n, k, l_a, l_o, counts, fr = case
+    units = [
+        UnitParams(
+            n_motor_units=ni,
+            stiffness=ki,
+            rest_active=l_a,
+            rest_inactive=l_o,
+            holding_force=math.inf,
+        )
+        for ni, ki in zip(n, k)
+    ]
     chain = Chain(units)
     l0 = chain.slack_length(counts)
     assert l0 == pytest.approx(sum(l_a if m else l_o for m in counts), abs=1e-15)

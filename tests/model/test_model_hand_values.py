@@ -23,8 +23,9 @@ Z, I, II, III = (int(c) for c in UnitClass)
 # ---------------------------------------------------------------------------------------------
 @pytest.fixture
 def one_unit() -> Chain:
-    u = UnitParams(n_motor_units=2, stiffness=100.0, rest_active=0.010, rest_inactive=0.020,
-                   holding_force=1.2)
+    u = UnitParams(
+        n_motor_units=2, stiffness=100.0, rest_active=0.010, rest_inactive=0.020, holding_force=1.2
+    )
     return Chain(u, n_units=1)
 
 
@@ -38,7 +39,9 @@ def test_one_unit_one_active(one_unit):
     # Class III: F = 200 L - 100 (0.010 + 0.020) = 200 L - 3  ->  F(0.025) = 2 N, K = 200
     assert one_unit.force(0.025, p) == pytest.approx(2.0, abs=F)
     assert one_unit.stiffness(0.025, p) == pytest.approx(200.0, abs=K)
-    assert np.array_equal(one_unit.unit_classes(np.array([0.005, 0.015, 0.025]), p), [[Z], [II], [III]])
+    assert np.array_equal(
+        one_unit.unit_classes(np.array([0.005, 0.015, 0.025]), p), [[Z], [II], [III]]
+    )
     # lobes at l = 0.025: active 100 (0.025 - 0.010) = 1.5 N, inactive 100 (0.025 - 0.020) = 0.5 N
     np.testing.assert_allclose(one_unit.lobe_forces(0.025, p), [[1.5, 0.5]], atol=F)
     # pull-out: active lobe 100 (l - 0.010) <= 1.2  ->  l <= 0.022, F = 200 * 0.022 - 3 = 1.4 N
@@ -72,8 +75,9 @@ def test_one_unit_inactive_and_full(one_unit):
 # ---------------------------------------------------------------------------------------------
 @pytest.fixture
 def two_units() -> Chain:
-    u = UnitParams(n_motor_units=3, stiffness=100.0, rest_active=0.010, rest_inactive=0.014,
-                   holding_force=0.5)
+    u = UnitParams(
+        n_motor_units=3, stiffness=100.0, rest_active=0.010, rest_inactive=0.014, holding_force=0.5
+    )
     return Chain(u, n_units=2)
 
 

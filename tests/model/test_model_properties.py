@@ -25,17 +25,27 @@ from dma_opt.model import Bundle, Chain, UnitParams, default_chain, enumerate_pa
 # DMA_OPT_MODEL_EXAMPLES=2000 for a long local hunt; CI uses the default (derandomized)
 N_EXAMPLES = int(os.environ.get("DMA_OPT_MODEL_EXAMPLES", "60"))
 SETTINGS = settings(
-    max_examples=N_EXAMPLES, derandomize=True, deadline=None,
+    max_examples=N_EXAMPLES,
+    derandomize=True,
+    deadline=None,
     suppress_health_check=[HealthCheck.too_slow],
 )
 
 
 def make_chain(raws):
-    return Chain([
-        UnitParams(n_motor_units=r.n, stiffness=r.k, rest_active=r.l_a, rest_inactive=r.l_o,
-                   holding_force=r.f_hold, failed=r.failed)
-        for r in raws
-    ])
+    return Chain(
+        [
+            UnitParams(
+                n_motor_units=r.n,
+                stiffness=r.k,
+                rest_active=r.l_a,
+                rest_inactive=r.l_o,
+                holding_force=r.f_hold,
+                failed=r.failed,
+            )
+            for r in raws
+        ]
+    )
 
 
 @st.composite
@@ -76,12 +86,24 @@ def test_force_continuous_nondecreasing_and_hardening(case):
 
 @settings(max_examples=40, derandomize=True, deadline=None)
 @given(
-    st.integers(1, 6), st.integers(2, 5), st.floats(20.0, 400.0), st.floats(0.010, 0.030),
-    st.floats(0.001, 0.008), st.data(),
+    st.integers(1, 6),
+    st.integers(2, 5),
+    st.floats(20.0, 400.0),
+    st.floats(0.010, 0.030),
+    st.floats(0.001, 0.008),
+    st.data(),
 )
 def test_permutation_invariance_identical_units(n, P, k, la, stroke, data):
-    chain = Chain(UnitParams(n_motor_units=n, stiffness=k, rest_active=la,
-                             rest_inactive=la + stroke, holding_force=1.0), n_units=P)
+    chain = Chain(
+        UnitParams(
+            n_motor_units=n,
+            stiffness=k,
+            rest_active=la,
+            rest_inactive=la + stroke,
+            holding_force=1.0,
+        ),
+        n_units=P,
+    )
     p = np.array(data.draw(st.lists(st.integers(0, n), min_size=P, max_size=P)))
     perm = np.array(data.draw(st.permutations(list(range(P)))))
     x = np.linspace(0.0, P * (la + stroke) + 0.03, 301)
@@ -100,15 +122,25 @@ def test_permutation_invariance_identical_units(n, P, k, la, stroke, data):
 
 @settings(max_examples=40, derandomize=True, deadline=None)
 @given(
-    st.integers(1, 6), st.integers(1, 5), st.floats(20.0, 400.0), st.floats(0.010, 0.030),
-    st.floats(0.001, 0.008), st.data(),
+    st.integers(1, 6),
+    st.integers(1, 5),
+    st.floats(20.0, 400.0),
+    st.floats(0.010, 0.030),
+    st.floats(0.001, 0.008),
+    st.data(),
 )
 def test_stiffness_nk_over_p_past_class_ii(n, P, k, la, stroke, data):
     # every unit past Class II: each at N k (Class I, III, or M = N in II), so 1/sum(1/(Nk)) = Nk/P
     # -- also with failed motor units: a failed lobe is an inactive lobe and still a spring
     failed = tuple(data.draw(st.lists(st.booleans(), min_size=n, max_size=n)))
-    u = UnitParams(n_motor_units=n, stiffness=k, rest_active=la, rest_inactive=la + stroke,
-                   holding_force=1.0, failed=failed)
+    u = UnitParams(
+        n_motor_units=n,
+        stiffness=k,
+        rest_active=la,
+        rest_inactive=la + stroke,
+        holding_force=1.0,
+        failed=failed,
+    )
     chain = Chain(u, n_units=P)
     p = np.array(data.draw(st.lists(st.integers(0, u.n_healthy), min_size=P, max_size=P)))
     crit = chain.critical_lengths(p)
@@ -126,8 +158,13 @@ def test_stiffness_nk_over_p_past_class_ii(n, P, k, la, stroke, data):
 def test_batched_equals_single(data):
     raws = data.draw(O.raw_units_strategy(st, max_units=3, max_lobes=4))
     chain = make_chain(raws)
-    pats = np.array([[data.draw(st.integers(0, len(r.healthy))) for r in raws]
-                     for _ in range(data.draw(st.integers(1, 6)))], dtype=np.int64)
+    pats = np.array(
+        [
+            [data.draw(st.integers(0, len(r.healthy))) for r in raws]
+            for _ in range(data.draw(st.integers(1, 6)))
+        ],
+        dtype=np.int64,
+    )
     x = np.linspace(0.0, 0.2, 97)
     tab = chain.table(pats)
     bf, bs = tab.force(x), tab.stiffness(x)
@@ -150,16 +187,20 @@ def test_batched_equals_single(data):
 
 def test_bundle_force_is_sum_of_chains():
     c1 = default_chain()
-    c2 = Chain(UnitParams(n_motor_units=4, stiffness=80.0, rest_active=0.02,
-                          rest_inactive=0.025), n_units=3)
+    c2 = Chain(
+        UnitParams(n_motor_units=4, stiffness=80.0, rest_active=0.02, rest_inactive=0.025),
+        n_units=3,
+    )
     b = Bundle([c1, c2])
     pats = [[4, 0, 1, 3], [2, 4, 0]]
     x = np.linspace(0.05, 0.12, 501)
     f = b.force(x, pats)
     np.testing.assert_allclose(f, c1.force(x, pats[0]) + c2.force(x, pats[1]), atol=1e-12, rtol=0)
     np.testing.assert_allclose(
-        b.stiffness(x, pats), c1.stiffness(x, pats[0]) + c2.stiffness(x, pats[1]),
-        rtol=1e-12, atol=0,
+        b.stiffness(x, pats),
+        c1.stiffness(x, pats[0]) + c2.stiffness(x, pats[1]),
+        rtol=1e-12,
+        atol=0,
     )
     forces = b.chain_forces(x, pats)
     np.testing.assert_allclose(forces[0], c1.force(x, pats[0]), atol=0, rtol=0)
@@ -172,7 +213,8 @@ def test_bundle_force_is_sum_of_chains():
     np.testing.assert_allclose(
         b.critical_lengths(pats),
         np.sort(np.concatenate([c1.critical_lengths(pats[0]), c2.critical_lengths(pats[1])])),
-        atol=0, rtol=0,
+        atol=0,
+        rtol=0,
     )
 
 
@@ -192,8 +234,9 @@ def test_pattern_counts_n6_p4():
     lv8 = enumerate_patterns(6, 4, level=8)
     # partitions of 8 into <= 4 parts, none above 6: 15 partitions of 8 minus (8) and (7,1)
     assert len(lv8) == 13 == int((levels == 8).sum())
-    assert {(4, 3, 1, 0), (6, 2, 0, 0), (2, 2, 2, 2)} <= {tuple(sorted(r, reverse=True))
-                                                           for r in lv8}
+    assert {(4, 3, 1, 0), (6, 2, 0, 0), (2, 2, 2, 2)} <= {
+        tuple(sorted(r, reverse=True)) for r in lv8
+    }
     assert enumerate_patterns(6, 4, ordered=True).shape == (2401, 4)  # (N + 1)^P
 
 
@@ -266,8 +309,9 @@ def test_chain_patterns_and_toggle_matrix():
     tm = toggle_matrix(c, sub)
     for i, a in enumerate(sub):
         for j, b in enumerate(sub):
-            best = min(sum(abs(x - y) for x, y in zip(a, perm))
-                       for perm in itertools.permutations(b))
+            best = min(
+                sum(abs(x - y) for x, y in zip(a, perm)) for perm in itertools.permutations(b)
+            )
             assert tm[i, j] == best
     hs = hp[::97]
     assert np.array_equal(toggle_matrix(het, hs), np.abs(hs[:, None] - hs[None]).sum(-1))
