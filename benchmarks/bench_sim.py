@@ -43,7 +43,7 @@ CASES = [  # pattern, x0, v0 (no pull-out within 10 s: the oscillation stays bel
 ]
 
 
-def timed(fn, repeat: int = 1):  # noqa: ANN001, ANN201
+def timed(fn, repeat: int = 1):
     best = np.inf
     out = None
     for _ in range(repeat):
@@ -59,12 +59,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default="results/sim/bench_sim.md")
     args = ap.parse_args(argv)
     tf = 10.0
-    te = np.arange(1, int(round(tf / 0.01))) * 0.01
+    te = np.arange(1, round(tf / 0.01)) * 0.01
     cases = CASES[:2] if args.quick else CASES
     rows = []
     for pattern, x0, v0 in cases:
         ref = reference_simulate(CHAIN, LOAD, pattern, x0, v0, tf, te, rtol=1e-13, atol=1e-16)
-        t_ex, tr = timed(lambda: simulate(CHAIN, LOAD, pattern, x0, v0, tf, sample_dt=0.01), 3)
+        t_ex, tr = timed(lambda p=pattern, a=x0, b=v0: simulate(CHAIN, LOAD, p, a, b, tf,
+                                                              sample_dt=0.01), 3)
         sel = tr.row_kind == "sample"
         n_ev = sum(1 for e in tr.events if e.kind in ("class", "taut", "slack"))
         n_po = len(tr.events_of("pullout"))
@@ -73,8 +74,8 @@ def main(argv: list[str] | None = None) -> int:
                "exact_err": err_ex}
         for name, kw in (("rk45_ev", {"method": "RK45"}), ("dop853_ev", {"method": "DOP853"}),
                          ("rk45_noev", {"method": "RK45", "restart_at_events": False})):
-            t_i, r = timed(lambda kw=kw: reference_simulate(CHAIN, LOAD, pattern, x0, v0, tf, te,
-                                                            rtol=1e-9, atol=1e-12, **kw))
+            t_i, r = timed(lambda kw=kw, p=pattern, a=x0, b=v0: reference_simulate(
+                CHAIN, LOAD, p, a, b, tf, te, rtol=1e-9, atol=1e-12, **kw))
             res[name + "_s"] = t_i
             res[name + "_err"] = np.abs(r.x - ref.x).max()
         rows.append(res)

@@ -99,3 +99,17 @@ def test_turning_point_and_crossing_are_exact(c, K, F0, x0, v0, frac):
     ts = np.linspace(0.0, tau, 200)[:-1]
     xs = np.array([p.state(t)[0] for t in ts])
     assert np.all(s * (xs - b) < 1e-15)
+
+
+def test_crossing_when_newton_approaches_from_below():
+    # from rest at 17.5 mm on a 20 N/m spring centred at 40 mm: x = 40 - 22.5 cos(w t) mm; the
+    # Newton iterates approach b = 38 mm from below; the root is (pi - acos(2/22.5)...)/w
+    m, K, xe, x0 = 0.5, 20.0, 0.040, 0.017498926083985393
+    p = Piece(x0, 0.0, m, 0.0, K, K * xe)
+    w = math.sqrt(K / m)
+    t_hand = math.acos((xe - 0.038) / (xe - x0)) / w
+    tau = p.crossing(0.038, 1.0, p.first_turn())
+    assert tau == pytest.approx(t_hand, rel=1e-14)
+    tb = _state(np.array([tau]), np.array([x0]), np.array([0.0]), m, 0.0, np.array([K]),
+                np.array([K * xe]))[0][0]
+    assert tb == pytest.approx(0.038, abs=1e-16)

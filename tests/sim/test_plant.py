@@ -213,7 +213,7 @@ def test_piecewise_disturbance_is_exact_and_changes_are_events():
 
 def test_function_disturbance_converges_second_order():
     load = ReturnSpringLoad(mass=0.5, return_stiffness=20.0, return_length=0.04)
-    fn = lambda t: 0.3 * math.sin(7.0 * t)  # noqa: E731
+    fn = lambda t: 0.3 * math.sin(7.0 * t)
     from dma_opt.sim import FunctionDisturbance
 
     te = np.array([0.5, 1.0])

@@ -81,7 +81,7 @@ class _Tables:
         self.ult[rows] = tab.ultimate_length()
 
 
-def _state(t, x0, v0, m, c, K, F0):  # noqa: ANN001, ANN202 - internal vectorised kernel
+def _state(t, x0, v0, m, c, K, F0):
     """Closed form of ``m x'' + c x' + K x = F0`` (arrays), as in :class:`kernel.Piece`."""
     pos = K > 0
     Ks = np.where(pos, K, 1.0)
@@ -123,7 +123,7 @@ def _state(t, x0, v0, m, c, K, F0):  # noqa: ANN001, ANN202 - internal vectorise
     return np.where(pos, x_osc, x_free), np.where(pos, v_osc, v_free)
 
 
-def _first_turn(x0, v0, m, c, K, F0):  # noqa: ANN001, ANN202
+def _first_turn(x0, v0, m, c, K, F0):
     """First time t > 0 with zero velocity (inf if none), vectorised."""
     pos = K > 0
     Ks = np.where(pos, K, 1.0)
@@ -161,7 +161,7 @@ def _first_turn(x0, v0, m, c, K, F0):  # noqa: ANN001, ANN202
     return out
 
 
-def _crossing(ci, xr, vr, m, cd, K, F0, s, bnd, T, fT):  # noqa: ANN001, ANN202
+def _crossing(ci, xr, vr, m, cd, K, F0, s, bnd, T, fT):
     """Root of ``s (x(t) - b)`` on ``[0, T]`` (bracketed, x monotone) for rows ``ci``.
 
     Undamped oscillator rows start from the analytic root of ``xe + R cos(w t - phi) = b``;
@@ -287,7 +287,7 @@ def simulate_batch(
     sig = [float(s) for s in load.signs]
     m, cd = float(load.mass), float(load.damping)
 
-    n_out = int(math.floor(t_final / sample_dt + 1e-9)) + 1
+    n_out = math.floor(t_final / sample_dt + 1e-9) + 1
     t_grid = np.arange(n_out) * sample_dt
     if t_grid[-1] < t_final:
         t_grid = np.append(t_grid, t_final)
@@ -324,7 +324,7 @@ def simulate_batch(
                     hit[ii] = True
         return hit
 
-    def segment(rows: np.ndarray, xr: np.ndarray, s: np.ndarray):  # noqa: ANN202
+    def segment(rows: np.ndarray, xr: np.ndarray, s: np.ndarray):
         K = np.full(rows.size, kr)
         F0 = kr_f0 + d[rows]
         lo = np.full(rows.size, -np.inf)
@@ -367,7 +367,6 @@ def simulate_batch(
     n_pull += pullout(all_rows)
     active = np.flatnonzero(t < t_final)
     it = 0
-    n_grid = t_grid.size
     while active.size:
         it += 1
         if it > max_iterations:
@@ -386,7 +385,7 @@ def simulate_batch(
         T = np.where(s == 0, h, np.minimum(h, tz))
         bnd = np.where(s > 0, hi, lo)
         pull_here = np.where(s > 0, hi_pull, lo_pull)
-        xT, vT = _state(T, xr, vr, m, cd, K, F0)
+        xT, _ = _state(T, xr, vr, m, cd, K, F0)
         fT = s * (xT - bnd)
         cross = (s != 0) & np.isfinite(bnd) & (fT >= 0)
         # --- rows that cross: bracketed Newton on the closed form

@@ -133,7 +133,7 @@ def run_closed_loop(
         w0 = time.perf_counter()
         out = controller.step(meas)
         wall = time.perf_counter() - w0
-        masks = normalize_patterns(plant.chains, out, "controller output")
+        masks = plant.normalize(out, "controller output")
         plant.command(masks)
         cmd = tuple(m.sum(axis=-1) for m in masks)
         info = getattr(controller, "last_info", None)

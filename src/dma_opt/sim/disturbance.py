@@ -93,7 +93,7 @@ class PiecewiseConstantDisturbance:
         return self.values[i]
 
 
-def StepDisturbance(time: float, after: float, before: float = 0.0) -> PiecewiseConstantDisturbance:  # noqa: N802
+def StepDisturbance(time: float, after: float, before: float = 0.0) -> PiecewiseConstantDisturbance:
     """A step from ``before`` to ``after`` at ``time`` (exact)."""
     return PiecewiseConstantDisturbance((time,), (before, after))
 

@@ -50,8 +50,27 @@ class Piece:
         Constant force (N).
     """
 
-    __slots__ = ("x0", "v0", "m", "c", "K", "F0", "kind", "xe", "y0", "sigma", "w0sq", "lam",
-                 "wd", "g", "bcoef", "wcoef", "vinf", "tau", "acc")
+    __slots__ = (
+        "F0",
+        "K",
+        "acc",
+        "bcoef",
+        "c",
+        "g",
+        "kind",
+        "lam",
+        "m",
+        "sigma",
+        "tau",
+        "v0",
+        "vinf",
+        "w0sq",
+        "wcoef",
+        "wd",
+        "x0",
+        "xe",
+        "y0",
+    )
 
     def __init__(self, x0: float, v0: float, m: float, c: float, K: float, F0: float) -> None:
         self.x0 = x0
@@ -169,7 +188,7 @@ class Piece:
         Newton step leaving it is replaced by bisection; iteration stops when the step is within a
         few ulps of ``t``.
         """
-        x_hi, v_hi = self.state(t_hi)
+        x_hi, _ = self.state(t_hi)
         f_hi = s * (x_hi - b)
         if f_hi < 0.0:
             return math.inf

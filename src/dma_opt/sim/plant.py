@@ -55,7 +55,7 @@ class SimulationError(DmaOptError, RuntimeError):
 class _PatternData:
     """Plain-Python copy of one pattern's table for the scalar event loop."""
 
-    __slots__ = ("mask", "table", "bl", "bf", "S", "ult", "key")
+    __slots__ = ("S", "bf", "bl", "key", "mask", "table", "ult")
 
     def __init__(self, chain: Chain, mask: np.ndarray) -> None:
         self.mask = mask.copy()
@@ -229,6 +229,7 @@ class Plant:
         self._pulled = [np.zeros_like(m) for m in masks]
         self._pending: dict[tuple[int, int, int], tuple[float, bool]] = {}
         self._pd_cache: dict[tuple[int, bytes], _PatternData] = {}
+        self._norm_cache: dict[tuple, tuple[np.ndarray, ...]] = {}
         self._pd = [self._pattern_data(c, m) for c, m in enumerate(masks)]
         # ledger
         self.w_switch = 0.0
@@ -323,6 +324,22 @@ class Plant:
         return tuple(p.mask.copy() for p in self._pd)
 
     # --- commands ----------------------------------------------------------------------------
+    def normalize(self, patterns: Any, name: str = "pattern") -> tuple[np.ndarray, ...]:
+        """:func:`normalize_patterns` with a cache keyed by the pattern's bytes (fast in loops)."""
+        try:
+            items = patterns if isinstance(patterns, (tuple, list)) and len(self.chains) > 1 \
+                else (patterns,)
+            key = tuple((a.dtype.str, a.shape, a.tobytes())
+                        for a in (np.asarray(p) for p in items))
+        except (TypeError, ValueError):
+            return normalize_patterns(self.chains, patterns, name)
+        hit = self._norm_cache.get(key)
+        if hit is None:
+            hit = normalize_patterns(self.chains, patterns, name)
+            if len(self._norm_cache) < 4096:
+                self._norm_cache[key] = hit
+        return hit
+
     def command(self, patterns: Any) -> None:
         """Command pattern(s) at the current time; solenoid delays then apply.
 
@@ -331,7 +348,7 @@ class Plant:
         patterns : pattern or tuple of patterns
             Counts per unit or boolean masks, one per chain (a single pattern for one chain).
         """
-        masks = normalize_patterns(self.chains, patterns, "pattern")
+        masks = self.normalize(patterns, "pattern")
         t = self.t
         for c, new in enumerate(masks):
             old = self._cmd[c]
@@ -495,11 +512,9 @@ class Plant:
     def _next_scheduled(self, t_end: float) -> float:
         t_next = t_end
         for tc, _ in self._pending.values():
-            if tc < t_next:
-                t_next = tc
+            t_next = min(t_next, tc)
         td = self.dist.next_change(self.t)
-        if td < t_next:
-            t_next = td
+        t_next = min(t_next, td)
         return t_next
 
     def advance(self, t_end: float) -> None:
@@ -603,9 +618,8 @@ class Plant:
                                      {"breakpoint": q, "length": L}))
         if kinds and not pull:
             self._record("event")
-        if pull:
-            if not self._check_pullout("pullout"):
-                self._record("event")
+        if pull and not self._check_pullout("pullout"):
+            self._record("event")
 
     # --- results ------------------------------------------------------------------------------
     def record(self, kind: str = "control") -> None:

@@ -187,7 +187,7 @@ class Trajectory:
             if out is None:
                 out = np.zeros((len(self.t), *val.shape[1:]), dtype=val.dtype)
             out[rows] = val
-        assert out is not None  # noqa: S101 - at least one row always exists
+        assert out is not None
         return out
 
     def chain_force(self, chain: int = 0) -> np.ndarray:

@@ -210,8 +210,7 @@ def main(out_dir: Path) -> list[Path]:
     csv = out_dir / "energy_per_cycle.csv"
     with open(csv, "w") as fh:
         fh.write("law,cycle,t_s,energy_J,x_turn_m\n")
-        for r in rows:
-            fh.write(f"{r[0]},{r[1]},{r[2]:.6f},{r[3]:.10e},{r[4]:.9f}\n")
+        fh.writelines(f"{r[0]},{r[1]},{r[2]:.6f},{r[3]:.10e},{r[4]:.9f}\n" for r in rows)
     files.append(csv)
     r_pred = predicted_ratio()
     e_id = plt_data["ideal_damping"][1]
@@ -277,7 +276,6 @@ def main(out_dir: Path) -> list[Path]:
     for name, tr in (("ideal", v11), ("realistic", v11r)):
         _, _, xc = cycle_energies(tr)
         overshoot[name] = [float(u) for u in xc - X_R]
-    ks, kw = class_two_stiffness(STIFF), class_two_stiffness(SOFT)
     u = overshoot["ideal"][0]
     rec = [u]
     for _ in range(len(overshoot["ideal"]) - 1):
