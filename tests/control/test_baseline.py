@@ -147,6 +147,15 @@ def test_metrics_settling_time_of_an_exponential():
     x = 0.09 + 0.01 * np.exp(-t)
     m = trajectory_metrics(_fake(t, x, -0.01 * np.exp(-t)), 0.09, band=1e-3)
     assert m.settling_time == pytest.approx(np.log(10.0), abs=2e-5)
+    # the same decay towards an offset point: settles to its own neighbourhood just the same
+    m2 = trajectory_metrics(_fake(t, x + 0.004, -0.01 * np.exp(-t)), 0.09, band=1e-3)
+    assert m2.settling_time == math.inf
+    # window (last quarter, 3.75..5 s) mean of 0.01 exp(-t): 0.01 (e^-3.75 - e^-5) / 1.25
+    assert m2.final_centre == pytest.approx(0.094 + 0.01 * (np.exp(-3.75) - np.exp(-5)) / 1.25,
+                                            abs=1e-7)
+    c = m2.final_centre - 0.094  # window mean of the decaying tail
+    assert m2.settling_time_neighbourhood == pytest.approx(-np.log(1e-3 / 0.01 + c / 0.01),
+                                                           abs=1e-4)
 
 
 def test_metrics_count_toggles_and_coil_time():

@@ -88,14 +88,20 @@ class BaselineSettings:
         Add a constant-disturbance state to the observer and cancel its estimate (not in the
         paper; off by default so the paper's behaviour is reproduced).
     pullout_lookahead : bool
-        Test pull-out at ``max(x_t, x_t + dt hat v)`` rather than at ``x_t`` alone.
+        Test pull-out at ``max(x_t, x_t + h hat v)`` rather than at ``x_t`` alone.
+    pullout_horizon : float or None
+        The look-ahead time ``h`` in s (default: one control period; the solenoid switch-on time
+        plus a period covers a pattern that takes effect late).
     observer_input : {"effective", "commanded"}
         Which pattern the observer assumes acts over the next step: the plant's effective pattern
         reported in the measurement (falling back to the command when absent) or the new command.
     n_grid : int
         Method II grid points.
     tie_tol : float
-        Method II force tie tolerance (N).
+        Method II force tie tolerance (N): forces within it of the nearest count as ties and go to
+        the fewest toggles, then the lowest level.  The paper's rule is exact ties (the default
+        1e-9 N); a few tens of mN act as a dead band that stops chattering between patterns of
+        nearly equal force (see ``results/baseline``).
     """
 
     method: Literal["I", "II"] = "II"
@@ -112,6 +118,7 @@ class BaselineSettings:
     stiffness: str | float = "average"
     estimate_disturbance: bool = False
     pullout_lookahead: bool = True
+    pullout_horizon: float | None = None
     observer_input: Literal["effective", "commanded"] = "effective"
     n_grid: int = 1000
     tie_tol: float = 1e-9
@@ -129,6 +136,14 @@ class BaselineSettings:
             raise ParameterError(f"reference must be finite but is {self.reference!r}")
         if not np.isfinite(self.control_period) or self.control_period <= 0:
             raise ParameterError(f"control_period must be > 0 but is {self.control_period!r}")
+        if self.pullout_horizon is not None and not (
+            np.isfinite(self.pullout_horizon) and self.pullout_horizon >= 0
+        ):
+            raise ParameterError(
+                f"pullout_horizon must be >= 0 seconds or None but is {self.pullout_horizon!r}"
+            )
+        if not (np.isfinite(self.tie_tol) and self.tie_tol >= 0):
+            raise ParameterError(f"tie_tol must be >= 0 (N) but is {self.tie_tol!r}")
         n_obs = 3 if self.estimate_disturbance else 2
         if self.design == "place" and len(self.controller_poles) != 2:
             raise ParameterError(
@@ -301,7 +316,8 @@ class BaselineController:
         y_eq = sea.equilibrium_input(s.reference, dh)
         y = y_eq - float(self.design.feedback.gain[0] @ (z[:2] - np.array([s.reference, 0.0])))
         G = sea.net_force(x, y)
-        x_next = x + s.control_period * vh if s.pullout_lookahead else None
+        h = s.control_period if s.pullout_horizon is None else s.pullout_horizon
+        x_next = x + h * vh if s.pullout_lookahead else None
         if self.antagonistic:
             q = self.quantizer.quantize(G, x, self._previous, x_next)  # type: ignore[attr-defined]
             pats = tuple(np.asarray(p, dtype=np.int64) for p in q.patterns)

@@ -10,8 +10,10 @@ MPC are measured the same way.  With ``x_ref`` the reference and the final windo
 * ``position_radius``: ``max |x - x_ref|`` over the window, m; ``offset``: the window mean of
   ``x - x_ref``; ``limit_cycle_amplitude``: half the peak-to-peak ``x`` over the window, m;
 * ``settling_time``: the first time after which ``|x - x_ref| <= band`` for the rest of the run
-  (``inf`` if never), and ``settling_time_neighbourhood``: the same with the band
-  ``1.05 * position_radius`` (how long it takes to reach the neighbourhood it ends in);
+  (``inf`` if never); ``final_centre``: the window mean of ``x``, and
+  ``settling_time_neighbourhood``: the first time after which ``|x - final_centre|`` stays within
+  ``max(band, 1.05 max_window |x - final_centre|)`` (how long it takes to reach the neighbourhood
+  or limit cycle it ends in, wherever that is: with an offset it is not the reference);
 * ``toggles_per_second``: solenoid state changes commanded per second (each coil switched on or
   off counts one);
 * ``coil_on_time``: coil-seconds energised (sum over coils of the commanded on-time); the
@@ -48,6 +50,7 @@ class TrajectoryMetrics:
     limit_cycle_amplitude: float
     settling_time: float
     band: float
+    final_centre: float
     settling_time_neighbourhood: float
     toggles: int
     toggles_per_second: float
@@ -123,6 +126,9 @@ def trajectory_metrics(
     ex = x - reference
     r = np.sqrt(ex**2 + (v / omega) ** 2)
     pos_r = float(np.max(np.abs(ex[w])))
+    centre = float(np.mean(x[w]))
+    dc = np.abs(x - centre)
+    band_c = max(float(band), 1.05 * float(np.max(dc[w])))
     # toggles: consecutive commanded solenoid states
     seq = traj.command_masks_seq  # type: ignore[attr-defined]
     toggles = 0
@@ -143,7 +149,8 @@ def trajectory_metrics(
         limit_cycle_amplitude=float(0.5 * (np.max(x[w]) - np.min(x[w]))),
         settling_time=_settling(t, np.abs(ex), band),
         band=float(band),
-        settling_time_neighbourhood=_settling(t, np.abs(ex), 1.05 * pos_r + 1e-12),
+        final_centre=centre,
+        settling_time_neighbourhood=_settling(t, dc, band_c),
         toggles=toggles,
         toggles_per_second=toggles / duration if duration > 0 else math.nan,
         coil_on_time=on,

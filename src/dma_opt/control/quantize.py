@@ -46,7 +46,7 @@ import bisect
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 
@@ -65,9 +65,10 @@ class TableMismatchError(ParameterError):
 Saturation = Literal["", "high", "low"]
 
 
-@dataclass(frozen=True)
-class Quantization:
+class Quantization(NamedTuple):
     """The outcome of one quantization step (part of the controller's step record).
+
+    A named tuple (immutable, and cheap to create on the 20 us look-up path).
 
     Attributes
     ----------

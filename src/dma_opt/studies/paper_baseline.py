@@ -9,9 +9,11 @@ solenoid delays (30 ms on, 15 ms off), control period 10 ms, the position measur
 * Antagonistic pair (fixtures 0.190 m apart): from 0.090 m to the symmetric point 0.095 m; with
   ``-1.0 N`` for Fig. 15b.
 
-Writes ``fig*.png``, ``metrics.csv`` / ``metrics.json`` (one row per scenario, the baseline rows
-of the MPC comparison; the ``+dob`` rows add a disturbance observer, which the paper does not
-have) and ``design.json`` (nominal stiffness, gains, poles, controllability ranks).
+Writes ``fig*.png``, ``metrics.csv`` / ``metrics.json`` (one row per scenario: the baseline rows
+of the MPC comparison; the ``+tuned`` rows are the same method with a disturbance observer, a 50 mN
+force dead band and a 40 ms pull-out look-ahead, see :class:`Scenario`), ``fig_tuned.png``
+(paper rule against tuned, Method II) and ``design.json`` (nominal stiffness, gains, poles,
+controllability ranks).
 Run: ``python -m dma_opt.studies.make_results paper_baseline``.
 """
 
@@ -40,7 +42,13 @@ from dma_opt.model.loads import AntagonisticLoad, ReturnSpringLoad
 
 @dataclass(frozen=True)
 class Scenario:
-    """One closed-loop run."""
+    """One closed-loop run.
+
+    ``tuned`` adds what the paper's method lacks but costs nothing to add: a disturbance observer
+    (constant-disturbance state), a 50 mN force dead band in Method II (forces within it of the
+    nearest count as ties, so the fewest toggles win) and a pull-out look-ahead of 40 ms (switch-on
+    time plus a period).  The paper rows use the literal rules.
+    """
 
     name: str
     figure: str
@@ -49,25 +57,32 @@ class Scenario:
     disturbance: float
     x0: float
     reference: float
-    estimate_disturbance: bool = False
+    tuned: bool = False
 
 
 T_FINAL = 3.0
-SCENARIOS = (
-    Scenario("return_I", "fig10a", "return_spring", "I", 0.0, 0.095, 0.090),
-    Scenario("return_II", "fig10b", "return_spring", "II", 0.0, 0.095, 0.090),
-    Scenario("return_I_dist", "fig12a", "return_spring", "I", -1.5, 0.095, 0.090),
-    Scenario("return_II_dist", "fig12b", "return_spring", "II", -1.5, 0.095, 0.090),
-    Scenario("antag_II", "fig15a", "antagonistic", "II", 0.0, 0.090, 0.095),
-    Scenario("antag_II_dist", "fig15b", "antagonistic", "II", -1.0, 0.090, 0.095),
-    Scenario("antag_I", "", "antagonistic", "I", 0.0, 0.090, 0.095),
-    Scenario("antag_I_dist", "", "antagonistic", "I", -1.0, 0.090, 0.095),
-    Scenario("return_II+dob", "", "return_spring", "II", 0.0, 0.095, 0.090, True),
-    Scenario("return_II_dist+dob", "", "return_spring", "II", -1.5, 0.095, 0.090, True),
-    Scenario("return_II_dist0.5+dob", "", "return_spring", "II", 0.5, 0.095, 0.090, True),
-    Scenario("return_II_dist0.5", "", "return_spring", "II", 0.5, 0.095, 0.090),
-    Scenario("antag_II_dist+dob", "", "antagonistic", "II", -1.0, 0.090, 0.095, True),
+_BASE = (
+    ("return_I", "fig10a", "return_spring", "I", 0.0, 0.095, 0.090),
+    ("return_II", "fig10b", "return_spring", "II", 0.0, 0.095, 0.090),
+    ("return_I_dist", "fig12a", "return_spring", "I", -1.5, 0.095, 0.090),
+    ("return_II_dist", "fig12b", "return_spring", "II", -1.5, 0.095, 0.090),
+    ("return_II_dist+0.5", "", "return_spring", "II", 0.5, 0.095, 0.090),
+    ("antag_II", "fig15a", "antagonistic", "II", 0.0, 0.090, 0.095),
+    ("antag_II_dist", "fig15b", "antagonistic", "II", -1.0, 0.090, 0.095),
+    ("antag_I", "", "antagonistic", "I", 0.0, 0.090, 0.095),
+    ("antag_I_dist", "", "antagonistic", "I", -1.0, 0.090, 0.095),
 )
+SCENARIOS = tuple(Scenario(*b) for b in _BASE) + tuple(
+    Scenario(b[0] + "+tuned", "", *b[2:], tuned=True) for b in _BASE)
+
+
+def scenario_settings(sc: Scenario) -> BaselineSettings:
+    """The controller settings of a scenario."""
+    if not sc.tuned:
+        return BaselineSettings(method=sc.method, reference=sc.reference)  # type: ignore[arg-type]
+    return BaselineSettings(method=sc.method, reference=sc.reference,  # type: ignore[arg-type]
+                            estimate_disturbance=True, observer_poles=(-60.0, -70.0, -50.0),
+                            tie_tol=0.05, pullout_horizon=0.04)
 
 
 def run_scenario(sc: Scenario, chain: Chain | None = None, table: LookupTable | None = None,
@@ -82,12 +97,7 @@ def run_scenario(sc: Scenario, chain: Chain | None = None, table: LookupTable | 
     else:
         load = AntagonisticLoad()
         chains = (chain, chain)
-    obs_poles = (-60.0, -70.0, -50.0) if sc.estimate_disturbance else (-60.0, -70.0)
-    settings = BaselineSettings(method=sc.method, reference=sc.reference,  # type: ignore[arg-type]
-                                estimate_disturbance=sc.estimate_disturbance,
-                                observer_poles=obs_poles)
-    tables = None if table is None else tuple(table for _ in chains)
-    ctl = BaselineController(chains, load, settings, tables=tables)
+    ctl = BaselineController(chains, load, scenario_settings(sc), tables=table)
     traj = run_closed_loop(chains if len(chains) > 1 else chains[0], load, ctl, sc.x0, 0.0,
                            t_final, disturbance=sc.disturbance, sample_dt=1e-3)
     return traj, ctl
@@ -145,8 +155,7 @@ def main(out_dir: Path) -> list[Path]:
         m = trajectory_metrics(traj, sc.reference, window=0.75)
         runs[sc.name] = (traj, ctl, m)
         row = {"scenario": sc.name, "figure": sc.figure, "load": sc.load, "method": sc.method,
-               "disturbance_N": sc.disturbance, "disturbance_observer": sc.estimate_disturbance,
-               "x0": sc.x0, **m.to_dict()}
+               "disturbance_N": sc.disturbance, "tuned": sc.tuned, "x0": sc.x0, **m.to_dict()}
         rows.append(row)
         if sc.figure:
             fig, ax = plt.subplots(figsize=(6, 4.5))
@@ -178,6 +187,27 @@ def main(out_dir: Path) -> list[Path]:
     axes[1].legend(fontsize=8)
     fig.tight_layout()
     p = out_dir / "fig09_observer.png"
+    fig.savefig(p, dpi=130)
+    plt.close(fig)
+    files.append(p)
+    # paper rule against the tuned baseline (Method II, return spring and antagonistic)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    for ax, base in zip(axes, ("return_II", "antag_II"), strict=True):
+        for name, col in ((base, "C0"), (base + "+tuned", "C2")):
+            traj, _, m = runs[name]
+            ax.plot(traj.x * 1e3, traj.v * 1e3, lw=0.7, color=col,
+                    label=f"{name}: R = {m.radius * 1e3:.2f} mm, "
+                          f"{m.toggles_per_second:.0f} toggles/s")
+        sc0 = next(x for x in SCENARIOS if x.name == base)
+        ax.plot([sc0.reference * 1e3], [0], "r+", ms=10, mew=2)
+        ax.set_xlabel("position x (mm)")
+        ax.set_ylabel("velocity (mm/s)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    axes[0].set_title("Method II, return spring: paper rule vs tuned", fontsize=10)
+    axes[1].set_title("Method II, antagonistic pair: paper rule vs tuned", fontsize=10)
+    fig.tight_layout()
+    p = out_dir / "fig_tuned.png"
     fig.savefig(p, dpi=130)
     plt.close(fig)
     files.append(p)
