@@ -119,6 +119,11 @@ def run(n_lengths: int, repeat: int, n_brentq: int, n_bisect: int, seed: int) ->
     res["lines_s"], f_lines = _best(lambda: max_of_lines(tab, L), max(1, repeat // 2))
     res["lines_err"] = float(np.abs(f_lines - f_exact).max())
 
+    # the other batched queries on the same workload (informational; no target in issue 2)
+    res["queries"] = {}
+    for q in ("stiffness", "unit_lengths", "unit_classes", "lobe_forces"):
+        res["queries"][q], _ = _best(lambda q=q: getattr(tab, q)(L), max(1, repeat // 2))
+
     # per-call latency of the single-pattern API on one scalar length (table cached per pattern)
     p1 = [4, 0, 1, 3]
     chain.force(0.09, p1)
@@ -220,6 +225,15 @@ def table_md(r: dict) -> str:
         out.append(
             f"| {name} | {t:.4g} | {rate:.3g} | {rate_exact / rate:.3g}x | {how} | {err:.2g} |"
         )
+    out += [
+        "",
+        "Other batched queries on the same table and workload (no target; informational):",
+        "",
+        "| query | time for the workload (s) | evaluations / s |",
+        "|---|---:|---:|",
+    ]
+    for q, t in r["queries"].items():
+        out.append(f"| ChainTable.{q} | {t:.4g} | {ne / t:.3g} |")
     tgt1 = rate_exact >= 1e7
     tgt2 = min(rate_exact * r["brentq_per_eval_s"], rate_exact * r["bisect_per_eval_s"]) >= 100
     out += [
