@@ -113,3 +113,13 @@ def test_crossing_when_newton_approaches_from_below():
     tb = _state(np.array([tau]), np.array([x0]), np.array([0.0]), m, 0.0, np.array([K]),
                 np.array([K * xe]))[0][0]
     assert tb == pytest.approx(0.038, abs=1e-16)
+
+
+def test_denormal_velocity_against_the_force_turns_at_once():
+    # found by hypothesis: v0 = 2e-311 with the force pulling back must not be read as a turning
+    # point half a period away (that would skip every event on the way down)
+    p = Piece(0.046875, 2.225073858507e-311, 0.5, 0.0, 335.0, 335.0 * 0.04)
+    assert p.first_turn() == 0.0
+    tz = _first_turn(np.array([0.046875]), np.array([2.225073858507e-311]), 0.5, 0.0,
+                     np.array([335.0]), np.array([335.0 * 0.04]))[0]
+    assert tz == 0.0

@@ -224,3 +224,30 @@ def test_function_disturbance_converges_second_order():
         tr = simulate(CH2, load, [2, 2], 0.04, 0.0, 1.0, disturbance=FunctionDisturbance(fn, h))
         errs.append(abs(tr.x[-1] - ref.x[-1]))
     assert 3.0 < errs[0] / errs[1] < 5.0
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from dma_opt.model import enumerate_patterns  # noqa: E402
+
+PATS2 = enumerate_patterns(6, 2, ordered=True)
+
+
+@settings(max_examples=40, deadline=None, derandomize=True)
+@given(i=st.integers(0, len(PATS2) - 1), x0=st.floats(0.025, 0.050),
+       v0=st.floats(-0.2, 0.2), kr=st.sampled_from([0.0, 20.0, 100.0]))
+def test_energy_ledger_closes_for_random_patterns_and_states(i, x0, v0, kr):
+    load = ReturnSpringLoad(mass=0.5, return_stiffness=kr, return_length=0.04)
+    if kr == 0.0:
+        v0 = abs(v0) + 0.01  # no spring: the mass must be heading into the chain
+    tr = simulate(CH2, load, PATS2[i], x0, v0, 1.0)
+    e = tr.total_energy()
+    err = np.abs(tr.energy_balance_error()).max()
+    assert err <= 1e-10 * max(e.max(), 1e-12)
+    # with no pull-out and no switch, the energy itself is conserved
+    if not tr.events_of("pullout"):
+        assert np.abs(e - e[0]).max() <= 1e-10 * max(e[0], 1e-12)
+    # lobe energies sum to the chain energy
+    np.testing.assert_allclose(tr.lobe_energies(0).sum(axis=(1, 2)), tr.chain_energy(0),
+                               rtol=1e-10, atol=1e-15)

@@ -138,7 +138,7 @@ def _first_turn(x0, v0, m, c, K, F0):
         under = pos & (lam > 0) & ~((v0 == 0) & (w == 0))
         psi = np.arctan2(w / np.where(wd > 0, wd, 1.0), v0)
         th = np.mod(0.5 * np.pi - psi, np.pi)
-        th = np.where(th <= 0, np.pi, th)
+        th = np.where(th <= 0, np.where(v0 == 0, np.pi, 0.0), th)
         out = np.where(under, th / np.where(wd > 0, wd, 1.0), out)
         g = np.sqrt(np.maximum(-lam, 0.0))
         r = v0 * g / np.where(w != 0, w, 1.0)

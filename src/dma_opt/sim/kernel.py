@@ -153,7 +153,9 @@ class Piece:
                 psi = math.atan2(w / wd, v0)
                 th = (0.5 * math.pi - psi) % math.pi
                 if th <= 0.0:
-                    th = math.pi
+                    # at a turning point: the next one is half a period on; a velocity too small
+                    # to move th off 0 turns at once (the caller then restarts from v = 0)
+                    th = math.pi if v0 == 0.0 else 0.0
                 return th / wd
             if self.lam < 0.0:
                 if w == 0.0:

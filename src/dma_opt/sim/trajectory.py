@@ -202,6 +202,18 @@ class Trajectory:
         """Elastic energy stored in each chain's lobes (J) at every row."""
         return self._per_pattern(chain, "energy")
 
+    def lobe_energies(self, chain: int = 0) -> np.ndarray:
+        """Elastic energy of every lobe, ``F_j^2 / (2 k_j)`` (J), shape (n, P, N)."""
+        L = np.maximum(self.chain_lengths()[chain], 0.0)
+        ch = self.chains[chain]
+        out = np.zeros((len(self.t), *ch._k.shape))
+        for pid in np.unique(self.effective_id):
+            rows = np.flatnonzero(self.effective_id == pid)
+            tab = ch.table(self.effective_masks[pid][chain])
+            lf = tab.lobe_forces(L[rows])[0]  # (n, P, N)
+            out[rows] = np.where(ch._valid, lf**2 / (2.0 * np.where(ch._valid, ch._k, 1.0)), 0.0)
+        return out
+
     def kinetic_energy(self) -> np.ndarray:
         """``m v^2 / 2`` (J)."""
         return 0.5 * self.load.mass * self.v**2
