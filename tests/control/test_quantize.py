@@ -55,7 +55,10 @@ def _exhaustive(chain, command, length, previous):
 
 def test_table_shape_and_default_grid(chain, table):
     assert table.forces.shape == (210, 1000)
-    assert table.grid[0] == pytest.approx(0.076) and table.grid[-1] == pytest.approx(0.102)
+    assert table.grid[0] == pytest.approx(0.076)
+    h = table.grid[1] - table.grid[0]
+    assert table.grid[-2] == pytest.approx(0.102, abs=1e-12)  # last breakpoint, one cell to go
+    assert table.grid[-1] == pytest.approx(0.102 + h, abs=1e-12)
 
 
 def test_method_two_equals_exhaustive_on_grid(chain, table, q2):
@@ -87,6 +90,14 @@ def test_method_two_off_grid_within_interpolation_bound(chain, table, q2):
         true_got = abs(float(chain.force(L, got.pattern)) - u)
         assert true_got <= true_best + 2 * bound + 1e-12
         assert chain.ultimate_length(got.pattern) >= L
+
+
+def test_outside_the_grid_is_exact(chain, q2):
+    pats = chain_patterns(chain)
+    for L in (0.060, 0.0755, 0.105, 0.12):
+        np.testing.assert_allclose(q2.forces_at(L), chain.table(pats).force(L), atol=1e-9)
+    r = q2.quantize(-0.3, 0.07)  # every chain slack: nothing below 0 N
+    assert r.force == 0.0 and r.saturated == "low"
 
 
 def test_ties_prefer_fewer_toggles_then_lower_level(chain, q2):
@@ -230,3 +241,18 @@ def test_pair_method_two_equals_exhaustive(chain):
         best = np.min(np.abs(net[ok] - u))
         # pair forces come from the table interpolated at xb (off-grid): allow its bound
         assert abs(got.force - u) <= best + 2 * pq.qb.table.interpolation_error_bound()
+
+
+def test_pair_method_one_uses_one_chain_at_a_time(chain):
+    load = AntagonisticLoad()
+    pq = PairQuantizer((chain, chain), load, "I")
+    x = 0.0945  # both chains taut when all off (slack 92 mm); B spans 95.5 mm
+    f_off = float(chain.force(load.fixture_distance - x, [0, 0, 0, 0])) - float(chain.force(x, [0, 0, 0, 0]))
+    r0 = pq.quantize(f_off, x)
+    assert [p.tolist() for p in r0.patterns] == [[0] * 4, [0] * 4]
+    assert r0.force == pytest.approx(f_off, abs=1e-12)
+    up = pq.quantize(f_off + 0.3, x)  # B must pull harder, A stays off
+    assert up.patterns[0].tolist() == [0] * 4 and up.patterns[1].sum() > 0
+    down = pq.quantize(f_off - 0.3, x)  # A must pull harder, B stays off
+    assert down.patterns[1].tolist() == [0] * 4 and down.patterns[0].sum() > 0
+    assert down.force < f_off < up.force

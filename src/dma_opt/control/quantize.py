@@ -285,9 +285,9 @@ class LookupTable:
     ) -> LookupTable:
         """Tabulate ``Chain.table(patterns).force(grid)`` (one batched call).
 
-        The default grid spans the shortest slack length to the last force breakpoint of any
-        pattern: below it every force is 0 and above it every force is linear, so the end cells
-        extrapolate exactly.
+        The default grid spans the shortest slack length to one cell past the last force breakpoint
+        of any pattern: below it every force is 0 and in and beyond its last cell every force is
+        linear, so the end cells extrapolate exactly.
         """
         pats = chain_patterns(chain) if patterns is None else np.asarray(patterns, dtype=np.int64)
         tab = chain.table(pats)
@@ -299,6 +299,9 @@ class LookupTable:
             lo = float(tab.slack_length.min())
             if hi <= lo:
                 hi = lo + 1e-3
+            if n_points >= 3:
+                # one whole cell beyond the last breakpoint, so extrapolation above is exact
+                hi = (hi * (n_points - 1) - lo) / (n_points - 2)
             grid = np.linspace(lo, hi, n_points)
         g = np.asarray(grid, dtype=float)
         if g.ndim != 1 or g.size < 2 or not np.all(np.diff(g) > 0) or not np.all(np.isfinite(g)):
@@ -452,9 +455,15 @@ class TableQuantizer:
         return min(max(i, 0), self._G - 2)
 
     def forces_at(self, length: float) -> np.ndarray:
-        """Interpolated force of every pattern (table row order) at ``length``."""
+        """Interpolated force of every pattern (table row order) at ``length``.
+
+        Outside the grid the end cells extrapolate linearly (clipped at 0 below it): exact for the
+        default grid, which spans the shortest slack length to the last breakpoint.
+        """
         i = self._cell(length)
         f = self._F[i] + (length - self._glist[i]) * self._S[i]
+        if length < self._g0:  # chain forces are never negative (exact below the slack lengths)
+            np.maximum(f, 0.0, out=f)
         out = np.empty_like(f)
         out[self._order] = f
         return out
@@ -473,6 +482,8 @@ class TableQuantizer:
         k = bisect.bisect_left(self._ult_sorted, lmax) if self.respect_pullout else 0
         k = min(k, self._B - 1)  # the all-off pattern (ultimate length inf) is always allowed
         f = self._F[i, k:] + (length - self._glist[i]) * self._S[i, k:]
+        if length < self._g0:  # chain forces are never negative (exact below the slack lengths)
+            np.maximum(f, 0.0, out=f)
         err = np.abs(f - command)
         jj = int(err.argmin())
         best = float(err[jj])
