@@ -146,7 +146,9 @@ class CvxpySolver(MIPSolverBase):
             if time_limit is not None:
                 opts["time_limit"] = float(time_limit)
         elif self.solver == "SCIP":
-            sp = {"limits/gap": float(mip_gap), "limits/absgap": 1e-10, "numerics/feastol": 1e-9}
+            sp = {"limits/gap": float(mip_gap), "limits/absgap": 1e-10, "numerics/feastol": 1e-9,
+                  # as the SCIP backend: no root cut loop on these flat problems (measured faster)
+                  "separating/maxroundsroot": 0, "separating/maxrounds": 0}
             if time_limit is not None:
                 sp["limits/time"] = float(time_limit)
             opts = {"scip_params": sp}
@@ -159,8 +161,8 @@ class CvxpySolver(MIPSolverBase):
         nodes = int(getattr(stats, "num_iters", 0) or 0) if self.solver != "HIGHS" else 0
         extra = getattr(stats, "extra_stats", None)
         bound = float("nan")
-        if extra is not None and isinstance(extra, dict) and "info" in extra:
-            info = extra["info"]
+        info = extra.get("info") if isinstance(extra, dict) else extra
+        if info is not None and hasattr(info, "mip_dual_bound"):
             bound = float(getattr(info, "mip_dual_bound", np.nan))
             nodes = int(getattr(info, "mip_node_count", 0))
         w = None
@@ -172,6 +174,11 @@ class CvxpySolver(MIPSolverBase):
         obj = float(self._prob.value) if w is not None else float("inf")
         note = "warm start not used: cvxpy cannot pass a start solution to a MIP solver" \
             if start is not None else ""
+        solve_time = float(getattr(stats, "solve_time", None) or 0.0)
+        if st == cp.OPTIMAL_INACCURATE and w is not None and (
+                time_limit is None or solve_time < 0.98 * time_limit):
+            # cvxpy maps SCIP's 'gaplimit' (stopped at the requested gap) to optimal_inaccurate
+            st = cp.OPTIMAL
         if not np.isfinite(bound) and w is not None:
             bound = obj - mip_gap * abs(obj) if st == cp.OPTIMAL else -float("inf")
         if st == cp.OPTIMAL and w is not None:

@@ -3,7 +3,7 @@
 The model is built once in one ``pyscipopt.Model``; each solve calls ``freeTransform`` and
 changes only the bounds whose data changed (``chgVarLb/Ub``, ``chgLhs/chgRhs``), passes the warm
 start with ``addSol`` and re-optimises.  The quadratic cost enters through epigraph variables,
-:math:`s_j \\ge w_j^2` (convex quadratic constraints), minimising :math:`\\sum_j q_j s_j`; the
+:math:`s_j \\ge q_j w_j^2` (convex quadratic constraints), minimising :math:`\\sum_j s_j`; the
 data (reference) stays in linear rows, so the quadratic constraints never change.
 """
 
@@ -31,9 +31,18 @@ class ScipSolver(MIPSolverBase):
         Accepted for a uniform interface; SCIP solves with one thread.
     verbose : bool
         Print the SCIP log.
+    cuts : bool
+        Keep SCIP's default cutting planes and heuristics.  Default False: separation off and fast
+        heuristics, which on these flat problems was 10-20x faster on the two-unit test cases (the
+        root cut loop closes little of the gap; measured, see ``benchmarks/bench_mip.py``).
     """
 
     backend = "scip"
+
+    def __init__(self, model, settings, formulation="hull", *, threads: int = 1,  # noqa: ANN001
+                 verbose: bool = False, cuts: bool = False) -> None:
+        self.cuts = bool(cuts)
+        super().__init__(model, settings, formulation, threads=threads, verbose=verbose)
 
     def _load(self, form: MIPFormulation) -> None:
         scip = require("pyscipopt", "miqp", "the SCIP MPC backend (MIQP for the quadratic cost)")
@@ -62,10 +71,14 @@ class ScipSolver(MIPSolverBase):
         obj = scip.quicksum(float(mip.c[j]) * xs[j] for j in np.flatnonzero(mip.c))
         for j in np.flatnonzero(mip.q):
             sj = m.addVar(lb=0.0, ub=None, vtype="C")
-            m.addCons(sj >= xs[j] * xs[j])
-            obj = obj + float(mip.q[j]) * sj
+            # q inside the constraint: its feasibility tolerance then costs at most feastol each
+            m.addCons(sj >= float(mip.q[j]) * xs[j] * xs[j])
+            obj = obj + sj
         m.setObjective(obj, "minimize")
         m.setParam("numerics/feastol", 1e-9)
+        if not self.cuts:
+            m.setSeparating(scip.SCIP_PARAMSETTING.OFF)
+            m.setHeuristics(scip.SCIP_PARAMSETTING.FAST)
         m.setParam("limits/absgap", 1e-10)
         self._m, self._x, self._cons = m, xs, conss
         self._cur = (lb.copy(), ub.copy(), rlb.copy(), rub.copy())
