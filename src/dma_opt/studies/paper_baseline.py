@@ -114,10 +114,14 @@ def _phase_plot(ax, traj, ctl, sc: Scenario, metrics, show_estimate: bool = Fals
     ax.plot([sc.reference * 1e3], [0], "r+", ms=10, mew=2, label="reference")
     chains = traj.chains
     if sc.load == "return_spring":
-        lo = float(np.min(chains[0].table(np.array([[6, 6, 6, 6]])).slack_length))
-        ax.axvspan(ax.get_xlim()[0] if ax.get_xlim()[0] < lo * 1e3 else lo * 1e3 - 1, lo * 1e3,
-                   color="0.85", zorder=0, label="no pattern can pull (Class Zero)")
-        ax.axvline(92.0, color="0.6", ls=":", lw=0.8, label="all-off slack length")
+        from dma_opt.model.pattern_sets import chain_patterns
+
+        slack = chains[0].table(chain_patterns(chains[0])).slack_length
+        lo, off = float(slack.min()), float(slack[0])
+        if traj.x.min() < lo + 2e-3:  # only where the state gets near it
+            ax.axvspan(min(traj.x.min(), lo) * 1e3 - 1.0, lo * 1e3, color="0.85", zorder=0,
+                       label="no pattern can pull (Class Zero)")
+        ax.axvline(off * 1e3, color="0.6", ls=":", lw=0.8, label="all-off slack length")
     R = metrics.radius
     if math.isfinite(R) and R > 0:
         omega = math.sqrt((traj.load.spring_stiffness + sum(taut_stiffness(c) for c in chains))
