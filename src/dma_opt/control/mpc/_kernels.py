@@ -213,7 +213,7 @@ def search(
     best = inc_seq.copy()
     inc = inc_val
     pruned = np.inf
-    rej = np.zeros((T, 3), dtype=np.int64)
+    rej = np.zeros((T, 4), dtype=np.int64)  # bound, pull-out, dwell, expansions
     deepest = -1
     # per-child scratch
     lbs = np.zeros(Jn)
@@ -238,6 +238,7 @@ def search(
         if expand:
             # ---- expand the node at depth t ----------------------------------------------------
             nodes += 1
+            rej[t, 3] += 1
             if t > deepest:
                 deepest = t
             x = nx_[t]

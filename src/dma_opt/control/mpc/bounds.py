@@ -489,12 +489,24 @@ def velocity_span(model: PredictionModel, settings: MPCSettings) -> float:
     return float(np.sqrt(2.0 * fmax / load.mass * span)) + 1e-3
 
 
+def _position_grid(settings: MPCSettings, nx: int, interval) -> np.ndarray:
+    """Sample positions, denser near the reference (where closed loops spend their time)."""
+    lo, hi = settings.x_min, settings.x_max
+    r = settings.reference if interval is None else 0.5 * (interval[0] + interval[1])
+    r = min(max(r, lo), hi)
+    u = np.linspace(-1.0, 1.0, nx)
+    w = np.sign(u) * np.abs(u) ** 1.6
+    xg = np.where(w < 0, r + w * (r - lo), r + w * (hi - r))
+    xg[0], xg[-1] = lo, hi
+    return np.unique(xg)
+
+
 def build_cut_table(
     model: PredictionModel,
     settings: MPCSettings,
     hulls,
     patterns,
-    grid: tuple[int, int, int] = (9, 11, 5),
+    grid: tuple[int, int, int] = (13, 21, 5),
     horizon: int | None = None,
     interval: tuple[float, float] | None = None,
 ) -> CutTable:
@@ -526,7 +538,7 @@ def build_cut_table(
     nx, nv, nl = grid
     if nx < 2 or nv < 2 or nl < 1:
         raise ParameterError(f"grid must be at least (2, 2, 1) but is {grid}")
-    xg = np.linspace(settings.x_min, settings.x_max, nx)
+    xg = _position_grid(settings, nx, interval)
     vmax = velocity_span(model, settings)
     u = np.linspace(-1.0, 1.0, nv)
     vg = vmax * u * np.abs(u)

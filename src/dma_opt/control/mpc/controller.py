@@ -56,6 +56,21 @@ from .problem import MPCProblem, MPCResult, MPCSettings
 __all__ = ["HybridMPC", "DisturbanceObserver"]
 
 
+def _derated(chain: Chain, margin: float) -> Chain:
+    """The chain with every holding force scaled by ``1 - margin`` (same forces otherwise)."""
+    if margin == 0.0:
+        return chain
+    from dataclasses import replace
+
+    units = []
+    for u in chain.units:
+        fh = np.asarray(u.holding_force, dtype=float) * (1.0 - margin)
+        units.append(replace(u, holding_force=float(fh) if fh.ndim == 0 else tuple(fh.tolist())))
+    if chain.identical:
+        return Chain(units[0], n_units=chain.n_units)
+    return Chain(units)
+
+
 class DisturbanceObserver:
     r"""Current-form observer of ``(x, v, d)`` on the exact prediction model (module step 1).
 
@@ -175,6 +190,10 @@ class HybridMPC:
         Solenoid delay to compensate, in control steps (0: none).
     fallback : {"quantizer", "hold"}
         What to command when the solver has no plan.
+    pullout_margin : float
+        Fraction in [0, 1) by which the holding force is derated in the controller's model: the
+        real plant's solenoids act late and the estimate is not exact, so a plan that only just
+        respects the ultimate length in prediction can pull out on the plant (default 0.1).
     """
 
     def __init__(
@@ -193,6 +212,7 @@ class HybridMPC:
         observer_poles: tuple[float, float, float] = (0.55, 0.5, 0.6),
         delay_steps: int = 0,
         fallback: Literal["quantizer", "hold"] = "quantizer",
+        pullout_margin: float = 0.1,
     ) -> None:
         if not isinstance(settings, MPCSettings):
             raise ParameterError(f"settings must be MPCSettings but is {type(settings).__name__}")
@@ -200,6 +220,9 @@ class HybridMPC:
             raise ParameterError(f"fallback must be 'quantizer' or 'hold' but is {fallback!r}")
         if isinstance(delay_steps, bool) or int(delay_steps) != delay_steps or delay_steps < 0:
             raise ParameterError(f"delay_steps must be an integer >= 0 but is {delay_steps!r}")
+        if not (0.0 <= pullout_margin < 1.0):
+            raise ParameterError(f"pullout_margin must be in [0, 1) but is {pullout_margin!r}")
+        self.pullout_margin = float(pullout_margin)
         if not math.isfinite(disturbance):
             raise ParameterError(f"disturbance must be finite but is {disturbance!r}")
         self.settings = settings
@@ -245,8 +268,9 @@ class HybridMPC:
 
         chs = (chains,) if isinstance(chains, Chain) else tuple(chains)
         self.chains = chs
+        self.model_chains = tuple(_derated(ch, self.pullout_margin) for ch in chs)
         self.antagonistic = isinstance(self.load, AntagonisticLoad)
-        self.model = PredictionModel(chs, self.load, self.control_period, 0.0)
+        self.model = PredictionModel(self.model_chains, self.load, self.control_period, 0.0)
         self.solver = make_solver(self.solver_name, self.model, self.settings,
                                   **self.solver_options)
         if self.reference_levels and hasattr(self.solver, "prepare"):
@@ -343,7 +367,7 @@ class HybridMPC:
         t = float(measurement.t)
         dt = self.control_period
         # delay compensation: predict with the commands already in flight
-        pm = PredictionModel(self.chains, self.load, dt, dh)
+        pm = PredictionModel(self.model_chains, self.load, dt, dh)
         xp, vp = xh, vh
         if self.delay_steps > 0:
             inflight = list(self._queue)

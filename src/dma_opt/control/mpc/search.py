@@ -139,7 +139,7 @@ class SearchSolver:
         settings: MPCSettings,
         *,
         cuts: bool = True,
-        grid: tuple[int, int, int] = (9, 11, 5),
+        grid: tuple[int, int, int] = (13, 21, 5),
         dominance: bool = True,
         node_limit: int | None = None,
     ) -> None:
@@ -447,6 +447,7 @@ class SearchSolver:
             inc_seq, inc_val, gap_eff, tl, int(self.node_limit or 0), self.dominance, t0,
         )
         elapsed = time.perf_counter() - t0
+        self.last_expansions = rej[:, 3].copy()
         P = max(p.shape[1] for p in self._pats)
         if np.isfinite(val):
             plan = self.joint_to_plan(best)
@@ -484,7 +485,7 @@ class SearchSolver:
             return (f"dwell: the current pattern must be held {s.min_dwell - held} more step(s) but "
                     "it is not an allowed pattern (level cap or failed motor units)")
         t = max(deepest, 0)
-        nb, npo, nd = (int(v) for v in rej[t])
+        nb, npo, nd = (int(v) for v in rej[t, :3])
         parts = []
         if nb:
             parts.append(f"position bounds [{s.x_min}, {s.x_max}] ({nb} patterns)")

@@ -1,0 +1,157 @@
+"""HybridMPC in closed loop on the exact plant (solenoid delays, pull-out modelled).
+
+Known answers: the constraints the MPC enforces must hold on the real plant (no pull-out, dwell
+between changes, never a failed motor unit), the offset-free estimate must converge to the true
+disturbance, and regulation/tracking must end near the reference.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dma_opt.control.metrics import trajectory_metrics
+from dma_opt.control.mpc.controller import HybridMPC
+from dma_opt.control.mpc.problem import MPCSettings
+from dma_opt.errors import ParameterError
+from dma_opt.model import Chain, UnitParams, default_chain
+from dma_opt.model.loads import AntagonisticLoad, ReturnSpringLoad
+from dma_opt.sim.closed_loop import run_closed_loop
+from dma_opt.sim.protocol import Controller, Measurement
+
+SETTINGS = MPCSettings(horizon=5, min_dwell=3)
+
+
+def dwell_ok(traj, dwell: int) -> bool:
+    cmds = [tuple(np.sort(c)) for st in traj.steps for c in st.commanded]
+    changes = [k for k in range(1, len(cmds)) if cmds[k] != cmds[k - 1]]
+    return all(b - a >= dwell for a, b in zip(changes[:-1], changes[1:], strict=True))
+
+
+def test_protocol_and_regulation() -> None:
+    ch, load = default_chain(), ReturnSpringLoad()
+    ctl = HybridMPC(ch, load, SETTINGS, delay_steps=2)
+    assert isinstance(ctl, Controller)
+    traj = run_closed_loop(ch, load, ctl, 0.095, 0.0, 0.8, sample_dt=1e-3)
+    m = trajectory_metrics(traj, 0.090, window=0.3)
+    assert m.pullouts == 0
+    assert m.position_radius < 5e-4  # ends within half a millimetre
+    assert dwell_ok(traj, 3)
+    recs = ctl.records
+    assert len(recs) == len(traj.steps) == 80
+    assert all(r["status"] == "optimal" and r["gap"] <= SETTINGS.mip_gap for r in recs)
+    assert all(r["bound"] <= r["objective"] for r in recs)
+    assert traj.steps[-1].info["solve_time_s"] == recs[-1]["solve_time_s"]
+
+
+def test_offset_free_with_a_constant_disturbance() -> None:
+    ch, load = default_chain(), ReturnSpringLoad()
+    ctl = HybridMPC(ch, load, SETTINGS, delay_steps=2)
+    traj = run_closed_loop(ch, load, ctl, 0.095, 0.0, 1.0, disturbance=0.5, sample_dt=1e-3)
+    m = trajectory_metrics(traj, 0.090, window=0.3)
+    assert m.pullouts == 0
+    assert abs(ctl.records[-1]["d_hat"] - 0.5) < 0.05
+    assert abs(m.offset) < 3e-4
+    # the same run without the estimate sits further from the reference
+    blind = HybridMPC(ch, load, SETTINGS, delay_steps=2, estimate_disturbance=False)
+    traj_b = run_closed_loop(ch, load, blind, 0.095, 0.0, 1.0, disturbance=0.5, sample_dt=1e-3)
+    mb = trajectory_metrics(traj_b, 0.090, window=0.3)
+    assert abs(mb.offset) > abs(m.offset)
+
+
+def test_failed_motor_units_are_never_commanded() -> None:
+    u = UnitParams()
+    uf = UnitParams(failed=(True, True, False, False, False, True))
+    ch = Chain([u, uf, u, u])
+    load = ReturnSpringLoad()
+    ctl = HybridMPC(ch, load, SETTINGS, delay_steps=2)
+    traj = run_closed_loop(ch, load, ctl, 0.095, 0.0, 0.5)
+    healthy = ch.n_healthy
+    for st in traj.steps:
+        assert np.all(st.commanded[0] <= healthy)
+    m = trajectory_metrics(traj, 0.090, window=0.2)
+    assert m.pullouts == 0 and m.position_radius < 1e-3
+
+
+def test_replan_after_a_failure() -> None:
+    """The plant loses three motor units at t = 0.3 s; set_chains re-plans with what is left."""
+    healthy_chain = default_chain()
+    uf = UnitParams(failed=(True, True, True, False, False, False))
+    broken = Chain([uf, UnitParams(), UnitParams(), UnitParams()])
+    load = ReturnSpringLoad()
+    ctl = HybridMPC(healthy_chain, load, SETTINGS, delay_steps=2)
+
+    class Failing:
+        def __init__(self) -> None:
+            self.switched = False
+
+        def reset(self) -> None:
+            ctl.reset()
+
+        def step(self, meas: Measurement):
+            if meas.t >= 0.3 and not self.switched:
+                ctl.set_chains(broken)
+                self.switched = True
+            return ctl.step(meas)
+
+    # the broken chain is the plant from the start (its failed units are simply never on before)
+    traj = run_closed_loop(broken, load, Failing(), 0.095, 0.0, 0.6)
+    after = [st for st in traj.steps if st.t >= 0.3]
+    assert after and all(st.commanded[0][0] <= 3 for st in after)
+
+
+def test_antagonistic_pair() -> None:
+    ch = Chain(UnitParams(n_motor_units=3), n_units=2)
+    load = AntagonisticLoad(mass=0.5, fixture_distance=0.092)
+    st = MPCSettings(horizon=4, reference=0.046, x_min=0.041, x_max=0.051, min_dwell=3)
+    ctl = HybridMPC([ch, ch], load, st, delay_steps=2)
+    traj = run_closed_loop([ch, ch], load, ctl, 0.044, 0.0, 0.8, sample_dt=1e-3)
+    m = trajectory_metrics(traj, 0.046, window=0.3)
+    assert m.pullouts == 0
+    assert m.position_radius < 1e-3
+    assert all(len(s.commanded) == 2 for s in traj.steps)
+
+
+def test_tracking_a_step_reference() -> None:
+    ch, load = default_chain(), ReturnSpringLoad()
+
+    def ref(t: float) -> float:
+        return 0.090 if t < 0.3 else 0.093
+
+    ctl = HybridMPC(ch, load, SETTINGS, delay_steps=2, reference=ref,
+                    reference_levels=(0.090, 0.093))
+    traj = run_closed_loop(ch, load, ctl, 0.090, 0.0, 0.9, sample_dt=1e-3)
+    m = trajectory_metrics(traj, 0.093, window=0.3)
+    # 0.093 m is just past the all-off slack length (0.092 m), where few distinct forces exist:
+    # the loop ends in a quantisation limit cycle of about half a millimetre around the reference
+    assert m.pullouts == 0
+    assert abs(m.offset) < 2e-4 and m.position_radius < 1e-3
+    assert ctl.records[0]["reference"] == 0.090 and ctl.records[-1]["reference"] == 0.093
+
+
+def test_deadline_mode_falls_back_and_records_it() -> None:
+    ch, load = default_chain(), ReturnSpringLoad()
+    st = MPCSettings(horizon=10, min_dwell=3, time_limit=1e-7)
+    ctl = HybridMPC(ch, load, st, delay_steps=2, solver_options={"grid": (5, 5, 3)})
+    traj = run_closed_loop(ch, load, ctl, 0.095, 0.0, 0.2)
+    assert all(r["status"] in ("time_limit", "optimal") for r in ctl.records)
+    # whenever the solver had no plan the quantizer answered, and it is recorded
+    for r in ctl.records:
+        if r["status"] == "time_limit" and not np.isfinite(r["objective"]):
+            assert r["fallback"].startswith("quantizer")
+        if np.isfinite(r["objective"]):
+            assert r["gap"] >= 0 and r["bound"] <= r["objective"]
+    assert len(traj.steps) == 20
+
+
+def test_bad_input() -> None:
+    ch, load = default_chain(), ReturnSpringLoad()
+    with pytest.raises(ParameterError, match="outside the position bounds"):
+        HybridMPC(ch, load, SETTINGS, reference=0.2)
+    with pytest.raises(ParameterError, match="fallback"):
+        HybridMPC(ch, load, SETTINGS, fallback="panic")  # type: ignore[arg-type]
+    with pytest.raises(ParameterError, match="delay_steps"):
+        HybridMPC(ch, load, SETTINGS, delay_steps=-1)
+    ctl = HybridMPC(ch, load, SETTINGS)
+    with pytest.raises(ParameterError, match="finite"):
+        ctl.step(Measurement(t=0.0, position=float("nan"), velocity=0.0))
