@@ -22,6 +22,8 @@ cross-check (it needs the classes in advance and a closure row); it lives in the
 
 from __future__ import annotations
 
+import bisect
+import math
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -39,6 +41,15 @@ def _where(name: str, arr: np.ndarray, flat_index: int) -> str:
     if arr.ndim == 0:
         return name
     return name + "[" + ", ".join(str(int(i)) for i in np.unravel_index(flat_index, arr.shape)) + "]"
+
+
+def _check_scalar_length(length: float, name: str = "length") -> float:
+    v = float(length)
+    if not math.isfinite(v):
+        raise ParameterError(f"{name} must be finite (a length in metres) but {name} = {v}")
+    if v < 0:
+        raise ParameterError(f"{name} must be >= 0 (a length in metres) but {name} = {v}")
+    return v
 
 
 def _check_lengths(length: ArrayLike, name: str = "length") -> np.ndarray:
@@ -134,6 +145,23 @@ class ChainTable:
             # is larger, is the force law everywhere (both are exact on their own side)
             np.maximum(np.interp(x, bl, bf, left=0.0), bf[-1] + last * (x - bl[-1]), out=out[b])
         return out.reshape((self.n_patterns, *ell.shape))
+
+    def force_scalar(self, length: float) -> float:
+        """Chain force at one length for a single-pattern table (plain-Python fast path)."""
+        x = _check_scalar_length(length)
+        bl, bf, sl = self._rows_py
+        if x <= bl[0]:
+            return 0.0
+        q = bisect.bisect_right(bl, x) - 1
+        return bf[q] + sl[q] * (x - bl[q])
+
+    @cached_property
+    def _rows_py(self) -> tuple[list[float], list[float], list[float]]:
+        if self.n_patterns != 1:
+            raise ParameterError("force_scalar needs a table of exactly one pattern")
+        bl, bf, _ = self._rows[0]
+        q = len(bl)
+        return bl.tolist(), bf.tolist(), self.slopes[0, :q].tolist()
 
     @cached_property
     def _rows(self) -> list[tuple[np.ndarray, np.ndarray, float]]:
@@ -261,6 +289,18 @@ class ChainTable:
         return np.where(finite, lens, np.inf)
 
 
+def _count_key(pattern: ArrayLike, n_units: int) -> tuple[int, ...] | None:
+    """A hashable key for a single count pattern of plain ints (fast cache path), else None."""
+    if isinstance(pattern, np.ndarray):
+        if pattern.ndim != 1 or pattern.dtype.kind not in "iu" or pattern.shape[0] != n_units:
+            return None
+        return tuple(pattern.tolist())
+    if isinstance(pattern, (list, tuple)) and len(pattern) == n_units:
+        if all(type(v) is int for v in pattern):
+            return tuple(pattern)
+    return None
+
+
 class Chain:
     """Actuation units in series.
 
@@ -320,7 +360,12 @@ class Chain:
         pad_rest = float(self._lo[self._valid].max()) + 1.0
         self._la[~self._valid] = pad_rest
         self._lo[~self._valid] = pad_rest
+        self._n_healthy = np.array([u.n_healthy for u in self.units])
+        healthy_lobe = self._valid & ~self._failed
+        self._healthy_lobe = healthy_lobe
+        self._rank = np.cumsum(healthy_lobe, axis=1) - 1  # rank among the unit's healthy lobes
         self._cache: OrderedDict[bytes, ChainTable] = OrderedDict()
+        self._count_cache: dict[tuple[int, ...], ChainTable] = {}
         self._cache_size = 4096
 
     # --- description -----------------------------------------------------------------------
@@ -337,7 +382,7 @@ class Chain:
     @property
     def n_healthy(self) -> np.ndarray:
         """Healthy (activatable) motor units per unit, shape (P,)."""
-        return np.array([u.n_healthy for u in self.units])
+        return self._n_healthy.copy()
 
     @property
     def identical(self) -> bool:
@@ -405,7 +450,7 @@ class Chain:
             raise PatternError(
                 f"pattern has {counts.shape[1]} entries but the chain has {P} units"
             )
-        healthy = self.n_healthy
+        healthy = self._n_healthy
         neg = counts < 0
         if neg.any():
             b, i = np.argwhere(neg)[0]
@@ -419,10 +464,7 @@ class Chain:
                 f"pattern[{i}] = {counts[b, i]} but unit {i} has only {u.n_healthy} healthy "
                 f"motor units{extra}"
             )
-        # rank of each lobe among the healthy lobes of its unit
-        healthy_lobe = self._valid & ~self._failed
-        rank = np.cumsum(healthy_lobe, axis=1) - 1  # (P, N)
-        masks = healthy_lobe[None] & (rank[None] < counts[:, :, None])
+        masks = self._healthy_lobe[None] & (self._rank[None] < counts[:, :, None])
         return masks, batched
 
     def counts(self, pattern: ArrayLike) -> np.ndarray:
@@ -434,6 +476,11 @@ class Chain:
     # --- tables ----------------------------------------------------------------------------
     def table(self, pattern: ArrayLike) -> ChainTable:
         """The exact force-law table for a pattern or batch of patterns (cached per single one)."""
+        ckey = _count_key(pattern, self.n_units)
+        if ckey is not None:
+            hit = self._count_cache.get(ckey)
+            if hit is not None:
+                return hit
         masks, batched = self.active_masks(pattern)
         if not batched:
             key = masks.tobytes()
@@ -445,6 +492,8 @@ class Chain:
             self._cache[key] = tab
             if len(self._cache) > self._cache_size:
                 self._cache.popitem(last=False)
+            if ckey is not None and len(self._count_cache) < self._cache_size:
+                self._count_cache[ckey] = tab  # validated above: safe to skip checks next time
             return tab
         return self._build(masks)
 
@@ -528,6 +577,8 @@ class Chain:
 
     def force(self, length: ArrayLike, pattern: ArrayLike) -> np.ndarray | float:
         """Chain force (N) at chain length(s) ``length`` (m); exact."""
+        if isinstance(length, (float, int)) and not self._batched(pattern):
+            return self.table(pattern).force_scalar(length)
         return self._out(self.table(pattern).force(length), self._batched(pattern))
 
     def stiffness(self, length: ArrayLike, pattern: ArrayLike) -> np.ndarray | float:
