@@ -227,3 +227,12 @@ def test_pullout_in_closed_loop_records_and_continues():
     # the command stays [3, 3] but the pulled-out units stay off until re-commanded
     assert list(tr.steps[-1].commanded[0]) == [3, 3]
     assert list(tr.effective_counts(0)[-1]) == [0, 0]
+
+
+def test_solenoid_delay_lands_on_the_control_grid():
+    # commanded at t = 0.03 (= 0.01 * 3, rounded up) with a 30 ms delay: in effect at the
+    # instant 0.06 although 0.01 * 3 + 0.03 > 0.01 * 6 in floating point
+    law = TimeSwitch([0.025], [[0, 0], [2, 0]])
+    tr = run_closed_loop(CH2, LOAD, law, 0.036, 0.0, 0.1, switch_on_time=0.03)
+    eff = [tuple(s.effective[0]) for s in tr.steps]
+    assert eff[5] == (0, 0) and eff[6] == (2, 0)

@@ -46,6 +46,9 @@ from dma_opt.sim.trajectory import Event, Trajectory
 
 _LEN_EPS = 1e-13  # m: two lengths closer than this are the same point (rounding of D - x)
 _PULL_REL = 1e-9  # relative tolerance on the holding force at a pull-out
+_DUE_TOL = 1e-12  # s: a solenoid completing this close after an instant completes at it (so
+# that a 30 ms switch commanded at 0.03 s is in effect at the 0.06 s control instant even though
+# 0.01 * 3 + 0.03 > 0.01 * 6 in floating point)
 
 
 class SimulationError(DmaOptError, RuntimeError):
@@ -372,7 +375,7 @@ class Plant:
         self._apply_completions()
 
     def _apply_completions(self) -> None:
-        due = [k for k, (tc, _) in self._pending.items() if tc <= self.t]
+        due = [k for k, (tc, _) in self._pending.items() if tc <= self.t + _DUE_TOL]
         if not due:
             return
         by_chain: dict[int, list[tuple[int, int, bool]]] = {}
