@@ -230,9 +230,11 @@ def test_pullout_in_closed_loop_records_and_continues():
 
 
 def test_solenoid_delay_lands_on_the_control_grid():
-    # commanded at t = 0.03 (= 0.01 * 3, rounded up) with a 30 ms delay: in effect at the
-    # instant 0.06 although 0.01 * 3 + 0.03 > 0.01 * 6 in floating point
-    law = TimeSwitch([0.025], [[0, 0], [2, 0]])
-    tr = run_closed_loop(CH2, LOAD, law, 0.036, 0.0, 0.1, switch_on_time=0.03)
-    eff = [tuple(s.effective[0]) for s in tr.steps]
-    assert eff[5] == (0, 0) and eff[6] == (2, 0)
+    # commanded at t = 0.26 with a 30 ms delay: in effect at the instant 0.29 although
+    # 0.01 * 26 + 0.03 = 0.29000000000000004 > 0.01 * 29 in floating point
+    assert 0.01 * 26 + 0.03 > 0.01 * 29
+    law = TimeSwitch([0.255], [[0, 0], [2, 0]])
+    tr = run_closed_loop(CH2, LOAD, law, 0.036, 0.0, 0.35, switch_on_time=0.03)
+    eff = [tuple(int(c) for c in s.effective[0]) for s in tr.steps]
+    assert eff[28] == (0, 0) and eff[29] == (2, 0)
+    assert [e.t for e in tr.events_of("switch")] == [0.29]
