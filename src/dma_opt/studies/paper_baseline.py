@@ -12,7 +12,8 @@ solenoid delays (30 ms on, 15 ms off), control period 10 ms, the position measur
 Writes ``fig*.png``, ``metrics.csv`` / ``metrics.json`` (one row per scenario: the baseline rows
 of the MPC comparison; the ``+tuned`` rows are the same method with a disturbance observer, a 50 mN
 force dead band and a 40 ms pull-out look-ahead, see :class:`Scenario`), ``fig_tuned.png``
-(paper rule against tuned, Method II) and ``design.json`` (nominal stiffness, gains, poles,
+(paper rule against tuned, Method II), ``fig_two_units.png`` (the paper's own two-unit actuator,
+rows ``p2_*``) and ``design.json`` (nominal stiffness, gains, poles,
 controllability ranks).
 Run: ``python -m dma_opt.studies.make_results paper_baseline``.
 """
@@ -58,9 +59,15 @@ class Scenario:
     x0: float
     reference: float
     tuned: bool = False
+    n_units: int = 4
 
 
 T_FINAL = 3.0
+# The paper's own simulations use two units of six (Sec. 3.2).  Its loads are not given; these
+# scale ours so that the lengths relative to the all-off slack length (46 mm) match the four-unit
+# runs: return spring unloaded at 54 mm, fixtures 95 mm apart.
+P2_RETURN_LENGTH = 0.054
+P2_FIXTURE_DISTANCE = 0.095
 _BASE = (
     ("return_I", "fig10a", "return_spring", "I", 0.0, 0.095, 0.090),
     ("return_II", "fig10b", "return_spring", "II", 0.0, 0.095, 0.090),
@@ -72,8 +79,17 @@ _BASE = (
     ("antag_I", "", "antagonistic", "I", 0.0, 0.090, 0.095),
     ("antag_I_dist", "", "antagonistic", "I", -1.0, 0.090, 0.095),
 )
+_P2 = (
+    ("p2_return_I", "p2_10a", "return_spring", "I", 0.0, 0.049, 0.044),
+    ("p2_return_II", "p2_10b", "return_spring", "II", 0.0, 0.049, 0.044),
+    ("p2_return_I_dist", "p2_12a", "return_spring", "I", -1.5, 0.049, 0.044),
+    ("p2_return_II_dist", "p2_12b", "return_spring", "II", -1.5, 0.049, 0.044),
+    ("p2_antag_II", "p2_15a", "antagonistic", "II", 0.0, 0.045, 0.0475),
+    ("p2_antag_II_dist", "p2_15b", "antagonistic", "II", -1.0, 0.045, 0.0475),
+)
 SCENARIOS = tuple(Scenario(*b) for b in _BASE) + tuple(
-    Scenario(b[0] + "+tuned", "", *b[2:], tuned=True) for b in _BASE)
+    Scenario(b[0] + "+tuned", "", *b[2:], tuned=True) for b in _BASE) + tuple(
+    Scenario(*b, n_units=2) for b in _P2)
 
 
 def scenario_settings(sc: Scenario) -> BaselineSettings:
@@ -90,12 +106,16 @@ def run_scenario(sc: Scenario, chain: Chain | None = None, table: LookupTable | 
     """Run one scenario; returns ``(trajectory, controller)``."""
     from dma_opt.sim.closed_loop import run_closed_loop
 
-    chain = chain or default_chain()
+    chain = chain or default_chain(sc.n_units)
+    if chain.n_units != sc.n_units:
+        raise ValueError(f"chain has {chain.n_units} units but scenario {sc.name} needs {sc.n_units}")
+    p2 = sc.n_units == 2
     if sc.load == "return_spring":
-        load: ReturnSpringLoad | AntagonisticLoad = ReturnSpringLoad()
+        load: ReturnSpringLoad | AntagonisticLoad = (
+            ReturnSpringLoad(return_length=P2_RETURN_LENGTH) if p2 else ReturnSpringLoad())
         chains: tuple[Chain, ...] = (chain,)
     else:
-        load = AntagonisticLoad()
+        load = AntagonisticLoad(fixture_distance=P2_FIXTURE_DISTANCE) if p2 else AntagonisticLoad()
         chains = (chain, chain)
     ctl = BaselineController(chains, load, scenario_settings(sc), tables=table)
     traj = run_closed_loop(chains if len(chains) > 1 else chains[0], load, ctl, sc.x0, 0.0,
@@ -137,7 +157,8 @@ def _phase_plot(ax, traj, ctl, sc: Scenario, metrics, show_estimate: bool = Fals
 def _title(sc: Scenario) -> str:
     load = "return spring" if sc.load == "return_spring" else "antagonistic pair"
     d = f", disturbance {sc.disturbance:+.1f} N" if sc.disturbance else ""
-    return f"Fig. {sc.figure[3:]}: Method {sc.method}, {load}{d}"
+    fig = sc.figure.split("_")[-1].lstrip("fig")
+    return f"Fig. {fig.lstrip('0')}: Method {sc.method}, {load}{d}"
 
 
 def main(out_dir: Path) -> list[Path]:
@@ -151,17 +172,23 @@ def main(out_dir: Path) -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     chain = default_chain()
     table = LookupTable.build(chain)
+    chain2 = default_chain(2)
+    table2 = LookupTable.build(chain2)
     files: list[Path] = []
     rows = []
     runs = {}
     for sc in SCENARIOS:
-        traj, ctl = run_scenario(sc, chain, table)
+        if sc.n_units == 2:
+            traj, ctl = run_scenario(sc, chain2, table2)
+        else:
+            traj, ctl = run_scenario(sc, chain, table)
         m = trajectory_metrics(traj, sc.reference, window=0.75)
         runs[sc.name] = (traj, ctl, m)
-        row = {"scenario": sc.name, "figure": sc.figure, "load": sc.load, "method": sc.method,
+        row = {"scenario": sc.name, "figure": sc.figure, "n_units": sc.n_units, "load": sc.load,
+               "method": sc.method,
                "disturbance_N": sc.disturbance, "tuned": sc.tuned, "x0": sc.x0, **m.to_dict()}
         rows.append(row)
-        if sc.figure:
+        if sc.figure and sc.n_units == 4:
             fig, ax = plt.subplots(figsize=(6, 4.5))
             _phase_plot(ax, traj, ctl, sc, m)
             ax.set_title(_title(sc), fontsize=10)
@@ -192,6 +219,20 @@ def main(out_dir: Path) -> list[Path]:
     fig.tight_layout()
     p = out_dir / "fig09_observer.png"
     fig.savefig(p, dpi=130)
+    plt.close(fig)
+    files.append(p)
+    # the paper's own two-unit setup, all six panels in one figure
+    p2 = [sc for sc in SCENARIOS if sc.n_units == 2]
+    fig, axes = plt.subplots(2, 3, figsize=(15, 8))
+    for ax, sc in zip(axes.T.ravel(), p2, strict=True):
+        traj, ctl, m = runs[sc.name]
+        _phase_plot(ax, traj, ctl, sc, m)
+        ax.set_title(_title(sc).replace(": ", " (two units): ", 1),
+                     fontsize=9)
+        ax.legend(fontsize=6)
+    fig.tight_layout()
+    p = out_dir / "fig_two_units.png"
+    fig.savefig(p, dpi=110)
     plt.close(fig)
     files.append(p)
     # paper rule against the tuned baseline (Method II, return spring and antagonistic)
