@@ -63,7 +63,8 @@ def main(argv: list[str] | None = None) -> int:
     cases = CASES[:2] if args.quick else CASES
     rows = []
     for pattern, x0, v0 in cases:
-        ref = reference_simulate(CHAIN, LOAD, pattern, x0, v0, tf, te, rtol=1e-13, atol=1e-16)
+        t_ref, ref = timed(lambda p=pattern, a=x0, b=v0: reference_simulate(
+            CHAIN, LOAD, p, a, b, tf, te, rtol=1e-13, atol=1e-16))
         t_ex, tr = timed(lambda p=pattern, a=x0, b=v0: simulate(CHAIN, LOAD, p, a, b, tf,
                                                               sample_dt=0.01), 3)
         sel = tr.row_kind == "sample"
@@ -71,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
         n_po = len(tr.events_of("pullout"))
         err_ex = np.abs(tr.x[sel] - ref.x).max()
         res = {"pattern": pattern, "events": n_ev, "pullouts": n_po, "exact_s": t_ex,
-               "exact_err": err_ex}
+               "exact_err": err_ex, "ref_s": t_ref}
         for name, kw in (("rk45_ev", {"method": "RK45"}), ("dop853_ev", {"method": "DOP853"}),
                          ("rk45_noev", {"method": "RK45", "restart_at_events": False})):
             t_i, r = timed(lambda kw=kw, p=pattern, a=x0, b=v0: reference_simulate(
@@ -109,8 +110,8 @@ def main(argv: list[str] | None = None) -> int:
         "",
         "| pattern | class changes | exact: time | exact: error | RK45+events: time | error "
         "| DOP853+events: time | error | RK45 no events: time | error | speed-up vs best "
-        "solve_ivp at <= error |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "solve_ivp at <= error | reference (DOP853 1e-13) time |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         cands = [r[k + "_s"] for k in ("rk45_ev", "dop853_ev", "rk45_noev")
@@ -120,13 +121,15 @@ def main(argv: list[str] | None = None) -> int:
             f"| {r['pattern']} | {r['events']} | {r['exact_s']:.4f} | {r['exact_err']:.1e} | "
             f"{r['rk45_ev_s']:.3f} | {r['rk45_ev_err']:.1e} | {r['dop853_ev_s']:.3f} | "
             f"{r['dop853_ev_err']:.1e} | {r['rk45_noev_s']:.3f} | {r['rk45_noev_err']:.1e} | "
-            f"{best / r['exact_s']:.0f}x |"
+            f"{best / r['exact_s']:.0f}x | {r['ref_s']:.3f} |"
         )
     lines += [
         "",
         "Speed-up: the fastest solve_ivp variant whose error is not smaller than the exact "
         "simulator's, divided by the exact simulator's time (every solve_ivp variant is less "
-        "accurate here, so this is the fastest of the three).",
+        "accurate here, so this is the fastest of the three).  The exact simulator's error is "
+        "that of the reference itself (1e-12 m; against the closed form on a single segment it "
+        "agrees to 1e-16 m, tests/sim/test_kernel.py): the column bounds the reference, not it.",
         "",
         f"## Batched: {B} trajectories of 10 s (random patterns of two units of six, random "
         "initial states, 10 ms output grid)",
