@@ -128,8 +128,8 @@ def main(argv: list[str] | None = None) -> int:
         "Speed-up: the fastest solve_ivp variant whose error is not smaller than the exact "
         "simulator's, divided by the exact simulator's time (every solve_ivp variant is less "
         "accurate here, so this is the fastest of the three).  The exact simulator's error is "
-        "that of the reference itself (1e-12 m; against the closed form on a single segment it "
-        "agrees to 1e-16 m, tests/sim/test_kernel.py): the column bounds the reference, not it.",
+        "at the level of the reference's own accuracy (rtol 1e-13 over 10 s): the column bounds "
+        "the reference as much as the simulator.",
         "",
         f"## Batched: {B} trajectories of 10 s (random patterns of two units of six, random "
         "initial states, 10 ms output grid)",
