@@ -16,14 +16,19 @@ Closed loop (what every controller is judged with)::
   at the previous instant and the effective counts now (lagging solenoids, pull-outs), one array per
   chain.  The output is one pattern (one chain) or a tuple of two, counts per unit or boolean
   masks; it goes through the solenoid delays (a motor unit commanded on becomes active
-  ``switch_on_time`` later, off ``switch_off_time`` later; a reversal cancels a pending switch).
+  ``switch_on_time`` later, off ``switch_off_time`` later; a reversal cancels a pending switch;
+  completions within 1 ps after a control instant count as at it).  A motor unit pulled out
+  (its lobe reached the holding force) stays off while its command stays on: it latches again
+  only after being commanded off and then on.  A controller that keeps commanding a pattern
+  whose motor units were pulled out therefore keeps the weaker effective pattern; the
+  measurement's ``effective`` shows it.
 * ``disturbance``: a number, ``StepDisturbance(time, after, before)``,
   ``PiecewiseConstantDisturbance`` (all exact) or any callable of time (``FunctionDisturbance``,
   sampled at 1 ms cell midpoints, not exact).
 * Returns a :class:`Trajectory`: arrays ``t, x, v`` (one row per start / event / control instant /
   sample / end), ``effective_counts(chain)``, ``commanded_counts(chain)``, ``chain_force(chain)``,
   ``unit_classes(chain)``, energies (``kinetic_energy``, ``spring_energy``, ``chain_energy``,
-  ``total_energy``), the ledger ``work_switch, work_pullout, work_disturbance, work_damping``,
+  ``lobe_energies``, ``total_energy``), the ledger ``work_switch, work_pullout, work_disturbance, work_damping``,
   ``energy_balance_error()``, ``solenoid_on_time(chain)``, ``events`` (list of :class:`Event`:
   class / taut / slack / pullout / switch / latch_failed), ``steps`` (one :class:`ControlStep`
   per controller call: commanded and effective counts, ``info`` = a copy of
