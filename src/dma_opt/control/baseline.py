@@ -222,6 +222,12 @@ def design_baseline(
 class BaselineController:
     """The paper's controller behind the common protocol (``reset()``, ``step(measurement)``).
 
+    Only ``measurement.position`` is used (the paper measures the load position alone; a measured
+    velocity is ignored), plus ``commanded`` on the first call (toggle reference) and ``effective``
+    (what the observer assumes acts over the next step, see ``observer_input``).  For identical
+    units the returned pattern is reordered so that the solenoids toggle least
+    (:func:`~dma_opt.control.quantize.align_pattern`).
+
     Parameters
     ----------
     chains : Chain or sequence of Chain
