@@ -176,7 +176,6 @@ class LinearQuantizer:
         tab = chain.table(pats)
         self._table = tab
         self._ult = tab.ultimate_length()
-        self._tabs = [chain.table(p) for p in pats]  # one single-pattern table per level
 
     def spread(self, level: int) -> np.ndarray:
         """Level ``n`` spread as evenly as the healthy counts allow (water filling), sorted down."""
@@ -232,7 +231,7 @@ class LinearQuantizer:
                 limited = True
             if limited:
                 sat = "high"
-        f = float(self._tabs[n].force(length)[0])
+        f = float(self.chain.force(length, self.patterns[n]))  # exact (cached table)
         return Quantization(self.patterns[n].copy(), n, float(command), f, sat, n_allowed, limited)
 
     def error_bound(self, pattern: np.ndarray, force: float) -> float:
@@ -620,8 +619,8 @@ class PairQuantizer:
 
     def _method_one(self, command: float, x: float, xb: float, x_next: float | None) -> PairQuantization:
         la, lb = self.la, self.lb
-        fa0 = float(la._tabs[0].force(x)[0])
-        fb0 = float(lb._tabs[0].force(xb)[0])
+        fa0 = float(la.chain.force(max(x, 0.0), la.patterns[0]))
+        fb0 = float(lb.chain.force(max(xb, 0.0), lb.patterns[0]))
         xbn = None if x_next is None else self.D - x_next
         if command >= fb0 - fa0:  # chain B pulls towards +x
             q = lb.quantize(command + fa0, xb, length_next=xbn)
