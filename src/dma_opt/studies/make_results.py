@@ -17,6 +17,7 @@ STUDIES: dict[str, str] = {
     "paper_model": "model",
     "paper_baseline": "baseline",
     "paper_sim": "sim",
+    "mpc_study": "mpc",
 }
 
 

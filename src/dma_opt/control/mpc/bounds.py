@@ -228,6 +228,34 @@ def _upward_hull(pts: np.ndarray) -> ChainHull:
     return ChainHull(A=A, b=b, n_points=len(pts))
 
 
+def _quiet_highs(highspy):
+    """A ``highspy.Highs`` with output off, without its start-up banner on stdout (fd 1).
+
+    The banner is printed by the C++ library when the first instance is created; it would corrupt
+    a ``--json`` output, so fd 1 is pointed at /dev/null for that moment.
+    """
+    import os
+    import sys
+
+    try:
+        sys.stdout.flush()
+        saved = os.dup(1)
+    except (OSError, ValueError):  # no usable fd 1: just build it
+        h = highspy.Highs()
+        h.setOptionValue("output_flag", False)
+        return h
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        h = highspy.Highs()
+        h.setOptionValue("output_flag", False)
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
+    return h
+
+
 class TailRelaxation:
     """The LP relaxation ``V_k(theta)`` of the remaining ``k`` steps (module docstring, layer 2).
 
@@ -403,8 +431,7 @@ class TailRelaxation:
         self._rhi0 = np.array(rhi)
         self._G = np.array(G)
         self._param_rows = np.flatnonzero(np.any(self._G != 0.0, axis=1)).astype(np.int32)
-        h = highspy.Highs()
-        h.setOptionValue("output_flag", False)
+        h = _quiet_highs(highspy)
         h.setOptionValue("presolve", "off")
         h.passModel(
             int(ncol), int(nrow), int(Acsc.nnz), 1, 1, 0.0,

@@ -496,4 +496,5 @@ class SearchSolver:
         why = ", ".join(parts) if parts else "no candidate pattern"
         return (f"infeasible: no plan satisfies the constraints for {s.horizon} steps from "
                 f"x0 = {problem.x0:.6g}, v0 = {problem.v0:.6g}; the deepest prefix reaches step "
-                f"{t} where every pattern violates: {why}")
+                f"{t}, where every pattern is cut by (counted over the {int(rej[t, 3])} prefixes "
+                f"explored): {why}")

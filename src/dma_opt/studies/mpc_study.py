@@ -1,0 +1,351 @@
+"""Closed-loop hybrid MPC on the exact plant, against the paper's baseline controller.
+
+The plant is the exact event-driven simulator (solenoid delays 30 ms on / 15 ms off, pull-out
+modelled), the default actuator (four units of six, assumed values of ``model.md`` section 5),
+control period 10 ms.  The MPC is :class:`~dma_opt.control.mpc.controller.HybridMPC` with the
+exact search, horizon 10, the ``l1`` cost of ``model.md`` section 6, a minimum dwell of 3 steps
+(the 30 ms switch-on time), delay compensation of 2 steps, a disturbance estimate (offset-free)
+and a 10 % pull-out margin.  The baseline rows are :mod:`dma_opt.studies.paper_baseline`'s runs
+(Method II, as in the paper, and the tuned variant with a disturbance observer), simulated here
+in the same process on the same plant.
+
+Scenarios (the paper's Figures 10, 12 and 15): return spring from 0.095 m to 0.090 m; the same
+with a -1.5 N disturbance (Fig. 12: the reference needs a push a tension-only chain cannot give,
+so no controller reaches it) and with +0.5 N (offset-free); antagonistic pair from 0.090 m to
+0.095 m, without and with -1.0 N (Fig. 15).
+
+Files (``results/mpc/``): ``comparison.csv`` / ``comparison.md`` (metrics per controller and
+scenario, per-step solve times), ``solve_records.csv`` (every MPC step: status, objective, bound,
+gap, nodes, solve time), ``fig10_mpc.png``, ``fig12_mpc.png``, ``fig15_mpc.png`` (phase portraits
+MPC vs baseline), ``solve_times.png``.  Run: ``python -m dma_opt.studies.make_results mpc_study``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dma_opt.control.metrics import trajectory_metrics
+from dma_opt.control.mpc.controller import HybridMPC
+from dma_opt.control.mpc.problem import MPCSettings
+from dma_opt.model import default_chain
+from dma_opt.model.chain import Chain
+from dma_opt.model.loads import AntagonisticLoad, Load, ReturnSpringLoad
+
+T_FINAL = 3.0
+WINDOW = 0.75
+
+
+@dataclass(frozen=True)
+class MPCScenario:
+    """One closed-loop MPC run and the baseline scenarios it is compared with."""
+
+    name: str
+    figure: str
+    load: str  # "return_spring" or "antagonistic"
+    disturbance: float
+    x0: float
+    reference: float
+    baselines: tuple[str, ...]
+
+
+SCENARIOS = (
+    MPCScenario("return", "fig10", "return_spring", 0.0, 0.095, 0.090,
+                ("return_II", "return_II+tuned")),
+    MPCScenario("return_dist", "fig12", "return_spring", -1.5, 0.095, 0.090,
+                ("return_II_dist", "return_II_dist+tuned")),
+    MPCScenario("return_dist+0.5", "", "return_spring", 0.5, 0.095, 0.090,
+                ("return_II_dist+0.5", "return_II_dist+0.5+tuned")),
+    MPCScenario("antag", "fig15a", "antagonistic", 0.0, 0.090, 0.095,
+                ("antag_II", "antag_II+tuned")),
+    MPCScenario("antag_dist", "fig15b", "antagonistic", -1.0, 0.090, 0.095,
+                ("antag_II_dist", "antag_II_dist+tuned")),
+)
+
+
+def delay_steps_for(switch_on_time: float, switch_off_time: float, control_period: float) -> int:
+    """Steps of solenoid delay the MPC compensates: the mean of on and off delays, rounded."""
+    return int(round(0.5 * (switch_on_time + switch_off_time) / control_period))
+
+
+def default_settings(reference: float, horizon: int = 10, time_limit: float | None = None,
+                     **kw: Any) -> MPCSettings:
+    """The study's MPC settings: ``l1``, dwell 3 (30 ms at 10 ms), the canonical weights."""
+    base: dict[str, Any] = dict(horizon=horizon, reference=reference, min_dwell=3,
+                                time_limit=time_limit)
+    base.update(kw)
+    return MPCSettings(**base)
+
+
+def make_mpc(chains: tuple[Chain, ...], load: Load, settings: MPCSettings, *,
+             control_period: float = 0.01, switch_on_time: float = 0.030,
+             switch_off_time: float = 0.015, **options: Any) -> HybridMPC:
+    """The study's controller for a plant."""
+    return HybridMPC(chains if len(chains) > 1 else chains[0], load, settings,
+                     control_period=control_period,
+                     delay_steps=delay_steps_for(switch_on_time, switch_off_time, control_period),
+                     **options)
+
+
+def run_scenario(sc: MPCScenario, *, horizon: int = 10, t_final: float = T_FINAL,
+                 time_limit: float | None = None, chain: Chain | None = None):
+    """Run one MPC scenario on the exact plant; returns ``(trajectory, controller)``."""
+    from dma_opt.sim.closed_loop import run_closed_loop
+
+    chain = chain or default_chain()
+    if sc.load == "return_spring":
+        load: Load = ReturnSpringLoad()
+        chains: tuple[Chain, ...] = (chain,)
+    else:
+        load = AntagonisticLoad()
+        chains = (chain, chain)
+    ctl = make_mpc(chains, load, default_settings(sc.reference, horizon, time_limit))
+    traj = run_closed_loop(chains if len(chains) > 1 else chains[0], load, ctl, sc.x0, 0.0,
+                           t_final, disturbance=sc.disturbance, sample_dt=1e-3)
+    return traj, ctl
+
+
+def solve_stats(records: list[dict]) -> dict[str, Any]:
+    """Median, p95 and max of the per-step solve times (ms), statuses, fallbacks, worst gap."""
+    st = np.array([r["solve_time_s"] for r in records]) * 1e3
+    gaps = np.array([r["gap"] for r in records if math.isfinite(r["gap"])])
+    statuses: dict[str, int] = {}
+    for r in records:
+        statuses[r["status"]] = statuses.get(r["status"], 0) + 1
+    return {
+        "steps": len(records),
+        "solve_ms_median": float(np.median(st)) if st.size else math.nan,
+        "solve_ms_p95": float(np.percentile(st, 95)) if st.size else math.nan,
+        "solve_ms_max": float(st.max()) if st.size else math.nan,
+        "nodes_median": float(np.median([r["nodes"] for r in records])) if records else math.nan,
+        "gap_max": float(gaps.max()) if gaps.size else math.nan,
+        "statuses": statuses,
+        "fallbacks": sum(1 for r in records if r["fallback"]),
+    }
+
+
+def records_frame(records: list[dict]):
+    """The per-step solve records as a pandas DataFrame (one row per control step)."""
+    import pandas as pd
+
+    rows = []
+    for r in records:
+        row = {k: v for k, v in r.items() if k != "pattern"}
+        row["pattern"] = json.dumps(r["pattern"])
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def _phase(ax, traj, reference: float, label: str, color: str) -> None:
+    ax.plot(traj.x * 1e3, traj.v * 1e3, lw=0.8, color=color, label=label)
+    ax.plot([reference * 1e3], [0], "r+", ms=10, mew=2)
+    ax.set_xlabel("position x (mm)")
+    ax.set_ylabel("velocity (mm/s)")
+    ax.grid(alpha=0.3)
+
+
+def write_run(out_dir: Path, traj, ctl: HybridMPC, reference: float, title: str,
+              plots: bool = True) -> list[Path]:
+    """Trajectory, per-step solve records, metrics and plots of one closed-loop MPC run."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    files = []
+    p = out_dir / "trajectory.csv"
+    traj.to_frame().to_csv(p, index=False)
+    files.append(p)
+    p = out_dir / "solve_records.csv"
+    records_frame(ctl.records).to_csv(p, index=False)
+    files.append(p)
+    m = trajectory_metrics(traj, reference, window=min(WINDOW, 0.25 * float(traj.t[-1]) or 0.01))
+    summary = {"metrics": m.to_dict(), "solver": solve_stats(ctl.records),
+               "settings": {k: getattr(ctl.settings, k) for k in ctl.settings.__dataclass_fields__}}
+    p = out_dir / "metrics.json"
+    p.write_text(json.dumps(summary, indent=2, default=str))
+    files.append(p)
+    if plots:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, axs = plt.subplots(1, 3, figsize=(14, 4))
+        _phase(axs[0], traj, reference, "MPC", "C0")
+        axs[0].set_title("phase portrait", fontsize=10)
+        axs[1].plot(traj.t, traj.x * 1e3, lw=0.8)
+        axs[1].axhline(reference * 1e3, color="r", ls="--", lw=0.7)
+        axs[1].set_xlabel("time (s)")
+        axs[1].set_ylabel("position (mm)")
+        axs[1].grid(alpha=0.3)
+        lv = np.array([sum(int(np.sum(c)) for c in s.commanded) for s in traj.steps])
+        ax2 = axs[1].twinx()
+        ax2.step([s.t for s in traj.steps], lv, where="post", color="C2", lw=0.6, alpha=0.7)
+        ax2.set_ylabel("commanded level", color="C2")
+        st = np.array([r["solve_time_s"] for r in ctl.records]) * 1e3
+        axs[2].plot([r["t"] for r in ctl.records], st, ".", ms=2)
+        axs[2].set_yscale("log")
+        axs[2].set_xlabel("time (s)")
+        axs[2].set_ylabel("solve time per step (ms)")
+        axs[2].grid(alpha=0.3)
+        fig.suptitle(title, fontsize=10)
+        fig.tight_layout()
+        p = out_dir / "closed_loop.png"
+        fig.savefig(p, dpi=120)
+        plt.close(fig)
+        files.append(p)
+    return files
+
+
+def demo(out_dir: Path, t_final: float = T_FINAL) -> list[Path]:
+    """The main job (``make demo``): closed-loop MPC on the default actuator, against the baseline.
+
+    Regulation from 0.095 m to 0.090 m and the same with a +0.5 N disturbance (offset-free), each
+    next to the paper's Method II baseline on the same plant.  Writes one folder per run
+    (trajectory, per-step solve records, metrics, plot) and ``summary.md``.
+    """
+    from dma_opt.studies.paper_baseline import SCENARIOS as BASE
+    from dma_opt.studies.paper_baseline import run_scenario as run_base
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    files: list[Path] = []
+    lines = ["# dma-opt demo: hybrid MPC in closed loop on the default actuator", "",
+             "Exact plant (solenoid delays 30/15 ms, pull-out modelled), 10 ms period, "
+             "horizon 10, dwell 3, exact search to a proven gap of 1e-4.", "",
+             "| run | controller | position radius (mm) | offset (mm) | settling (s) | "
+             "toggles/s | pull-outs | solve ms median / p95 / max |",
+             "|---|---|---|---|---|---|---|---|"]
+    base = {b.name: b for b in BASE}
+    for sc in (SCENARIOS[0], SCENARIOS[2]):
+        t0 = time.perf_counter()
+        traj, ctl = run_scenario(sc, t_final=t_final)
+        files += write_run(out_dir / sc.name, traj, ctl, sc.reference,
+                           f"MPC, {sc.name}: x0 = {sc.x0} m, reference {sc.reference} m, "
+                           f"disturbance {sc.disturbance:+.1f} N")
+        m = trajectory_metrics(traj, sc.reference, window=min(WINDOW, 0.25 * t_final))
+        s = solve_stats(ctl.records)
+        lines.append(f"| {sc.name} | MPC | {m.position_radius * 1e3:.3f} | {m.offset * 1e3:+.3f} | "
+                     f"{m.settling_time:.2f} | {m.toggles_per_second:.1f} | {m.pullouts} | "
+                     f"{s['solve_ms_median']:.1f} / {s['solve_ms_p95']:.1f} / "
+                     f"{s['solve_ms_max']:.1f} |")
+        bt, _ = run_base(base[sc.baselines[0]], t_final=t_final)
+        mb = trajectory_metrics(bt, sc.reference, window=min(WINDOW, 0.25 * t_final))
+        lines.append(f"| {sc.name} | baseline ({sc.baselines[0]}) | {mb.position_radius * 1e3:.3f} | "
+                     f"{mb.offset * 1e3:+.3f} | {mb.settling_time:.2f} | "
+                     f"{mb.toggles_per_second:.1f} | {mb.pullouts} | - |")
+        print(f"demo: {sc.name} done in {time.perf_counter() - t0:.1f} s", flush=True)
+    p = out_dir / "summary.md"
+    p.write_text("\n".join(lines) + "\n")
+    files.append(p)
+    return files
+
+
+def main(out_dir: Path) -> list[Path]:
+    """Every scenario, MPC and baseline rows, figures and the solve records."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import pandas as pd
+
+    from dma_opt.studies.paper_baseline import SCENARIOS as BASE
+    from dma_opt.studies.paper_baseline import run_scenario as run_base
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    base = {b.name: b for b in BASE}
+    rows = []
+    recs = []
+    runs = {}
+    for sc in SCENARIOS:
+        traj, ctl = run_scenario(sc)
+        m = trajectory_metrics(traj, sc.reference, window=WINDOW)
+        s = solve_stats(ctl.records)
+        rows.append({"scenario": sc.name, "figure": sc.figure, "controller": "MPC (search, T=10)",
+                     "disturbance_N": sc.disturbance, **m.to_dict(),
+                     **{k: v for k, v in s.items() if k != "statuses"},
+                     "statuses": json.dumps(s["statuses"])})
+        for r in ctl.records:
+            recs.append({"scenario": sc.name, **{k: v for k, v in r.items() if k != "pattern"},
+                         "pattern": json.dumps(r["pattern"])})
+        runs[sc.name] = {"MPC": traj}
+        for bname in sc.baselines:
+            bt, _ = run_base(base[bname])
+            mb = trajectory_metrics(bt, sc.reference, window=WINDOW)
+            rows.append({"scenario": sc.name, "figure": sc.figure,
+                         "controller": f"baseline {bname}", "disturbance_N": sc.disturbance,
+                         **mb.to_dict()})
+            runs[sc.name][bname] = bt
+        print(f"mpc_study: {sc.name}: MPC radius {m.position_radius * 1e3:.3f} mm, "
+              f"solve median {s['solve_ms_median']:.1f} ms", flush=True)
+    files = []
+    df = pd.DataFrame(rows)
+    p = out_dir / "comparison.csv"
+    df.to_csv(p, index=False)
+    files.append(p)
+    p = out_dir / "solve_records.csv"
+    pd.DataFrame(recs).to_csv(p, index=False)
+    files.append(p)
+    cols = ["scenario", "controller", "position_radius", "offset", "limit_cycle_amplitude",
+            "settling_time", "toggles_per_second", "coil_on_time", "switch_work", "pullouts"]
+    md = ["# Hybrid MPC against the paper's baseline (exact plant, default actuator)", "",
+          "Lengths in mm, settling in s (1 mm band), coil on-time in coil-seconds over 3 s, "
+          "switch work in mJ.  Solve times are per control step (ms) over the closed loop.", "",
+          "| " + " | ".join(cols + ["solve ms median / p95 / max", "statuses"]) + " |",
+          "|" + "---|" * (len(cols) + 2)]
+    for r in rows:
+        vals = []
+        for c in cols:
+            v = r[c]
+            if c in ("position_radius", "offset", "limit_cycle_amplitude"):
+                vals.append(f"{v * 1e3:.3f}")
+            elif c == "switch_work":
+                vals.append(f"{v * 1e3:.2f}")
+            elif isinstance(v, float):
+                vals.append(f"{v:.3g}")
+            else:
+                vals.append(str(v))
+        if "solve_ms_median" in r:
+            vals.append(f"{r['solve_ms_median']:.1f} / {r['solve_ms_p95']:.1f} / "
+                        f"{r['solve_ms_max']:.1f}")
+            vals.append(r["statuses"])
+        else:
+            vals += ["-", "-"]
+        md.append("| " + " | ".join(vals) + " |")
+    p = out_dir / "comparison.md"
+    p.write_text("\n".join(md) + "\n")
+    files.append(p)
+    for fig_name, names in (("fig10", ["return"]), ("fig12", ["return_dist"]),
+                            ("fig15", ["antag", "antag_dist"])):
+        fig, axs = plt.subplots(1, len(names), figsize=(6 * len(names), 4.5), squeeze=False)
+        for ax, name in zip(axs[0], names, strict=True):
+            sc = next(s for s in SCENARIOS if s.name == name)
+            for i, (lab, tr) in enumerate(runs[name].items()):
+                _phase(ax, tr, sc.reference, lab, f"C{i}")
+            ax.set_title(f"{name}: disturbance {sc.disturbance:+.1f} N", fontsize=10)
+            ax.legend(fontsize=7)
+        fig.tight_layout()
+        p = out_dir / f"{fig_name}_mpc.png"
+        fig.savefig(p, dpi=130)
+        plt.close(fig)
+        files.append(p)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    rec_df = pd.DataFrame(recs)
+    for name, g in rec_df.groupby("scenario", sort=False):
+        ax.hist(g["solve_time_s"] * 1e3, bins=np.logspace(-1, 3, 50), histtype="step", label=name)
+    ax.set_xscale("log")
+    ax.set_xlabel("solve time per step (ms)")
+    ax.set_ylabel("steps")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    p = out_dir / "solve_times.png"
+    fig.savefig(p, dpi=130)
+    plt.close(fig)
+    files.append(p)
+    return files

@@ -1,0 +1,76 @@
+"""``dma-opt mpc step`` / ``mpc run`` / ``demo``: known answers, files, and bad input."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from dma_opt.cli import main
+from dma_opt.control.mpc.problem import MPCProblem, MPCSettings, evaluate_plan
+from dma_opt.model import default_chain
+from dma_opt.model.loads import ReturnSpringLoad
+from dma_opt.model.prediction import PredictionModel
+
+
+def test_mpc_step_json_reproduces_the_known_optimum(capsys) -> None:
+    # default configuration: horizon 10, dwell 3 -> the notes' 2.969669
+    assert main(["mpc", "step", "--position", "0.095", "--velocity", "0", "--previous", "0,0,0,0",
+                 "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)  # stdout is exactly one JSON object
+    for key in ("patterns", "states", "objective", "bound", "status", "solve_time_s"):
+        assert key in out
+    assert out["status"] == "optimal"
+    assert out["objective"] == pytest.approx(2.969669, abs=5e-7 + 1e-4 * 2.969669)
+    assert out["bound"] <= out["objective"]
+    model = PredictionModel(default_chain(), ReturnSpringLoad(), 0.01)
+    pr = MPCProblem(model, MPCSettings(min_dwell=3), 0.095, 0.0, (np.zeros(4, dtype=int),))
+    ev = evaluate_plan(pr, [tuple(np.array(p) for p in step) for step in out["patterns"]])
+    assert ev.feasible and ev.objective == pytest.approx(out["objective"], rel=1e-12)
+    assert np.allclose(np.array(out["states"]), ev.states)
+
+
+def test_mpc_step_infeasible_names_the_cause(capsys) -> None:
+    assert main(["mpc", "step", "--position", "0.095", "--velocity", "0.3", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["status"] == "infeasible" and "position bounds" in out["message"]
+    assert out["patterns"] == []
+
+
+@pytest.mark.parametrize(
+    "argv, msg",
+    [(["mpc", "step", "--position", "abc"], "--position must be a number"),
+     (["mpc", "step", "--position", "0.09", "--previous", "1,2"], "chain has 4 units"),
+     (["mpc", "step", "--position", "0.09", "--previous", "7,0,0,0"], "only 6 healthy"),
+     (["mpc", "step", "--position", "0.09", "--solver", "nope"], "solver must be one of"),
+     (["mpc", "run", "--steps", "0", "--out", "x"], "--steps must be >= 1")],
+)
+def test_mpc_bad_input_is_one_error_line(argv, msg, capsys) -> None:
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert msg in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_mpc_run_writes_trajectory_records_and_plot(tmp_path, capsys) -> None:
+    out = tmp_path / "run"
+    assert main(["mpc", "run", "--steps", "12", "--out", str(out)]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["steps"] == 12
+    for name in ("trajectory.csv", "solve_records.csv", "metrics.json", "closed_loop.png"):
+        assert (out / name).is_file()
+    import pandas as pd
+
+    rec = pd.read_csv(out / "solve_records.csv")
+    assert len(rec) == 12
+    assert set(rec["status"]) <= {"optimal", "time_limit"}
+    assert (rec["bound"] <= rec["objective"] + 1e-12).all()
+
+
+def test_demo_function_writes_its_summary(tmp_path) -> None:
+    from dma_opt.studies.mpc_study import demo
+
+    files = demo(tmp_path, t_final=0.15)
+    text = (tmp_path / "summary.md").read_text()
+    assert "| return | MPC |" in text and "baseline" in text
+    assert (tmp_path / "return" / "solve_records.csv") in files
