@@ -57,6 +57,16 @@ def chain_forces(x, kind, D, BF, BL, SL, NQ, NP):
 
 
 @nb.njit(cache=True, inline="always")
+def _nearest(grid, value):
+    i = np.searchsorted(grid, value)
+    if i <= 0:
+        return 0
+    if i >= grid.shape[0]:
+        return grid.shape[0] - 1
+    return i if grid[i] - value < value - grid[i - 1] else i - 1
+
+
+@nb.njit(cache=True, inline="always")
 def _cut_bound(t, x1, v1, j, JI, LVC, xg, vg, lg, GR, CE, k):
     """max(0, max of the cuts of V_k at the corners of the sample cell holding the child)."""
     nx = xg.shape[0]
@@ -75,12 +85,8 @@ def _cut_bound(t, x1, v1, j, JI, LVC, xg, vg, lg, GR, CE, k):
         iv = nv - 2
     best = 0.0
     l0 = float(LVC[0, JI[j, 0]])
-    il0 = np.searchsorted(lg, l0) - 1
-    if il0 < 0:
-        il0 = 0
-    if nl > 1 and il0 > nl - 2:
-        il0 = nl - 2
-    dl = 2 if nl > 1 else 1
+    il0 = _nearest(lg, l0)
+    dl = 1
     if nc == 1:
         for a in range(2):
             for b in range(2):
@@ -92,11 +98,7 @@ def _cut_bound(t, x1, v1, j, JI, LVC, xg, vg, lg, GR, CE, k):
                         best = val
     else:
         l1 = float(LVC[1, JI[j, 1]])
-        il1 = np.searchsorted(lg, l1) - 1
-        if il1 < 0:
-            il1 = 0
-        if nl > 1 and il1 > nl - 2:
-            il1 = nl - 2
+        il1 = _nearest(lg, l1)
         for a in range(2):
             for b in range(2):
                 for e in range(dl):

@@ -300,6 +300,7 @@ class HybridMPC:
         self.observer.reset()
         self._observer_pos.reset()
         self._previous: tuple[np.ndarray, ...] | None = None
+        self._last_acting: tuple[np.ndarray, ...] | None = None
         self._held = 10**9
         self._plan = None
         self._queue: deque[tuple[np.ndarray, ...]] = deque(maxlen=max(self.delay_steps, 1))
@@ -354,13 +355,16 @@ class HybridMPC:
                 )
             else:
                 self._previous = tuple(np.zeros(ch.n_units, dtype=np.int64) for ch in self.chains)
-        acting = None
+        acting = None  # the pattern the plant has now (acts over the next step)
         if measurement.effective:
             acting = tuple(np.asarray(p, dtype=np.int64) for p in measurement.effective)
         elif self._previous is not None:
             acting = self._previous
+        # the observer predicts over the last step with what acted then
+        last = self._last_acting if self._last_acting is not None else acting
         obs = self.observer if vmeas is not None else self._observer_pos
-        z = obs.update(x, None if vmeas is None else float(vmeas), acting if obs.started else None)
+        z = obs.update(x, None if vmeas is None else float(vmeas), last if obs.started else None)
+        self._last_acting = acting
         xh = x
         vh = float(vmeas) if vmeas is not None else float(z[1])
         dh = float(z[2]) + self.disturbance if self.estimate_disturbance else self.disturbance
