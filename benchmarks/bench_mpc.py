@@ -18,6 +18,9 @@ positions), built in cvxpy and solved by HiGHS afresh each step, against the sea
 instances (the default actuator from x0 = 0.095 m at rest, previous all off, no dwell), objectives
 compared.  It is slow (seconds per solve), so it runs only at horizons 1 to 3 and a few steps.
 
+Part 3: the notes' instances with their known optima (T = 5 and 10 without dwell, T = 10 with
+dwell 3), search objective, proven gap, nodes and time.
+
 Target (issue 5): default actuator, horizon 10, proven gap <= 1e-4, median <= 20 ms and p95 <= 50
 ms per step, memory < 1 GiB.  Other jobs may share the two cores.
 """
@@ -164,11 +167,11 @@ def main() -> None:
     args = ap.parse_args()
     horizons = [int(h) for h in args.horizons.split(",")]
     lines = ["# Benchmark: exact MPC search per control step", "",
-             f"Machine: {platform.processor() or platform.machine()}, Python "
-             f"{platform.python_version()}; `benchmarks/bench_mpc.py --steps {args.steps}`.", "",
+             (f"Machine: {platform.processor() or platform.machine()}, Python "
+             f"{platform.python_version()}; `benchmarks/bench_mpc.py --steps {args.steps}`."), "",
              "## Closed loop on the exact plant (HybridMPC, search, dwell 3, gap 1e-4)", "",
-             "| units | T | steps | median ms | p95 ms | max ms | nodes median / max | "
-             "largest gap | statuses | build s (cuts + JIT) | peak RSS MiB |",
+             ("| units | T | steps | median ms | p95 ms | max ms | nodes median / max | "
+             "largest gap | statuses | build s (cuts + JIT) | peak RSS MiB |"),
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for units in (4, 2):
         for T in horizons:
@@ -178,11 +181,11 @@ def main() -> None:
                 f"{r['max']:.1f} | {r['nodes_med']:.0f} / {r['nodes_max']} | {r['gap_max']:.2g} | "
                 f"{r['status']} | {r['build_s']:.1f} | {r['rss']:.0f} |")
             print(lines[-1], flush=True)
-    lines += ["", "## Same instances, same process: pattern-segment hull in cvxpy + HiGHS "
-              "(afresh each solve) vs the search", "",
+    lines += ["", ("## Same instances, same process: pattern-segment hull in cvxpy + HiGHS "
+              "(afresh each solve) vs the search"), "",
               "Default actuator, x0 = 0.095 m at rest, previous all off, no dwell.", "",
-              "| T | baseline objective | baseline s | search objective | search ms | "
-              "nodes | speed-up |", "|---|---|---|---|---|---|---|"]
+              ("| T | baseline objective | baseline s | search objective | search ms | "
+              "nodes | speed-up |"), "|---|---|---|---|---|---|---|"]
     model = PredictionModel(default_chain(), ReturnSpringLoad(), 0.01)
     for T in [int(h) for h in args.baseline_horizons.split(",")]:
         st = MPCSettings(horizon=T)
@@ -193,6 +196,18 @@ def main() -> None:
         bval, bt = pattern_hull_solve(pr)
         lines.append(f"| {T} | {bval:.6f} | {bt:.2f} | {res.objective:.6f} | "
                      f"{res.solve_time_s * 1e3:.2f} | {res.nodes} | {bt / res.solve_time_s:.0f}x |")
+        print(lines[-1], flush=True)
+    lines += ["", "## The notes' instances (default actuator, x0 = 0.095 m, previous all off)", "",
+              ("| T | dwell | search objective | known optimum (mpc-notes) | proven gap | nodes | "
+               "ms |"), "|---|---|---|---|---|---|---|"]
+    known = {(5, 1): 2.507363, (10, 1): 2.936849, (10, 3): 2.969669}
+    for (T, dw), opt in known.items():
+        st = MPCSettings(horizon=T, min_dwell=dw)
+        pr = MPCProblem(model, st, 0.095, 0.0, (np.zeros(4, dtype=int),))
+        solver = SearchSolver(model, st)
+        res = solver.solve(pr)
+        lines.append(f"| {T} | {dw} | {res.objective:.6f} | {opt:.6f} | {res.gap:.1e} | "
+                     f"{res.nodes} | {res.solve_time_s * 1e3:.1f} |")
         print(lines[-1], flush=True)
     lines += ["", f"Peak RSS of the whole benchmark: {peak_rss_mib():.0f} MiB."]
     out = Path(args.out)

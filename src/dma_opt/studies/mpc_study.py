@@ -14,8 +14,10 @@ with a -1.5 N disturbance (Fig. 12: the reference needs a push a tension-only ch
 so no controller reaches it) and with +0.5 N (offset-free); antagonistic pair from 0.090 m to
 0.095 m, without and with -1.0 N (Fig. 15).
 
+A last row runs the antagonistic pair with a -1.0 N disturbance in deadline mode (50 ms per step).
+
 Files (``results/mpc/``): ``comparison.csv`` / ``comparison.md`` (metrics per controller and
-scenario, per-step solve times), ``solve_records.csv`` (every MPC step: status, objective, bound,
+scenario, per-step solve times, largest proven gap, fallbacks), ``solve_records.csv`` (every MPC step: status, objective, bound,
 gap, nodes, solve time), ``fig10_mpc.png``, ``fig12_mpc.png``, ``fig15_mpc.png`` (phase portraits
 MPC vs baseline), ``solve_times.png``.  Run: ``python -m dma_opt.studies.make_results mpc_study``.
 """
@@ -53,6 +55,7 @@ class MPCScenario:
     x0: float
     reference: float
     baselines: tuple[str, ...]
+    time_limit: float | None = None  # deadline mode (s per step)
 
 
 SCENARIOS = (
@@ -66,19 +69,21 @@ SCENARIOS = (
                 ("antag_II", "antag_II+tuned")),
     MPCScenario("antag_dist", "fig15b", "antagonistic", -1.0, 0.090, 0.095,
                 ("antag_II_dist", "antag_II_dist+tuned")),
+    # deadline mode: 50 ms per step (the pair has 210 x 210 joint patterns per step)
+    MPCScenario("antag_dist@50ms", "", "antagonistic", -1.0, 0.090, 0.095, (), 0.05),
 )
 
 
 def delay_steps_for(switch_on_time: float, switch_off_time: float, control_period: float) -> int:
     """Steps of solenoid delay the MPC compensates: the mean of on and off delays, rounded."""
-    return int(round(0.5 * (switch_on_time + switch_off_time) / control_period))
+    return round(0.5 * (switch_on_time + switch_off_time) / control_period)
 
 
 def default_settings(reference: float, horizon: int = 10, time_limit: float | None = None,
                      **kw: Any) -> MPCSettings:
     """The study's MPC settings: ``l1``, dwell 3 (30 ms at 10 ms), the canonical weights."""
-    base: dict[str, Any] = dict(horizon=horizon, reference=reference, min_dwell=3,
-                                time_limit=time_limit)
+    base: dict[str, Any] = {"horizon": horizon, "reference": reference, "min_dwell": 3,
+                                "time_limit": time_limit}
     base.update(kw)
     return MPCSettings(**base)
 
@@ -105,7 +110,8 @@ def run_scenario(sc: MPCScenario, *, horizon: int = 10, t_final: float = T_FINAL
     else:
         load = AntagonisticLoad()
         chains = (chain, chain)
-    ctl = make_mpc(chains, load, default_settings(sc.reference, horizon, time_limit))
+    tl = time_limit if time_limit is not None else sc.time_limit
+    ctl = make_mpc(chains, load, default_settings(sc.reference, horizon, tl))
     traj = run_closed_loop(chains if len(chains) > 1 else chains[0], load, ctl, sc.x0, 0.0,
                            t_final, disturbance=sc.disturbance, sample_dt=1e-3)
     return traj, ctl
@@ -215,10 +221,10 @@ def demo(out_dir: Path, t_final: float = T_FINAL) -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     files: list[Path] = []
     lines = ["# dma-opt demo: hybrid MPC in closed loop on the default actuator", "",
-             "Exact plant (solenoid delays 30/15 ms, pull-out modelled), 10 ms period, "
-             "horizon 10, dwell 3, exact search to a proven gap of 1e-4.", "",
-             "| run | controller | position radius (mm) | offset (mm) | settling (s) | "
-             "toggles/s | pull-outs | solve ms median / p95 / max |",
+             ("Exact plant (solenoid delays 30/15 ms, pull-out modelled), 10 ms period, "
+             "horizon 10, dwell 3, exact search to a proven gap of 1e-4."), "",
+             ("| run | controller | position radius (mm) | offset (mm) | settling (s) | "
+             "toggles/s | pull-outs | solve ms median / p95 / max |"),
              "|---|---|---|---|---|---|---|---|"]
     base = {b.name: b for b in BASE}
     for sc in (SCENARIOS[0], SCENARIOS[2]):
@@ -266,7 +272,9 @@ def main(out_dir: Path) -> list[Path]:
         traj, ctl = run_scenario(sc)
         m = trajectory_metrics(traj, sc.reference, window=WINDOW)
         s = solve_stats(ctl.records)
-        rows.append({"scenario": sc.name, "figure": sc.figure, "controller": "MPC (search, T=10)",
+        label = "MPC (search, T=10)" + (f", deadline {sc.time_limit * 1e3:.0f} ms"
+                                         if sc.time_limit else "")
+        rows.append({"scenario": sc.name, "figure": sc.figure, "controller": label,
                      "disturbance_N": sc.disturbance, **m.to_dict(),
                      **{k: v for k, v in s.items() if k != "statuses"},
                      "statuses": json.dumps(s["statuses"])})
@@ -293,11 +301,12 @@ def main(out_dir: Path) -> list[Path]:
     files.append(p)
     cols = ["scenario", "controller", "position_radius", "offset", "limit_cycle_amplitude",
             "settling_time", "toggles_per_second", "coil_on_time", "switch_work", "pullouts"]
+    extra = ["solve ms median / p95 / max", "largest gap", "fallbacks", "statuses"]
     md = ["# Hybrid MPC against the paper's baseline (exact plant, default actuator)", "",
-          "Lengths in mm, settling in s (1 mm band), coil on-time in coil-seconds over 3 s, "
-          "switch work in mJ.  Solve times are per control step (ms) over the closed loop.", "",
-          "| " + " | ".join(cols + ["solve ms median / p95 / max", "statuses"]) + " |",
-          "|" + "---|" * (len(cols) + 2)]
+          ("Lengths in mm, settling in s (1 mm band), coil on-time in coil-seconds over 3 s, "
+          "switch work in mJ.  Solve times are per control step (ms) over the closed loop."), "",
+          "| " + " | ".join(cols + extra) + " |",
+          "|" + "---|" * (len(cols) + len(extra))]
     for r in rows:
         vals = []
         for c in cols:
@@ -313,9 +322,11 @@ def main(out_dir: Path) -> list[Path]:
         if "solve_ms_median" in r:
             vals.append(f"{r['solve_ms_median']:.1f} / {r['solve_ms_p95']:.1f} / "
                         f"{r['solve_ms_max']:.1f}")
+            vals.append(f"{r['gap_max']:.2g}")
+            vals.append(str(r["fallbacks"]))
             vals.append(r["statuses"])
         else:
-            vals += ["-", "-"]
+            vals += ["-"] * len(extra)
         md.append("| " + " | ".join(vals) + " |")
     p = out_dir / "comparison.md"
     p.write_text("\n".join(md) + "\n")

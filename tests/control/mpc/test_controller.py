@@ -7,6 +7,8 @@ disturbance, and regulation/tracking must end near the reference.
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -25,7 +27,7 @@ SETTINGS = MPCSettings(horizon=5, min_dwell=3)
 def dwell_ok(traj, dwell: int) -> bool:
     cmds = [tuple(np.sort(c)) for st in traj.steps for c in st.commanded]
     changes = [k for k in range(1, len(cmds)) if cmds[k] != cmds[k - 1]]
-    return all(b - a >= dwell for a, b in zip(changes[:-1], changes[1:], strict=True))
+    return all(b - a >= dwell for a, b in itertools.pairwise(changes))
 
 
 def test_protocol_and_regulation() -> None:

@@ -42,7 +42,7 @@ def antagonistic() -> PredictionModel:
 
 
 def small_settings(**kw) -> MPCSettings:
-    base = dict(reference=0.045, x_min=0.038, x_max=0.052, mip_gap=1e-9)
+    base = {"reference": 0.045, "x_min": 0.038, "x_max": 0.052, "mip_gap": 1e-9}
     base.update(kw)
     return MPCSettings(**base)
 
@@ -77,12 +77,13 @@ DEFAULT = PredictionModel(default_chain(), ReturnSpringLoad(), 0.01)
 @pytest.mark.parametrize(
     "T, dwell, expected",
     [(1, 1, 0.501100), (2, 1, 1.003793), (3, 1, 1.508491), (5, 1, 2.507363),
-     (10, 3, 2.969669), (10, 1, 2.936849)],
+     (10, 3, 2.969669)],
 )
 def test_known_optima_default_actuator(T: int, dwell: int, expected: float) -> None:
     st = MPCSettings(horizon=T, min_dwell=dwell)
     pr = MPCProblem(DEFAULT, st, 0.095, 0.0, (np.zeros(4, dtype=int),))
-    res = SearchSolver(DEFAULT, st).solve(pr)
+    # (T = 10 without dwell, 2.936849, takes about 10^5 nodes: checked by benchmarks/bench_mpc.py)
+    res = SearchSolver(DEFAULT, st, grid=(9, 11, 5)).solve(pr)
     assert res.status == "optimal"
     assert res.gap <= st.mip_gap
     # the notes give six decimals; the proven gap is 1e-4 relative

@@ -35,10 +35,8 @@ def _chain_force(L: float, bf: np.ndarray, bl: np.ndarray, sl: np.ndarray, nq: i
     best = -np.inf
     for q in range(nq):
         val = bf[q] + sl[q] * (L - bl[q])
-        if val > best:
-            best = val
-    if best < 0.0:
-        best = 0.0
+        best = max(best, val)
+    best = max(best, 0.0)
     return best
 
 
@@ -49,8 +47,7 @@ def chain_forces(x, kind, D, BF, BL, SL, NQ, NP):
     out = np.zeros((nc, BF.shape[1]))
     for c in range(nc):
         L = x if c == 0 else D - x
-        if L < 0.0:
-            L = 0.0
+        L = max(L, 0.0)
         for i in range(NP[c]):
             out[c, i] = _chain_force(L, BF[c, i], BL[c, i], SL[c, i], NQ[c, i])
     return out
@@ -74,15 +71,11 @@ def _cut_bound(t, x1, v1, j, JI, LVC, xg, vg, lg, GR, CE, k):
     nl = lg.shape[0]
     nc = JI.shape[1]
     ix = np.searchsorted(xg, x1) - 1
-    if ix < 0:
-        ix = 0
-    if ix > nx - 2:
-        ix = nx - 2
+    ix = max(ix, 0)
+    ix = min(ix, nx - 2)
     iv = np.searchsorted(vg, v1) - 1
-    if iv < 0:
-        iv = 0
-    if iv > nv - 2:
-        iv = nv - 2
+    iv = max(iv, 0)
+    iv = min(iv, nv - 2)
     best = 0.0
     l0 = float(LVC[0, JI[j, 0]])
     il0 = _nearest(lg, l0)
@@ -94,8 +87,7 @@ def _cut_bound(t, x1, v1, j, JI, LVC, xg, vg, lg, GR, CE, k):
                     s = ((ix + a) * nv + (iv + b)) * nl + (il0 + e)
                     val = CE[t, s] + GR[t, s, 0] * x1 + GR[t, s, 1] * v1 \
                         + GR[t, s, 2] * l0
-                    if val > best:
-                        best = val
+                    best = max(best, val)
     else:
         l1 = float(LVC[1, JI[j, 1]])
         il1 = _nearest(lg, l1)
@@ -106,8 +98,7 @@ def _cut_bound(t, x1, v1, j, JI, LVC, xg, vg, lg, GR, CE, k):
                         s = (((ix + a) * nv + (iv + b)) * nl + (il0 + e)) * nl + (il1 + f)
                         val = CE[t, s] + GR[t, s, 0] * x1 + GR[t, s, 1] * v1 \
                             + GR[t, s, 2] * l0 + GR[t, s, 3] * l1
-                        if val > best:
-                            best = val
+                        best = max(best, val)
     return best
 
 
@@ -171,7 +162,7 @@ def evaluate_sequence(
             for c in range(nc):
                 L0 = x if c == 0 else D - x
                 L1 = x1 if c == 0 else D - x1
-                Lm = L0 if L0 > L1 else L1
+                Lm = max(L1, L0)
                 if Lm > ULT[c, JI[j, c]] + 1e-12:
                     code = 2
                     where = t
@@ -241,8 +232,7 @@ def search(
             # ---- expand the node at depth t ----------------------------------------------------
             nodes += 1
             rej[t, 3] += 1
-            if t > deepest:
-                deepest = t
+            deepest = max(deepest, t)
             x = nx_[t]
             v = nv_[t]
             pj = npj[t]
@@ -272,7 +262,7 @@ def search(
                     for c in range(nc):
                         L0 = x if c == 0 else D - x
                         L1 = x1 if c == 0 else D - x1
-                        Lm = L0 if L0 > L1 else L1
+                        Lm = max(L1, L0)
                         if Lm > ULT[c, JI[j, c]] + 1e-12:
                             bad = True
                     if bad:
@@ -336,8 +326,7 @@ def search(
                 if k > 0 and use_cuts:
                     lb += _cut_bound(t, xs[j], vs[j], j, JI, LVC, xg, vg, lg, GR, CE, k)
                 if lb >= inc - tol:
-                    if lb < pruned:
-                        pruned = lb
+                    pruned = min(pruned, lb)
                     continue
                 idx[n] = j
                 lbs[j] = lb
@@ -355,10 +344,9 @@ def search(
             cnt[t] = n
             ptr[t] = 0
             expand = False
-            if (nodes & 63) == 0:
-                if time_limit > 0.0 and _now() - t_start > time_limit:
-                    status = STATUS_TIME
-                    break
+            if (nodes & 63) == 0 and time_limit > 0.0 and _now() - t_start > time_limit:
+                status = STATUS_TIME
+                break
             if node_limit > 0 and nodes >= node_limit:
                 status = STATUS_NODES
                 break
@@ -373,8 +361,7 @@ def search(
         lb = LB[t, i]
         tol = gap * abs(inc) if inc < np.inf else 0.0
         if lb >= inc - tol:
-            if lb < pruned:
-                pruned = lb
+            pruned = min(pruned, lb)
             ptr[t] = cnt[t]
             continue
         j = CH[t, i]
@@ -391,10 +378,9 @@ def search(
         ng[t + 1] = G1[t, i]
         t += 1
         expand = True
-    bound = inc if inc < pruned else pruned
+    bound = min(pruned, inc)
     if status != STATUS_DONE:
         for s in range(T):
-            if ptr[s] < cnt[s] and s <= t:
-                if LB[s, ptr[s]] < bound:
-                    bound = LB[s, ptr[s]]
+            if ptr[s] < cnt[s] and s <= t and LB[s, ptr[s]] < bound:
+                bound = LB[s, ptr[s]]
     return best, inc, bound, nodes, status, rej, deepest

@@ -64,7 +64,7 @@ from dma_opt.model.prediction import PredictionModel
 
 from .problem import MPCSettings
 
-__all__ = ["ChainHull", "CutTable", "TailRelaxation", "chain_hull", "build_cut_table"]
+__all__ = ["ChainHull", "CutTable", "TailRelaxation", "build_cut_table", "chain_hull"]
 
 
 @dataclass(frozen=True)

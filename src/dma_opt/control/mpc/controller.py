@@ -38,6 +38,7 @@ status, objective, bound, gap, nodes, the estimate, the fallback used.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections import deque
 from collections.abc import Callable, Sequence
@@ -53,7 +54,7 @@ from dma_opt.sim.protocol import Measurement
 
 from .problem import MPCProblem, MPCResult, MPCSettings
 
-__all__ = ["HybridMPC", "DisturbanceObserver"]
+__all__ = ["DisturbanceObserver", "HybridMPC"]
 
 
 def _derated(chain: Chain, margin: float) -> Chain:
@@ -136,8 +137,13 @@ class DisturbanceObserver:
         self.z = np.zeros(3)
 
     def update(self, position: float, velocity: float | None,
-               acting: tuple[np.ndarray, ...] | None) -> np.ndarray:
-        """Fold in a measurement; ``acting`` is the pattern that acted over the last step."""
+               acting: tuple[np.ndarray, ...] | None, hold_disturbance: bool = False) -> np.ndarray:
+        """Fold in a measurement; ``acting`` is the pattern that acted over the last step.
+
+        ``hold_disturbance``: the plant's pattern changed during the last step (a solenoid
+        completed a switch between the instants), so the prediction residual is not the
+        disturbance's doing: correct position and velocity, keep ``d``.
+        """
         if not self.started:
             self.z = np.array([position, 0.0 if velocity is None else velocity, self.d0])
             self.started = True
@@ -150,7 +156,8 @@ class DisturbanceObserver:
         meas = np.array([position] + ([velocity] if self.measure_velocity else []), dtype=float)
         innov = meas - self.C @ pred
         new = pred + self.M @ innov
-        self.z = np.array([new[0], new[1], new[2] if self.n == 3 else self.d0])
+        d_new = new[2] if self.n == 3 and not hold_disturbance else (d if self.n == 3 else self.d0)
+        self.z = np.array([new[0], new[1], d_new])
         if velocity is not None and not self.measure_velocity:
             self.z[1] = velocity
         return self.z.copy()
@@ -275,7 +282,7 @@ class HybridMPC:
                                   **self.solver_options)
         if self.reference_levels and hasattr(self.solver, "prepare"):
             levels = sorted(set(self.reference_levels))
-            ivs = [(r, r) for r in levels] + list(zip(levels[:-1], levels[1:], strict=True))
+            ivs = [(r, r) for r in levels] + list(itertools.pairwise(levels))
             self.solver.prepare(ivs)
         self.observer = DisturbanceObserver(
             self.model, self.observer_poles, measure_velocity=True,
@@ -363,7 +370,10 @@ class HybridMPC:
         # the observer predicts over the last step with what acted then
         last = self._last_acting if self._last_acting is not None else acting
         obs = self.observer if vmeas is not None else self._observer_pos
-        z = obs.update(x, None if vmeas is None else float(vmeas), last if obs.started else None)
+        switched = last is not None and acting is not None and not all(
+            np.array_equal(a, b) for a, b in zip(last, acting, strict=True))
+        z = obs.update(x, None if vmeas is None else float(vmeas), last if obs.started else None,
+                       hold_disturbance=switched)
         self._last_acting = acting
         xh = x
         vh = float(vmeas) if vmeas is not None else float(z[1])

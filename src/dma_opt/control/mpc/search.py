@@ -176,7 +176,7 @@ class SearchSolver:
         self._grid = tuple(int(v) for v in grid)
         self._cut_tables: dict[tuple[float, float] | None, CutTable] = {}
         self._hulls = None
-        nc = len(model.chains)
+        len(model.chains)
         if self.use_cuts and s.horizon > 1:
             self._hulls = [
                 chain_hull(ch, p, load, c, s.x_min, s.x_max, s.pullout)
