@@ -226,10 +226,10 @@ def test_function_disturbance_converges_second_order():
     assert 3.0 < errs[0] / errs[1] < 5.0
 
 
-from hypothesis import given, settings  # noqa: E402
-from hypothesis import strategies as st  # noqa: E402
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from dma_opt.model import enumerate_patterns  # noqa: E402
+from dma_opt.model import enumerate_patterns
 
 PATS2 = enumerate_patterns(6, 2, ordered=True)
 
