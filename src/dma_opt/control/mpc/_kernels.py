@@ -181,7 +181,7 @@ def search(
     BF, BL, SL, NQ, NP, ULT, LVC, JI, JL, TOG,
     T, qx, qv, rl, rt, quad, xmin, xmax, pullout, min_dwell, ref,
     xg, vg, lg, GR, CE, use_cuts,
-    inc_seq, inc_val, gap, time_limit, node_limit, dominance, t_start,
+    inc_seq, inc_val, gap, time_limit, node_limit, dominance, t_start, check_every,
 ):
     """Depth-first branch and bound over joint patterns; see ``search.py`` for the method.
 
@@ -344,7 +344,7 @@ def search(
             cnt[t] = n
             ptr[t] = 0
             expand = False
-            if (nodes & 63) == 0 and time_limit > 0.0 and _now() - t_start > time_limit:
+            if nodes % check_every == 0 and time_limit > 0.0 and _now() - t_start > time_limit:
                 status = STATUS_TIME
                 break
             if node_limit > 0 and nodes >= node_limit:

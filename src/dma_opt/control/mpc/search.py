@@ -339,7 +339,7 @@ class SearchSolver:
                  self._NP, self._ULT, self._LVC, self._JI, self._JL, self._TOG, T, *cst,
                  s.min_dwell, ref, self._xg, self._vg, self._lg, GR, CE, self.use_cuts,
                  np.full(T, -1, dtype=np.int64), np.inf, s.mip_gap, 0.0, 1, self.dominance,
-                 time.perf_counter())
+                 time.perf_counter(), 1)
         del nc
         self._warm = True
 
@@ -445,6 +445,7 @@ class SearchSolver:
             self._JL, self._TOG, T, *cst, s.min_dwell, problem.reference,
             self._xg, self._vg, self._lg, GR, CE, self.use_cuts,
             inc_seq, inc_val, gap_eff, tl, int(self.node_limit or 0), self.dominance, t0,
+            max(1, 8192 // self.n_joint),  # read the clock every few thousand children
         )
         elapsed = time.perf_counter() - t0
         self.last_expansions = rej[:, 3].copy()
