@@ -49,13 +49,14 @@ class MIPSolverBase:
         settings: MPCSettings,
         formulation: str = "hull",
         *,
-        threads: int = 1,
+        threads: int | None = None,
         verbose: bool = False,
     ) -> None:
         if formulation not in FORMULATIONS:
             raise ParameterError(f"formulation must be one of {FORMULATIONS} but is {formulation!r}")
-        if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
-            raise ParameterError(f"threads must be an integer >= 1 but is {threads!r}")
+        if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int)
+                                    or threads < 1):
+            raise ParameterError(f"threads must be None or an integer >= 1 but is {threads!r}")
         self.settings = settings
         self.model = model
         self.formulation = formulation

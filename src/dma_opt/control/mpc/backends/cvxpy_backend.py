@@ -38,8 +38,8 @@ class CvxpySolver(MIPSolverBase):
     solver : str, optional
         cvxpy solver name; default the first installed of HIGHS, SCIP, ... for ``l1`` and of
         SCIP, GUROBI, ... for ``quadratic``.
-    threads : int
-        Threads (passed to HiGHS).
+    threads : int, optional
+        Threads (passed to HiGHS; default its own choice).
     verbose : bool
         Print the solver log.
     """
@@ -47,7 +47,7 @@ class CvxpySolver(MIPSolverBase):
     backend = "cvxpy"
 
     def __init__(self, model, settings, formulation="hull", *, solver: str | None = None,  # noqa: ANN001
-                 threads: int = 1, verbose: bool = False) -> None:
+                 threads: int | None = None, verbose: bool = False) -> None:
         self._solver_req = solver
         super().__init__(model, settings, formulation, threads=threads, verbose=verbose)
 
@@ -141,8 +141,10 @@ class CvxpySolver(MIPSolverBase):
         self._p["cu"].value = clip(bounds.col_ub[self._cu])
         opts: dict = {}
         if self.solver == "HIGHS":
-            opts = {"mip_rel_gap": float(mip_gap), "mip_abs_gap": 1e-10, "threads": self.threads,
+            opts = {"mip_rel_gap": float(mip_gap), "mip_abs_gap": 1e-10,
                     "primal_feasibility_tolerance": 1e-9, "mip_feasibility_tolerance": 1e-9}
+            if self.threads is not None:
+                opts["threads"] = self.threads
             if time_limit is not None:
                 opts["time_limit"] = float(time_limit)
         elif self.solver == "SCIP":

@@ -27,8 +27,8 @@ class HighsSolver(MIPSolverBase):
         Problem settings; ``cost`` must be ``"l1"``.
     formulation : {"hull", "bigm", "log"}
         MIP formulation (:mod:`dma_opt.control.mpc.formulations`).
-    threads : int
-        HiGHS threads.
+    threads : int, optional
+        HiGHS threads (default: HiGHS's own choice; HiGHS keeps one scheduler per process).
     verbose : bool
         Print the HiGHS log.
     """
@@ -49,7 +49,10 @@ class HighsSolver(MIPSolverBase):
         mip = form.mip
         h = highspy.Highs()
         h.setOptionValue("output_flag", self.verbose)
-        h.setOptionValue("threads", self.threads)
+        if self.threads is not None:
+            # HiGHS has one global thread scheduler: re-create it for another thread count
+            h.resetGlobalScheduler(True)
+            h.setOptionValue("threads", self.threads)
         h.setOptionValue("mip_abs_gap", 1e-10)
         h.setOptionValue("primal_feasibility_tolerance", 1e-9)
         h.setOptionValue("mip_feasibility_tolerance", 1e-9)

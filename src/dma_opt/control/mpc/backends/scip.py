@@ -27,7 +27,7 @@ class ScipSolver(MIPSolverBase):
         Problem settings; both costs are supported.
     formulation : {"hull", "bigm", "log"}
         MIP formulation (:mod:`dma_opt.control.mpc.formulations`).
-    threads : int
+    threads : int, optional
         Accepted for a uniform interface; SCIP solves with one thread.
     verbose : bool
         Print the SCIP log.
@@ -39,7 +39,7 @@ class ScipSolver(MIPSolverBase):
 
     backend = "scip"
 
-    def __init__(self, model, settings, formulation="hull", *, threads: int = 1,  # noqa: ANN001
+    def __init__(self, model, settings, formulation="hull", *, threads: int | None = None,  # noqa: ANN001
                  verbose: bool = False, cuts: bool = False) -> None:
         self.cuts = bool(cuts)
         super().__init__(model, settings, formulation, threads=threads, verbose=verbose)
