@@ -34,6 +34,7 @@ from dma_opt.model.pattern_sets import chain_patterns
 from dma_opt.model.prediction import PredictionModel
 
 KNOWN = {1: 0.501100, 2: 1.003793, 3: 1.508491, 5: 2.507363, 10: 2.936849}
+KNOWN_DWELL3 = {10: 2.969669}
 
 
 # --- the baseline: pattern-level convex hull in cvxpy, rebuilt every step ------------------------
@@ -107,8 +108,9 @@ def baseline_solve(problem: MPCProblem, time_limit: float) -> tuple[str, float, 
 
 
 # --- a closed loop ---------------------------------------------------------------------------------
-def run(name: str, model: PredictionModel, T: int, steps: int, limit: float, cost: str = "l1") -> dict:
-    st = MPCSettings(horizon=T, cost=cost, time_limit=limit)
+def run(name: str, model: PredictionModel, T: int, steps: int, limit: float, cost: str = "l1",
+        dwell: int = 1) -> dict:
+    st = MPCSettings(horizon=T, cost=cost, time_limit=limit, min_dwell=dwell)
     solver = None
     t0 = time.perf_counter()
     if name != "baseline":
@@ -147,7 +149,7 @@ def run(name: str, model: PredictionModel, T: int, steps: int, limit: float, cos
         held = held + 1 if np.array_equal(np.sort(p0), np.sort(prev)) else 1
         prev = p0
         warm = np.concatenate([plan[1:], plan[-1:]])
-    return {"name": name, "T": T, "cost": cost, "build": build, "times": times,
+    return {"name": name, "T": T, "cost": cost, "dwell": dwell, "build": build, "times": times,
             "statuses": statuses, "gaps": gaps, "first": first}
 
 
@@ -157,12 +159,14 @@ def fmt(res: dict) -> str:
     p95 = float(np.percentile(t, 95))
     st = {s: res["statuses"].count(s) for s in dict.fromkeys(res["statuses"])}
     sts = ", ".join(f"{k} {v}" for k, v in st.items())
-    known = KNOWN.get(res["T"]) if res["cost"] == "l1" else None
+    table = KNOWN if res["dwell"] == 1 else KNOWN_DWELL3 if res["dwell"] == 3 else {}
+    known = table.get(res["T"]) if res["cost"] == "l1" else None
     first = res["first"]
     chk = "" if known is None or not np.isfinite(first) else (
         " (= notes)" if abs(first - known) < 1e-6 else f" (notes {known})")
     gap = np.nanmax(res["gaps"]) if np.any(np.isfinite(res["gaps"])) else float("nan")
-    return (f"| {res['name']} | {res['cost']} | {res['T']} | {len(t)} | {med:.3f} | {p95:.3f} | "
+    cost = res["cost"] + (f", dwell {res['dwell']}" if res["dwell"] > 1 else "")
+    return (f"| {res['name']} | {cost} | {res['T']} | {len(t)} | {med:.3f} | {p95:.3f} | "
             f"{t.max():.3f} | {res['build']:.3f} | {sts} | {gap:.1e} | {first:.6f}{chk} |")
 
 
@@ -186,15 +190,15 @@ def main() -> None:
                  ("scip-hull", 5, 2, L, "l1"), ("cvxpy-hull", 5, 1, L, "l1"),
                  ("scip-hull", 5, 2, L, "quadratic"),
                  ("baseline", 10, 1, L, "l1"), ("highs-hull", 10, 1, L, "l1"),
-                 ("scip-hull", 10, 1, L, "l1")]
+                 ("scip-hull", 10, 1, L, "l1"), ("highs-hull", 10, 1, L, "l1", 3)]
     if args.quick:
-        plan = [(n, T, 2, lim, c) for n, T, _, lim, c in plan]
+        plan = [(row[0], row[1], 2, *row[3:]) for row in plan]
     head = ("| solver | cost | T | solves | median s | p95 s | max s | build s | status | max gap "
             "| first objective |\n|---|---|---|---|---|---|---|---|---|---|---|")
     lines = []
     print(head, flush=True)
-    for name, T, steps, lim, cost in plan:
-        res = run(name, model, T, steps, lim, cost)
+    for name, T, steps, lim, cost, *dwell in plan:
+        res = run(name, model, T, steps, lim, cost, *dwell)
         lines.append(fmt(res))
         print(lines[-1], flush=True)
     text = (

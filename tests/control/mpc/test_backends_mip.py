@@ -22,14 +22,14 @@ from dma_opt.model.loads import ReturnSpringLoad
 from dma_opt.model.prediction import PredictionModel
 
 FORMS = ("hull", "bigm", "log")
-VARIANTS = {"plain": dict(pullout=True, min_dwell=1), "nopull": dict(pullout=False, min_dwell=1),
-            "dwell3": dict(pullout=True, min_dwell=3)}
+VARIANTS = {"plain": {"pullout": True, "min_dwell": 1}, "nopull": {"pullout": False, "min_dwell": 1},
+            "dwell3": {"pullout": True, "min_dwell": 3}}
 CASES = [(b, f, c, v) for b, costs in (("highs", ("l1",)), ("scip", ("l1", "quadratic")),
                                          ("cvxpy", ("l1", "quadratic")))
          for f in FORMS for c in costs for v in VARIANTS]
 
 
-def agree(result, problem) -> None:  # noqa: ANN001
+def agree(result, problem) -> None:
     opt, plan = enumerate_optimum(problem)
     if plan is None:
         assert result.status == "infeasible", (result.status, result.message)

@@ -27,19 +27,19 @@ from functools import partial
 from dma_opt.control.mpc.formulations import FORMULATIONS
 
 
-def _highs(formulation: str, model, settings, **options):  # noqa: ANN001, ANN202
+def _highs(formulation: str, model, settings, **options):
     from dma_opt.control.mpc.backends.highs import HighsSolver
 
     return HighsSolver(model, settings, formulation, **options)
 
 
-def _scip(formulation: str, model, settings, **options):  # noqa: ANN001, ANN202
+def _scip(formulation: str, model, settings, **options):
     from dma_opt.control.mpc.backends.scip import ScipSolver
 
     return ScipSolver(model, settings, formulation, **options)
 
 
-def _cvxpy(formulation: str, model, settings, **options):  # noqa: ANN001, ANN202
+def _cvxpy(formulation: str, model, settings, **options):
     from dma_opt.control.mpc.backends.cvxpy_backend import CvxpySolver
 
     return CvxpySolver(model, settings, formulation, **options)

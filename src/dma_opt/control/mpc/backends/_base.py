@@ -117,8 +117,8 @@ class MIPSolverBase:
         raw = self._run(bounds, start, s.time_limit, s.mip_gap)
         result = self._result(problem, raw, t0, notes)
         if result.status == "infeasible":
-            remaining = None if s.time_limit is None else max(1e-3, s.time_limit - (time.perf_counter() - t0))
-            why = self.diagnose(problem, theta, remaining)
+            deadline = None if s.time_limit is None else t0 + s.time_limit
+            why = self.diagnose(problem, theta, deadline)
             result = MPCResult(**{**result.__dict__, "message": why,
                                   "solve_time_s": time.perf_counter() - t0})
         return result
@@ -132,7 +132,7 @@ class MIPSolverBase:
         if raw.w is None or raw.status in ("infeasible", "error"):
             status = raw.status if raw.status in ("infeasible", "error", "time_limit") else "error"
             if raw.status == "time_limit":
-                msg = "; ".join([msg, "no feasible plan found within the time limit"]).strip("; ")
+                msg = f"{msg}; no feasible plan found within the time limit".strip("; ")
             return MPCResult(self._empty(), np.zeros((0, 2)), float("inf"), float(raw.bound),
                              float("inf"), status, time.perf_counter() - t0, raw.nodes, msg, self.name)
         plan = self.form.plan_from(raw.w)
@@ -142,8 +142,8 @@ class MIPSolverBase:
         if not ev.feasible:
             msg = "; ".join([msg, f"plan violates by solver tolerance: {ev.violation}"]).strip("; ")
         if abs(obj - raw.objective) > 1e-5 * max(1.0, abs(obj)):
-            msg = "; ".join([msg, f"solver objective {raw.objective:.9g} differs from the plan's "
-                             f"exact cost {obj:.9g}"]).strip("; ")
+            msg = "; ".join([msg, (f"solver objective {raw.objective:.9g} differs from the plan's "
+                             f"exact cost {obj:.9g}")]).strip("; ")
         bound = min(float(raw.bound), obj)
         gap = max(0.0, (obj - bound) / max(abs(obj), 1e-9))
         status = raw.status if raw.status in ("optimal", "time_limit") else "error"
@@ -151,22 +151,30 @@ class MIPSolverBase:
                          time.perf_counter() - t0, raw.nodes, msg, self.name)
 
     # --- why infeasible ---------------------------------------------------------------------------
-    def diagnose(self, problem: MPCProblem, theta: np.ndarray, time_limit: float | None) -> str:
+    def diagnose(self, problem: MPCProblem, theta: np.ndarray, deadline: float | None = None) -> str:
         """Name the constraint(s) that make ``problem`` infeasible, by re-solving relaxations.
 
         Without position bounds, pull-out, dwell and level cap every plan is feasible, so: each of
         pull-out, dwell and level cap is dropped in turn; if none alone restores feasibility, all
         three are dropped, and if that is still infeasible the position bounds alone cannot be met.
+        With a ``deadline`` (``time.perf_counter()`` value) the re-solves share what is left of the
+        time limit; a relaxation not decided in time counts as not restoring feasibility.
         """
+
+        def left() -> float | None:
+            return None if deadline is None else max(1e-3, deadline - time.perf_counter())
+
         s = problem.settings
         present = [g for g in ("pullout", "dwell", "level")
                    if (g == "pullout" and s.pullout) or (g == "dwell" and s.min_dwell > 1)
                    or (g == "level" and s.max_level is not None)]
         single = []
+        undecided = False
         for g in present:
-            raw = self._run(self.form.bounds(theta, (g,)), None, time_limit, 1.0)
+            raw = self._run(self.form.bounds(theta, (g,)), None, left(), 1.0)
             if raw.status in ("optimal", "time_limit") and raw.w is not None:
                 single.append(g)
+            undecided |= raw.status in ("time_limit", "error") and raw.w is None
         x1 = self._x1_range(problem)
         where = (f"from x0 = {problem.x0:.6g} m, v0 = {problem.v0:.6g} m/s the next position "
                  f"x_1 lies in [{x1[0]:.6g}, {x1[1]:.6g}] m for every pattern")
@@ -175,13 +183,16 @@ class MIPSolverBase:
             return (f"infeasible: the position bounds [{s.x_min}, {s.x_max}] m cannot be met together "
                     f"with {names}; dropping {names} makes it feasible ({where})")
         if present:
-            raw = self._run(self.form.bounds(theta, tuple(present)), None, time_limit, 1.0)
+            raw = self._run(self.form.bounds(theta, tuple(present)), None, left(), 1.0)
+            undecided |= raw.status in ("time_limit", "error") and raw.w is None
             if raw.status in ("optimal", "time_limit") and raw.w is not None:
                 names = " and ".join(_GROUP_TEXT[g] for g in present)
                 return (f"infeasible: the position bounds [{s.x_min}, {s.x_max}] m cannot be met "
                         f"together with {names} (no single one of them alone explains it; {where})")
+        tail = ("; diagnosis incomplete: a relaxation was not decided within the time limit"
+                if undecided else "")
         return (f"infeasible: the position bounds [{s.x_min}, {s.x_max}] m cannot be met over the "
-                f"horizon by any plan ({where})")
+                f"horizon by any plan ({where}){tail}")
 
     def _x1_range(self, problem: MPCProblem) -> tuple[float, float]:
         """Reachable ``x_1`` over the candidate patterns (all-off vs all-on per chain: bounds)."""

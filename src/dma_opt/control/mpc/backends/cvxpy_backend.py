@@ -11,6 +11,8 @@ else the value implied by the gap tolerance of an ``optimal`` status.
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from dma_opt.control.mpc.backends._base import MIPSolverBase, RawSolve
@@ -46,7 +48,7 @@ class CvxpySolver(MIPSolverBase):
 
     backend = "cvxpy"
 
-    def __init__(self, model, settings, formulation="hull", *, solver: str | None = None,  # noqa: ANN001
+    def __init__(self, model, settings, formulation="hull", *, solver: str | None = None,
                  threads: int | None = None, verbose: bool = False) -> None:
         self._solver_req = solver
         super().__init__(model, settings, formulation, threads=threads, verbose=verbose)
@@ -82,7 +84,7 @@ class CvxpySolver(MIPSolverBase):
         xc = cp.Variable(len(conts))
         A = mip.A.tocsc()
 
-        def expr(M):  # noqa: ANN001, ANN202
+        def expr(M):
             e = M[:, conts] @ xc
             return e + M[:, ints] @ xi if xi is not None else e
 
@@ -105,7 +107,7 @@ class CvxpySolver(MIPSolverBase):
         pos[conts] = np.arange(len(conts))
         pos[ints] = np.arange(len(ints))
 
-        def col(ix):  # noqa: ANN001, ANN202
+        def col(ix):
             isint = mip.integer[ix]
             parts = []
             if (~isint).any():
@@ -155,7 +157,9 @@ class CvxpySolver(MIPSolverBase):
                 sp["limits/time"] = float(time_limit)
             opts = {"scip_params": sp}
         try:
-            self._prob.solve(solver=self.solver, warm_start=True, verbose=self.verbose, **opts)
+            with warnings.catch_warnings():  # 'inaccurate' is mapped to a status below
+                warnings.filterwarnings("ignore", message="Solution may be inaccurate")
+                self._prob.solve(solver=self.solver, warm_start=True, verbose=self.verbose, **opts)
         except cp.error.SolverError as exc:
             return RawSolve("error", None, float("inf"), -float("inf"), 0, f"cvxpy: {exc}")
         st = self._prob.status

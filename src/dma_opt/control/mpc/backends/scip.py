@@ -39,7 +39,7 @@ class ScipSolver(MIPSolverBase):
 
     backend = "scip"
 
-    def __init__(self, model, settings, formulation="hull", *, threads: int | None = None,  # noqa: ANN001
+    def __init__(self, model, settings, formulation="hull", *, threads: int | None = None,
                  verbose: bool = False, cuts: bool = False) -> None:
         self.cuts = bool(cuts)
         super().__init__(model, settings, formulation, threads=threads, verbose=verbose)
