@@ -243,11 +243,14 @@ def search(
             base = (kr * (xr - x) if kind == 0 else 0.0 * x) + dist - damping * v
             tol = gap * abs(inc) if inc < np.inf else 0.0
             n = 0
-            for j in range(Jn):
+            # the dwell forbids any change until the pattern has been held min_dwell steps:
+            # then the only child is the same pattern (every loop below uses this range)
+            j_lo, j_hi = 0, Jn
+            if run < min_dwell:
+                j_lo, j_hi = (pj, pj + 1) if pj >= 0 else (0, 0)
+                rej[t, 2] += Jn - (j_hi - j_lo)
+            for j in range(j_lo, j_hi):
                 ok[j] = False
-                if not (pj >= 0 and j == pj) and run < min_dwell:
-                    rej[t, 2] += 1
-                    continue
                 total = base
                 for c in range(nc):
                     total = total + signs[c] * F[c, JI[j, c]]
@@ -290,7 +293,7 @@ def search(
             # ---- dominance at this length (exact: same force, cheaper incl. a switch) --------
             if dominance and min_dwell <= 1 and n > 1:
                 m = 0
-                for j in range(Jn):
+                for j in range(j_lo, j_hi):
                     if ok[j]:
                         idx[m] = j
                         m += 1
@@ -319,7 +322,7 @@ def search(
                     a0 = b0
             # ---- bounds, pruning, ordering ---------------------------------------------------
             n = 0
-            for j in range(Jn):
+            for j in range(j_lo, j_hi):
                 if not ok[j]:
                     continue
                 lb = gs[j]
