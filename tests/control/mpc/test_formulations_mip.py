@@ -17,6 +17,13 @@ from dma_opt.model.loads import ReturnSpringLoad
 from dma_opt.model.pattern_sets import chain_patterns
 from dma_opt.model.prediction import PredictionModel
 
+try:
+    import pyscipopt  # noqa: F401
+
+    HAVE_SCIP = True
+except ImportError:  # the miqp extra is optional; SCIP then drops out of the comparison
+    HAVE_SCIP = False
+
 
 def test_unit_segments_by_hand() -> None:
     """Default unit, two of six active: f = 105 (2 max(0, l - 0.019) + 4 max(0, l - 0.023))."""
@@ -134,7 +141,8 @@ def test_formulations_agree_on_a_longer_horizon() -> None:
     opt, plan = enumerate_optimum(problem)
     assert plan is not None
     objs = []
-    for name in ("highs-hull", "highs-bigm", "scip-bigm"):
+    names = ["highs-hull", "highs-bigm"] + (["scip-bigm"] if HAVE_SCIP else [])
+    for name in names:
         r = BACKENDS[name](model, st).solve(problem)
         assert r.status == "optimal", r.message
         assert evaluate_plan(problem, [tuple(p) for p in r.plan]).feasible
