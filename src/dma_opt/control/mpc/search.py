@@ -125,10 +125,10 @@ class SearchSolver:
 
     Notes
     -----
-    Building the cuts solves ``(T-1) * n_samples`` small LPs once (about 1 s for the default
+    Building the cuts solves ``(T-1) * n_samples`` small LPs once (3 to 5 s for the default
     actuator at T = 10); tables are cached per (model, settings) inside the process.  The numba
-    kernels compile once per machine (``cache=True``); the first solve triggers a warm-up call
-    that is excluded from every reported solve time.
+    kernels compile once per machine (about 12 s, ``cache=True``); the first solve runs a warm-up
+    call that is excluded from every reported solve time.
     """
 
     name = "search"
@@ -244,9 +244,10 @@ class SearchSolver:
             rlo, rhi = float(tail.min()), float(tail.max())
             best = None
             for iv, tab in self._cut_tables.items():
-                if iv is not None and iv[0] <= rlo and rhi <= iv[1]:
-                    if best is None or (iv[1] - iv[0]) < (best.interval[1] - best.interval[0]):
-                        best = tab
+                holds = iv is not None and iv[0] <= rlo and rhi <= iv[1]
+                if holds and (best is None
+                              or (iv[1] - iv[0]) < (best.interval[1] - best.interval[0])):
+                    best = tab
             if best is None:
                 best = self._cut_tables.get(None) or self._build_table(None)
             g = best.grad[k - 1]
