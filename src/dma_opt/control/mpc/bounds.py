@@ -57,6 +57,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dma_opt.control.mpc._highs import quiet_highs
 from dma_opt.errors import MissingExtraError, ParameterError
 from dma_opt.model.chain import Chain
 from dma_opt.model.loads import AntagonisticLoad
@@ -226,34 +227,6 @@ def _upward_hull(pts: np.ndarray) -> ChainHull:
     A[:, -1] = np.minimum(A[:, -1], 0.0)
     b = b + 1e-12 * (1.0 + np.abs(b))
     return ChainHull(A=A, b=b, n_points=len(pts))
-
-
-def _quiet_highs(highspy):
-    """A ``highspy.Highs`` with output off, without its start-up banner on stdout (fd 1).
-
-    The banner is printed by the C++ library when the first instance is created; it would corrupt
-    a ``--json`` output, so fd 1 is pointed at /dev/null for that moment.
-    """
-    import os
-    import sys
-
-    try:
-        sys.stdout.flush()
-        saved = os.dup(1)
-    except (OSError, ValueError):  # no usable fd 1: just build it
-        h = highspy.Highs()
-        h.setOptionValue("output_flag", False)
-        return h
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(devnull, 1)
-        h = highspy.Highs()
-        h.setOptionValue("output_flag", False)
-    finally:
-        os.dup2(saved, 1)
-        os.close(saved)
-        os.close(devnull)
-    return h
 
 
 class TailRelaxation:
@@ -431,7 +404,7 @@ class TailRelaxation:
         self._rhi0 = np.array(rhi)
         self._G = np.array(G)
         self._param_rows = np.flatnonzero(np.any(self._G != 0.0, axis=1)).astype(np.int32)
-        h = _quiet_highs(highspy)
+        h = quiet_highs()
         h.setOptionValue("presolve", "off")
         h.passModel(
             int(ncol), int(nrow), int(Acsc.nnz), 1, 1, 0.0,

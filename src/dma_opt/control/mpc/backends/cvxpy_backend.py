@@ -18,7 +18,7 @@ import numpy as np
 from dma_opt.control.mpc.backends._base import MIPSolverBase, RawSolve
 from dma_opt.control.mpc.formulations import Bounds, MIPFormulation
 from dma_opt.control.mpc.problem import MPCSettings
-from dma_opt.errors import MissingExtraError, ParameterError, require
+from dma_opt.errors import MissingExtraError, ParameterError
 
 _BIG = 1e6  # a relaxed (dropped) bound: far beyond any length, speed or force of the model
 
@@ -54,7 +54,7 @@ class CvxpySolver(MIPSolverBase):
         super().__init__(model, settings, formulation, threads=threads, verbose=verbose)
 
     def _check_cost(self, settings: MPCSettings) -> None:
-        cp = require("cvxpy", "mpc", "the cvxpy MPC backend")
+        import cvxpy as cp  # a core dependency
         have = cp.installed_solvers()
         want = _MILP if settings.cost == "l1" else _MIQP
         if self._solver_req is not None:
@@ -76,7 +76,7 @@ class CvxpySolver(MIPSolverBase):
         raise MissingExtraError("highspy", "mpc", "cvxpy with the l1 cost (a MILP)")
 
     def _load(self, form: MIPFormulation) -> None:
-        cp = require("cvxpy", "mpc", "the cvxpy MPC backend")
+        import cvxpy as cp  # a core dependency
         mip = form.mip
         ints = np.flatnonzero(mip.integer)
         conts = np.flatnonzero(~mip.integer)

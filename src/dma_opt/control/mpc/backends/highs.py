@@ -8,12 +8,14 @@ MIQPs, so the ``quadratic`` cost is refused with a clear error (use SCIP).
 
 from __future__ import annotations
 
+import highspy
 import numpy as np
 
+from dma_opt.control.mpc._highs import quiet_highs
 from dma_opt.control.mpc.backends._base import MIPSolverBase, RawSolve
 from dma_opt.control.mpc.formulations import Bounds, MIPFormulation
 from dma_opt.control.mpc.problem import MPCSettings
-from dma_opt.errors import ParameterError, require
+from dma_opt.errors import ParameterError
 
 
 class HighsSolver(MIPSolverBase):
@@ -45,10 +47,8 @@ class HighsSolver(MIPSolverBase):
             )
 
     def _load(self, form: MIPFormulation) -> None:
-        highspy = require("highspy", "mpc", "the HiGHS MPC backend")
         mip = form.mip
-        h = highspy.Highs()
-        h.setOptionValue("output_flag", self.verbose)
+        h = quiet_highs(self.verbose)
         if self.threads is not None:
             # HiGHS has one global thread scheduler: re-create it for another thread count
             h.resetGlobalScheduler(True)
