@@ -74,3 +74,22 @@ def test_demo_function_writes_its_summary(tmp_path) -> None:
     text = (tmp_path / "summary.md").read_text()
     assert "| return | MPC |" in text and "baseline" in text
     assert (tmp_path / "return" / "solve_records.csv") in files
+
+
+def test_mpc_step_json_with_a_highs_backend_is_one_clean_object(tmp_path) -> None:
+    """HiGHS prints a banner from C++ on fd 1; stdout must still be exactly one JSON object."""
+    import json
+    import subprocess
+    import sys
+
+    cfg = tmp_path / "h2.toml"
+    cfg.write_text("[mpc]\nhorizon = 2\nmin_dwell = 1\n")
+    proc = subprocess.run(
+        [sys.executable, "-m", "dma_opt", "mpc", "step", "--config", str(cfg), "--position",
+         "0.095", "--velocity", "0", "--previous", "0,0,0,0", "--solver", "highs-hull", "--json"],
+        capture_output=True, text=True, check=False, timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr
+    obj = json.loads(proc.stdout)  # fails on any banner line
+    # the design notes' optimum at T = 2 from this start (also confirmed by enumeration)
+    assert obj["status"] == "optimal" and abs(obj["objective"] - 1.003793) < 1e-6
