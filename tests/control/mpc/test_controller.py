@@ -132,18 +132,33 @@ def test_tracking_a_step_reference() -> None:
 
 
 def test_deadline_mode_falls_back_and_records_it() -> None:
+    """A node limit of 1 stops every search before its first descent reaches a full plan, so
+    every step falls back to the Method II quantizer of the PD force law (known answer: the
+    quantizer called directly on the recorded estimate)."""
+    from dma_opt.control.quantize import TableQuantizer
+
     ch, load = default_chain(), ReturnSpringLoad()
-    st = MPCSettings(horizon=10, min_dwell=3, time_limit=1e-7)
-    ctl = HybridMPC(ch, load, st, delay_steps=2, solver_options={"grid": (5, 5, 3)})
+    st = MPCSettings(horizon=10, min_dwell=3, time_limit=1.0)
+    ctl = HybridMPC(ch, load, st, delay_steps=2,
+                    solver_options={"grid": (5, 5, 3), "node_limit": 1})
     traj = run_closed_loop(ch, load, ctl, 0.095, 0.0, 0.2)
-    assert all(r["status"] in ("time_limit", "optimal") for r in ctl.records)
-    # whenever the solver had no plan the quantizer answered, and it is recorded
+    assert len(traj.steps) == len(ctl.records) == 20
+    assert all(r["fallback"] for r in ctl.records)
+    quant = TableQuantizer(ch)
+    wn, zeta, dt = 2 * np.pi * 5.0, 0.8, 0.01
+    prev = np.zeros(4, dtype=int)
     for r in ctl.records:
-        if r["status"] == "time_limit" and not np.isfinite(r["objective"]):
-            assert r["fallback"].startswith("quantizer")
-        if np.isfinite(r["objective"]):
-            assert r["gap"] >= 0 and r["bound"] <= r["objective"]
-    assert len(traj.steps) == 20
+        assert r["status"] == "time_limit" and r["fallback"].startswith("quantizer")
+        assert r["objective"] == np.inf
+        x, v, d, ref = r["x_pred"], r["v_pred"], r["d_hat"], r["reference"]
+        want = load.mass * (-(wn**2) * (x - ref) - 2 * zeta * wn * v)
+        net = want - (float(load.spring_force(x)) + d)
+        expected = quant.quantize(-net, x, prev, x + dt * v).pattern
+        assert sorted(r["pattern"][0]) == sorted(np.asarray(expected).tolist())
+        prev = np.asarray(r["pattern"][0])
+    # the commanded patterns are the recorded ones
+    for stp, r in zip(traj.steps, ctl.records, strict=True):
+        assert stp.commanded[0].tolist() == r["pattern"][0]
 
 
 def test_bad_input() -> None:
