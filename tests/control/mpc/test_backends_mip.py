@@ -179,17 +179,23 @@ def test_warm_start(name: str) -> None:
 
 @pytest.mark.parametrize("name", ["highs-hull", "scip-hull"])
 def test_time_limit_is_honoured(name: str) -> None:
-    """A tiny limit on a hard problem: a time_limit status (with or without a plan), never a hang."""
+    """An instance that cannot be finished within the limit must stop with ``time_limit``.
+
+    The default actuator at T = 10 without dwell needs far more than a minute to prove
+    (about 10^5 search nodes, mpc-notes), so a 0.5 s limit cannot end ``optimal``.
+    """
     model = PredictionModel(default_chain(), ReturnSpringLoad(), 0.01)
-    st = MPCSettings(horizon=8, time_limit=0.05, mip_gap=0.0)
+    st = MPCSettings(horizon=10, min_dwell=1, time_limit=0.5, mip_gap=0.0)
     problem = MPCProblem(model, st, 0.095, 0.0, (np.zeros(4, dtype=int),))
     r = BACKENDS[name](model, st).solve(problem)
-    assert r.status in ("time_limit", "optimal")
-    if r.status == "time_limit" and r.plan.size:
+    assert r.status == "time_limit", (r.status, r.message)
+    if r.plan.size:
+        assert np.isfinite(r.objective)
         assert evaluate_plan(problem, [tuple(p) for p in r.plan]).feasible
         assert r.gap >= 0 and r.bound <= r.objective
-    if r.status == "time_limit" and not r.plan.size:
+    else:
         assert r.objective == np.inf and "time limit" in r.message
+        assert not r.bound > r.objective
 
 
 def test_highs_refuses_the_quadratic_cost() -> None:
