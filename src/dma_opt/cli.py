@@ -175,10 +175,10 @@ def _cmd_force(args: argparse.Namespace) -> int:
         f"warning: {length:.6g} m is beyond this pattern's ultimate length "
         f"{out['ultimate_length']:.6g} m: active motor units would pull out (model.md section 3)"
     )
+    if beyond:  # on stderr in both modes, so stdout stays the result alone
+        print(warning, file=sys.stderr)
     if args.json:
         print_json(out)
-        if beyond:
-            print(warning, file=sys.stderr)
         return 0
     print(f"pattern {pattern.tolist()} at chain length {length:.6g} m")
     print(f"  force            {out['force']:.6g} N")
@@ -188,8 +188,6 @@ def _cmd_force(args: argparse.Namespace) -> int:
     crit = ", ".join(f"{v:.6g}" for v in out["critical_lengths"]) or "none"
     print(f"  critical lengths {crit} m")
     print(f"  ultimate length  {out['ultimate_length']:.6g} m")
-    if beyond:
-        print(warning)
     return 0
 
 
@@ -327,16 +325,14 @@ def _cmd_baseline_run(args: argparse.Namespace) -> int:
     out = {"method": args.method, "reference": ref, "x0": x0, "disturbance": d,
            "metrics": m.to_dict(), "design": ctl.design.to_dict()}
     if args.out:
+        from dma_opt.io import write_frame_atomic, write_json_atomic
+        from dma_opt.plots import _plt, save_figure
+
         od = Path(args.out)
         od.mkdir(parents=True, exist_ok=True)
-        (od / "metrics.json").write_text(json.dumps(out, indent=1, default=_json_default))
-        traj.steps_frame().to_csv(od / "steps.csv", index=False)
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        fig, ax = plt.subplots(figsize=(6, 4.5))
+        write_json_atomic(out, od / "metrics.json", indent=1, default=_json_default)
+        write_frame_atomic(traj.steps_frame(), od / "steps.csv")
+        fig, ax = _plt().subplots(figsize=(6, 4.5))
         ax.plot(traj.x * 1e3, traj.v * 1e3, lw=0.8)
         ax.plot([ref * 1e3], [0], "r+", ms=10, mew=2)
         ax.set_xlabel("position x (mm)")
@@ -344,8 +340,7 @@ def _cmd_baseline_run(args: argparse.Namespace) -> int:
         ax.set_title(f"baseline, Method {args.method}, d = {d:+g} N")
         ax.grid(alpha=0.3)
         fig.tight_layout()
-        fig.savefig(od / "phase.png", dpi=120)
-        plt.close(fig)
+        save_figure(fig, od / "phase.png", dpi=120)
     print_json(out)
     return 0
 
@@ -442,22 +437,30 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_cmd_simulate)
 
 
+def _plant_from_args(args: argparse.Namespace) -> tuple:
+    """``(cfg, chains, load, disturbance)`` from ``--config`` and ``--disturbance``.
+
+    The disturbance is ``--disturbance`` when given, else the config's ``[plant] disturbance``.
+    """
+    cfg = _load_config(args)
+    d = cfg.plant.disturbance if args.disturbance is None else _float_arg(
+        args.disturbance, "--disturbance")
+    return cfg, cfg.chains(), cfg.load(), d
+
+
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from dma_opt.errors import require
+    from dma_opt.io import write_frame_atomic
     from dma_opt.sim import run_closed_loop, simulate
 
-    cfg = _load_config(args)
-    chains = cfg.chains()
-    load = cfg.load()
+    cfg, chains, load, d = _plant_from_args(args)
     n = len(chains)
     x0 = _float_arg(args.x0, "--x0")
     v0 = _float_arg(args.v0, "--v0")
     tf = _float_arg(args.t_final, "--t-final")
     dt = _float_arg(args.sample_dt, "--sample-dt")
-    d = cfg.plant.disturbance if args.disturbance is None else _float_arg(
-        args.disturbance, "--disturbance")
     cp = cfg.plant.control_period if args.control_period is None else _float_arg(
         args.control_period, "--control-period")
     pattern = None if args.pattern is None else _sim_patterns(args.pattern, n, "--pattern")
@@ -480,14 +483,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     if traj.steps:
         frames["steps"] = traj.steps_frame()
     written = []
+    if args.format == "parquet":
+        require("pyarrow", "parquet", "writing Parquet files")
     for name, df in frames.items():
-        if args.format == "parquet":
-            require("pyarrow", "parquet", "writing Parquet files")
-            path = od / f"{name}.parquet"
-            df.to_parquet(path, index=False)
-        else:
-            path = od / f"{name}.csv"
-            df.to_csv(path, index=False)
+        path = write_frame_atomic(df, od / f"{name}.{args.format}", fmt=args.format)
         written.append(str(path))
     if not args.no_plots:
         from dma_opt.plots import save_figure
@@ -557,13 +556,9 @@ def _cmd_mpc_step(args: argparse.Namespace) -> int:
     from dma_opt.control.mpc.problem import MPCProblem
     from dma_opt.model.prediction import PredictionModel
 
-    cfg = _load_config(args)
-    chains = cfg.chains()
-    load = cfg.load()
+    cfg, chains, load, d = _plant_from_args(args)
     x = _float_arg(args.position, "--position")
     v = _float_arg(args.velocity, "--velocity")
-    d = cfg.plant.disturbance if args.disturbance is None else _float_arg(
-        args.disturbance, "--disturbance")
     model = PredictionModel(chains, load, cfg.plant.control_period, d)
     prev = _mpc_previous(args.previous, chains)
     if args.held < 0:
@@ -628,10 +623,13 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
+    import logging
     from pathlib import Path
 
     from dma_opt.studies.mpc_study import demo
 
+    # progress lines (one per run, several seconds apart) on stderr; stdout stays the result
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
     files = demo(Path(args.out))
     print((Path(args.out) / "summary.md").read_text())
     print_json({"files": [str(f) for f in files]})

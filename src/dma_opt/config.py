@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -47,6 +46,7 @@ from typing import Any
 
 from dma_opt.control.mpc.problem import MPCSettings
 from dma_opt.errors import ConfigError, DmaOptError
+from dma_opt.io import write_text_atomic  # noqa: F401 - re-exported, moved to dma_opt.io
 from dma_opt.model.chain import Chain
 from dma_opt.model.loads import AntagonisticLoad, Load, ReturnSpringLoad
 from dma_opt.model.prediction import PredictionModel
@@ -358,20 +358,3 @@ def load_config(path: str | os.PathLike[str] | None) -> Config:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: not valid TOML: {exc}") from None
     return config_from_dict(data, str(p))
-
-
-def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
-    """Write ``text`` to ``path`` atomically (temporary file in the same folder, then rename)."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", dir=p.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return p

@@ -187,7 +187,10 @@ class Trajectory:
             if out is None:
                 out = np.zeros((len(self.t), *val.shape[1:]), dtype=val.dtype)
             out[rows] = val
-        assert out is not None
+        if out is None:  # only with no rows at all; a Trajectory always has its initial sample
+            raise RuntimeError(
+                f"Trajectory._per_pattern({fn_name!r}): the trajectory has no samples "
+                f"(len(t) = {len(self.t)}); every Trajectory must hold at least its initial state")
         return out
 
     def chain_force(self, chain: int = 0) -> np.ndarray:

@@ -8,6 +8,7 @@ its files under ``results/`` and returns their paths.  Run one with
 from __future__ import annotations
 
 import importlib
+import logging
 import sys
 import time
 from pathlib import Path
@@ -29,6 +30,7 @@ def results_dir() -> Path:
 def main(argv: list[str] | None = None) -> int:
     """Run all studies, or those named on the command line."""
     names = list(argv if argv is not None else sys.argv[1:]) or list(STUDIES)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")  # progress on stderr
     root = results_dir()
     for name in names:
         if name not in STUDIES:

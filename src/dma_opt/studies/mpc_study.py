@@ -25,6 +25,7 @@ MPC vs baseline), ``solve_times.png``.  Run: ``python -m dma_opt.studies.make_re
 from __future__ import annotations
 
 import json
+import logging
 import math
 import time
 from dataclasses import dataclass
@@ -36,9 +37,12 @@ import numpy as np
 from dma_opt.control.metrics import trajectory_metrics
 from dma_opt.control.mpc.controller import HybridMPC
 from dma_opt.control.mpc.problem import MPCSettings
+from dma_opt.io import write_frame_atomic, write_json_atomic, write_text_atomic
 from dma_opt.model import default_chain
 from dma_opt.model.chain import Chain
 from dma_opt.model.loads import AntagonisticLoad, Load, ReturnSpringLoad
+
+logger = logging.getLogger(__name__)
 
 T_FINAL = 3.0
 WINDOW = 0.75
@@ -162,25 +166,16 @@ def write_run(out_dir: Path, traj, ctl: HybridMPC, reference: float, title: str,
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     files = []
-    p = out_dir / "trajectory.csv"
-    traj.to_frame().to_csv(p, index=False)
-    files.append(p)
-    p = out_dir / "solve_records.csv"
-    records_frame(ctl.records).to_csv(p, index=False)
-    files.append(p)
+    files.append(write_frame_atomic(traj.to_frame(), out_dir / "trajectory.csv"))
+    files.append(write_frame_atomic(records_frame(ctl.records), out_dir / "solve_records.csv"))
     m = trajectory_metrics(traj, reference, window=min(WINDOW, 0.25 * float(traj.t[-1]) or 0.01))
     summary = {"metrics": m.to_dict(), "solver": solve_stats(ctl.records),
                "settings": {k: getattr(ctl.settings, k) for k in ctl.settings.__dataclass_fields__}}
-    p = out_dir / "metrics.json"
-    p.write_text(json.dumps(summary, indent=2, default=str))
-    files.append(p)
+    files.append(write_json_atomic(summary, out_dir / "metrics.json", default=str))
     if plots:
-        import matplotlib
+        from dma_opt.plots import _plt, save_figure
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        fig, axs = plt.subplots(1, 3, figsize=(14, 4))
+        fig, axs = _plt().subplots(1, 3, figsize=(14, 4))
         _phase(axs[0], traj, reference, "MPC", "C0")
         axs[0].set_title("phase portrait", fontsize=10)
         axs[1].plot(traj.t, traj.x * 1e3, lw=0.8)
@@ -200,10 +195,7 @@ def write_run(out_dir: Path, traj, ctl: HybridMPC, reference: float, title: str,
         axs[2].grid(alpha=0.3)
         fig.suptitle(title, fontsize=10)
         fig.tight_layout()
-        p = out_dir / "closed_loop.png"
-        fig.savefig(p, dpi=120)
-        plt.close(fig)
-        files.append(p)
+        files.append(save_figure(fig, out_dir / "closed_loop.png", dpi=120))
     return files
 
 
@@ -244,20 +236,18 @@ def demo(out_dir: Path, t_final: float = T_FINAL) -> list[Path]:
         lines.append(f"| {sc.name} | baseline ({sc.baselines[0]}) | {mb.position_radius * 1e3:.3f} | "
                      f"{mb.offset * 1e3:+.3f} | {mb.settling_time:.2f} | "
                      f"{mb.toggles_per_second:.1f} | {mb.pullouts} | - |")
-        print(f"demo: {sc.name} done in {time.perf_counter() - t0:.1f} s", flush=True)
-    p = out_dir / "summary.md"
-    p.write_text("\n".join(lines) + "\n")
-    files.append(p)
+        logger.info("demo: %s done in %.1f s", sc.name, time.perf_counter() - t0)
+    files.append(write_text_atomic(out_dir / "summary.md", "\n".join(lines) + "\n"))
     return files
 
 
 def main(out_dir: Path) -> list[Path]:
     """Every scenario, MPC and baseline rows, figures and the solve records."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import pandas as pd
+
+    from dma_opt.plots import _plt, save_figure
+
+    plt = _plt()
 
     from dma_opt.studies.paper_baseline import SCENARIOS as BASE
     from dma_opt.studies.paper_baseline import run_scenario as run_base
@@ -289,16 +279,11 @@ def main(out_dir: Path) -> list[Path]:
                          "controller": f"baseline {bname}", "disturbance_N": sc.disturbance,
                          **mb.to_dict()})
             runs[sc.name][bname] = bt
-        print(f"mpc_study: {sc.name}: MPC radius {m.position_radius * 1e3:.3f} mm, "
-              f"solve median {s['solve_ms_median']:.1f} ms", flush=True)
+        logger.info("mpc_study: %s: MPC radius %.3f mm, solve median %.1f ms", sc.name,
+                    m.position_radius * 1e3, s["solve_ms_median"])
     files = []
-    df = pd.DataFrame(rows)
-    p = out_dir / "comparison.csv"
-    df.to_csv(p, index=False)
-    files.append(p)
-    p = out_dir / "solve_records.csv"
-    pd.DataFrame(recs).to_csv(p, index=False)
-    files.append(p)
+    files.append(write_frame_atomic(pd.DataFrame(rows), out_dir / "comparison.csv"))
+    files.append(write_frame_atomic(pd.DataFrame(recs), out_dir / "solve_records.csv"))
     cols = ["scenario", "controller", "position_radius", "offset", "limit_cycle_amplitude",
             "settling_time", "toggles_per_second", "coil_on_time", "switch_work", "pullouts"]
     extra = ["solve ms median / p95 / max", "largest gap", "fallbacks", "statuses"]
@@ -328,9 +313,7 @@ def main(out_dir: Path) -> list[Path]:
         else:
             vals += ["-"] * len(extra)
         md.append("| " + " | ".join(vals) + " |")
-    p = out_dir / "comparison.md"
-    p.write_text("\n".join(md) + "\n")
-    files.append(p)
+    files.append(write_text_atomic(out_dir / "comparison.md", "\n".join(md) + "\n"))
     for fig_name, names in (("fig10", ["return"]), ("fig12", ["return_dist"]),
                             ("fig15", ["antag", "antag_dist"])):
         fig, axs = plt.subplots(1, len(names), figsize=(6 * len(names), 4.5), squeeze=False)
@@ -341,10 +324,7 @@ def main(out_dir: Path) -> list[Path]:
             ax.set_title(f"{name}: disturbance {sc.disturbance:+.1f} N", fontsize=10)
             ax.legend(fontsize=7)
         fig.tight_layout()
-        p = out_dir / f"{fig_name}_mpc.png"
-        fig.savefig(p, dpi=130)
-        plt.close(fig)
-        files.append(p)
+        files.append(save_figure(fig, out_dir / f"{fig_name}_mpc.png", dpi=130))
     fig, ax = plt.subplots(figsize=(6, 4))
     rec_df = pd.DataFrame(recs)
     for name, g in rec_df.groupby("scenario", sort=False):
@@ -355,8 +335,5 @@ def main(out_dir: Path) -> list[Path]:
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    p = out_dir / "solve_times.png"
-    fig.savefig(p, dpi=130)
-    plt.close(fig)
-    files.append(p)
+    files.append(save_figure(fig, out_dir / "solve_times.png", dpi=130))
     return files

@@ -20,7 +20,6 @@ Run: ``python -m dma_opt.studies.make_results paper_baseline``.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -163,10 +162,10 @@ def _title(sc: Scenario) -> str:
 
 def main(out_dir: Path) -> list[Path]:
     """Run every scenario, write figures and tables; returns the files written."""
-    import matplotlib
+    from dma_opt.io import write_frame_atomic, write_json_atomic
+    from dma_opt.plots import _plt, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _plt()
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -193,11 +192,8 @@ def main(out_dir: Path) -> list[Path]:
             _phase_plot(ax, traj, ctl, sc, m)
             ax.set_title(_title(sc), fontsize=10)
             ax.legend(fontsize=7, loc="best")
-            p = out_dir / f"{sc.figure}_{sc.name}.png"
             fig.tight_layout()
-            fig.savefig(p, dpi=130)
-            plt.close(fig)
-            files.append(p)
+            files.append(save_figure(fig, out_dir / f"{sc.figure}_{sc.name}.png", dpi=130))
     # Figure 9: the observer's estimate against the true state (Method II, return spring)
     sc = SCENARIOS[1]
     traj, ctl, m = runs[sc.name]
@@ -217,10 +213,7 @@ def main(out_dir: Path) -> list[Path]:
     axes[1].grid(alpha=0.3)
     axes[1].legend(fontsize=8)
     fig.tight_layout()
-    p = out_dir / "fig09_observer.png"
-    fig.savefig(p, dpi=130)
-    plt.close(fig)
-    files.append(p)
+    files.append(save_figure(fig, out_dir / "fig09_observer.png", dpi=130))
     # the paper's own two-unit setup, all six panels in one figure
     p2 = [sc for sc in SCENARIOS if sc.n_units == 2]
     fig, axes = plt.subplots(2, 3, figsize=(15, 8))
@@ -231,10 +224,7 @@ def main(out_dir: Path) -> list[Path]:
                      fontsize=9)
         ax.legend(fontsize=6)
     fig.tight_layout()
-    p = out_dir / "fig_two_units.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    files.append(p)
+    files.append(save_figure(fig, out_dir / "fig_two_units.png", dpi=110))
     # paper rule against the tuned baseline (Method II, return spring and antagonistic)
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
     for ax, base in zip(axes, ("return_II", "antag_II"), strict=True):
@@ -252,21 +242,15 @@ def main(out_dir: Path) -> list[Path]:
     axes[0].set_title("Method II, return spring: paper rule vs tuned", fontsize=10)
     axes[1].set_title("Method II, antagonistic pair: paper rule vs tuned", fontsize=10)
     fig.tight_layout()
-    p = out_dir / "fig_tuned.png"
-    fig.savefig(p, dpi=130)
-    plt.close(fig)
-    files.append(p)
+    files.append(save_figure(fig, out_dir / "fig_tuned.png", dpi=130))
     # tables
     import pandas as pd
 
-    df = pd.DataFrame(rows)
-    p = out_dir / "metrics.csv"
-    df.to_csv(p, index=False, float_format="%.6g")
-    files.append(p)
-    p = out_dir / "metrics.json"
-    p.write_text(json.dumps([{k: (None if isinstance(v, float) and not math.isfinite(v) else v)
-                              for k, v in r.items()} for r in rows], indent=1))
-    files.append(p)
+    files.append(write_frame_atomic(pd.DataFrame(rows), out_dir / "metrics.csv",
+                                    float_format="%.6g"))
+    files.append(write_json_atomic(
+        [{k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in r.items()}
+         for r in rows], out_dir / "metrics.json", indent=1))
     # design: gains, poles, ranks
     ret = runs["return_II"][1].design
     ant = runs["antag_II"][1].design
@@ -289,9 +273,7 @@ def main(out_dir: Path) -> list[Path]:
                          "grid_m": [float(table.grid[0]), float(table.grid[-1])],
                          "interpolation_error_bound_N": table.interpolation_error_bound()},
     }
-    p = out_dir / "design.json"
-    p.write_text(json.dumps(design, indent=1))
-    files.append(p)
+    files.append(write_json_atomic(design, out_dir / "design.json", indent=1))
     return files
 
 

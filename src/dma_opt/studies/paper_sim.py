@@ -47,6 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dma_opt.io import write_text_atomic
 from dma_opt.model import Chain, UnitParams
 from dma_opt.model.loads import ReturnSpringLoad
 from dma_opt.plots import save_figure
@@ -207,11 +208,10 @@ def main(out_dir: Path) -> list[Path]:
         plt_data[name] = (tc, ec)
         for n, (t, e, x) in enumerate(zip(tc, ec, xc, strict=True)):
             rows.append((name, n, t, e, x))
-    csv = out_dir / "energy_per_cycle.csv"
-    with open(csv, "w") as fh:
-        fh.write("law,cycle,t_s,energy_J,x_turn_m\n")
-        fh.writelines(f"{r[0]},{r[1]},{r[2]:.6f},{r[3]:.10e},{r[4]:.9f}\n" for r in rows)
-    files.append(csv)
+    files.append(write_text_atomic(
+        out_dir / "energy_per_cycle.csv",
+        "law,cycle,t_s,energy_J,x_turn_m\n"
+        + "".join(f"{r[0]},{r[1]},{r[2]:.6f},{r[3]:.10e},{r[4]:.9f}\n" for r in rows)))
     r_pred = predicted_ratio()
     e_id = plt_data["ideal_damping"][1]
     e_re = plt_data["realistic_damping"][1]
@@ -304,9 +304,8 @@ def main(out_dir: Path) -> list[Path]:
         "ultimate_length": float(CHAIN.ultimate_length(MID)),
         "final_pattern": [int(v) for v in po.effective_counts(0)[-1]],
     }
-    js = out_dir / "summary.json"
-    js.write_text(json.dumps(summary, indent=2, default=float))
-    files.append(js)
+    files.append(write_text_atomic(out_dir / "summary.json",
+                                   json.dumps(summary, indent=2, default=float)))
     return files
 
 

@@ -1,0 +1,80 @@
+"""Atomic writers of ``dma_opt.io``: content round-trips, and a failure part-way through leaves the
+destination as it was (absent, or the previous content) with no temporary file left behind."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from dma_opt.errors import ParameterError
+from dma_opt.io import write_bytes_atomic, write_frame_atomic, write_json_atomic, write_text_atomic
+
+
+def _frame() -> pd.DataFrame:
+    return pd.DataFrame({"t": [0.0, 0.5, 1.0], "x": [0.095, 0.0925, 0.09]})
+
+
+def _partial_then_fail(self: pd.DataFrame, path: str | Path, **kwargs: object) -> None:
+    """Stand-in for ``DataFrame.to_csv`` that writes half a table, then dies (a crash mid-write)."""
+    Path(path).write_text("t,x\n0.0,0.0")
+    raise KeyboardInterrupt
+
+
+def test_text_bytes_json_and_frame_round_trip(tmp_path: Path) -> None:
+    assert write_text_atomic(tmp_path / "a" / "t.md", "héllo\n").read_text("utf-8") == "héllo\n"
+    assert write_bytes_atomic(tmp_path / "b.bin", b"\x00\x01").read_bytes() == b"\x00\x01"
+    p = write_json_atomic({"x": [1, 2.5]}, tmp_path / "c.json", indent=None)
+    assert p.read_text() == '{"x": [1, 2.5]}\n'
+    p = write_frame_atomic(_frame(), tmp_path / "d.csv", float_format="%.3g")
+    assert p.read_text().splitlines() == ["t,x", "0,0.095", "0.5,0.0925", "1,0.09"]
+    assert sorted(f.name for f in tmp_path.rglob("*")) == ["a", "b.bin", "c.json", "d.csv", "t.md"]
+
+
+def test_frame_failing_midway_leaves_no_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(pd.DataFrame, "to_csv", _partial_then_fail)
+    with pytest.raises(KeyboardInterrupt):
+        write_frame_atomic(_frame(), tmp_path / "steps.csv")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_frame_failing_midway_keeps_the_previous_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    dest = write_frame_atomic(_frame(), tmp_path / "steps.csv")
+    before = dest.read_text()
+    monkeypatch.setattr(pd.DataFrame, "to_csv", _partial_then_fail)
+    with pytest.raises(KeyboardInterrupt):
+        write_frame_atomic(_frame().iloc[:1], dest)
+    assert dest.read_text() == before
+    assert [f.name for f in tmp_path.iterdir()] == ["steps.csv"]
+
+
+def test_unserialisable_json_leaves_the_previous_file(tmp_path: Path) -> None:
+    dest = write_json_atomic({"ok": 1}, tmp_path / "m.json")
+    with pytest.raises(TypeError):
+        write_json_atomic({"bad": object()}, dest)
+    assert json.loads(dest.read_text()) == {"ok": 1}
+    assert [f.name for f in tmp_path.iterdir()] == ["m.json"]
+
+
+def test_parquet_round_trip(tmp_path: Path) -> None:
+    pytest.importorskip("pyarrow")
+    p = write_frame_atomic(_frame(), tmp_path / "d.parquet", fmt="parquet")
+    pd.testing.assert_frame_equal(pd.read_parquet(p), _frame())
+
+
+def test_bad_format_names_the_argument(tmp_path: Path) -> None:
+    with pytest.raises(ParameterError, match="fmt must be 'csv' or 'parquet', got 'xlsx'"):
+        write_frame_atomic(_frame(), tmp_path / "d.xlsx", fmt="xlsx")  # type: ignore[arg-type]
+    with pytest.raises(ParameterError, match="float_format applies to csv only"):
+        write_frame_atomic(_frame(), tmp_path / "d.parquet", fmt="parquet", float_format="%.3g")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_config_still_exports_write_text_atomic() -> None:
+    from dma_opt import config
+
+    assert config.write_text_atomic is write_text_atomic
