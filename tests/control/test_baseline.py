@@ -11,21 +11,10 @@ import pytest
 from dma_opt.control.baseline import BaselineController, BaselineSettings, design_baseline
 from dma_opt.control.feedback import continuous_to_discrete_poles
 from dma_opt.control.metrics import trajectory_metrics
-from dma_opt.control.quantize import LookupTable
 from dma_opt.model import default_chain
 from dma_opt.model.loads import AntagonisticLoad, ReturnSpringLoad
 from dma_opt.sim.closed_loop import run_closed_loop
 from dma_opt.sim.protocol import Controller, Measurement
-
-
-@pytest.fixture(scope="module")
-def chain():
-    return default_chain()
-
-
-@pytest.fixture(scope="module")
-def table(chain):
-    return LookupTable.build(chain)
 
 
 def _sorted_poles(p):

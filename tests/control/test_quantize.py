@@ -22,16 +22,6 @@ from dma_opt.model.patterns import toggle_count
 
 
 @pytest.fixture(scope="module")
-def chain():
-    return default_chain()
-
-
-@pytest.fixture(scope="module")
-def table(chain):
-    return LookupTable.build(chain)
-
-
-@pytest.fixture(scope="module")
 def q2(chain, table):
     return TableQuantizer(chain, table)
 

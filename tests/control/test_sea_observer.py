@@ -27,13 +27,7 @@ from dma_opt.control.sea import (
     stiffness_controllability,
     taut_stiffness,
 )
-from dma_opt.model import default_chain
 from dma_opt.model.loads import AntagonisticLoad, ReturnSpringLoad
-
-
-@pytest.fixture(scope="module")
-def chain():
-    return default_chain()
 
 
 def test_taut_stiffness_is_Nk_over_P(chain):

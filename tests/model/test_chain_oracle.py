@@ -18,6 +18,7 @@ import os
 import dma_opt_tests_model_oracles as O
 import numpy as np
 import pytest
+from dma_opt_tests_model_helpers import make_chain
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -34,21 +35,6 @@ SETTINGS = settings(
     deadline=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
 )
-
-
-def make_chain(raws: list[O.RawUnit]) -> Chain:
-    units = [
-        UnitParams(
-            n_motor_units=r.n,
-            stiffness=r.k,
-            rest_active=r.l_a,
-            rest_inactive=r.l_o,
-            holding_force=r.f_hold,
-            failed=r.failed,
-        )
-        for r in raws
-    ]
-    return Chain(units)
 
 
 @st.composite

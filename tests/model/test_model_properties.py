@@ -17,6 +17,7 @@ import os
 import dma_opt_tests_model_oracles as O
 import numpy as np
 import pytest
+from dma_opt_tests_model_helpers import make_chain
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -30,22 +31,6 @@ SETTINGS = settings(
     deadline=None,
     suppress_health_check=[HealthCheck.too_slow],
 )
-
-
-def make_chain(raws):
-    return Chain(
-        [
-            UnitParams(
-                n_motor_units=r.n,
-                stiffness=r.k,
-                rest_active=r.l_a,
-                rest_inactive=r.l_o,
-                holding_force=r.f_hold,
-                failed=r.failed,
-            )
-            for r in raws
-        ]
-    )
 
 
 @st.composite
