@@ -7,6 +7,8 @@ and finds feasible, and a reported lower bound not above the true optimum.
 
 from __future__ import annotations
 
+import zlib
+
 import numpy as np
 import pytest
 from _oracle import enumerate_problem
@@ -80,17 +82,36 @@ DEFAULT = PredictionModel(default_chain(), ReturnSpringLoad(), 0.01)
      (10, 3, 2.969669)],
 )
 def test_known_optima_default_actuator(T: int, dwell: int, expected: float) -> None:
-    st = MPCSettings(horizon=T, min_dwell=dwell)
+    # a proven gap of 1e-9 so the six decimals of the notes are the test's tolerance
+    st = MPCSettings(horizon=T, min_dwell=dwell, mip_gap=1e-9)
     pr = MPCProblem(DEFAULT, st, 0.095, 0.0, (np.zeros(4, dtype=int),))
     # (T = 10 without dwell, 2.936849, takes about 10^5 nodes: checked by benchmarks/bench_mpc.py)
     res = SearchSolver(DEFAULT, st, grid=(9, 11, 5)).solve(pr)
     assert res.status == "optimal"
     assert res.gap <= st.mip_gap
-    # the notes give six decimals; the proven gap is 1e-4 relative
-    assert res.objective == pytest.approx(expected, abs=5e-7 + 1e-4 * expected)
+    assert res.objective == pytest.approx(expected, abs=5e-7)
     assert res.bound <= res.objective
     ev = evaluate_plan(pr, [tuple(p) for p in res.plan])
     assert ev.feasible and ev.objective == pytest.approx(res.objective, rel=1e-12)
+
+
+def test_dwell_optimum_confirmed_by_highs() -> None:
+    """The dwell-3 optimum on the default actuator, search against HiGHS (hull MIP), both proven.
+
+    The notes' T = 10 value (2.969669, from the search itself) takes HiGHS about 20 s, too slow
+    for the suite; the same instance at T = 5 checks the dwell handling of the two methods against
+    each other (an independent formulation of the same constraints).
+    """
+    st = MPCSettings(horizon=5, min_dwell=3, mip_gap=1e-9)
+    pr = MPCProblem(DEFAULT, st, 0.095, 0.0, (np.zeros(4, dtype=int),))
+    res = SearchSolver(DEFAULT, st, grid=(9, 11, 5)).solve(pr)
+    mip = make_solver("highs-hull", DEFAULT, st).solve(pr)
+    assert res.status == "optimal" and mip.status == "optimal", (res.status, mip.status)
+    assert res.objective == pytest.approx(mip.objective, abs=5e-7)
+    # the dwell binds: the optimum is above the unconstrained T = 5 one (2.507363, notes)
+    assert res.objective > 2.507363 + 1e-3
+    ev = evaluate_plan(pr, [tuple(p) for p in mip.plan])
+    assert ev.feasible and ev.objective == pytest.approx(mip.objective, rel=1e-9)
 
 
 def test_default_actuator_two_steps_against_enumeration() -> None:
@@ -107,7 +128,7 @@ def test_default_actuator_two_steps_against_enumeration() -> None:
 @pytest.mark.parametrize("pullout", [True, False])
 @pytest.mark.parametrize("dwell", [1, 3])
 def test_two_units_horizon3(cost: str, pullout: bool, dwell: int) -> None:
-    rng = np.random.default_rng(hash((cost, pullout, dwell)) % 2**32)
+    rng = np.random.default_rng(zlib.crc32(f"{cost}-{pullout}-{dwell}".encode()))
     model = two_units()
     st = small_settings(horizon=3, cost=cost, pullout=pullout, min_dwell=dwell)
     solver = SearchSolver(model, st, grid=GRID)
