@@ -348,12 +348,17 @@ class LookupTable:
         p = Path(path)
         if p.suffix != ".npz":
             p = p.with_suffix(".npz")
+        import io
+
+        from dma_opt.io import write_bytes_atomic
+
         meta = json.dumps({"format": TABLE_FORMAT, "config": self.config})
+        buf = io.BytesIO()  # whole file in memory, then an atomic write: never a partial table
         np.savez_compressed(
-            p, patterns=self.patterns, grid=self.grid, forces=self.forces,
+            buf, patterns=self.patterns, grid=self.grid, forces=self.forces,
             ultimate_length=self.ultimate_length, meta=np.array(meta),
         )
-        return p
+        return write_bytes_atomic(p, buf.getvalue())
 
     @classmethod
     def load(cls, path: str | Path, chain: Chain) -> LookupTable:
