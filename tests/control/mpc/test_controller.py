@@ -148,7 +148,7 @@ def test_deadline_mode_falls_back_and_records_it() -> None:
     wn, zeta, dt = 2 * np.pi * 5.0, 0.8, 0.01
     prev = np.zeros(4, dtype=int)
     for r in ctl.records:
-        assert r["status"] == "time_limit" and r["fallback"].startswith("quantizer")
+        assert r["status"] == "node_limit" and r["fallback"].startswith("quantizer (node_limit")
         assert r["objective"] == np.inf
         x, v, d, ref = r["x_pred"], r["v_pred"], r["d_hat"], r["reference"]
         want = load.mass * (-(wn**2) * (x - ref) - 2 * zeta * wn * v)

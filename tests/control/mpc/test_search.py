@@ -222,7 +222,8 @@ def test_node_limit_returns_best_plan_with_honest_gap() -> None:
     # one dive takes T = 6 expansions: the limit stops right after the first incumbent
     res = SearchSolver(DEFAULT, st, node_limit=10).solve(pr)
     assert full.nodes > 10
-    assert res.status == "time_limit" and res.nodes <= 10
+    assert res.status == "node_limit" and res.nodes <= 10
+    assert "node limit" in res.message
     assert res.plan.shape[0] == 6
     ev = evaluate_plan(pr, [tuple(p) for p in res.plan])
     assert ev.feasible and ev.objective == pytest.approx(res.objective, rel=1e-12)

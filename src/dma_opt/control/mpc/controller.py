@@ -23,7 +23,8 @@ pattern``).  At each instant ``t_k``:
    previous command and how long it has been held (the minimum dwell), warm-started from the
    previous plan shifted by one step (its last pattern repeated).
 4. **Deadline mode** (``settings.time_limit``): the solver returns the best plan found with its
-   gap.  When it has no plan at all (time out, or the problem is infeasible, e.g. a disturbance
+   gap.  When it has no plan at all (``time_limit`` or ``node_limit`` before a first incumbent,
+   or the problem is infeasible, e.g. a disturbance
    pushed the state out of the bounds), the controller falls back to the Method II quantizer of a
    PD force law (``fallback="quantizer"``) or holds the all-off pattern (``"hold"``), and records
    it.

@@ -32,7 +32,7 @@ from dma_opt.errors import InfeasibleError, ParameterError, PatternError
 from dma_opt.model.pattern_sets import chain_patterns
 from dma_opt.model.prediction import PredictionModel
 
-Status = Literal["optimal", "time_limit", "infeasible", "error"]
+Status = Literal["optimal", "time_limit", "node_limit", "infeasible", "error"]
 
 
 @dataclass(frozen=True)
@@ -273,8 +273,11 @@ class MPCResult:
         Best proven lower bound on the optimum.
     gap : float
         ``(objective - bound) / max(|objective|, 1e-9)``.
-    status : {"optimal", "time_limit", "infeasible", "error"}
-        Outcome.
+    status : {"optimal", "time_limit", "node_limit", "infeasible", "error"}
+        Outcome: ``optimal`` (gap <= ``mip_gap``); ``time_limit`` / ``node_limit`` (the solve was
+        stopped by the wall-clock or node limit: the best plan found and its gap, or an empty
+        plan with ``objective = inf`` if none was found); ``infeasible`` (proven, ``message``
+        names the constraints); ``error`` (the solver failed).
     solve_time_s : float
         Wall-clock time of the solve.
     nodes : int

@@ -28,7 +28,8 @@ state ``(x_t, v_t)``.  Expanding it evaluates every child pattern at once (compi
 
 The result's ``bound`` is ``min(incumbent, every pruned lb, every unexplored lb)``, a proven lower
 bound on the optimum, and ``gap = (objective - bound) / max(|objective|, 1e-9)``.  With a time
-limit the search stops and reports ``time_limit`` with the best plan found and its gap; a
+limit (node limit) the search stops and reports ``time_limit`` (``node_limit``) with the best
+plan found and its gap; a
 completed search without any feasible plan reports ``infeasible`` with the constraints that cut
 every branch.
 """
@@ -121,7 +122,7 @@ class SearchSolver:
     dominance : bool
         Remove children dominated at the current length (exact; only without a dwell constraint).
     node_limit : int or None
-        Stop after this many node expansions (reported as ``time_limit``).
+        Stop after this many node expansions (reported as ``node_limit``).
 
     Notes
     -----
@@ -409,8 +410,9 @@ class SearchSolver:
         Returns
         -------
         MPCResult
-            ``optimal`` (gap <= mip_gap), ``time_limit`` (best plan and its gap, or an empty plan
-            if none was found) or ``infeasible`` (message: the constraints that cut every branch).
+            ``optimal`` (gap <= mip_gap), ``time_limit`` or ``node_limit`` (stopped by the
+            settings' time limit or the solver's node limit: best plan and its gap, or an empty
+            plan if none was found) or ``infeasible`` (message: the constraints that cut every branch).
         """
         from . import _kernels as K
 
@@ -460,7 +462,7 @@ class SearchSolver:
             )
             bound = float(min(bound, val))
             gap = (val - bound) / max(abs(val), 1e-9)
-            st = "optimal" if status == K.STATUS_DONE else "time_limit"
+            st = {K.STATUS_DONE: "optimal", K.STATUS_TIME: "time_limit"}.get(status, "node_limit")
             msg = "" if st == "optimal" else (
                 f"stopped after {nodes} nodes ({'time' if status == K.STATUS_TIME else 'node'} "
                 f"limit) with gap {gap:.3g}"
@@ -475,9 +477,11 @@ class SearchSolver:
             return MPCResult(plan=empty, states=states0, objective=np.inf, bound=np.inf,
                              gap=np.inf, status="infeasible", solve_time_s=elapsed,
                              nodes=int(nodes), message=msg, solver=self.name)
+        which = "time" if status == K.STATUS_TIME else "node"
         return MPCResult(plan=empty, states=states0, objective=np.inf, bound=float(bound),
-                         gap=np.inf, status="time_limit", solve_time_s=elapsed, nodes=int(nodes),
-                         message=f"no feasible plan found within the limit ({nodes} nodes)",
+                         gap=np.inf, status=f"{which}_limit", solve_time_s=elapsed,
+                         nodes=int(nodes),
+                         message=f"no feasible plan found within the {which} limit ({nodes} nodes)",
                          solver=self.name)
 
     def _infeasible_message(self, problem: MPCProblem, rej: np.ndarray, deepest: int,
