@@ -295,9 +295,12 @@ def _count_key(pattern: ArrayLike, n_units: int) -> tuple[int, ...] | None:
         if pattern.ndim != 1 or pattern.dtype.kind not in "iu" or pattern.shape[0] != n_units:
             return None
         return tuple(pattern.tolist())
-    if isinstance(pattern, (list, tuple)) and len(pattern) == n_units:
-        if all(type(v) is int for v in pattern):
-            return tuple(pattern)
+    if (
+        isinstance(pattern, (list, tuple))
+        and len(pattern) == n_units
+        and all(type(v) is int for v in pattern)
+    ):
+        return tuple(pattern)
     return None
 
 
