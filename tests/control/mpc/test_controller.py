@@ -131,21 +131,24 @@ def test_tracking_a_step_reference() -> None:
     assert ctl.records[0]["reference"] == 0.090 and ctl.records[-1]["reference"] == 0.093
 
 
-def test_deadline_mode_falls_back_and_records_it() -> None:
+@pytest.mark.parametrize("gains", [None, (2 * np.pi * 3.0, 1.0)])
+def test_deadline_mode_falls_back_and_records_it(gains) -> None:
     """A node limit of 1 stops every search before its first descent reaches a full plan, so
     every step falls back to the Method II quantizer of the PD force law (known answer: the
-    quantizer called directly on the recorded estimate)."""
+    quantizer called directly on the recorded estimate), with the default or given gains."""
     from dma_opt.control.quantize import TableQuantizer
 
     ch, load = default_chain(), ReturnSpringLoad()
     st = MPCSettings(horizon=10, min_dwell=3, time_limit=1.0)
+    kw = {} if gains is None else {"fallback_wn": gains[0], "fallback_zeta": gains[1]}
     ctl = HybridMPC(ch, load, st, delay_steps=2,
-                    solver_options={"grid": (5, 5, 3), "node_limit": 1})
+                    solver_options={"grid": (5, 5, 3), "node_limit": 1}, **kw)
     traj = run_closed_loop(ch, load, ctl, 0.095, 0.0, 0.2)
     assert len(traj.steps) == len(ctl.records) == 20
     assert all(r["fallback"] for r in ctl.records)
     quant = TableQuantizer(ch)
-    wn, zeta, dt = 2 * np.pi * 5.0, 0.8, 0.01
+    wn, zeta = (2 * np.pi * 5.0, 0.8) if gains is None else gains
+    dt = 0.01
     prev = np.zeros(4, dtype=int)
     for r in ctl.records:
         assert r["status"] == "node_limit" and r["fallback"].startswith("quantizer (node_limit")
@@ -161,12 +164,29 @@ def test_deadline_mode_falls_back_and_records_it() -> None:
         assert stp.commanded[0].tolist() == r["pattern"][0]
 
 
+def test_all_off_fallback_commands_every_motor_unit_off() -> None:
+    ch, load = default_chain(), ReturnSpringLoad()
+    st = MPCSettings(horizon=10, min_dwell=3)
+    ctl = HybridMPC(ch, load, st, fallback="all_off",
+                    solver_options={"grid": (5, 5, 3), "node_limit": 1})
+    # start from a non-zero command: all-off is not "hold the previous pattern"
+    p = ctl.step(Measurement(t=0.0, position=0.09, velocity=0.0,
+                             commanded=(np.array([6, 6, 0, 0]),)))
+    assert np.array_equal(p, np.zeros(4, dtype=int))
+    assert ctl.records[-1]["fallback"].startswith("all_off (node_limit")
+
+
 def test_bad_input() -> None:
     ch, load = default_chain(), ReturnSpringLoad()
     with pytest.raises(ParameterError, match="outside the position bounds"):
         HybridMPC(ch, load, SETTINGS, reference=0.2)
-    with pytest.raises(ParameterError, match="fallback"):
-        HybridMPC(ch, load, SETTINGS, fallback="panic")  # type: ignore[arg-type]
+    for bad in ("panic", "hold"):
+        with pytest.raises(ParameterError, match="fallback must be 'quantizer' or 'all_off'"):
+            HybridMPC(ch, load, SETTINGS, fallback=bad)  # type: ignore[arg-type]
+    with pytest.raises(ParameterError, match="fallback_wn"):
+        HybridMPC(ch, load, SETTINGS, fallback_wn=0.0)
+    with pytest.raises(ParameterError, match="fallback_zeta"):
+        HybridMPC(ch, load, SETTINGS, fallback_zeta=-0.1)
     with pytest.raises(ParameterError, match="delay_steps"):
         HybridMPC(ch, load, SETTINGS, delay_steps=-1)
     ctl = HybridMPC(ch, load, SETTINGS)

@@ -24,10 +24,12 @@ pattern``).  At each instant ``t_k``:
    previous plan shifted by one step (its last pattern repeated).
 4. **Deadline mode** (``settings.time_limit``): the solver returns the best plan found with its
    gap.  When it has no plan at all (``time_limit`` or ``node_limit`` before a first incumbent,
-   or the problem is infeasible, e.g. a disturbance
-   pushed the state out of the bounds), the controller falls back to the Method II quantizer of a
-   PD force law (``fallback="quantizer"``) or holds the all-off pattern (``"hold"``), and records
-   it.
+   or the problem is infeasible, e.g. a disturbance pushed the state out of the bounds), the
+   controller falls back to the Method II quantizer of a PD force law (``fallback="quantizer"``)
+   or commands the all-off pattern (``fallback="all_off"``), and records it.  Neither fallback
+   respects the minimum dwell or the controller's pull-out margin: the quantizer only avoids
+   pull-out of the *nominal* (not derated) chain at ``max(x, x + dt v)``, and all-off is a change
+   of pattern whatever the dwell counter says.
 5. Apply the first pattern, ordered to toggle the fewest solenoids from the previous one.
 
 Failed motor units: :meth:`HybridMPC.set_chains` rebuilds the model and the solver with what is
@@ -196,8 +198,15 @@ class HybridMPC:
         Discrete poles of the estimator.
     delay_steps : int
         Solenoid delay to compensate, in control steps (0: none).
-    fallback : {"quantizer", "hold"}
-        What to command when the solver has no plan.
+    fallback : {"quantizer", "all_off"}
+        What to command when the solver has no plan: the Method II quantizer of the PD force law
+        ``m (-wn^2 (x - r) - 2 zeta wn v)`` (``"quantizer"``), or every motor unit off
+        (``"all_off"``).  Neither respects the minimum dwell nor the pull-out margin (the
+        quantizer checks pull-out on the nominal chain only; see the module docstring).
+    fallback_wn : float
+        Natural frequency ``wn`` of the fallback PD force law in rad/s (default ``2 pi 5``).
+    fallback_zeta : float
+        Damping ratio ``zeta`` of the fallback PD force law (default 0.8).
     pullout_margin : float
         Fraction in [0, 1) by which the holding force is derated in the controller's model: the
         real plant's solenoids act late and the estimate is not exact, so a plan that only just
@@ -219,13 +228,25 @@ class HybridMPC:
         estimate_disturbance: bool = True,
         observer_poles: tuple[float, float, float] = (0.55, 0.5, 0.6),
         delay_steps: int = 0,
-        fallback: Literal["quantizer", "hold"] = "quantizer",
+        fallback: Literal["quantizer", "all_off"] = "quantizer",
         pullout_margin: float = 0.1,
+        fallback_wn: float = 2 * math.pi * 5.0,
+        fallback_zeta: float = 0.8,
     ) -> None:
         if not isinstance(settings, MPCSettings):
             raise ParameterError(f"settings must be MPCSettings but is {type(settings).__name__}")
-        if fallback not in ("quantizer", "hold"):
-            raise ParameterError(f"fallback must be 'quantizer' or 'hold' but is {fallback!r}")
+        if fallback not in ("quantizer", "all_off"):
+            raise ParameterError(
+                f"fallback must be 'quantizer' or 'all_off' but is {fallback!r}"
+            )
+        if not (math.isfinite(fallback_wn) and fallback_wn > 0):
+            raise ParameterError(f"fallback_wn must be a finite number > 0 (rad/s) but is "
+                                 f"{fallback_wn!r}")
+        if not (math.isfinite(fallback_zeta) and fallback_zeta >= 0):
+            raise ParameterError(f"fallback_zeta must be a finite number >= 0 but is "
+                                 f"{fallback_zeta!r}")
+        self.fallback_wn = float(fallback_wn)
+        self.fallback_zeta = float(fallback_zeta)
         if isinstance(delay_steps, bool) or int(delay_steps) != delay_steps or delay_steps < 0:
             raise ParameterError(f"delay_steps must be an integer >= 0 but is {delay_steps!r}")
         if not (0.0 <= pullout_margin < 1.0):
@@ -324,7 +345,7 @@ class HybridMPC:
 
     def _fallback_pattern(self, x: float, v: float, d: float, r: float) -> tuple[np.ndarray, ...]:
         chs = self.chains
-        if self.fallback == "hold":
+        if self.fallback == "all_off":
             return tuple(np.zeros(ch.n_units, dtype=np.int64) for ch in chs)
         from dma_opt.control import quantize as qz
 
@@ -335,8 +356,8 @@ class HybridMPC:
                 self._quantizer = qz.TableQuantizer(chs[0])
         # PD force law around the reference: the net force on the mass the actuator should add
         m = self.load.mass
-        wn = 2 * math.pi * 5.0
-        want = m * (-(wn**2) * (x - r) - 2 * 0.8 * wn * v)
+        wn, zeta = self.fallback_wn, self.fallback_zeta
+        want = m * (-(wn**2) * (x - r) - 2 * zeta * wn * v)
         spring = float(self.load.spring_force(x)) + d
         net = want - spring  # what sum_c sigma_c F_c must be
         x_next = x + self.control_period * v
