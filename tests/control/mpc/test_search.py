@@ -294,3 +294,7 @@ def test_make_solver_and_bad_input() -> None:
         MPCSettings(horizon=0)
     with pytest.raises(ValueError, match="contradictory"):
         MPCSettings(x_min=0.1, x_max=0.09)
+    for bad in (1.0, 0.0759, 0.1001):
+        with pytest.raises(ValueError, match=r"reference = .* \[x_min, x_max\] = \[0.076, 0.1\]"):
+            MPCSettings(reference=bad)
+    assert MPCSettings(reference=0.076).reference == 0.076  # the bounds themselves are allowed

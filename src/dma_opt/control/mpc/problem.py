@@ -50,7 +50,8 @@ class MPCSettings:
     cost : {"l1", "quadratic"}
         Absolute values (MILP) or squares (MIQP) on the state terms.
     reference : float
-        Position reference ``x_ref`` in m (a per-step reference may be given to the problem).
+        Position reference ``x_ref`` in m, within ``[x_min, x_max]`` (a per-step reference may
+        be given to the problem).
     x_min, x_max : float
         Position bounds for t = 1..T, in m.
     pullout : bool
@@ -97,6 +98,11 @@ class MPCSettings:
         if self.x_min >= self.x_max:
             raise ParameterError(
                 f"x_min = {self.x_min} must be below x_max = {self.x_max} (contradictory bounds)"
+            )
+        if not (self.x_min <= self.reference <= self.x_max):
+            raise ParameterError(
+                f"reference = {self.reference!r} m must lie within the position bounds "
+                f"[x_min, x_max] = [{self.x_min}, {self.x_max}] (an unreachable reference)"
             )
         if isinstance(self.min_dwell, bool) or int(self.min_dwell) != self.min_dwell or self.min_dwell < 1:
             raise ParameterError(f"min_dwell must be an integer >= 1 but is {self.min_dwell!r}")
