@@ -176,6 +176,22 @@ def test_all_off_fallback_commands_every_motor_unit_off() -> None:
     assert ctl.records[-1]["fallback"].startswith("all_off (node_limit")
 
 
+def test_solver_setup_is_done_at_construction() -> None:
+    """Nothing is built inside the first step: kernels warmed up, every needed cut table made."""
+    ch, load = default_chain(), ReturnSpringLoad()
+    ctl = HybridMPC(ch, load, SETTINGS, solver_options={"grid": (5, 5, 3)})
+    assert ctl.solver._warm and set(ctl.solver._cut_tables) == {(0.090, 0.090)}
+    ctl = HybridMPC(ch, load, SETTINGS, solver_options={"grid": (5, 5, 3)},
+                    reference=lambda t: 0.090, reference_levels=(0.090, 0.093))
+    assert set(ctl.solver._cut_tables) == {(0.090, 0.090), (0.093, 0.093), (0.090, 0.093)}
+    ctl = HybridMPC(ch, load, SETTINGS, solver_options={"grid": (5, 5, 3)},
+                    reference=lambda t: 0.090)
+    assert None in ctl.solver._cut_tables  # a reference function: the reference-free table
+    before = dict(ctl.solver._cut_tables)
+    ctl.step(Measurement(t=0.0, position=0.095, velocity=0.0))
+    assert ctl.solver._cut_tables == before
+
+
 def test_bad_input() -> None:
     ch, load = default_chain(), ReturnSpringLoad()
     with pytest.raises(ParameterError, match="outside the position bounds"):

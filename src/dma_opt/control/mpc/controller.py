@@ -29,7 +29,10 @@ pattern``).  At each instant ``t_k``:
    or commands the all-off pattern (``fallback="all_off"``), and records it.  Neither fallback
    respects the minimum dwell or the controller's pull-out margin: the quantizer only avoids
    pull-out of the *nominal* (not derated) chain at ``max(x, x + dt v)``, and all-off is a change
-   of pattern whatever the dwell counter says.
+   of pattern whatever the dwell counter says.  The time limit is soft: the search reads the
+   clock between node expansions and does not interrupt its setup; everything that can be built
+   ahead (kernel warm-up, cut tables of the known reference levels) is built by the constructor
+   and :meth:`HybridMPC.set_chains`, so even the first step keeps to the limit.
 5. Apply the first pattern, ordered to toggle the fewest solenoids from the previous one.
 
 Failed motor units: :meth:`HybridMPC.set_chains` rebuilds the model and the solver with what is
@@ -189,7 +192,8 @@ class HybridMPC:
         ``settings.reference``).
     reference_levels : sequence of float, optional
         Reference values to prepare cut tables for (a piecewise-constant reference), so no table
-        is built during a step.
+        is built during a step.  Without levels, a reference function gets the reference-free
+        table, built here (seconds at T = 10); the constant reference's table is always built.
     disturbance : float
         Known part of the disturbance force (N) added to the estimate.
     estimate_disturbance : bool
@@ -266,6 +270,7 @@ class HybridMPC:
         self.observer_poles = observer_poles
         if reference is None:
             reference = settings.reference
+        self._ref_is_function = callable(reference)
         if callable(reference):
             self._ref_fn: Callable[[float], float] = reference
         else:
@@ -302,10 +307,17 @@ class HybridMPC:
         self.model = PredictionModel(self.model_chains, self.load, self.control_period, 0.0)
         self.solver = make_solver(self.solver_name, self.model, self.settings,
                                   **self.solver_options)
-        if self.reference_levels and hasattr(self.solver, "prepare"):
+        if hasattr(self.solver, "prepare"):
+            # everything the search can build ahead is built here, not in the first step: the
+            # kernels' warm-up, the cut tables of the known reference levels, and, for a reference
+            # function without levels, the reference-free table
             levels = sorted(set(self.reference_levels))
-            ivs = [(r, r) for r in levels] + list(itertools.pairwise(levels))
+            ivs: list = [(r, r) for r in levels] + list(itertools.pairwise(levels))
+            if self._ref_is_function and not levels:
+                ivs.append(None)
             self.solver.prepare(ivs)
+        if hasattr(self.solver, "warmup"):
+            self.solver.warmup()
         self.observer = DisturbanceObserver(
             self.model, self.observer_poles, measure_velocity=True,
             estimate_disturbance=self.estimate_disturbance, d0=0.0,

@@ -217,12 +217,18 @@ class SearchSolver:
 
         The search uses, for each tail, the narrowest prepared interval holding the tail's
         references, else the reference-free table (built on first need, inside that solve's
-        time).  Returns the build time in s.  A no-op without cuts.
+        time, unless prepared here by passing ``None`` among the intervals).  Returns the build
+        time in s.  A no-op without cuts.
         """
         if self._hulls is None:
             return 0.0
         t0 = time.perf_counter()
-        for lo, hi in intervals:
+        for item in intervals:
+            if item is None:
+                if None not in self._cut_tables:
+                    self._build_table(None)
+                continue
+            lo, hi = item
             iv = (float(min(lo, hi)), float(max(lo, hi)))
             if iv not in self._cut_tables:
                 self._build_table(iv)
@@ -319,6 +325,14 @@ class SearchSolver:
                 "(only the disturbance may change)"
             )
 
+    def warmup(self) -> None:
+        """Run the kernels once (JIT compilation, first clock read) so neither is ever timed.
+
+        :meth:`solve` calls it itself on first use, before its clock starts; calling it ahead
+        (e.g. when a controller is built) keeps it out of the first control step.
+        """
+        self._warmup()
+
     def _warmup(self) -> None:
         """Run the kernels once on a tiny problem so JIT compilation is never timed."""
         if self._warm:
@@ -340,8 +354,8 @@ class SearchSolver:
         K.search(s.x_min, 0.0, zero, -1, 10**9, *dyn, self._BF, self._BL, self._SL, self._NQ,
                  self._NP, self._ULT, self._LVC, self._JI, self._JL, self._TOG, T, *cst,
                  s.min_dwell, ref, self._xg, self._vg, self._lg, GR, CE, self.use_cuts,
-                 np.full(T, -1, dtype=np.int64), np.inf, s.mip_gap, 0.0, 1, self.dominance,
-                 time.perf_counter(), 1)
+                 np.full(T, -1, dtype=np.int64), np.inf, s.mip_gap, 1e-300, 1, self.dominance,
+                 time.perf_counter(), 1)  # a tiny time limit runs the clock read (objmode) once
         del nc
         self._warm = True
 
@@ -413,6 +427,15 @@ class SearchSolver:
             ``optimal`` (gap <= mip_gap), ``time_limit`` or ``node_limit`` (stopped by the
             settings' time limit or the solver's node limit: best plan and its gap, or an empty
             plan if none was found) or ``infeasible`` (message: the constraints that cut every branch).
+
+        Notes
+        -----
+        The time limit is soft: the clock is read between node expansions (every
+        ``max(1, 8192 // n_joint)`` of them), and the setup before the search (warm-start
+        evaluation, per-depth cut assembly, and a cut table not prepared ahead, see
+        :meth:`prepare`) is not interrupted, so a solve can overrun the limit by that much.
+        Stopped before any incumbent (no feasible warm start and the first dive unfinished), it
+        returns an empty plan.
         """
         from . import _kernels as K
 
