@@ -96,10 +96,25 @@ def test_replan_after_a_failure() -> None:
                 self.switched = True
             return ctl.step(meas)
 
+    from dma_opt.model.pattern_sets import chain_patterns
+
+    old_solver = ctl.solver
     # the broken chain is the plant from the start (its failed units are simply never on before)
     traj = run_closed_loop(broken, load, Failing(), 0.095, 0.0, 0.6)
-    after = [st for st in traj.steps if st.t >= 0.3]
-    assert after and all(st.commanded[0][0] <= 3 for st in after)
+    # a re-plan happened: a new solver, built on the broken chain (derated by the margin)
+    assert ctl.solver is not old_solver and ctl.chains == (broken,)
+    assert ctl.solver.model.chains[0].n_healthy.tolist() == [3, 6, 6, 6]
+    allowed = {tuple(int(v) for v in p) for p in chain_patterns(broken)}
+    assert len(allowed) == 4 * 7**3  # 4 levels on unit 0, 7 on the others (ordered patterns)
+    after = [r for r in ctl.records if r["t"] >= 0.3]
+    before = [r for r in ctl.records if r["t"] < 0.3]
+    assert len(after) == 30 and len(before) == 30
+    assert all(tuple(r["pattern"][0]) in allowed and not r["fallback"] for r in after)
+    # the searched candidate sets: before, the healthy identical chain's multisets of 4 counts
+    # in 0..6 (C(10, 4) = 210); after, the broken chain's ordered patterns
+    assert old_solver.n_joint == 210 and ctl.solver.n_joint == 4 * 7**3
+    assert all(tuple(sorted(r["pattern"][0], reverse=True)) in
+               {tuple(int(v) for v in p) for p in chain_patterns(default_chain())} for r in before)
 
 
 def test_antagonistic_pair() -> None:
