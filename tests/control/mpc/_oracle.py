@@ -94,7 +94,8 @@ def enumerate_problem(problem: MPCProblem, max_sequences: int = 2_000_000):
         C = C + s.r_level * level[jj] + s.r_toggle * tg
         # dwell: changing is allowed only after min_dwell steps of the current pattern
         same = np.where(Lst < 0, prev_same[jj], Lst == jj)
-        OK &= same | (R >= s.min_dwell)
+        if s.min_dwell > 1:  # min_dwell = 1 is no constraint, even with held = 0
+            OK &= same | (R >= s.min_dwell)
         R = np.where(same, R + 1, 1)
         OK &= (X1 >= s.x_min - 1e-12) & (X1 <= s.x_max + 1e-12)
         if s.pullout:

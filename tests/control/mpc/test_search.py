@@ -136,6 +136,21 @@ def test_two_units_horizon3(cost: str, pullout: bool, dwell: int) -> None:
         check_against_oracle(solver, random_problem(model, st, rng))
 
 
+def test_no_dwell_constraint_even_when_the_previous_pattern_was_just_applied() -> None:
+    """min_dwell = 1 is no constraint (evaluate_plan), also with held = 0: the search used to
+    forbid any change at step 0 then (and the oracle shared the mistake)."""
+    model = two_units()
+    st = small_settings(horizon=2)
+    solver = SearchSolver(model, st, grid=GRID)
+    pr = MPCProblem(model, st, 0.045, 0.0, (np.array([6, 6]),), held=0)
+    res = solver.solve(pr)
+    held_long = solver.solve(MPCProblem(model, st, 0.045, 0.0, (np.array([6, 6]),)))
+    assert res.status == "optimal" and res.objective == pytest.approx(held_long.objective,
+                                                                      rel=1e-12)
+    assert not np.array_equal(res.plan[0, 0], [6, 6])  # it does change at once
+    check_against_oracle(solver, pr)
+
+
 def test_two_units_horizon4_and_variants() -> None:
     rng = np.random.default_rng(11)
     model = two_units(disturbance=0.3)

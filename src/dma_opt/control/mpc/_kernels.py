@@ -132,7 +132,7 @@ def evaluate_sequence(
         if pj >= 0 and j == pj:
             run += 1
         else:
-            if run < min_dwell and code == 0:
+            if min_dwell > 1 and run < min_dwell and code == 0:
                 code = 3
                 where = t
             run = 1
@@ -245,8 +245,9 @@ def search(
             n = 0
             # the dwell forbids any change until the pattern has been held min_dwell steps:
             # then the only child is the same pattern (every loop below uses this range)
+            # (min_dwell = 1 is no constraint at all, even with held = 0: problem.evaluate_plan)
             j_lo, j_hi = 0, Jn
-            if run < min_dwell:
+            if min_dwell > 1 and run < min_dwell:
                 j_lo, j_hi = (pj, pj + 1) if pj >= 0 else (0, 0)
                 rej[t, 2] += Jn - (j_hi - j_lo)
             for j in range(j_lo, j_hi):

@@ -510,7 +510,7 @@ class SearchSolver:
     def _infeasible_message(self, problem: MPCProblem, rej: np.ndarray, deepest: int,
                             prev_j: int, held: int) -> str:
         s = self.settings
-        if prev_j < 0 and held < s.min_dwell:
+        if s.min_dwell > 1 and prev_j < 0 and held < s.min_dwell:
             return (f"dwell: the current pattern must be held {s.min_dwell - held} more step(s) but "
                     "it is not an allowed pattern (level cap or failed motor units)")
         t = max(deepest, 0)
