@@ -20,7 +20,7 @@ cells = [
         "import numpy as np\n"
         "from dma_opt.model import Chain, UnitParams\n"
         "from dma_opt.model.loads import ReturnSpringLoad, AntagonisticLoad\n"
-        "from dma_opt.sim import (simulate, run_closed_loop, ConstantPattern, TimeSwitch,\n"
+        "from dma_opt.sim import (simulate, run_closed_loop, TimeSwitch,\n"
         "                         PositionSwitch, VelocitySwitch, FunctionLaw, static_equilibrium)\n"
         "from dma_opt.studies.sim_plots import phase_portrait, time_plot\n"
         "chain = Chain(UnitParams(), n_units=2)\n"

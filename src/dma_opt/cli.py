@@ -113,7 +113,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 # --- model (issue 2) --------------------------------------------------------------------------
-def _pattern_arg(text: str, chain: object) -> np.ndarray:
+def _pattern_arg(text: str) -> np.ndarray:
     from dma_opt.model.patterns import parse_pattern
 
     return parse_pattern(text, "--pattern")
@@ -159,7 +159,7 @@ def _cmd_force(args: argparse.Namespace) -> int:
 
     cfg = _load_config(args)
     chain = cfg.chain()
-    pattern = _pattern_arg(args.pattern, chain)
+    pattern = _pattern_arg(args.pattern)
     length = _float_arg(args.length, "--length")
     tab = chain.table(pattern)
     out = {
@@ -254,7 +254,7 @@ def _cmd_plot_force_length(args: argparse.Namespace) -> int:
 
     cfg = _load_config(args)
     chain = cfg.chain()
-    pats = [_pattern_arg(t, chain) for t in args.pattern]
+    pats = [_pattern_arg(t) for t in args.pattern]
     lens = {len(p) for p in pats}
     if lens != {chain.n_units}:
         raise CliError(f"--pattern must have {chain.n_units} entries each but has {sorted(lens)}")
@@ -516,11 +516,11 @@ def _mpc_previous(text: str | None, chains: tuple) -> tuple:
     """``--previous 0,0,0,0`` (one chain) or ``0,0,0,0;1,0,0,0`` (chains A and B)."""
     if text is None:
         return tuple(np.zeros(c.n_units, dtype=np.int64) for c in chains)
-    parts = [s for s in text.split(";")]
+    parts = text.split(";")
     if len(parts) != len(chains):
         raise CliError(f"--previous must give {len(chains)} pattern(s) separated by ';' but "
                        f"gives {len(parts)}: {text!r}")
-    return tuple(_pattern_arg(p, c) for p, c in zip(parts, chains, strict=True))
+    return tuple(_pattern_arg(p) for p in parts)
 
 
 @subcommand

@@ -15,7 +15,7 @@ def test_velocity_switching_energy_ratio_per_cycle_equals_hand_formula():
     tr = run_closed_loop(ps.CHAIN, ps.LOAD, VelocitySwitch(ps.STIFF, ps.SOFT), ps.X0_V, 0.0, 3.0,
                          initial_pattern=ps.STIFF, control_period=1e-3, switch_on_time=0.0,
                          switch_off_time=0.0)
-    _, e, x = ps.cycle_energies(tr)
+    _, e, _ = ps.cycle_energies(tr)
     assert e.size >= 3
     # from the second cycle on both patterns stay in Class II: r = (k_r + K_w) / (k_r + K_s)
     assert ps.predicted_ratio() == pytest.approx(107.5 / 177.5, rel=1e-15)

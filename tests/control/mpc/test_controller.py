@@ -100,7 +100,7 @@ def test_replan_after_a_failure() -> None:
 
     old_solver = ctl.solver
     # the broken chain is the plant from the start (its failed units are simply never on before)
-    traj = run_closed_loop(broken, load, Failing(), 0.095, 0.0, 0.6)
+    run_closed_loop(broken, load, Failing(), 0.095, 0.0, 0.6)
     # a re-plan happened: a new solver, built on the broken chain (derated by the margin)
     assert ctl.solver is not old_solver and ctl.chains == (broken,)
     assert ctl.solver.model.chains[0].n_healthy.tolist() == [3, 6, 6, 6]
