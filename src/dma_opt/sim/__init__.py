@@ -58,7 +58,7 @@ disturbance is approximated (piecewise constant).
 """
 
 from dma_opt.sim.batch import BatchResult, simulate_batch
-from dma_opt.sim.closed_loop import run_closed_loop, simulate
+from dma_opt.sim.closed_loop import run_closed_loop, run_loop, simulate
 from dma_opt.sim.disturbance import (
     ConstantDisturbance,
     FunctionDisturbance,
@@ -73,7 +73,7 @@ from dma_opt.sim.laws import (
     VelocitySwitch,
 )
 from dma_opt.sim.plant import Plant, SimulationError
-from dma_opt.sim.protocol import Controller, Measurement
+from dma_opt.sim.protocol import Controller, Measurement, PlantInterface
 from dma_opt.sim.statics import static_equilibrium
 from dma_opt.sim.trajectory import ControlStep, Event, Trajectory
 
@@ -89,6 +89,7 @@ __all__ = [
     "Measurement",
     "PiecewiseConstantDisturbance",
     "Plant",
+    "PlantInterface",
     "PositionSwitch",
     "SimulationError",
     "StepDisturbance",
@@ -96,6 +97,7 @@ __all__ = [
     "Trajectory",
     "VelocitySwitch",
     "run_closed_loop",
+    "run_loop",
     "simulate",
     "simulate_batch",
     "static_equilibrium",

@@ -15,6 +15,7 @@ controller has that attribute (e.g. the MPC's solve time and status).
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import time
 from collections.abc import Sequence
@@ -27,7 +28,7 @@ from dma_opt.model.chain import Chain
 from dma_opt.model.loads import Load
 from dma_opt.sim.disturbance import Disturbance
 from dma_opt.sim.plant import Plant, normalize_patterns
-from dma_opt.sim.protocol import Controller, Measurement
+from dma_opt.sim.protocol import Controller, PlantInterface
 from dma_opt.sim.trajectory import ControlStep, Trajectory
 
 
@@ -107,46 +108,93 @@ def run_closed_loop(
     PatternError
         The controller returned a pattern the actuator cannot realise.
     """
-    tf, cp = _check_times(t_final, control_period)
-    if not (hasattr(controller, "step") and hasattr(controller, "reset")):
-        raise ParameterError(
-            f"controller must have reset() and step(measurement) but is {type(controller).__name__}"
-        )
+    _check_times(t_final, control_period)
     plant = Plant(chains, load, x0, v0, disturbance=disturbance, switch_on_time=switch_on_time,
                   switch_off_time=switch_off_time, initial_pattern=initial_pattern,
                   sample_dt=sample_dt, max_events=max_events)
+    return run_loop(plant, controller, t_final, control_period=control_period,
+                    measure_velocity=measure_velocity)
+
+
+def run_loop(
+    plant: PlantInterface,
+    controller: Controller,
+    t_final: float,
+    *,
+    control_period: float = 0.01,
+    measure_velocity: bool = True,
+) -> Any:
+    """Run ``controller`` in closed loop with any plant (simulator, device, replayed log).
+
+    At ``t_k = k * control_period`` (k = 0, 1, ... while ``t_k < t_final``, relative to the plant's
+    time at the call): ``plant.advance(t_k)`` (not at k = 0), ``plant.measure()``,
+    ``controller.step(measurement)``, ``plant.command(pattern)``; then ``plant.advance(t_final)``
+    and ``plant.finish(steps)``.  ``controller.reset()`` is called once first.
+
+    Parameters
+    ----------
+    plant : PlantInterface
+        Anything with ``t``, ``measure()``, ``command(pattern)``, ``advance(t)`` and
+        ``finish(steps)`` (:class:`~dma_opt.sim.protocol.PlantInterface`).
+    controller : Controller
+        Anything with ``reset()`` and ``step(measurement) -> pattern``.
+    t_final : float
+        Run length (s), >= 0.
+    control_period : float
+        Time between controller calls (s), > 0.
+    measure_velocity : bool
+        Pass the plant's velocity to the controller (else ``velocity=None``).
+
+    Returns
+    -------
+    Any
+        What ``plant.finish(steps)`` returns: a :class:`~dma_opt.sim.trajectory.Trajectory` for
+        the simulator, with one :class:`ControlStep` per controller call in ``steps``.
+
+    Raises
+    ------
+    ParameterError
+        Bad times, or ``plant``/``controller`` lack the interface.
+    PatternError
+        The controller returned a pattern the actuator cannot realise.
+    """
+    tf, cp = _check_times(t_final, control_period)
+    for obj, name, methods in ((controller, "controller", ("reset", "step")),
+                               (plant, "plant", ("measure", "command", "advance", "finish"))):
+        missing = [m for m in methods if not hasattr(obj, m)]
+        if missing:
+            raise ParameterError(
+                f"{name} must have {', '.join(m + '()' for m in methods)} but "
+                f"{type(obj).__name__} lacks {', '.join(missing)}"
+            )
+    t0 = float(plant.t)
     controller.reset()
     steps: list[ControlStep] = []
-    prev_cmd = plant.commanded_counts
     k = 0
     while True:
-        tk = k * cp
-        if tk >= tf and not (k == 0 and tf == 0):
+        tk = t0 + k * cp
+        if k * cp >= tf and not (k == 0 and tf == 0):
             break
         if k > 0:
             plant.advance(tk)
-            plant.record("control")
-        eff = plant.effective_counts
-        meas = Measurement(t=tk, position=plant.x,
-                           velocity=plant.v if measure_velocity else None,
-                           commanded=prev_cmd, effective=eff)
+        true = plant.measure()
+        meas = true if measure_velocity or true.velocity is None else \
+            dataclasses.replace(true, velocity=None)
         w0 = time.perf_counter()
         out = controller.step(meas)
         wall = time.perf_counter() - w0
-        masks = plant.normalize(out, "controller output")
-        plant.command(masks)
+        masks = plant.command(out, "controller output")
         cmd = tuple(m.sum(axis=-1) for m in masks)
         info = getattr(controller, "last_info", None)
-        steps.append(ControlStep(t=tk, x=plant.x, v=plant.v,
+        steps.append(ControlStep(t=true.t, x=true.position, v=true.velocity,
                                  measured_velocity=meas.velocity, commanded=cmd,
-                                 effective=eff, info=copy.deepcopy(info), wall_time=wall))
-        prev_cmd = cmd
+                                 effective=meas.effective, info=copy.deepcopy(info),
+                                 wall_time=wall))
         k += 1
         if tf == 0:
             break
-    plant.advance(tf)
-    plant.record("end")
-    return plant.trajectory(steps)
+    plant.advance(t0 + tf)
+    return plant.finish(steps)
 
 
 def simulate(

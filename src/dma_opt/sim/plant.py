@@ -42,6 +42,7 @@ from dma_opt.model.loads import AntagonisticLoad, Load, ReturnSpringLoad
 from dma_opt.sim.disturbance import Disturbance, as_disturbance
 from dma_opt.sim.energy import chain_elastic_energy
 from dma_opt.sim.kernel import Piece
+from dma_opt.sim.protocol import Measurement
 from dma_opt.sim.trajectory import Event, Trajectory
 
 _LEN_EPS = 1e-13  # m: two lengths closer than this are the same point (rounding of D - x)
@@ -264,6 +265,7 @@ class Plant:
         self._next_sample_k = 0
         if sample_dt is not None:
             self._next_sample_k = math.floor(self.t / sample_dt) + 1
+        self._measured = False
         self._record("start")
         self._check_pullout("pullout")
 
@@ -343,15 +345,22 @@ class Plant:
                 self._norm_cache[key] = hit
         return hit
 
-    def command(self, patterns: Any) -> None:
+    def command(self, patterns: Any, name: str = "pattern") -> tuple[np.ndarray, ...]:
         """Command pattern(s) at the current time; solenoid delays then apply.
 
         Parameters
         ----------
         patterns : pattern or tuple of patterns
             Counts per unit or boolean masks, one per chain (a single pattern for one chain).
+        name : str
+            What to call ``patterns`` in an error message.
+
+        Returns
+        -------
+        tuple of ndarray
+            The commanded (P, N) boolean masks, one per chain.
         """
-        masks = self.normalize(patterns, "pattern")
+        masks = self.normalize(patterns, name)
         t = self.t
         for c, new in enumerate(masks):
             old = self._cmd[c]
@@ -373,6 +382,7 @@ class Plant:
             self._cmd_times.append(t)
             self._cmd_seq.append(tuple(m.copy() for m in self._cmd))
         self._apply_completions()
+        return masks
 
     def _apply_completions(self) -> None:
         due = [k for k, (tc, _) in self._pending.items() if tc <= self.t + _DUE_TOL]
@@ -623,6 +633,21 @@ class Plant:
             self._record("event")
         if pull and not self._check_pullout("pullout"):
             self._record("event")
+
+    # --- the plant interface of the closed-loop harness -----------------------------------------
+    def measure(self) -> Measurement:
+        """Return the exact state as a :class:`Measurement`; every call after the first also
+        records a ``"control"`` row (the first instant is the ``"start"`` row)."""
+        if self._measured:
+            self._record("control")
+        self._measured = True
+        return Measurement(t=self.t, position=self.x, velocity=self.v,
+                           commanded=self.commanded_counts, effective=self.effective_counts)
+
+    def finish(self, steps: list | None = None) -> Trajectory:
+        """Record the ``"end"`` row and return the :class:`~dma_opt.sim.Trajectory`."""
+        self._record("end")
+        return self.trajectory(steps)
 
     # --- results ------------------------------------------------------------------------------
     def record(self, kind: str = "control") -> None:
