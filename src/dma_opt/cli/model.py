@@ -1,0 +1,158 @@
+"""CLI model commands: config, force, patterns, plot."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+
+from dma_opt.cli import (
+    CliError,
+    _config_arg,
+    _float_arg,
+    _load_config,
+    _pattern_arg,
+    print_json,
+    subcommand,
+)
+
+
+# --- model (issue 2) --------------------------------------------------------------------------
+@subcommand
+def _add_config(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("config", help="show or check a configuration")
+    csub = p.add_subparsers(dest="config_command", metavar="ACTION")
+    csub.required = True
+    show = csub.add_parser("show", help="print the configuration as TOML")
+    _config_arg(show)
+    show.set_defaults(func=_cmd_config_show)
+
+
+def _cmd_config_show(args: argparse.Namespace) -> int:
+    cfg = _load_config(args)
+    print(f"# dma_opt configuration from {cfg.source}")
+    print(cfg.to_toml(), end="")
+    return 0
+
+
+@subcommand
+def _add_force(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("force", help="force, unit lengths, classes, stiffness at a chain length")
+    _config_arg(p)
+    p.add_argument("--pattern", required=True, help="active motor units per unit, e.g. 4,0,1,3")
+    p.add_argument("--length", required=True, help="chain length in m, e.g. 0.095")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_cmd_force)
+
+
+def _cmd_force(args: argparse.Namespace) -> int:
+    from dma_opt.model.unit import UnitClass
+
+    cfg = _load_config(args)
+    chain = cfg.chain()
+    pattern = _pattern_arg(args.pattern)
+    length = _float_arg(args.length, "--length")
+    tab = chain.table(pattern)
+    out = {
+        "force": float(tab.force(length)[0]),
+        "unit_lengths": tab.unit_lengths(length)[0].tolist(),
+        "classes": [UnitClass(int(c)).name for c in tab.unit_classes(length)[0]],
+        "stiffness": float(tab.stiffness(length)[0]),
+        "critical_lengths": [float(v) for v in chain.critical_lengths(pattern)],
+        "ultimate_length": float(tab.ultimate_length()[0]),
+    }
+    beyond = length > out["ultimate_length"]
+    warning = (
+        f"warning: {length:.6g} m is beyond this pattern's ultimate length "
+        f"{out['ultimate_length']:.6g} m: active motor units would pull out (model.md section 3)"
+    )
+    if beyond:  # on stderr in both modes, so stdout stays the result alone
+        print(warning, file=sys.stderr)
+    if args.json:
+        print_json(out)
+        return 0
+    print(f"pattern {pattern.tolist()} at chain length {length:.6g} m")
+    print(f"  force            {out['force']:.6g} N")
+    print(f"  stiffness        {out['stiffness']:.6g} N/m")
+    print("  unit lengths     " + ", ".join(f"{v:.6g}" for v in out["unit_lengths"]) + " m")
+    print("  classes          " + ", ".join(out["classes"]))
+    crit = ", ".join(f"{v:.6g}" for v in out["critical_lengths"]) or "none"
+    print(f"  critical lengths {crit} m")
+    print(f"  ultimate length  {out['ultimate_length']:.6g} m")
+    return 0
+
+
+@subcommand
+def _add_patterns(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("patterns", help="list patterns with levels, critical and ultimate lengths")
+    _config_arg(p)
+    p.add_argument("--level", type=int, default=None, help="only this activation level")
+    p.add_argument("--csv", action="store_true", help="CSV instead of a table")
+    p.set_defaults(func=_cmd_patterns)
+
+
+def _cmd_patterns(args: argparse.Namespace) -> int:
+    from dma_opt.model.pattern_sets import chain_patterns
+
+    cfg = _load_config(args)
+    chain = cfg.chain()
+    pats = chain_patterns(chain)
+    if args.level is not None:
+        if args.level < 0:
+            raise CliError(f"--level must be >= 0 but is {args.level}")
+        pats = pats[pats.sum(axis=1) == args.level]
+    if len(pats) == 0:
+        raise CliError(f"no pattern has activation level {args.level} on this actuator")
+    tab = chain.table(pats)
+    crit = tab.critical_lengths()
+    ult = tab.ultimate_length()
+    slack = tab.slack_length
+    P = chain.n_units
+    if args.csv:
+        head = ["pattern", "level", "slack_length"] + [f"critical_{i}" for i in range(P)]
+        print(",".join(head + ["ultimate_length"]))
+        for b, p in enumerate(pats):
+            cells = [" ".join(map(str, p)), str(int(p.sum())), f"{slack[b]:.9g}"]
+            cells += ["" if np.isnan(c) else f"{c:.9g}" for c in crit[b]]
+            cells.append(f"{ult[b]:.9g}")
+            print(",".join(cells))
+        return 0
+    print(f"{len(pats)} patterns" + (f" of level {args.level}" if args.level is not None else ""))
+    print(f"{'pattern':<{3 * P + 2}} level  slack (mm)  critical lengths (mm){'':<{max(0, 9 * P - 21)}}  ultimate (mm)")
+    for b, p in enumerate(pats):
+        cs = " ".join(f"{c * 1e3:8.3f}" for c in crit[b] if not np.isnan(c))
+        print(f"{'[' + ' '.join(map(str, p)) + ']':<{3 * P + 2}} {int(p.sum()):5d}  {slack[b] * 1e3:10.3f}  "
+              f"{cs:<{9 * P}}  {ult[b] * 1e3:12.3f}")
+    return 0
+
+
+@subcommand
+def _add_plot(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("plot", help="draw figures")
+    psub = p.add_subparsers(dest="plot_command", metavar="FIGURE")
+    psub.required = True
+    fl = psub.add_parser("force-length", help="force and stiffness against length")
+    _config_arg(fl)
+    fl.add_argument("--pattern", required=True, action="append",
+                    help="pattern such as 4,0,1,3 (repeat for several)")
+    fl.add_argument("--out", required=True, help="output image file (.png, .pdf, .svg)")
+    fl.add_argument("--classes", action="store_true", help="add a unit-class strip per pattern")
+    fl.set_defaults(func=_cmd_plot_force_length)
+
+
+def _cmd_plot_force_length(args: argparse.Namespace) -> int:
+    from dma_opt.plots import force_length_figure, save_figure
+
+    cfg = _load_config(args)
+    chain = cfg.chain()
+    pats = [_pattern_arg(t) for t in args.pattern]
+    lens = {len(p) for p in pats}
+    if lens != {chain.n_units}:
+        raise CliError(f"--pattern must have {chain.n_units} entries each but has {sorted(lens)}")
+    for p in pats:
+        chain.active_masks(p)  # validate before drawing
+    fig = force_length_figure(chain, np.array(pats), classes=args.classes)
+    out = save_figure(fig, args.out)
+    print(f"wrote {out}")
+    return 0

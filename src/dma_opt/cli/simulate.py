@@ -1,0 +1,157 @@
+"""CLI simulate: exact open- and closed-loop simulation."""
+
+from __future__ import annotations
+
+import argparse
+
+from dma_opt.cli import (
+    CliError,
+    _config_arg,
+    _float_arg,
+    _load_config,
+    print_json,
+    subcommand,
+)
+
+
+# --- simulate (issue 3) -----------------------------------------------------------------------
+def _sim_patterns(text: str, n_chains: int, name: str) -> object:
+    """``"4,0,1,3"`` (one chain) or ``"4,0,1,3+0,0,2,2"`` (chains A and B)."""
+    from dma_opt.model.patterns import parse_pattern
+
+    parts = text.split("+")
+    if len(parts) != n_chains:
+        example = "A+B, e.g. 3,3+1,1" if n_chains == 2 else "e.g. 3,3"
+        raise CliError(f"{name} must give {n_chains} pattern(s) ({example}) but is {text!r}")
+    pats = [parse_pattern(p, name) for p in parts]
+    return pats[0] if n_chains == 1 else tuple(pats)
+
+
+def _sim_switch(text: str, n_chains: int) -> object:
+    """``velocity:EXT/RET``, ``position:X:LEFT/RIGHT``, ``time:T:FIRST/SECOND``."""
+    from dma_opt.sim import PositionSwitch, TimeSwitch, VelocitySwitch
+
+    kind, _, rest = text.partition(":")
+    usage = ("--switch must be velocity:EXTENDING/RETRACTING, position:X:LEFT/RIGHT or "
+             f"time:T:FIRST/SECOND (patterns such as 3,3/5,1) but is {text!r}")
+    if kind == "velocity":
+        pair = rest.split("/")
+        if len(pair) != 2:
+            raise CliError(usage)
+        return VelocitySwitch(_sim_patterns(pair[0], n_chains, "--switch"),
+                              _sim_patterns(pair[1], n_chains, "--switch"))
+    if kind in ("position", "time"):
+        at, _, pats = rest.partition(":")
+        pair = pats.split("/")
+        if len(pair) != 2:
+            raise CliError(usage)
+        value = _float_arg(at, f"--switch {kind}")
+        a = _sim_patterns(pair[0], n_chains, "--switch")
+        b = _sim_patterns(pair[1], n_chains, "--switch")
+        return PositionSwitch(value, a, b) if kind == "position" else TimeSwitch([value], [a, b])
+    raise CliError(usage)
+
+
+@subcommand
+def _add_simulate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "simulate",
+        help="exact simulation of the load: trajectory table, events and phase-portrait plots",
+        description="Simulate the configured load exactly (event-driven, closed form between "
+        "events).  With --pattern only, the pattern is held from t = 0; with --switch a "
+        "switching law runs every control period through the solenoid delays of the config.",
+    )
+    _config_arg(p)
+    p.add_argument("--pattern", default=None,
+                   help="pattern held from t = 0 (or initial pattern with --switch), e.g. 3,3; "
+                   "antagonistic: A+B, e.g. 3,3+1,1")
+    p.add_argument("--x0", required=True, help="initial position in m (chain A length)")
+    p.add_argument("--v0", default="0", help="initial velocity in m/s (default 0)")
+    p.add_argument("--t-final", required=True, help="final time in s")
+    p.add_argument("--switch", default=None,
+                   help="switching law: velocity:EXT/RET, position:X:LEFT/RIGHT, time:T:A/B")
+    p.add_argument("--disturbance", default=None,
+                   help="constant disturbance in N (default: config)")
+    p.add_argument("--ideal", action="store_true",
+                   help="instant solenoids (no switch-on/off delay)")
+    p.add_argument("--control-period", default=None,
+                   help="override the config's control period (s)")
+    p.add_argument("--sample-dt", default="0.001", help="output grid in s (default 0.001)")
+    p.add_argument("--format", choices=("csv", "parquet"), default="csv")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--no-plots", action="store_true", help="write the tables only")
+    p.set_defaults(func=_cmd_simulate)
+
+
+def _plant_from_args(args: argparse.Namespace) -> tuple:
+    """``(cfg, chains, load, disturbance)`` from ``--config`` and ``--disturbance``.
+
+    The disturbance is ``--disturbance`` when given, else the config's ``[plant] disturbance``.
+    """
+    cfg = _load_config(args)
+    d = cfg.plant.disturbance if args.disturbance is None else _float_arg(
+        args.disturbance, "--disturbance")
+    return cfg, cfg.chains(), cfg.load(), d
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from dma_opt.errors import require
+    from dma_opt.io import write_frame_atomic
+    from dma_opt.sim import run_closed_loop, simulate
+
+    cfg, chains, load, d = _plant_from_args(args)
+    n = len(chains)
+    x0 = _float_arg(args.x0, "--x0")
+    v0 = _float_arg(args.v0, "--v0")
+    tf = _float_arg(args.t_final, "--t-final")
+    dt = _float_arg(args.sample_dt, "--sample-dt")
+    cp = cfg.plant.control_period if args.control_period is None else _float_arg(
+        args.control_period, "--control-period")
+    pattern = None if args.pattern is None else _sim_patterns(args.pattern, n, "--pattern")
+    if args.switch is None and pattern is None:
+        raise CliError("give --pattern (held from t = 0) or --switch (a switching law)")
+    if args.switch is None:
+        traj = simulate(chains, load, pattern, x0, v0, tf, disturbance=d, sample_dt=dt)
+        what = f"pattern {args.pattern}"
+    else:
+        law = _sim_switch(args.switch, n)
+        delays = ((0.0, 0.0) if args.ideal
+                  else (cfg.plant.switch_on_time, cfg.plant.switch_off_time))
+        traj = run_closed_loop(chains, load, law, x0, v0, tf, control_period=cp, disturbance=d,
+                               switch_on_time=delays[0], switch_off_time=delays[1],
+                               initial_pattern=pattern, sample_dt=dt)
+        what = f"switch {args.switch}"
+    od = Path(args.out)
+    od.mkdir(parents=True, exist_ok=True)
+    frames = {"trajectory": traj.to_frame(), "events": traj.events_frame()}
+    if traj.steps:
+        frames["steps"] = traj.steps_frame()
+    written = []
+    if args.format == "parquet":
+        require("pyarrow", "parquet", "writing Parquet files")
+    for name, df in frames.items():
+        path = write_frame_atomic(df, od / f"{name}.{args.format}", fmt=args.format)
+        written.append(str(path))
+    if not args.no_plots:
+        from dma_opt.plots import save_figure
+        from dma_opt.studies.sim_plots import phase_portrait, time_plot
+
+        fig = phase_portrait([(traj, what)], title=f"dma-opt simulate: {what}")
+        written.append(str(save_figure(fig, od / "phase.png")))
+        written.append(str(save_figure(time_plot(traj, title=what), od / "time.png")))
+    kinds: dict[str, int] = {}
+    for e in traj.events:
+        kinds[e.kind] = kinds.get(e.kind, 0) + 1
+    e_tot = traj.total_energy()
+    print_json({
+        "t_final": float(traj.t[-1]), "x_final": float(traj.x[-1]), "v_final": float(traj.v[-1]),
+        "events": kinds,
+        "energy_start_J": float(e_tot[0]), "energy_end_J": float(e_tot[-1]),
+        "work_switch_J": float(traj.work_switch[-1]),
+        "work_pullout_J": float(traj.work_pullout[-1]),
+        "final_pattern": [traj.effective_counts(c)[-1].tolist() for c in range(n)],
+        "files": written,
+    })
+    return 0
