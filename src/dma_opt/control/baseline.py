@@ -8,7 +8,9 @@ Per control instant ``t`` (period ``dt``), with the measured position ``x_t`` on
    ``y_t = y_eq(x_ref, hat d) - K_fb (hat z_{1:2} - (x_ref, 0))``, with
    ``y_eq = x_ref + (k_s x_ref - s_0 - hat d) / K`` (:meth:`SEAModel.equilibrium_input`).
 3. The net actuator force that asks for at the measured position: ``G = K (y_t - x_t)``.
-   Return spring: the chain must pull with ``u = -G``; antagonistic: ``G`` is the net force.
+   Whatever the load, the quantizer (:func:`~dma_opt.control.quantize.make_quantizer`) looks
+   for the pattern per chain whose net force ``sum_c sigma_c F_c`` is nearest ``G`` (one chain
+   pulling towards ``-x``, as the return spring's and the hanging mass's, must give ``u = -G``).
 4. Quantization (Method I or II, :mod:`dma_opt.control.quantize`), never choosing a pattern that
    would be pulled out at ``max(x_t, x_t + dt hat v)`` (``pullout_lookahead``) or at ``x_t``.
 5. Observer prediction with the motor position the applied pattern realises at ``x_t``:
@@ -40,17 +42,11 @@ from dma_opt.control.feedback import (
     place,
 )
 from dma_opt.control.observer import LuenbergerObserver
-from dma_opt.control.quantize import (
-    LinearQuantizer,
-    LookupTable,
-    PairQuantizer,
-    TableQuantizer,
-    align_pattern,
-)
+from dma_opt.control.quantize import LookupTable, Quantizer, align_pattern, make_quantizer
 from dma_opt.control.sea import DiscreteSEA, SEAModel
 from dma_opt.errors import ParameterError
 from dma_opt.model.chain import Chain
-from dma_opt.model.loads import AntagonisticLoad, Load
+from dma_opt.model.loads import Load
 from dma_opt.sim.protocol import Measurement
 
 
@@ -231,7 +227,7 @@ class BaselineController:
     Parameters
     ----------
     chains : Chain or sequence of Chain
-        Chain A (return spring) or chains A and B (antagonistic).
+        One chain per chain of the load (a single Chain for a one-chain load).
     load : ReturnSpringLoad or AntagonisticLoad
     settings : BaselineSettings, optional
     tables : LookupTable or tuple of LookupTable, optional
@@ -261,26 +257,14 @@ class BaselineController:
                 f"chains: the load needs {load.n_chains} chain(s) but {len(self.chains)} given"
             )
         self.load = load
-        self.antagonistic = isinstance(load, AntagonisticLoad)
         s = self.settings
         self.design = design_baseline(self.chains, load, s)
-        if tables is not None and isinstance(tables, LookupTable):
-            tables = (tables,) * len(self.chains)  # one table for identical chains (checked)
-        if tables is not None and len(tables) != len(self.chains):
-            raise ParameterError(
-                f"tables must give one LookupTable per chain ({len(self.chains)}) "
-                f"but gives {len(tables)}"
-            )
-        if self.antagonistic:
-            self.quantizer: object = PairQuantizer(
-                (self.chains[0], self.chains[1]), load, s.method,
-                None if tables is None else (tables[0], tables[1]), True, s.tie_tol)
-        elif s.method == "II":
-            tab = tables[0] if tables is not None else LookupTable.build(self.chains[0],
-                                                                        n_points=s.n_grid)
-            self.quantizer = TableQuantizer(self.chains[0], tab, True, s.tie_tol)
-        else:
-            self.quantizer = LinearQuantizer(self.chains[0], True)
+        # one table serves identical chains (checked against each)
+        self.quantizer: Quantizer = make_quantizer(
+            self.chains, load, s.method,
+            None if tables is None else (tables if isinstance(tables, LookupTable)
+                                         else tuple(tables)),
+            True, s.tie_tol, n_points=s.n_grid)
         n = self.design.model.n_states
         self.observer = LuenbergerObserver(self.design.model, self.design.observer.gain)
         self._n = n
@@ -297,7 +281,8 @@ class BaselineController:
     def _net_force(self, x: float, patterns: Sequence[np.ndarray]) -> float:
         """Exact net actuator force on the mass (``sum_c sigma_c F_c``) at position ``x``."""
         total = 0.0
-        for chain, sign, lam, p in zip(self.chains, self.load.signs, self.load.chain_lengths(x),
+        form = self.load.form
+        for chain, sign, lam, p in zip(self.chains, form.sigma, form.chain_lengths(x),
                                        patterns, strict=True):
             total += sign * float(chain.force(max(float(lam), 0.0), p))
         return total
@@ -324,17 +309,10 @@ class BaselineController:
         G = sea.net_force(x, y)
         h = s.control_period if s.pullout_horizon is None else s.pullout_horizon
         x_next = x + h * vh if s.pullout_lookahead else None
-        if self.antagonistic:
-            q = self.quantizer.quantize(G, x, self._previous, x_next)  # type: ignore[attr-defined]
-            pats = tuple(np.asarray(p, dtype=np.int64) for p in q.patterns)
-            produced = q.force
-            command = G
-        else:
-            command = -G
-            prev = None if self._previous is None else self._previous[0]
-            q = self.quantizer.quantize(command, x, prev, x_next)  # type: ignore[attr-defined]
-            pats = (np.asarray(q.pattern, dtype=np.int64),)
-            produced = q.force
+        q = self.quantizer.quantize_net(G, x, self._previous, x_next)
+        pats = tuple(np.asarray(p, dtype=np.int64) for p in q.patterns)
+        produced = q.force
+        command = G
         if self._previous is not None:
             pats = tuple(align_pattern(pv, p, ch.identical)
                          for pv, p, ch in zip(self._previous, pats, self.chains, strict=True))
@@ -361,7 +339,7 @@ class BaselineController:
         }
         self.last_info = info
         self.records.append(info)
-        return pats if self.antagonistic else pats[0]
+        return pats if len(pats) > 1 else pats[0]
 
     def history(self) -> dict[str, np.ndarray]:
         """The step records as arrays (one entry per step)."""

@@ -38,6 +38,12 @@ the :class:`Quantization` record says ``saturated = "high"`` (or ``"low"``).
 **Antagonistic pairs.**  :class:`PairQuantizer` picks ``(p_A, p_B)`` whose net force
 ``F_B(D - x; p_B) - F_A(x; p_A)`` is nearest the command, with the same tie rules on the summed
 toggles and levels.
+
+**Any load.**  Callers that hold a load use the :class:`Quantizer` protocol, built by
+:func:`make_quantizer` from the chains and the load's :class:`~dma_opt.model.loads.LoadForm`:
+``quantize_net(G, x)`` returns the pattern per chain whose net actuator force on the mass,
+``sum_c sigma_c F_c(lambda_c(x); p_c)``, is nearest ``G`` (:class:`ChainQuantizer` for one
+chain, :class:`PairQuantizer` for two), so no caller branches on the kind of load.
 """
 
 from __future__ import annotations
@@ -46,13 +52,13 @@ import bisect
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Literal, NamedTuple
+from typing import Literal, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
 from dma_opt.errors import ParameterError, PatternError
 from dma_opt.model.chain import Chain
-from dma_opt.model.loads import AntagonisticLoad
+from dma_opt.model.loads import Load, LoadForm, is_load
 from dma_opt.model.pattern_sets import chain_patterns, toggle_matrix
 
 TABLE_FORMAT = "dma_opt.lookup_table/1"
@@ -515,11 +521,28 @@ class TableQuantizer:
 # antagonistic pairs
 # =============================================================================================
 @dataclass(frozen=True)
-class PairQuantization:
-    """The outcome of quantizing a net force into a pattern pair (chain A, chain B)."""
+class NetQuantization:
+    """The outcome of quantizing a net actuator force into one pattern per chain.
 
-    patterns: tuple[np.ndarray, np.ndarray]
-    indices: tuple[int, int]
+    Attributes
+    ----------
+    patterns : tuple of ndarray
+        The chosen pattern of each chain (counts).
+    indices : tuple of int
+        Their rows in each chain's pattern list.
+    command : float
+        The net force on the mass asked for, ``sum_c sigma_c F_c``, in N.
+    force : float
+        The net force the patterns produce there, in N.
+    saturated : {"", "high", "low"}
+        ``"high"``: no allowed pattern gives a larger net force than the command (``"low"``: no
+        smaller one).
+    n_allowed : int
+        Number of pattern combinations allowed by the pull-out test.
+    """
+
+    patterns: tuple[np.ndarray, ...]
+    indices: tuple[int, ...]
     command: float
     force: float
     saturated: Saturation
@@ -552,18 +575,23 @@ class PairQuantizer:
     """
 
     def __init__(
-        self, chains: tuple[Chain, Chain], load: AntagonisticLoad, method: str = "II",
+        self, chains: tuple[Chain, Chain], load: Load, method: str = "II",
         tables: tuple[LookupTable, LookupTable] | None = None, respect_pullout: bool = True,
         tie_tol: float = 1e-9,
     ) -> None:
-        if not isinstance(load, AntagonisticLoad):
-            raise ParameterError(f"load must be an AntagonisticLoad but is {type(load).__name__}")
+        form = load.form if is_load(load) else None
+        if form is None or form.n_chains != 2 or form.alpha[0] != 0.0 \
+                or form.beta != (1.0, -1.0) or form.sigma != (-1.0, 1.0):
+            raise ParameterError(
+                "load must be a two-chain antagonistic load (chain A of length x pulling towards "
+                f"-x, chain B of length D - x pulling towards +x) but is {type(load).__name__}"
+            )
         if len(chains) != 2:
             raise ParameterError(f"chains must be (chain A, chain B) but {len(chains)} given")
         if method not in ("I", "II"):
             raise ParameterError(f"method must be 'I' or 'II' but is {method!r}")
         self.method = method
-        self.D = float(load.fixture_distance)
+        self.D = float(form.alpha[1])
         self.chains = tuple(chains)
         if method == "II":
             ta, tb = (None, None) if tables is None else tables
@@ -577,8 +605,15 @@ class PairQuantizer:
         self.respect_pullout = respect_pullout
         self.tie_tol = float(tie_tol)
 
+    def quantize_net(
+        self, command: float, x: float, previous: tuple[np.ndarray, ...] | None = None,
+        x_next: float | None = None,
+    ) -> NetQuantization:
+        """The :class:`Quantizer` protocol: the same as :meth:`quantize`."""
+        return self.quantize(command, x, previous, x_next)
+
     def quantize(
-        self, command: float, x: float, previous: tuple[np.ndarray, np.ndarray] | None = None,
+        self, command: float, x: float, previous: tuple[np.ndarray, ...] | None = None,
         x_next: float | None = None,
     ) -> PairQuantization:
         """Pattern pair for net force ``command`` (N, positive along +x) at position ``x``."""
@@ -642,3 +677,120 @@ class PairQuantizer:
             sat = ("high" if idx[0] == 0 else "low")
         return PairQuantization((pa.copy(), pb.copy()), idx, float(command), float(F), sat,
                                 q.n_allowed)
+
+
+PairQuantization = NetQuantization
+"""The outcome of :class:`PairQuantizer` (a :class:`NetQuantization` with two patterns)."""
+
+
+@runtime_checkable
+class Quantizer(Protocol):
+    """What a controller needs from a quantizer, whatever the load (:func:`make_quantizer`)."""
+
+    chains: tuple[Chain, ...]
+
+    def quantize_net(
+        self, command: float, x: float, previous: tuple[np.ndarray, ...] | None = None,
+        x_next: float | None = None,
+    ) -> NetQuantization:
+        """One pattern per chain whose net force on the mass at ``x`` is nearest ``command``.
+
+        ``previous`` (one pattern per chain) breaks ties by toggles; ``x_next`` tightens the
+        pull-out test to the chain lengths at both ``x`` and ``x_next``.
+        """
+
+
+class ChainQuantizer:
+    r"""A one-chain quantizer (Method I or II) on any one-chain load.
+
+    The net force on the mass is ``sigma F(lambda(x); p)`` with ``lambda(x) = alpha + beta x``
+    (the load's form), so the chain must give ``F = sigma G`` for a net command ``G``; the
+    chain-force quantizer is asked that at length ``lambda(x)`` (and ``lambda(x_next)``).
+
+    Parameters
+    ----------
+    quantizer : TableQuantizer or LinearQuantizer
+        The chain-force quantizer.
+    form : LoadForm
+        The load's form (one chain).
+    """
+
+    def __init__(self, quantizer: TableQuantizer | LinearQuantizer, form: LoadForm) -> None:
+        if form.n_chains != 1:
+            raise ParameterError(
+                f"ChainQuantizer needs a one-chain load but the load has {form.n_chains} chains"
+            )
+        self.quantizer = quantizer
+        self.form = form
+        self.chains = (quantizer.chain,)
+        self._a, self._b, self._s = form.alpha[0], form.beta[0], form.sigma[0]
+
+    def quantize_net(
+        self, command: float, x: float, previous: tuple[np.ndarray, ...] | None = None,
+        x_next: float | None = None,
+    ) -> NetQuantization:
+        """See :class:`Quantizer`."""
+        a, b, sg = self._a, self._b, self._s
+        L = a + b * x
+        L_next = None if x_next is None else a + b * x_next
+        prev = None if previous is None else previous[0]
+        q = self.quantizer.quantize(sg * command, L, prev, L_next)
+        sat: Saturation = q.saturated
+        if sat and sg < 0:
+            sat = "low" if sat == "high" else "high"
+        return NetQuantization((q.pattern,), (q.index,), float(command), float(sg * q.force), sat,
+                               q.n_allowed)
+
+
+def make_quantizer(
+    chains: Chain | tuple[Chain, ...], load: Load, method: str = "II",
+    tables: LookupTable | tuple[LookupTable, ...] | None = None, respect_pullout: bool = True,
+    tie_tol: float = 1e-9, n_points: int | None = None,
+) -> Quantizer:
+    """The :class:`Quantizer` of ``chains`` on ``load`` (chosen by the load's number of chains).
+
+    Parameters
+    ----------
+    chains : Chain or tuple of Chain
+        One chain per chain of the load.
+    load : Load
+        Any load of :mod:`dma_opt.model.loads`.
+    method : {"I", "II"}
+        Constant scaling (Method I) or lookup table (Method II).
+    tables : LookupTable or tuple of LookupTable, optional
+        Prebuilt Method II tables, one per chain (one table serves identical chains).
+    respect_pullout, tie_tol
+        As in :class:`TableQuantizer`.
+    n_points : int, optional
+        Grid size of tables built here (default that of :meth:`LookupTable.build`).
+    """
+    if not is_load(load):
+        raise ParameterError(f"load must be a load with a LoadForm but is {type(load).__name__}")
+    chs = (chains,) if isinstance(chains, Chain) else tuple(chains)
+    form = load.form
+    if len(chs) != form.n_chains:
+        raise ParameterError(f"chains: the load needs {form.n_chains} chain(s) but {len(chs)} given")
+    if method not in ("I", "II"):
+        raise ParameterError(f"method must be 'I' or 'II' but is {method!r}")
+    if isinstance(tables, LookupTable):
+        tables = (tables,) * len(chs)
+    if tables is not None and len(tables) != len(chs):
+        raise ParameterError(
+            f"tables must give one LookupTable per chain ({len(chs)}) but gives {len(tables)}"
+        )
+    if form.n_chains == 2:
+        if tables is None and method == "II" and n_points is not None:
+            tables = tuple(LookupTable.build(c, n_points=n_points) for c in chs)
+        return PairQuantizer((chs[0], chs[1]), load, method,
+                             None if tables is None else (tables[0], tables[1]),
+                             respect_pullout, tie_tol)
+    if form.n_chains != 1:
+        raise ParameterError(f"no quantizer for a load with {form.n_chains} chains")
+    if method == "I":
+        return ChainQuantizer(LinearQuantizer(chs[0], respect_pullout), form)
+    if tables is not None:
+        tab = tables[0]
+    else:
+        tab = LookupTable.build(chs[0]) if n_points is None else \
+            LookupTable.build(chs[0], n_points=n_points)
+    return ChainQuantizer(TableQuantizer(chs[0], tab, respect_pullout, tie_tol), form)

@@ -192,9 +192,8 @@ class SEAModel:
             K = float(sum(nominal_stiffness(c, stiffness) for c in chs))
         else:
             K = float(stiffness)
-        ks = float(load.spring_stiffness)
-        s0 = float(load.spring_force(0.0))
-        return cls(load.mass, K, ks, s0, float(load.damping))
+        form = load.form
+        return cls(form.mass, K, form.stiffness, form.spring_offset, form.damping)
 
     # continuous-time matrices ------------------------------------------------------------------
     @property
@@ -413,19 +412,20 @@ def dma_points(
     if len(chs) != load.n_chains:
         raise ParameterError(f"chains: the load needs {load.n_chains} chain(s) but {len(chs)} given")
     pats = [chain_patterns(c) for c in chs] if patterns is None else [np.asarray(p) for p in patterns]
-    lens = load.chain_lengths(x)
+    form = load.form
+    lens = form.chain_lengths(x)
     per_chain = []
-    for c, (chain, sign, lam, P) in enumerate(zip(chs, load.signs, lens, pats, strict=True)):
+    for c, (chain, sign, lam, P) in enumerate(zip(chs, form.sigma, lens, pats, strict=True)):
         tab = chain.table(P)
         lam = float(max(lam, 0.0))
         F = tab.force(lam)
-        # dF_c/dx = dF_c/dlambda * dlambda/dx, dlambda/dx = +1 (A) or -1 (B)
-        dlam = 1.0 if c == 0 else -1.0
+        # dF_c/dx = dF_c/dlambda * dlambda/dx, dlambda/dx = beta_c
+        dlam = form.beta[c]
         K = tab.stiffness(lam) * dlam
         ok = tab.ultimate_length() >= lam if respect_pullout else np.ones(len(P), bool)
         per_chain.append((sign * F[ok], sign * K[ok]))
-    s = float(load.spring_force(x))
-    ks = float(load.spring_stiffness)
+    s = float(form.spring_force(x))
+    ks = float(form.stiffness)
     if len(per_chain) == 1:
         G = s + per_chain[0][0]
         S = ks - per_chain[0][1]

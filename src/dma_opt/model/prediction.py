@@ -17,7 +17,7 @@ import numpy as np
 
 from dma_opt.errors import ParameterError, PatternError
 from dma_opt.model.chain import ArrayLike, Chain
-from dma_opt.model.loads import Load
+from dma_opt.model.loads import Load, LoadForm
 
 
 class PredictionModel:
@@ -26,9 +26,9 @@ class PredictionModel:
     Parameters
     ----------
     chains : Chain or sequence of Chain
-        The chain (return spring) or chains A and B (antagonistic), matching ``load.n_chains``.
-    load : ReturnSpringLoad or AntagonisticLoad
-        The load.
+        One chain per chain of the load (``load.n_chains``); a single Chain for a one-chain load.
+    load : Load
+        The load (any of :mod:`dma_opt.model.loads`); the model reads its ``form``.
     dt : float
         Step length in s, > 0.
     disturbance : float
@@ -52,6 +52,7 @@ class PredictionModel:
         if not np.isfinite(disturbance):
             raise ParameterError(f"disturbance must be finite but is {disturbance!r}")
         self.load = load
+        self.form: LoadForm = load.form
         self.dt = float(dt)
         self.disturbance = float(disturbance)
 
@@ -72,9 +73,10 @@ class PredictionModel:
     ) -> np.ndarray | float:
         """Total force on the mass at ``(x, v)`` with the given pattern(s)."""
         x = np.asarray(x, dtype=float)
-        total = self.load.spring_force(x) + self.disturbance - self.load.damping * np.asarray(v)
+        form = self.form
+        total = form.spring_force(x) + self.disturbance - form.damping * np.asarray(v)
         for chain, sign, length, p in zip(
-            self.chains, self.load.signs, self.load.chain_lengths(x), self._patterns(patterns),
+            self.chains, form.sigma, form.chain_lengths(x), self._patterns(patterns),
             strict=True,
         ):
             total = total + sign * chain.force(np.maximum(length, 0.0), p)
@@ -84,7 +86,7 @@ class PredictionModel:
         self, x: ArrayLike, v: ArrayLike, patterns: ArrayLike | Sequence[ArrayLike]
     ) -> tuple[np.ndarray | float, np.ndarray | float]:
         """One step of the canonical model; returns ``(x_next, v_next)``."""
-        a = self.net_force(x, v, patterns) / self.load.mass
+        a = self.net_force(x, v, patterns) / self.form.mass
         v1 = np.asarray(v, dtype=float) + self.dt * a
         x1 = np.asarray(x, dtype=float) + self.dt * v1
         if np.ndim(x1) == 0:

@@ -5,11 +5,13 @@ Closed loop (what every controller is judged with)::
     from dma_opt.sim import run_closed_loop
     traj = run_closed_loop(chains, load, controller, x0, v0, t_final,
                            control_period=0.01, disturbance=0.0,
-                           switch_on_time=0.030, switch_off_time=0.015,
+                           switch_on_time=SWITCH_ON_TIME, switch_off_time=SWITCH_OFF_TIME,
                            initial_pattern=None, measure_velocity=True, sample_dt=None)
 
-* ``chains``: one :class:`~dma_opt.model.Chain` (``ReturnSpringLoad``) or ``(chain_A, chain_B)``
-  (``AntagonisticLoad``); ``load`` from :mod:`dma_opt.model.loads`.
+* ``chains``: one :class:`~dma_opt.model.Chain` per chain of the load, as a tuple
+  (``(chain_A, chain_B)`` for ``AntagonisticLoad``); a single Chain is accepted for a one-chain
+  load (``ReturnSpringLoad``, ``HangingLoad``).  ``load`` from :mod:`dma_opt.model.loads`; every
+  part of the library reads only its ``LoadForm``.
 * ``controller``: ``reset()`` once, then ``step(Measurement) -> pattern`` at every
   ``t_k = k * control_period < t_final`` (:mod:`dma_opt.sim.protocol`).  The measurement holds the
   exact position, the exact velocity (or None with ``measure_velocity=False``), the counts commanded
@@ -73,11 +75,19 @@ from dma_opt.sim.laws import (
     VelocitySwitch,
 )
 from dma_opt.sim.plant import Plant, SimulationError
-from dma_opt.sim.protocol import Controller, Measurement, PlantInterface
+from dma_opt.sim.protocol import (
+    SWITCH_OFF_TIME,
+    SWITCH_ON_TIME,
+    Controller,
+    Measurement,
+    PlantInterface,
+)
 from dma_opt.sim.statics import static_equilibrium
 from dma_opt.sim.trajectory import ControlStep, Event, Trajectory
 
 __all__ = [
+    "SWITCH_OFF_TIME",
+    "SWITCH_ON_TIME",
     "BatchResult",
     "ConstantDisturbance",
     "ConstantPattern",

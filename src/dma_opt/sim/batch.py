@@ -19,7 +19,7 @@ import numpy as np
 
 from dma_opt.errors import ParameterError
 from dma_opt.model.chain import Chain
-from dma_opt.model.loads import Load, ReturnSpringLoad
+from dma_opt.model.loads import Load
 from dma_opt.sim.plant import _LEN_EPS, _PULL_REL, _as_chains
 
 _EPS = 2.220446049250313e-16
@@ -231,11 +231,11 @@ def simulate_batch(
     ----------
     chains : Chain or (Chain, Chain)
         As in :func:`dma_opt.sim.simulate`.
-    load : ReturnSpringLoad or AntagonisticLoad
-        Shared by all trajectories.
+    load : Load
+        Shared by all trajectories (its ``form`` is read).
     patterns : array or tuple of arrays
-        Counts (B, P) or (P,) (broadcast), or boolean masks (B, P, N); a tuple of two for the
-        antagonistic load.
+        Counts (B, P) or (P,) (broadcast), or boolean masks (B, P, N); a tuple of one array per
+        chain for a load with several chains.
     x0, v0 : array of shape (B,)
         Initial states.
     t_final : float
@@ -278,14 +278,11 @@ def simulate_batch(
                 f"patterns[{c}] gives {masks.shape[0]} patterns but x0 has {B} trajectories"
             )
         tabs.append(_Tables(chain, masks))
-    if isinstance(load, ReturnSpringLoad):
-        ab = [(0.0, 1.0)]
-        kr, kr_f0 = float(load.return_stiffness), float(load.return_stiffness * load.return_length)
-    else:
-        ab = [(0.0, 1.0), (float(load.fixture_distance), -1.0)]
-        kr, kr_f0 = 0.0, 0.0
-    sig = [float(s) for s in load.signs]
-    m, cd = float(load.mass), float(load.damping)
+    form = load.form
+    ab = list(zip(form.alpha, form.beta, strict=True))
+    kr, kr_f0 = form.stiffness, form.spring_offset
+    sig = list(form.sigma)
+    m, cd = form.mass, form.damping
 
     n_out = math.floor(t_final / sample_dt + 1e-9) + 1
     t_grid = np.arange(n_out) * sample_dt

@@ -28,7 +28,7 @@ from dma_opt.model.chain import Chain
 from dma_opt.model.loads import Load
 from dma_opt.sim.disturbance import Disturbance
 from dma_opt.sim.plant import Plant, normalize_patterns
-from dma_opt.sim.protocol import Controller, PlantInterface
+from dma_opt.sim.protocol import SWITCH_OFF_TIME, SWITCH_ON_TIME, Controller, PlantInterface
 from dma_opt.sim.trajectory import ControlStep, Trajectory
 
 
@@ -57,8 +57,8 @@ def run_closed_loop(
     *,
     control_period: float = 0.01,
     disturbance: float | Disturbance | Any = 0.0,
-    switch_on_time: float = 0.030,
-    switch_off_time: float = 0.015,
+    switch_on_time: float = SWITCH_ON_TIME,
+    switch_off_time: float = SWITCH_OFF_TIME,
     initial_pattern: Any = None,
     measure_velocity: bool = True,
     sample_dt: float | None = None,

@@ -38,11 +38,11 @@ import numpy as np
 
 from dma_opt.errors import DmaOptError, ParameterError, PatternError
 from dma_opt.model.chain import Chain
-from dma_opt.model.loads import AntagonisticLoad, Load, ReturnSpringLoad
+from dma_opt.model.loads import Load, is_load
 from dma_opt.sim.disturbance import Disturbance, as_disturbance
 from dma_opt.sim.energy import chain_elastic_energy
 from dma_opt.sim.kernel import Piece
-from dma_opt.sim.protocol import Measurement
+from dma_opt.sim.protocol import SWITCH_OFF_TIME, SWITCH_ON_TIME, Measurement
 from dma_opt.sim.trajectory import Event, Trajectory
 
 _LEN_EPS = 1e-13  # m: two lengths closer than this are the same point (rounding of D - x)
@@ -81,9 +81,10 @@ def _as_chains(chains: Chain | Sequence[Chain], load: Load) -> tuple[Chain, ...]
     for i, c in enumerate(ch):
         if not isinstance(c, Chain):
             raise ParameterError(f"chains[{i}] must be a Chain but is {type(c).__name__}")
-    if not isinstance(load, (ReturnSpringLoad, AntagonisticLoad)):
+    if not is_load(load):
         raise ParameterError(
-            f"load must be a ReturnSpringLoad or AntagonisticLoad but is {type(load).__name__}"
+            "load must be a load of dma_opt.model.loads (ReturnSpringLoad, AntagonisticLoad, "
+            f"HangingLoad: anything with a LoadForm) but is {type(load).__name__}"
         )
     if len(ch) != load.n_chains:
         raise ParameterError(
@@ -156,8 +157,8 @@ class Plant:
     ----------
     chains : Chain or sequence of Chain
         Chain A (return spring) or chains A and B (antagonistic).
-    load : ReturnSpringLoad or AntagonisticLoad
-        The load.
+    load : Load
+        The load (any of :mod:`dma_opt.model.loads`; the plant reads its ``form``).
     x0, v0 : float
         Initial position (m, chain A length) and velocity (m/s).
     t0 : float
@@ -183,8 +184,8 @@ class Plant:
         *,
         t0: float = 0.0,
         disturbance: float | Disturbance | Any = 0.0,
-        switch_on_time: float = 0.030,
-        switch_off_time: float = 0.015,
+        switch_on_time: float = SWITCH_ON_TIME,
+        switch_off_time: float = SWITCH_OFF_TIME,
         initial_pattern: Any = None,
         sample_dt: float | None = None,
         max_events: int = 10_000_000,
@@ -194,13 +195,14 @@ class Plant:
         x0 = _finite("x0", x0)
         v0 = _finite("v0", v0)
         self.t = _nonneg("t0", t0)
-        if isinstance(load, AntagonisticLoad):
-            if not (0.0 <= x0 <= load.fixture_distance):
+        form = load.form
+        x_lo, x_hi = form.position_range()
+        if math.isfinite(x_hi):
+            if not (x_lo <= x0 <= x_hi):
                 raise ParameterError(
-                    f"x0 = {x0} m but must lie between the fixtures, in [0, "
-                    f"{load.fixture_distance}] m"
+                    f"x0 = {x0} m but must lie between the fixtures, in [{x_lo}, {x_hi}] m"
                 )
-        elif x0 < 0:
+        elif x0 < x_lo:
             raise ParameterError(f"x0 = {x0} m but the chain length must be >= 0")
         self.x, self.v = x0, v0
         self.dist = as_disturbance(disturbance)
@@ -213,17 +215,13 @@ class Plant:
         self.sample_dt = sample_dt
         self.max_events = int(max_events)
         self._n_iter = 0
-        # load coefficients of the one form: lambda_c(x) = a_c + b_c x
-        self._m = float(load.mass)
-        self._c = float(load.damping)
-        if isinstance(load, ReturnSpringLoad):
-            self._kr = float(load.return_stiffness)
-            self._kr_f0 = float(load.return_stiffness * load.return_length)
-            self._ab = [(0.0, 1.0)]
-        else:
-            self._kr, self._kr_f0 = 0.0, 0.0
-            self._ab = [(0.0, 1.0), (float(load.fixture_distance), -1.0)]
-        self._sig = [float(s) for s in load.signs]
+        # the load's one form: s(x) = s(0) - k x, lambda_c(x) = a_c + b_c x
+        self._m = form.mass
+        self._c = form.damping
+        self._kr = form.stiffness
+        self._kr_f0 = form.spring_offset
+        self._ab = list(zip(form.alpha, form.beta, strict=True))
+        self._sig = list(form.sigma)
         # solenoids
         if initial_pattern is None:
             masks = tuple(np.zeros(ch._k.shape, dtype=bool) for ch in self.chains)

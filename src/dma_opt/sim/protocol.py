@@ -19,6 +19,13 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+SWITCH_ON_TIME = 0.030
+"""Default solenoid delay (s) from a motor unit's on command to its lobe latching (the paper's
+actuator; every plant, harness and study default)."""
+
+SWITCH_OFF_TIME = 0.015
+"""Default solenoid delay (s) from a motor unit's off command to its lobe releasing."""
+
 
 @dataclass(frozen=True)
 class Measurement:

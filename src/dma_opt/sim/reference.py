@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from dma_opt.model.chain import Chain
-from dma_opt.model.loads import Load, ReturnSpringLoad
+from dma_opt.model.loads import Load
 from dma_opt.sim.disturbance import FunctionDisturbance, as_disturbance
 from dma_opt.sim.plant import _as_chains, normalize_patterns
 from dma_opt.sim.protocol import Measurement
@@ -91,12 +91,10 @@ def reference_simulate(
     else:
         masks = normalize_patterns(ch, controller)
         cp = None
-    if isinstance(load, ReturnSpringLoad):
-        ab = [(0.0, 1.0)]
-    else:
-        ab = [(0.0, 1.0), (load.fixture_distance, -1.0)]
-    sig = list(load.signs)
-    m, c = load.mass, load.damping
+    form = load.form
+    ab = list(zip(form.alpha, form.beta, strict=True))
+    sig = list(form.sigma)
+    m, c = form.mass, form.damping
     n_rhs = 0
     t_eval = np.asarray(t_eval, dtype=float)
     out_x = np.full(t_eval.shape, np.nan)
@@ -111,7 +109,7 @@ def reference_simulate(
             nonlocal n_rhs
             n_rhs += 1
             x, v = y
-            f = float(load.spring_force(x)) + d - c * v
+            f = float(form.spring_force(x)) + d - c * v
             if fn_dist is not None:
                 f += float(fn_dist(t))
             for tab, (a, b), s in zip(tabs, ab, sig, strict=True):

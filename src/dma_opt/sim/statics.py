@@ -16,7 +16,7 @@ import numpy as np
 
 from dma_opt.errors import InfeasibleError
 from dma_opt.model.chain import Chain
-from dma_opt.model.loads import Load, ReturnSpringLoad
+from dma_opt.model.loads import Load
 from dma_opt.sim.plant import _as_chains, _finite, normalize_patterns
 
 
@@ -57,12 +57,12 @@ def static_equilibrium(
     d = _finite("disturbance", disturbance)
     masks = normalize_patterns(ch, patterns, "patterns")
     tabs = [c.table(mk) for c, mk in zip(ch, masks, strict=True)]
-    ab = [(0.0, 1.0)] if isinstance(load, ReturnSpringLoad) else [
-        (0.0, 1.0), (float(load.fixture_distance), -1.0)]
+    form = load.form
+    ab = list(zip(form.alpha, form.beta, strict=True))
 
     def f(x: float) -> float:
-        tot = float(load.spring_force(x)) + d
-        for tab, (a, b), s in zip(tabs, ab, load.signs, strict=True):
+        tot = float(form.spring_force(x)) + d
+        for tab, (a, b), s in zip(tabs, ab, form.sigma, strict=True):
             tot += s * float(tab.force(max(a + b * x, 0.0))[0])
         return tot
 

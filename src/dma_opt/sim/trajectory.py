@@ -157,7 +157,7 @@ class Trajectory:
     def chain_lengths(self) -> list[np.ndarray]:
         """Length of each chain at every row."""
         return [np.asarray(a, dtype=float) * np.ones_like(self.x)
-                for a in self.load.chain_lengths(self.x)]
+                for a in self.load.form.chain_lengths(self.x)]
 
     def effective_counts(self, chain: int = 0) -> np.ndarray:
         """Active motor units per unit (effective), shape (n, P)."""
@@ -219,11 +219,12 @@ class Trajectory:
 
     def kinetic_energy(self) -> np.ndarray:
         """``m v^2 / 2`` (J)."""
-        return 0.5 * self.load.mass * self.v**2
+        return 0.5 * self.load.form.mass * self.v**2
 
     def spring_energy(self) -> np.ndarray:
-        """Return spring energy (J) (0 for the antagonistic load)."""
-        return np.asarray(self.load.spring_energy(self.x), dtype=float) * np.ones_like(self.x)
+        """Potential energy of the load's own force ``s(x)`` (J): the return spring's
+        ``k (x - x_r)^2 / 2``, a hanging mass's ``-m g x``, 0 for the antagonistic load."""
+        return np.asarray(self.load.form.spring_energy(self.x), dtype=float) * np.ones_like(self.x)
 
     def total_energy(self) -> np.ndarray:
         """Kinetic + spring + every chain's elastic energy (J)."""

@@ -16,7 +16,8 @@ from dma_opt.sim.trajectory import CHAIN_NAMES, Trajectory
 def _pattern_lines(traj: Trajectory, chain: int = 0) -> dict[str, list[float]]:
     """Critical, slack and ultimate lengths of every effective pattern, as positions x."""
     ch = traj.chains[chain]
-    a, b = (0.0, 1.0) if chain == 0 else (traj.load.fixture_distance, -1.0)
+    form = traj.load.form
+    a, b = form.alpha[chain], form.beta[chain]
     out: dict[str, list[float]] = {"critical": [], "slack": [], "ultimate": []}
     for masks in traj.effective_masks:
         mk = masks[chain]

@@ -9,14 +9,101 @@ pull-out constraints use the same ``1e-12`` tolerance.
 A *joint pattern* is one pattern per chain (the product of the chains' pattern sets); its level
 and toggles are sums over chains.  The search is a depth-first branch and bound over joint
 patterns per step; see :mod:`dma_opt.control.mpc.search` for the method.
+
+The load enters only as arrays of its :class:`~dma_opt.model.loads.LoadForm` (chain lengths
+``alpha_c + beta_c x``, signs ``sigma_c``, spring ``f_0 + k (x_r - x)``), never as a load kind, so
+a new load needs no change here.  The inputs are bundled in named tuples (numba passes them as
+structs): :class:`KModel` (load form and step), :class:`KTables` (per-pattern force tables,
+levels, toggles), :class:`KCost` (weights and constraints), :class:`KState` (the instance),
+:class:`KCuts` (the relaxation cuts per depth) and :class:`KLimits` (incumbent and stopping rules).
 """
 
 from __future__ import annotations
 
 import time
+from typing import NamedTuple
 
 import numba as nb
 import numpy as np
+
+
+class KModel(NamedTuple):
+    """The prediction model: the load form as arrays and scalars, and the step ``dt``."""
+
+    alpha: np.ndarray  # (nc,) chain length offsets
+    beta: np.ndarray  # (nc,) chain length slopes (+1 / -1)
+    sigma: np.ndarray  # (nc,) chain force signs
+    mass: float
+    damping: float
+    force: float  # constant force f_0
+    stiffness: float  # spring k
+    rest: float  # spring rest position x_r
+    dt: float
+
+
+class KTables(NamedTuple):
+    """Padded per-chain pattern tables and joint-pattern data (see ``search._pad_tables``)."""
+
+    BF: np.ndarray  # (nc, n_max, Q) breakpoint forces
+    BL: np.ndarray  # (nc, n_max, Q) breakpoint lengths (inf padded)
+    SL: np.ndarray  # (nc, n_max, Q) slopes right of each breakpoint
+    NQ: np.ndarray  # (nc, n_max) breakpoints per pattern
+    NP: np.ndarray  # (nc,) patterns per chain
+    ULT: np.ndarray  # (nc, n_max) ultimate lengths (inf without pull-out)
+    LVC: np.ndarray  # (nc, n_max) level of each pattern
+    JI: np.ndarray  # (J, nc) chain pattern index of each joint pattern
+    JL: np.ndarray  # (J,) joint level
+    TOG: np.ndarray  # (nc, n_max, n_max) toggles between patterns
+
+
+class KCost(NamedTuple):
+    """Weights and constraints of the canonical problem."""
+
+    qx: float
+    qv: float
+    rl: float
+    rt: float
+    quad: bool
+    xmin: float
+    xmax: float
+    pullout: bool
+    min_dwell: int
+
+
+class KState(NamedTuple):
+    """One instance: state, previous pattern, dwell counter, disturbance, reference."""
+
+    x0: float
+    v0: float
+    prev_tog: np.ndarray  # (J,) toggles from the previous pattern to each joint pattern
+    prev_j: int  # joint index of the previous pattern (-1: not a candidate)
+    held: int
+    dist: float
+    ref: np.ndarray  # (T,)
+
+
+class KCuts(NamedTuple):
+    """Per-depth cut slopes and intercepts on the sample grid."""
+
+    xg: np.ndarray
+    vg: np.ndarray
+    lg: np.ndarray
+    GR: np.ndarray  # (T, S, 2 + nc)
+    CE: np.ndarray  # (T, S)
+    use_cuts: bool
+
+
+class KLimits(NamedTuple):
+    """Incumbent, gap and stopping rules of one search."""
+
+    inc_seq: np.ndarray  # (T,) warm start (-1: none)
+    inc_val: float
+    gap: float
+    time_limit: float  # s, 0: none
+    node_limit: int  # 0: none
+    dominance: bool
+    t_start: float
+    check_every: int
 
 STATUS_DONE = 0
 STATUS_TIME = 1
@@ -41,12 +128,12 @@ def _chain_force(L: float, bf: np.ndarray, bl: np.ndarray, sl: np.ndarray, nq: i
 
 
 @nb.njit(cache=True)
-def chain_forces(x, kind, D, BF, BL, SL, NQ, NP):
+def chain_forces(x, alpha, beta, BF, BL, SL, NQ, NP):
     """Force of every pattern of every chain at mass position ``x``; (nc, n_max)."""
     nc = BF.shape[0]
     out = np.zeros((nc, BF.shape[1]))
     for c in range(nc):
-        L = x if c == 0 else D - x
+        L = alpha[c] + beta[c] * x
         L = max(L, 0.0)
         for i in range(NP[c]):
             out[c, i] = _chain_force(L, BF[c, i], BL[c, i], SL[c, i], NQ[c, i])
@@ -103,16 +190,23 @@ def _cut_bound(t, x1, v1, j, JI, LVC, xg, vg, lg, GR, CE, k):
 
 
 @nb.njit(cache=True)
-def evaluate_sequence(
-    seq, x0, v0, prev_tog, kind, D, kr, xr, mass, damping, dist, dt, signs,
-    BF, BL, SL, NQ, NP, ULT, JI, JL, TOG, qx, qv, rl, rt, quad, xmin, xmax, pullout, ref,
-    min_dwell, prev_j, held,
-):
+def evaluate_sequence(seq, model, tab, cost, state):
     """Cost, states and feasibility code of one joint-pattern sequence.
 
-    Returns ``(cost, states (T+1, 2), code, step)`` with code 0 feasible, 1 position bound,
-    2 pull-out, 3 dwell, 4 unknown pattern; ``step`` the first violating step.
+    ``model``, ``tab``, ``cost``, ``state``: a :class:`KModel`, :class:`KTables`,
+    :class:`KCost`, :class:`KState`.  Returns ``(cost, states (T+1, 2), code, step)`` with code
+    0 feasible, 1 position bound, 2 pull-out, 3 dwell, 4 unknown pattern; ``step`` the first
+    violating step.
     """
+    alpha, beta, signs = model.alpha, model.beta, model.sigma
+    mass, damping, f0, kr, xr, dt = (model.mass, model.damping, model.force, model.stiffness,
+                                     model.rest, model.dt)
+    BF, BL, SL, NQ, NP, ULT = tab.BF, tab.BL, tab.SL, tab.NQ, tab.NP, tab.ULT
+    JI, JL, TOG = tab.JI, tab.JL, tab.TOG
+    qx, qv, rl, rt, quad = cost.qx, cost.qv, cost.rl, cost.rt, cost.quad
+    xmin, xmax, pullout, min_dwell = cost.xmin, cost.xmax, cost.pullout, cost.min_dwell
+    x0, v0, prev_tog, prev_j, held = state.x0, state.v0, state.prev_tog, state.prev_j, state.held
+    dist, ref = state.dist, state.ref
     T = seq.shape[0]
     nc = JI.shape[1]
     states = np.zeros((T + 1, 2))
@@ -136,8 +230,8 @@ def evaluate_sequence(
                 code = 3
                 where = t
             run = 1
-        F = chain_forces(x, kind, D, BF, BL, SL, NQ, NP)
-        total = (kr * (xr - x) if kind == 0 else 0.0 * x) + dist - damping * v
+        F = chain_forces(x, alpha, beta, BF, BL, SL, NQ, NP)
+        total = (f0 + kr * (xr - x)) + dist - damping * v
         for c in range(nc):
             total = total + signs[c] * F[c, JI[j, c]]
         a = total / mass
@@ -160,8 +254,8 @@ def evaluate_sequence(
             where = t
         if code == 0 and pullout:
             for c in range(nc):
-                L0 = x if c == 0 else D - x
-                L1 = x1 if c == 0 else D - x1
+                L0 = alpha[c] + beta[c] * x
+                L1 = alpha[c] + beta[c] * x1
                 Lm = max(L1, L0)
                 if Lm > ULT[c, JI[j, c]] + 1e-12:
                     code = 2
@@ -175,19 +269,29 @@ def evaluate_sequence(
 
 
 @nb.njit(cache=True)
-def search(
-    x0, v0, prev_tog, prev_j, held,
-    kind, D, kr, xr, mass, damping, dist, dt, signs,
-    BF, BL, SL, NQ, NP, ULT, LVC, JI, JL, TOG,
-    T, qx, qv, rl, rt, quad, xmin, xmax, pullout, min_dwell, ref,
-    xg, vg, lg, GR, CE, use_cuts,
-    inc_seq, inc_val, gap, time_limit, node_limit, dominance, t_start, check_every,
-):
+def search(model, tab, cost, state, cuts, limits):
     """Depth-first branch and bound over joint patterns; see ``search.py`` for the method.
 
-    Returns ``(best_seq, best_val, bound, nodes, status, rej (T, 3), deepest)`` where ``rej[t]``
-    counts children rejected at step ``t`` by position bound, pull-out and dwell.
+    Arguments are the bundles :class:`KModel`, :class:`KTables`, :class:`KCost`,
+    :class:`KState`, :class:`KCuts`, :class:`KLimits`; the horizon is ``len(state.ref)``.
+    Returns ``(best_seq, best_val, bound, nodes, status, rej (T, 4), deepest)`` where ``rej[t]``
+    counts children rejected at step ``t`` by position bound, pull-out and dwell, and the
+    expansions at depth ``t``.
     """
+    alpha, beta, signs = model.alpha, model.beta, model.sigma
+    mass, damping, f0, kr, xr, dt = (model.mass, model.damping, model.force, model.stiffness,
+                                     model.rest, model.dt)
+    BF, BL, SL, NQ, NP, ULT = tab.BF, tab.BL, tab.SL, tab.NQ, tab.NP, tab.ULT
+    LVC, JI, JL, TOG = tab.LVC, tab.JI, tab.JL, tab.TOG
+    qx, qv, rl, rt, quad = cost.qx, cost.qv, cost.rl, cost.rt, cost.quad
+    xmin, xmax, pullout, min_dwell = cost.xmin, cost.xmax, cost.pullout, cost.min_dwell
+    x0, v0, prev_tog, prev_j, held = state.x0, state.v0, state.prev_tog, state.prev_j, state.held
+    dist, ref = state.dist, state.ref
+    T = ref.shape[0]
+    xg, vg, lg, GR, CE, use_cuts = cuts.xg, cuts.vg, cuts.lg, cuts.GR, cuts.CE, cuts.use_cuts
+    inc_seq, inc_val, gap = limits.inc_seq, limits.inc_val, limits.gap
+    time_limit, node_limit, dominance = limits.time_limit, limits.node_limit, limits.dominance
+    t_start, check_every = limits.t_start, limits.check_every
     Jn = JI.shape[0]
     nc = JI.shape[1]
     CH = np.zeros((T, Jn), dtype=np.int64)
@@ -239,8 +343,8 @@ def search(
             run = nrun[t]
             g = ng[t]
             k = T - t - 1
-            F = chain_forces(x, kind, D, BF, BL, SL, NQ, NP)
-            base = (kr * (xr - x) if kind == 0 else 0.0 * x) + dist - damping * v
+            F = chain_forces(x, alpha, beta, BF, BL, SL, NQ, NP)
+            base = (f0 + kr * (xr - x)) + dist - damping * v
             tol = gap * abs(inc) if inc < np.inf else 0.0
             n = 0
             # the dwell forbids any change until the pattern has been held min_dwell steps:
@@ -264,8 +368,8 @@ def search(
                 if pullout:
                     bad = False
                     for c in range(nc):
-                        L0 = x if c == 0 else D - x
-                        L1 = x1 if c == 0 else D - x1
+                        L0 = alpha[c] + beta[c] * x
+                        L1 = alpha[c] + beta[c] * x1
                         Lm = max(L1, L0)
                         if Lm > ULT[c, JI[j, c]] + 1e-12:
                             bad = True

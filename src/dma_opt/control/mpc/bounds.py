@@ -60,7 +60,7 @@ import numpy as np
 from dma_opt.control.mpc._highs import quiet_highs
 from dma_opt.errors import MissingExtraError, ParameterError
 from dma_opt.model.chain import Chain
-from dma_opt.model.loads import AntagonisticLoad
+from dma_opt.model.loads import LoadForm
 from dma_opt.model.prediction import PredictionModel
 
 from .problem import MPCSettings
@@ -87,8 +87,8 @@ class ChainHull:
     n_points: int
 
 
-def _chain_length_of_x(load, c: int, x: np.ndarray) -> np.ndarray:
-    return np.asarray(load.chain_lengths(x)[c], dtype=float)
+def _chain_length_of_x(form: LoadForm, c: int, x: np.ndarray) -> np.ndarray:
+    return np.asarray(form.chain_length(c, x), dtype=float)
 
 
 def _error_pieces(cost: str, lo: float, hi: float, x_min: float, x_max: float):
@@ -151,10 +151,8 @@ def chain_hull(
     bl = tab.breaks_length
     # grid of mass positions where some force law bends or the feasible set changes
     cand_len = np.concatenate([bl[np.isfinite(bl)].ravel(), ult[np.isfinite(ult)]])
-    if isinstance(load, AntagonisticLoad) and c == 1:
-        cand_x = load.fixture_distance - cand_len
-    else:
-        cand_x = cand_len
+    form = load.form
+    cand_x = form.position_of(c, cand_len)
     extra = [x_min, x_max]
     psi = None
     if error is not None:
@@ -162,7 +160,7 @@ def chain_hull(
         extra = np.concatenate([extra, kinks])
     g = np.unique(np.concatenate([cand_x, extra]))
     g = g[(g >= x_min) & (g <= x_max)]
-    lengths = np.maximum(_chain_length_of_x(load, c, g), 0.0)
+    lengths = np.maximum(_chain_length_of_x(form, c, g), 0.0)
     F = tab.force(lengths)  # (B, G)
     feas = ult[:, None] >= lengths[None, :]
     lv = patterns.sum(axis=1).astype(float)
@@ -258,16 +256,16 @@ class TailRelaxation:
         if k < 1:
             raise ParameterError(f"k must be >= 1 but is {k}")
         self.k = k
-        load = model.load
+        form = model.form
         nc = len(model.chains)
         self.nc = nc
         self.n_theta = 2 + nc + 3
-        m = load.mass
+        m = form.mass
         dt = model.dt
-        ks = float(load.spring_stiffness)
-        s0 = float(load.spring_force(0.0))  # s(x) = s0 - ks x
-        cd = float(load.damping)
-        signs = load.signs
+        ks = float(form.stiffness)
+        s0 = float(form.spring_offset)  # s(x) = s0 - ks x
+        cd = float(form.damping)
+        signs = form.sigma
         s = settings
         quad = s.cost == "quadratic"
         # column layout per step j
@@ -478,15 +476,15 @@ class CutTable:
 
 def velocity_span(model: PredictionModel, settings: MPCSettings) -> float:
     """A velocity scale for the sample grid: ``sqrt(2 a_max (x_max - x_min))``."""
-    load = model.load
+    form = model.form
     span = settings.x_max - settings.x_min
     fmax = 0.0
     xs = np.linspace(settings.x_min, settings.x_max, 9)
     for c, chain in enumerate(model.chains):
-        lengths = np.maximum(np.asarray(load.chain_lengths(xs)[c], dtype=float), 0.0)
+        lengths = np.maximum(_chain_length_of_x(form, c, xs), 0.0)
         fmax += float(np.max(chain.table(np.array([chain.n_healthy])).force(lengths)))
-    fmax += float(np.max(np.abs(load.spring_force(xs)))) + abs(model.disturbance)
-    return float(np.sqrt(2.0 * fmax / load.mass * span)) + 1e-3
+    fmax += float(np.max(np.abs(form.spring_force(xs)))) + abs(model.disturbance)
+    return float(np.sqrt(2.0 * fmax / form.mass * span)) + 1e-3
 
 
 def _position_grid(settings: MPCSettings, nx: int, interval) -> np.ndarray:

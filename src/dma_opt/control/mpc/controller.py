@@ -54,11 +54,11 @@ import numpy as np
 
 from dma_opt.errors import ParameterError
 from dma_opt.model.chain import Chain
-from dma_opt.model.loads import AntagonisticLoad, Load
+from dma_opt.model.loads import Load
 from dma_opt.model.prediction import PredictionModel
 from dma_opt.sim.protocol import Measurement
 
-from .problem import MPCProblem, MPCResult, MPCSettings
+from .problem import HELD_LONG, MPCProblem, MPCResult, MPCSettings
 
 __all__ = ["DisturbanceObserver", "HybridMPC"]
 
@@ -105,15 +105,15 @@ class DisturbanceObserver:
     ) -> None:
         from scipy.signal import place_poles
 
-        load = model.load
-        m = load.mass
+        form = model.form
+        m = form.mass
         dt = model.dt
         # linearised stiffness: spring plus half the taut chain stiffness of each chain
-        K = float(load.spring_stiffness)
+        K = float(form.stiffness)
         for ch in model.chains:
             full = np.asarray(ch.n_healthy)
             K += 0.5 * float(ch.stiffness(1.0, full)) if full.sum() > 0 else 0.0
-        c = float(load.damping)
+        c = float(form.damping)
         A = np.array([
             [1 - dt * dt * K / m, dt * (1 - dt * c / m), dt * dt / m],
             [-dt * K / m, 1 - dt * c / m, dt / m],
@@ -303,7 +303,6 @@ class HybridMPC:
         chs = (chains,) if isinstance(chains, Chain) else tuple(chains)
         self.chains = chs
         self.model_chains = tuple(_derated(ch, self.pullout_margin) for ch in chs)
-        self.antagonistic = isinstance(self.load, AntagonisticLoad)
         self.model = PredictionModel(self.model_chains, self.load, self.control_period, 0.0)
         self.solver = make_solver(self.solver_name, self.model, self.settings,
                                   **self.solver_options)
@@ -342,7 +341,7 @@ class HybridMPC:
         self._observer_pos.reset()
         self._previous: tuple[np.ndarray, ...] | None = None
         self._last_acting: tuple[np.ndarray, ...] | None = None
-        self._held = 10**9
+        self._held = HELD_LONG
         self._plan = None
         self._queue: deque[tuple[np.ndarray, ...]] = deque(maxlen=max(self.delay_steps, 1))
         self.records: list[dict[str, Any]] = []
@@ -359,26 +358,20 @@ class HybridMPC:
         chs = self.chains
         if self.fallback == "all_off":
             return tuple(np.zeros(ch.n_units, dtype=np.int64) for ch in chs)
-        from dma_opt.control import quantize as qz
+        from dma_opt.control.quantize import make_quantizer
 
         if self._quantizer is None:
-            if self.antagonistic:
-                self._quantizer = qz.PairQuantizer((chs[0], chs[1]), self.load, "II")
-            else:
-                self._quantizer = qz.TableQuantizer(chs[0])
+            self._quantizer = make_quantizer(chs, self.load, "II")
         # PD force law around the reference: the net force on the mass the actuator should add
-        m = self.load.mass
+        form = self.load.form
+        m = form.mass
         wn, zeta = self.fallback_wn, self.fallback_zeta
         want = m * (-(wn**2) * (x - r) - 2 * zeta * wn * v)
-        spring = float(self.load.spring_force(x)) + d
+        spring = float(form.spring_force(x)) + d
         net = want - spring  # what sum_c sigma_c F_c must be
         x_next = x + self.control_period * v
-        if self.antagonistic:
-            q = self._quantizer.quantize(net, x, self._previous, x_next)
-            return tuple(np.asarray(p, dtype=np.int64) for p in q.patterns)
-        prev = None if self._previous is None else self._previous[0]
-        q = self._quantizer.quantize(-net, x, prev, x_next)
-        return (np.asarray(q.pattern, dtype=np.int64),)
+        q = self._quantizer.quantize_net(net, x, self._previous, x_next)
+        return tuple(np.asarray(p, dtype=np.int64) for p in q.patterns)
 
     # --- the protocol ------------------------------------------------------------------------
     def step(self, measurement: Measurement) -> np.ndarray | tuple[np.ndarray, ...]:
@@ -427,7 +420,7 @@ class HybridMPC:
         T = s.horizon
         ref = np.array([self.reference_at(t_eff + (i + 1) * dt) for i in range(T)])
         problem = MPCProblem(pm, s, float(xp), float(vp), self._previous,
-                             held=int(min(self._held, 10**9)), reference=ref)
+                             held=int(min(self._held, HELD_LONG)), reference=ref)
         warm = None
         if self._plan is not None and len(self._plan) == T:
             warm = np.concatenate([self._plan[1:], self._plan[-1:]], axis=0)
@@ -471,9 +464,9 @@ class HybridMPC:
             "solver": result.solver,
             "message": result.message,
             "fallback": fallback,
-            "held": int(min(self._held, 10**9)),
+            "held": int(min(self._held, HELD_LONG)),
             "pattern": [p.tolist() for p in pats],
         }
         self.last_info = info
         self.records.append(info)
-        return pats if self.antagonistic else pats[0]
+        return pats if len(pats) > 1 else pats[0]

@@ -364,13 +364,9 @@ class MIPFormulation:
 
     # --- geometry ---------------------------------------------------------------------------
     def _chain_affine(self) -> list[tuple[float, float]]:
-        load = self.model.load
-        out = []
-        for c in range(self.nc):
-            a0 = float(load.chain_lengths(0.0)[c])
-            a1 = float(load.chain_lengths(1.0)[c]) - a0
-            out.append((a0, a1))
-        return out
+        """``(alpha_c, beta_c)`` of every chain: ``lambda_c(x) = alpha_c + beta_c x``."""
+        form = self.model.form
+        return list(zip(form.alpha, form.beta, strict=True))
 
     def _length_range(self, c: int, xr: tuple[float, float]) -> tuple[float, float]:
         a, b = self.alpha_beta[c]
@@ -382,12 +378,13 @@ class MIPFormulation:
         s = self.settings
         m = self.model
         T, nc, P = self.T, self.nc, self.P
-        load = m.load
+        form = m.form
         B = _Builder(self.n_theta)
         self.alpha_beta = self._chain_affine()
-        s0 = float(load.spring_force(0.0))
-        s1 = float(load.spring_force(1.0)) - s0
-        mass, dt, damp = float(load.mass), m.dt, float(load.damping)
+        # spring part s(x) = s0 + s1 x
+        s0 = float(form.spring_offset)
+        s1 = -float(form.stiffness)
+        mass, dt, damp = float(form.mass), m.dt, float(form.damping)
         xr_all = (min(self.x0_range[0], s.x_min), max(self.x0_range[1], s.x_max))
         # per chain: segments of each unit and count; global force bound
         self.segs: list[list[list[UnitSegments]]] = []
@@ -455,7 +452,7 @@ class MIPFormulation:
         a = dt / mass
         for t in range(T):
             terms = [(v[t + 1], 1.0), (v[t], -(1.0 - a * damp)), (x[t], -a * s1)]
-            terms += [(int(self.iF[t, c]), -a * load.signs[c]) for c in range(nc)]
+            terms += [(int(self.iF[t, c]), -a * form.sigma[c]) for c in range(nc)]
             B.row(terms, a * s0, a * s0, theta=[(self.TH_D, a)])
             B.row([(x[t + 1], 1.0), (x[t], -1.0), (v[t + 1], -dt)], 0.0, 0.0)
         # toggles
@@ -799,10 +796,10 @@ class MIPFormulation:
         w[self.ix] = X
         w[self.iv] = V
         prev = self.previous_counts(problem)
-        load = self.model.load
+        form = self.model.form
         for t in range(self.T):
             for c, chain in enumerate(self.model.chains):
-                lam = float(load.chain_lengths(X[t])[c])
+                lam = float(form.chain_length(c, X[t]))
                 F = float(chain.force(max(lam, 0.0), plan[t, c]))
                 w[self.iF[t, c]] = F
                 try:

@@ -32,6 +32,10 @@ from dma_opt.errors import InfeasibleError, ParameterError, PatternError
 from dma_opt.model.pattern_sets import chain_patterns
 from dma_opt.model.prediction import PredictionModel
 
+HELD_LONG = 10**9
+"""``held`` meaning "the previous pattern has been applied long enough for any dwell": the
+default of :class:`MPCProblem` and what a controller reports before its first change."""
+
 Status = Literal["optimal", "time_limit", "node_limit", "infeasible", "error"]
 
 
@@ -139,7 +143,7 @@ class MPCProblem:
     x0: float
     v0: float
     previous: tuple[np.ndarray, ...]
-    held: int = 10**9
+    held: int = HELD_LONG
     reference: np.ndarray = field(default=None)  # type: ignore[assignment]
 
     def __post_init__(self) -> None:
@@ -232,11 +236,11 @@ def evaluate_plan(problem: MPCProblem, plan: Sequence[np.ndarray | Sequence[np.n
             violation = f"position bound at step {t}: x = {x[t]:.6g} outside [{s.x_min}, {s.x_max}]"
             break
     if not violation and s.pullout:
-        load = problem.model.load
+        form = problem.model.form
         for t in range(T):
             for c, chain in enumerate(chains):
                 ult = float(chain.ultimate_length(steps[t][c]))
-                lens = [load.chain_lengths(x[t])[c], load.chain_lengths(x[t + 1])[c]]
+                lens = [form.chain_length(c, x[t]), form.chain_length(c, x[t + 1])]
                 if max(lens) > ult + 1e-12:
                     violation = f"pull-out of chain {c} at step {t}: length {max(lens):.6g} > ultimate {ult:.6g}"
                     break

@@ -43,12 +43,11 @@ from itertools import product
 import numpy as np
 
 from dma_opt.errors import ParameterError, PatternError
-from dma_opt.model.loads import AntagonisticLoad
 from dma_opt.model.pattern_sets import chain_patterns, toggle_matrix
 from dma_opt.model.prediction import PredictionModel
 
 from .bounds import CutTable, build_cut_table, chain_hull
-from .problem import MPCProblem, MPCResult, MPCSettings
+from .problem import HELD_LONG, MPCProblem, MPCResult, MPCSettings
 
 __all__ = ["SearchSolver", "SearchTables"]
 
@@ -169,15 +168,22 @@ class SearchSolver:
             {tuple(int(v) for v in row): i for i, row in enumerate(p)} for p in self._pats
         ]
         load = model.load
-        self._kind = 1 if isinstance(load, AntagonisticLoad) else 0
-        self._D = float(load.fixture_distance) if self._kind == 1 else 0.0
-        self._kr = float(getattr(load, "return_stiffness", 0.0))
-        self._xr = float(getattr(load, "return_length", 0.0))
-        self._signs = np.array(load.signs, dtype=float)
+        from . import _kernels as K
+
+        form = model.form
+        self._kmodel = K.KModel(
+            np.array(form.alpha, dtype=float), np.array(form.beta, dtype=float),
+            np.array(form.sigma, dtype=float), float(form.mass), float(form.damping),
+            float(form.force), float(form.stiffness), float(form.rest), float(model.dt),
+        )
+        self._ktab = K.KTables(self._BF, self._BL, self._SL, self._NQ, self._NP, self._ULT,
+                               self._LVC, self._JI, self._JL, self._TOG)
+        self._kcost = K.KCost(float(s.q_x), float(s.q_v), float(s.r_level), float(s.r_toggle),
+                              s.cost == "quadratic", float(s.x_min), float(s.x_max),
+                              bool(s.pullout), int(s.min_dwell))
         self._grid = tuple(int(v) for v in grid)
         self._cut_tables: dict[tuple[float, float] | None, CutTable] = {}
         self._hulls = None
-        len(model.chains)
         if self.use_cuts and s.horizon > 1:
             self._hulls = [
                 chain_hull(ch, p, load, c, s.x_min, s.x_max, s.pullout)
@@ -297,16 +303,15 @@ class SearchSolver:
             out += d[self._JI[:, c]]
         return out
 
-    def _args(self, problem: MPCProblem):
-        s = self.settings
-        m = problem.model
-        load = m.load
-        return (
-            self._kind, self._D, self._kr, self._xr, float(load.mass), float(load.damping),
-            float(m.disturbance), float(m.dt), self._signs,
-        ), (
-            s.q_x, s.q_v, s.r_level, s.r_toggle, s.cost == "quadratic", s.x_min, s.x_max,
-            s.pullout,
+    def _state(self, problem: MPCProblem):
+        """The kernel's :class:`~._kernels.KState` of one instance."""
+        from . import _kernels as K
+
+        return K.KState(
+            float(problem.x0), float(problem.v0), self._prev_toggles(problem.previous),
+            self._joint_index(problem.previous),
+            int(min(problem.held, HELD_LONG)), float(problem.model.disturbance),
+            np.asarray(problem.reference, dtype=float),
         )
 
     def _check(self, problem: MPCProblem) -> None:
@@ -342,33 +347,18 @@ class SearchSolver:
         s = self.settings
         T = s.horizon
         nc = len(self.model.chains)
-        dyn, cst = self._args_from_model()
-        seq = np.zeros(T, dtype=np.int64)
         zero = np.zeros(self.n_joint, dtype=np.int64)
-        ref = np.full(T, s.reference)
-        K.evaluate_sequence(seq, s.x_min, 0.0, zero, *dyn, self._BF, self._BL, self._SL, self._NQ,
-                            self._NP, self._ULT, self._JI, self._JL, self._TOG, *cst, ref,
-                            s.min_dwell, -1, 10**9)
-        CE = np.full((T, self._n_samples), -np.inf)
-        GR = np.zeros((T, self._n_samples, 2 + nc))
-        K.search(s.x_min, 0.0, zero, -1, 10**9, *dyn, self._BF, self._BL, self._SL, self._NQ,
-                 self._NP, self._ULT, self._LVC, self._JI, self._JL, self._TOG, T, *cst,
-                 s.min_dwell, ref, self._xg, self._vg, self._lg, GR, CE, self.use_cuts,
-                 np.full(T, -1, dtype=np.int64), np.inf, s.mip_gap, 1e-300, 1, self.dominance,
-                 time.perf_counter(), 1)  # a tiny time limit runs the clock read (objmode) once
-        del nc
+        state = K.KState(float(s.x_min), 0.0, zero, -1, HELD_LONG, 0.0,
+                         np.full(T, float(s.reference)))
+        K.evaluate_sequence(np.zeros(T, dtype=np.int64), self._kmodel, self._ktab, self._kcost,
+                            state)
+        cuts = K.KCuts(self._xg, self._vg, self._lg, np.zeros((T, self._n_samples, 2 + nc)),
+                       np.full((T, self._n_samples), -np.inf), self.use_cuts)
+        # a tiny time limit runs the clock read (objmode) once
+        limits = K.KLimits(np.full(T, -1, dtype=np.int64), np.inf, float(s.mip_gap), 1e-300, 1,
+                           self.dominance, time.perf_counter(), 1)
+        K.search(self._kmodel, self._ktab, self._kcost, state, cuts, limits)
         self._warm = True
-
-    def _args_from_model(self):
-        s = self.settings
-        load = self.model.load
-        return (
-            self._kind, self._D, self._kr, self._xr, float(load.mass), float(load.damping),
-            float(self.model.disturbance), float(self.model.dt), self._signs,
-        ), (
-            s.q_x, s.q_v, s.r_level, s.r_toggle, s.cost == "quadratic", s.x_min, s.x_max,
-            s.pullout,
-        )
 
     def plan_to_joint(self, plan: np.ndarray) -> np.ndarray:
         """Joint indices of a plan of shape (T, n_chains, P) (-1 for a non-candidate pattern)."""
@@ -398,14 +388,8 @@ class SearchSolver:
         seq = self.plan_to_joint(plan)
         if len(seq) != problem.horizon:
             raise ParameterError(f"plan must have {problem.horizon} steps but has {len(seq)}")
-        dyn, cst = self._args(problem)
-        s = self.settings
-        prev_j = self._joint_index(problem.previous)
-        J, states, code, where = K.evaluate_sequence(
-            seq, float(problem.x0), float(problem.v0), self._prev_toggles(problem.previous), *dyn,
-            self._BF, self._BL, self._SL, self._NQ, self._NP, self._ULT, self._JI, self._JL,
-            self._TOG, *cst, problem.reference, s.min_dwell, prev_j, int(problem.held),
-        )
+        J, states, code, where = K.evaluate_sequence(seq, self._kmodel, self._ktab, self._kcost,
+                                                     self._state(problem))
         msg = ["", f"position bound at step {where}", f"pull-out at step {where}",
                f"dwell at step {where}", f"pattern outside the candidate set at step {where}"][code]
         return float(J), states, msg
@@ -445,44 +429,35 @@ class SearchSolver:
         s = self.settings
         T = s.horizon
         nc = len(self.model.chains)
-        dyn, cst = self._args(problem)
-        prev_tog = self._prev_toggles(problem.previous)
-        prev_j = self._joint_index(problem.previous)
-        held = int(min(problem.held, 10**9))
+        state = self._state(problem)
         inc_seq = np.full(T, -1, dtype=np.int64)
         inc_val = np.inf
         if warm_start is not None:
             ws = self.plan_to_joint(np.asarray(warm_start))
             if len(ws) == T and np.all(ws >= 0):
-                J, _, code, _ = K.evaluate_sequence(
-                    ws, float(problem.x0), float(problem.v0), prev_tog, *dyn, self._BF, self._BL,
-                    self._SL, self._NQ, self._NP, self._ULT, self._JI, self._JL, self._TOG, *cst,
-                    problem.reference, s.min_dwell, prev_j, held,
-                )
+                J, _, code, _ = K.evaluate_sequence(ws, self._kmodel, self._ktab, self._kcost,
+                                                    state)
                 if code == 0:
                     inc_seq, inc_val = ws, float(J)
         GR, CE = self._depth_tables(problem)
         tl = float(s.time_limit) if s.time_limit is not None else 0.0
         # keep a hair below mip_gap so round-off never reports a gap above it
         gap_eff = 0.999 * s.mip_gap
-        best, val, bound, nodes, status, rej, deepest = K.search(
-            float(problem.x0), float(problem.v0), prev_tog, prev_j, held, *dyn,
-            self._BF, self._BL, self._SL, self._NQ, self._NP, self._ULT, self._LVC, self._JI,
-            self._JL, self._TOG, T, *cst, s.min_dwell, problem.reference,
-            self._xg, self._vg, self._lg, GR, CE, self.use_cuts,
-            inc_seq, inc_val, gap_eff, tl, int(self.node_limit or 0), self.dominance, t0,
+        cuts = K.KCuts(self._xg, self._vg, self._lg, GR, CE, self.use_cuts)
+        limits = K.KLimits(
+            inc_seq, float(inc_val), float(gap_eff), tl, int(self.node_limit or 0),
+            self.dominance, t0,
             max(1, 8192 // self.n_joint),  # read the clock every few thousand children
         )
+        best, val, bound, nodes, status, rej, deepest = K.search(
+            self._kmodel, self._ktab, self._kcost, state, cuts, limits)
         elapsed = time.perf_counter() - t0
         self.last_expansions = rej[:, 3].copy()
         P = max(p.shape[1] for p in self._pats)
         if np.isfinite(val):
             plan = self.joint_to_plan(best)
-            _, states, _, _ = K.evaluate_sequence(
-                best, float(problem.x0), float(problem.v0), prev_tog, *dyn, self._BF, self._BL,
-                self._SL, self._NQ, self._NP, self._ULT, self._JI, self._JL, self._TOG, *cst,
-                problem.reference, s.min_dwell, prev_j, held,
-            )
+            _, states, _, _ = K.evaluate_sequence(best, self._kmodel, self._ktab, self._kcost,
+                                                  state)
             bound = float(min(bound, val))
             gap = (val - bound) / max(abs(val), 1e-9)
             st = {K.STATUS_DONE: "optimal", K.STATUS_TIME: "time_limit"}.get(status, "node_limit")
@@ -496,7 +471,7 @@ class SearchSolver:
         empty = np.zeros((0, nc, P), dtype=np.int64)
         states0 = np.array([[problem.x0, problem.v0]])
         if status == K.STATUS_DONE:
-            msg = self._infeasible_message(problem, rej, deepest, prev_j, held)
+            msg = self._infeasible_message(problem, rej, deepest, state.prev_j, state.held)
             return MPCResult(plan=empty, states=states0, objective=np.inf, bound=np.inf,
                              gap=np.inf, status="infeasible", solve_time_s=elapsed,
                              nodes=int(nodes), message=msg, solver=self.name)
