@@ -47,6 +47,7 @@ from dma_opt.model.pattern_sets import chain_patterns, toggle_matrix
 from dma_opt.model.prediction import PredictionModel
 
 from .bounds import CutTable, build_cut_table, chain_hull
+from .cache import cached_cut_table, cut_table_key
 from .problem import HELD_LONG, MPCProblem, MPCResult, MPCSettings
 
 __all__ = ["SearchSolver", "SearchTables"]
@@ -126,7 +127,8 @@ class SearchSolver:
     Notes
     -----
     Building the cuts solves ``(T-1) * n_samples`` small LPs once (3 to 5 s for the default
-    actuator at T = 10); tables are cached per (model, settings) inside the process.  The numba
+    actuator at T = 10); tables are cached per (model, settings) inside the process and on disk
+    (:mod:`dma_opt.control.mpc.cache`), so later processes read them in milliseconds.  The numba
     kernels compile once per machine (about 12 s, ``cache=True``); the first solve runs a warm-up
     call that is excluded from every reported solve time.
     """
@@ -167,7 +169,6 @@ class SearchSolver:
         self._index = [
             {tuple(int(v) for v in row): i for i, row in enumerate(p)} for p in self._pats
         ]
-        load = model.load
         from . import _kernels as K
 
         form = model.form
@@ -182,13 +183,13 @@ class SearchSolver:
                               s.cost == "quadratic", float(s.x_min), float(s.x_max),
                               bool(s.pullout), int(s.min_dwell))
         self._grid = tuple(int(v) for v in grid)
+        #: Where the last cut table came from: "memory" (this process), "disk" (the cache),
+        #: "built" (built and stored), "built-uncached" (built, disk cache off or read-only).
+        self.cut_origin = "memory"
         self._cut_tables: dict[tuple[float, float] | None, CutTable] = {}
-        self._hulls = None
-        if self.use_cuts and s.horizon > 1:
-            self._hulls = [
-                chain_hull(ch, p, load, c, s.x_min, s.x_max, s.pullout)
-                for c, (ch, p) in enumerate(zip(model.chains, self._pats, strict=True))
-            ]
+        self._hulls = None  # computed on first need: a table read from the disk cache needs none
+        self._cuts_on = self.use_cuts and s.horizon > 1
+        if self._cuts_on:
             self.prepare([(s.reference, s.reference)])
             any_table = next(iter(self._cut_tables.values()))
             self._xg, self._vg, self._lg = any_table.x_grid, any_table.v_grid, any_table.l_grid
@@ -212,11 +213,23 @@ class SearchSolver:
         m = self.model
         key = (repr(m.chains), repr(m.load), m.dt, m.disturbance, s, self._grid, interval)
         tab = _CUT_CACHE.get(key)
-        if tab is None:
-            tab = build_cut_table(m, s, self._hulls, self._pats, self._grid, interval=interval)
+        self.cut_origin = "memory"
+        if tab is None:  # not in this process: the disk cache (cache.py), else build and store
+            disk_key = cut_table_key(m, s, self._pats, self._grid, interval)
+            tab, self.cut_origin = cached_cut_table(disk_key, lambda: build_cut_table(
+                m, s, self._chain_hulls(), self._pats, self._grid, interval=interval))
             _CUT_CACHE[key] = tab
         self._cut_tables[interval] = tab
         return tab
+
+    def _chain_hulls(self) -> list:
+        if self._hulls is None:
+            s, load = self.settings, self.model.load
+            self._hulls = [
+                chain_hull(ch, p, load, c, s.x_min, s.x_max, s.pullout)
+                for c, (ch, p) in enumerate(zip(self.model.chains, self._pats, strict=True))
+            ]
+        return self._hulls
 
     def prepare(self, intervals) -> float:
         """Build the cut tables for these reference intervals ``(lo, hi)`` ahead of time.
@@ -226,7 +239,7 @@ class SearchSolver:
         time, unless prepared here by passing ``None`` among the intervals).  Returns the build
         time in s.  A no-op without cuts.
         """
-        if self._hulls is None:
+        if not self._cuts_on:
             return 0.0
         t0 = time.perf_counter()
         for item in intervals:
@@ -247,7 +260,7 @@ class SearchSolver:
         S = self._n_samples
         GR = np.zeros((T, S, 2 + nc))
         CE = np.full((T, S), -np.inf)
-        if self._hulls is None:
+        if not self._cuts_on:
             return GR, CE
         ref = problem.reference
         d = problem.model.disturbance

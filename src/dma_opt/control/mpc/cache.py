@@ -1,0 +1,258 @@
+r"""On-disk cache of the search's offline cut tables (:class:`~dma_opt.control.mpc.bounds.CutTable`).
+
+Building the cuts of the default actuator at horizon 10 solves 12,285 small LPs (about 6 s); the
+tables depend only on the actuator, the load, the prediction step, the assumed disturbance, the
+MPC settings that enter the relaxation, the sample grid and the reference interval, so they are
+computed once per machine and reused by every later process.
+
+Key
+    The SHA-256 of a canonical text of everything the tables depend on: the ``repr`` of the
+    chains and the load (dataclass reprs print every float exactly), the step ``dt`` and the
+    disturbance, the settings except the solver stopping criteria (``time_limit``, ``mip_gap``,
+    which do not enter the tables), the candidate patterns of each chain, the grid, the
+    interval, the cache format version :data:`CACHE_VERSION`, the dma_opt version, the HiGHS
+    version and a hash of the source of :mod:`dma_opt.control.mpc.bounds` (the code that
+    computes the tables), so a change of any of them is a different file and the stale one is
+    never read.
+Location
+    ``$DMA_OPT_CACHE_DIR`` if set, else the user cache folder of :func:`platformdirs.user_cache_dir`
+    (``~/.cache/dma_opt`` on Linux), sub-folder ``cuts-v<CACHE_VERSION>``.  ``DMA_OPT_CACHE=off``
+    disables the disk cache (tables are then built in every process).
+Concurrency
+    A table is written to a temporary file in the cache folder and renamed over its name
+    (:func:`os.replace`, atomic on one file system).  Two processes building the same table at
+    once both write a complete file and the last rename wins; a reader sees either no file or a
+    whole one.
+Integrity
+    The file stores its full key text next to the arrays.  A file that cannot be read (truncated,
+    corrupt, not a NumPy archive), lacks a field, has arrays of inconsistent shapes or a key text
+    that differs is not trusted: :func:`load_cut_table` returns None and the caller rebuilds and
+    overwrites it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import zipfile
+from collections.abc import Callable, Sequence
+from dataclasses import fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dma_opt.errors import ConfigError
+
+from .bounds import CutTable
+
+__all__ = ["CACHE_VERSION", "cache_dir", "cached_cut_table", "cut_table_key", "load_cut_table",
+           "save_cut_table"]
+
+CACHE_VERSION = 1
+"""Format version of the cache files; bump it when :class:`CutTable` or the file layout changes."""
+
+_IGNORED_SETTINGS = ("time_limit", "mip_gap")
+
+
+def cache_dir() -> Path | None:
+    """The folder holding the cut tables, or None when the disk cache is disabled.
+
+    Returns
+    -------
+    pathlib.Path or None
+        ``$DMA_OPT_CACHE_DIR/cuts-v<CACHE_VERSION>`` if the variable is set, else the same
+        sub-folder of the user cache folder (:func:`platformdirs.user_cache_dir`, or
+        ``$XDG_CACHE_HOME/dma_opt`` / ``~/.cache/dma_opt`` without platformdirs); None when
+        ``DMA_OPT_CACHE`` is ``off``, ``0``, ``no`` or ``false``.
+
+    Raises
+    ------
+    ConfigError
+        ``DMA_OPT_CACHE`` has a value other than on/off words.
+    """
+    flag = os.environ.get("DMA_OPT_CACHE", "on").strip().lower()
+    if flag in ("off", "0", "no", "false"):
+        return None
+    if flag not in ("on", "1", "yes", "true", ""):
+        raise ConfigError(f"DMA_OPT_CACHE must be 'on' or 'off' but is {flag!r}")
+    root = os.environ.get("DMA_OPT_CACHE_DIR")
+    if root:
+        base = Path(root).expanduser()
+    else:
+        try:
+            from platformdirs import user_cache_dir
+
+            base = Path(user_cache_dir("dma_opt", appauthor=False))
+        except ImportError:  # platformdirs is a core dependency; stay usable without it
+            xdg = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+            base = Path(xdg) / "dma_opt"
+    return base / f"cuts-v{CACHE_VERSION}"
+
+
+def _source_hash() -> str:
+    from . import bounds
+
+    return hashlib.sha256(Path(bounds.__file__).read_bytes()).hexdigest()[:16]
+
+
+def cut_table_key(model: Any, settings: Any, patterns: Sequence[np.ndarray],
+                  grid: tuple[int, int, int], interval: tuple[float, float] | None) -> str:
+    """The canonical text of everything a cut table depends on (its cache key before hashing).
+
+    Parameters
+    ----------
+    model : PredictionModel
+        Prediction model (chains, load, ``dt``, disturbance).
+    settings : MPCSettings
+        MPC settings; every field but ``time_limit`` and ``mip_gap`` enters the key.
+    patterns : sequence of ndarray
+        Candidate patterns of each chain (they carry ``max_level`` and failed motor units).
+    grid : tuple of int
+        Sample grid (positions, velocities, previous levels).
+    interval : tuple of float or None
+        Reference interval of the table (None: reference-free).
+
+    Returns
+    -------
+    str
+        One line per ingredient; equal texts mean equal tables.
+    """
+    import dma_opt
+
+    try:
+        import highspy
+
+        highs_version = getattr(highspy, "__version__", None) or "unknown"
+    except ImportError:  # the tables need HiGHS; the key only records which one
+        highs_version = "absent"
+    kept = {f.name: getattr(settings, f.name) for f in fields(settings)
+            if f.name not in _IGNORED_SETTINGS}
+    pats = "|".join(hashlib.sha256(np.ascontiguousarray(p, dtype=np.int64).tobytes()
+                                   + repr(np.shape(p)).encode()).hexdigest()[:16]
+                    for p in patterns)
+    lines = [
+        f"cache_version={CACHE_VERSION}",
+        f"dma_opt={dma_opt.__version__}",
+        f"bounds_source={_source_hash()}",
+        f"highs={highs_version}",
+        f"chains={model.chains!r}",
+        f"load={model.load!r}",
+        f"dt={float(model.dt)!r}",
+        f"disturbance={float(model.disturbance)!r}",
+        f"settings={kept!r}",
+        f"patterns={pats}",
+        f"grid={tuple(int(g) for g in grid)!r}",
+        f"interval={None if interval is None else tuple(float(v) for v in interval)!r}",
+    ]
+    return "\n".join(lines)
+
+
+def _path_for(key: str, folder: Path) -> Path:
+    return folder / f"{hashlib.sha256(key.encode()).hexdigest()[:32]}.npz"
+
+
+_ARRAYS = ("x_grid", "v_grid", "l_grid", "grad", "const")
+
+
+def save_cut_table(table: CutTable, key: str, folder: Path) -> Path:
+    """Write ``table`` under ``folder`` atomically (temporary file, then rename).
+
+    Parameters
+    ----------
+    table : CutTable
+        The table to store.
+    key : str
+        Its key text (:func:`cut_table_key`), stored in the file and hashed into its name.
+    folder : pathlib.Path
+        The cache folder; created if missing.
+
+    Returns
+    -------
+    pathlib.Path
+        The file written.
+    """
+    import io as _io
+
+    from dma_opt.io import write_bytes_atomic
+
+    buf = _io.BytesIO()
+    iv = np.array([np.nan, np.nan]) if table.interval is None else np.asarray(table.interval, float)
+    np.savez(buf, key=np.array(key), version=np.array(CACHE_VERSION),
+             n_chains=np.array(table.n_chains), n_lp=np.array(table.n_lp), interval=iv,
+             build_time_s=np.array(table.build_time_s),
+             **{name: getattr(table, name) for name in _ARRAYS})
+    return write_bytes_atomic(_path_for(key, folder), buf.getvalue())
+
+
+def load_cut_table(key: str, folder: Path) -> CutTable | None:
+    """Read the table stored for ``key``, or None if there is none or it cannot be trusted.
+
+    Parameters
+    ----------
+    key : str
+        Key text (:func:`cut_table_key`).
+    folder : pathlib.Path
+        The cache folder.
+
+    Returns
+    -------
+    CutTable or None
+        The stored table; None when the file is missing, unreadable (truncated, corrupt), of
+        another format version, stored for another key, or has arrays of inconsistent shapes.
+    """
+    path = _path_for(key, folder)
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if int(z["version"]) != CACHE_VERSION or str(z["key"]) != key:
+                return None
+            arrs = {name: np.array(z[name], dtype=float) for name in _ARRAYS}
+            n_chains = int(z["n_chains"])
+            n_lp = int(z["n_lp"])
+            iv = np.array(z["interval"], dtype=float)
+            build = float(z["build_time_s"])
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+        return None
+    grad, const = arrs["grad"], arrs["const"]
+    n_s = arrs["x_grid"].size * arrs["v_grid"].size * arrs["l_grid"].size ** n_chains
+    if (grad.ndim != 3 or const.ndim != 2 or grad.shape[:2] != const.shape
+            or const.shape[1] != n_s or grad.shape[2] != 2 + n_chains + 3
+            or iv.shape != (2,) or np.isnan(const).any() or not np.isfinite(grad).all()):
+        return None
+    interval = None if np.isnan(iv).all() else (float(iv[0]), float(iv[1]))
+    return CutTable(grad=grad, const=const, x_grid=arrs["x_grid"], v_grid=arrs["v_grid"],
+                    l_grid=arrs["l_grid"], n_chains=n_chains, n_lp=n_lp, interval=interval,
+                    build_time_s=build)
+
+
+def cached_cut_table(key: str, build: Callable[[], CutTable]) -> tuple[CutTable, str]:
+    """The table for ``key`` from the disk cache, else ``build()`` stored for the next process.
+
+    Parameters
+    ----------
+    key : str
+        Key text (:func:`cut_table_key`).
+    build : callable
+        Builds the table when the cache has no trustworthy copy.
+
+    Returns
+    -------
+    table : CutTable
+        The table.
+    origin : {"disk", "built", "built-uncached"}
+        Read from the cache; built and stored; built with the cache disabled or not writable.
+    """
+    folder = cache_dir()
+    if folder is None:
+        return build(), "built-uncached"
+    tab = load_cut_table(key, folder)
+    if tab is not None:
+        return tab, "disk"
+    tab = build()
+    try:
+        save_cut_table(tab, key, folder)
+    except OSError:  # read-only or full cache folder: the table is still correct, just not kept
+        return tab, "built-uncached"
+    return tab, "built"
