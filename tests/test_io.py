@@ -78,3 +78,74 @@ def test_config_still_exports_write_text_atomic() -> None:
     from dma_opt import config
 
     assert config.write_text_atomic is write_text_atomic
+
+
+# --- file modes, strict JSON, one pattern encoding ------------------------------------------
+@pytest.mark.parametrize(("umask", "mode"), [(0o022, 0o644), (0o077, 0o600), (0o002, 0o664)])
+def test_written_files_follow_the_umask(tmp_path: Path, umask: int, mode: int) -> None:
+    import os
+    import stat
+
+    from dma_opt.plots import _plt, save_figure
+
+    old = os.umask(umask)
+    try:
+        paths = [write_text_atomic(tmp_path / "a.md", "x"),
+                 write_bytes_atomic(tmp_path / "b.bin", b"x"),
+                 write_json_atomic({"x": 1}, tmp_path / "c.json"),
+                 write_frame_atomic(_frame(), tmp_path / "d.csv")]
+        fig, _ = _plt().subplots()
+        paths.append(save_figure(fig, tmp_path / "e.png"))
+        reference = tmp_path / "by_open.txt"
+        reference.write_text("x")  # what open() gives under the same umask
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(reference.stat().st_mode) == mode
+    for p in paths:
+        assert stat.S_IMODE(p.stat().st_mode) == mode, p.name
+
+
+def _strict_loads(text: str) -> object:
+    def reject(const: str) -> None:
+        raise ValueError(f"non-standard JSON constant {const}")
+
+    return json.loads(text, parse_constant=reject)
+
+
+def test_json_is_strict_non_finite_becomes_null(tmp_path: Path) -> None:
+    import numpy as np
+
+    from dma_opt.io import dumps_json, to_jsonable
+
+    obj = {"nan": float("nan"), "inf": np.inf, "neg": -np.inf, "arr": np.array([1.0, np.nan]),
+           "i": np.int64(6), "f": np.float32(0.5), "b": np.bool_(True), "t": (1, 2)}
+    want = {"nan": None, "inf": None, "neg": None, "arr": [1.0, None], "i": 6, "f": 0.5,
+            "b": True, "t": [1, 2]}
+    assert to_jsonable(obj) == want
+    assert _strict_loads(dumps_json(obj)) == want
+    p = write_json_atomic(obj, tmp_path / "m.json")
+    assert "NaN" not in p.read_text() and "Infinity" not in p.read_text()
+    assert _strict_loads(p.read_text()) == want
+
+
+def test_print_json_is_strict(capsys: pytest.CaptureFixture[str]) -> None:
+    import numpy as np
+
+    from dma_opt.cli import print_json
+
+    print_json({"gap": np.nan, "ult": np.inf, "n": np.int64(3)})
+    assert _strict_loads(capsys.readouterr().out) == {"gap": None, "ult": None, "n": 3}
+
+
+def test_one_pattern_encoding() -> None:
+    import numpy as np
+
+    from dma_opt.io import format_pattern
+    from dma_opt.model.patterns import parse_pattern
+
+    assert format_pattern([4, 0, 1, 3]) == "4,0,1,3"
+    assert format_pattern(np.array([4, 0, 1, 3], dtype=np.int64)) == "4,0,1,3"
+    assert format_pattern((np.array([3, 3]), np.array([1, 1]))) == "3,3+1,1"
+    assert format_pattern([[6, 6, 6, 0]]) == "6,6,6,0"
+    assert format_pattern(np.array([[3, 3], [1, 0]])) == "3,3+1,0"
+    assert parse_pattern(format_pattern([4, 0, 1, 3])).tolist() == [4, 0, 1, 3]

@@ -5,7 +5,6 @@ display backend was chosen."""
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -27,18 +26,31 @@ def _plt() -> Any:
 
 
 def save_figure(fig: Any, path: str | os.PathLike[str], dpi: int = 120) -> Path:
-    """Save a figure atomically (temporary file, then rename) and close it."""
+    """Save a figure atomically (temporary file, then rename; mode from the umask) and close it.
+
+    Parameters
+    ----------
+    fig : matplotlib.figure.Figure
+        The figure.
+    path : path-like
+        Destination; the format follows its suffix (``.png`` when it has none).
+    dpi : int
+        Resolution of raster formats.
+
+    Returns
+    -------
+    pathlib.Path
+        The destination path.
+    """
+    from dma_opt.io import _write_atomic
+
     p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.stem}.", suffix=p.suffix or ".png", dir=p.parent)
-    os.close(fd)
+    fmt = p.suffix[1:].lower() or "png"
     try:
-        fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
-        os.replace(tmp, p)
+        return _write_atomic(p, lambda tmp: fig.savefig(tmp, dpi=dpi, bbox_inches="tight",
+                                                         format=fmt))
     finally:
-        Path(tmp).unlink(missing_ok=True)
         _plt().close(fig)
-    return p
 
 
 def _label(pattern: Sequence[int] | np.ndarray) -> str:

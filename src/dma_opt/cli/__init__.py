@@ -10,10 +10,10 @@ subcommands live in one module per part of the tool (``cli/model.py``, ``cli/sim
 from __future__ import annotations
 
 import argparse
-import json
+import contextlib
 import os
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 
 import numpy as np
 
@@ -35,23 +35,42 @@ def _json_default(o: object) -> object:
 
 
 def print_json(obj: object) -> None:
-    """Print one JSON object on stdout (non-finite floats as null-free strings are avoided)."""
-    def clean(v: object) -> object:
-        if isinstance(v, float) and not np.isfinite(v):
-            return None if np.isnan(v) else ("inf" if v > 0 else "-inf")
-        if isinstance(v, dict):
-            return {k: clean(x) for k, x in v.items()}
-        if isinstance(v, (list, tuple)):
-            return [clean(x) for x in v]
-        if isinstance(v, np.ndarray):
-            return clean(v.tolist())
-        if isinstance(v, np.floating):
-            return clean(float(v))
-        if isinstance(v, np.integer):
-            return int(v)
-        return v
+    """Print one strict JSON object on stdout (non-finite floats as ``null``, see ``dma_opt.io``).
 
-    print(json.dumps(clean(obj), default=_json_default))
+    Parameters
+    ----------
+    obj : object
+        The result; NumPy values are converted (:func:`dma_opt.io.to_jsonable`).
+    """
+    from dma_opt.io import dumps_json
+
+    print(dumps_json(obj, default=_json_default), flush=True)
+
+
+@contextlib.contextmanager
+def stdout_to_stderr() -> Iterator[None]:
+    """Send everything written to file descriptor 1 to stderr while the block runs.
+
+    Solver libraries (HiGHS, SCIP through cvxpy) print banners from C straight to fd 1, which
+    :func:`contextlib.redirect_stdout` cannot catch; with ``--json`` stdout must hold the one
+    result object alone, so the block's fd 1 is pointed at fd 2 and restored afterwards.
+    """
+    sys.stdout.flush()
+    try:
+        saved = os.dup(1)
+    except OSError:  # no real stdout (embedded): nothing to protect
+        yield
+        return
+    try:
+        os.dup2(2, 1)
+        yield
+    finally:
+        try:
+            sys.stdout.flush()
+        except (OSError, ValueError):
+            pass
+        os.dup2(saved, 1)
+        os.close(saved)
 
 
 # --- registry ---------------------------------------------------------------------------------

@@ -13,9 +13,11 @@ from dma_opt.cli import (
     _load_config,
     _pattern_arg,
     print_json,
+    stdout_to_stderr,
     subcommand,
 )
 from dma_opt.cli.simulate import _plant_from_args
+from dma_opt.io import format_pattern
 
 
 # --- mpc and demo (hybrid MPC: control/mpc, studies/mpc_study) --------------------------------
@@ -70,8 +72,9 @@ def _cmd_mpc_step(args: argparse.Namespace) -> int:
     prev = _mpc_previous(args.previous, chains)
     if args.held < 0:
         raise CliError(f"--held must be >= 0 but is {args.held}")
-    solver = make_solver(args.solver or cfg.mpc_solver, model, cfg.mpc)
-    res = solver.solve(MPCProblem(model, cfg.mpc, x, v, prev, held=args.held))
+    with stdout_to_stderr():  # solver banners (HiGHS, SCIP) must not mix with the result
+        solver = make_solver(args.solver or cfg.mpc_solver, model, cfg.mpc)
+        res = solver.solve(MPCProblem(model, cfg.mpc, x, v, prev, held=args.held))
     out = res.to_dict()
     if args.json:
         print_json(out)
@@ -82,7 +85,7 @@ def _cmd_mpc_step(args: argparse.Namespace) -> int:
             print(res.message)
         for t, p in enumerate(res.plan):
             x_t, v_t = res.states[t + 1]
-            print(f"  step {t}: {' / '.join(str(list(q)) for q in p)}  ->  x = {x_t:.6f} m, "
+            print(f"  step {t}: {format_pattern(p)}  ->  x = {x_t:.6f} m, "
                   f"v = {v_t:+.5f} m/s")
     return 0 if res.status != "error" else 1
 

@@ -291,8 +291,13 @@ class Trajectory:
         return pd.DataFrame(cols)
 
     def events_frame(self) -> Any:
-        """A pandas DataFrame of the events: ``t, kind, chain, x, v, detail``."""
+        """A pandas DataFrame of the events: ``t, kind, chain, x, v, detail``.
+
+        ``detail`` is the event's details as one strict JSON object (``json.loads`` reads it).
+        """
         import pandas as pd
+
+        from dma_opt.io import dumps_json
 
         return pd.DataFrame(
             {
@@ -301,7 +306,7 @@ class Trajectory:
                 "chain": [CHAIN_NAMES[e.chain] for e in self.events],
                 "x": [e.x for e in self.events],
                 "v": [e.v for e in self.events],
-                "detail": [repr(e.detail) for e in self.events],
+                "detail": [dumps_json(e.detail, default=str) for e in self.events],
             }
         )
 

@@ -37,7 +37,7 @@ import numpy as np
 from dma_opt.control.metrics import trajectory_metrics
 from dma_opt.control.mpc.controller import HybridMPC
 from dma_opt.control.mpc.problem import MPCSettings
-from dma_opt.io import write_frame_atomic, write_json_atomic, write_text_atomic
+from dma_opt.io import format_pattern, write_frame_atomic, write_json_atomic, write_text_atomic
 from dma_opt.model import default_chain
 from dma_opt.model.chain import Chain
 from dma_opt.model.loads import AntagonisticLoad, Load, ReturnSpringLoad
@@ -147,7 +147,7 @@ def records_frame(records: list[dict]):
     rows = []
     for r in records:
         row = {k: v for k, v in r.items() if k != "pattern"}
-        row["pattern"] = json.dumps(r["pattern"])
+        row["pattern"] = format_pattern(r["pattern"])
         rows.append(row)
     return pd.DataFrame(rows)
 
@@ -270,7 +270,7 @@ def main(out_dir: Path) -> list[Path]:
                      "statuses": json.dumps(s["statuses"])})
         for r in ctl.records:
             recs.append({"scenario": sc.name, **{k: v for k, v in r.items() if k != "pattern"},
-                         "pattern": json.dumps(r["pattern"])})
+                         "pattern": format_pattern(r["pattern"])})
         runs[sc.name] = {"MPC": traj}
         for bname in sc.baselines:
             bt, _ = run_base(base[bname])

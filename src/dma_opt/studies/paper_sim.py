@@ -41,13 +41,12 @@ for small overshoots ``u_n ~ 2 |d| / ((K_s - K_w) n)``.
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
 import numpy as np
 
-from dma_opt.io import write_text_atomic
+from dma_opt.io import write_json_atomic, write_text_atomic
 from dma_opt.model import Chain, UnitParams
 from dma_opt.model.loads import ReturnSpringLoad
 from dma_opt.plots import save_figure
@@ -304,8 +303,7 @@ def main(out_dir: Path) -> list[Path]:
         "ultimate_length": float(CHAIN.ultimate_length(MID)),
         "final_pattern": [int(v) for v in po.effective_counts(0)[-1]],
     }
-    files.append(write_text_atomic(out_dir / "summary.json",
-                                   json.dumps(summary, indent=2, default=float)))
+    files.append(write_json_atomic(summary, out_dir / "summary.json", indent=2, default=float))
     return files
 
 
