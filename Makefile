@@ -1,17 +1,18 @@
 # Two entry points for a fresh machine; each creates its own virtual environment.
 #   make demo  -- set up and run the main job (writes results under out/demo)
 #   make test  -- set up and run the test suite
+#   make docs  -- build the documentation (docs/, warnings are errors) into docs/_build/html
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test results bench lint clean
+.PHONY: demo test docs results bench lint clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --upgrade pip
-	$(BIN)/pip install -e ".[dev,miqp,parquet]"
+	$(BIN)/pip install -e ".[dev,miqp,parquet,docs]"
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -19,6 +20,9 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 -q
+
+docs: $(STAMP)
+	$(BIN)/python -m sphinx -E -W --keep-going -q -b html docs docs/_build/html
 
 results: $(STAMP)
 	$(BIN)/python -m dma_opt.studies.make_results
@@ -30,4 +34,4 @@ lint: $(STAMP)
 	$(BIN)/ruff check src tests
 
 clean:
-	rm -rf $(VENV) out
+	rm -rf $(VENV) out docs/_build docs/api

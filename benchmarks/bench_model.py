@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/bench_model.py [--lengths 10000] [--repeat 5] [--out FILE]
 
-Workload (issue 2): the default actuator (model.md section 5), all 210 distinct patterns of
+Workload (issue 2): the default actuator (docs/actuator.md), all 210 distinct patterns of
 P = 4 units with N = 6 motor units, 10^4 chain lengths spanning slack to beyond every critical
 length (0.07 m .. 0.11 m).  Rows:
 

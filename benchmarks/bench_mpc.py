@@ -198,7 +198,7 @@ def main() -> None:
                      f"{res.solve_time_s * 1e3:.2f} | {res.nodes} | {bt / res.solve_time_s:.0f}x |")
         print(lines[-1], flush=True)
     lines += ["", "## The notes' instances (default actuator, x0 = 0.095 m, previous all off)", "",
-              ("| T | dwell | search objective | known optimum (mpc-notes) | proven gap | nodes | "
+              ("| T | dwell | search objective | known optimum (docs/mpc.md reference instance) | proven gap | nodes | "
                "ms |"), "|---|---|---|---|---|---|---|"]
     known = {(5, 1): 2.507363, (10, 1): 2.936849, (10, 3): 2.969669}
     for (T, dw), opt in known.items():

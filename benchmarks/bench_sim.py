@@ -2,7 +2,7 @@
 
 Run:  .venv/bin/python benchmarks/bench_sim.py [--quick] [--out results/sim/bench_sim.md]
 
-Trajectories: two units of six motor units (model.md defaults: k = 105 N/m, l_a = 19 mm,
+Trajectories: two units of six motor units (docs/actuator.md defaults: k = 105 N/m, l_a = 19 mm,
 l_o = 23 mm, F_hold = 0.5 N), mass 0.1 kg on a return spring of 20 N/m unloaded at 40 mm, 10 s,
 constant patterns chosen to cross the slack length and the critical lengths every cycle (tens of
 class changes per second).  Every method is compared with a high-precision reference (solve_ivp

@@ -12,7 +12,7 @@ cells = [
         "`l_a` while its motor unit is on and against a mechanical stop at `l_o` while it is off. "
         "The activation pattern (how many motor units are on in each unit) sets a piecewise-linear, "
         "length-hardening force law. This notebook walks through `dma_opt.model` on the default "
-        "actuator (four units of six motor units; the values are assumptions, see `model.md` §5)."
+        "actuator (four units of six motor units; the values are assumptions, see `docs/actuator.md`)."
     ),
     nbf.v4.new_code_cell(
         "import numpy as np\n"
@@ -56,7 +56,9 @@ cells = [
     nbf.v4.new_markdown_cell(
         "## 210 patterns\n"
         "Identical units commute, so the force law depends on the multiset of counts: "
-        "C(N+P, P) = 210 patterns (the paper's Eqs. 2-3 would give 126). Batched evaluation of all "
+        "C(N+P, P) = 210 patterns. The paper's Eqs. 2-3 give 126: they count the patterns in which "
+        "every unit has at least one active motor unit, and the paper says 210 \"if 0 is included\". "
+        "Batched evaluation of all "
         "of them over many lengths is one call."
     ),
     nbf.v4.new_code_cell(

@@ -8,7 +8,7 @@ cells = [
     nbf.v4.new_markdown_cell(
         "# 04 · Hybrid MPC: exact, certified, real-time\n\n"
         "At every control step the MPC chooses the activation pattern by solving the canonical "
-        "mixed-integer problem of `model.md` §6 over a horizon: semi-implicit Euler prediction, "
+        "mixed-integer problem of `docs/mpc.md` over a horizon: semi-implicit Euler prediction, "
         "`l1` cost on position error and velocity plus level and toggle costs, position bounds, "
         "no pull-out, a minimum dwell (the solenoids need 30 ms to switch on).  This notebook "
         "solves one problem, checks it against brute force, then runs the controller in closed "

@@ -1,4 +1,4 @@
-"""Configuration: defaults match model.md section 5, TOML round-trips, bad files name the key."""
+"""Configuration: defaults match docs/actuator.md, TOML round-trips, bad files name the key."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """dma_opt: design, simulation and mixed-integer MPC of discrete muscle-like actuators.
 
-The physics lives in :mod:`dma_opt.model` (pure NumPy); see ``../shared/design/model.md`` in the
-project for the conventions.  SI units everywhere.
+The physics lives in :mod:`dma_opt.model` (pure NumPy); see ``docs/actuator.md`` in the
+repository for the conventions.  SI units everywhere.
 """
 
 from dma_opt.errors import (

@@ -1,7 +1,7 @@
 """Configuration: one TOML file with tables ``[unit]``, ``[chain]``, ``[plant]``, ``[mpc]``.
 
 Parsed at this edge into frozen, typed objects.  Every key is optional: the built-in default is the
-default actuator of ``model.md`` section 5 (assumed values, not the paper's).  Unknown keys, wrong
+default actuator of ``docs/actuator.md`` (assumed values, not the paper's).  Unknown keys, wrong
 types and impossible values are :class:`~dma_opt.errors.ConfigError` naming the key and the file::
 
     [unit]                 # one actuation unit (UnitParams); each lobe value a number or a list
@@ -342,7 +342,7 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> Config:
 
 
 def default_config() -> Config:
-    """The built-in default actuator and plant (``model.md`` section 5)."""
+    """The built-in default actuator and plant (``docs/actuator.md``)."""
     return config_from_dict({}, "<default>")
 
 

@@ -16,7 +16,7 @@ from dma_opt.model import Chain, default_chain
 
 @pytest.fixture(scope="module")
 def chain() -> Chain:
-    """The default actuator: 4 units x 6 motor units (``model.md`` section 5)."""
+    """The default actuator: 4 units x 6 motor units (``docs/actuator.md``)."""
     return default_chain()
 
 

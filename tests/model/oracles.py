@@ -1,4 +1,4 @@
-r"""Independent reference implementations of the chain model, written from ``model.md`` only.
+r"""Independent reference implementations of the chain model, written from ``docs/actuator.md`` only.
 
 Nothing here calls ``dma_opt.model`` internals: every function takes raw per-lobe arrays
 (stiffness ``k_j``, active rest ``l_a_j``, inactive rest ``l_o_j``, holding force, activity mask)
@@ -71,7 +71,7 @@ class OUnit:
         return [kj * max(0.0, length - rj) for kj, rj in zip(self.k, self.rest)]
 
     def klass(self, length: float, force: float) -> int:
-        """Class (0, 1, 2, 3) from model.md section 1, decided from the unit length itself."""
+        """Class (0, 1, 2, 3) from docs/actuator.md, decided from the unit length itself."""
         if force <= 0.0:
             return 0
         if not any(self.active):
@@ -262,7 +262,7 @@ class RawUnit:
         return [j for j, f in enumerate(self.failed) if not f]
 
     def active_from_count(self, count: int) -> tuple[bool, ...]:
-        """model.md / issue 2: the first ``count`` healthy motor units are the active ones."""
+        """docs/actuator.md / issue 2: the first ``count`` healthy motor units are the active ones."""
         on = set(self.healthy[:count])
         return tuple(j in on for j in range(self.n))
 

@@ -152,7 +152,7 @@ def test_classes_match_definition(case):
 @SETTINGS
 @given(cases())
 def test_slack_point_carries_no_force(case):
-    # model.md section 2: for L <= L0 the chain force is 0, the units are Class 0, stiffness
+    # docs/actuator.md: for L <= L0 the chain force is 0, the units are Class 0, stiffness
     # (right derivative) is the first segment's.  Checked at the model's own L0, exactly.
     chain, och, pattern, _, _, _ = case
     l0 = chain.slack_length(pattern)

@@ -1,6 +1,6 @@
 """Hand-derived values for small chains and for the default actuator (derivations in comments).
 
-Notation (model.md section 1): a unit with ``N`` identical lobes of stiffness ``k``, ``M`` active,
+Notation (docs/actuator.md): a unit with ``N`` identical lobes of stiffness ``k``, ``M`` active,
 stroke ``l_t = l_o - l_a``:  Class II ``f = M k (l - l_a)`` up to ``l_o`` (force ``M k l_t``), then
 Class III ``f = N k l - k (M l_a + (N - M) l_o)``; Class I (M = 0) ``f = N k (l - l_o)``.
 In series every unit carries the same ``F``; the chain stiffness is ``1 / sum_i 1/K_i``.

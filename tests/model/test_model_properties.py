@@ -204,7 +204,7 @@ def test_bundle_force_is_sum_of_chains():
 
 
 # ---------------------------------------------------------------------------------------------
-# Counts (model.md section 2; the paper's Sec. 2.4)
+# Counts (docs/actuator.md; the paper's Sec. 2.4)
 # ---------------------------------------------------------------------------------------------
 def test_pattern_counts_n6_p4():
     pats = enumerate_patterns(6, 4)

@@ -65,7 +65,7 @@ def _cmd_force(args: argparse.Namespace) -> int:
     beyond = length > out["ultimate_length"]
     warning = (
         f"warning: {length:.6g} m is beyond this pattern's ultimate length "
-        f"{out['ultimate_length']:.6g} m: active motor units would pull out (model.md section 3)"
+        f"{out['ultimate_length']:.6g} m: active motor units would pull out (docs/actuator.md)"
     )
     if beyond:  # on stderr in both modes, so stdout stays the result alone
         print(warning, file=sys.stderr)

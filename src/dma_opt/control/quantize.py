@@ -4,7 +4,7 @@ The feedback law asks for a chain force ``u`` (N) at the current chain length ``
 can only produce the finitely many forces ``F(L; p)`` of its patterns.  Two methods:
 
 **Method I (constant scaling).**  A taut chain of identical units is, past Class II, exactly linear
-in length *and* in the activation level ``n`` (``model.md`` section 1):
+in length *and* in the activation level ``n`` (``docs/actuator.md``):
 
 .. math:: F_{lin}(L; n) = K (L - P l_o + n\, l_t / N), \qquad K = N k / P,
 
@@ -122,7 +122,7 @@ def align_pattern(previous: np.ndarray | None, new: np.ndarray, identical: bool 
 
     For identical units only the multiset of counts matters; giving the ``j``-th largest new count
     to the unit that has the ``j``-th largest previous count makes the in-place toggle count equal
-    to the sorted L1 distance, the least over all orderings (``model.md`` section 6).  Ties in
+    to the sorted L1 distance, the least over all orderings (``docs/mpc.md``).  Ties in
     ``previous`` keep unit order.  Non-identical units are returned unchanged.
     """
     new = np.asarray(new, dtype=np.int64)

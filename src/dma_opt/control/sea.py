@@ -18,13 +18,13 @@ nominal stiffnesses and whose motor position is the stiffness-weighted combinati
 ``y = (K_A y_A + K_B (D - y_B)) / (K_A + K_B)`` (the paper keeps the single-SEA observer there).
 
 Why a nominal stiffness is meaningful: past Class II every unit obeys
-``f = N k l - k (M l_a + (N - M) l_o)`` (``model.md`` section 1), so a taut chain of identical units
+``f = N k l - k (M l_a + (N - M) l_o)`` (``docs/actuator.md``), so a taut chain of identical units
 is exactly ``F = K_III (L - L_r(n))`` with ``K_III = N k / P`` and a rest length that falls linearly
 with the activation level ``n``: ``L_r(n) = P l_o - n l_t / N``.  That is a linear SEA whose motor
 position is ``L_r``.  Below the critical lengths the chain is softer (Class II), which the linear
 model ignores; that is the paper's point.
 
-Stiffness controllability (paper Sec. 3.3.3, corrected Eq. 13, ``model.md`` section 4): two linear
+Stiffness controllability (paper Sec. 3.3.3, corrected Eq. 13, ``docs/actuator.md``): two linear
 springs give ``F = -2 k x + k (x_{0A} + x_{0B})`` whatever the motor positions, so ``dF/dx = -2k``
 cannot be changed by the input.  :func:`stiffness_controllability` makes that a rank statement:
 it appends the stiffness ``s`` to the state, lets the input move it only as far as the achievable

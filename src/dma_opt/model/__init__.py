@@ -29,5 +29,5 @@ __all__ = [
 
 
 def default_chain(n_units: int = 4) -> Chain:
-    """The default actuator of ``model.md`` section 5 (assumed values): P units of six."""
+    """The default actuator of ``docs/actuator.md`` (assumed values): P units of six."""
     return Chain(UnitParams(), n_units=n_units)

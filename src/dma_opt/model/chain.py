@@ -1,6 +1,6 @@
 r"""Series chains of actuation units, evaluated exactly through their piecewise-linear tables.
 
-Method (``model.md`` section 2).  Every unit force ``f_i`` is convex, piecewise linear and
+Method (``docs/actuator.md``).  Every unit force ``f_i`` is convex, piecewise linear and
 non-decreasing, so for ``F > 0`` its inverse ``g_i(F)`` (the unit length carrying ``F``) is concave
 piecewise linear, equal to the minimum of its segment lines:
 
@@ -121,12 +121,12 @@ class ChainTable:
 
     # --- evaluation -------------------------------------------------------------------------
     def length_at_force(self, force: ArrayLike) -> np.ndarray:
-        """Chain length ``L(F) = sum_i g_i(F)`` for forces ``F >= 0``; shape (B, *force.shape)."""
+        """Chain length ``L(F) = sum_i g_i(F)`` for forces ``F >= 0``; shape ``(B, *force.shape)``."""
         f = np.asarray(force, dtype=float)
         return self.unit_lengths_at_force(f).sum(axis=-1)
 
     def unit_lengths_at_force(self, force: ArrayLike) -> np.ndarray:
-        """Unit lengths ``g_i(F)`` at chain force ``F >= 0``; shape (B, *force.shape, P)."""
+        """Unit lengths ``g_i(F)`` at chain force ``F >= 0``; shape ``(B, *force.shape, P)``."""
         f = np.asarray(force, dtype=float)
         if f.size and (np.any(f < 0) or not np.all(np.isfinite(f))):
             raise ParameterError(f"force must be finite and >= 0 but includes {f.min()}")
@@ -136,7 +136,7 @@ class ChainTable:
         return out.reshape((self.n_patterns, *shp, out.shape[-1]))
 
     def force(self, length: ArrayLike) -> np.ndarray:
-        """Exact chain force at chain lengths ``length``; shape (B, *length.shape)."""
+        """Exact chain force at chain lengths ``length``; shape ``(B, *length.shape)``."""
         ell = _check_lengths(length)
         x = ell.ravel()
         out = np.empty((self.n_patterns, x.size))
@@ -215,7 +215,7 @@ class ChainTable:
         return idx.reshape((self.n_patterns, *ell.shape))
 
     def stiffness(self, length: ArrayLike) -> np.ndarray:
-        """Chain stiffness ``dF/dL`` (right derivative; 0 while slack); shape (B, *length.shape)."""
+        """Chain stiffness ``dF/dL`` (right derivative; 0 while slack); shape ``(B, *length.shape)``."""
         idx = self.segment_index(length)
         flat = idx.reshape(self.n_patterns, -1)
         s = np.take_along_axis(self.slopes, np.maximum(flat, 0), axis=1)
@@ -223,7 +223,7 @@ class ChainTable:
         return s.reshape(idx.shape)
 
     def unit_lengths(self, length: ArrayLike) -> np.ndarray:
-        """Length of every unit at chain length ``L``; shape (B, *length.shape, P).
+        """Length of every unit at chain length ``L``; shape ``(B, *length.shape, P)``.
 
         While the chain is slack (``L <= L0``) the unit lengths are not determined by statics; by
         convention each unit is scaled from its slack length, ``l_i = g_i(0+) L / L0``.
@@ -257,11 +257,11 @@ class ChainTable:
         return cls.reshape((*f.shape, cls.shape[-1]))
 
     def unit_classes(self, length: ArrayLike) -> np.ndarray:
-        """Class (:class:`UnitClass` values) of every unit at chain length ``L``; (B, *shp, P)."""
+        """Class (:class:`UnitClass` values) of every unit at chain length ``L``; ``(B, *shp, P)``."""
         return self.unit_classes_at_force(self.force(length))
 
     def lobe_forces(self, length: ArrayLike) -> np.ndarray:
-        """Force in every lobe at chain length ``L``; shape (B, *length.shape, P, N)."""
+        """Force in every lobe at chain length ``L``; shape ``(B, *length.shape, P, N)``."""
         ell = _check_lengths(length)
         lu = self.unit_lengths(ell)  # (B, *shp, P)
         lu2 = lu.reshape(self.n_patterns, -1, lu.shape[-1], 1)
@@ -623,7 +623,7 @@ class Chain:
         return row[~np.isnan(row)]
 
     def ultimate_length(self, pattern: ArrayLike) -> np.ndarray | float:
-        """Largest chain length at which every active lobe holds (model.md section 3)."""
+        """Largest chain length at which every active lobe holds (docs/actuator.md)."""
         return self._out(self.table(pattern).ultimate_length(), self._batched(pattern))
 
     def ultimate_force(self, pattern: ArrayLike) -> np.ndarray | float:

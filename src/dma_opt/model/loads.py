@@ -1,4 +1,5 @@
-r"""Loads driven by DMAs (paper Figs. 7 and 13) and the one affine form every consumer reads.
+r"""Loads driven by DMAs (paper Figs. 7 and 13, ``docs/actuator.md``) and the one affine form every
+consumer reads.
 
 The mass position ``x`` is the length of chain A measured from its fixed end.
 

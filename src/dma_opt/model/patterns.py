@@ -1,4 +1,4 @@
-r"""Activation patterns: enumeration, levels and toggle counts (``model.md`` sections 2 and 6).
+r"""Activation patterns: enumeration, levels and toggle counts (``docs/actuator.md`` and ``docs/mpc.md``).
 
 For ``P`` identical units with ``N`` motor units each, the force law depends only on the multiset
 of counts, so the distinct patterns number ``C(N + P, P)`` (210 for N=6, P=4).  There are
@@ -101,7 +101,7 @@ def toggle_count(
     """Least number of solenoid toggles that turn pattern ``a`` into pattern ``b``.
 
     For count patterns of identical units the units may be renumbered, and the least number of
-    toggles over all orderings is the L1 distance of the sorted counts (``model.md`` section 6).
+    toggles over all orderings is the L1 distance of the sorted counts (``docs/mpc.md``).
     With ``identical=False`` counts are compared in place; boolean masks count differing solenoids.
     """
     x, y = np.asarray(a), np.asarray(b)

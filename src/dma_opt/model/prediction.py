@@ -1,4 +1,4 @@
-r"""The canonical discrete-time prediction model shared by every controller (``model.md`` sec. 6).
+r"""The canonical discrete-time prediction model shared by every controller (``docs/mpc.md``).
 
 Semi-implicit Euler with the chain force taken at the start of the step:
 

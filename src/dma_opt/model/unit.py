@@ -7,7 +7,7 @@ Lobe ``j`` of a unit of length ``l`` carries
 
 and the unit force is the sum over its lobes.  With identical lobes and ``M`` active motor units,
 ``f(l) = k (M max(0, l - l_a) + (N - M) max(0, l - l_o))``.  A failed motor unit can never be
-active: its lobe always rests on its mechanical stop ``l_o``.  See ``model.md`` section 1.
+active: its lobe always rests on its mechanical stop ``l_o``.  See ``docs/actuator.md``.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from dma_opt.errors import ParameterError, PatternError
 
 
 class UnitClass(IntEnum):
-    """The class of an actuation unit (paper Sec. 2.3, extended as in ``model.md`` section 1).
+    """The class of an actuation unit (paper Sec. 2.3, extended as in ``docs/actuator.md``).
 
     ZERO: the unit carries no load (slack).  I: no motor unit active, stretched past the stops.
     II: some active, only active lobes loaded.  III: some active and some inactive lobes loaded.

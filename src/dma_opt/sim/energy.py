@@ -18,7 +18,7 @@ from dma_opt.model.chain import ChainTable
 
 
 def chain_elastic_energy(table: ChainTable, length: np.ndarray | float) -> np.ndarray:
-    """Elastic energy (J) of every pattern of ``table`` at chain lengths ``length``; (B, *shape)."""
+    """Elastic energy (J) of every pattern of ``table`` at chain lengths ``length``; ``(B, *shape)``."""
     ell = np.asarray(length, dtype=float)
     shp = ell.shape
     L = ell.reshape(1, -1, 1)

@@ -1,6 +1,6 @@
 r"""The true plant: exact event-driven simulation of a DMA-driven load.
 
-Equation of motion (``model.md`` section 4, one form for both loads)::
+Equation of motion (``docs/actuator.md``, one form for both loads)::
 
     m x'' = s(x) + sum_c sigma_c F_c(lambda_c(x); p_c) + d(t) - c x'
 
@@ -21,7 +21,7 @@ closed form; see :mod:`dma_opt.sim.kernel`):
   against a lobe force above its holding force is pulled out at once (``"latch_failed"``);
 * scheduled instants: control instants, disturbance changes, sample times, the final time.
 
-Solenoids (``model.md`` section 5): a motor unit commanded on becomes active ``switch_on_time``
+Solenoids (``docs/actuator.md``): a motor unit commanded on becomes active ``switch_on_time``
 later, one commanded off becomes inactive ``switch_off_time`` later.  A command reversed before the
 switch completes cancels it.  A motor unit that was pulled out stays inactive while its command
 stays on; it latches again only after it is commanded off and then on (a new rising edge).

@@ -1,9 +1,9 @@
 """Closed-loop hybrid MPC on the exact plant, against the paper's baseline controller.
 
 The plant is the exact event-driven simulator (solenoid delays 30 ms on / 15 ms off, pull-out
-modelled), the default actuator (four units of six, assumed values of ``model.md`` section 5),
+modelled), the default actuator (four units of six, assumed values of ``docs/actuator.md``),
 control period 10 ms.  The MPC is :class:`~dma_opt.control.mpc.controller.HybridMPC` with the
-exact search, horizon 10, the ``l1`` cost of ``model.md`` section 6, a minimum dwell of 3 steps
+exact search, horizon 10, the ``l1`` cost of ``docs/mpc.md``, a minimum dwell of 3 steps
 (the 30 ms switch-on time), delay compensation of 2 steps, a disturbance estimate (offset-free)
 and a 10 % pull-out margin.  The baseline rows are :mod:`dma_opt.studies.paper_baseline`'s runs
 (Method II, as in the paper, and the tuned variant with a disturbance observer), simulated here

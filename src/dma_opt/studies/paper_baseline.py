@@ -1,6 +1,6 @@
 """Reproduce the paper's baseline figures (9, 10a-b, 12a-b, 15a-b) and measure them.
 
-Default actuator (four units of six, assumed values of ``model.md`` section 5), exact plant with
+Default actuator (four units of six, assumed values of ``docs/actuator.md``), exact plant with
 solenoid delays (30 ms on, 15 ms off), control period 10 ms, the position measured alone.
 
 * Return spring: from ``x0 = 0.095 m`` at rest to ``x_ref = 0.090 m`` (the MPC comparison's

@@ -3,8 +3,8 @@
 Files written:
 
 * ``counts.md``: pattern, level, ordered-pattern and solenoid-state counts for N=6, P=4 (210, 25,
-  2401, 16.8 M), the paper's Eq. 2-3 value (126) that contradicts its own 210, and the patterns per
-  level (13 at level 8).
+  2401, 16.8 M), the paper's Eq. 2-3 value (126: the patterns with every unit active; the paper
+  gives 210 with 0 included), and the patterns per level (13 at level 8).
 * ``patterns.csv``: all 210 patterns with level, slack, critical and ultimate lengths.
 * ``level8.md``: the 13 patterns of level 8: same level, different critical lengths (Sec. 2.4).
 * ``fig17_model.png``: force and stiffness against length for [4 0 1 3] and [6 2 0 0] with their
@@ -53,10 +53,14 @@ def main(out: Path) -> list[Path]:
         "| quantity | formula | value |",
         "|---|---|---|",
         f"| distinct patterns of identical units | C(N+P, P) | {len(pats)} (C = {comb(N + P, P)}) |",
-        f"| paper's Eqs. 2-3 | C(N-1+P, N-1) | {comb(N - 1 + P, N - 1)} (contradicts the paper's 210) |",
+        f"| patterns with every unit active (paper's Eqs. 2-3) | C(N-1+P, N-1) | "
+        f"{comb(N - 1 + P, N - 1)} (counted: {int((pats.min(axis=1) >= 1).sum())}) |",
         f"| activation levels | N P + 1 | {len(per_level)} |",
         f"| ordered patterns | (N+1)^P | {len(enumerate_patterns(N, P, ordered=True))} |",
         f"| solenoid on/off states | 2^(N P) | {2 ** (N * P):,} |",
+        "",
+        ("The paper's two figures agree: its Eqs. 2-3 count the patterns in which every unit has "
+         "at least one active motor unit, and it says 210 \"if 0 is included\" as a state."),
         "",
         "Distinct patterns per activation level:",
         "",

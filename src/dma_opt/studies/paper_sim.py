@@ -1,7 +1,7 @@
 r"""Paper Figures 8a-d and 11 on the exact plant, plus what the paper only shows qualitatively.
 
 Set-up (assumed; the paper gives no numbers): two units of six motor units with the defaults of
-``model.md`` section 5 (k = 105 N/m per lobe, l_a = 19 mm, l_o = 23 mm, F_hold = 0.5 N), mass
+``docs/actuator.md`` (k = 105 N/m per lobe, l_a = 19 mm, l_o = 23 mm, F_hold = 0.5 N), mass
 0.5 kg, return spring 20 N/m unloaded at x_r = 38 mm = 2 l_a, the slack length of every pattern
 with at least one active motor unit per unit.  So the origin of the phase portraits (the rest
 position) is the slack length: left of it the chain is slack (Class Zero, only the return spring
@@ -12,7 +12,7 @@ Fig. 8a, and from which [5 1] reaches 44.0 mm (short of its ultimate length 44.5
 8b-d and 11, so that no switch lands a pattern beyond its ultimate length.
 
 "Ideal" switching: control period 1 ms, no solenoid delay (the paper's simulations).  "Realistic":
-10 ms control period, 30 ms / 15 ms switch-on / switch-off (``model.md`` defaults).
+10 ms control period, 30 ms / 15 ms switch-on / switch-off (``docs/actuator.md`` defaults).
 
 Energy per cycle under velocity switching (hand derivation, exact while both patterns stay in
 Class II): extending with [3 3] (Class II stiffness K_s = 157.5 N/m) and retracting with [5 1]

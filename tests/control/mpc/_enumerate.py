@@ -1,7 +1,7 @@
 """Exhaustive enumeration of the canonical MPC problem: the independent oracle of the MIP tests.
 
 Every sequence of patterns (one per chain and step) is simulated at once with NumPy, written here
-from ``model.md`` section 6 and the chains' exact force tables, not from the MIP code: sequences
+from ``docs/mpc.md`` and the chains' exact force tables, not from the MIP code: sequences
 are grown step by step, infeasible ones dropped as soon as a constraint fails (position bounds,
 pull-out at both ends of a step, minimum dwell with the ``held`` run length), and the cheapest
 survivor is returned.  Its cost is confirmed with :func:`evaluate_plan`.

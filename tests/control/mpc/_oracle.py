@@ -2,7 +2,7 @@
 
 Every joint pattern sequence is expanded breadth-first, all states of one depth at once, with the
 model's own ``Chain.force`` / ``Chain.ultimate_length`` (nothing from ``control.mpc.search``,
-``bounds`` or ``_kernels``).  Costs and constraints follow ``model.md`` section 6 literally:
+``bounds`` or ``_kernels``).  Costs and constraints follow ``docs/mpc.md`` literally:
 ``l1`` or squared state terms for t = 1..T, levels and sorted-L1 toggles for t = 0..T-1, position
 bounds and pull-out with the reference evaluator's 1e-12 tolerance, minimum dwell from ``held``.
 Feasible only up to a few hundred thousand sequences (two units: T <= 4; four units: T <= 2).

@@ -182,7 +182,7 @@ def test_time_limit_is_honoured(name: str) -> None:
     """An instance that cannot be finished within the limit must stop with ``time_limit``.
 
     The default actuator at T = 10 without dwell needs far more than a minute to prove
-    (about 10^5 search nodes, mpc-notes), so a 0.5 s limit cannot end ``optimal``.
+    (about 10^5 search nodes, docs/mpc.md), so a 0.5 s limit cannot end ``optimal``.
     """
     model = PredictionModel(default_chain(), ReturnSpringLoad(), 0.01)
     st = MPCSettings(horizon=10, min_dwell=1, time_limit=0.5, mip_gap=0.0)

@@ -105,7 +105,7 @@ def test_infeasible_plans_have_no_start() -> None:
     assert form.start_from_plan(problem, np.array([[[3, 0]], [[0, 0]]])) is None  # dwell broken
 
 
-# --- known optima of the default actuator (mpc-notes) -------------------------------------------
+# --- known optima of the default actuator (docs/mpc.md reference instance) -------------------------------------------
 KNOWN = {1: 0.501100, 2: 1.003793, 3: 1.508491}
 
 

@@ -72,7 +72,7 @@ def check_against_oracle(solver, problem) -> None:
     np.testing.assert_allclose(res.states, ev.states, rtol=0, atol=1e-12)
 
 
-# --- the known optima on the default actuator (mpc-notes) --------------------------------------
+# --- the known optima on the default actuator (docs/mpc.md reference instance) --------------------------------------
 DEFAULT = PredictionModel(default_chain(), ReturnSpringLoad(), 0.01)
 
 

@@ -1,4 +1,4 @@
-r"""Solver-neutral mixed-integer programs for the canonical MPC problem (``model.md`` section 6).
+r"""Solver-neutral mixed-integer programs for the canonical MPC problem (``docs/mpc.md``).
 
 :class:`MIPFormulation` writes the problem defined by :func:`dma_opt.control.mpc.problem.evaluate_plan`
 once, as a sparse mixed-integer program whose *structure* is fixed for a controller and whose

@@ -1,4 +1,4 @@
-r"""The canonical hybrid MPC problem (``model.md`` section 6) and its reference evaluation.
+r"""The canonical hybrid MPC problem (``docs/mpc.md``) and its reference evaluation.
 
 State ``(x_t, v_t)``, one pattern per chain and step, horizon ``T``, step ``dt``; prediction by
 :class:`dma_opt.model.prediction.PredictionModel` (semi-implicit Euler, force at the start of the
