@@ -53,8 +53,8 @@ def main(out: Path) -> list[Path]:
         "| quantity | formula | value |",
         "|---|---|---|",
         f"| distinct patterns of identical units | C(N+P, P) | {len(pats)} (C = {comb(N + P, P)}) |",
-        f"| patterns with every unit active (paper's Eqs. 2-3) | C(N-1+P, N-1) | "
-        f"{comb(N - 1 + P, N - 1)} (counted: {int((pats.min(axis=1) >= 1).sum())}) |",
+        (f"| patterns with every unit active (paper's Eqs. 2-3) | C(N-1+P, N-1) | "
+        f"{comb(N - 1 + P, N - 1)} (counted: {int((pats.min(axis=1) >= 1).sum())}) |"),
         f"| activation levels | N P + 1 | {len(per_level)} |",
         f"| ordered patterns | (N+1)^P | {len(enumerate_patterns(N, P, ordered=True))} |",
         f"| solenoid on/off states | 2^(N P) | {2 ** (N * P):,} |",
