@@ -41,10 +41,15 @@ def test_force_past_ultimate_warns_on_stderr(capsys: pytest.CaptureFixture[str])
 
 def test_patterns_level_8_lists_13(capsys: pytest.CaptureFixture[str]) -> None:
     code, out, _ = run(capsys, "patterns", "--level", "8", "--csv")
-    lines = out.strip().splitlines()
-    assert code == 0 and len(lines) == 1 + 13
-    assert lines[0].startswith("pattern,level,slack_length")
-    assert all(line.split(",")[1] == "8" for line in lines[1:])
+    import io
+
+    import pandas as pd
+
+    df = pd.read_csv(io.StringIO(out), dtype={"pattern": str})
+    assert code == 0 and len(df) == 13
+    assert list(df.columns[:3]) == ["pattern", "level", "slack_length_m"]
+    assert (df["level"] == 8).all()
+    assert all(sum(int(c) for c in p.split(",")) == 8 for p in df["pattern"])
     code, out, _ = run(capsys, "patterns")
     assert out.startswith("210 patterns")
 

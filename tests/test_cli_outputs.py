@@ -17,7 +17,7 @@ def test_force_text_mode_warning_is_on_stderr_not_stdout(capsys: pytest.CaptureF
     assert code == 0
     assert "pull out" in err and err.startswith("warning: ")
     assert "warning" not in out and "pull out" not in out
-    assert out.startswith("pattern [4, 0, 1, 3] at chain length 0.095 m")
+    assert out.startswith("pattern 4,0,1,3 at chain length 0.095 m")
 
 
 def test_force_text_mode_below_ultimate_has_empty_stderr(capsys: pytest.CaptureFixture[str]) -> None:

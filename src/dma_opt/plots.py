@@ -1,18 +1,35 @@
-"""Figures (the drawing edge).  Every function returns a matplotlib Figure and never shows it;
-``save_figure`` writes atomically.  matplotlib is imported lazily with the Agg backend when no
-display backend was chosen."""
+"""Every figure of dma_opt (the drawing edge).
+
+Every function returns a matplotlib Figure and never shows it; :func:`save_figure` writes it
+atomically.  matplotlib is imported lazily, with the Agg backend when no display backend was
+chosen.  Lengths are drawn in mm, velocities in mm/s, times in s.
+
+* :func:`force_length_figure`: force, stiffness and unit classes against chain length (paper
+  Figs. 8a and 17).
+* :func:`phase_portrait`: velocity against position of one or more trajectories, with the
+  critical, slack and ultimate lengths (paper Figs. 8-12, 15).
+* :func:`time_plot`: position, per-unit counts and the energy ledger against time (open loop).
+* :func:`closed_loop_figure`: a closed-loop run against time: position with reference and
+  bounds, velocity, per-unit counts commanded and effective, solenoid toggles, and the solve
+  time of every step when the controller recorded one.
+* :func:`horizon_figure`: one MPC solve: the predicted positions and velocities over the horizon
+  against the bounds and the reference, and the planned pattern of every step.
+"""
 
 from __future__ import annotations
 
 import os
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from dma_opt.model.chain import Chain
 from dma_opt.model.unit import UnitClass
+
+if TYPE_CHECKING:
+    from dma_opt.sim.trajectory import Trajectory
 
 
 def _plt() -> Any:
@@ -69,6 +86,24 @@ def force_length_figure(
 
     The critical lengths of each pattern are drawn as dotted vertical lines and its ultimate length
     (pull-out) as a dashed one, as in the paper's Figures 8a and 17.
+
+    Parameters
+    ----------
+    chain : Chain
+        The chain.
+    patterns : array_like, shape (B, P)
+        Patterns to draw.
+    lengths : ndarray, optional
+        Chain lengths in m (default: from below the slack length to past the ultimate length).
+    stiffness : bool
+        Add a stiffness panel.
+    classes : bool
+        Add a unit-class strip per pattern.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        The figure.
     """
     plt = _plt()
     pats = np.atleast_2d(np.asarray(patterns))
@@ -117,5 +152,329 @@ def force_length_figure(
         axes[-1].legend(handles, [f"Class {c.name}" for c in UnitClass], ncol=4, fontsize=7,
                         loc="upper center", bbox_to_anchor=(0.5, -0.6))
     axes[-1].set_xlabel("chain length (mm)")
+    fig.tight_layout()
+    return fig
+
+
+def _pattern_lines(traj: Trajectory, chain: int = 0) -> dict[str, list[float]]:
+    """Critical, slack and ultimate lengths of every effective pattern, as positions x."""
+    ch = traj.chains[chain]
+    form = traj.load.form
+    a, b = form.alpha[chain], form.beta[chain]
+    out: dict[str, list[float]] = {"critical": [], "slack": [], "ultimate": []}
+    for masks in traj.effective_masks:
+        mk = masks[chain]
+        tab = ch.table(mk)
+        crit = tab.critical_lengths()[0]
+        out["critical"] += [(L - a) * b for L in crit[np.isfinite(crit)]]
+        out["slack"].append((float(tab.slack_length[0]) - a) * b)
+        u = float(tab.ultimate_length()[0])
+        if np.isfinite(u):
+            out["ultimate"].append((u - a) * b)
+    return {k: sorted(set(np.round(v, 12))) for k, v in out.items()}
+
+
+def phase_portrait(
+    trajs: Sequence[tuple[Trajectory, str]],
+    *,
+    origin: float = 0.0,
+    title: str = "",
+    lines_from: int = 0,
+    draw_ultimate: bool = True,
+    extra: Sequence[tuple[np.ndarray, np.ndarray, str, str]] = (),
+    ax: Any = None,
+) -> Any:
+    """Velocity against position (mm, mm/s, relative to ``origin``) for one or more trajectories.
+
+    Vertical lines: the critical lengths (Class II -> III, solid grey) of the effective patterns of
+    trajectory ``lines_from``, its slack lengths (dotted) and ultimate lengths (red dashed).
+    Pull-out events are marked with a red x.
+
+    Parameters
+    ----------
+    trajs : sequence of (Trajectory, str)
+        The runs and their legend labels.
+    origin : float
+        Position (m) drawn as 0.
+    title : str
+        Axes title.
+    lines_from : int
+        Index of the run whose patterns give the vertical lines.
+    draw_ultimate : bool
+        Draw the ultimate (pull-out) lengths.
+    extra : sequence of (ndarray, ndarray, str, str)
+        Further curves ``(x, v, label, style)`` in m and m/s.
+    ax : matplotlib.axes.Axes, optional
+        Draw into these axes instead of a new figure.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        The figure holding the axes.
+    """
+    plt = _plt()
+    if ax is None:
+        fig, ax = plt.subplots(figsize=(8.6, 4.6))
+    else:
+        fig = ax.figure
+    for k, (tr, label) in enumerate(trajs):
+        ax.plot(1e3 * (tr.x - origin), 1e3 * tr.v, lw=1.0, label=label, color=f"C{k}")
+        po = tr.events_of("pullout") + tr.events_of("latch_failed")
+        if po:
+            ax.plot([1e3 * (e.x - origin) for e in po], [1e3 * e.v for e in po], "rx", ms=8,
+                    mew=2, label="pull-out" if k == 0 else None)
+    for x, v, label, style in extra:
+        ax.plot(1e3 * (np.asarray(x) - origin), 1e3 * np.asarray(v), style, lw=1.0, label=label)
+    if trajs:
+        ln = _pattern_lines(trajs[lines_from][0])
+        for i, xc in enumerate(ln["critical"]):
+            ax.axvline(1e3 * (xc - origin), color="0.45", lw=0.9,
+                       label="critical lengths" if i == 0 else None)
+        for i, xs in enumerate(ln["slack"]):
+            ax.axvline(1e3 * (xs - origin), color="0.45", lw=0.9, ls=":",
+                       label="slack length" if i == 0 else None)
+        if draw_ultimate:
+            for i, xu in enumerate(ln["ultimate"]):
+                ax.axvline(1e3 * (xu - origin), color="tab:red", lw=0.9, ls="--",
+                           label="ultimate length (pull-out)" if i == 0 else None)
+    ax.axhline(0.0, color="0.8", lw=0.6, zorder=0)
+    ax.set_xlabel(f"position x - {1e3 * origin:.1f} mm  [mm]")
+    ax.set_ylabel("velocity [mm/s]")
+    if title:
+        ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
+    ax.grid(alpha=0.25)
+    fig.tight_layout()
+    return fig
+
+
+def time_plot(traj: Trajectory, *, title: str = "") -> Any:
+    """Position, effective counts per unit and the energy ledger against time.
+
+    Parameters
+    ----------
+    traj : Trajectory
+        The run.
+    title : str
+        Title of the top panel.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        Three panels sharing the time axis.
+    """
+    from dma_opt.sim.trajectory import CHAIN_NAMES
+
+    plt = _plt()
+    fig, axes = plt.subplots(3, 1, figsize=(7.0, 7.0), sharex=True)
+    ax = axes[0]
+    ax.plot(traj.t, 1e3 * traj.x, lw=1.0)
+    ax.set_ylabel("x [mm]")
+    if title:
+        ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.25)
+    ax = axes[1]
+    for c in range(traj.n_chains):
+        eff = traj.effective_counts(c)
+        for i in range(eff.shape[1]):
+            ax.step(traj.t, eff[:, i], where="post", lw=1.0,
+                    label=f"chain {CHAIN_NAMES[c]} unit {i}")
+    ax.set_ylabel("active motor units")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.25)
+    ax = axes[2]
+    ax.plot(traj.t, 1e3 * traj.total_energy(), label="total stored + kinetic", lw=1.0)
+    ax.plot(traj.t, 1e3 * traj.kinetic_energy(), label="kinetic", lw=0.7)
+    ax.plot(traj.t, 1e3 * traj.work_switch, label="work of pattern switches", lw=1.0)
+    if np.any(traj.work_pullout):
+        ax.plot(traj.t, 1e3 * traj.work_pullout, label="lost at pull-outs", lw=1.0)
+    if np.any(traj.work_disturbance):
+        ax.plot(traj.t, 1e3 * traj.work_disturbance, label="work of the disturbance", lw=1.0)
+    if np.any(traj.work_damping):
+        ax.plot(traj.t, -1e3 * traj.work_damping, label="lost to damping", lw=1.0)
+    ax.set_ylabel("energy [mJ]")
+    ax.set_xlabel("t [s]")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.25)
+    fig.tight_layout()
+    return fig
+
+
+def _count_changes(steps: Sequence[Any]) -> np.ndarray:
+    """Motor-unit count changes commanded at each control step (sum over units and chains)."""
+    out = np.zeros(len(steps))
+    for k in range(1, len(steps)):
+        out[k] = sum(int(np.abs(np.asarray(a) - np.asarray(b)).sum())
+                     for a, b in zip(steps[k].commanded, steps[k - 1].commanded, strict=True))
+    return out
+
+
+def closed_loop_figure(
+    traj: Trajectory,
+    *,
+    reference: float | None = None,
+    bounds: tuple[float, float] | None = None,
+    records: Sequence[dict] | None = None,
+    title: str = "",
+) -> Any:
+    """A closed-loop run against time.
+
+    Panels, sharing the time axis: position (with the reference and the position bounds when
+    given), velocity, the effective count of every unit (solid) with the commanded count
+    (dotted, the solenoids lag), the motor-unit count changes commanded per step with their
+    running total, and the solve time of every step when ``records`` are given (log scale; the
+    marker shows the status: dots for ``optimal``, crosses otherwise).
+
+    Parameters
+    ----------
+    traj : Trajectory
+        The run (:func:`dma_opt.sim.run_closed_loop`).
+    reference : float, optional
+        Position reference in m.
+    bounds : tuple of float, optional
+        Position bounds ``(x_min, x_max)`` in m.
+    records : sequence of dict, optional
+        Per-step solve records with ``t``, ``solve_time_s`` and ``status``
+        (:attr:`dma_opt.control.mpc.controller.HybridMPC.records`).
+    title : str
+        Figure title.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        Four panels, five with ``records``.
+    """
+    from dma_opt.sim.trajectory import CHAIN_NAMES
+
+    plt = _plt()
+    n = 5 if records else 4
+    fig, axes = plt.subplots(n, 1, figsize=(8.0, 1.9 * n + 0.6), sharex=True)
+    ax = axes[0]
+    ax.plot(traj.t, 1e3 * traj.x, lw=1.0, color="C0", label="position")
+    if reference is not None:
+        ax.axhline(1e3 * reference, color="tab:red", ls="--", lw=0.9, label="reference")
+    if bounds is not None:
+        for i, b in enumerate(bounds):
+            ax.axhline(1e3 * b, color="0.4", ls=":", lw=0.9,
+                       label="position bounds" if i == 0 else None)
+    ax.set_ylabel("x [mm]")
+    ax.legend(fontsize=7, loc="upper right")
+    ax.grid(alpha=0.25)
+    axes[1].plot(traj.t, 1e3 * traj.v, lw=0.9, color="C1")
+    axes[1].axhline(0.0, color="0.7", lw=0.6)
+    axes[1].set_ylabel("v [mm/s]")
+    axes[1].grid(alpha=0.25)
+    ax = axes[2]
+    k = 0
+    ts = np.array([s.t for s in traj.steps])
+    for c in range(traj.n_chains):
+        eff = traj.effective_counts(c)
+        for i in range(eff.shape[1]):
+            col = f"C{k % 10}"
+            ax.step(traj.t, eff[:, i], where="post", lw=1.0, color=col,
+                    label=f"{CHAIN_NAMES[c]}{i}" if traj.n_chains > 1 else f"unit {i}")
+            if traj.steps:
+                cmd = np.array([int(np.asarray(s.commanded[c])[i]) for s in traj.steps])
+                ax.step(ts, cmd, where="post", lw=0.8, ls=":", color=col)
+            k += 1
+    ax.set_ylabel("active motor units\n(dotted: commanded)", fontsize=8)
+    ax.legend(fontsize=6, ncol=min(8, k), loc="upper right")
+    ax.grid(alpha=0.25)
+    ax = axes[3]
+    if traj.steps:
+        ch = _count_changes(traj.steps)
+        ax.bar(ts, ch, width=0.8 * (ts[1] - ts[0]) if len(ts) > 1 else 0.01, color="C2",
+               label="per step")
+        ax2 = ax.twinx()
+        ax2.plot(ts, np.cumsum(ch), color="C3", lw=1.0)
+        ax2.set_ylabel("running total", color="C3", fontsize=8)
+    ax.set_ylabel("count changes\ncommanded", fontsize=8)
+    ax.grid(alpha=0.25)
+    if records:
+        ax = axes[4]
+        t_r = np.array([r["t"] for r in records])
+        st = np.array([r["solve_time_s"] for r in records]) * 1e3
+        ok = np.array([r["status"] == "optimal" for r in records])
+        ax.plot(t_r[ok], st[ok], ".", ms=3, color="C0", label="optimal")
+        if (~ok).any():
+            ax.plot(t_r[~ok], st[~ok], "x", ms=4, color="tab:red", label="other status")
+        ax.set_yscale("log")
+        ax.set_ylabel("solve time [ms]")
+        ax.legend(fontsize=7, loc="upper right")
+        ax.grid(alpha=0.25)
+    axes[-1].set_xlabel("t [s]")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def horizon_figure(result: Any, problem: Any, *, title: str = "") -> Any:
+    """One MPC solve: the predicted horizon against the bounds, the reference and pull-out.
+
+    Top: predicted position at steps ``0..T`` with the reference over the horizon, the position
+    bounds, and, per step, the ultimate length of the planned pattern (the pull-out limit the
+    plan keeps below; chain A only).  Middle: predicted velocity.  Bottom: the planned count of
+    every unit per step.
+
+    Parameters
+    ----------
+    result : MPCResult
+        The solve (``plan`` (T, n_chains, P), ``states`` (T+1, 2), ``status``, ``objective``).
+    problem : MPCProblem
+        The problem it solved (its settings, reference, model and previous pattern).
+    title : str
+        Figure title (default: status and objective).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        Three panels over the step index.
+    """
+    plt = _plt()
+    s = problem.settings
+    T = s.horizon
+    fig, axes = plt.subplots(3, 1, figsize=(7.5, 7.0), sharex=True)
+    steps = np.arange(T + 1)
+    ax = axes[0]
+    if result.states.size:
+        ax.plot(steps, 1e3 * result.states[:, 0], "o-", ms=3, lw=1.0, label="predicted x")
+    ax.step(np.arange(1, T + 1), 1e3 * np.asarray(problem.reference), where="mid",
+            color="tab:red", ls="--", lw=0.9, label="reference")
+    ax.axhline(1e3 * s.x_min, color="0.4", ls=":", lw=0.9, label="position bounds")
+    ax.axhline(1e3 * s.x_max, color="0.4", ls=":", lw=0.9)
+    if result.plan.size and s.pullout:
+        chain = problem.model.chains[0]
+        ult = np.array([float(chain.ultimate_length(p[0])) for p in result.plan])
+        fin = np.isfinite(ult)
+        if fin.any():
+            ax.hlines(1e3 * ult[fin], np.arange(T)[fin], np.arange(T)[fin] + 1,
+                      color="tab:orange", lw=1.5, label="ultimate length of the plan")
+    ax.set_ylabel("x [mm]")
+    ax.legend(fontsize=7, loc="best")
+    ax.grid(alpha=0.25)
+    ax = axes[1]
+    if result.states.size:
+        ax.plot(steps, 1e3 * result.states[:, 1], "o-", ms=3, lw=1.0, color="C1")
+    ax.axhline(0.0, color="0.7", lw=0.6)
+    ax.set_ylabel("v [mm/s]")
+    ax.grid(alpha=0.25)
+    ax = axes[2]
+    if result.plan.size:
+        plan = np.asarray(result.plan)
+        k = 0
+        for c in range(plan.shape[1]):
+            for i in range(plan.shape[2]):
+                prev = int(np.asarray(problem.previous[c])[i])
+                y = np.concatenate([[prev], plan[:, c, i]])
+                ax.step(np.arange(-1, T), y + 0.06 * k, where="post", lw=1.0,
+                        label=("AB"[c] if plan.shape[1] > 1 else "unit ") + str(i))
+                k += 1
+        ax.legend(fontsize=6, ncol=min(8, k), loc="upper right")
+    ax.set_ylabel("planned active\nmotor units", fontsize=8)
+    ax.set_xlabel("step of the horizon (step -1: the pattern applied now)")
+    ax.grid(alpha=0.25)
+    fig.suptitle(title or f"MPC solve: {result.status}, objective {result.objective:.6g}, "
+                 f"horizon {T}", fontsize=10)
     fig.tight_layout()
     return fig

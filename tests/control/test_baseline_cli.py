@@ -10,7 +10,7 @@ from dma_opt.model import default_chain
 
 
 def test_design_json(capsys):
-    assert main(["baseline", "design"]) == 0
+    assert main(["baseline", "design", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["sea_ranks"] == [2, 2]
     assert len(out["feedback_gain"]) == 2 and len(out["observer_poles"]) == 2
@@ -27,7 +27,8 @@ def test_table_written_and_loadable(tmp_path, capsys):
 
 def test_run_writes_metrics(tmp_path, capsys):
     assert main(["baseline", "run", "--method", "II", "--t-final", "0.5",
-                 "--out", str(tmp_path)]) == 0
+                 "--out", str(tmp_path), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["metrics"]["pullouts"] == 0
-    assert {p.name for p in tmp_path.iterdir()} == {"metrics.json", "steps.csv", "phase.png"}
+    assert {p.name for p in tmp_path.iterdir()} == {"metrics.json", "steps.csv", "phase.png",
+                                                    "closed_loop.png"}

@@ -16,20 +16,20 @@ from dma_opt.sim import simulate
 
 def test_simulate_constant_pattern_writes_tables_matching_the_library(tmp_path, capsys):
     rc = main(["simulate", "--pattern", "3,3,3,3", "--x0", "0.085", "--t-final", "0.5",
-               "--sample-dt", "0.01", "--out", str(tmp_path), "--no-plots"])
+               "--sample-dt", "0.01", "--out", str(tmp_path), "--no-plots", "--json"])
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
     df = pd.read_csv(tmp_path / "trajectory.csv")
     ref = simulate(default_chain(4), ReturnSpringLoad(), [3, 3, 3, 3], 0.085, 0.0, 0.5,
                    sample_dt=0.01)
     np.testing.assert_allclose(df["x"].to_numpy(), ref.x, rtol=0, atol=1e-15)
-    assert out["x_final"] == pytest.approx(ref.x[-1], abs=1e-15)
+    assert out["x_final_m"] == pytest.approx(ref.x[-1], abs=1e-15)
     assert (tmp_path / "events.csv").exists()
 
 
 def test_simulate_velocity_switch_with_plots(tmp_path, capsys):
     rc = main(["simulate", "--pattern", "3,3,0,0", "--switch", "velocity:3,3,0,0/5,1,0,0",
-               "--x0", "0.085", "--t-final", "0.3", "--out", str(tmp_path)])
+               "--x0", "0.085", "--t-final", "0.3", "--out", str(tmp_path), "--json"])
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
     assert out["events"]["switch"] >= 1
@@ -44,7 +44,8 @@ def test_simulate_velocity_switch_with_plots(tmp_path, capsys):
     [
         (["--switch", "velocity:3,3,0,0"], "--switch must be"),
         (["--pattern", "9,0,0,0"], "only 6 healthy"),
-        (["--pattern", "3,3,3,3", "--x0", "nan"], "x0 must be finite"),
+        (["--pattern", "3,3,3,3", "--x0", "nan"], "--x0 must be a finite length"),
+        (["--pattern", "3,3,3,3", "--x0", "85"], "did you mean 0.085 m (85 mm)?"),
         (["--pattern", "1,1+1,1"], "must give 1 pattern"),
         ([], "give --pattern"),
     ],

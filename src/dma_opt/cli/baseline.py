@@ -4,12 +4,19 @@ from __future__ import annotations
 
 import argparse
 
+import numpy as np
+
 from dma_opt.cli import (
     CliError,
     _config_arg,
+    _float_arg,
+    _json_arg,
     _json_default,
+    _length_arg,
     _load_config,
-    print_json,
+    _state_args,
+    _t_final_arg,
+    emit,
     subcommand,
 )
 
@@ -23,24 +30,26 @@ def _add_baseline(sub: argparse._SubParsersAction) -> None:
     run = bsub.add_parser("run", help="closed loop on the exact plant; metrics, steps and a plot")
     _config_arg(run)
     run.add_argument("--method", choices=["I", "II"], default="II", help="quantization method")
-    run.add_argument("--x0", type=float, default=None, help="initial position in m "
-                     "(default 0.095 return spring, 0.090 antagonistic)")
-    run.add_argument("--reference", type=float, default=None,
-                     help="position reference in m (default [mpc] reference; antagonistic 0.095)")
-    run.add_argument("--t-final", type=float, default=3.0, help="simulated time in s")
-    run.add_argument("--disturbance", type=float, default=None,
-                     help="constant disturbance in N (default [plant] disturbance)")
+    _state_args(run, "initial position in m (default: 0.095 return spring, 0.090 antagonistic)")
+    run.add_argument("--reference", default=None, metavar="M",
+                     help="position reference in m (default: [mpc] reference; antagonistic 0.095)")
+    _t_final_arg(run, "3.0")
+    run.add_argument("--disturbance", default=None, metavar="N",
+                     help="constant disturbance in N (default: the configuration's)")
     run.add_argument("--estimate-disturbance", action="store_true",
                      help="add a disturbance state to the observer (not in the paper)")
-    run.add_argument("--out", default=None, help="directory for metrics.json, steps.csv, phase.png")
+    run.add_argument("--out", default=None,
+                     help="folder for metrics.json, steps.csv, phase.png, closed_loop.png")
+    _json_arg(run)
     run.set_defaults(func=_cmd_baseline_run)
     tab = bsub.add_parser("table", help="build the Method II lookup table and save it (.npz)")
     _config_arg(tab)
     tab.add_argument("--points", type=int, default=1000, help="length grid points")
     tab.add_argument("--out", required=True, help="output .npz file")
     tab.set_defaults(func=_cmd_baseline_table)
-    des = bsub.add_parser("design", help="print the SEA model, gains, poles and ranks as JSON")
+    des = bsub.add_parser("design", help="the SEA model, gains, poles and ranks")
     _config_arg(des)
+    _json_arg(des)
     des.set_defaults(func=_cmd_baseline_design)
 
 
@@ -54,41 +63,45 @@ def _cmd_baseline_run(args: argparse.Namespace) -> int:
     cfg = _load_config(args)
     chains, load, plant = cfg.chains(), cfg.load(), cfg.plant
     anta = plant.load != "return_spring"
-    ref = args.reference if args.reference is not None else (0.095 if anta else cfg.mpc.reference)
-    x0 = args.x0 if args.x0 is not None else (0.090 if anta else 0.095)
-    d = args.disturbance if args.disturbance is not None else plant.disturbance
-    if not args.t_final > 0:
+    ref = (_length_arg(args.reference, "--reference", cfg) if args.reference is not None
+           else (0.095 if anta else cfg.mpc.reference))
+    x0 = _length_arg(args.x0, "--x0", cfg) if args.x0 is not None else (0.090 if anta else 0.095)
+    v0 = _float_arg(args.v0, "--v0")
+    d = (_float_arg(args.disturbance, "--disturbance") if args.disturbance is not None
+         else plant.disturbance)
+    tf = _float_arg(args.t_final, "--t-final")
+    if not tf > 0:
         raise CliError(f"--t-final must be > 0 (seconds) but is {args.t_final}")
     settings = BaselineSettings(
         method=args.method, reference=ref, control_period=plant.control_period,
         estimate_disturbance=args.estimate_disturbance,
         observer_poles=(-60.0, -70.0, -50.0) if args.estimate_disturbance else (-60.0, -70.0))
     ctl = BaselineController(chains, load, settings)
-    traj = run_closed_loop(chains if anta else chains[0], load, ctl, x0, 0.0, args.t_final,
-                           control_period=plant.control_period, disturbance=d,
-                           switch_on_time=plant.switch_on_time,
-                           switch_off_time=plant.switch_off_time, sample_dt=1e-3)
+    from dma_opt.progress import ProgressController, progress
+
+    with progress(int(np.ceil(tf / plant.control_period)), "baseline run", unit="step") as bar:
+        traj = run_closed_loop(chains if anta else chains[0], load, ProgressController(ctl, bar),
+                               x0, v0, tf, control_period=plant.control_period, disturbance=d,
+                               switch_on_time=plant.switch_on_time,
+                               switch_off_time=plant.switch_off_time, sample_dt=1e-3)
     m = trajectory_metrics(traj, ref)
     out = {"method": args.method, "reference": ref, "x0": x0, "disturbance": d,
            "metrics": m.to_dict(), "design": ctl.design.to_dict()}
     if args.out:
         from dma_opt.io import write_frame_atomic, write_json_atomic
-        from dma_opt.plots import _plt, save_figure
+        from dma_opt.plots import closed_loop_figure, phase_portrait, save_figure
 
         od = Path(args.out)
         od.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(out, od / "metrics.json", indent=1, default=_json_default)
-        write_frame_atomic(traj.steps_frame(), od / "steps.csv")
-        fig, ax = _plt().subplots(figsize=(6, 4.5))
-        ax.plot(traj.x * 1e3, traj.v * 1e3, lw=0.8)
-        ax.plot([ref * 1e3], [0], "r+", ms=10, mew=2)
-        ax.set_xlabel("position x (mm)")
-        ax.set_ylabel("velocity (mm/s)")
-        ax.set_title(f"baseline, Method {args.method}, d = {d:+g} N")
-        ax.grid(alpha=0.3)
-        fig.tight_layout()
-        save_figure(fig, od / "phase.png", dpi=120)
-    print_json(out)
+        files = [write_json_atomic(out, od / "metrics.json", indent=1, default=_json_default),
+                 write_frame_atomic(traj.steps_frame(), od / "steps.csv")]
+        title = f"baseline, Method {args.method}, d = {d:+g} N"
+        files.append(save_figure(phase_portrait([(traj, f"Method {args.method}")], title=title),
+                                 od / "phase.png", dpi=120))
+        files.append(save_figure(closed_loop_figure(traj, reference=ref, title=title),
+                                 od / "closed_loop.png", dpi=120))
+        out["files"] = [str(f) for f in files]
+    emit(args, out, title=f"dma-opt baseline run: Method {args.method}, {tf:g} s")
     return 0
 
 
@@ -111,5 +124,5 @@ def _cmd_baseline_design(args: argparse.Namespace) -> int:
     cfg = _load_config(args)
     s = BaselineSettings(control_period=cfg.plant.control_period, reference=cfg.mpc.reference)
     d = design_baseline(cfg.chains(), cfg.load(), s)
-    print_json(d.to_dict() | {"sea_ranks": list(d.sea.ranks())})
+    emit(args, d.to_dict() | {"sea_ranks": list(d.sea.ranks())}, title="baseline design")
     return 0

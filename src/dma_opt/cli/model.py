@@ -10,12 +10,15 @@ import numpy as np
 from dma_opt.cli import (
     CliError,
     _config_arg,
-    _float_arg,
+    _json_arg,
+    _length_arg,
     _load_config,
     _pattern_arg,
+    emit,
     print_json,
     subcommand,
 )
+from dma_opt.io import format_pattern
 
 
 # --- model (issue 2) --------------------------------------------------------------------------
@@ -27,6 +30,10 @@ def _add_config(sub: argparse._SubParsersAction) -> None:
     show = csub.add_parser("show", help="print the configuration as TOML")
     _config_arg(show)
     show.set_defaults(func=_cmd_config_show)
+    check = csub.add_parser("check", help="validate a configuration file and say what it builds")
+    _config_arg(check)
+    _json_arg(check)
+    check.set_defaults(func=_cmd_config_check)
 
 
 def _cmd_config_show(args: argparse.Namespace) -> int:
@@ -36,13 +43,27 @@ def _cmd_config_show(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_config_check(args: argparse.Namespace) -> int:
+    cfg = _load_config(args)
+    chains = cfg.chains()
+    emit(args, {
+        "source": str(cfg.source), "valid": True, "load": cfg.plant.load,
+        "chains": len(chains), "units_per_chain": [c.n_units for c in chains],
+        "motor_units_per_unit": [int(c.max_motor_units) for c in chains],
+        "healthy_motor_units": [format_pattern(c.n_healthy) for c in chains],
+        "mpc_horizon": cfg.mpc.horizon, "mpc_reference_m": cfg.mpc.reference,
+        "solver": cfg.mpc_solver,
+    }, title=f"configuration {cfg.source}: valid")
+    return 0
+
+
 @subcommand
 def _add_force(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("force", help="force, unit lengths, classes, stiffness at a chain length")
     _config_arg(p)
     p.add_argument("--pattern", required=True, help="active motor units per unit, e.g. 4,0,1,3")
-    p.add_argument("--length", required=True, help="chain length in m, e.g. 0.095")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--length", required=True, metavar="M", help="chain length in m, e.g. 0.095")
+    _json_arg(p)
     p.set_defaults(func=_cmd_force)
 
 
@@ -52,7 +73,7 @@ def _cmd_force(args: argparse.Namespace) -> int:
     cfg = _load_config(args)
     chain = cfg.chain()
     pattern = _pattern_arg(args.pattern)
-    length = _float_arg(args.length, "--length")
+    length = _length_arg(args.length, "--length", cfg)
     tab = chain.table(pattern)
     out = {
         "force": float(tab.force(length)[0]),
@@ -72,7 +93,7 @@ def _cmd_force(args: argparse.Namespace) -> int:
     if args.json:
         print_json(out)
         return 0
-    print(f"pattern {pattern.tolist()} at chain length {length:.6g} m")
+    print(f"pattern {format_pattern(pattern)} at chain length {length:.6g} m")
     print(f"  force            {out['force']:.6g} N")
     print(f"  stiffness        {out['stiffness']:.6g} N/m")
     print("  unit lengths     " + ", ".join(f"{v:.6g}" for v in out["unit_lengths"]) + " m")
@@ -89,6 +110,7 @@ def _add_patterns(sub: argparse._SubParsersAction) -> None:
     _config_arg(p)
     p.add_argument("--level", type=int, default=None, help="only this activation level")
     p.add_argument("--csv", action="store_true", help="CSV instead of a table")
+    _json_arg(p)
     p.set_defaults(func=_cmd_patterns)
 
 
@@ -109,20 +131,27 @@ def _cmd_patterns(args: argparse.Namespace) -> int:
     ult = tab.ultimate_length()
     slack = tab.slack_length
     P = chain.n_units
+    if args.json:
+        print_json({"patterns": [
+            {"pattern": format_pattern(p), "level": int(p.sum()), "slack_length_m": slack[b],
+             "critical_lengths_m": [float(c) for c in crit[b] if not np.isnan(c)],
+             "ultimate_length_m": ult[b]} for b, p in enumerate(pats)]})
+        return 0
     if args.csv:
-        head = ["pattern", "level", "slack_length"] + [f"critical_{i}" for i in range(P)]
-        print(",".join(head + ["ultimate_length"]))
-        for b, p in enumerate(pats):
-            cells = [" ".join(map(str, p)), str(int(p.sum())), f"{slack[b]:.9g}"]
-            cells += ["" if np.isnan(c) else f"{c:.9g}" for c in crit[b]]
-            cells.append(f"{ult[b]:.9g}")
-            print(",".join(cells))
+        import pandas as pd
+
+        df = pd.DataFrame({"pattern": [format_pattern(p) for p in pats],
+                           "level": pats.sum(axis=1), "slack_length_m": slack})
+        for i in range(P):
+            df[f"critical_{i}_m"] = crit[:, i]
+        df["ultimate_length_m"] = ult
+        print(df.to_csv(index=False, float_format="%.9g"), end="")
         return 0
     print(f"{len(pats)} patterns" + (f" of level {args.level}" if args.level is not None else ""))
     print(f"{'pattern':<{3 * P + 2}} level  slack (mm)  critical lengths (mm){'':<{max(0, 9 * P - 21)}}  ultimate (mm)")
     for b, p in enumerate(pats):
         cs = " ".join(f"{c * 1e3:8.3f}" for c in crit[b] if not np.isnan(c))
-        print(f"{'[' + ' '.join(map(str, p)) + ']':<{3 * P + 2}} {int(p.sum()):5d}  {slack[b] * 1e3:10.3f}  "
+        print(f"{format_pattern(p):<{3 * P + 2}} {int(p.sum()):5d}  {slack[b] * 1e3:10.3f}  "
               f"{cs:<{9 * P}}  {ult[b] * 1e3:12.3f}")
     return 0
 

@@ -4,27 +4,28 @@ from __future__ import annotations
 
 import argparse
 
+import numpy as np
+
 from dma_opt.cli import (
     CliError,
     _config_arg,
     _float_arg,
+    _joint_pattern_arg,
+    _json_arg,
+    _length_arg,
     _load_config,
-    print_json,
+    _state_args,
+    _t_final_arg,
+    emit,
     subcommand,
 )
+from dma_opt.io import format_pattern
 
 
 # --- simulate (issue 3) -----------------------------------------------------------------------
 def _sim_patterns(text: str, n_chains: int, name: str) -> object:
     """``"4,0,1,3"`` (one chain) or ``"4,0,1,3+0,0,2,2"`` (chains A and B)."""
-    from dma_opt.model.patterns import parse_pattern
-
-    parts = text.split("+")
-    if len(parts) != n_chains:
-        example = "A+B, e.g. 3,3+1,1" if n_chains == 2 else "e.g. 3,3"
-        raise CliError(f"{name} must give {n_chains} pattern(s) ({example}) but is {text!r}")
-    pats = [parse_pattern(p, name) for p in parts]
-    return pats[0] if n_chains == 1 else tuple(pats)
+    return _joint_pattern_arg(text, n_chains, name)
 
 
 def _sim_switch(text: str, n_chains: int) -> object:
@@ -33,7 +34,7 @@ def _sim_switch(text: str, n_chains: int) -> object:
 
     kind, _, rest = text.partition(":")
     usage = ("--switch must be velocity:EXTENDING/RETRACTING, position:X:LEFT/RIGHT or "
-             f"time:T:FIRST/SECOND (patterns such as 3,3/5,1) but is {text!r}")
+             f"time:T:FIRST/SECOND (patterns such as 3,3,3,3/5,1,0,0) but is {text!r}")
     if kind == "velocity":
         pair = rest.split("/")
         if len(pair) != 2:
@@ -63,23 +64,24 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
     )
     _config_arg(p)
     p.add_argument("--pattern", default=None,
-                   help="pattern held from t = 0 (or initial pattern with --switch), e.g. 3,3; "
-                   "antagonistic: A+B, e.g. 3,3+1,1")
-    p.add_argument("--x0", required=True, help="initial position in m (chain A length)")
-    p.add_argument("--v0", default="0", help="initial velocity in m/s (default 0)")
-    p.add_argument("--t-final", required=True, help="final time in s")
+                   help="pattern held from t = 0 (or the initial pattern with --switch), e.g. "
+                   "4,0,1,3; antagonistic: A+B, e.g. 3,3,3,3+1,1,1,1")
+    _state_args(p, "initial position in m (chain A length), e.g. 0.090", required=True)
+    _t_final_arg(p, None)
     p.add_argument("--switch", default=None,
-                   help="switching law: velocity:EXT/RET, position:X:LEFT/RIGHT, time:T:A/B")
-    p.add_argument("--disturbance", default=None,
-                   help="constant disturbance in N (default: config)")
+                   help="switching law: velocity:EXT/RET, position:X:LEFT/RIGHT or time:T:A/B, "
+                   "e.g. velocity:3,3,3,3/5,1,0,0")
+    p.add_argument("--disturbance", default=None, metavar="N",
+                   help="constant disturbance in N (default: the configuration's)")
     p.add_argument("--ideal", action="store_true",
                    help="instant solenoids (no switch-on/off delay)")
-    p.add_argument("--control-period", default=None,
-                   help="override the config's control period (s)")
-    p.add_argument("--sample-dt", default="0.001", help="output grid in s (default 0.001)")
-    p.add_argument("--format", choices=("csv", "parquet"), default="csv")
-    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--control-period", default=None, metavar="S",
+                   help="control period in s (default: the configuration's)")
+    p.add_argument("--sample-dt", default="0.001", metavar="S", help="output grid in s")
+    p.add_argument("--format", choices=("csv", "parquet"), default="csv", help="table format")
+    p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--no-plots", action="store_true", help="write the tables only")
+    _json_arg(p)
     p.set_defaults(func=_cmd_simulate)
 
 
@@ -103,7 +105,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
     cfg, chains, load, d = _plant_from_args(args)
     n = len(chains)
-    x0 = _float_arg(args.x0, "--x0")
+    x0 = _length_arg(args.x0, "--x0", cfg)
     v0 = _float_arg(args.v0, "--v0")
     tf = _float_arg(args.t_final, "--t-final")
     dt = _float_arg(args.sample_dt, "--sample-dt")
@@ -112,16 +114,22 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     pattern = None if args.pattern is None else _sim_patterns(args.pattern, n, "--pattern")
     if args.switch is None and pattern is None:
         raise CliError("give --pattern (held from t = 0) or --switch (a switching law)")
+    if pattern is not None:
+        _warn_beyond_ultimate(chains, load, pattern, x0)
     if args.switch is None:
         traj = simulate(chains, load, pattern, x0, v0, tf, disturbance=d, sample_dt=dt)
         what = f"pattern {args.pattern}"
     else:
+        from dma_opt.progress import ProgressController, progress
+
         law = _sim_switch(args.switch, n)
         delays = ((0.0, 0.0) if args.ideal
                   else (cfg.plant.switch_on_time, cfg.plant.switch_off_time))
-        traj = run_closed_loop(chains, load, law, x0, v0, tf, control_period=cp, disturbance=d,
-                               switch_on_time=delays[0], switch_off_time=delays[1],
-                               initial_pattern=pattern, sample_dt=dt)
+        with progress(int(np.ceil(tf / cp)), "simulate", unit="step") as bar:
+            traj = run_closed_loop(chains, load, ProgressController(law, bar), x0, v0, tf,
+                                   control_period=cp, disturbance=d,
+                                   switch_on_time=delays[0], switch_off_time=delays[1],
+                                   initial_pattern=pattern, sample_dt=dt)
         what = f"switch {args.switch}"
     od = Path(args.out)
     od.mkdir(parents=True, exist_ok=True)
@@ -145,13 +153,30 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     for e in traj.events:
         kinds[e.kind] = kinds.get(e.kind, 0) + 1
     e_tot = traj.total_energy()
-    print_json({
-        "t_final": float(traj.t[-1]), "x_final": float(traj.x[-1]), "v_final": float(traj.v[-1]),
+    emit(args, {
+        "t_final_s": float(traj.t[-1]), "x_final_m": float(traj.x[-1]),
+        "v_final_m_s": float(traj.v[-1]),
         "events": kinds,
         "energy_start_J": float(e_tot[0]), "energy_end_J": float(e_tot[-1]),
         "work_switch_J": float(traj.work_switch[-1]),
         "work_pullout_J": float(traj.work_pullout[-1]),
-        "final_pattern": [traj.effective_counts(c)[-1].tolist() for c in range(n)],
+        "final_pattern": format_pattern([traj.effective_counts(c)[-1] for c in range(n)]),
         "files": written,
-    })
+    }, title=f"dma-opt simulate: {what}, {tf:g} s from x0 = {x0:g} m")
     return 0
+
+
+def _warn_beyond_ultimate(chains: tuple, load, pattern, x0: float) -> None:
+    """Say on stderr when the start lies beyond the initial pattern's ultimate length."""
+    import sys
+
+    pats = pattern if isinstance(pattern, tuple) else (pattern,)
+    lengths = load.chain_lengths(x0)
+    for c, (ch, p) in enumerate(zip(chains, pats, strict=True)):
+        ell = float(lengths[c])
+        ult = float(ch.ultimate_length(p))
+        if ell > ult:
+            name = f"chain {'AB'[c]}" if len(chains) > 1 else "the chain"
+            print(f"warning: {name} starts at {ell:.6g} m, beyond the ultimate length "
+                  f"{ult:.6g} m of pattern {format_pattern(p)}: active motor units pull out at "
+                  "t = 0 (see docs/actuator.md, 'Pull-out')", file=sys.stderr)

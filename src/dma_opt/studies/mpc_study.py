@@ -173,29 +173,14 @@ def write_run(out_dir: Path, traj, ctl: HybridMPC, reference: float, title: str,
                "settings": {k: getattr(ctl.settings, k) for k in ctl.settings.__dataclass_fields__}}
     files.append(write_json_atomic(summary, out_dir / "metrics.json", default=str))
     if plots:
-        from dma_opt.plots import _plt, save_figure
+        from dma_opt.plots import closed_loop_figure, phase_portrait, save_figure
 
-        fig, axs = _plt().subplots(1, 3, figsize=(14, 4))
-        _phase(axs[0], traj, reference, "MPC", "C0")
-        axs[0].set_title("phase portrait", fontsize=10)
-        axs[1].plot(traj.t, traj.x * 1e3, lw=0.8)
-        axs[1].axhline(reference * 1e3, color="r", ls="--", lw=0.7)
-        axs[1].set_xlabel("time (s)")
-        axs[1].set_ylabel("position (mm)")
-        axs[1].grid(alpha=0.3)
-        lv = np.array([sum(int(np.sum(c)) for c in s.commanded) for s in traj.steps])
-        ax2 = axs[1].twinx()
-        ax2.step([s.t for s in traj.steps], lv, where="post", color="C2", lw=0.6, alpha=0.7)
-        ax2.set_ylabel("commanded level", color="C2")
-        st = np.array([r["solve_time_s"] for r in ctl.records]) * 1e3
-        axs[2].plot([r["t"] for r in ctl.records], st, ".", ms=2)
-        axs[2].set_yscale("log")
-        axs[2].set_xlabel("time (s)")
-        axs[2].set_ylabel("solve time per step (ms)")
-        axs[2].grid(alpha=0.3)
-        fig.suptitle(title, fontsize=10)
-        fig.tight_layout()
+        s = ctl.settings
+        fig = closed_loop_figure(traj, reference=reference, bounds=(s.x_min, s.x_max),
+                                 records=ctl.records, title=title)
         files.append(save_figure(fig, out_dir / "closed_loop.png", dpi=120))
+        fig = phase_portrait([(traj, "MPC")], origin=0.0, title=title)
+        files.append(save_figure(fig, out_dir / "phase.png", dpi=120))
     return files
 
 

@@ -16,7 +16,7 @@ from dma_opt.model.prediction import PredictionModel
 
 def test_mpc_step_json_reproduces_the_known_optimum(capsys) -> None:
     # default configuration: horizon 10, dwell 3 -> the notes' 2.969669
-    assert main(["mpc", "step", "--position", "0.095", "--velocity", "0", "--previous", "0,0,0,0",
+    assert main(["mpc", "step", "--x0", "0.095", "--v0", "0", "--previous", "0,0,0,0",
                  "--json"]) == 0
     out = json.loads(capsys.readouterr().out)  # stdout is exactly one JSON object
     for key in ("patterns", "states", "objective", "bound", "status", "solve_time_s"):
@@ -32,7 +32,7 @@ def test_mpc_step_json_reproduces_the_known_optimum(capsys) -> None:
 
 
 def test_mpc_step_infeasible_names_the_cause(capsys) -> None:
-    assert main(["mpc", "step", "--position", "0.095", "--velocity", "0.3", "--json"]) == 0
+    assert main(["mpc", "step", "--x0", "0.095", "--v0", "0.3", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["status"] == "infeasible" and "position bounds" in out["message"]
     assert out["patterns"] == []
@@ -40,11 +40,11 @@ def test_mpc_step_infeasible_names_the_cause(capsys) -> None:
 
 @pytest.mark.parametrize(
     "argv, msg",
-    [(["mpc", "step", "--position", "abc"], "--position must be a number"),
-     (["mpc", "step", "--position", "0.09", "--previous", "1,2"], "chain has 4 units"),
-     (["mpc", "step", "--position", "0.09", "--previous", "7,0,0,0"], "only 6 healthy"),
-     (["mpc", "step", "--position", "0.09", "--solver", "nope"], "solver must be one of"),
-     (["mpc", "run", "--steps", "0", "--out", "x"], "--steps must be >= 1")],
+    [(["mpc", "step", "--x0", "abc"], "--x0 must be a number"),
+     (["mpc", "step", "--x0", "0.09", "--previous", "1,2"], "chain has 4 units"),
+     (["mpc", "step", "--x0", "0.09", "--previous", "7,0,0,0"], "only 6 healthy"),
+     (["mpc", "step", "--x0", "0.09", "--solver", "nope"], "solver must be one of"),
+     (["mpc", "run", "--t-final", "0", "--out", "x"], "--t-final must be > 0")],
 )
 def test_mpc_bad_input_is_one_error_line(argv, msg, capsys) -> None:
     assert main(argv) == 2
@@ -54,10 +54,11 @@ def test_mpc_bad_input_is_one_error_line(argv, msg, capsys) -> None:
 
 def test_mpc_run_writes_trajectory_records_and_plot(tmp_path, capsys) -> None:
     out = tmp_path / "run"
-    assert main(["mpc", "run", "--steps", "12", "--out", str(out)]) == 0
+    assert main(["mpc", "run", "--t-final", "0.12", "--out", str(out), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["steps"] == 12
-    for name in ("trajectory.csv", "solve_records.csv", "metrics.json", "closed_loop.png"):
+    for name in ("trajectory.csv", "solve_records.csv", "metrics.json", "closed_loop.png",
+                 "phase.png"):
         assert (out / name).is_file()
     import pandas as pd
 
@@ -85,8 +86,8 @@ def test_mpc_step_json_with_a_highs_backend_is_one_clean_object(tmp_path) -> Non
     cfg = tmp_path / "h2.toml"
     cfg.write_text("[mpc]\nhorizon = 2\nmin_dwell = 1\n")
     proc = subprocess.run(
-        [sys.executable, "-m", "dma_opt", "mpc", "step", "--config", str(cfg), "--position",
-         "0.095", "--velocity", "0", "--previous", "0,0,0,0", "--solver", "highs-hull", "--json"],
+        [sys.executable, "-m", "dma_opt", "mpc", "step", "--config", str(cfg), "--x0",
+         "0.095", "--v0", "0", "--previous", "0,0,0,0", "--solver", "highs-hull", "--json"],
         capture_output=True, text=True, check=False, timeout=300,
     )
     assert proc.returncode == 0, proc.stderr

@@ -553,19 +553,24 @@ def build_cut_table(
     ref_lo = settings.reference if interval is None else float(interval[0])
     ref_hi = settings.reference if interval is None else float(interval[1])
     d = model.disturbance
-    for k in range(1, T):
-        lp = TailRelaxation(model, settings, hulls, k, aug_hulls=aug)
-        s_idx = 0
-        for ix in range(nx):
-            for iv in range(nv):
-                for il in np.ndindex(*([nlg] * nc)):
-                    theta = np.concatenate([[xg[ix], vg[iv]], lg[list(il)], [ref_lo, ref_hi, d]])
-                    val, g = lp.value(theta)
-                    n_lp += 1
-                    if g is not None and np.all(np.isfinite(g)):
-                        grad[k - 1, s_idx] = g
-                        const[k - 1, s_idx] = val - g @ theta - (1e-8 + 1e-7 * abs(val))
-                    s_idx += 1
+    from dma_opt.progress import progress
+
+    with progress(K * n_s, "MPC cut tables (built once, then cached)", unit="LP") as bar:
+        for k in range(1, T):
+            lp = TailRelaxation(model, settings, hulls, k, aug_hulls=aug)
+            s_idx = 0
+            for ix in range(nx):
+                for iv in range(nv):
+                    for il in np.ndindex(*([nlg] * nc)):
+                        theta = np.concatenate([[xg[ix], vg[iv]], lg[list(il)],
+                                                [ref_lo, ref_hi, d]])
+                        val, g = lp.value(theta)
+                        n_lp += 1
+                        if g is not None and np.all(np.isfinite(g)):
+                            grad[k - 1, s_idx] = g
+                            const[k - 1, s_idx] = val - g @ theta - (1e-8 + 1e-7 * abs(val))
+                        s_idx += 1
+                    bar.update(nlg**nc)
     return CutTable(x_grid=xg, v_grid=vg, l_grid=lg, grad=grad, const=const, n_chains=nc,
                     n_lp=n_lp, interval=None if interval is None else (ref_lo, ref_hi),
                     build_time_s=_time.perf_counter() - t_build)
