@@ -78,7 +78,18 @@ _REGISTRARS: list[Callable[[argparse._SubParsersAction], None]] = []
 
 
 def subcommand(fn: Callable[[argparse._SubParsersAction], None]) -> Callable[[argparse._SubParsersAction], None]:
-    """Register a ``_add_<name>(subparsers)`` function."""
+    """Register a ``_add_<name>(subparsers)`` function.
+
+    Parameters
+    ----------
+    fn : callable
+        Adds one subcommand's parser to the subparsers action it is given.
+
+    Returns
+    -------
+    callable
+        ``fn`` itself (a decorator).
+    """
     _REGISTRARS.append(fn)
     return fn
 
@@ -166,7 +177,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``dma-opt`` console script."""
+    """Entry point of the ``dma-opt`` console script.
+
+    Parameters
+    ----------
+    argv : sequence of str, optional
+        The arguments (default: ``sys.argv[1:]``).
+
+    Returns
+    -------
+    int
+        The exit code: 0 on success, 2 for bad input (one line on stderr), 3 for a missing
+        optional package.
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "quiet", False):
