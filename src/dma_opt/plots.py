@@ -300,6 +300,11 @@ def time_plot(traj: Trajectory, *, title: str = "") -> Any:
     return fig
 
 
+def _field(record: Any, name: str) -> Any:
+    """A field of a step record: a typed record (attribute) or a mapping (key)."""
+    return record[name] if isinstance(record, dict) else getattr(record, name)
+
+
 def _count_changes(steps: Sequence[Any]) -> np.ndarray:
     """Motor-unit count changes commanded at each control step (sum over units and chains)."""
     out = np.zeros(len(steps))
@@ -333,9 +338,9 @@ def closed_loop_figure(
         Position reference in m.
     bounds : tuple of float, optional
         Position bounds ``(x_min, x_max)`` in m.
-    records : sequence of dict, optional
-        Per-step solve records with ``t``, ``solve_time_s`` and ``status``
-        (:attr:`dma_opt.control.mpc.controller.HybridMPC.records`).
+    records : sequence, optional
+        Per-step solve records with fields ``t``, ``solve_time_s`` and ``status`` (typed
+        records or mappings: :attr:`dma_opt.control.mpc.controller.HybridMPC.records`).
     title : str
         Figure title.
 
@@ -392,9 +397,9 @@ def closed_loop_figure(
     ax.grid(alpha=0.25)
     if records:
         ax = axes[4]
-        t_r = np.array([r["t"] for r in records])
-        st = np.array([r["solve_time_s"] for r in records]) * 1e3
-        ok = np.array([r["status"] == "optimal" for r in records])
+        t_r = np.array([_field(r, "t") for r in records])
+        st = np.array([_field(r, "solve_time_s") for r in records]) * 1e3
+        ok = np.array([_field(r, "status") == "optimal" for r in records])
         ax.plot(t_r[ok], st[ok], ".", ms=3, color="C0", label="optimal")
         if (~ok).any():
             ax.plot(t_r[~ok], st[~ok], "x", ms=4, color="tab:red", label="other status")
