@@ -326,7 +326,7 @@ def closed_loop_figure(
 
     Panels, sharing the time axis: position (with the reference and the position bounds when
     given), velocity, the effective count of every unit (solid) with the commanded count
-    (dotted, the solenoids lag), the motor-unit count changes commanded per step with their
+    (dotted, the solenoids lag; unit k is drawn 0.07 k higher so equal counts stay visible), the motor-unit count changes commanded per step with their
     running total, and the solve time of every step when ``records`` are given (log scale; the
     marker shows the status: dots for ``optimal``, crosses otherwise).
 
@@ -376,11 +376,12 @@ def closed_loop_figure(
         eff = traj.effective_counts(c)
         for i in range(eff.shape[1]):
             col = f"C{k % 10}"
-            ax.step(traj.t, eff[:, i], where="post", lw=1.0, color=col,
+            off = 0.07 * k  # units with equal counts would hide each other
+            ax.step(traj.t, eff[:, i] + off, where="post", lw=1.0, color=col,
                     label=f"{CHAIN_NAMES[c]}{i}" if traj.n_chains > 1 else f"unit {i}")
             if traj.steps:
                 cmd = np.array([int(np.asarray(s.commanded[c])[i]) for s in traj.steps])
-                ax.step(ts, cmd, where="post", lw=0.8, ls=":", color=col)
+                ax.step(ts, cmd + off, where="post", lw=0.8, ls=":", color=col)
             k += 1
     ax.set_ylabel("active motor units\n(dotted: commanded)", fontsize=8)
     ax.legend(fontsize=6, ncol=min(8, k), loc="upper right")

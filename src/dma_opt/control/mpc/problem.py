@@ -24,7 +24,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -330,3 +330,22 @@ class MPCResult:
             "message": self.message,
             "solver": self.solver,
         }
+
+    def plot(self, problem: MPCProblem, *, title: str = "") -> Any:
+        """The predicted horizon against the bounds, the reference and the pull-out limit.
+
+        Parameters
+        ----------
+        problem : MPCProblem
+            The problem this result solves (its settings, reference and previous pattern).
+        title : str
+            Figure title (default: status and objective).
+
+        Returns
+        -------
+        matplotlib.figure.Figure
+            :func:`dma_opt.plots.horizon_figure`.
+        """
+        from dma_opt.plots import horizon_figure
+
+        return horizon_figure(self, problem, title=title)
