@@ -83,6 +83,9 @@ cells = [
         "except ValueError as exc:\n"
         "    print('error:', exc)"
     ),
+    nbf.v4.new_markdown_cell(
+        "## What to try next\n- Change the actuator: `UnitParams(n_motor_units=4, stiffness=80.0)`, `Chain(..., n_units=6)`,\n  or write a TOML file and load it with `dma_opt.config.load_config(path)`\n  (`dma-opt config show` prints the default one to start from).\n- Find the level-8 pattern that hardens latest: `dma-opt patterns --level 8`.\n- Draw any pattern's force law from the shell:\n  `dma-opt plot force-length --pattern 6,2,0,0 --pattern 3,2,2,1 --classes --out fl.png`.\n- Read `docs/actuator.md` for the derivation and the places where the model departs from the\n  paper; notebook 02 puts a mass on the chain."
+    ),
 ]
 nb = nbf.v4.new_notebook(cells=cells, metadata={"kernelspec": {"name": "python3", "display_name": "Python 3", "language": "python"}})
 nbf.write(nb, Path(__file__).with_name("01_model.ipynb"))

@@ -42,7 +42,7 @@ cells = [
         "controller_poles = (-16 + 12j, -16 - 12j)\n"
         "observer_poles = (-60.0, -70.0)\n"
         "method = 'II'          # or 'I'\n"
-        "disturbance = 0.0      # N; try -1.5 (asks the chain to push: Class Zero oscillation)\n"
+        "disturbance = 0.0      # N; try -1.5 (the 90 mm reference would need the chain to push; the Fig. 12 findings in results/README.md say what happens)\n"
         "settings = BaselineSettings(method=method, reference=0.090,\n"
         "                            controller_poles=controller_poles, observer_poles=observer_poles)\n"
         "ctl = BaselineController(chain, load, settings, tables=table)\n"
@@ -81,6 +81,9 @@ cells = [
         "plt.figure(figsize=(5, 3.5)); plt.plot(pts[:, 0], pts[:, 1], '.', ms=2)\n"
         "plt.xlabel('net force G (N)'); plt.ylabel('stiffness -dG/dx (N/m)')\n"
         "plt.title('achievable (force, stiffness) of the DMA pair at x = 95 mm');"
+    ),
+    nbf.v4.new_markdown_cell(
+        '## What to try next\n- Method I against Method II: `BaselineSettings(method="I")`; add a disturbance state to the\n  observer with `estimate_disturbance=True` (not in the paper) and compare the offsets.\n- From the shell: `dma-opt baseline run --method II --disturbance -1.5 --out out/b` writes\n  metrics, steps and the figures; `dma-opt baseline design --json` prints the gains and poles.\n- Notebook 04 replaces the observer and quantizer by hybrid MPC on the same plant.'
     ),
 ]
 

@@ -19,6 +19,7 @@ STUDIES: dict[str, str] = {
     "paper_baseline": "baseline",
     "paper_sim": "sim",
     "mpc_study": "mpc",
+    "findings": "baseline",  # after paper_baseline: reads its metrics.csv, rewrites README.md
 }
 
 
