@@ -149,3 +149,13 @@ def test_one_pattern_encoding() -> None:
     assert format_pattern([[6, 6, 6, 0]]) == "6,6,6,0"
     assert format_pattern(np.array([[3, 3], [1, 0]])) == "3,3+1,0"
     assert parse_pattern(format_pattern([4, 0, 1, 3])).tolist() == [4, 0, 1, 3]
+
+
+def test_column_units() -> None:
+    from dma_opt.io import column_units
+
+    df = pd.DataFrame(columns=["t", "x", "v", "d", "kind", "pattern_A", "force_B", "energy_total",
+                               "work_switch", "wall_time", "solve_time_s", "level_A", "u0_A"])
+    assert list(column_units(df).columns) == [
+        "t_s", "x_m", "v_m_s", "d_N", "kind", "pattern_A", "force_B_N", "energy_total_J",
+        "work_switch_J", "wall_time_s", "solve_time_s", "level_A", "u0_A"]

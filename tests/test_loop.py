@@ -72,9 +72,14 @@ def test_save_round_trips_strictly_with_umask_modes(tmp_path: Path) -> None:
         assert stat.S_IMODE(f.stat().st_mode) == 0o644, f.name
     traj = pd.read_csv(tmp_path / "run" / "trajectory.csv", dtype={"pattern_A": str,
                                                                   "commanded_A": str})
+    from dma_opt.io import column_units
+
     mem = res.to_frame()
-    assert list(traj.columns) == list(mem.columns)
-    np.testing.assert_allclose(traj["x"], mem["x"], rtol=1e-15, atol=0)
+    assert list(traj.columns) == list(column_units(mem).columns)
+    assert {"t_s", "x_m", "v_m_s", "force_A_N", "work_switch_J", "kind"} <= set(traj.columns)
+    np.testing.assert_allclose(traj["x_m"], mem["x"], rtol=1e-15, atol=0)
+    grid = pd.read_csv(tmp_path / "run" / "trajectory_grid.csv")
+    np.testing.assert_allclose(np.diff(grid["t_s"]), 1e-3, rtol=0, atol=1e-12)
     assert all(PATTERN.match(p) for p in traj["pattern_A"])
     steps = pd.read_csv(tmp_path / "run" / "steps.csv", dtype=str)
     assert all(PATTERN.match(p) for p in steps["commanded_A"])

@@ -37,6 +37,7 @@ import numpy as np
 from dma_opt.errors import ParameterError
 
 __all__ = [
+    "column_units",
     "dumps_json",
     "file_mode",
     "format_pattern",
@@ -292,3 +293,41 @@ def write_frame_atomic(
             raise ParameterError(f"write_frame_atomic: float_format applies to csv only, got fmt={fmt!r}")
         return _write_atomic(path, lambda tmp: df.to_parquet(tmp, index=index))
     raise ParameterError(f"write_frame_atomic: fmt must be 'csv' or 'parquet', got {fmt!r}")
+
+
+_UNIT_EXACT = {"t": "s", "x": "m", "v": "m_s", "d": "N", "x0": "m", "v0": "m_s",
+               "measured_velocity": "m_s", "wall_time": "s", "solve_time_s": None,
+               "x_hat": "m", "v_hat": "m_s", "d_hat": "N", "x_pred": "m", "v_pred": "m_s",
+               "reference": "m", "motor_position": "m", "command": "N", "force": "N",
+               "error": "N"}
+_UNIT_PREFIX = (("force_", "N"), ("energy_", "J"), ("work_", "J"))
+
+
+def column_units(df: Any) -> Any:
+    """``df`` with the unit appended to every column that has one: ``x`` -> ``x_m``.
+
+    Time ``_s``, lengths ``_m``, velocities ``_m_s``, forces ``_N``, energies and work ``_J``;
+    counts, patterns, classes and text are unitless and keep their names, and a name that already
+    ends in its unit is left alone.  Every table the command line and
+    :meth:`dma_opt.loop.ClosedLoopResult.save` write goes through this, so a file's columns say
+    their units; the in-memory frames keep the short names.
+
+    Parameters
+    ----------
+    df : pandas.DataFrame
+        The table.
+
+    Returns
+    -------
+    pandas.DataFrame
+        A renamed copy.
+    """
+    ren = {}
+    for c in df.columns:
+        unit = _UNIT_EXACT.get(c)
+        if unit is None:
+            unit = next((u for pre, u in _UNIT_PREFIX if str(c).startswith(pre)), None)
+        if unit and not str(c).endswith(f"_{unit}"):
+            ren[c] = f"{c}_{unit}"
+    return df.rename(columns=ren)
+

@@ -23,7 +23,8 @@ from the configuration; to drive another plant (a device, a replayed log) call
 :func:`dma_opt.sim.run_loop` with it and wrap its trajectory with :meth:`ClosedLoopResult.of`.
 
 Files written by :meth:`ClosedLoopResult.save` (all atomic, mode from the umask, strict JSON,
-patterns as ``4,0,1,3`` / ``A+B``):
+patterns as ``4,0,1,3`` / ``A+B``, units in the column names: ``t_s``, ``x_m``, ``v_m_s``,
+``force_A_N``, ``energy_total_J``, see :func:`dma_opt.io.column_units`):
 
 ``trajectory.csv``
     Every recorded instant (column ``kind``: ``start``, ``sample``, ``end`` rows lie on the
@@ -294,7 +295,7 @@ class ClosedLoopResult:
             The files written.
         """
         from dma_opt.errors import require
-        from dma_opt.io import write_frame_atomic, write_json_atomic
+        from dma_opt.io import column_units, write_frame_atomic, write_json_atomic
 
         if fmt not in ("csv", "parquet"):
             raise ParameterError(f"fmt must be 'csv' or 'parquet' but is {fmt!r}")
@@ -302,14 +303,13 @@ class ClosedLoopResult:
             require("pyarrow", "parquet", "writing Parquet files")
         od = Path(folder)
         od.mkdir(parents=True, exist_ok=True)
-        files = [write_frame_atomic(self.to_frame("trajectory"), od / f"trajectory.{fmt}", fmt),
-                 write_frame_atomic(self.to_frame("grid"), od / f"trajectory_grid.{fmt}", fmt)]
-        if self.trajectory.steps:
-            files.append(write_frame_atomic(self.to_frame("steps"), od / f"steps.{fmt}", fmt))
-        if self.trajectory.events:
-            files.append(write_frame_atomic(self.to_frame("events"), od / f"events.{fmt}", fmt))
-        if self.records:
-            files.append(write_frame_atomic(self.to_frame("records"), od / f"records.{fmt}", fmt))
+        tables = ["trajectory", "grid"] + (["steps"] if self.trajectory.steps else []) + (
+            ["events"] if self.trajectory.events else []) + (["records"] if self.records else [])
+        files = []
+        for which in tables:
+            name = "trajectory_grid" if which == "grid" else which
+            files.append(write_frame_atomic(column_units(self.to_frame(which)),  # type: ignore[arg-type]
+                                            od / f"{name}.{fmt}", fmt))
         summary = {"metrics": None if self.metrics is None else self.metrics.to_dict(),
                    "solver": self.solve_stats() or None, "reference_m": self.reference,
                    "bounds_m": self.bounds, "settings": self.settings}

@@ -22,7 +22,8 @@ def test_simulate_constant_pattern_writes_tables_matching_the_library(tmp_path, 
     df = pd.read_csv(tmp_path / "trajectory.csv")
     ref = simulate(default_chain(4), ReturnSpringLoad(), [3, 3, 3, 3], 0.085, 0.0, 0.5,
                    sample_dt=0.01)
-    np.testing.assert_allclose(df["x"].to_numpy(), ref.x, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(df["x_m"].to_numpy(), ref.x, rtol=0, atol=1e-15)
+    assert {"t_s", "x_m", "v_m_s", "force_A_N", "energy_total_J", "pattern_A"} <= set(df.columns)
     assert out["x_final_m"] == pytest.approx(ref.x[-1], abs=1e-15)
     assert (tmp_path / "events.csv").exists()
 

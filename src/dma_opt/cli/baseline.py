@@ -88,13 +88,13 @@ def _cmd_baseline_run(args: argparse.Namespace) -> int:
     out = {"method": args.method, "reference": ref, "x0": x0, "disturbance": d,
            "metrics": m.to_dict(), "design": ctl.design.to_dict()}
     if args.out:
-        from dma_opt.io import write_frame_atomic, write_json_atomic
+        from dma_opt.io import column_units, write_frame_atomic, write_json_atomic
         from dma_opt.plots import closed_loop_figure, phase_portrait, save_figure
 
         od = Path(args.out)
         od.mkdir(parents=True, exist_ok=True)
         files = [write_json_atomic(out, od / "metrics.json", indent=1, default=_json_default),
-                 write_frame_atomic(traj.steps_frame(), od / "steps.csv")]
+                 write_frame_atomic(column_units(traj.steps_frame()), od / "steps.csv")]
         title = f"baseline, Method {args.method}, d = {d:+g} N"
         files.append(save_figure(phase_portrait([(traj, f"Method {args.method}")], title=title),
                                  od / "phase.png", dpi=120))

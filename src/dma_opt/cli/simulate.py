@@ -100,7 +100,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from dma_opt.errors import require
-    from dma_opt.io import write_frame_atomic
+    from dma_opt.io import column_units, write_frame_atomic
     from dma_opt.sim import run_closed_loop, simulate
 
     cfg, chains, load, d = _plant_from_args(args)
@@ -140,7 +140,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     if args.format == "parquet":
         require("pyarrow", "parquet", "writing Parquet files")
     for name, df in frames.items():
-        path = write_frame_atomic(df, od / f"{name}.{args.format}", fmt=args.format)
+        path = write_frame_atomic(column_units(df), od / f"{name}.{args.format}",
+                                  fmt=args.format)
         written.append(str(path))
     if not args.no_plots:
         from dma_opt.plots import save_figure

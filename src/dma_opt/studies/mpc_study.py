@@ -37,7 +37,13 @@ import numpy as np
 from dma_opt.control.metrics import trajectory_metrics
 from dma_opt.control.mpc.controller import HybridMPC
 from dma_opt.control.mpc.problem import MPCSettings
-from dma_opt.io import format_pattern, write_frame_atomic, write_json_atomic, write_text_atomic
+from dma_opt.io import (
+    column_units,
+    format_pattern,
+    write_frame_atomic,
+    write_json_atomic,
+    write_text_atomic,
+)
 from dma_opt.model import default_chain
 from dma_opt.model.chain import Chain
 from dma_opt.model.loads import AntagonisticLoad, Load, ReturnSpringLoad
@@ -166,8 +172,9 @@ def write_run(out_dir: Path, traj, ctl: HybridMPC, reference: float, title: str,
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     files = []
-    files.append(write_frame_atomic(traj.to_frame(), out_dir / "trajectory.csv"))
-    files.append(write_frame_atomic(records_frame(ctl.records), out_dir / "solve_records.csv"))
+    files.append(write_frame_atomic(column_units(traj.to_frame()), out_dir / "trajectory.csv"))
+    files.append(write_frame_atomic(column_units(records_frame(ctl.records)),
+                                    out_dir / "solve_records.csv"))
     m = trajectory_metrics(traj, reference, window=min(WINDOW, 0.25 * float(traj.t[-1]) or 0.01))
     summary = {"metrics": m.to_dict(), "solver": solve_stats(ctl.records),
                "settings": {k: getattr(ctl.settings, k) for k in ctl.settings.__dataclass_fields__}}
