@@ -156,8 +156,10 @@ def test_deadline_mode_falls_back_and_records_it(gains) -> None:
     ch, load = default_chain(), ReturnSpringLoad()
     st = MPCSettings(horizon=10, min_dwell=3, time_limit=1.0)
     kw = {} if gains is None else {"fallback_wn": gains[0], "fallback_zeta": gains[1]}
+    # without the cheap first incumbent (which would give every step a plan)
     ctl = HybridMPC(ch, load, st, delay_steps=2,
-                    solver_options={"grid": (5, 5, 3), "node_limit": 1}, **kw)
+                    solver_options={"grid": (5, 5, 3), "node_limit": 1,
+                                    "first_incumbent": False}, **kw)
     traj = run_closed_loop(ch, load, ctl, 0.095, 0.0, 0.2)
     assert len(traj.steps) == len(ctl.records) == 20
     assert all(r["fallback"] for r in ctl.records)
@@ -183,7 +185,8 @@ def test_all_off_fallback_commands_every_motor_unit_off() -> None:
     ch, load = default_chain(), ReturnSpringLoad()
     st = MPCSettings(horizon=10, min_dwell=3)
     ctl = HybridMPC(ch, load, st, fallback="all_off",
-                    solver_options={"grid": (5, 5, 3), "node_limit": 1})
+                    solver_options={"grid": (5, 5, 3), "node_limit": 1,
+                                    "first_incumbent": False})
     # start from a non-zero command: all-off is not "hold the previous pattern"
     p = ctl.step(Measurement(t=0.0, position=0.09, velocity=0.0,
                              commanded=(np.array([6, 6, 0, 0]),)))

@@ -104,6 +104,7 @@ class KLimits(NamedTuple):
     dominance: bool
     t_start: float
     check_every: int
+    cutoff: float  # no incumbent yet: prune lb >= cutoff (an upper bound on any feasible plan)
 
 STATUS_DONE = 0
 STATUS_TIME = 1
@@ -201,7 +202,7 @@ def evaluate_sequence(seq, model, tab, cost, state):
     alpha, beta, signs = model.alpha, model.beta, model.sigma
     mass, damping, f0, kr, xr, dt = (model.mass, model.damping, model.force, model.stiffness,
                                      model.rest, model.dt)
-    BF, BL, SL, NQ, NP, ULT = tab.BF, tab.BL, tab.SL, tab.NQ, tab.NP, tab.ULT
+    BF, BL, SL, NQ, ULT = tab.BF, tab.BL, tab.SL, tab.NQ, tab.ULT
     JI, JL, TOG = tab.JI, tab.JL, tab.TOG
     qx, qv, rl, rt, quad = cost.qx, cost.qv, cost.rl, cost.rt, cost.quad
     xmin, xmax, pullout, min_dwell = cost.xmin, cost.xmax, cost.pullout, cost.min_dwell
@@ -230,10 +231,12 @@ def evaluate_sequence(seq, model, tab, cost, state):
                 code = 3
                 where = t
             run = 1
-        F = chain_forces(x, alpha, beta, BF, BL, SL, NQ, NP)
         total = (f0 + kr * (xr - x)) + dist - damping * v
         for c in range(nc):
-            total = total + signs[c] * F[c, JI[j, c]]
+            # only the chosen pattern's force (the same arithmetic as chain_forces)
+            i = JI[j, c]
+            L = max(alpha[c] + beta[c] * x, 0.0)
+            total = total + signs[c] * _chain_force(L, BF[c, i], BL[c, i], SL[c, i], NQ[c, i])
         a = total / mass
         v1 = v + dt * a
         x1 = x + dt * v1
@@ -274,9 +277,10 @@ def search(model, tab, cost, state, cuts, limits):
 
     Arguments are the bundles :class:`KModel`, :class:`KTables`, :class:`KCost`,
     :class:`KState`, :class:`KCuts`, :class:`KLimits`; the horizon is ``len(state.ref)``.
-    Returns ``(best_seq, best_val, bound, nodes, status, rej (T, 4), deepest)`` where ``rej[t]``
-    counts children rejected at step ``t`` by position bound, pull-out and dwell, and the
-    expansions at depth ``t``.
+    Returns ``(best_seq, best_val, bound, nodes, status, rej (T, 5), deepest)`` where ``rej[t]``
+    counts children rejected at step ``t`` by position bound, pull-out and dwell, the
+    expansions at depth ``t``, and (column 4) children cut off without an incumbent (their bound
+    reaches the cutoff: no feasible completion).
     """
     alpha, beta, signs = model.alpha, model.beta, model.sigma
     mass, damping, f0, kr, xr, dt = (model.mass, model.damping, model.force, model.stiffness,
@@ -292,6 +296,7 @@ def search(model, tab, cost, state, cuts, limits):
     inc_seq, inc_val, gap = limits.inc_seq, limits.inc_val, limits.gap
     time_limit, node_limit, dominance = limits.time_limit, limits.node_limit, limits.dominance
     t_start, check_every = limits.t_start, limits.check_every
+    cutoff = limits.cutoff
     Jn = JI.shape[0]
     nc = JI.shape[1]
     CH = np.zeros((T, Jn), dtype=np.int64)
@@ -310,7 +315,7 @@ def search(model, tab, cost, state, cuts, limits):
     best = inc_seq.copy()
     inc = inc_val
     pruned = np.inf
-    rej = np.zeros((T, 4), dtype=np.int64)  # bound, pull-out, dwell, expansions
+    rej = np.zeros((T, 5), dtype=np.int64)  # bound, pull-out, dwell, expansions, cut off
     deepest = -1
     # per-child scratch
     lbs = np.zeros(Jn)
@@ -345,7 +350,9 @@ def search(model, tab, cost, state, cuts, limits):
             k = T - t - 1
             F = chain_forces(x, alpha, beta, BF, BL, SL, NQ, NP)
             base = (f0 + kr * (xr - x)) + dist - damping * v
-            tol = gap * abs(inc) if inc < np.inf else 0.0
+            # prune at the incumbent less the gap; without one, at the cutoff (an upper bound
+            # on the cost of every feasible plan: a node above it has no feasible completion)
+            thr = inc - gap * abs(inc) if inc < np.inf else cutoff
             n = 0
             # the dwell forbids any change until the pattern has been held min_dwell steps:
             # then the only child is the same pattern (every loop below uses this range)
@@ -433,8 +440,10 @@ def search(model, tab, cost, state, cuts, limits):
                 lb = gs[j]
                 if k > 0 and use_cuts:
                     lb += _cut_bound(t, xs[j], vs[j], j, JI, LVC, xg, vg, lg, GR, CE, k)
-                if lb >= inc - tol:
+                if lb >= thr:
                     pruned = min(pruned, lb)
+                    if inc == np.inf:
+                        rej[t, 4] += 1
                     continue
                 idx[n] = j
                 lbs[j] = lb
@@ -467,8 +476,8 @@ def search(model, tab, cost, state, cuts, limits):
         i = ptr[t]
         ptr[t] += 1
         lb = LB[t, i]
-        tol = gap * abs(inc) if inc < np.inf else 0.0
-        if lb >= inc - tol:
+        thr = inc - gap * abs(inc) if inc < np.inf else cutoff
+        if lb >= thr:
             pruned = min(pruned, lb)
             ptr[t] = cnt[t]
             continue
@@ -492,3 +501,109 @@ def search(model, tab, cost, state, cuts, limits):
             if ptr[s] < cnt[s] and s <= t and LB[s, ptr[s]] < bound:
                 bound = LB[s, ptr[s]]
     return best, inc, bound, nodes, status, rej, deepest
+
+
+@nb.njit(cache=True)
+def cheap_incumbent(model, tab, cost, state, gains, max_constant):
+    """The cheapest feasible plan among a few cheap candidates (the search's first incumbent).
+
+    Candidates, each respecting the minimum dwell: (a) the previous pattern held to the end;
+    (b) if there are at most ``max_constant`` joint patterns, every constant plan: the previous
+    pattern as long as the dwell forces it, then one pattern to the end; (c) for each row
+    ``(wn, zeta)`` of ``gains``, a rollout of the PD force law ``m (-wn^2 (x - r) - 2 zeta wn v)``:
+    whenever the dwell allows a change, the joint pattern whose net force on the mass is nearest
+    the law's (ties: fewest toggles), among those that neither pull out nor leave the position
+    bounds over the step.  Returns ``(sequence, cost)``; cost ``inf`` (sequence of -1) if none is
+    feasible.  Every candidate is priced by :func:`evaluate_sequence`.
+    """
+    alpha, beta, signs = model.alpha, model.beta, model.sigma
+    mass, damping, f0, kr, xr, dt = (model.mass, model.damping, model.force, model.stiffness,
+                                     model.rest, model.dt)
+    BF, BL, SL, NQ, NP, ULT = tab.BF, tab.BL, tab.SL, tab.NQ, tab.NP, tab.ULT
+    JI, TOG = tab.JI, tab.TOG
+    xmin, xmax, pullout, min_dwell = cost.xmin, cost.xmax, cost.pullout, cost.min_dwell
+    prev_j, held, dist, ref = state.prev_j, state.held, state.dist, state.ref
+    T = ref.shape[0]
+    Jn = JI.shape[0]
+    nc = JI.shape[1]
+    best = np.full(T, -1, dtype=np.int64)
+    best_val = np.inf
+    seq = np.zeros(T, dtype=np.int64)
+    forced = 0
+    if min_dwell > 1 and held < min_dwell:
+        forced = min_dwell - held
+        if prev_j < 0:
+            return best, best_val  # must hold a pattern that is not a candidate: no plan
+    # (a) and (b): constant plans after the forced hold
+    first = max(prev_j, 0)
+    n_const = Jn if Jn <= max_constant else 1
+    for q in range(n_const):
+        j = first if n_const == 1 else q
+        for t in range(T):
+            seq[t] = prev_j if t < forced else j
+        val, _, code, _ = evaluate_sequence(seq, model, tab, cost, state)
+        if code == 0 and val < best_val:
+            best_val = val
+            best[:] = seq
+    # (c) PD rollouts
+    for g in range(gains.shape[0]):
+        wn = gains[g, 0]
+        zeta = gains[g, 1]
+        x = state.x0
+        v = state.v0
+        pj = prev_j
+        run = held
+        ok_all = True
+        for t in range(T):
+            F = chain_forces(x, alpha, beta, BF, BL, SL, NQ, NP)
+            base = (f0 + kr * (xr - x)) + dist - damping * v
+            if t < forced or (min_dwell > 1 and run < min_dwell and pj >= 0):
+                jbest = pj
+            else:
+                want = mass * (-(wn * wn) * (x - ref[t]) - 2.0 * zeta * wn * v) - base
+                jbest = -1
+                ebest = np.inf
+                tbest = 1 << 30
+                for j in range(Jn):
+                    net = 0.0
+                    for c in range(nc):
+                        net += signs[c] * F[c, JI[j, c]]
+                    v1 = v + dt * (base + net) / mass
+                    x1 = x + dt * v1
+                    if x1 < xmin - 1e-12 or x1 > xmax + 1e-12:
+                        continue
+                    if pullout:
+                        bad = False
+                        for c in range(nc):
+                            Lm = max(alpha[c] + beta[c] * x, alpha[c] + beta[c] * x1)
+                            if Lm > ULT[c, JI[j, c]] + 1e-12:
+                                bad = True
+                        if bad:
+                            continue
+                    err = abs(net - want)
+                    tg = 0
+                    if pj >= 0:
+                        for c in range(nc):
+                            tg += TOG[c, JI[pj, c], JI[j, c]]
+                    if err < ebest - 1e-9 or (err <= ebest + 1e-9 and tg < tbest):
+                        ebest = min(err, ebest)
+                        tbest = tg
+                        jbest = j
+                if jbest < 0:
+                    ok_all = False
+                    break
+            seq[t] = jbest
+            net = 0.0
+            for c in range(nc):
+                net += signs[c] * F[c, JI[jbest, c]]
+            v = v + dt * (base + net) / mass
+            x = x + dt * v
+            run = run + 1 if (pj >= 0 and jbest == pj) else 1
+            pj = jbest
+        if not ok_all:
+            continue
+        val, _, code, _ = evaluate_sequence(seq, model, tab, cost, state)
+        if code == 0 and val < best_val:
+            best_val = val
+            best[:] = seq
+    return best, best_val

@@ -65,7 +65,10 @@ from dma_opt.model.prediction import PredictionModel
 
 from .problem import MPCSettings
 
-__all__ = ["ChainHull", "CutTable", "TailRelaxation", "build_cut_table", "chain_hull"]
+__all__ = [
+    "ChainHull", "CutTable", "TailRelaxation", "build_cut_table", "chain_hull",
+    "default_window_penalty", "plan_cost_bound",
+]
 
 
 @dataclass(frozen=True)
@@ -247,7 +250,8 @@ class TailRelaxation:
     """
 
     def __init__(
-        self, model: PredictionModel, settings: MPCSettings, hulls, k: int, aug_hulls=None
+        self, model: PredictionModel, settings: MPCSettings, hulls, k: int, aug_hulls=None,
+        window_penalty: float | None = None,
     ) -> None:
         try:
             import highspy
@@ -268,8 +272,14 @@ class TailRelaxation:
         signs = form.sigma
         s = settings
         quad = s.cost == "quadratic"
-        # column layout per step j
-        per = 2 * nc + 2 + 2 + nc  # f_c, l_c, x, v, ex, ev, tau_c
+        rho = default_window_penalty(settings) if window_penalty is None else float(window_penalty)
+        if not rho >= 0:
+            raise ParameterError(f"window_penalty must be >= 0 but is {window_penalty!r}")
+        self.window_penalty = rho
+        # column layout per step j: f_c, l_c, x, v, ex, ev, tau_c, then the elastic window:
+        # z (the position clipped into [x_min, x_max], where the hulls are evaluated) and
+        # ep, em >= 0 with z = x + ep - em, priced rho each
+        per = 2 * nc + 2 + 2 + nc + 3
         ncol = per * k
 
         def col(j: int, name: str, c: int = 0) -> int:
@@ -281,6 +291,8 @@ class TailRelaxation:
             off = {"x": 2 * nc, "v": 2 * nc + 1, "ex": 2 * nc + 2, "ev": 2 * nc + 3}
             if name in off:
                 return base + off[name]
+            if name in ("z", "ep", "em"):
+                return base + 3 * nc + 4 + ("z", "ep", "em").index(name)
             return base + 2 * nc + 4 + c  # tau
 
         cost = np.zeros(ncol)
@@ -291,8 +303,11 @@ class TailRelaxation:
             cost[col(j, "ev")] = s.q_v
             lo[col(j, "ex")] = 0.0
             lo[col(j, "ev")] = 0.0
-            lo[col(j, "x")] = s.x_min
-            hi[col(j, "x")] = s.x_max
+            lo[col(j, "z")] = s.x_min
+            hi[col(j, "z")] = s.x_max
+            for name in ("ep", "em"):
+                lo[col(j, name)] = 0.0
+                cost[col(j, name)] = rho
             for c in range(nc):
                 cost[col(j, "l", c)] = s.r_level
                 cost[col(j, "tau", c)] = s.r_toggle
@@ -361,7 +376,7 @@ class TailRelaxation:
                 if j >= 1 and aug_hulls is not None:
                     for (ax, af, al, ae), bb in zip(aug_hulls[c].A, aug_hulls[c].b, strict=True):
                         coefs = {col(j, "f", c): af, col(j, "l", c): al,
-                                 col(j - 1, "x"): ax, col(j - 1, "ex"): ae}
+                                 col(j - 1, "z"): ax, col(j - 1, "ex"): ae}
                         add(coefs, -np.inf, bb, None)
                 for (ax, af, al), bb in zip(hull.A, hull.b, strict=True):
                     coefs = {col(j, "f", c): af, col(j, "l", c): al}
@@ -369,7 +384,7 @@ class TailRelaxation:
                     if j == 0:
                         g = gvec(x=-ax)
                     else:
-                        coefs[col(j - 1, "x")] = ax
+                        coefs[col(j - 1, "z")] = ax
                     add(coefs, -np.inf, bb, g)
                 # toggles: tau >= +-(l_j - l_{j-1})
                 for sgn in (1.0, -1.0):
@@ -380,6 +395,9 @@ class TailRelaxation:
                     else:
                         coefs[col(j - 1, "l", c)] = sgn
                     add(coefs, 0.0, np.inf, g)
+            # the elastic window: z_j - x_j - ep_j + em_j = 0
+            add({col(j, "z"): 1.0, col(j, "x"): -1.0, col(j, "ep"): -1.0, col(j, "em"): 1.0},
+                0.0, 0.0, None)
             # position error to the reference interval [r_lo, r_hi]
             if not quad:
                 add({col(j, "ex"): 1.0, col(j, "x"): -1.0}, 0.0, np.inf, gvec(rhi=-1.0))
@@ -472,6 +490,70 @@ class CutTable:
             return 0.0
         vals = self.const[k - 1] + self.grad[k - 1] @ np.asarray(theta, dtype=float)
         return float(max(0.0, np.max(vals)))
+
+
+def default_window_penalty(settings: MPCSettings) -> float:
+    r"""Price ``rho`` per metre of the elastic window in the tail relaxation: ``1e5 max(q_x, 1)``.
+
+    Any ``rho >= 0`` keeps the relaxation valid (a feasible plan has ``z = x``, no slack); a
+    large one makes the bound of a state the window cannot hold exceed the cost of every
+    feasible plan (:func:`plan_cost_bound`), so the search proves infeasibility at once.
+    """
+    return 1e5 * max(float(settings.q_x), 1.0)
+
+
+def plan_cost_bound(settings: MPCSettings, dt: float, x0: float, v0: float,
+                    reference: np.ndarray, max_level: int, max_toggles: int,
+                    max_accel: float = np.inf, damping_rate: float = 0.0) -> float:
+    r"""An upper bound on the cost of every feasible plan (the search's cutoff without incumbent).
+
+    A feasible plan keeps ``x_t`` in ``[x_min, x_max]`` for t = 1..T, and the step
+    ``x_t = x_{t-1} + dt v_t`` gives ``|v_t| = |x_t - x_{t-1}| / dt``; the acceleration is at
+    most ``a = max_accel + damping_rate |v|`` in magnitude.  So per step
+
+    .. math:: e^x_t \le \max(x_{max} - r_t, r_t - x_{min}),\qquad
+              |v_t| \le b_t = \min\big(w_t / dt,\ b_{t-1} + dt\,(a_{max} + c\, b_{t-1})\big),
+
+    ``b_0 = |v_0|``, ``w_1 = max(x_max, x_0) - min(x_min, x_0)``, ``w_t = x_max - x_min``; the
+    level is at most ``max_level`` and the toggles at most ``max_toggles``.  The bound is the sum
+    over steps of ``q_x e + q_v b`` (squares for ``quadratic``) plus ``r_level max_level +
+    r_toggle max_toggles``, times ``1 + 1e-9`` plus 1e-9 (round-off).  A node whose lower bound
+    reaches it has no feasible completion.
+
+    Parameters
+    ----------
+    settings : MPCSettings
+        Weights, bounds and cost form.
+    dt : float
+        Step of the prediction model (s).
+    x0, v0 : float
+        Current state (m, m/s).
+    reference : ndarray, shape (T,)
+        Position reference per step.
+    max_level, max_toggles : int
+        Largest joint level and largest number of toggles between two candidate patterns
+        (or from the previous one).
+    max_accel : float
+        Largest ``|f_0 + k (x_r - x) + sum_c sigma_c F_c + d| / m`` over the window and the
+        patterns (m/s^2; ``inf``: only the window bounds the velocity).
+    damping_rate : float
+        ``c / m`` (1/s).
+    """
+    s = settings
+    ref = np.asarray(reference, dtype=float)
+    T = len(ref)
+    ex = np.maximum(s.x_max - ref, ref - s.x_min)
+    ev = np.empty(T)
+    b = abs(float(v0))
+    for t in range(T):
+        w = (max(s.x_max, x0) - min(s.x_min, x0)) if t == 0 else (s.x_max - s.x_min)
+        b = min(w / dt, b + dt * (max_accel + damping_rate * b))
+        ev[t] = b
+    if s.cost == "quadratic":
+        ex, ev = ex * ex, ev * ev
+    total = float(np.sum(s.q_x * ex + s.q_v * ev)) + T * (
+        s.r_level * max_level + s.r_toggle * max_toggles)
+    return total * (1.0 + 1e-9) + 1e-9
 
 
 def velocity_span(model: PredictionModel, settings: MPCSettings) -> float:

@@ -22,9 +22,18 @@ state ``(x_t, v_t)``.  Expanding it evaluates every child pattern at once (compi
    cuts of the convex relaxation of the remaining ``k`` steps
    (:mod:`dma_opt.control.mpc.bounds`): hull of (length, force, level) per chain, which prices
    force in level and toggle terms; affine cuts computed once per solver on a sample grid.
+   The relaxation's position window is elastic (priced ``rho`` per metre, see
+   :class:`~dma_opt.control.mpc.bounds.TailRelaxation`), so a state the window cannot hold
+   gets a large bound instead of no cut.
 4. Children with ``lb >= incumbent (1 - mip_gap)`` are pruned, the rest visited in increasing
-   ``lb`` (the first dive is the greedy heuristic).  The warm start, if feasible, is the first
-   incumbent.
+   ``lb`` (the first dive is the greedy heuristic).  The first incumbent is the cheaper of the
+   warm start (if feasible) and a few cheap plans (the previous pattern held, every constant
+   plan after the dwell, rollouts of PD force laws through the nearest feasible pattern); so a
+   solve stopped by a limit has a plan whenever one of those is feasible.  Without any
+   incumbent the search prunes at the *cutoff*, an upper bound on the cost of every feasible
+   plan (:func:`~dma_opt.control.mpc.bounds.plan_cost_bound`): a node whose bound reaches it
+   has no feasible completion, which proves infeasibility in a few nodes where the relaxation
+   sees that the window cannot be kept.
 
 The result's ``bound`` is ``min(incumbent, every pruned lb, every unexplored lb)``, a proven lower
 bound on the optimum, and ``gap = (objective - bound) / max(|objective|, 1e-9)``.  With a time
@@ -36,6 +45,7 @@ every branch.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from itertools import product
@@ -46,13 +56,18 @@ from dma_opt.errors import ParameterError, PatternError
 from dma_opt.model.pattern_sets import chain_patterns, toggle_matrix
 from dma_opt.model.prediction import PredictionModel
 
-from .bounds import CutTable, build_cut_table, chain_hull
+from .bounds import CutTable, TailRelaxation, build_cut_table, chain_hull, plan_cost_bound
 from .cache import cached_cut_table, cut_table_key
 from .problem import HELD_LONG, MPCProblem, MPCResult, MPCSettings
 
 __all__ = ["SearchSolver", "SearchTables"]
 
 _CUT_CACHE: dict[tuple, CutTable] = {}
+
+# (wn rad/s, zeta) of the PD force laws rolled out for the first incumbent (cheap_incumbent)
+_PD_GAINS = np.array([[2 * np.pi * 3.0, 0.8], [2 * np.pi * 6.0, 0.8], [2 * np.pi * 12.0, 0.8]])
+# every constant plan is tried as a first incumbent up to this many joint patterns
+_MAX_CONSTANT = 2500
 
 
 @dataclass(frozen=True)
@@ -123,6 +138,11 @@ class SearchSolver:
         Remove children dominated at the current length (exact; only without a dwell constraint).
     node_limit : int or None
         Stop after this many node expansions (reported as ``node_limit``).
+    first_incumbent : bool
+        Before the search, price a few cheap plans (the previous pattern held, every constant
+        plan, PD-law rollouts; :func:`~._kernels.cheap_incumbent`) and start from the best
+        feasible one (True), so that a solve stopped by a limit returns a plan whenever one of
+        them is feasible.  False: only the warm start (for comparison).
 
     Notes
     -----
@@ -144,6 +164,7 @@ class SearchSolver:
         grid: tuple[int, int, int] = (13, 21, 5),
         dominance: bool = True,
         node_limit: int | None = None,
+        first_incumbent: bool = True,
     ) -> None:
         if not isinstance(model, PredictionModel):
             raise ParameterError(f"model must be a PredictionModel but is {type(model).__name__}")
@@ -157,6 +178,7 @@ class SearchSolver:
         self.dominance = bool(dominance)
         self.node_limit = node_limit
         self.use_cuts = bool(cuts)
+        self.first_incumbent = bool(first_incumbent)
         s = settings
         self._pats = [chain_patterns(c, s.max_level) for c in model.chains]
         for c, p in enumerate(self._pats):
@@ -169,6 +191,18 @@ class SearchSolver:
         self._index = [
             {tuple(int(v) for v in row): i for i, row in enumerate(p)} for p in self._pats
         ]
+        # largest joint level and largest joint toggle count (for the cutoff)
+        self._max_level = int(self._JL.max())
+        self._max_tog = int(sum(int(self._TOG[c].max()) for c in range(len(model.chains))))
+        # largest |spring + actuator force| over the window and every pattern (N): forces grow
+        # with length, so each chain's largest force is at an end of the window
+        ends = np.array([s.x_min, s.x_max])
+        spring = np.abs(np.asarray(model.form.spring_force(ends), dtype=float)).max()
+        fmax = 0.0
+        for c, (ch, p) in enumerate(zip(model.chains, self._pats, strict=True)):
+            lens = np.maximum(np.asarray(model.form.chain_lengths(ends)[c], dtype=float), 0.0)
+            fmax += float(ch.table(p).force(lens).max())
+        self._max_push = float(spring + fmax)
         from . import _kernels as K
 
         form = model.form
@@ -188,6 +222,8 @@ class SearchSolver:
         self.cut_origin = "memory"
         self._cut_tables: dict[tuple[float, float] | None, CutTable] = {}
         self._hulls = None  # computed on first need: a table read from the disk cache needs none
+        self._root_lp: TailRelaxation | None = None
+        self._root_value = -np.inf
         self._cuts_on = self.use_cuts and s.horizon > 1
         if self._cuts_on:
             self.prepare([(s.reference, s.reference)])
@@ -211,7 +247,10 @@ class SearchSolver:
     def _build_table(self, interval: tuple[float, float] | None) -> CutTable:
         s = self.settings
         m = self.model
-        key = (repr(m.chains), repr(m.load), m.dt, m.disturbance, s, self._grid, interval)
+        # the cuts do not depend on the time limit or the gap: solvers that differ only in
+        # those share their tables
+        s_key = dataclasses.replace(s, time_limit=None, mip_gap=0.0)
+        key = (repr(m.chains), repr(m.load), m.dt, m.disturbance, s_key, self._grid, interval)
         tab = _CUT_CACHE.get(key)
         self.cut_origin = "memory"
         if tab is None:  # not in this process: the disk cache (cache.py), else build and store
@@ -327,6 +366,43 @@ class SearchSolver:
             np.asarray(problem.reference, dtype=float),
         )
 
+    def root_relaxation(self, problem: MPCProblem) -> float:
+        """The tail relaxation of the whole horizon at the problem's state (one LP, ~ms).
+
+        A lower bound on the optimum (``inf`` where even the relaxation is infeasible); ``-inf``
+        without cuts, or when ``x0`` lies outside the position bounds (the hulls are built
+        inside them).  Built once per solver on first use.
+        """
+        s = self.settings
+        self._root_value = -np.inf
+        if not self._cuts_on or not (s.x_min <= problem.x0 <= s.x_max):
+            return -np.inf
+        if self._root_lp is None:
+            self._root_lp = TailRelaxation(self.model, s, self._chain_hulls(), s.horizon)
+        ref = np.asarray(problem.reference, dtype=float)
+        levels = [float(np.sum(p)) for p in problem.previous]
+        theta = np.array([problem.x0, problem.v0, *levels, ref.min(), ref.max(),
+                          problem.model.disturbance], dtype=float)
+        val, _ = self._root_lp.value(theta)
+        # the LP solver's tolerance: the same margin as the offline cuts
+        self._root_value = float(val - (1e-8 + 1e-7 * abs(val))) if np.isfinite(val) else val
+        return self._root_value
+
+    def cutoff(self, problem: MPCProblem) -> float:
+        """Upper bound on the cost of every feasible plan of ``problem`` (see
+        :func:`~dma_opt.control.mpc.bounds.plan_cost_bound`); the search prunes at it while it
+        has no incumbent."""
+        s = self.settings
+        form = self.model.form
+        inside = s.x_min <= problem.x0 <= s.x_max
+        accel = ((self._max_push + abs(float(problem.model.disturbance))) / float(form.mass)
+                 if inside else np.inf)
+        prev_max = int(self._prev_toggles(problem.previous).max())
+        return plan_cost_bound(s, float(self.model.dt), float(problem.x0), float(problem.v0),
+                               np.asarray(problem.reference, dtype=float), self._max_level,
+                               max(self._max_tog, prev_max), accel,
+                               float(form.damping) / float(form.mass))
+
     def _check(self, problem: MPCProblem) -> None:
         if problem.settings != self.settings:
             raise ParameterError(
@@ -369,8 +445,12 @@ class SearchSolver:
                        np.full((T, self._n_samples), -np.inf), self.use_cuts)
         # a tiny time limit runs the clock read (objmode) once
         limits = K.KLimits(np.full(T, -1, dtype=np.int64), np.inf, float(s.mip_gap), 1e-300, 1,
-                           self.dominance, time.perf_counter(), 1)
+                           self.dominance, time.perf_counter(), 1, np.inf)
         K.search(self._kmodel, self._ktab, self._kcost, state, cuts, limits)
+        K.cheap_incumbent(self._kmodel, self._ktab, self._kcost, state, _PD_GAINS, 1)
+        if self._cuts_on and self._root_lp is None:
+            # the root relaxation (infeasibility proofs) is built here, never inside a solve
+            self._root_lp = TailRelaxation(self.model, s, self._chain_hulls(), T)
         self._warm = True
 
     def plan_to_joint(self, plan: np.ndarray) -> np.ndarray:
@@ -452,6 +532,30 @@ class SearchSolver:
                                                     state)
                 if code == 0:
                     inc_seq, inc_val = ws, float(J)
+        # a cheap feasible plan first (held, constant and PD-rollout plans), so that a solve
+        # stopped by its limit still has a plan whenever one of them is feasible
+        if self.first_incumbent:
+            c_seq, c_val = K.cheap_incumbent(self._kmodel, self._ktab, self._kcost, state,
+                                             _PD_GAINS, _MAX_CONSTANT)
+            if c_val < inc_val:
+                inc_seq, inc_val = c_seq, float(c_val)
+        # without an incumbent, nodes are pruned above the cost of every feasible plan
+        cutoff = self.cutoff(problem)
+        if not np.isfinite(inc_val) and self.root_relaxation(problem) >= cutoff:
+            # the exact relaxation of the whole horizon already costs more than any feasible
+            # plan can: infeasible, proven without a search
+            elapsed = time.perf_counter() - t0
+            P = max(p.shape[1] for p in self._pats)
+            self.last_expansions = np.zeros(T, dtype=np.int64)
+            return MPCResult(
+                plan=np.zeros((0, nc, P), dtype=np.int64),
+                states=np.array([[problem.x0, problem.v0]]), objective=np.inf, bound=np.inf,
+                gap=np.inf, status="infeasible", solve_time_s=elapsed, nodes=0,
+                message=(f"infeasible: no plan keeps the position bounds [{s.x_min}, {s.x_max}] "
+                         f"for {T} steps from x0 = {problem.x0:.6g}, v0 = {problem.v0:.6g} "
+                         f"(the relaxation of the whole horizon, {self._root_value:.4g}, exceeds "
+                         f"the cost of any feasible plan, {cutoff:.4g})"),
+                solver=self.name)
         GR, CE = self._depth_tables(problem)
         tl = float(s.time_limit) if s.time_limit is not None else 0.0
         # keep a hair below mip_gap so round-off never reports a gap above it
@@ -461,6 +565,7 @@ class SearchSolver:
             inc_seq, float(inc_val), float(gap_eff), tl, int(self.node_limit or 0),
             self.dominance, t0,
             max(1, 8192 // self.n_joint),  # read the clock every few thousand children
+            cutoff,
         )
         best, val, bound, nodes, status, rej, deepest = K.search(
             self._kmodel, self._ktab, self._kcost, state, cuts, limits)
@@ -503,7 +608,13 @@ class SearchSolver:
                     "it is not an allowed pattern (level cap or failed motor units)")
         t = max(deepest, 0)
         nb, npo, nd = (int(v) for v in rej[t, :3])
+        ncut = int(rej[:, 4].sum())
         parts = []
+        if ncut:
+            parts.append(
+                f"position bounds [{s.x_min}, {s.x_max}] over the rest of the horizon ({ncut} "
+                "patterns whose relaxation bound exceeds the cost of any feasible plan: the "
+                "window cannot be kept from there)")
         if nb:
             parts.append(f"position bounds [{s.x_min}, {s.x_max}] ({nb} patterns)")
         if npo:
