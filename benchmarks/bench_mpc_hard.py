@@ -1,0 +1,602 @@
+"""Benchmark: the exact MPC search on hard instances, with MIP solvers as peers.
+
+    .venv/bin/python benchmarks/bench_mpc_hard.py [--quick] [--seed 12] [--out FILE]
+
+Instances (seeded; every draw comes from ``numpy.random.default_rng(seed)``), default actuator
+(four units of six, 210 patterns), return spring, canonical weights, ``l1`` cost, proven relative
+gap 1e-4, a per-solve time limit (1 s, ``--quick`` 0.3 s), no warm start:
+
+* ``cold``: random cold states, ``x0`` uniform in [82, 98] mm, ``v0`` uniform in +-80 mm/s, a
+  random previous pattern that is physically possible there (its ultimate length is at least
+  ``x0``), held a random 1..3 steps, disturbance 0 or +-0.4 N; horizons 3, 5, 10, 20, 30,
+  minimum dwell 1 (none) and 3.
+* ``transient``: the states (measured position and velocity, commanded pattern, how long it was
+  held) the paper's baseline controller passes through on the exact plant in its first 0.6 s
+  from 95 mm at rest, without and with a -1.5 N disturbance (Fig. 10 and 12 of the paper).
+* ``ref_step`` / ``ref_sine``: a moving reference over the horizon (a step between two random
+  levels at a random step, or a 5 Hz sine of 4 mm amplitude about 90 mm); the cut tables for the
+  reference levels (or the reference-free table for the sine) are prepared before the solve, as
+  :class:`~dma_opt.control.mpc.controller.HybridMPC` does.
+* ``failed``: one to three random motor units failed (the units differ, so patterns are ordered:
+  up to 2,401 of them); ``failed_varied`` adds +-5 % lobe stiffness variation between units.
+* ``pair`` / ``pair_dist``: the antagonistic pair (44,100 joint patterns) about 95 mm, without
+  and with a -1 N disturbance.
+* ``infeasible`` / ``infeasible_deep``: states from which the hard constraints cannot be met
+  (moving fast towards a position bound; or, deep, the -1.5 N closed loop's situation where
+  every plan leaves the window only after several steps); the time to prove infeasibility.
+
+Per cell: solve time median / p95 / max (ms), nodes, the largest proven gap, the statuses, how
+many plans re-price exactly with :func:`~dma_opt.control.mpc.problem.evaluate_plan` (objective
+within 1e-9 relative, feasible), and the process's peak RSS so far.  Cells at ``T <= 3`` are
+checked against exhaustive enumeration (the test suite's independent NumPy enumerator, looped over
+the first step at T = 3).
+
+Peers in the same run: HiGHS and SCIP on the per-unit convex-hull MILP (the best formulation of
+``results/mpc``), with a time limit (10 s, ``--quick`` 3 s), on the first instances of some cells;
+their objectives are compared with the search's.
+
+Anytime: the same cold instances solved with 2, 5 and 10 ms deadlines; the distribution of the
+proven gap (and how many solves end with no plan at all).
+
+Closed loop: :class:`HybridMPC` on the exact plant (the study's controller: dwell 3, delay
+compensation, disturbance estimate) at T = 10 and 20 from 95 mm, and the antagonistic pair with
+a -1 N disturbance at T = 10: per-step solve time.
+
+The issue's targets are printed beside the measurements; a cell that misses one says by how much.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import importlib.util
+import math
+import os
+import platform
+import resource
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dma_opt.control.mpc.problem import MPCProblem, MPCResult, MPCSettings, evaluate_plan
+from dma_opt.control.mpc.search import SearchSolver
+from dma_opt.errors import MissingExtraError
+from dma_opt.model import default_chain
+from dma_opt.model.chain import Chain
+from dma_opt.model.loads import AntagonisticLoad, ReturnSpringLoad
+from dma_opt.model.pattern_sets import chain_patterns
+from dma_opt.model.prediction import PredictionModel
+
+ROOT = Path(__file__).resolve().parents[1]
+DT = 0.01
+
+
+def peak_rss_mib() -> float:
+    """Peak resident memory of this process so far (MiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _load_enumerator():
+    """The test suite's exhaustive enumerator (independent of the search and the MIPs)."""
+    path = ROOT / "tests" / "control" / "mpc" / "_enumerate.py"
+    spec = importlib.util.spec_from_file_location("_bench_enumerate", path)
+    mod = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
+    spec.loader.exec_module(mod)  # type: ignore[union-attr]
+    return mod.enumerate_optimum
+
+
+def enumerate_t3(problem: MPCProblem, enumerate_optimum) -> float:
+    """Exact optimum by enumeration: directly for T <= 2, over the first pattern at T = 3."""
+    s = problem.settings
+    if s.horizon <= 2:
+        return enumerate_optimum(problem, max_sequences=10_000_000)[0]
+    if s.horizon != 3 or len(problem.model.chains) != 1:
+        raise ValueError("enumeration only for one chain and T <= 3")
+    chain = problem.model.chains[0]
+    pats = chain_patterns(chain, s.max_level)
+    sub_st = dataclasses.replace(s, horizon=2, time_limit=None)
+    best = math.inf
+    for p in pats:
+        # first step by evaluate_plan on a T = 1 problem (the reference definition)
+        one = MPCProblem(problem.model, dataclasses.replace(s, horizon=1, time_limit=None),
+                         problem.x0, problem.v0, problem.previous, held=problem.held,
+                         reference=problem.reference[:1])
+        ev = evaluate_plan(one, [p])
+        if not ev.feasible:
+            continue
+        same = np.array_equal(np.sort(p), np.sort(problem.previous[0]))
+        if s.min_dwell > 1 and not same and problem.held < s.min_dwell:
+            continue
+        held = problem.held + 1 if same else 1
+        x1, v1 = ev.states[1]
+        sub = MPCProblem(problem.model, sub_st, float(x1), float(v1), (p,), held=int(held),
+                         reference=problem.reference[1:])
+        val, _ = enumerate_optimum(sub, max_sequences=10_000_000)
+        best = min(best, ev.objective + val)
+    return best
+
+
+# --- instances ---------------------------------------------------------------------------------
+@dataclass
+class Instance:
+    """One problem of a cell: the solver key, the problem and what the solver must prepare."""
+
+    key: tuple
+    problem: MPCProblem
+    prepare: list = field(default_factory=list)
+
+
+def _possible_previous(rng, chain: Chain, pats: np.ndarray, length: float) -> np.ndarray:
+    """A random pattern that can be held at ``length`` (its ultimate length is not below it)."""
+    ult = chain.table(pats).ultimate_length()
+    ok = np.flatnonzero(ult >= length)
+    return pats[rng.choice(ok)].copy()
+
+
+def _failed_chain(rng, vary: bool = False) -> Chain:
+    """The default chain with one to three random motor units failed (``vary``: lobe stiffness
+    also differs by up to +-5 % between units, manufacturing variation)."""
+    from dataclasses import replace
+
+    u = default_chain().units[0]
+    n_fail = int(rng.integers(1, 4))
+    cells = {int(c) for c in rng.choice(4 * u.n_motor_units, size=n_fail, replace=False)}
+    units = []
+    for i in range(4):
+        mask = [i * u.n_motor_units + j in cells for j in range(u.n_motor_units)]
+        ui = u.with_failed(mask)
+        if vary:
+            ui = replace(ui, stiffness=float(105.0 * rng.uniform(0.95, 1.05)))
+        units.append(ui)
+    return Chain(units)
+
+
+def make_cold(rng, n: int, T: int, dwell: int, tl: float, kind: str = "cold",
+              n_chains: int = 1) -> list[Instance]:
+    """Random cold states (module docstring), optionally with failed motor units or a moving ref.
+
+    ``kind`` in {"cold", "ref_step", "ref_sine", "failed", "failed_varied"}; the failed kinds
+    draw ``n_chains`` chains and spread the ``n`` states over them.
+    """
+    out = []
+    chains = [_failed_chain(rng, kind == "failed_varied") if kind.startswith("failed")
+              else default_chain() for _ in range(n_chains)]
+    for i in range(n):
+        chain = chains[i % n_chains]
+        pats = chain_patterns(chain, None)
+        x0 = float(rng.uniform(0.082, 0.098))
+        v0 = float(rng.uniform(-0.08, 0.08))
+        d = float(rng.choice([0.0, 0.4, -0.4]))
+        prev = _possible_previous(rng, chain, pats, x0)
+        held = int(rng.integers(1, 4))
+        ref = None
+        prep: list = []
+        st = MPCSettings(horizon=T, min_dwell=dwell, time_limit=tl)
+        if kind == "ref_step":
+            a, b = (float(v) for v in np.round(rng.uniform(0.084, 0.096, 2), 4))
+            k = int(rng.integers(1, T))
+            ref = np.where(np.arange(T) < k, a, b)
+            prep = [(a, a), (b, b), (a, b)]
+        elif kind == "ref_sine":
+            t0 = float(rng.uniform(0.0, 0.2))
+            ref = 0.090 + 0.004 * np.sin(2 * np.pi * 5.0 * (t0 + DT * np.arange(1, T + 1)))
+            prep = [None]
+        model = PredictionModel(chain, ReturnSpringLoad(), DT, d)
+        pr = MPCProblem(model, st, x0, v0, (prev,), held=held, reference=ref)
+        out.append(Instance(("spring", repr(chain), st), pr, prep))
+    return out
+
+
+class _Recorder:
+    """Wraps a controller and keeps every measurement it is given (to harvest transient states)."""
+
+    def __init__(self, inner) -> None:
+        self.inner = inner
+        self.seen: list = []
+
+    def reset(self) -> None:
+        self.inner.reset()
+        self.seen = []
+
+    def step(self, measurement):
+        self.seen.append(measurement)
+        return self.inner.step(measurement)
+
+
+def make_transient(n: int, T: int, dwell: int, tl: float) -> list[Instance]:
+    """States the paper's baseline passes through (module docstring)."""
+    from dma_opt.control.baseline import BaselineController
+    from dma_opt.sim.closed_loop import run_closed_loop
+
+    chain = default_chain()
+    load = ReturnSpringLoad()
+    st = MPCSettings(horizon=T, min_dwell=dwell, time_limit=tl)
+    out: list[Instance] = []
+    per = max(1, n // 2)
+    for d in (0.0, -1.5):
+        rec = _Recorder(BaselineController(chain, load))
+        run_closed_loop(chain, load, rec, 0.095, 0.0, 0.6, disturbance=d)
+        meas = rec.seen
+        idx = np.unique(np.linspace(1, len(meas) - 1, per).astype(int))
+        model = PredictionModel(chain, load, DT, d)
+        for i in idx:
+            m = meas[i]
+            prev = np.asarray(m.commanded[0], dtype=np.int64)
+            held = 1
+            for j in range(i - 1, 0, -1):
+                if np.array_equal(np.sort(meas[j].commanded[0]), np.sort(prev)):
+                    held += 1
+                else:
+                    break
+            pr = MPCProblem(model, st, float(m.position), float(m.velocity), (prev,), held=held)
+            out.append(Instance(("spring", repr(chain), st), pr))
+    return out[:n]
+
+
+def make_pair(rng, n: int, T: int, dwell: int, tl: float, d: float) -> list[Instance]:
+    """The antagonistic pair about 95 mm (reference), cold states."""
+    chain = default_chain()
+    load = AntagonisticLoad()
+    pats = chain_patterns(chain, None)
+    st = MPCSettings(horizon=T, min_dwell=dwell, time_limit=tl, reference=0.095,
+                     x_min=0.084, x_max=0.106)
+    model = PredictionModel((chain, chain), load, DT, d)
+    out = []
+    for _ in range(n):
+        x0 = float(rng.uniform(0.089, 0.099))
+        v0 = float(rng.uniform(-0.05, 0.05))
+        pa = _possible_previous(rng, chain, pats, x0)
+        pb = _possible_previous(rng, chain, pats, load.fixture_distance - x0)
+        pr = MPCProblem(model, st, x0, v0, (pa, pb), held=int(rng.integers(1, 4)))
+        out.append(Instance(("pair", st), pr))
+    return out
+
+
+def make_infeasible(rng, n: int, T: int, dwell: int, tl: float, deep: bool = False
+                    ) -> list[Instance]:
+    """States from which no plan keeps the window.
+
+    Shallow: moving fast towards a bound, no pattern can stop the mass in one step.  ``deep``: the
+    situation of the -1.5 N closed loop (Fig. 12), moving at 160-190 mm/s towards the lower bound
+    8-10 mm away with a -1.0 to -1.2 N disturbance: a tension-only chain cannot push, so every
+    plan leaves the window, but only after several steps.
+    """
+    chain = default_chain()
+    pats = chain_patterns(chain, None)
+    st = MPCSettings(horizon=T, min_dwell=dwell, time_limit=tl)
+    out = []
+    for i in range(n):
+        d = 0.0
+        if deep:
+            x0, v0 = float(rng.uniform(0.0835, 0.0845)), float(rng.uniform(-0.19, -0.17))
+            d = float(rng.uniform(-1.2, -1.0))
+        elif i % 2 == 0:
+            x0, v0 = float(rng.uniform(0.097, 0.0995)), float(rng.uniform(0.2, 0.4))
+        else:
+            x0, v0 = float(rng.uniform(0.0765, 0.079)), float(rng.uniform(-0.4, -0.2))
+        model = PredictionModel(chain, ReturnSpringLoad(), DT, d)
+        prev = _possible_previous(rng, chain, pats, x0)
+        pr = MPCProblem(model, st, x0, v0, (prev,), held=int(rng.integers(1, 4)))
+        out.append(Instance(("spring", repr(chain), st), pr))
+    return out
+
+
+# --- solving -----------------------------------------------------------------------------------
+class Solvers:
+    """One SearchSolver per (load, chain, settings); build times recorded, never in a solve."""
+
+    def __init__(self) -> None:
+        self._cache: dict = {}
+        self.build_s: dict = {}
+
+    def get(self, inst: Instance, label: str = "") -> SearchSolver:
+        key = inst.key
+        if key not in self._cache:
+            t0 = time.perf_counter()
+            s = SearchSolver(inst.problem.model, inst.problem.settings)
+            s.warmup()
+            self._cache[key] = s
+            st = inst.problem.settings
+            self.build_s[(label, st.horizon, st.min_dwell, len(self.build_s))] = \
+                time.perf_counter() - t0
+        s = self._cache[key]
+        if inst.prepare:
+            s.prepare(inst.prepare)
+        return s
+
+    def clear(self) -> None:
+        """Drop every solver and the search's process-wide cut-table cache (memory per cell)."""
+        from dma_opt.control.mpc import search
+
+        self._cache.clear()
+        search._CUT_CACHE.clear()
+
+
+def with_limit(solver: SearchSolver, settings: MPCSettings) -> SearchSolver:
+    """The same solver (same cut tables) for settings that differ only in the time limit."""
+    other = copy.copy(solver)
+    other.settings = settings
+    return other
+
+
+def reprice_ok(problem: MPCProblem, res: MPCResult) -> bool:
+    """The plan's cost and feasibility by :func:`evaluate_plan` agree with the solver's."""
+    if res.plan.shape[0] == 0:
+        return True
+    plan = [tuple(row) for row in res.plan] if len(problem.model.chains) > 1 else \
+        [row[0] for row in res.plan]
+    ev = evaluate_plan(problem, plan)
+    return ev.feasible and abs(ev.objective - res.objective) <= 1e-9 * max(1.0, abs(ev.objective))
+
+
+def _pct(a, q):
+    return float(np.percentile(a, q)) if len(a) else math.nan
+
+
+@dataclass
+class CellResult:
+    name: str
+    T: int
+    dwell: int
+    n: int
+    times_ms: np.ndarray
+    nodes: np.ndarray
+    gap_max: float
+    statuses: dict
+    reprice: str
+    enum: str
+    rss: float
+    objectives: list
+
+
+def run_cell(name: str, insts: list[Instance], solvers: Solvers, enum=None) -> CellResult:
+    times, nodes, gaps, stat, objs = [], [], [], {}, []
+    ok = 0
+    enum_ok = enum_n = 0
+    for inst in insts:
+        solver = solvers.get(inst, name)
+        res = solver.solve(inst.problem)
+        times.append(res.solve_time_s * 1e3)
+        nodes.append(res.nodes)
+        if math.isfinite(res.gap):
+            gaps.append(res.gap)
+        stat[res.status] = stat.get(res.status, 0) + 1
+        ok += reprice_ok(inst.problem, res)
+        objs.append(res.objective)
+        if enum is not None:
+            val = enumerate_t3(inst.problem, enum)
+            enum_n += 1
+            if res.status == "optimal":
+                enum_ok += (abs(val - res.objective) <= 1e-4 * max(abs(val), 1e-9) + 1e-9) and \
+                    res.bound <= val + 1e-9
+            elif res.status == "infeasible":
+                enum_ok += not math.isfinite(val)
+    st = insts[0].problem.settings
+    return CellResult(name, st.horizon, st.min_dwell, len(insts), np.array(times),
+                      np.array(nodes), max(gaps) if gaps else math.nan, stat,
+                      f"{ok}/{len(insts)}", f"{enum_ok}/{enum_n}" if enum is not None else "",
+                      peak_rss_mib(), objs)
+
+
+def peer_rows(insts: list[Instance], objs: list[float], names: list[str], tl: float) -> list[str]:
+    """HiGHS/SCIP on the per-unit hull for the given instances (time limit ``tl``)."""
+    from dma_opt.control.mpc import make_solver
+
+    rows = []
+    for name in names:
+        try:
+            base = insts[0].problem
+            st = dataclasses.replace(base.settings, time_limit=tl)
+            solver = make_solver(name, base.model, st)
+        except MissingExtraError as exc:  # a missing extra: say so in the table
+            rows.append(f"| {name} | - | - | - | not available: {exc} |")
+            continue
+        for inst, sv in zip(insts, objs, strict=False):
+            pr = dataclasses.replace(inst.problem, settings=dataclasses.replace(
+                inst.problem.settings, time_limit=tl))
+            res = solver.solve(pr)
+            same = (math.isfinite(res.objective) and math.isfinite(sv)
+                    and abs(res.objective - sv) <= 1e-4 * max(abs(sv), 1e-9))
+            rows.append(
+                f"| {name} | T={pr.horizon} dwell={pr.settings.min_dwell} | "
+                f"{res.solve_time_s:.2f} | {res.objective:.6f} ({res.status}, gap "
+                f"{res.gap:.2g}) | search {sv:.6f}; {'same' if same else 'differs'}; "
+                f"re-priced {'ok' if reprice_ok(pr, res) else 'MISMATCH'} |")
+            print(rows[-1], flush=True)
+    return rows
+
+
+def anytime_rows(insts: list[Instance], solvers: Solvers, deadlines: list[float]) -> list[str]:
+    rows = []
+    for dl in deadlines:
+        gaps, noplan, times = [], 0, []
+        for inst in insts:
+            base = solvers.get(inst, "cold")
+            st = dataclasses.replace(inst.problem.settings, time_limit=dl)
+            solver = with_limit(base, st)
+            pr = dataclasses.replace(inst.problem, settings=st)
+            res = solver.solve(pr)
+            times.append(res.solve_time_s * 1e3)
+            if res.status == "infeasible":
+                gaps.append(0.0)
+            elif res.plan.shape[0] == 0:
+                noplan += 1
+            else:
+                gaps.append(res.gap)
+        g = np.array(gaps)
+        st0 = insts[0].problem.settings
+        rows.append(
+            f"| T={st0.horizon} dwell={st0.min_dwell} | {dl * 1e3:.0f} | {len(insts)} | "
+            f"{_pct(g, 50):.2g} | {_pct(g, 95):.2g} | {g.max() if g.size else math.nan:.2g} | "
+            f"{int(np.sum(g <= 1e-4))} | {noplan} | {max(times):.1f} |")
+        print(rows[-1], flush=True)
+    return rows
+
+
+def closed_loop_rows(steps: int, quick: bool) -> list[str]:
+    from dma_opt.sim.closed_loop import run_closed_loop
+    from dma_opt.studies.mpc_study import default_settings, make_mpc, solve_stats
+
+    rows = []
+    chain = default_chain()
+    cases = [("return 95->90 mm", ReturnSpringLoad(), (chain,), 0.095, 0.090, 0.0, 10),
+             ("return 95->90 mm", ReturnSpringLoad(), (chain,), 0.095, 0.090, 0.0, 20),
+             ("pair 90->95 mm, d = -1 N", AntagonisticLoad(), (chain, chain), 0.090, 0.095,
+              -1.0, 5 if quick else 10)]
+    for name, load, chains, x0, ref, d, T in cases:
+        t0 = time.perf_counter()
+        ctl = make_mpc(chains, load, default_settings(ref, T, 1.0))
+        build = time.perf_counter() - t0
+        run_closed_loop(chains if len(chains) > 1 else chains[0], load, ctl, x0, 0.0,
+                        steps * DT - DT / 2, disturbance=d)
+        s = solve_stats(ctl.records)
+        rows.append(f"| {name} | {T} | {s['steps']} | {s['solve_ms_median']:.2f} | "
+                    f"{s['solve_ms_p95']:.2f} | {s['solve_ms_max']:.1f} | {s['nodes_median']:.0f} | "
+                    f"{s['gap_max']:.2g} | {s['statuses']} | {s['fallbacks']} | {build:.1f} | "
+                    f"{peak_rss_mib():.0f} |")
+        print(rows[-1], flush=True)
+    return rows
+
+
+TARGETS = {
+    ("cold", 10, 3): (5.0, 20.0, 50.0),
+    ("cold", 10, 1): (None, 50.0, 200.0),
+    ("cold", 20, 3): (None, None, 200.0),
+}
+
+
+def _target_note(r: CellResult) -> str:
+    tg = TARGETS.get((r.name, r.T, r.dwell))
+    notes = []
+    if r.name.startswith("infeasible"):
+        mx = r.times_ms.max()
+        notes.append(f"target max 10 ms: {'met' if mx <= 10 else f'missed by {mx - 10:.0f} ms'}")
+    if tg:
+        labels = ("median", "p95", "max")
+        vals = (np.median(r.times_ms), _pct(r.times_ms, 95), r.times_ms.max())
+        for lab, lim, val in zip(labels, tg, vals, strict=True):
+            if lim is None:
+                continue
+            notes.append(f"{lab} <= {lim:g}: " + ("met" if val <= lim else
+                                                  f"missed by {val - lim:.0f} ms ({val / lim:.1f}x)"))
+        unproven = sum(v for k, v in r.statuses.items() if k != "optimal" and k != "infeasible")
+        if unproven:
+            notes.append(f"{unproven} not proven")
+    return "; ".join(notes)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="few instances, short limits (development)")
+    ap.add_argument("--seed", type=int, default=12)
+    ap.add_argument("--out", default=None, help="markdown table (default results/mpc/...)")
+    args = ap.parse_args()
+    quick = args.quick
+    rng = np.random.default_rng(args.seed)
+    n = 4 if quick else 20
+    tl = 0.3 if quick else 1.0
+    peer_tl = 3.0 if quick else 10.0
+    horizons = [5, 10] if quick else [5, 10, 20, 30]
+    out = Path(args.out) if args.out else ROOT / "results" / "mpc" / (
+        "bench_mpc_hard_quick.md" if quick else "bench_mpc_hard.md")
+    load0 = os.getloadavg()
+    t_start = time.perf_counter()
+    enum = _load_enumerator()
+    solvers = Solvers()
+    results: list[CellResult] = []
+    cold_sets: dict = {}
+
+    anytime: list[str] = []
+
+    def cell(name, insts, enum_=None):
+        r = run_cell(name, insts, solvers, enum_)
+        results.append(r)
+        key = (r.T, r.dwell)
+        if name == "cold" and key in ((10, 3), (10, 1), (20, 3)):
+            anytime.extend(anytime_rows(insts, solvers, [0.002, 0.005, 0.010]))
+        solvers.clear()
+        print(f"{name} T={r.T} dwell={r.dwell}: median {np.median(r.times_ms):.1f} ms, "
+              f"max {r.times_ms.max():.1f} ms, {r.statuses}", file=sys.stderr, flush=True)
+        return r
+
+    for dw in (1, 3):
+        cell("cold", make_cold(rng, 3 if quick else 10, 3, dw, tl), enum)
+    for T in horizons:
+        for dw in (1, 3):
+            insts = make_cold(rng, n, T, dw, tl)
+            cold_sets[(T, dw)] = insts
+            cell("cold", insts)
+    for T in ([10] if quick else [10, 20]):
+        for dw in (1, 3):
+            cell("transient", make_transient(n, T, dw, tl))
+    for kind in ("ref_step", "ref_sine", "failed", "failed_varied"):
+        for dw in (1, 3):
+            cell(kind, make_cold(rng, n, 10, dw, tl, kind,
+                                 n_chains=1 if kind.startswith("ref") else (2 if quick else 4)))
+    pair_T = 5 if quick else 10
+    for d, name in ((0.0, "pair"), (-1.0, "pair_dist")):
+        cell(name, make_pair(rng, max(2, n // 2), pair_T, 3, tl, d))
+    for dw in (1, 3):
+        cell("infeasible", make_infeasible(rng, n, 10, dw, tl))
+        cell("infeasible_deep", make_infeasible(rng, n, 10, dw, tl, deep=True))
+
+    lines = [
+        "# Benchmark: the exact MPC search on hard instances", "",
+        (f"`benchmarks/bench_mpc_hard.py{' --quick' if quick else ''} --seed {args.seed}`; "
+         f"{platform.processor() or platform.machine()}, Python {platform.python_version()}, "
+         f"load average at start {load0[0]:.2f} / {load0[1]:.2f} / {load0[2]:.2f} (2 cores "
+         "shared with other jobs)."), "",
+        (f"Search: exact branch and bound, proven relative gap 1e-4, time limit {tl:g} s per "
+         "solve, no warm start; times exclude the offline cut tables and JIT (build column)."), "",
+        ("| cell | T | dwell | n | median ms | p95 ms | max ms | nodes median / max | largest "
+         "gap | statuses | re-priced | enumeration | peak RSS MiB | target |"),
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        lines.append(
+            f"| {r.name} | {r.T} | {r.dwell} | {r.n} | {np.median(r.times_ms):.2f} | "
+            f"{_pct(r.times_ms, 95):.2f} | {r.times_ms.max():.1f} | {np.median(r.nodes):.0f} / "
+            f"{r.nodes.max()} | {r.gap_max:.2g} | {r.statuses} | {r.reprice} | {r.enum} | "
+            f"{r.rss:.0f} | {_target_note(r)} |")
+    lines += ["", ("Solver builds (cut tables + kernel warm-up, once per actuator and settings; "
+                   "not part of any solve time):"), ""]
+    lines.append("; ".join(f"{k[0]} T={k[1]} dwell={k[2]}: {b:.1f} s"
+                           for k, b in solvers.build_s.items()))
+
+    lines += ["", "## Anytime: proven gap at a deadline (cold states)", "",
+              ("| cell | deadline ms | n | gap median | gap p95 | gap max | proven (gap <= 1e-4) | "
+               "no plan | max ms |"), "|---|---|---|---|---|---|---|---|---|"]
+    lines += anytime
+
+    lines += ["", (f"## Peers: MIP solvers on the per-unit hull, time limit {peer_tl:g} s "
+                   "(same instances, same process)"), "",
+              "| solver | instance | s | objective | vs search |", "|---|---|---|---|---|"]
+    peers = ["highs-hull", "scip-hull"]
+    n_peer = 1 if quick else 3
+    for key in ((5, 1), (10, 3)):
+        insts = cold_sets[key][:n_peer]
+        objs = next(r.objectives for r in results
+                    if r.name == "cold" and (r.T, r.dwell) == key)[:n_peer]
+        lines += peer_rows(insts, objs, peers, peer_tl)
+
+    lines += ["", "## Closed loop on the exact plant (HybridMPC as in the MPC study)", "",
+              ("| scenario | T | steps | median ms | p95 ms | max ms | nodes median | largest gap "
+               "| statuses | fallbacks | build s | peak RSS MiB |"),
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines += closed_loop_rows(40 if quick else 150, quick)
+    lines += ["", (f"Whole run: {time.perf_counter() - t_start:.0f} s, peak RSS "
+                   f"{peak_rss_mib():.0f} MiB, load average at the end "
+                   f"{os.getloadavg()[0]:.2f}.")]
+    from dma_opt.io import write_text_atomic
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(out, "\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
