@@ -20,6 +20,7 @@ STUDIES: dict[str, str] = {
     "paper_sim": "sim",
     "mpc_study": "mpc",
     "findings": "baseline",  # after paper_baseline: reads its metrics.csv, rewrites README.md
+    "peer_study": "mpc",
 }
 
 
