@@ -317,6 +317,8 @@ class HybridMPC:
             self.solver.prepare(ivs)
         if hasattr(self.solver, "warmup"):
             self.solver.warmup()
+        if hasattr(self.solver, "prepare_root"):
+            self.solver.prepare_root()  # the infeasibility proof's LP, never built in a step
         self.observer = DisturbanceObserver(
             self.model, self.observer_poles, measure_velocity=True,
             estimate_disturbance=self.estimate_disturbance, d0=0.0,

@@ -366,6 +366,21 @@ class SearchSolver:
             np.asarray(problem.reference, dtype=float),
         )
 
+    def prepare_root(self) -> float:
+        """Build the whole-horizon relaxation used to prove infeasibility (see :meth:`solve`).
+
+        It needs the chain hulls, which a solver whose cut tables came from the disk cache has
+        not computed (about 1-2 s); :class:`~dma_opt.control.mpc.HybridMPC` calls this at
+        construction so no control step pays for it.  Returns the build time in s (0 if built
+        already or without cuts).
+        """
+        if not self._cuts_on or self._root_lp is not None:
+            return 0.0
+        t0 = time.perf_counter()
+        self._root_lp = TailRelaxation(self.model, self.settings, self._chain_hulls(),
+                                       self.settings.horizon)
+        return time.perf_counter() - t0
+
     def root_relaxation(self, problem: MPCProblem) -> float:
         """The tail relaxation of the whole horizon at the problem's state (one LP, ~ms).
 
@@ -377,8 +392,7 @@ class SearchSolver:
         self._root_value = -np.inf
         if not self._cuts_on or not (s.x_min <= problem.x0 <= s.x_max):
             return -np.inf
-        if self._root_lp is None:
-            self._root_lp = TailRelaxation(self.model, s, self._chain_hulls(), s.horizon)
+        self.prepare_root()  # a no-op when prepared ahead
         ref = np.asarray(problem.reference, dtype=float)
         levels = [float(np.sum(p)) for p in problem.previous]
         theta = np.array([problem.x0, problem.v0, *levels, ref.min(), ref.max(),
@@ -448,9 +462,8 @@ class SearchSolver:
                            self.dominance, time.perf_counter(), 1, np.inf)
         K.search(self._kmodel, self._ktab, self._kcost, state, cuts, limits)
         K.cheap_incumbent(self._kmodel, self._ktab, self._kcost, state, _PD_GAINS, 1)
-        if self._cuts_on and self._root_lp is None:
-            # the root relaxation (infeasibility proofs) is built here, never inside a solve
-            self._root_lp = TailRelaxation(self.model, s, self._chain_hulls(), T)
+        if self._hulls is not None:  # hulls at hand (tables built here): the root LP is cheap
+            self.prepare_root()
         self._warm = True
 
     def plan_to_joint(self, plan: np.ndarray) -> np.ndarray:
