@@ -357,7 +357,15 @@ class LinearMPC:
         self.last_info: dict[str, Any] = {}
 
     def holding_force(self, reference: float, disturbance: float) -> float:
-        """Net actuator force that holds the mass at ``reference``: ``k_s r - s_0 - d``."""
+        """Net actuator force that holds the mass at ``reference``: ``k_s r - s_0 - d``.
+
+        Parameters
+        ----------
+        reference : float
+            Position ``r`` in m.
+        disturbance : float
+            Disturbance force ``d`` in N.
+        """
         return self._ks * reference - self._s0 - disturbance
 
     def force_bounds(self, x: float, x_next: float | None = None) -> tuple[float, float]:
@@ -465,7 +473,14 @@ class LinearMPC:
         return sol
 
     def horizon_bounds(self, x0: float, v0: float) -> np.ndarray:
-        """Input bounds per step at the predicted positions (module docstring), shape (T, 2)."""
+        """Input bounds per step at the predicted positions (module docstring), shape (T, 2).
+
+        Parameters
+        ----------
+        x0, v0 : float
+            Initial state (m, m/s); the first step's bounds are at ``x0`` and ``x0 + dt v0``, the
+            later ones at the positions the previous solution predicted (``x0`` without one).
+        """
         T = self.settings.horizon
         xs = np.full(T + 1, float(x0))
         xs[1] = x0 + self.dt * v0
@@ -477,7 +492,18 @@ class LinearMPC:
 
     # --- the protocol ---------------------------------------------------------------------------
     def step(self, measurement: Measurement) -> np.ndarray | tuple[np.ndarray, ...]:
-        """One control instant: estimate, predict over the delay, solve, quantize."""
+        """One control instant: estimate, predict over the delay, solve, quantize.
+
+        Parameters
+        ----------
+        measurement : Measurement
+            Position (and velocity, if measured), the commanded and the effective patterns.
+
+        Returns
+        -------
+        ndarray or tuple of ndarray
+            The pattern (one chain) or the pair of patterns (antagonistic load).
+        """
         from dma_opt.control.quantize import align_pattern
 
         x = float(measurement.position)

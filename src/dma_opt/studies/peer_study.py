@@ -46,7 +46,13 @@ HYBRID = "hybrid MPC (search, T=10, dwell 3, 1 s limit)"
 
 
 def step_reference(t: float) -> float:
-    """90 mm, 85 mm from 1 s, 93 mm from 2 s."""
+    """90 mm, 85 mm from 1 s, 93 mm from 2 s.
+
+    Parameters
+    ----------
+    t : float
+        Time in s.
+    """
     return STEP_LEVELS[0] if t < 1.0 else (STEP_LEVELS[1] if t < 2.0 else STEP_LEVELS[2])
 
 
@@ -57,7 +63,23 @@ def _window(load) -> tuple[float, float, float]:
 
 
 def run_linear(chains, load, x0: float, disturbance: float, reference, t_final: float = T_FINAL):
-    """One closed-loop run of the linear-MPC peer; ``(trajectory, controller)``."""
+    """One closed-loop run of the linear-MPC peer; ``(trajectory, controller)``.
+
+    Parameters
+    ----------
+    chains : tuple of Chain
+        Chain A, or chains A and B.
+    load : ReturnSpringLoad or AntagonisticLoad
+        The load (sets the window: [76, 100] mm or [84, 106] mm).
+    x0 : float
+        Initial position (m), at rest.
+    disturbance : float
+        Disturbance force (N) on the plant.
+    reference : float or callable
+        Position reference (m), or a function of time.
+    t_final : float
+        Duration (s).
+    """
     from dma_opt.sim.closed_loop import run_closed_loop
     from dma_opt.studies.mpc_study import delay_steps_for
 
@@ -72,7 +94,15 @@ def run_linear(chains, load, x0: float, disturbance: float, reference, t_final: 
 
 
 def run_hybrid_step(t_final: float = T_FINAL, time_limit: float | None = None):
-    """The hybrid MPC on the moving reference (cut tables prepared for its levels)."""
+    """The hybrid MPC on the moving reference (cut tables prepared for its levels).
+
+    Parameters
+    ----------
+    t_final : float
+        Duration (s).
+    time_limit : float or None
+        Limit per solve (s).
+    """
     from dma_opt.sim.closed_loop import run_closed_loop
     from dma_opt.studies.mpc_study import default_settings, make_mpc
 
@@ -91,7 +121,18 @@ def _solve_ms(records: list[dict]) -> tuple[float, float, float]:
 
 
 def main(out_dir: Path) -> list[Path]:
-    """Run every scenario with the three controllers; write the comparison table."""
+    """Run every scenario with the three controllers; write the comparison table.
+
+    Parameters
+    ----------
+    out_dir : pathlib.Path
+        Folder of ``peer_comparison.md`` and ``peer_comparison.csv``.
+
+    Returns
+    -------
+    list of pathlib.Path
+        The files written.
+    """
     import pandas as pd
 
     from dma_opt.studies.mpc_study import SCENARIOS, run_scenario

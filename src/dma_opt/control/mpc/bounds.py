@@ -498,6 +498,11 @@ def default_window_penalty(settings: MPCSettings) -> float:
     Any ``rho >= 0`` keeps the relaxation valid (a feasible plan has ``z = x``, no slack); a
     large one makes the bound of a state the window cannot hold exceed the cost of every
     feasible plan (:func:`plan_cost_bound`), so the search proves infeasibility at once.
+
+    Parameters
+    ----------
+    settings : MPCSettings
+        The problem settings (``q_x`` sets the scale).
     """
     return 1e5 * max(float(settings.q_x), 1.0)
 

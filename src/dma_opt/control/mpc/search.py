@@ -386,7 +386,13 @@ class SearchSolver:
 
         A lower bound on the optimum (``inf`` where even the relaxation is infeasible); ``-inf``
         without cuts, or when ``x0`` lies outside the position bounds (the hulls are built
-        inside them).  Built once per solver on first use.
+        inside them).  Built once per solver on first use (see :meth:`prepare_root`).
+
+        Parameters
+        ----------
+        problem : MPCProblem
+            The instance; ``theta`` is its state, previous levels, reference span and
+            disturbance.
         """
         s = self.settings
         self._root_value = -np.inf
@@ -403,9 +409,16 @@ class SearchSolver:
         return self._root_value
 
     def cutoff(self, problem: MPCProblem) -> float:
-        """Upper bound on the cost of every feasible plan of ``problem`` (see
-        :func:`~dma_opt.control.mpc.bounds.plan_cost_bound`); the search prunes at it while it
-        has no incumbent."""
+        """Upper bound on the cost of every feasible plan of ``problem``.
+
+        See :func:`~dma_opt.control.mpc.bounds.plan_cost_bound`; the search prunes at it while
+        it has no incumbent.
+
+        Parameters
+        ----------
+        problem : MPCProblem
+            The instance (state, previous pattern, reference, disturbance).
+        """
         s = self.settings
         form = self.model.form
         inside = s.x_min <= problem.x0 <= s.x_max
