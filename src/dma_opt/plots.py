@@ -484,3 +484,203 @@ def horizon_figure(result: Any, problem: Any, *, title: str = "") -> Any:
                  f"horizon {T}", fontsize=10)
     fig.tight_layout()
     return fig
+
+
+# --- studies (dma_opt.studies.report) --------------------------------------------------------
+#: Units and scale factors for study metrics on plots: column -> (label, factor).
+STUDY_UNITS: dict[str, tuple[str, float]] = {
+    "radius": ("phase-plane radius (mm)", 1e3),
+    "position_radius": ("position radius (mm)", 1e3),
+    "offset": ("offset (mm)", 1e3),
+    "limit_cycle_amplitude": ("limit-cycle amplitude (mm)", 1e3),
+    "toggles_per_second": ("toggles per second", 1.0),
+    "coil_on_time": ("coil on-time (coil-s)", 1.0),
+    "switch_work": ("switch work (mJ)", 1e3),
+    "settling_time": ("settling time (s)", 1.0),
+    "solve_ms_median": ("median solve time (ms)", 1.0),
+    "solve_ms_max": ("largest solve time (ms)", 1.0),
+}
+
+
+def _study_label(metric: str) -> tuple[str, float]:
+    return STUDY_UNITS.get(metric, (metric, 1.0))
+
+
+def study_metric_figure(df: Any, axis: str, metrics: Sequence[str], *, by: str = "controller",
+                        axis_label: str | None = None, log_x: bool = False,
+                        log_y: Sequence[str] = ()) -> Any:
+    """A metric against one swept value: one line per ``by`` group, mean and spread over seeds.
+
+    Parameters
+    ----------
+    df : pandas.DataFrame
+        Study rows (``dma_opt.studies.store.load_runs``), finished runs only.
+    axis : str
+        The swept column on the x axis.
+    metrics : sequence of str
+        One panel per metric.
+    by : str
+        Column whose values get one line each (default the controller).
+    axis_label : str, optional
+        x-axis label (default the column name).
+    log_x : bool
+        Logarithmic x axis.
+    log_y : sequence of str
+        Metrics drawn on a logarithmic y axis.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        Line: the mean over every run at that value (seeds, scenarios and other axes); band: the
+        smallest to the largest of them; dots: each run.
+    """
+    plt = _plt()
+    n = len(metrics)
+    fig, axs = plt.subplots(1, n, figsize=(4.6 * n, 3.6), squeeze=False)
+    for ax, metric in zip(axs[0], metrics, strict=True):
+        label, f = _study_label(metric)
+        for i, (name, g) in enumerate(df.groupby(by, sort=False)):
+            col = f"C{i}"
+            y = g[metric].astype(float) * f
+            ok = np.isfinite(y)
+            st = (g[ok].assign(_y=y[ok]).groupby(axis)["_y"].agg(["mean", "min", "max"])
+                  .sort_index())
+            if st.empty:
+                continue
+            x = st.index.to_numpy(dtype=float)
+            ax.plot(x, st["mean"], "-o", color=col, ms=3, label=str(name))
+            ax.fill_between(x, st["min"], st["max"], color=col, alpha=0.15, lw=0)
+            ax.plot(g[axis][ok].astype(float), y[ok], ".", color=col, ms=2, alpha=0.5)
+        ax.set_xlabel(axis_label or axis)
+        ax.set_ylabel(label)
+        if log_x:
+            ax.set_xscale("log")
+        if metric in log_y:
+            ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+    axs[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def study_heatmap_figure(df: Any, x: str, y: str, metric: str, *, by: str = "controller",
+                         x_label: str | None = None, y_label: str | None = None) -> Any:
+    """A metric over two swept values: one heat map per ``by`` group (mean over seeds).
+
+    Parameters
+    ----------
+    df : pandas.DataFrame
+        Study rows, finished runs only.
+    x, y : str
+        The two swept columns.
+    metric : str
+        The metric (cell colour and printed value; one colour scale for every panel).
+    by : str
+        One panel per value of this column.
+    x_label, y_label : str, optional
+        Axis labels.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    plt = _plt()
+    label, f = _study_label(metric)
+    groups = list(df.groupby(by, sort=False))
+    fig, axs = plt.subplots(1, len(groups), figsize=(4.4 * len(groups) + 0.8, 3.8), squeeze=False)
+    tabs = [g.assign(_m=g[metric].astype(float) * f).pivot_table(index=y, columns=x, values="_m",
+                                                                  aggfunc="mean")
+            for _, g in groups]
+    vals = np.concatenate([t.to_numpy().ravel() for t in tabs])
+    vals = vals[np.isfinite(vals)]
+    vmin, vmax = (float(vals.min()), float(vals.max())) if vals.size else (0.0, 1.0)
+    im = None
+    for ax, (name, _), tab in zip(axs[0], groups, tabs, strict=True):
+        arr = tab.to_numpy(dtype=float)
+        im = ax.imshow(arr, origin="lower", aspect="auto", cmap="viridis", vmin=vmin, vmax=vmax)
+        ax.set_xticks(range(arr.shape[1]), [f"{v:g}" for v in tab.columns])
+        ax.set_yticks(range(arr.shape[0]), [f"{v:g}" for v in tab.index])
+        for (i, j), v in np.ndenumerate(arr):
+            if np.isfinite(v):
+                ax.text(j, i, f"{v:.3g}", ha="center", va="center", fontsize=7,
+                        color="w" if v < 0.5 * (vmin + vmax) else "k")
+        ax.set_title(str(name), fontsize=9)
+        ax.set_xlabel(x_label or x)
+        ax.set_ylabel(y_label or y)
+    if im is not None:
+        fig.colorbar(im, ax=axs[0].tolist(), label=label, shrink=0.9)
+    return fig
+
+
+def pareto_mask(points: np.ndarray) -> np.ndarray:
+    """Which rows of ``points`` (n, d) are Pareto-optimal when every column is minimised.
+
+    Row ``i`` is dominated when some row ``j`` is ``<=`` in every column and ``<`` in one.
+    Rows with a non-finite value are never optimal.
+    """
+    p = np.asarray(points, dtype=float)
+    ok = np.all(np.isfinite(p), axis=1)
+    keep = ok.copy()
+    for i in np.flatnonzero(ok):
+        le = np.all(p[ok] <= p[i], axis=1)
+        lt = np.any(p[ok] < p[i], axis=1)
+        if np.any(le & lt):
+            keep[i] = False
+    return keep
+
+
+def study_pareto_figure(df: Any, x: str = "radius", y: str = "toggles_per_second",
+                        color: str = "coil_on_time", *, by: str = "controller",
+                        annotate: Sequence[str] = ()) -> Any:
+    """Pareto fronts: ``x`` against ``y`` (both minimised), coloured by ``color``, per group.
+
+    Parameters
+    ----------
+    df : pandas.DataFrame
+        One row per design point and group (e.g. the means over seeds).
+    x, y, color : str
+        Metrics; the 3-D front minimises all three.
+    by : str
+        One marker shape and front line per value of this column.
+    annotate : sequence of str
+        Columns written beside each point of the 2-D front (e.g. the swept values).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        Circles: every point; filled black edge: on the 3-D front (x, y, colour); line: the 2-D
+        front of ``x`` and ``y``.
+    """
+    plt = _plt()
+    lx, fx = _study_label(x)
+    ly, fy = _study_label(y)
+    lc, fc = _study_label(color)
+    fig, ax = plt.subplots(figsize=(7.0, 4.8))
+    markers = "osD^v<>P*X"
+    cvals = df[color].astype(float) * fc
+    norm = plt.Normalize(float(np.nanmin(cvals)), float(np.nanmax(cvals))) if len(df) else None
+    sc = None
+    for i, (name, g) in enumerate(df.groupby(by, sort=False)):
+        X = g[x].astype(float).to_numpy() * fx
+        Y = g[y].astype(float).to_numpy() * fy
+        C = g[color].astype(float).to_numpy() * fc
+        m3 = pareto_mask(np.column_stack([X, Y, C]))
+        m2 = pareto_mask(np.column_stack([X, Y]))
+        sc = ax.scatter(X, Y, c=C, cmap="viridis", norm=norm, marker=markers[i % len(markers)],
+                        s=np.where(m3, 46, 18), edgecolors=np.where(m3, "k", "none"),
+                        linewidths=0.8, label=str(name), zorder=3)
+        order = np.argsort(X[m2])
+        ax.plot(X[m2][order], Y[m2][order], "-", color=f"C{i}", lw=1.0, zorder=2)
+        if annotate:
+            for k in np.flatnonzero(m2):
+                txt = ", ".join(f"{g[a].iloc[k]}" for a in annotate)
+                ax.annotate(txt, (X[k], Y[k]), fontsize=6, xytext=(3, 3),
+                            textcoords="offset points")
+    ax.set_xlabel(lx + " (minimise)")
+    ax.set_ylabel(ly + " (minimise)")
+    ax.grid(alpha=0.3)
+    if sc is not None:
+        fig.colorbar(sc, ax=ax, label=lc)
+        ax.legend(fontsize=7, title="black edge: 3-D front; line: 2-D front", title_fontsize=7)
+    fig.tight_layout()
+    return fig

@@ -105,7 +105,7 @@ def _load_config(args: argparse.Namespace):
     return load_config(args.config)
 
 
-_COMMAND_MODULES = ("model", "baseline", "simulate", "mpc")
+_COMMAND_MODULES = ("model", "baseline", "simulate", "mpc", "study")
 
 
 class _HelpFormatter(argparse.HelpFormatter):

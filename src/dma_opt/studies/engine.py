@@ -1,0 +1,611 @@
+r"""Run a study: every run of a spec, on one process, a local process pool or a Dask cluster.
+
+One run (:func:`execute_run`) is a pure function of its :class:`~dma_opt.studies.spec.RunSpec`:
+
+1. The configuration is rebuilt from the run's tables; the run's seed feeds three independent
+   streams (``numpy.random.SeedSequence(seed).spawn(3)``): lobe spread, random failures,
+   measurement noise.
+2. The plant's chains are the nominal ones, or with spread the nominal lobe values times
+   ``1 + s z`` (``z ~ N(0, 1)`` per lobe); the controllers are built on the nominal
+   configuration (model mismatch).
+3. The exact plant (:class:`dma_opt.sim.plant.Plant`) with the disturbance
+   ``plant.disturbance + scenario.disturbance`` (piecewise constant with a schedule) is wrapped so
+   that a failed motor unit never energises from its failure time on (a count ``k`` commanded on
+   a unit with ``h`` healthy motor units gives ``min(k, h)``; the failed one releases after the
+   switch-off delay) and the measured position carries the scenario's noise.  With
+   ``inform_controller`` the controller is told (``set_chains``) at the failure time.
+4. :func:`dma_opt.sim.run_loop` runs the closed loop for ``t_final``;
+   :func:`dma_opt.control.metrics.trajectory_metrics` measures it over the final window, and the
+   per-step records give the solve statistics (:data:`SOLVE_COLUMNS`).
+
+A run that raises is recorded with ``status = "error"`` and the error; the study goes on.
+
+Engines (:func:`run_study`): ``"serial"`` (this process), ``"local"`` (a
+:class:`concurrent.futures.ProcessPoolExecutor`, the default) and ``"dask"``
+(:mod:`distributed`: a ``LocalCluster`` it starts, or an existing scheduler by address).  The
+runs are grouped by what their solver tables depend on (configuration, controller, reference) and
+sent in small chunks, so a worker builds a group's tables once (the MPC's cut tables cost seconds)
+and reuses them for the group's other runs.  Results come back to this process, which alone writes
+the store (:mod:`dma_opt.studies.store`), so the workers need no shared file system.
+
+Every result column except those in :data:`TIMING_COLUMNS` (wall-clock times, which worker ran
+the run, how many tables it had to build) is bit-identical whichever engine or worker count runs
+the study, as long as the MPC has no time limit (a deadline makes its plans depend on the clock).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import socket
+import sys
+import time
+import traceback
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dma_opt.errors import DmaOptError, ParameterError
+from dma_opt.studies.spec import RunSpec, StudySpec, load_spec
+
+__all__ = ["ENGINES", "SOLVE_COLUMNS", "TIMING_COLUMNS", "EngineError", "RunResult",
+           "StudyOutcome", "execute_run", "execute_runs", "plain_loop", "plan_chunks",
+           "run_study"]
+
+logger = logging.getLogger("dma_opt.studies")
+
+ENGINES = ("local", "dask", "serial")
+SOLVE_COLUMNS = ("steps", "step_ms_median", "step_ms_p95", "step_ms_max", "solve_ms_median",
+                 "solve_ms_p95", "solve_ms_max", "nodes_median", "nodes_max", "gap_max",
+                 "optimal_fraction", "fallbacks")
+TIMING_COLUMNS = ("step_ms_median", "step_ms_p95", "step_ms_max", "solve_ms_median",
+                  "solve_ms_p95", "solve_ms_max", "setup_s", "run_s", "worker", "tables_built")
+
+
+class EngineError(DmaOptError, RuntimeError):
+    """The engine cannot run (an unreachable scheduler, a pool that died); the message says why."""
+
+
+@dataclass
+class RunResult:
+    """What a worker sends back for one run.
+
+    Attributes
+    ----------
+    run_id : str
+    row : dict
+        One row of the results table (identity, swept values, metrics, solve statistics, status).
+    steps : pandas.DataFrame or None
+        The per-step table (None when not recorded or the run failed before its loop ended).
+    """
+
+    run_id: str
+    row: dict[str, Any]
+    steps: Any = None
+
+
+# --- one run ------------------------------------------------------------------------------------
+_WORKER_CACHE: dict[Any, Any] = {}
+
+
+def _cut_cache_size() -> int:
+    try:
+        from dma_opt.control.mpc import search
+
+        return len(getattr(search, "_CUT_CACHE", {}))
+    except ImportError:  # pragma: no cover
+        return 0
+
+
+def _spread_chains(chains, sc, rng: np.random.Generator):
+    """The plant's chains with each lobe's stiffness, active rest length, holding force spread."""
+    from dma_opt.model.chain import Chain
+    from dma_opt.model.unit import UnitParams
+
+    n_c = len(chains)
+    P = max(ch.n_units for ch in chains)
+    N = max(u.n_motor_units for ch in chains for u in ch.units)
+    z = rng.standard_normal((3, n_c, P, N))  # always drawn: a realisation per seed
+    if not (sc.stiffness_spread or sc.rest_active_spread or sc.holding_force_spread):
+        return tuple(chains)
+    out = []
+    for c, ch in enumerate(chains):
+        units = []
+        for i, u in enumerate(ch.units):
+            n = u.n_motor_units
+            vals = {}
+            for f, (name, s) in enumerate((("stiffness", sc.stiffness_spread),
+                                           ("rest_active", sc.rest_active_spread),
+                                           ("holding_force", sc.holding_force_spread))):
+                base = np.broadcast_to(np.asarray(getattr(u, name), dtype=float), (n,))
+                v = base * (1.0 + s * z[f, c, i, :n])
+                vals[name] = tuple(float(x) for x in v)
+            units.append(UnitParams(**{**{fl.name: getattr(u, fl.name)
+                                          for fl in fields(UnitParams)}, **vals}))
+        out.append(Chain(units))
+    return tuple(out)
+
+
+def _failures(run: RunSpec, chains, rng: np.random.Generator) -> list[tuple[float, int, int, int]]:
+    """Every failure of the run as ``(time, chain, unit, motor_unit)``, sorted by time."""
+    sc = run.scenario
+    listed = [(f.time, f.chain, f.unit, f.motor_unit) for f in sc.failures]
+    taken = {(c, u, j) for _, c, u, j in listed}
+    healthy = [(c, i, j) for c, ch in enumerate(chains) for i, u in enumerate(ch.units)
+               for j in range(u.n_motor_units)
+               if not u.failed_mask[j] and (c, i, j) not in taken]
+    drawn = []
+    if sc.failed_count:
+        pick = rng.choice(len(healthy), size=sc.failed_count, replace=False)
+        drawn = [(sc.failure_time, *healthy[k]) for k in sorted(int(p) for p in pick)]
+    return sorted(listed + drawn)
+
+
+class _StudyPlant:
+    """The exact plant with motor-unit failures and measurement noise (a PlantInterface)."""
+
+    def __init__(self, plant, failures, noise: float, rng: np.random.Generator) -> None:
+        self.plant = plant
+        self.failures = failures
+        self.noise = float(noise)
+        self.rng = rng
+        self._broken: dict[int, tuple] = {}
+
+    @property
+    def t(self) -> float:
+        return self.plant.t
+
+    def n_active(self, t: float) -> int:
+        """How many failures have happened by ``t``."""
+        return sum(1 for f in self.failures if f[0] <= t + 1e-12)
+
+    def broken_chains(self, n: int) -> tuple:
+        """The chains with the first ``n`` failures marked failed."""
+        if n not in self._broken:
+            from dma_opt.model.chain import Chain
+
+            chains = list(self.plant.chains)
+            for _, c, i, j in self.failures[:n]:
+                ch = chains[c]
+                units = list(ch.units)
+                mask = list(units[i].failed_mask)
+                mask[j] = True
+                units[i] = units[i].with_failed(mask)
+                chains[c] = Chain(units)
+            self._broken[n] = tuple(chains)
+        return self._broken[n]
+
+    def measure(self):
+        m = self.plant.measure()
+        if self.noise > 0:
+            m = replace(m, position=float(m.position + self.noise * self.rng.standard_normal()))
+        return m
+
+    def command(self, patterns: Any, name: str = "pattern"):
+        n = self.n_active(self.plant.t)
+        if n == 0:
+            return self.plant.command(patterns, name)
+        masks = self.plant.normalize(patterns, name)
+        broken = self.broken_chains(n)
+        healthy = tuple(~np.stack([u.failed_mask for u in ch.units]) for ch in broken)
+        return self.plant.command(tuple(m & h for m, h in zip(masks, healthy, strict=True)), name)
+
+    def advance(self, t: float) -> None:
+        self.plant.advance(t)
+
+    def finish(self, steps=None):
+        return self.plant.finish(steps)
+
+
+class _Informed:
+    """Tells the controller of each failure (``set_chains``) at the first step after it."""
+
+    def __init__(self, controller, plant: _StudyPlant) -> None:
+        self.controller = controller
+        self.plant = plant
+        self._known = 0
+
+    @property
+    def last_info(self):
+        return getattr(self.controller, "last_info", None)
+
+    def reset(self) -> None:
+        self.controller.reset()
+
+    def step(self, measurement):
+        n = self.plant.n_active(float(measurement.t))
+        if n > self._known:
+            self.controller.set_chains(self.plant.broken_chains(n))
+            self._known = n
+        return self.controller.step(measurement)
+
+
+def _stats(steps) -> dict[str, float]:
+    wall = np.array([s.wall_time for s in steps], dtype=float) * 1e3
+    infos = [s.info for s in steps if isinstance(s.info, dict) and "solve_time_s" in s.info]
+    out = {"steps": float(len(steps)),
+           "step_ms_median": float(np.median(wall)) if wall.size else math.nan,
+           "step_ms_p95": float(np.percentile(wall, 95)) if wall.size else math.nan,
+           "step_ms_max": float(wall.max()) if wall.size else math.nan}
+    if infos:
+        st = np.array([i["solve_time_s"] for i in infos], dtype=float) * 1e3
+        nodes = np.array([i.get("nodes", math.nan) for i in infos], dtype=float)
+        gaps = np.array([i.get("gap", math.nan) for i in infos], dtype=float)
+        gaps = gaps[np.isfinite(gaps)]
+        out.update(solve_ms_median=float(np.median(st)), solve_ms_p95=float(np.percentile(st, 95)),
+                   solve_ms_max=float(st.max()), nodes_median=float(np.median(nodes)),
+                   nodes_max=float(np.max(nodes)),
+                   gap_max=float(gaps.max()) if gaps.size else math.nan,
+                   optimal_fraction=float(np.mean([i.get("status") == "optimal" for i in infos])),
+                   fallbacks=float(sum(1 for i in infos if i.get("fallback"))))
+    else:
+        out.update({k: math.nan for k in ("solve_ms_median", "solve_ms_p95", "solve_ms_max",
+                                          "nodes_median", "nodes_max", "gap_max",
+                                          "optimal_fraction", "fallbacks")})
+    return out
+
+
+def _steps_frame(traj) -> Any:
+    import pandas as pd
+
+    rows = []
+    for k, s in enumerate(traj.steps):
+        info = s.info if isinstance(s.info, dict) else {}
+        rows.append({
+            "k": k, "t": float(s.t), "x": float(s.x), "v": float(s.v),
+            "level": int(sum(int(np.sum(c)) for c in s.commanded)),
+            "level_effective": int(sum(int(np.sum(c)) for c in s.effective)),
+            "commanded": json.dumps([np.asarray(c).tolist() for c in s.commanded]),
+            "wall_time_s": float(s.wall_time),
+            "x_hat": float(info.get("x_hat", math.nan)),
+            "v_hat": float(info.get("v_hat", math.nan)),
+            "d_hat": float(info.get("d_hat", math.nan)),
+            "solve_time_s": float(info.get("solve_time_s", math.nan)),
+            "status": str(info.get("status", "")),
+            "objective": float(info.get("objective", math.nan)),
+            "gap": float(info.get("gap", math.nan)),
+            "nodes": float(info.get("nodes", math.nan)),
+            "fallback": bool(info.get("fallback", "")),
+        })
+    return pd.DataFrame(rows)
+
+
+def _identity(run: RunSpec) -> dict[str, Any]:
+    from dma_opt import __version__
+
+    row: dict[str, Any] = {"run_id": run.run_id, "study": run.study,
+                           "controller": run.controller.name,
+                           "controller_type": run.controller.type, "scenario": run.scenario.name,
+                           "repeat": run.repeat, "seed": str(run.seed),
+                           "config_hash": run.config_hash, "version": __version__}
+    for k, v in run.point.items():
+        row[k] = json.dumps(v) if isinstance(v, (list, dict)) else v
+    return row
+
+
+def execute_run(run: RunSpec, cache: dict | None = None) -> RunResult:
+    """Run one closed loop of a study (module docstring, steps 1-4); never raises for the run.
+
+    Parameters
+    ----------
+    run : RunSpec
+        The run.
+    cache : dict, optional
+        Tables shared between runs of one worker (default: this process's cache).
+
+    Returns
+    -------
+    RunResult
+        ``row["status"]`` is ``"ok"`` or ``"error"`` (then ``row["error"]`` says what happened).
+    """
+    from dma_opt.config import config_from_dict
+    from dma_opt.control.metrics import TrajectoryMetrics, trajectory_metrics
+    from dma_opt.sim import run_loop
+    from dma_opt.sim.disturbance import PiecewiseConstantDisturbance
+    from dma_opt.sim.plant import Plant
+    from dma_opt.studies.controllers import build_controller
+
+    cache = _WORKER_CACHE if cache is None else cache
+    row = _identity(run)
+    row.update({f.name: math.nan for f in fields(TrajectoryMetrics)})
+    row.update({k: math.nan for k in SOLVE_COLUMNS})
+    row.update(status="error", error="", n_failed=math.nan, failures="[]",
+               worker=f"{socket.gethostname()}:{os.getpid()}", setup_s=math.nan,
+               run_s=math.nan, tables_built=math.nan)
+    steps_df = None
+    t0 = time.perf_counter()
+    n_tables = _cut_cache_size() + len(cache)
+    try:
+        cfg = config_from_dict(run.config, f"run {run.run_id}")
+        sc = run.scenario
+        ss_spread, ss_fail, ss_noise = np.random.SeedSequence(run.seed).spawn(3)
+        nominal = cfg.chains()
+        load = cfg.load()
+        plant_chains = _spread_chains(nominal, sc, np.random.default_rng(ss_spread))
+        fails = _failures(run, nominal, np.random.default_rng(ss_fail))
+        row["n_failed"] = float(len(fails))
+        row["failures"] = json.dumps([list(f) for f in fails])
+        d0 = cfg.plant.disturbance + sc.disturbance
+        if sc.disturbance_schedule:
+            ts = tuple(t for t, _ in sc.disturbance_schedule)
+            vs = (d0,) + tuple(cfg.plant.disturbance + f for _, f in sc.disturbance_schedule)
+            dist: Any = PiecewiseConstantDisturbance(ts, vs)
+        else:
+            dist = d0
+        ctl = build_controller(run.controller, cfg, sc, nominal, load, cache)
+        p = cfg.plant
+        plant = Plant(plant_chains if len(plant_chains) > 1 else plant_chains[0], load, sc.x0,
+                      sc.v0, disturbance=dist, switch_on_time=p.switch_on_time,
+                      switch_off_time=p.switch_off_time,
+                      sample_dt=run.sample_dt if run.sample_dt > 0 else None)
+        splant = _StudyPlant(plant, fails, sc.position_noise, np.random.default_rng(ss_noise))
+        if fails and sc.inform_controller and hasattr(ctl, "set_chains"):
+            ctl = _Informed(ctl, splant)
+        t1 = time.perf_counter()
+        row["setup_s"] = t1 - t0
+        traj = run_loop(splant, ctl, run.t_final, control_period=p.control_period)
+        row["run_s"] = time.perf_counter() - t1
+        m = trajectory_metrics(traj, sc.reference, window=run.window)
+        row.update({k: float(v) for k, v in m.to_dict().items()})
+        row.update(_stats(traj.steps))
+        if run.record_steps:
+            steps_df = _steps_frame(traj)
+        row["status"] = "ok"
+    except Exception as exc:  # noqa: BLE001 - a failing run is recorded, the study goes on
+        tb = traceback.extract_tb(exc.__traceback__)
+        where = f" at {Path(tb[-1].filename).name}:{tb[-1].lineno}" if tb else ""
+        row["error"] = f"{type(exc).__name__}: {exc}{where}"
+        steps_df = None
+    row["tables_built"] = float(_cut_cache_size() + len(cache) - n_tables)
+    return RunResult(run.run_id, row, steps_df)
+
+
+def execute_runs(runs: Sequence[RunSpec]) -> list[RunResult]:
+    """Run a chunk of runs in order in this process (what a worker does with one task)."""
+    return [execute_run(r) for r in runs]
+
+
+def _worker_init() -> None:  # pragma: no cover - runs in the pool's processes
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+# --- scheduling ---------------------------------------------------------------------------------
+def plan_chunks(runs: Sequence[RunSpec], workers: int, per_worker: int = 4) -> list[list[RunSpec]]:
+    """Split runs into tasks: each task holds runs of one table group (see :attr:`RunSpec.group`).
+
+    Groups keep the order of their first run; a group larger than
+    ``ceil(len(runs) / (workers * per_worker))`` is split so that every worker gets work.
+    """
+    if not runs:
+        return []
+    size = max(1, math.ceil(len(runs) / (max(1, workers) * per_worker)))
+    groups: dict[Any, list[RunSpec]] = {}
+    for r in runs:
+        groups.setdefault(r.group, []).append(r)
+    chunks = []
+    for g in groups.values():
+        chunks += [g[i:i + size] for i in range(0, len(g), size)]
+    return chunks
+
+
+class _Progress:
+    """Runs done / failed / skipped, throughput and ETA on the study logger (stderr)."""
+
+    def __init__(self, name: str, total: int, skipped: int, interval: float = 2.0) -> None:
+        self.name, self.total, self.skipped = name, total, skipped
+        self.done = 0
+        self.failed = 0
+        self.t0 = time.perf_counter()
+        self.last = -math.inf
+        self.interval = interval
+
+    def update(self, ok: bool, force: bool = False) -> None:
+        self.done += 1
+        self.failed += 0 if ok else 1
+        now = time.perf_counter()
+        if force or now - self.last >= self.interval or self.done == self.total:
+            self.last = now
+            el = now - self.t0
+            rate = self.done / el if el > 0 else math.nan
+            eta = (self.total - self.done) / rate if rate > 0 else math.nan
+            logger.info("study %s: %d/%d runs done (%d failed, %d skipped as finished), "
+                        "%.2f runs/s, elapsed %.0f s, ETA %.0f s", self.name, self.done,
+                        self.total, self.failed, self.skipped, rate, el, eta)
+
+
+def _serial(chunks: list[list[RunSpec]], workers: int, scheduler: str | None) -> Iterator[RunResult]:
+    for ch in chunks:
+        yield from execute_runs(ch)
+
+
+def _local(chunks: list[list[RunSpec]], workers: int, scheduler: str | None) -> Iterator[RunResult]:
+    import multiprocessing as mp
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures.process import BrokenProcessPool
+
+    ctx = mp.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
+                             initializer=_worker_init) as pool:
+        pending = {pool.submit(execute_runs, ch) for ch in chunks}
+        try:
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    yield from fut.result()
+        except BrokenProcessPool as exc:
+            raise EngineError(f"a worker process of the local pool died ({exc}); the runs "
+                              "finished so far are stored: run the study again to resume") from None
+        finally:
+            for fut in pending:
+                fut.cancel()
+
+
+def _dask(chunks: list[list[RunSpec]], workers: int, scheduler: str | None) -> Iterator[RunResult]:
+    from dma_opt.errors import require
+
+    distributed = require("distributed", "cluster", "the dask study engine")
+    cluster = None
+    if scheduler:
+        try:
+            client = distributed.Client(scheduler, timeout="5s")
+        except (OSError, TimeoutError) as exc:
+            raise EngineError(f"--scheduler {scheduler!r}: no Dask scheduler answered within 5 s "
+                              f"({type(exc).__name__}: {exc})") from None
+    else:
+        cluster = distributed.LocalCluster(n_workers=workers, threads_per_worker=1,
+                                           processes=True, dashboard_address=None)
+        client = distributed.Client(cluster)
+    try:
+        futs = [client.submit(execute_runs, ch, pure=False) for ch in chunks]
+        for fut in distributed.as_completed(futs):
+            yield from fut.result()
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+_ENGINE_FUNCS: dict[str, Callable[..., Iterator[RunResult]]] = {
+    "serial": _serial, "local": _local, "dask": _dask}
+
+
+@dataclass(frozen=True)
+class StudyOutcome:
+    """What :func:`run_study` did.
+
+    Attributes
+    ----------
+    out : pathlib.Path
+        The store.
+    n_runs : int
+        Runs of the spec.
+    n_run : int
+        Runs executed now.
+    n_skipped : int
+        Runs found finished in the store.
+    n_failed : int
+        Runs of the spec whose status is ``error`` (now or before).
+    elapsed_s : float
+        Wall time of this call.
+    """
+
+    out: Path
+    n_runs: int
+    n_run: int
+    n_skipped: int
+    n_failed: int
+    elapsed_s: float
+
+
+def run_study(
+    spec: StudySpec | str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    *,
+    engine: str = "local",
+    workers: int | None = None,
+    scheduler: str | None = None,
+    retry_failed: bool = False,
+    max_runs: int | None = None,
+    progress: bool = True,
+) -> StudyOutcome:
+    """Run every run of ``spec`` not yet in the store ``out`` and write the results there.
+
+    Parameters
+    ----------
+    spec : StudySpec or path-like
+        The study (a path is read with :func:`~dma_opt.studies.spec.load_spec`).
+    out : path-like
+        The store folder (created); see :mod:`dma_opt.studies.store`.
+    engine : {"local", "dask", "serial"}
+        A local process pool (default), Dask, or this process.
+    workers : int, optional
+        Worker processes (default: the CPU count; ignored with ``scheduler``).
+    scheduler : str, optional
+        Address of a running Dask scheduler (``engine="dask"`` only).
+    retry_failed : bool
+        Run again the runs stored with ``status = "error"``.
+    max_runs : int, optional
+        Run at most this many of the missing runs (the rest stay for the next call).
+    progress : bool
+        Log progress (runs done/failed, runs/s, ETA) on the ``dma_opt.studies`` logger; a stderr
+        handler is attached for the call when logging is not configured.
+
+    Returns
+    -------
+    StudyOutcome
+
+    Raises
+    ------
+    ConfigError
+        An invalid spec (before anything runs).
+    ParameterError
+        Bad engine, workers or scheduler arguments.
+    EngineError
+        The engine cannot run (e.g. no scheduler at the address, within 5 s).
+    """
+    from dma_opt.studies.store import StudyStore
+
+    t0 = time.perf_counter()
+    if engine not in ENGINES:
+        raise ParameterError(f"engine must be one of {', '.join(ENGINES)} but is {engine!r}")
+    if scheduler is not None and engine != "dask":
+        raise ParameterError(f"scheduler = {scheduler!r} needs engine = 'dask' but engine is "
+                             f"{engine!r}")
+    if workers is None:
+        workers = os.cpu_count() or 1
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ParameterError(f"workers must be an integer >= 1 but is {workers!r}")
+    if max_runs is not None and max_runs < 0:
+        raise ParameterError(f"max_runs must be >= 0 but is {max_runs!r}")
+    if not isinstance(spec, StudySpec):
+        spec = load_spec(spec)
+    runs = spec.runs()
+    handler = None
+    if progress and not logging.getLogger().handlers and not logger.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("%(message)s"))
+        logger.addHandler(handler)
+        logger.setLevel(logging.INFO)
+    try:
+        with StudyStore.open(out, spec, runs) as store:
+            status = store.statuses()
+            todo = [r for r in runs if r.run_id not in status
+                    or (retry_failed and status[r.run_id] != "ok")]
+            if max_runs is not None:
+                todo = todo[:max_runs]
+            skipped = len(runs) - len(todo)
+            prog = _Progress(spec.name, len(todo), skipped)
+            if progress:
+                logger.info("study %s: %d runs (%d points x %d scenarios x %d controllers x %d "
+                            "repeats), %d to run, engine %s with %s worker(s)", spec.name,
+                            len(runs), spec.n_points, len(spec.scenarios), len(spec.controllers),
+                            spec.repeats, len(todo), engine,
+                            "the scheduler's" if scheduler else (1 if engine == "serial" else workers))
+            chunks = plan_chunks(todo, workers if engine != "serial" else 1)
+            n_run = 0
+            for res in _ENGINE_FUNCS[engine](chunks, workers, scheduler):
+                store.write(res)
+                n_run += 1
+                if progress:
+                    prog.update(res.row["status"] == "ok")
+                if res.row["status"] != "ok":
+                    logger.warning("study %s: run %s (%s, %s) failed: %s", spec.name, res.run_id,
+                                   res.row["controller"], res.row["scenario"], res.row["error"])
+            table = store.consolidate()
+            n_failed = int((table["status"] != "ok").sum()) if len(table) else 0
+    finally:
+        if handler is not None:
+            logger.removeHandler(handler)
+    return StudyOutcome(Path(out), len(runs), n_run, skipped, n_failed,
+                        time.perf_counter() - t0)
+
+
+def plain_loop(runs: Iterable[RunSpec]) -> list[RunResult]:
+    """The same runs one after the other in this process, without engine or store (benchmarks)."""
+    return [execute_run(r) for r in runs]
+

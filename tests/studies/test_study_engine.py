@@ -1,0 +1,156 @@
+"""One run of a study equals the same closed loop built by hand; failures, spread and errors."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from dma_opt.config import config_from_dict
+from dma_opt.control.baseline import BaselineController, BaselineSettings
+from dma_opt.control.metrics import trajectory_metrics
+from dma_opt.sim import run_closed_loop
+from dma_opt.sim.plant import Plant
+from dma_opt.studies import controllers as ctl_mod
+from dma_opt.studies.engine import _StudyPlant, execute_run, plan_chunks, run_study
+from dma_opt.studies.spec import spec_from_dict
+
+
+def test_baseline_run_equals_the_hand_built_loop(spec_dict):
+    spec_dict["controllers"][0]["settings"] = {"tie_tol": 0.05}
+    spec_dict["scenarios"][0]["disturbance"] = 0.3
+    run = spec_from_dict(spec_dict).runs()[1]  # stiffness 105: the default actuator
+    res = execute_run(run, cache={})
+    assert res.row["status"] == "ok", res.row["error"]
+    cfg = config_from_dict({})
+    ctl = BaselineController(cfg.chain(), cfg.load(), BaselineSettings(reference=0.090,
+                                                                       tie_tol=0.05))
+    traj = run_closed_loop(cfg.chain(), cfg.load(), ctl, 0.095, 0.0, 0.5, disturbance=0.3,
+                           sample_dt=1e-3)
+    m = trajectory_metrics(traj, 0.090, window=0.2).to_dict()
+    for k, v in m.items():  # bit for bit (nan where the metric is undefined)
+        assert res.row[k] == v or (math.isnan(v) and math.isnan(res.row[k])), k
+    assert res.row["steps"] == 50
+    steps = res.steps
+    assert len(steps) == 50 and list(steps["t"]) == [s.t for s in traj.steps]
+    assert list(steps["level"]) == [int(np.sum(s.commanded[0])) for s in traj.steps]
+
+
+def test_mpc_run_equals_the_hand_built_loop(spec_dict):
+    from dma_opt.studies.mpc_study import make_mpc
+
+    spec_dict["controllers"] = [{"name": "mpc", "type": "mpc", "settings": {"r_toggle": 0.05}}]
+    run = spec_from_dict(spec_dict).runs()[1]
+    res = execute_run(run, cache={})
+    assert res.row["status"] == "ok", res.row["error"]
+    cfg = config_from_dict({"mpc": {"horizon": 2, "r_toggle": 0.05}})
+    import dataclasses
+    s = dataclasses.replace(cfg.mpc, reference=0.090)
+    ctl = make_mpc(cfg.chains(), cfg.load(), s)
+    traj = run_closed_loop(cfg.chain(), cfg.load(), ctl, 0.095, 0.0, 0.5, sample_dt=1e-3)
+    m = trajectory_metrics(traj, 0.090, window=0.2)
+    assert res.row["radius"] == m.radius and res.row["toggles"] == m.toggles
+    assert res.row["coil_on_time"] == m.coil_on_time
+    assert res.row["optimal_fraction"] == 1.0 and res.row["fallbacks"] == 0
+    assert res.steps["status"].eq("optimal").all()
+    assert list(res.steps["nodes"]) == [r["nodes"] for r in ctl.records]
+
+
+def test_failed_motor_unit_never_energises_after_its_time():
+    cfg = config_from_dict({})
+    plant = Plant(cfg.chain(), cfg.load(), 0.095, 0.0)
+    sp = _StudyPlant(plant, [(0.05, 0, 1, 2)], 0.0, np.random.default_rng(0))
+    full = np.array([6, 6, 6, 6])
+    masks = sp.command(full)
+    assert masks[0].sum(axis=1).tolist() == [6, 6, 6, 6]  # before the failure
+    sp.advance(0.05)
+    masks = sp.command(full)
+    # unit 1 keeps its 5 healthy motor units; motor unit 2 is off
+    assert masks[0].sum(axis=1).tolist() == [6, 5, 6, 6] and not masks[0][1, 2]
+    masks = sp.command(np.array([3, 6, 0, 0]))
+    assert masks[0].sum(axis=1).tolist() == [3, 5, 0, 0] and not masks[0][1, 2]
+    broken = sp.broken_chains(1)[0]
+    assert broken.units[1].n_healthy == 5 and broken.units[0].n_healthy == 6
+
+
+def test_position_noise_is_seeded():
+    cfg = config_from_dict({})
+    a = _StudyPlant(Plant(cfg.chain(), cfg.load(), 0.095, 0.0), [], 1e-4,
+                    np.random.default_rng(5))
+    z = np.random.default_rng(5).standard_normal(2)
+    assert a.measure().position == pytest.approx(0.095 + 1e-4 * z[0], abs=1e-15)
+    assert a.measure().position == pytest.approx(0.095 + 1e-4 * z[1], abs=1e-15)
+
+
+def test_spread_and_failures_same_for_every_controller(spec_dict):
+    spec_dict["scenarios"][0].update(failed_count=2, failure_time=0.2, stiffness_spread=0.05)
+    spec_dict["controllers"].append({"name": "tuned", "type": "baseline",
+                                     "settings": {"tie_tol": 0.05}})
+    spec_dict["study"]["repeats"] = 2
+    spec_dict["axes"][0]["values"] = [105.0]
+    runs = spec_from_dict(spec_dict).runs()
+    rows = [execute_run(r, cache={}).row for r in runs]
+    assert all(r["status"] == "ok" for r in rows), [r["error"] for r in rows]
+    by = {(r["controller"], r["repeat"]): r for r in rows}
+    for rep in (0, 1):
+        assert by[("baseline", rep)]["failures"] == by[("tuned", rep)]["failures"]
+    assert by[("baseline", 0)]["failures"] != by[("baseline", 1)]["failures"]
+    f = json.loads(by[("baseline", 0)]["failures"])
+    assert len(f) == 2 and all(x[0] == 0.2 for x in f)
+
+
+def test_failing_run_is_recorded_and_the_study_goes_on(spec_dict, tmp_path, monkeypatch):
+    class Boom:
+        def reset(self):
+            pass
+
+        def step(self, m):
+            if m.t > 0.1:
+                raise RuntimeError("controller exploded")
+            return np.zeros(4, dtype=int)
+
+    monkeypatch.setitem(ctl_mod.CONTROLLER_TYPES, "boom", ctl_mod.ControllerType(
+        "boom", "test", lambda *a: None, lambda *a: Boom()))
+    spec_dict["controllers"].append({"name": "boom", "type": "boom"})
+    out = run_study(spec_from_dict(spec_dict), tmp_path / "s", engine="serial", progress=False)
+    assert out.n_runs == 4 and out.n_failed == 2
+    import pandas as pd
+    df = pd.read_parquet(tmp_path / "s" / "runs.parquet")
+    bad = df[df.controller == "boom"]
+    assert (bad.status == "error").all()
+    assert bad.error.str.contains("RuntimeError: controller exploded").all()
+    assert (df[df.controller == "baseline"].status == "ok").all()
+    # a failed run counts as finished; --retry-failed runs it again
+    again = run_study(spec_from_dict(spec_dict), tmp_path / "s", engine="serial", progress=False)
+    assert again.n_run == 0 and again.n_skipped == 4
+    retry = run_study(spec_from_dict(spec_dict), tmp_path / "s", engine="serial", progress=False,
+                      retry_failed=True)
+    assert retry.n_run == 2
+
+
+def test_chunks_keep_table_groups_together(spec_dict):
+    spec_dict["scenarios"].append({"name": "b", "x0": 0.094})
+    spec_dict["scenarios"].append({"name": "c", "x0": 0.093, "reference": 0.091})
+    spec_dict["study"]["repeats"] = 2
+    runs = spec_from_dict(spec_dict).runs()  # 2 points x 3 scenarios x 2 repeats
+    chunks = plan_chunks(runs, workers=1, per_worker=1)
+    assert sorted(r.run_id for c in chunks for r in c) == sorted(r.run_id for r in runs)
+    assert all(len({r.group for r in c}) == 1 for c in chunks)
+    # per point: reference 0.090 (scenarios step, b; 4 runs) and 0.091 (c; 2 runs)
+    assert sorted(len(c) for c in chunks) == [2, 2, 4, 4]
+    small = plan_chunks(runs, workers=2, per_worker=2)  # at most ceil(12 / 4) = 3 per chunk
+    assert max(len(c) for c in small) == 3
+
+
+def test_mpc_tables_built_once_per_group(spec_dict):
+    spec_dict["axes"] = []
+    spec_dict["config"]["mpc"]["horizon"] = 3
+    spec_dict["config"]["mpc"]["q_v"] = 1.25  # a settings value no other test builds tables for
+    spec_dict["scenarios"].append({"name": "b", "x0": 0.094})
+    spec_dict["scenarios"].append({"name": "c", "x0": 0.093, "disturbance": 0.2})
+    spec_dict["controllers"] = [{"name": "mpc", "type": "mpc"}]
+    rows = [execute_run(r).row for r in spec_from_dict(spec_dict).runs()]
+    assert all(r["status"] == "ok" for r in rows)
+    assert [r["tables_built"] for r in rows] == [1.0, 0.0, 0.0]

@@ -1,0 +1,130 @@
+"""The store: resume, SIGKILL safety, the lock, and bit-identical results across engines."""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from dma_opt.studies.engine import TIMING_COLUMNS, EngineError, run_study
+from dma_opt.studies.spec import spec_from_dict
+from dma_opt.studies.store import StoreError, StudyStore, load_runs, load_steps
+
+SRC = Path(__file__).resolve().parents[2] / "src"
+
+
+def _comparable(df: pd.DataFrame) -> pd.DataFrame:
+    return (df.drop(columns=[c for c in TIMING_COLUMNS if c in df.columns])
+            .sort_values("run_id").reset_index(drop=True))
+
+
+def test_resume_skips_finished_runs(spec_dict, tmp_path, caplog):
+    spec_dict["scenarios"].append({"name": "b", "x0": 0.094})
+    spec = spec_from_dict(spec_dict)  # 4 runs
+    with caplog.at_level(logging.INFO, logger="dma_opt.studies"):
+        first = run_study(spec, tmp_path / "s", engine="serial", max_runs=3)
+    assert (first.n_run, first.n_skipped) == (3, 1)
+    assert any("runs/s" in r.message and "ETA" in r.message for r in caplog.records)
+    assert len(load_runs(tmp_path / "s")) == 3
+    second = run_study(spec, tmp_path / "s", engine="serial", progress=False)
+    assert (second.n_run, second.n_skipped, second.n_failed) == (1, 3, 0)
+    third = run_study(spec, tmp_path / "s", engine="serial", progress=False)
+    assert third.n_run == 0
+    df = load_runs(tmp_path / "s")
+    assert list(df.run_id) == [r.run_id for r in spec.runs()]  # spec order
+    # an extended grid reuses the runs it shares
+    spec_dict["axes"][0]["values"].append(115.0)
+    ext = run_study(spec_from_dict(spec_dict), tmp_path / "s", engine="serial", progress=False)
+    assert (ext.n_run, ext.n_skipped) == (2, 4)
+    steps = load_steps(tmp_path / "s", df.run_id[0])
+    assert len(steps) == 50 and (steps.run_id == df.run_id[0]).all()
+    assert set(load_steps(tmp_path / "s").run_id) == set(load_runs(tmp_path / "s").run_id)
+    # spec text and resolved configurations beside the results
+    assert (tmp_path / "s" / "study.json").is_file()
+    assert len(list((tmp_path / "s" / "configs").glob("*.toml"))) == 3
+
+
+def test_second_writer_is_refused(spec_dict, tmp_path):
+    spec = spec_from_dict(spec_dict)
+    with (StudyStore.open(tmp_path / "s", spec, spec.runs()),
+          pytest.raises(StoreError, match="in use")):
+        run_study(spec, tmp_path / "s", engine="serial", progress=False)
+    run_study(spec, tmp_path / "s", engine="serial", progress=False)  # released
+
+
+def _write_spec(path: Path, n: int) -> Path:
+    vals = ", ".join(f"{90 + i}.0" for i in range(n))
+    path.write_text(
+        '[study]\nname = "kill"\nseed = 1\nt_final = 2.0\n[[axes]]\nkey = "unit.stiffness"\n'
+        f'values = [{vals}]\n[[scenarios]]\nname = "s"\n'
+        '[[controllers]]\nname = "b"\ntype = "baseline"\n')
+    return path
+
+
+def test_sigkill_loses_only_runs_in_flight(tmp_path):
+    spec = _write_spec(tmp_path / "kill.toml", 12)
+    out = tmp_path / "s"
+    env = {**os.environ, "PYTHONPATH": str(SRC)}
+    proc = subprocess.Popen([sys.executable, "-m", "dma_opt", "study", "run", str(spec), "--out",
+                             str(out), "--engine", "serial"], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            if len(list((out / "runs").glob("*.parquet"))) >= 3 if (out / "runs").is_dir() else 0:
+                break
+            time.sleep(0.02)
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.wait()
+    done = list((out / "runs").glob("*.parquet"))
+    assert 3 <= len(done) < 12, "the kill came too late to test anything"
+    for f in done:  # every finished row is whole
+        assert pd.read_parquet(f).status.iloc[0] == "ok"
+    again = run_study(spec, out, engine="serial", progress=False)
+    assert again.n_skipped == len(done) and again.n_run == 12 - len(done)
+    assert not [f for f in out.rglob("*.tmp")]
+    fresh = run_study(spec, tmp_path / "fresh", engine="serial", progress=False)
+    assert fresh.n_run == 12
+    pd.testing.assert_frame_equal(_comparable(load_runs(out)),
+                                  _comparable(load_runs(tmp_path / "fresh")))
+
+
+@pytest.mark.slow
+def test_same_results_bit_for_bit_on_every_engine(spec_dict, tmp_path):
+    pytest.importorskip("distributed", reason="the dask engine needs the [cluster] extra")
+    spec_dict["controllers"].append({"name": "mpc", "type": "mpc"})
+    spec_dict["scenarios"].append({"name": "noisy", "x0": 0.094, "position_noise": 2e-5,
+                                   "failed_count": 1, "failure_time": 0.2,
+                                   "stiffness_spread": 0.05})
+    spec = spec_from_dict(spec_dict)  # 2 points x 2 scenarios x 2 controllers = 8 runs
+    outs = {}
+    for engine, workers in (("serial", 1), ("local", 2), ("dask", 2)):
+        o = run_study(spec, tmp_path / engine, engine=engine, workers=workers, progress=False)
+        assert o.n_run == 8 and o.n_failed == 0
+        outs[engine] = load_runs(tmp_path / engine)
+    ref = _comparable(outs["serial"])
+    assert ref.radius.notna().all()
+    for engine in ("local", "dask"):
+        pd.testing.assert_frame_equal(_comparable(outs[engine]), ref, check_exact=True)
+        a = load_steps(tmp_path / engine).drop(columns=["wall_time_s", "solve_time_s"])
+        b = load_steps(tmp_path / "serial").drop(columns=["wall_time_s", "solve_time_s"])
+        key = ["run_id", "k"]
+        pd.testing.assert_frame_equal(a.sort_values(key).reset_index(drop=True),
+                                      b.sort_values(key).reset_index(drop=True), check_exact=True)
+    workers = set(outs["local"].worker)
+    assert len(workers) >= 1 and all(":" in w for w in workers)
+
+
+def test_unreachable_scheduler_is_a_clear_error(spec_dict, tmp_path):
+    pytest.importorskip("distributed", reason="the dask engine needs the [cluster] extra")
+    with pytest.raises(EngineError, match="no Dask scheduler answered"):
+        run_study(spec_from_dict(spec_dict), tmp_path / "s", engine="dask",
+                  scheduler="tcp://127.0.0.1:9", progress=False)
