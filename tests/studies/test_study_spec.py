@@ -148,3 +148,30 @@ def test_load_spec_file_and_base_config(tmp_path):
     (tmp_path / "bad.toml").write_text("[study\n")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_spec(tmp_path / "bad.toml")
+
+
+def test_linked_keys_move_with_their_axis():
+    d = {**_minimal(), "axes": [
+        {"key": "chain.n_units", "values": [3, 4],
+         "with": {"scenario.reference": [0.0675, 0.090], "mpc.x_min": [0.057, 0.076],
+                  "mpc.x_max": [0.075, 0.100]}},
+        {"key": "plant.mass", "values": [0.4, 0.5]}]}
+    spec = spec_from_dict(d)
+    runs = spec.runs()
+    assert len(runs) == 4
+    for r in runs:
+        n = r.point["chain.n_units"]
+        assert r.scenario.reference == {3: 0.0675, 4: 0.090}[n]
+        assert r.config["mpc"]["x_min"] == {3: 0.057, 4: 0.076}[n]
+    bad = copy.deepcopy(d)
+    bad["axes"][0]["with"]["mpc.x_max"] = [0.075]
+    with pytest.raises(ConfigError, match="one value per value of 'chain.n_units'"):
+        spec_from_dict(bad)
+    bad = copy.deepcopy(d)
+    bad["axes"][1]["key"] = "mpc.x_min"
+    with pytest.raises(ConfigError, match="mpc.x_min appear"):
+        spec_from_dict(bad)
+    bad = copy.deepcopy(d)
+    bad["axes"][0]["with"]["unit.colour"] = [1, 2]
+    with pytest.raises(ConfigError, match="'unit.colour' is not a configuration key"):
+        spec_from_dict(bad)

@@ -20,6 +20,7 @@ each run one closed loop on the exact plant (:func:`dma_opt.sim.run_loop`).  A s
     metrics = ["radius", "toggles_per_second"]   # the report's metrics (every metric is recorded)
 
     [config]                     # the base configuration: a file and/or tables as in a config file
+                                 # (its mpc.reference is replaced by each scenario's reference)
     file = "base.toml"           # relative to the spec (optional)
     [config.plant]
     mass = 0.5
@@ -29,6 +30,7 @@ each run one closed loop on the exact plant (:func:`dma_opt.sim.run_loop`).  A s
     values = [80.0, 105.0]       # or linspace = [start, stop, num], range = [start, stop, step]
                                  # (integers, stop included) or random = {low, high, samples,
                                  # log = false, integer = false}
+    with = {"scenario.reference" = [0.08, 0.09]}   # set together, one value per value (optional)
 
     [[scenarios]]
     name = "step"
@@ -338,11 +340,24 @@ class Axis:
         The values, in order (after expanding a linspace, range or random sample).
     label : str
         Name for plots (default: the key).
+    linked : tuple of (str, tuple)
+        Further keys set together with this one (``with = {key = [values]}``, one value per
+        value of the axis), e.g. the reference and bounds that scale with ``chain.n_units``.
     """
 
     key: str
     values: tuple[Any, ...]
     label: str = ""
+    linked: tuple[tuple[str, tuple[Any, ...]], ...] = ()
+
+    @property
+    def keys(self) -> tuple[str, ...]:
+        """The axis key and its linked keys."""
+        return (self.key, *(k for k, _ in self.linked))
+
+    def point(self, i: int) -> dict[str, Any]:
+        """The values the axis sets at its ``i``-th value (its key and the linked keys)."""
+        return {self.key: self.values[i], **{k: v[i] for k, v in self.linked}}
 
     @property
     def is_scenario(self) -> bool:
@@ -350,12 +365,30 @@ class Axis:
         return self.key.startswith("scenario.")
 
 
-_AXIS_KEYS = {"key", "values", "linspace", "range", "random", "label"}
+_AXIS_KEYS = {"key", "values", "linspace", "range", "random", "label", "with"}
 _RANDOM_KEYS = {"low", "high", "samples", "log", "integer"}
 
 
 def _clean(v: float) -> float:
     return float(f"{float(v):.12g}")
+
+
+def _check_key(key: Any, where: str, src: str, known: dict[str, set[str]]) -> None:
+    """Raise ConfigError unless ``key`` is ``table.key`` of a configuration or a scenario field."""
+    if not isinstance(key, str):
+        raise ConfigError(f"{src}: {where} must be a string like 'unit.stiffness' but is {key!r}")
+    table_name, _, name = key.partition(".")
+    if table_name == "scenario":
+        allowed = set(_SCENARIO_TYPES) - {"name", "failures", "disturbance_schedule"}
+        if name not in allowed:
+            raise ConfigError(f"{src}: {where} = {key!r} is not a scenario field; sweepable "
+                              "fields: " + ", ".join(sorted(allowed)))
+    elif table_name not in known or name not in known[table_name]:
+        if table_name not in known:
+            raise ConfigError(f"{src}: {where} = {key!r}: no table {table_name!r} in a "
+                              f"configuration; known: {', '.join(known)} or scenario")
+        raise ConfigError(f"{src}: {where} = {key!r} is not a configuration key; known "
+                          f"keys of [{table_name}]: {', '.join(sorted(known[table_name]))}")
 
 
 def _axis_from(table: Any, i: int, src: str, seed: int, known: dict[str, set[str]]) -> Axis:
@@ -367,21 +400,7 @@ def _axis_from(table: Any, i: int, src: str, seed: int, known: dict[str, set[str
             raise ConfigError(f"{src}: unknown key '{where}.{k}'; known keys: "
                               + ", ".join(sorted(_AXIS_KEYS)))
     key = table.get("key")
-    if not isinstance(key, str):
-        raise ConfigError(f"{src}: '{where}.key' must be a string like 'unit.stiffness' but is "
-                          f"{key!r}")
-    table_name, _, name = key.partition(".")
-    if table_name == "scenario":
-        allowed = set(_SCENARIO_TYPES) - {"name", "failures", "disturbance_schedule"}
-        if name not in allowed:
-            raise ConfigError(f"{src}: '{where}.key' = {key!r} is not a scenario field; sweepable "
-                              "fields: " + ", ".join(sorted(allowed)))
-    elif table_name not in known or name not in known[table_name]:
-        if table_name not in known:
-            raise ConfigError(f"{src}: '{where}.key' = {key!r}: no table {table_name!r} in a "
-                              f"configuration; known: {', '.join(known)} or scenario")
-        raise ConfigError(f"{src}: '{where}.key' = {key!r} is not a configuration key; known "
-                          f"keys of [{table_name}]: {', '.join(sorted(known[table_name]))}")
+    _check_key(key, f"'{where}.key'", src, known)
     forms = [f for f in ("values", "linspace", "range", "random") if f in table]
     if len(forms) != 1:
         raise ConfigError(f"{src}: {where} ({key}) needs exactly one of values, linspace, range, "
@@ -441,7 +460,20 @@ def _axis_from(table: Any, i: int, src: str, seed: int, known: dict[str, set[str
     label = table.get("label", key)
     if not isinstance(label, str):
         raise ConfigError(f"{src}: '{where}.label' must be a string but is {label!r}")
-    return Axis(key, values, label)
+    linked = []
+    with_t = table.get("with", {})
+    if not isinstance(with_t, dict):
+        raise ConfigError(f"{src}: '{where}.with' must be a table of key = [values] but is "
+                          f"{with_t!r}")
+    for k, vals in with_t.items():
+        _check_key(k, f"a key of '{where}.with'", src, known)
+        if k == key:
+            raise ConfigError(f"{src}: '{where}.with' repeats the axis key {key!r}")
+        if not isinstance(vals, list) or len(vals) != len(values):
+            raise ConfigError(f"{src}: '{where}.with.{k}' must list one value per value of "
+                              f"'{key}' ({len(values)}) but is {vals!r}")
+        linked.append((k, tuple(vals)))
+    return Axis(key, values, label, tuple(linked))
 
 
 # --- runs ---------------------------------------------------------------------------------------
@@ -548,9 +580,13 @@ class StudySpec:
         """Every axis point (key -> value), first axis slowest."""
         if not self.axes:
             return [{}]
-        keys = [a.key for a in self.axes]
-        return [dict(zip(keys, combo, strict=True))
-                for combo in itertools.product(*(a.values for a in self.axes))]
+        out = []
+        for combo in itertools.product(*(range(len(a.values)) for a in self.axes)):
+            pt: dict[str, Any] = {}
+            for a, i in zip(self.axes, combo, strict=True):
+                pt.update(a.point(i))
+            out.append(pt)
+        return out
 
     def config_for(self, point: dict[str, Any]) -> Config:
         """The configuration of a point (base tables with the point's configuration values)."""
@@ -560,6 +596,12 @@ class StudySpec:
                 continue
             table, _, name = key.partition(".")
             data.setdefault(table, {})[name] = copy.deepcopy(value)
+        mpc = data.get("mpc", {})
+        if "reference" not in mpc and ("x_min" in mpc or "x_max" in mpc):
+            # the scenarios give the reference; keep the configuration's own one within bounds
+            lo, hi = mpc.get("x_min", 0.076), mpc.get("x_max", 0.100)
+            if isinstance(lo, (int, float)) and isinstance(hi, (int, float)):
+                mpc["reference"] = 0.5 * (lo + hi)
         where = ", ".join(f"{k} = {v!r}" for k, v in point.items() if not k.startswith("scenario."))
         src = f"{self.source} (point {where})" if where else self.source
         return config_from_dict(data, src)
@@ -613,8 +655,8 @@ class StudySpec:
             "repeats": self.repeats, "t_final": self.t_final, "window": self.window,
             "sample_dt": self.sample_dt, "record_steps": self.record_steps,
             "metrics": list(self.metrics), "base": self.base,
-            "axes": [{"key": a.key, "values": list(a.values), "label": a.label}
-                     for a in self.axes],
+            "axes": [{"key": a.key, "values": list(a.values), "label": a.label,
+                      "with": {k: list(v) for k, v in a.linked}} for a in self.axes],
             "scenarios": [s.to_dict() for s in self.scenarios],
             "controllers": [c.to_dict() for c in self.controllers],
             "n_runs": self.n_runs, "source": self.source,
@@ -741,7 +783,7 @@ def spec_from_dict(data: dict[str, Any], source: str = "<dict>", *, base_dir: Pa
     if not isinstance(axes_t, list):
         raise ConfigError(f"{source}: 'axes' must be an array of tables ([[axes]])")
     axes = tuple(_axis_from(a, i, source, seed, known) for i, a in enumerate(axes_t))
-    keys = [a.key for a in axes]
+    keys = [k for a in axes for k in a.keys]
     dup = {k for k in keys if keys.count(k) > 1}
     if dup:
         raise ConfigError(f"{source}: axis key(s) {', '.join(sorted(dup))} appear twice")
