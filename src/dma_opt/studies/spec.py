@@ -596,12 +596,7 @@ class StudySpec:
                 continue
             table, _, name = key.partition(".")
             data.setdefault(table, {})[name] = copy.deepcopy(value)
-        mpc = data.get("mpc", {})
-        if "reference" not in mpc and ("x_min" in mpc or "x_max" in mpc):
-            # the scenarios give the reference; keep the configuration's own one within bounds
-            lo, hi = mpc.get("x_min", 0.076), mpc.get("x_max", 0.100)
-            if isinstance(lo, (int, float)) and isinstance(hi, (int, float)):
-                mpc["reference"] = 0.5 * (lo + hi)
+        _reference_within_bounds(data)
         where = ", ".join(f"{k} = {v!r}" for k, v in point.items() if not k.startswith("scenario."))
         src = f"{self.source} (point {where})" if where else self.source
         return config_from_dict(data, src)
@@ -661,6 +656,15 @@ class StudySpec:
             "controllers": [c.to_dict() for c in self.controllers],
             "n_runs": self.n_runs, "source": self.source,
         }
+
+
+def _reference_within_bounds(data: dict[str, Any]) -> None:
+    """The scenarios give the reference: keep ``[mpc] reference`` (unused) within new bounds."""
+    mpc = data.get("mpc")
+    if isinstance(mpc, dict) and "reference" not in mpc and ("x_min" in mpc or "x_max" in mpc):
+        lo, hi = mpc.get("x_min", 0.076), mpc.get("x_max", 0.100)
+        if isinstance(lo, (int, float)) and isinstance(hi, (int, float)):
+            mpc["reference"] = 0.5 * (lo + hi)
 
 
 def config_tables(cfg: Config) -> dict[str, Any]:
@@ -774,7 +778,9 @@ def spec_from_dict(data: dict[str, Any], source: str = "<dict>", *, base_dir: Pa
                 raise ConfigError(f"{source}: [config.{t}] must be a table")
             base.setdefault(t, {}).update(copy.deepcopy(cfg_t[t]))
     try:
-        config_from_dict(copy.deepcopy(base), f"{source} [config]")
+        checked = copy.deepcopy(base)
+        _reference_within_bounds(checked)
+        config_from_dict(checked, f"{source} [config]")
     except DmaOptError as exc:
         raise ConfigError(str(exc)) from None
     seed = st.get("seed", 0)
