@@ -144,7 +144,7 @@ def test_chunks_keep_table_groups_together(spec_dict):
     assert max(len(c) for c in small) == 3
 
 
-def test_mpc_tables_built_once_per_group(spec_dict):
+def test_mpc_tables_loaded_once_per_group(spec_dict):
     spec_dict["axes"] = []
     spec_dict["config"]["mpc"]["horizon"] = 3
     spec_dict["config"]["mpc"]["q_v"] = 1.25  # a settings value no other test builds tables for
@@ -153,4 +153,4 @@ def test_mpc_tables_built_once_per_group(spec_dict):
     spec_dict["controllers"] = [{"name": "mpc", "type": "mpc"}]
     rows = [execute_run(r).row for r in spec_from_dict(spec_dict).runs()]
     assert all(r["status"] == "ok" for r in rows)
-    assert [r["tables_built"] for r in rows] == [1.0, 0.0, 0.0]
+    assert [r["tables_loaded"] for r in rows] == [1.0, 0.0, 0.0]

@@ -24,7 +24,8 @@ Engines (:func:`run_study`): ``"serial"`` (this process), ``"local"`` (a
 :class:`concurrent.futures.ProcessPoolExecutor`, the default) and ``"dask"``
 (:mod:`distributed`: a ``LocalCluster`` it starts, or an existing scheduler by address).  The
 runs are grouped by what their solver tables depend on (configuration, controller, reference) and
-sent in small chunks, so a worker builds a group's tables once (the MPC's cut tables cost seconds)
+sent in small chunks, so a worker loads a group's tables once (the MPC's cut tables cost seconds
+to build; they are also cached on disk, see :mod:`dma_opt.control.mpc.cache`)
 and reuses them for the group's other runs.  Results come back to this process, which alone writes
 the store (:mod:`dma_opt.studies.store`), so the workers need no shared file system.
 
@@ -64,7 +65,7 @@ SOLVE_COLUMNS = ("steps", "step_ms_median", "step_ms_p95", "step_ms_max", "solve
                  "solve_ms_p95", "solve_ms_max", "nodes_median", "nodes_max", "gap_max",
                  "optimal_fraction", "fallbacks")
 TIMING_COLUMNS = ("step_ms_median", "step_ms_p95", "step_ms_max", "solve_ms_median",
-                  "solve_ms_p95", "solve_ms_max", "setup_s", "run_s", "worker", "tables_built")
+                  "solve_ms_p95", "solve_ms_max", "setup_s", "run_s", "worker", "tables_loaded")
 
 
 class EngineError(DmaOptError, RuntimeError):
@@ -316,7 +317,7 @@ def execute_run(run: RunSpec, cache: dict | None = None) -> RunResult:
     row.update({k: math.nan for k in SOLVE_COLUMNS})
     row.update(status="error", error="", n_failed=math.nan, failures="[]",
                worker=f"{socket.gethostname()}:{os.getpid()}", setup_s=math.nan,
-               run_s=math.nan, tables_built=math.nan)
+               run_s=math.nan, tables_loaded=math.nan)
     steps_df = None
     t0 = time.perf_counter()
     n_tables = _cut_cache_size() + len(cache)
@@ -361,7 +362,7 @@ def execute_run(run: RunSpec, cache: dict | None = None) -> RunResult:
         where = f" at {Path(tb[-1].filename).name}:{tb[-1].lineno}" if tb else ""
         row["error"] = f"{type(exc).__name__}: {exc}{where}"
         steps_df = None
-    row["tables_built"] = float(_cut_cache_size() + len(cache) - n_tables)
+    row["tables_loaded"] = float(_cut_cache_size() + len(cache) - n_tables)
     return RunResult(run.run_id, row, steps_df)
 
 
