@@ -617,6 +617,16 @@ def pareto_mask(points: np.ndarray) -> np.ndarray:
 
     Row ``i`` is dominated when some row ``j`` is ``<=`` in every column and ``<`` in one.
     Rows with a non-finite value are never optimal.
+
+    Parameters
+    ----------
+    points : array_like, shape (n, d)
+        One row per candidate, one column per objective (all minimised).
+
+    Returns
+    -------
+    ndarray of bool, shape (n,)
+        True where the row is on the front.
     """
     p = np.asarray(points, dtype=float)
     ok = np.all(np.isfinite(p), axis=1)

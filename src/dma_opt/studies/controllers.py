@@ -195,7 +195,24 @@ CONTROLLER_TYPES: dict[str, ControllerType] = {
 
 
 def validate_controller(spec: ControllerSpec, cfg: Config, sc: Scenario, where: str) -> None:
-    """Check a controller spec against a run's configuration and scenario (ConfigError)."""
+    """Check a controller spec against a run's configuration and scenario.
+
+    Parameters
+    ----------
+    spec : ControllerSpec
+        The ``[[controllers]]`` entry.
+    cfg : Config
+        The run's configuration.
+    sc : Scenario
+        The run's scenario.
+    where : str
+        Named in the error (file and controller).
+
+    Raises
+    ------
+    ConfigError
+        Unknown type, setting or option, or a value the type rejects.
+    """
     if spec.type not in CONTROLLER_TYPES:
         raise ConfigError(f"{where}: type = {spec.type!r} is unknown; known types: "
                           + ", ".join(CONTROLLER_TYPES))
@@ -204,5 +221,26 @@ def validate_controller(spec: ControllerSpec, cfg: Config, sc: Scenario, where: 
 
 def build_controller(spec: ControllerSpec, cfg: Config, sc: Scenario, chains, load,
                      cache: dict) -> Any:
-    """Build the controller of a run (``cache`` holds tables shared by a worker's runs)."""
+    """Build the controller of a run.
+
+    Parameters
+    ----------
+    spec : ControllerSpec
+        The ``[[controllers]]`` entry (already validated).
+    cfg : Config
+        The run's configuration (the controller's nominal model).
+    sc : Scenario
+        The run's scenario (reference).
+    chains : tuple of Chain
+        The nominal chains.
+    load : Load
+        The load.
+    cache : dict
+        Tables shared by a worker's runs (kept as long as the worker process).
+
+    Returns
+    -------
+    object
+        A controller with ``reset()`` and ``step(measurement)``.
+    """
     return CONTROLLER_TYPES[spec.type].build(spec, cfg, sc, chains, load, cache)

@@ -367,7 +367,17 @@ def execute_run(run: RunSpec, cache: dict | None = None) -> RunResult:
 
 
 def execute_runs(runs: Sequence[RunSpec]) -> list[RunResult]:
-    """Run a chunk of runs in order in this process (what a worker does with one task)."""
+    """Run a chunk of runs in order in this process (what a worker does with one task).
+
+    Parameters
+    ----------
+    runs : sequence of RunSpec
+        The chunk.
+
+    Returns
+    -------
+    list of RunResult
+    """
     return [execute_run(r) for r in runs]
 
 
@@ -381,6 +391,19 @@ def plan_chunks(runs: Sequence[RunSpec], workers: int, per_worker: int = 4) -> l
 
     Groups keep the order of their first run; a group larger than
     ``ceil(len(runs) / (workers * per_worker))`` is split so that every worker gets work.
+
+    Parameters
+    ----------
+    runs : sequence of RunSpec
+        The runs to do.
+    workers : int
+        Worker processes.
+    per_worker : int
+        Tasks per worker to aim for (smaller tasks balance better, larger ones share tables).
+
+    Returns
+    -------
+    list of list of RunSpec
     """
     if not runs:
         return []
@@ -607,6 +630,16 @@ def run_study(
 
 
 def plain_loop(runs: Iterable[RunSpec]) -> list[RunResult]:
-    """The same runs one after the other in this process, without engine or store (benchmarks)."""
+    """The same runs one after the other in this process, without engine or store (benchmarks).
+
+    Parameters
+    ----------
+    runs : iterable of RunSpec
+        The runs.
+
+    Returns
+    -------
+    list of RunResult
+    """
     return [execute_run(r) for r in runs]
 

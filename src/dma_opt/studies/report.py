@@ -57,7 +57,17 @@ def _unit(metric: str) -> str:
 
 
 def power_law_slope(x: np.ndarray, y: np.ndarray) -> float:
-    """Least-squares slope ``b`` of ``log y = log c + b log x`` (nan with < 2 positive points)."""
+    """Least-squares slope ``b`` of ``log y = log c + b log x`` (nan with < 2 positive points).
+
+    Parameters
+    ----------
+    x, y : array_like
+        The values; pairs with a non-positive or non-finite entry are left out.
+
+    Returns
+    -------
+    float
+    """
     x = np.asarray(x, dtype=float)
     y = np.asarray(y, dtype=float)
     ok = np.isfinite(x) & np.isfinite(y) & (x > 0) & (y > 0)
@@ -68,7 +78,20 @@ def power_law_slope(x: np.ndarray, y: np.ndarray) -> float:
 
 def pareto_table(means: Any, objectives: tuple[str, ...] = ("radius", "toggles_per_second",
                                                             "coil_on_time")) -> Any:
-    """The rows of ``means`` on the Pareto front of ``objectives`` (all minimised), per controller."""
+    """The rows of ``means`` on the Pareto front of ``objectives`` (all minimised), per controller.
+
+    Parameters
+    ----------
+    means : pandas.DataFrame
+        One row per point and controller, with a ``controller`` column and the objectives.
+    objectives : tuple of str
+        The columns to minimise.
+
+    Returns
+    -------
+    pandas.DataFrame
+        The front's rows, per controller, sorted by the first objective.
+    """
     import pandas as pd
 
     from dma_opt.plots import pareto_mask

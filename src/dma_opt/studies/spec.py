@@ -106,7 +106,15 @@ def _canonical(obj: Any) -> str:
 
 
 def stable_hash(obj: Any, n: int = 16) -> str:
-    """The first ``n`` hex digits of the SHA-256 of ``obj``'s canonical JSON."""
+    """The first ``n`` hex digits of the SHA-256 of ``obj``'s canonical JSON.
+
+    Parameters
+    ----------
+    obj : object
+        JSON-serialisable (keys sorted; anything else by ``str``).
+    n : int
+        Hex digits to keep.
+    """
     return hashlib.sha256(_canonical(obj).encode()).hexdigest()[:n]
 
 
@@ -273,7 +281,17 @@ def _check_scenario_values(sc: Scenario, where: str, src: str) -> None:
 
 
 def check_scenario_against(sc: Scenario, cfg: Config, where: str, src: str) -> None:
-    """Raise ConfigError if ``sc`` asks what the actuator of ``cfg`` cannot do."""
+    """Raise ConfigError if ``sc`` asks what the actuator of ``cfg`` cannot do.
+
+    Parameters
+    ----------
+    sc : Scenario
+        The scenario (failures, reference).
+    cfg : Config
+        The run's configuration.
+    where, src : str
+        Named in the error (the scenario and the spec file).
+    """
     chains = cfg.chains()
     for i, f in enumerate(sc.failures):
         w = f"{where}.failures[{i}]"
@@ -356,7 +374,13 @@ class Axis:
         return (self.key, *(k for k, _ in self.linked))
 
     def point(self, i: int) -> dict[str, Any]:
-        """The values the axis sets at its ``i``-th value (its key and the linked keys)."""
+        """The values the axis sets at its ``i``-th value (its key and the linked keys).
+
+        Parameters
+        ----------
+        i : int
+            Index into :attr:`values`.
+        """
         return {self.key: self.values[i], **{k: v[i] for k, v in self.linked}}
 
     @property
@@ -589,7 +613,18 @@ class StudySpec:
         return out
 
     def config_for(self, point: dict[str, Any]) -> Config:
-        """The configuration of a point (base tables with the point's configuration values)."""
+        """The configuration of a point (base tables with the point's configuration values).
+
+        Parameters
+        ----------
+        point : dict
+            Axis key -> value (scenario keys are ignored here).
+
+        Raises
+        ------
+        ConfigError
+            A value the actuator cannot take, naming the key and the point.
+        """
         data = copy.deepcopy(self.base)
         for key, value in point.items():
             if key.startswith("scenario."):
@@ -668,7 +703,13 @@ def _reference_within_bounds(data: dict[str, Any]) -> None:
 
 
 def config_tables(cfg: Config) -> dict[str, Any]:
-    """``cfg.to_dict()`` without unset (None) values: tables ``config_from_dict`` reads back."""
+    """``cfg.to_dict()`` without unset (None) values: tables ``config_from_dict`` reads back.
+
+    Parameters
+    ----------
+    cfg : Config
+        A configuration.
+    """
     def strip(v: Any) -> Any:
         if isinstance(v, dict):
             return {k: strip(x) for k, x in v.items() if x is not None}

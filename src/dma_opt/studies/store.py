@@ -50,7 +50,15 @@ def _pd():
 
 
 class StudyStore:
-    """A study's results folder (see the module docstring); use :meth:`open` as a context."""
+    """A study's results folder (see the module docstring); use :meth:`open` as a context.
+
+    Parameters
+    ----------
+    path : pathlib.Path
+        The folder.
+    run_ids : list of str
+        The current spec's runs, in order (what :meth:`consolidate` writes).
+    """
 
     def __init__(self, path: Path, run_ids: list[str]) -> None:
         self.path = Path(path)
@@ -60,7 +68,22 @@ class StudyStore:
     # --- opening ------------------------------------------------------------------------------
     @classmethod
     def open(cls, path: str | os.PathLike[str], spec, runs) -> StudyStore:
-        """Create or reopen the store for ``spec`` (writing spec, study.json and configurations)."""
+        """Create or reopen the store for ``spec`` (writing spec, study.json and configurations).
+
+        Parameters
+        ----------
+        path : path-like
+            The folder (created).
+        spec : StudySpec
+            The study.
+        runs : list of RunSpec
+            Its runs (``spec.runs()``).
+
+        Raises
+        ------
+        StoreError
+            ``path`` is a file, or another process holds the folder's lock.
+        """
         from dma_opt.config import dumps_toml
 
         _pd()
@@ -139,7 +162,13 @@ class StudyStore:
         return out
 
     def write(self, result) -> None:
-        """Store one run: its step table first, then its row (which marks it finished)."""
+        """Store one run: its step table first, then its row (which marks it finished).
+
+        Parameters
+        ----------
+        result : RunResult
+            What the worker sent back.
+        """
         pd = _pd()
         rid = result.run_id
         if result.steps is not None:
@@ -171,12 +200,24 @@ def _check_store(path: str | os.PathLike[str]) -> Path:
 
 
 def load_study(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """The resolved spec of a store (``study.json``)."""
+    """The resolved spec of a store (``study.json``).
+
+    Parameters
+    ----------
+    path : path-like
+        The study's results folder.
+    """
     return json.loads((_check_store(path) / "study.json").read_text(encoding="utf-8"))
 
 
 def load_runs(path: str | os.PathLike[str]):
-    """The results table of a store (``runs.parquet``), one row per finished run."""
+    """The results table of a store (``runs.parquet``), one row per finished run.
+
+    Parameters
+    ----------
+    path : path-like
+        The study's results folder.
+    """
     pd = _pd()
     p = _check_store(path)
     f = p / "runs.parquet"
@@ -186,7 +227,15 @@ def load_runs(path: str | os.PathLike[str]):
 
 
 def load_steps(path: str | os.PathLike[str], run_id: str | None = None):
-    """The per-step table of one run (or of every run, with a ``run_id`` column)."""
+    """The per-step table of one run (or of every run), with a ``run_id`` column.
+
+    Parameters
+    ----------
+    path : path-like
+        The study's results folder.
+    run_id : str, optional
+        One run (default: every run with a step table).
+    """
     pd = _pd()
     p = _check_store(path) / "steps"
     if run_id is not None:
