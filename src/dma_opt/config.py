@@ -18,11 +18,12 @@ types and impossible values are :class:`~dma_opt.errors.ConfigError` naming the 
     # [[chain.units]]            (one table per unit, in order; keys as in [unit])
 
     [plant]
-    load = "return_spring"       # or "antagonistic"
-    mass = 0.5                   # kg
+    load = "return_spring"       # or "antagonistic" or "hanging"
+    mass = 0.5                   # kg    (default: the load's own, 0.1 for "hanging")
     return_stiffness = 100.0     # N/m   (return_spring)
     return_length = 0.100        # m     (return_spring)
     fixture_distance = 0.190     # m     (antagonistic)
+    gravity = 9.80665            # m/s^2 (hanging)
     damping = 0.0                # N s/m
     disturbance = 0.0            # N, constant
     control_period = 0.01        # s
@@ -48,7 +49,7 @@ from dma_opt.control.mpc.problem import MPCSettings
 from dma_opt.errors import ConfigError, DmaOptError
 from dma_opt.io import write_text_atomic  # noqa: F401 - re-exported, moved to dma_opt.io
 from dma_opt.model.chain import Chain
-from dma_opt.model.loads import AntagonisticLoad, Load, ReturnSpringLoad
+from dma_opt.model.loads import GRAVITY, LOADS, Load, load_from_name, load_parameters
 from dma_opt.model.prediction import PredictionModel
 from dma_opt.model.unit import UnitParams
 
@@ -67,6 +68,7 @@ _PLANT_KEYS: dict[str, tuple[type, ...]] = {
     "return_stiffness": (float, int),
     "return_length": (float, int),
     "fixture_distance": (float, int),
+    "gravity": (float, int),
     "damping": (float, int),
     "disturbance": (float, int),
     "control_period": (float, int),
@@ -81,10 +83,14 @@ class PlantConfig:
 
     Attributes
     ----------
-    load : {"return_spring", "antagonistic"}
-        Which load the actuator drives (paper Figure 7 or Figure 13).
-    mass, return_stiffness, return_length, fixture_distance, damping : float
-        Load parameters (see :mod:`dma_opt.model.loads`).
+    load : {"return_spring", "antagonistic", "hanging"}
+        Which load the actuator drives (paper Figure 7, Figure 13, or a mass hanging under
+        gravity); any name of :data:`dma_opt.model.loads.LOADS`.
+    mass : float or None
+        Load mass in kg; None (the default) takes the load's own default (0.5 kg for the return
+        spring and the antagonistic pair, 0.1 kg for the hanging mass).
+    return_stiffness, return_length, fixture_distance, gravity, damping : float
+        Load parameters (see :mod:`dma_opt.model.loads`); each load reads its own.
     disturbance : float
         Constant disturbance force in N.
     control_period : float
@@ -94,10 +100,11 @@ class PlantConfig:
     """
 
     load: str = "return_spring"
-    mass: float = 0.5
+    mass: float | None = None
     return_stiffness: float = 100.0
     return_length: float = 0.100
     fixture_distance: float = 0.190
+    gravity: float = GRAVITY
     damping: float = 0.0
     disturbance: float = 0.0
     control_period: float = 0.01
@@ -105,10 +112,14 @@ class PlantConfig:
     switch_off_time: float = 0.015
 
     def __post_init__(self) -> None:
-        if self.load not in ("return_spring", "antagonistic"):
+        if self.load not in LOADS:
             raise ConfigError(
-                f"plant.load must be 'return_spring' or 'antagonistic' but is {self.load!r}"
+                f"plant.load must be one of {', '.join(repr(k) for k in LOADS)} but is "
+                f"{self.load!r}"
             )
+        if self.mass is None:
+            default_mass = next(f.default for f in fields(LOADS[self.load]) if f.name == "mass")
+            object.__setattr__(self, "mass", float(default_mass))
         for name in ("control_period",):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -164,16 +175,14 @@ class Config:
         return Chain(self.unit, n_units=self.n_units)
 
     def chains(self) -> tuple[Chain, ...]:
-        """One chain per chain of the load (two identical chains for the antagonistic pair)."""
-        c = self.chain()
-        return (c,) if self.plant.load == "return_spring" else (c, self.chain())
+        """One chain per chain of the load (identical chains for the antagonistic pair)."""
+        return tuple(self.chain() for _ in range(self.load().n_chains))
 
     def load(self) -> Load:
-        """The load object."""
+        """The load object (its class from :data:`~dma_opt.model.loads.LOADS`)."""
         p = self.plant
-        if p.load == "return_spring":
-            return ReturnSpringLoad(p.mass, p.return_stiffness, p.return_length, p.damping)
-        return AntagonisticLoad(p.mass, p.fixture_distance, p.damping)
+        names = load_parameters(LOADS[p.load])
+        return load_from_name(p.load, **{n: getattr(p, n) for n in names})
 
     def prediction_model(self) -> PredictionModel:
         """The canonical prediction model at the control period with the constant disturbance."""

@@ -275,14 +275,16 @@ class HangingLoad(_FormLoad):
     Parameters
     ----------
     mass : float
-        Load mass ``m`` in kg, > 0.
+        Load mass ``m`` in kg, > 0 (0.1 kg by default: the default actuator, holding 0.5 N per
+        lobe, carries ``m g`` = 0.98 N with most of its patterns taut and without pull-out,
+        resting between 82 and 98 mm).
     gravity : float
         Gravitational acceleration ``g`` in m/s^2, >= 0 (standard gravity by default).
     damping : float
         Viscous damping ``c`` in N s/m, >= 0.
     """
 
-    mass: float = 0.2
+    mass: float = 0.1
     gravity: float = GRAVITY
     damping: float = 0.0
     form: LoadForm = field(init=False, repr=False, compare=False)
