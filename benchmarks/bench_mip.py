@@ -27,7 +27,7 @@ import cvxpy  # noqa: F401 - imported up front so the baseline is not charged fo
 import numpy as np
 
 from dma_opt.control.mpc.backends import BACKENDS
-from dma_opt.control.mpc.problem import MPCProblem, MPCSettings, evaluate_plan
+from dma_opt.control.mpc.problem import HELD_LONG, MPCProblem, MPCSettings, evaluate_plan
 from dma_opt.model import default_chain
 from dma_opt.model.loads import ReturnSpringLoad
 from dma_opt.model.pattern_sets import chain_patterns
@@ -91,7 +91,7 @@ def baseline_solve(problem: MPCProblem, time_limit: float) -> tuple[str, float, 
         counts = pats.T @ w
         cons += [cp.sum(Ls[t]) == x[t],
                  v[t + 1] == v[t] + a * (load.return_stiffness * (load.return_length - x[t]) - F
-                                         + m.disturbance),
+                                         + problem.disturbance),
                  x[t + 1] == x[t] + m.dt * v[t + 1],
                  x[t + 1] >= s.x_min, x[t + 1] <= s.x_max,
                  x[t + 1] <= ult @ w,
@@ -118,7 +118,7 @@ def run(name: str, model: PredictionModel, T: int, steps: int, limit: float, cos
     build = time.perf_counter() - t0
     x, v = 0.095, 0.0
     prev = np.zeros(4, dtype=np.int64)
-    held = 10**9
+    held = HELD_LONG
     warm = None
     times, statuses, gaps, first = [], [], [], None
     for k in range(steps):

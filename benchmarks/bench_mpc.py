@@ -141,7 +141,7 @@ def pattern_hull_solve(problem: MPCProblem) -> tuple[float, float]:
         cons += [cp.sum(z) == 1, y >= cp.multiply(segs[:, 1], z), y <= cp.multiply(segs[:, 2], z),
                  cp.sum(y) == x[t]]
         F = segs[:, 3] @ z + cp.multiply(segs[:, 4], y) @ np.ones(S)
-        acc = (load.return_stiffness * (load.return_length - x[t]) - F + model.disturbance
+        acc = (load.return_stiffness * (load.return_length - x[t]) - F + problem.disturbance
                - load.damping * v[t]) / load.mass
         cons += [v[t + 1] == v[t] + model.dt * acc, x[t + 1] == x[t] + model.dt * v[t + 1]]
         cons += [x[t + 1] >= s.x_min, x[t + 1] <= s.x_max]

@@ -185,10 +185,9 @@ class Config:
         return load_from_name(p.load, **{n: getattr(p, n) for n in names})
 
     def prediction_model(self) -> PredictionModel:
-        """The canonical prediction model at the control period with the constant disturbance."""
-        return PredictionModel(
-            self.chains(), self.load(), self.plant.control_period, self.plant.disturbance
-        )
+        """The canonical prediction model at the control period (the disturbance, ``plant.
+        disturbance``, is data of each MPC problem)."""
+        return PredictionModel(self.chains(), self.load(), self.plant.control_period)
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         """The configuration as TOML-ready tables."""

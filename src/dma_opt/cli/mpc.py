@@ -84,13 +84,14 @@ def _cmd_mpc_step(args: argparse.Namespace) -> int:
     x = _length_arg(args.x0, "--x0", cfg)
     v = _float_arg(args.v0, "--v0")
     settings = _mpc_settings(cfg, args)
-    model = PredictionModel(chains, load, cfg.plant.control_period, d)
+    model = PredictionModel(chains, load, cfg.plant.control_period)
     prev = _mpc_previous(args.previous, chains)
     if args.held < 0:
         raise CliError(f"--held must be >= 0 but is {args.held}")
     with stdout_to_stderr():  # solver banners (HiGHS, SCIP) must not mix with the result
         solver = make_solver(args.solver or cfg.mpc_solver, model, settings)
-        res = solver.solve(MPCProblem(model, settings, x, v, prev, held=args.held))
+        res = solver.solve(MPCProblem(model, settings, x, v, prev, held=args.held,
+                                      disturbance=d))
     out = res.to_dict()
     if args.json:
         print_json(out)

@@ -7,6 +7,9 @@ Semi-implicit Euler with the chain force taken at the start of the step:
     v_{t+1} &= v_t + \Delta t\, a_t, \qquad x_{t+1} = x_t + \Delta t\, v_{t+1}
 
 For the return-spring load this is ``v_{t+1} = v_t + dt/m (k_r (x_r - x_t) - F_t + d - c v_t)``.
+The model is the plant's description only (chains, load form, step); the disturbance ``d`` is data
+of each prediction (an argument of :meth:`PredictionModel.step`, a field of an MPC problem), so a
+controller builds its model once.
 """
 
 from __future__ import annotations
@@ -31,8 +34,6 @@ class PredictionModel:
         The load (any of :mod:`dma_opt.model.loads`); the model reads its ``form``.
     dt : float
         Step length in s, > 0.
-    disturbance : float
-        Constant disturbance force ``d`` in N assumed over the horizon.
     """
 
     def __init__(
@@ -40,7 +41,6 @@ class PredictionModel:
         chains: Chain | Sequence[Chain],
         load: Load,
         dt: float,
-        disturbance: float = 0.0,
     ) -> None:
         self.chains: tuple[Chain, ...] = (chains,) if isinstance(chains, Chain) else tuple(chains)
         if len(self.chains) != load.n_chains:
@@ -49,12 +49,18 @@ class PredictionModel:
             )
         if not np.isfinite(dt) or dt <= 0:
             raise ParameterError(f"dt must be > 0 (seconds) but is {dt!r}")
-        if not np.isfinite(disturbance):
-            raise ParameterError(f"disturbance must be finite but is {disturbance!r}")
         self.load = load
         self.form: LoadForm = load.form
         self.dt = float(dt)
-        self.disturbance = float(disturbance)
+
+    def same_as(self, other: PredictionModel) -> bool:
+        """True if ``other`` predicts the same: the same chains, load and step."""
+        return other is self or (
+            len(other.chains) == len(self.chains)
+            and all(a is b or a == b or repr(a) == repr(b)
+                    for a, b in zip(other.chains, self.chains, strict=True))
+            and other.load == self.load and other.dt == self.dt
+        )
 
     def _patterns(self, patterns: ArrayLike | Sequence[ArrayLike]) -> list[ArrayLike]:
         if len(self.chains) == 1:
@@ -69,12 +75,13 @@ class PredictionModel:
         return list(patterns)  # type: ignore[arg-type]
 
     def net_force(
-        self, x: ArrayLike, v: ArrayLike, patterns: ArrayLike | Sequence[ArrayLike]
+        self, x: ArrayLike, v: ArrayLike, patterns: ArrayLike | Sequence[ArrayLike],
+        disturbance: float = 0.0,
     ) -> np.ndarray | float:
-        """Total force on the mass at ``(x, v)`` with the given pattern(s)."""
+        """Total force on the mass at ``(x, v)`` with the given pattern(s) and disturbance (N)."""
         x = np.asarray(x, dtype=float)
         form = self.form
-        total = form.spring_force(x) + self.disturbance - form.damping * np.asarray(v)
+        total = form.spring_force(x) + disturbance - form.damping * np.asarray(v)
         for chain, sign, length, p in zip(
             self.chains, form.sigma, form.chain_lengths(x), self._patterns(patterns),
             strict=True,
@@ -83,10 +90,11 @@ class PredictionModel:
         return total
 
     def step(
-        self, x: ArrayLike, v: ArrayLike, patterns: ArrayLike | Sequence[ArrayLike]
+        self, x: ArrayLike, v: ArrayLike, patterns: ArrayLike | Sequence[ArrayLike],
+        disturbance: float = 0.0,
     ) -> tuple[np.ndarray | float, np.ndarray | float]:
-        """One step of the canonical model; returns ``(x_next, v_next)``."""
-        a = self.net_force(x, v, patterns) / self.form.mass
+        """One step of the canonical model under disturbance ``d`` (N); ``(x_next, v_next)``."""
+        a = self.net_force(x, v, patterns, disturbance) / self.form.mass
         v1 = np.asarray(v, dtype=float) + self.dt * a
         x1 = np.asarray(x, dtype=float) + self.dt * v1
         if np.ndim(x1) == 0:
@@ -94,13 +102,15 @@ class PredictionModel:
         return x1, v1
 
     def rollout(
-        self, x0: float, v0: float, plan: Sequence[ArrayLike] | Sequence[Sequence[ArrayLike]]
+        self, x0: float, v0: float, plan: Sequence[ArrayLike] | Sequence[Sequence[ArrayLike]],
+        disturbance: float = 0.0,
     ) -> np.ndarray:
-        """States ``(x_t, v_t)`` for t = 0..T under a plan of T patterns (per chain); (T+1, 2)."""
+        """States ``(x_t, v_t)`` for t = 0..T under a plan of T patterns (per chain) and a
+        constant disturbance (N); shape (T+1, 2)."""
         out = np.empty((len(plan) + 1, 2))
         out[0] = (x0, v0)
         x, v = float(x0), float(v0)
         for t, p in enumerate(plan):
-            x, v = self.step(x, v, p)  # type: ignore[assignment]
+            x, v = self.step(x, v, p, disturbance)  # type: ignore[assignment]
             out[t + 1] = (x, v)
         return out

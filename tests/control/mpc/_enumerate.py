@@ -67,7 +67,7 @@ def enumerate_optimum(problem: MPCProblem, max_sequences: int = 3_000_000):
         if n * J > max_sequences:
             raise RuntimeError(f"enumeration too large: {n} x {J} sequences at step {t}")
         lens = load.chain_lengths(x)
-        net = load.spring_force(x) + m.disturbance - load.damping * v  # (n,)
+        net = load.spring_force(x) + problem.disturbance - load.damping * v  # (n,)
         net = np.broadcast_to(net, (J, n)).copy()
         for c in range(len(chains)):
             Fc = tabs[c].force(np.maximum(np.asarray(lens[c], dtype=float), 0.0))  # (B_c, n)

@@ -14,8 +14,8 @@ from dma_opt.model.prediction import PredictionModel
 SMALL = {"reference": 0.045, "x_min": 0.038, "x_max": 0.052, "mip_gap": 1e-7}
 
 
-def small_model(disturbance: float = 0.0) -> PredictionModel:
-    return PredictionModel(default_chain(2), ReturnSpringLoad(return_length=0.060), 0.01, disturbance)
+def small_model() -> PredictionModel:
+    return PredictionModel(default_chain(2), ReturnSpringLoad(return_length=0.060), 0.01)
 
 
 def hetero_model() -> PredictionModel:

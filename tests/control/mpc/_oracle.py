@@ -76,7 +76,7 @@ def enumerate_problem(problem: MPCProblem, max_sequences: int = 2_000_000):
         OK = np.repeat(ok, J)
         H = np.repeat(hist, J, axis=0)
         jj = np.tile(np.arange(J), n)
-        total = np.asarray(load.spring_force(X), dtype=float) + model.disturbance - load.damping * V
+        total = np.asarray(load.spring_force(X), dtype=float) + problem.disturbance - load.damping * V
         lens = load.chain_lengths(X)
         for c, (ch, p) in enumerate(zip(chains, pats, strict=True)):
             L = np.maximum(np.asarray(lens[c], dtype=float), 0.0)

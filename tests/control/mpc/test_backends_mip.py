@@ -121,8 +121,8 @@ def test_disturbance_and_reference_are_data() -> None:
     st = settings(horizon=3)
     solver = BACKENDS["highs-bigm"](small_model(), st)
     for d, ref in ((0.4, [0.044, 0.045, 0.047]), (-0.3, [0.046, 0.046, 0.043])):
-        problem = MPCProblem(small_model(d), st, 0.0445, 0.0, (np.array([2, 2]),),
-                             reference=np.array(ref))
+        problem = MPCProblem(small_model(), st, 0.0445, 0.0, (np.array([2, 2]),),
+                             reference=np.array(ref), disturbance=d)
         agree(solver.solve(problem), problem)
 
 

@@ -24,10 +24,9 @@ from dma_opt.model.prediction import PredictionModel
 GRID = (5, 7, 3)  # a small cut grid keeps the tests fast (any grid gives valid bounds)
 
 
-def two_units(disturbance: float = 0.0) -> PredictionModel:
+def two_units() -> PredictionModel:
     """Two units of six (28 patterns); return spring unloaded at 0.060 m."""
-    return PredictionModel(default_chain(2), ReturnSpringLoad(return_length=0.060), 0.01,
-                           disturbance)
+    return PredictionModel(default_chain(2), ReturnSpringLoad(return_length=0.060), 0.01)
 
 
 def failed_units() -> PredictionModel:
@@ -49,11 +48,12 @@ def small_settings(**kw) -> MPCSettings:
     return MPCSettings(**base)
 
 
-def random_problem(model, st, rng, x_range=(0.041, 0.049), v_range=(-0.05, 0.05)):
+def random_problem(model, st, rng, x_range=(0.041, 0.049), v_range=(-0.05, 0.05),
+                   disturbance=0.0):
     prev = tuple(np.array([rng.integers(0, u.n_healthy + 1) for u in c.units])
                  for c in model.chains)
     return MPCProblem(model, st, float(rng.uniform(*x_range)), float(rng.uniform(*v_range)), prev,
-                      held=int(rng.integers(0, 4)))
+                      held=int(rng.integers(0, 4)), disturbance=disturbance)
 
 
 def check_against_oracle(solver, problem) -> None:
@@ -153,12 +153,12 @@ def test_no_dwell_constraint_even_when_the_previous_pattern_was_just_applied() -
 
 def test_two_units_horizon4_and_variants() -> None:
     rng = np.random.default_rng(11)
-    model = two_units(disturbance=0.3)
+    model = two_units()
     st = small_settings(horizon=4, max_level=9)
     solver = SearchSolver(model, st, grid=GRID)
     plain = SearchSolver(model, st, cuts=False, dominance=False)
     for _ in range(2):
-        pr = random_problem(model, st, rng)
+        pr = random_problem(model, st, rng, disturbance=0.3)
         check_against_oracle(solver, pr)
         check_against_oracle(plain, pr)
 

@@ -236,7 +236,7 @@ class TailRelaxation:
     Parameters
     ----------
     model : PredictionModel
-        Prediction model (chains, load, dt); its ``disturbance`` is only the default ``d``.
+        Prediction model (chains, load, dt); the disturbance ``d`` is a parameter of ``theta``.
     settings : MPCSettings
         Weights, bounds, cost form.
     hulls : sequence of ChainHull
@@ -570,7 +570,7 @@ def velocity_span(model: PredictionModel, settings: MPCSettings) -> float:
     for c, chain in enumerate(model.chains):
         lengths = np.maximum(_chain_length_of_x(form, c, xs), 0.0)
         fmax += float(np.max(chain.table(np.array([chain.n_healthy])).force(lengths)))
-    fmax += float(np.max(np.abs(form.spring_force(xs)))) + abs(model.disturbance)
+    fmax += float(np.max(np.abs(form.spring_force(xs))))
     return float(np.sqrt(2.0 * fmax / form.mass * span)) + 1e-3
 
 
@@ -599,7 +599,7 @@ def build_cut_table(
 
     The grid is uniform in position, denser near zero velocity (``v = v_max u |u|`` for uniform
     ``u`` in [-1, 1]) and uniform in the previous level of each chain, at ``r_lo = r_hi =
-    settings.reference`` and ``d = model.disturbance``.  Cuts stay valid at every other parameter.
+    settings.reference`` and ``d = 0``.  Cuts stay valid at every other parameter.
 
     With ``interval = (lo, hi)`` every step after the first also uses the hull with the position
     error to ``[lo, hi]`` (:func:`chain_hull` with ``error``), which is much tighter near the
@@ -639,7 +639,7 @@ def build_cut_table(
     n_lp = 0
     ref_lo = settings.reference if interval is None else float(interval[0])
     ref_hi = settings.reference if interval is None else float(interval[1])
-    d = model.disturbance
+    d = 0.0  # the cuts are affine in d: valid for every disturbance
     from dma_opt.progress import progress
 
     with progress(K * n_s, "MPC cut tables (built once, then cached)", unit="LP") as bar:

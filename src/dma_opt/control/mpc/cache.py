@@ -1,14 +1,15 @@
 r"""On-disk cache of the search's offline cut tables (:class:`~dma_opt.control.mpc.bounds.CutTable`).
 
 Building the cuts of the default actuator at horizon 10 solves 12,285 small LPs (about 6 s); the
-tables depend only on the actuator, the load, the prediction step, the assumed disturbance, the
+tables depend only on the actuator, the load, the prediction step, the
 MPC settings that enter the relaxation, the sample grid and the reference interval, so they are
 computed once per machine and reused by every later process.
 
 Key
     The SHA-256 of a canonical text of everything the tables depend on: the ``repr`` of the
-    chains and the load (dataclass reprs print every float exactly), the step ``dt`` and the
-    disturbance, the settings except the solver stopping criteria (``time_limit``, ``mip_gap``,
+    chains and the load (dataclass reprs print every float exactly), the step ``dt`` (the tables
+    are built at ``d = 0`` and are affine in the disturbance, which is data of each problem), the
+    settings except the solver stopping criteria (``time_limit``, ``mip_gap``,
     which do not enter the tables), the candidate patterns of each chain, the grid, the
     interval, the cache format version :data:`CACHE_VERSION`, the dma_opt version, the HiGHS
     version and a hash of the source of :mod:`dma_opt.control.mpc.bounds` (the code that
@@ -103,7 +104,7 @@ def cut_table_key(model: Any, settings: Any, patterns: Sequence[np.ndarray],
     Parameters
     ----------
     model : PredictionModel
-        Prediction model (chains, load, ``dt``, disturbance).
+        Prediction model (chains, load, ``dt``).
     settings : MPCSettings
         MPC settings; every field but ``time_limit`` and ``mip_gap`` enters the key.
     patterns : sequence of ndarray
@@ -139,7 +140,6 @@ def cut_table_key(model: Any, settings: Any, patterns: Sequence[np.ndarray],
         f"chains={model.chains!r}",
         f"load={model.load!r}",
         f"dt={float(model.dt)!r}",
-        f"disturbance={float(model.disturbance)!r}",
         f"settings={kept!r}",
         f"patterns={pats}",
         f"grid={tuple(int(g) for g in grid)!r}",

@@ -156,8 +156,7 @@ class DisturbanceObserver:
             return self.z.copy()
         x, v, d = self.z
         if acting is not None:
-            pm = PredictionModel(self.model.chains, self.model.load, self.model.dt, d)
-            x, v = pm.step(x, v, acting if len(acting) > 1 else acting[0])
+            x, v = self.model.step(x, v, acting if len(acting) > 1 else acting[0], d)
         pred = np.array([x, v, d])[: self.n]
         meas = np.array([position] + ([velocity] if self.measure_velocity else []), dtype=float)
         innov = meas - self.C @ pred
@@ -303,7 +302,7 @@ class HybridMPC:
         chs = (chains,) if isinstance(chains, Chain) else tuple(chains)
         self.chains = chs
         self.model_chains = tuple(_derated(ch, self.pullout_margin) for ch in chs)
-        self.model = PredictionModel(self.model_chains, self.load, self.control_period, 0.0)
+        self.model = PredictionModel(self.model_chains, self.load, self.control_period)
         self.solver = make_solver(self.solver_name, self.model, self.settings,
                                   **self.solver_options)
         if hasattr(self.solver, "prepare"):
@@ -410,19 +409,19 @@ class HybridMPC:
         t = float(measurement.t)
         dt = self.control_period
         # delay compensation: predict with the commands already in flight
-        pm = PredictionModel(self.model_chains, self.load, dt, dh)
+        pm = self.model
         xp, vp = xh, vh
         if self.delay_steps > 0:
             inflight = list(self._queue)
             while len(inflight) < self.delay_steps:
                 inflight.insert(0, acting if acting is not None else self._previous)
             for pats in inflight[-self.delay_steps:]:
-                xp, vp = pm.step(xp, vp, pats if len(pats) > 1 else pats[0])
+                xp, vp = pm.step(xp, vp, pats if len(pats) > 1 else pats[0], dh)
         t_eff = t + self.delay_steps * dt
         T = s.horizon
         ref = np.array([self.reference_at(t_eff + (i + 1) * dt) for i in range(T)])
         problem = MPCProblem(pm, s, float(xp), float(vp), self._previous,
-                             held=int(min(self._held, HELD_LONG)), reference=ref)
+                             held=int(min(self._held, HELD_LONG)), reference=ref, disturbance=dh)
         warm = None
         if self._plan is not None and len(self._plan) == T:
             warm = np.concatenate([self._plan[1:], self._plan[-1:]], axis=0)

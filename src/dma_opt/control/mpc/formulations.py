@@ -310,7 +310,7 @@ class MIPFormulation:
     Parameters
     ----------
     model : PredictionModel
-        Chains, load and step (its disturbance is data: :meth:`theta` reads the problem's model).
+        Chains, load and step (the disturbance is data: :meth:`theta` reads the problem's).
     settings : MPCSettings
         Horizon, weights, bounds and constraints (``time_limit`` and ``mip_gap`` are the solver's).
     formulation : {"hull", "bigm", "log"}
@@ -702,17 +702,9 @@ class MIPFormulation:
                 f"problem.settings differ from the settings the MIP was built for "
                 f"(only time_limit and mip_gap may change): built {mine}, given {theirs}"
             )
-        pm = problem.model
-        same = pm is self.model or (
-            len(pm.chains) == len(self.model.chains)
-            and all(a is b or repr(a) == repr(b) for a, b in zip(pm.chains, self.model.chains, strict=True))
-            and pm.load == self.model.load
-            and pm.dt == self.model.dt
-        )
-        if not same:
+        if not self.model.same_as(problem.model):
             raise ParameterError(
-                "problem.model must have the chains, load and dt the MIP was built for "
-                "(only the disturbance may change between solves)"
+                "problem.model must have the chains, load and dt the MIP was built for"
             )
 
     def previous_counts(self, problem: MPCProblem) -> np.ndarray:
@@ -728,7 +720,7 @@ class MIPFormulation:
         th = np.zeros(self.n_theta)
         th[self.TH_X0] = problem.x0
         th[self.TH_V0] = problem.v0
-        th[self.TH_D] = problem.model.disturbance
+        th[self.TH_D] = problem.disturbance
         th[self.TH_REF:self.TH_REF + self.T] = problem.reference
         th[self.TH_PREV:self.TH_PREV + self.nc * self.P] = self.previous_counts(problem).ravel()
         D = self.settings.min_dwell

@@ -125,7 +125,7 @@ class MPCProblem:
     Attributes
     ----------
     model : PredictionModel
-        Chains, load, step and assumed disturbance.
+        Chains, load and step.
     settings : MPCSettings
         Weights, bounds and constraints.
     x0, v0 : float
@@ -136,6 +136,9 @@ class MPCProblem:
         Steps for which ``previous`` has already been applied (for the dwell constraint).
     reference : ndarray, shape (T,)
         Position reference for t = 1..T (defaults to ``settings.reference``).
+    disturbance : float
+        Constant disturbance force ``d`` in N assumed over the horizon (data of this instance:
+        one solver serves every disturbance).
     """
 
     model: PredictionModel
@@ -145,10 +148,14 @@ class MPCProblem:
     previous: tuple[np.ndarray, ...]
     held: int = HELD_LONG
     reference: np.ndarray = field(default=None)  # type: ignore[assignment]
+    disturbance: float = 0.0
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.x0) and np.isfinite(self.v0)):
             raise ParameterError(f"state (x0, v0) must be finite but is ({self.x0}, {self.v0})")
+        if not np.isfinite(self.disturbance):
+            raise ParameterError(f"disturbance must be finite but is {self.disturbance!r}")
+        object.__setattr__(self, "disturbance", float(self.disturbance))
         chains = self.model.chains
         prev = self.previous
         if len(chains) == 1 and not isinstance(prev, tuple):
@@ -215,7 +222,7 @@ def evaluate_plan(problem: MPCProblem, plan: Sequence[np.ndarray | Sequence[np.n
         if len(pt) != nc:
             raise PatternError(f"plan[{t}] must give {nc} pattern(s) but gives {len(pt)}")
         steps.append(tuple(np.asarray(c.counts(q), dtype=np.int64) for c, q in zip(chains, pt, strict=True)))
-    states = problem.model.rollout(problem.x0, problem.v0, steps)
+    states = problem.model.rollout(problem.x0, problem.v0, steps, problem.disturbance)
     J = 0.0
     for t in range(1, T + 1):
         ex = states[t, 0] - problem.reference[t - 1]

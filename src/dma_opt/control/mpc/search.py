@@ -250,7 +250,7 @@ class SearchSolver:
         # the cuts do not depend on the time limit or the gap: solvers that differ only in
         # those share their tables
         s_key = dataclasses.replace(s, time_limit=None, mip_gap=0.0)
-        key = (repr(m.chains), repr(m.load), m.dt, m.disturbance, s_key, self._grid, interval)
+        key = (repr(m.chains), repr(m.load), m.dt, s_key, self._grid, interval)
         tab = _CUT_CACHE.get(key)
         self.cut_origin = "memory"
         if tab is None:  # not in this process: the disk cache (cache.py), else build and store
@@ -302,7 +302,7 @@ class SearchSolver:
         if not self._cuts_on:
             return GR, CE
         ref = problem.reference
-        d = problem.model.disturbance
+        d = problem.disturbance
         for t in range(T - 1):
             k = T - t - 1
             tail = ref[t + 1:]
@@ -362,7 +362,7 @@ class SearchSolver:
         return K.KState(
             float(problem.x0), float(problem.v0), self._prev_toggles(problem.previous),
             self._joint_index(problem.previous),
-            int(min(problem.held, HELD_LONG)), float(problem.model.disturbance),
+            int(min(problem.held, HELD_LONG)), float(problem.disturbance),
             np.asarray(problem.reference, dtype=float),
         )
 
@@ -436,14 +436,10 @@ class SearchSolver:
                 "problem.settings differ from the settings this SearchSolver was built for; "
                 "build a solver per settings"
             )
-        pm, sm = problem.model, self.model
-        if pm is not sm and (
-            pm.chains != sm.chains and repr(pm.chains) != repr(sm.chains)
-            or pm.load != sm.load or pm.dt != sm.dt
-        ):
+        if not self.model.same_as(problem.model):
             raise ParameterError(
                 "problem.model differs from the model this SearchSolver was built for "
-                "(only the disturbance may change)"
+                "(chains, load and dt must be the same)"
             )
 
     def warmup(self) -> None:
@@ -520,7 +516,8 @@ class SearchSolver:
         Parameters
         ----------
         problem : MPCProblem
-            Built with the same settings and model (the disturbance may differ).
+            Built with the same settings and model; state, disturbance, previous pattern, dwell
+            and reference are its data.
         warm_start : ndarray, shape (T, n_chains, P), optional
             A complete plan; if feasible it is the first incumbent.
 

@@ -85,8 +85,8 @@ class MIPSolverBase:
         Parameters
         ----------
         problem : MPCProblem
-            Same model (up to the disturbance) and settings (up to ``time_limit``/``mip_gap``)
-            as at construction.
+            Same model and settings (up to ``time_limit``/``mip_gap``) as at construction; the
+            disturbance, state, previous pattern, dwell and reference are the problem's data.
         warm_start : ndarray, shape (T, n_chains, P), optional
             A complete feasible plan, passed to the solver as a start solution (ignored, with a
             remark in the message, if it is infeasible for this problem).
@@ -202,5 +202,5 @@ class MIPSolverBase:
         for c0 in (0, -1):
             for c1 in (0, -1):
                 ps = tuple(pats[c][c0 if c == 0 else c1] for c in range(len(pats)))
-                xs.append(m.step(problem.x0, problem.v0, ps)[0])
+                xs.append(m.step(problem.x0, problem.v0, ps, problem.disturbance)[0])
         return float(min(xs)), float(max(xs))
