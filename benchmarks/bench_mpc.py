@@ -52,7 +52,7 @@ def peak_rss_mib() -> float:
 
 def closed_loop_row(n_units: int, horizon: int, steps: int) -> dict:
     """One closed-loop run of HybridMPC with the search; solve-time statistics."""
-    from dma_opt.control.mpc.controller import HybridMPC
+    from dma_opt.control.mpc.controller import HybridMPC, HybridMPCOptions
     from dma_opt.sim.closed_loop import run_closed_loop
 
     chain = default_chain(n_units)
@@ -66,16 +66,16 @@ def closed_loop_row(n_units: int, horizon: int, steps: int) -> dict:
                          x_min=0.038, x_max=0.054)
         x0 = 0.049
     t0 = time.perf_counter()
-    ctl = HybridMPC(chain, load, st, delay_steps=2)
+    ctl = HybridMPC(chain, load, st, HybridMPCOptions(delay_steps=2))
     ctl.solver._warmup()  # JIT (cached on disk after the first run) outside the loop
     build = time.perf_counter() - t0
     run_closed_loop(chain, load, ctl, x0, 0.0, steps * 0.01 - 0.005)
-    t = np.array([r["solve_time_s"] for r in ctl.records]) * 1e3
-    nodes = np.array([r["nodes"] for r in ctl.records])
-    gaps = np.array([r["gap"] for r in ctl.records if np.isfinite(r["gap"])])
+    t = np.array([r.solve_time_s for r in ctl.records]) * 1e3
+    nodes = np.array([r.nodes for r in ctl.records])
+    gaps = np.array([r.gap for r in ctl.records if np.isfinite(r.gap)])
     stat: dict[str, int] = {}
     for r in ctl.records:
-        stat[r["status"]] = stat.get(r["status"], 0) + 1
+        stat[r.status] = stat.get(r.status, 0) + 1
     return {"units": n_units, "T": horizon, "steps": len(t), "median": np.median(t),
             "p95": np.percentile(t, 95), "max": t.max(), "nodes_med": np.median(nodes),
             "nodes_max": nodes.max(), "gap_max": gaps.max() if gaps.size else np.nan,

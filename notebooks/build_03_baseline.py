@@ -61,7 +61,8 @@ cells = [
         "ax[0].set_xlabel('x (mm)'); ax[0].set_ylabel('v (mm/s)'); ax[0].legend()\n"
         "ax[1].step(h['t'], h['command'], where='post', label='force asked')\n"
         "ax[1].step(h['t'], h['force'], where='post', label='force of the chosen pattern')\n"
-        "ax[1].set_xlabel('t (s)'); ax[1].set_ylabel('chain force (N)'); ax[1].legend()\n"
+        "ax[1].set_xlabel('t (s)'); ax[1].set_ylabel('net actuator force on the mass (N)')\n"
+        "ax[1].legend()\n"
         "fig.tight_layout()"
     ),
     nbf.v4.new_markdown_cell(

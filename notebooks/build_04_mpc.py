@@ -101,7 +101,8 @@ cells = [
     ),
     nbf.v4.new_code_cell(
         "from dma_opt.control.metrics import trajectory_metrics\n"
-        "from dma_opt.studies.mpc_study import SCENARIOS, run_scenario, solve_stats\n"
+        "from dma_opt.control.records import solve_stats\n"
+        "from dma_opt.studies.mpc_study import SCENARIOS, run_scenario\n"
         "from dma_opt.studies.paper_baseline import SCENARIOS as BASE, run_scenario as run_base\n"
         "sc = next(s for s in SCENARIOS if s.name == 'return_dist+0.5')\n"
         "traj, ctl = run_scenario(sc, t_final=1.5)\n"
@@ -109,7 +110,7 @@ cells = [
         "m = trajectory_metrics(traj, sc.reference, window=0.5)\n"
         "mb = trajectory_metrics(btraj, sc.reference, window=0.5)\n"
         "print(f'MPC      offset {m.offset*1e3:+.3f} mm, radius {m.position_radius*1e3:.3f} mm, '\n"
-        "      f'pull-outs {m.pullouts}, estimate d = {ctl.records[-1][\"d_hat\"]:+.3f} N')\n"
+        "      f'pull-outs {m.pullouts}, estimate d = {ctl.records[-1].d_hat:+.3f} N')\n"
         "print(f'baseline offset {mb.offset*1e3:+.3f} mm, radius {mb.position_radius*1e3:.3f} mm')\n"
         "print(solve_stats(ctl.records))"
     ),
@@ -119,8 +120,8 @@ cells = [
         "axs[0].plot(traj.x*1e3, traj.v*1e3, lw=0.9, label='hybrid MPC')\n"
         "axs[0].plot([sc.reference*1e3], [0], 'r+', ms=12, mew=2)\n"
         "axs[0].set_xlabel('x (mm)'); axs[0].set_ylabel('v (mm/s)'); axs[0].legend()\n"
-        "t = np.array([r['t'] for r in ctl.records])\n"
-        "axs[1].semilogy(t, [r['solve_time_s']*1e3 for r in ctl.records], '.', ms=3)\n"
+        "t = ctl.records.column('t')\n"
+        "axs[1].semilogy(t, ctl.records.column('solve_time_s') * 1e3, '.', ms=3)\n"
         "axs[1].set_xlabel('time (s)'); axs[1].set_ylabel('solve time per step (ms)')\n"
         "fig.tight_layout()"
     ),

@@ -48,7 +48,7 @@ def test_follows_the_protocol(chain, table):
     assert isinstance(ctl, Controller)
     p = ctl.step(Measurement(t=0.0, position=0.095, velocity=None,
                              commanded=(np.zeros(4, int),), effective=(np.zeros(4, int),)))
-    assert p.shape == (4,) and ctl.last_info["pattern"] == [p.tolist()]
+    assert p.shape == (4,) and ctl.last_info.pattern == (tuple(p.tolist()),)
     ctl.reset()
     assert ctl.records == []
 
@@ -63,7 +63,7 @@ def test_return_spring_converges_to_a_neighbourhood(chain, table, method):
     assert m.position_radius < 2e-3  # quantized: a neighbourhood, not the point
     # the observer, fed the position only, tracks the true velocity at the end
     last = tr.steps[-1]
-    assert abs(ctl.last_info["v_hat"] - last.v) < 5e-3
+    assert abs(ctl.last_info.v_hat - last.v) < 5e-3
     # every chosen pattern held at the length it was chosen for
     for s in tr.steps:
         assert chain.ultimate_length(s.commanded[0]) >= s.x - 1e-12
@@ -79,7 +79,8 @@ def test_disturbance_pushing_into_class_zero_gives_an_oscillation(chain, table):
     assert m.offset + 0.090 <= 0.085 + 5e-4
     assert m.limit_cycle_amplitude > 1e-3
     assert m.saturated_fraction > 0.5
-    assert {r["saturated"] for r in ctl.records} >= {"low"}
+    # net force on the mass: the push asked for is above every force a tension-only chain gives
+    assert {r.saturated for r in ctl.records} >= {"high"}
 
 
 def test_antagonistic_pair_converges(chain, table):
@@ -89,7 +90,7 @@ def test_antagonistic_pair_converges(chain, table):
     tr = run_closed_loop((chain, chain), load, ctl, 0.090, 0.0, 2.0, sample_dt=2e-3)
     m = trajectory_metrics(tr, 0.095, window=0.5)
     assert m.position_radius < 1e-3
-    assert isinstance(ctl.last_info["pattern"], list) and len(ctl.last_info["pattern"]) == 2
+    assert isinstance(ctl.last_info.pattern, tuple) and len(ctl.last_info.pattern) == 2
 
 
 @pytest.mark.parametrize(

@@ -108,15 +108,17 @@ def _cmd_mpc_step(args: argparse.Namespace) -> int:
 
 
 def _last_solve(ctl) -> str:
-    return f"solve {ctl.records[-1]['solve_time_s'] * 1e3:.1f} ms" if ctl.records else ""
+    return f"solve {ctl.records[-1].solve_time_s * 1e3:.1f} ms" if ctl.records else ""
 
 
 def _cmd_mpc_run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from dma_opt.control.mpc import HybridMPCOptions, make_mpc
+    from dma_opt.control.records import solve_stats
     from dma_opt.progress import ProgressController, progress
     from dma_opt.sim.closed_loop import run_closed_loop
-    from dma_opt.studies.mpc_study import make_mpc, solve_stats, write_run
+    from dma_opt.studies.mpc_study import write_run
 
     cfg = _load_config(args)
     chains = cfg.chains()
@@ -132,14 +134,14 @@ def _cmd_mpc_run(args: argparse.Namespace) -> int:
     d = pl.disturbance if args.disturbance is None else _float_arg(args.disturbance,
                                                                    "--disturbance")
     with stdout_to_stderr():
-        ctl = make_mpc(chains, load, s, control_period=pl.control_period,
-                       switch_on_time=pl.switch_on_time, switch_off_time=pl.switch_off_time,
-                       solver=args.solver or cfg.mpc_solver)
+        opts = HybridMPCOptions(solver=args.solver or cfg.mpc_solver,
+                                control_period=pl.control_period)
+        ctl = make_mpc(chains, load, s, opts, switch_on_time=pl.switch_on_time,
+                       switch_off_time=pl.switch_off_time)
         n_steps = int(np.ceil(tf / pl.control_period - 1e-9))
         with progress(n_steps, "mpc run", unit="step") as bar:
             traj = run_closed_loop(
-                chains if len(chains) > 1 else chains[0], load,
-                ProgressController(ctl, bar, _last_solve),
+                chains, load, ProgressController(ctl, bar, _last_solve),
                 x0, v0, tf, control_period=pl.control_period, disturbance=d,
                 switch_on_time=pl.switch_on_time, switch_off_time=pl.switch_off_time,
                 sample_dt=1e-3)

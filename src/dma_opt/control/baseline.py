@@ -21,8 +21,9 @@ Gains: ``"place"`` puts the closed-loop poles of ``A - B K_fb`` and the observer
 LQR gain and, with ``kalman``, the steady Kalman gain.  The chosen gains are in
 :attr:`BaselineController.design`.
 
-Each step leaves ``last_info`` (a dict, recorded by the closed-loop harness) with the estimate, the
-command, the produced force and whether the command saturated.
+Each step leaves ``last_info`` (a :class:`~dma_opt.control.records.BaselineStepRecord`, kept by
+the closed-loop harness) with the estimate, the command, the produced force and whether the
+command saturated.
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ from dma_opt.control.feedback import (
 )
 from dma_opt.control.observer import LuenbergerObserver
 from dma_opt.control.quantize import LookupTable, Quantizer, align_pattern, make_quantizer
+from dma_opt.control.records import BaselineStepRecord, StepRecords, pattern_tuple
 from dma_opt.control.sea import DiscreteSEA, SEAModel
 from dma_opt.errors import ParameterError
 from dma_opt.model.chain import Chain
@@ -237,10 +239,10 @@ class BaselineController:
     ----------
     design : BaselineDesign
         Gains and poles.
-    last_info : dict
+    last_info : BaselineStepRecord or None
         The record of the latest step.
-    records : list of dict
-        Every step's record since the last reset.
+    records : StepRecords
+        Every step's :class:`~dma_opt.control.records.BaselineStepRecord` since the last reset.
     """
 
     def __init__(
@@ -274,8 +276,8 @@ class BaselineController:
         """Forget the estimate and the history (the next measurement initialises the observer)."""
         self._started = False
         self._previous: tuple[np.ndarray, ...] | None = None
-        self.records: list[dict] = []
-        self.last_info: dict = {}
+        self.records: StepRecords = StepRecords()
+        self.last_info: BaselineStepRecord | None = None
 
     # ----------------------------------------------------------------------------------------
     def _net_force(self, x: float, patterns: Sequence[np.ndarray]) -> float:
@@ -324,28 +326,19 @@ class BaselineController:
         G_real = self._net_force(x, acting)
         self.observer.predict(sea.motor_position(x, G_real))
         self._previous = pats
-        info = {
-            "t": float(measurement.t),
-            "x_hat": xh,
-            "v_hat": vh,
-            "d_hat": dh,
-            "motor_position": y,
-            "command": float(command),
-            "force": float(produced),
-            "error": float(produced - command),
-            "saturated": q.saturated,
-            "n_allowed": int(q.n_allowed),
-            "pattern": [p.tolist() for p in pats],
-        }
+        info = BaselineStepRecord(
+            t=float(measurement.t), x_hat=xh, v_hat=vh, d_hat=dh, motor_position=float(y),
+            command=float(command), force=float(produced), error=float(produced - command),
+            saturated=q.saturated, n_allowed=int(q.n_allowed), pattern=pattern_tuple(pats),
+        )
         self.last_info = info
         self.records.append(info)
         return pats if len(pats) > 1 else pats[0]
 
     def history(self) -> dict[str, np.ndarray]:
-        """The step records as arrays (one entry per step)."""
+        """The step records as arrays, one per field (``pattern``: (n, n_chains, P))."""
         if not self.records:
             return {}
-        keys = [k for k in self.records[0] if k != "pattern"]
-        out = {k: np.array([r[k] for r in self.records]) for k in keys}
-        out["pattern"] = np.array([r["pattern"] for r in self.records])
-        return out
+        from dataclasses import fields
+
+        return {f.name: self.records.column(f.name) for f in fields(BaselineStepRecord)}

@@ -136,7 +136,9 @@ def trajectory_metrics(
         toggles += int(sum(np.count_nonzero(ma ^ mb) for ma, mb in zip(a, b, strict=True)))
     on = float(sum(traj.solenoid_on_time(c).sum() for c in range(len(chains))))  # type: ignore[attr-defined]
     steps = traj.steps  # type: ignore[attr-defined]
-    sat = [s.info.get("saturated", "") for s in steps if isinstance(s.info, dict)]
+    sat = [s.info.get("saturated", "") if isinstance(s.info, dict) else s.info.saturated
+           for s in steps
+           if isinstance(s.info, dict) or hasattr(s.info, "saturated")]
     sat_frac = float(np.mean([bool(s) for s in sat])) if sat else math.nan
     pullouts = len(traj.events_of("pullout"))  # type: ignore[attr-defined]
     return TrajectoryMetrics(

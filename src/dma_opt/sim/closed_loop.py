@@ -8,8 +8,9 @@ commands the returned pattern(s) through the solenoid delays; the plant then run
 event located) until the next instant.  ``controller.reset()`` is called once first.
 
 Per control step a :class:`~dma_opt.sim.trajectory.ControlStep` is recorded with the commanded and
-effective counts, the wall time of ``step`` and a copy of ``controller.last_info`` when the
-controller has that attribute (e.g. the MPC's solve time and status).
+effective counts, the wall time of ``step`` and ``controller.last_info`` when the controller has
+that attribute (the MPC's and the baseline's typed step records, kept as they are; anything
+mutable is copied).
 """
 
 from __future__ import annotations
@@ -45,6 +46,17 @@ def _check_times(t_final: float, control_period: float) -> tuple[float, float]:
     if not math.isfinite(cp) or cp <= 0:
         raise ParameterError(f"control_period must be > 0 (seconds) but is {control_period!r}")
     return tf, cp
+
+
+def _snapshot(info: Any) -> Any:
+    """The controller's ``last_info`` as of now: frozen records as they are, anything else copied
+    (a dict the controller may change later)."""
+    if info is None:
+        return None
+    params = getattr(type(info), "__dataclass_params__", None)
+    if params is not None and params.frozen:
+        return info
+    return copy.deepcopy(info)
 
 
 def run_closed_loop(
@@ -188,7 +200,7 @@ def run_loop(
         info = getattr(controller, "last_info", None)
         steps.append(ControlStep(t=true.t, x=true.position, v=true.velocity,
                                  measured_velocity=meas.velocity, commanded=cmd,
-                                 effective=meas.effective, info=copy.deepcopy(info),
+                                 effective=meas.effective, info=_snapshot(info),
                                  wall_time=wall))
         k += 1
         if tf == 0:

@@ -79,8 +79,8 @@ class ControlStep:
     effective : tuple of ndarray
         Counts per unit the plant had at the instant (before the new command acts).
     info : Any
-        A copy of ``controller.last_info`` after the step if the controller has one (e.g. MPC solve
-        time, status), else None.
+        ``controller.last_info`` after the step if the controller has one (the MPC's and the
+        baseline's typed step records; a copy if mutable), else None.
     wall_time : float
         Wall-clock seconds spent in ``controller.step``.
     """
@@ -312,7 +312,8 @@ class Trajectory:
 
     def steps_frame(self) -> Any:
         """A pandas DataFrame of the controller calls: ``t, x, v, measured_velocity,
-        commanded_X, effective_X, wall_time`` and the keys of ``info`` when it is a dict."""
+        commanded_X, effective_X, wall_time`` and the fields of ``info`` (a typed step record or
+        a dict) as ``info_<field>``."""
         import pandas as pd
 
         rows = []
@@ -323,8 +324,9 @@ class Trajectory:
             for c in range(self.n_chains):
                 r[f"commanded_{CHAIN_NAMES[c]}"] = ",".join(map(str, s.commanded[c]))
                 r[f"effective_{CHAIN_NAMES[c]}"] = ",".join(map(str, s.effective[c]))
-            if isinstance(s.info, dict):
-                for k, val in s.info.items():
+            info = s.info.to_dict() if hasattr(s.info, "to_dict") else s.info
+            if isinstance(info, dict):
+                for k, val in info.items():
                     r[f"info_{k}"] = val
             elif s.info is not None:
                 r["info"] = s.info

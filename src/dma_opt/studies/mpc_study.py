@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,18 +34,18 @@ from typing import Any
 import numpy as np
 
 from dma_opt.control.metrics import trajectory_metrics
-from dma_opt.control.mpc.controller import HybridMPC
+from dma_opt.control.mpc.controller import HybridMPC, make_mpc
 from dma_opt.control.mpc.problem import MPCSettings
+from dma_opt.control.records import StepRecords, solve_stats
 from dma_opt.io import (
     column_units,
-    format_pattern,
     write_frame_atomic,
     write_json_atomic,
     write_text_atomic,
 )
 from dma_opt.model import default_chain
 from dma_opt.model.chain import Chain
-from dma_opt.model.loads import AntagonisticLoad, Load, ReturnSpringLoad
+from dma_opt.model.loads import load_from_name
 
 logger = logging.getLogger(__name__)
 
@@ -60,7 +59,7 @@ class MPCScenario:
 
     name: str
     figure: str
-    load: str  # "return_spring" or "antagonistic"
+    load: str  # a name of dma_opt.model.loads.LOADS
     disturbance: float
     x0: float
     reference: float
@@ -84,11 +83,6 @@ SCENARIOS = (
 )
 
 
-def delay_steps_for(switch_on_time: float, switch_off_time: float, control_period: float) -> int:
-    """Steps of solenoid delay the MPC compensates: the mean of on and off delays, rounded."""
-    return round(0.5 * (switch_on_time + switch_off_time) / control_period)
-
-
 def default_settings(reference: float, horizon: int = 10, time_limit: float | None = None,
                      **kw: Any) -> MPCSettings:
     """The study's MPC settings: ``l1``, dwell 3 (30 ms at 10 ms), the canonical weights."""
@@ -98,64 +92,24 @@ def default_settings(reference: float, horizon: int = 10, time_limit: float | No
     return MPCSettings(**base)
 
 
-def make_mpc(chains: tuple[Chain, ...], load: Load, settings: MPCSettings, *,
-             control_period: float = 0.01, switch_on_time: float = 0.030,
-             switch_off_time: float = 0.015, **options: Any) -> HybridMPC:
-    """The study's controller for a plant."""
-    return HybridMPC(chains if len(chains) > 1 else chains[0], load, settings,
-                     control_period=control_period,
-                     delay_steps=delay_steps_for(switch_on_time, switch_off_time, control_period),
-                     **options)
-
-
 def run_scenario(sc: MPCScenario, *, horizon: int = 10, t_final: float = T_FINAL,
                  time_limit: float | None = None, chain: Chain | None = None):
     """Run one MPC scenario on the exact plant; returns ``(trajectory, controller)``."""
     from dma_opt.sim.closed_loop import run_closed_loop
 
     chain = chain or default_chain()
-    if sc.load == "return_spring":
-        load: Load = ReturnSpringLoad()
-        chains: tuple[Chain, ...] = (chain,)
-    else:
-        load = AntagonisticLoad()
-        chains = (chain, chain)
+    load = load_from_name(sc.load)
+    chains = (chain,) * load.n_chains
     tl = time_limit if time_limit is not None else sc.time_limit
     ctl = make_mpc(chains, load, default_settings(sc.reference, horizon, tl))
-    traj = run_closed_loop(chains if len(chains) > 1 else chains[0], load, ctl, sc.x0, 0.0,
-                           t_final, disturbance=sc.disturbance, sample_dt=1e-3)
+    traj = run_closed_loop(chains, load, ctl, sc.x0, 0.0, t_final, disturbance=sc.disturbance,
+                           sample_dt=1e-3)
     return traj, ctl
 
 
-def solve_stats(records: list[dict]) -> dict[str, Any]:
-    """Median, p95 and max of the per-step solve times (ms), statuses, fallbacks, worst gap."""
-    st = np.array([r["solve_time_s"] for r in records]) * 1e3
-    gaps = np.array([r["gap"] for r in records if math.isfinite(r["gap"])])
-    statuses: dict[str, int] = {}
-    for r in records:
-        statuses[r["status"]] = statuses.get(r["status"], 0) + 1
-    return {
-        "steps": len(records),
-        "solve_ms_median": float(np.median(st)) if st.size else math.nan,
-        "solve_ms_p95": float(np.percentile(st, 95)) if st.size else math.nan,
-        "solve_ms_max": float(st.max()) if st.size else math.nan,
-        "nodes_median": float(np.median([r["nodes"] for r in records])) if records else math.nan,
-        "gap_max": float(gaps.max()) if gaps.size else math.nan,
-        "statuses": statuses,
-        "fallbacks": sum(1 for r in records if r["fallback"]),
-    }
-
-
-def records_frame(records: list[dict]):
-    """The per-step solve records as a pandas DataFrame (one row per control step)."""
-    import pandas as pd
-
-    rows = []
-    for r in records:
-        row = {k: v for k, v in r.items() if k != "pattern"}
-        row["pattern"] = format_pattern(r["pattern"])
-        rows.append(row)
-    return pd.DataFrame(rows)
+def records_frame(records: StepRecords):
+    """The per-step solve records as a pandas DataFrame (``records.to_frame()``)."""
+    return StepRecords(records).to_frame()
 
 
 def _phase(ax, traj, reference: float, label: str, color: str) -> None:
@@ -173,7 +127,7 @@ def write_run(out_dir: Path, traj, ctl: HybridMPC, reference: float, title: str,
     out_dir.mkdir(parents=True, exist_ok=True)
     files = []
     files.append(write_frame_atomic(column_units(traj.to_frame()), out_dir / "trajectory.csv"))
-    files.append(write_frame_atomic(column_units(records_frame(ctl.records)),
+    files.append(write_frame_atomic(column_units(ctl.records.to_frame()),
                                     out_dir / "solve_records.csv"))
     m = trajectory_metrics(traj, reference, window=min(WINDOW, 0.25 * float(traj.t[-1]) or 0.01))
     summary = {"metrics": m.to_dict(), "solver": solve_stats(ctl.records),
@@ -260,9 +214,7 @@ def main(out_dir: Path) -> list[Path]:
                      "disturbance_N": sc.disturbance, **m.to_dict(),
                      **{k: v for k, v in s.items() if k != "statuses"},
                      "statuses": json.dumps(s["statuses"])})
-        for r in ctl.records:
-            recs.append({"scenario": sc.name, **{k: v for k, v in r.items() if k != "pattern"},
-                         "pattern": format_pattern(r["pattern"])})
+        recs.append(ctl.records.to_frame().assign(scenario=sc.name))
         runs[sc.name] = {"MPC": traj}
         for bname in sc.baselines:
             bt, _ = run_base(base[bname])
@@ -275,7 +227,9 @@ def main(out_dir: Path) -> list[Path]:
                     m.position_radius * 1e3, s["solve_ms_median"])
     files = []
     files.append(write_frame_atomic(pd.DataFrame(rows), out_dir / "comparison.csv"))
-    files.append(write_frame_atomic(pd.DataFrame(recs), out_dir / "solve_records.csv"))
+    rec_df = pd.concat(recs, ignore_index=True)
+    rec_df = rec_df[["scenario", *[c for c in rec_df.columns if c != "scenario"]]]
+    files.append(write_frame_atomic(rec_df, out_dir / "solve_records.csv"))
     cols = ["scenario", "controller", "position_radius", "offset", "limit_cycle_amplitude",
             "settling_time", "toggles_per_second", "coil_on_time", "switch_work", "pullouts"]
     extra = ["solve ms median / p95 / max", "largest gap", "fallbacks", "statuses"]
@@ -318,7 +272,6 @@ def main(out_dir: Path) -> list[Path]:
         fig.tight_layout()
         files.append(save_figure(fig, out_dir / f"{fig_name}_mpc.png", dpi=130))
     fig, ax = plt.subplots(figsize=(6, 4))
-    rec_df = pd.DataFrame(recs)
     for name, g in rec_df.groupby("scenario", sort=False):
         ax.hist(g["solve_time_s"] * 1e3, bins=np.logspace(-1, 3, 50), histtype="step", label=name)
     ax.set_xscale("log")

@@ -20,11 +20,14 @@ from .problem import MPCProblem, MPCResult, MPCSettings, evaluate_plan
 
 __all__ = [
     "HybridMPC",
+    "HybridMPCOptions",
     "MPCProblem",
     "MPCResult",
     "MPCSettings",
     "SearchSolver",
+    "delay_steps_for",
     "evaluate_plan",
+    "make_mpc",
     "make_solver",
     "solver_names",
 ]
@@ -84,8 +87,8 @@ def __getattr__(name: str):  # lazy: importing the package must not compile numb
         from .search import SearchSolver
 
         return SearchSolver
-    if name == "HybridMPC":
-        from .controller import HybridMPC
+    if name in ("HybridMPC", "HybridMPCOptions", "make_mpc", "delay_steps_for"):
+        from . import controller
 
-        return HybridMPC
+        return getattr(controller, name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

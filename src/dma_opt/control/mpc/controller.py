@@ -38,8 +38,12 @@ pattern``).  At each instant ``t_k``:
 Failed motor units: :meth:`HybridMPC.set_chains` rebuilds the model and the solver with what is
 left (the pattern sets exclude failed motor units, so a failed one is never commanded).
 
-Every step appends a record to :attr:`HybridMPC.records` (and sets ``last_info``): solve time,
-status, objective, bound, gap, nodes, the estimate, the fallback used.
+Every step appends a typed record (:class:`~dma_opt.control.records.MPCStepRecord`) to
+:attr:`HybridMPC.records` (and sets ``last_info``): solve time, status, objective, bound, gap,
+nodes, the estimate, the fallback used; ``records.to_frame()`` makes it a table.  How the
+controller runs (solver, control period, estimation, delay compensation, fallback) is one frozen
+:class:`HybridMPCOptions`; :func:`make_mpc` sets the delay compensation from a plant's solenoid
+times (:func:`delay_steps_for`).
 """
 
 from __future__ import annotations
@@ -48,19 +52,21 @@ import itertools
 import math
 from collections import deque
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
 
+from dma_opt.control.records import MPCStepRecord, StepRecords, pattern_tuple
 from dma_opt.errors import ParameterError
 from dma_opt.model.chain import Chain
 from dma_opt.model.loads import Load
 from dma_opt.model.prediction import PredictionModel
-from dma_opt.sim.protocol import Measurement
+from dma_opt.sim.protocol import SWITCH_OFF_TIME, SWITCH_ON_TIME, Measurement
 
 from .problem import HELD_LONG, MPCProblem, MPCResult, MPCSettings
 
-__all__ = ["DisturbanceObserver", "HybridMPC"]
+__all__ = ["DisturbanceObserver", "HybridMPC", "HybridMPCOptions", "delay_steps_for", "make_mpc"]
 
 
 def _derated(chain: Chain, margin: float) -> Chain:
@@ -168,52 +174,159 @@ class DisturbanceObserver:
         return self.z.copy()
 
 
+@dataclass(frozen=True)
+class HybridMPCOptions:
+    """How :class:`HybridMPC` runs the canonical problem (the problem itself is :class:`MPCSettings`).
+
+    Attributes
+    ----------
+    solver : str
+        ``"search"`` (default, exact and fast) or a MIP backend name
+        (:func:`dma_opt.control.mpc.make_solver`).
+    solver_options : dict
+        Passed to the solver's constructor (e.g. ``{"grid": (5, 5, 3)}`` for the search).
+    control_period : float
+        Step of the prediction model in s (the control period), > 0.
+    reference_levels : tuple of float
+        Reference values to prepare cut tables for (a piecewise-constant reference), so no table
+        is built during a step.  Without levels, a reference function gets the reference-free
+        table, built at construction (seconds at T = 10); the constant reference's table is always
+        built.
+    disturbance : float
+        Known part of the disturbance force (N) added to the estimate.
+    estimate_disturbance : bool
+        Offset-free: estimate a constant disturbance (default True).
+    observer_poles : tuple of float
+        Discrete poles of the estimator, three in (0, 1).
+    delay_steps : int
+        Solenoid delay to compensate, in control steps (0: none; :func:`delay_steps_for` gives
+        the policy for a plant's solenoid times).
+    fallback : {"quantizer", "all_off"}
+        What to command when the solver has no plan: the Method II quantizer of the PD force law
+        ``m (-wn^2 (x - r) - 2 zeta wn v)`` (``"quantizer"``), or every motor unit off
+        (``"all_off"``).  Neither respects the minimum dwell nor the pull-out margin (the
+        quantizer checks pull-out on the nominal chain only; see the module docstring).
+    pullout_margin : float
+        Fraction in [0, 1) by which the holding force is derated in the controller's model: the
+        real plant's solenoids act late and the estimate is not exact, so a plan that only just
+        respects the ultimate length in prediction can pull out on the plant (default 0.1).
+    fallback_wn : float
+        Natural frequency ``wn`` of the fallback PD force law in rad/s (default ``2 pi 5``).
+    fallback_zeta : float
+        Damping ratio ``zeta`` of the fallback PD force law (default 0.8).
+    """
+
+    solver: str = "search"
+    solver_options: dict[str, Any] = field(default_factory=dict)
+    control_period: float = 0.01
+    reference_levels: tuple[float, ...] = ()
+    disturbance: float = 0.0
+    estimate_disturbance: bool = True
+    observer_poles: tuple[float, float, float] = (0.55, 0.5, 0.6)
+    delay_steps: int = 0
+    fallback: Literal["quantizer", "all_off"] = "quantizer"
+    pullout_margin: float = 0.1
+    fallback_wn: float = 2 * math.pi * 5.0
+    fallback_zeta: float = 0.8
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.solver, str):
+            raise ParameterError(f"solver must be a solver name but is {self.solver!r}")
+        if not isinstance(self.solver_options, dict):
+            raise ParameterError(
+                f"solver_options must be a dict but is {type(self.solver_options).__name__}")
+        if not (math.isfinite(self.control_period) and self.control_period > 0):
+            raise ParameterError(
+                f"control_period must be > 0 (seconds) but is {self.control_period!r}")
+        if self.fallback not in ("quantizer", "all_off"):
+            raise ParameterError(
+                f"fallback must be 'quantizer' or 'all_off' but is {self.fallback!r}"
+            )
+        if not (math.isfinite(self.fallback_wn) and self.fallback_wn > 0):
+            raise ParameterError(f"fallback_wn must be a finite number > 0 (rad/s) but is "
+                                 f"{self.fallback_wn!r}")
+        if not (math.isfinite(self.fallback_zeta) and self.fallback_zeta >= 0):
+            raise ParameterError(f"fallback_zeta must be a finite number >= 0 but is "
+                                 f"{self.fallback_zeta!r}")
+        d = self.delay_steps
+        if isinstance(d, bool) or not isinstance(d, (int, np.integer)) or d < 0:
+            raise ParameterError(f"delay_steps must be an integer >= 0 but is {d!r}")
+        if not (0.0 <= self.pullout_margin < 1.0):
+            raise ParameterError(
+                f"pullout_margin must be in [0, 1) but is {self.pullout_margin!r}")
+        if not math.isfinite(self.disturbance):
+            raise ParameterError(f"disturbance must be finite but is {self.disturbance!r}")
+        if len(self.observer_poles) != 3:
+            raise ParameterError(
+                f"observer_poles must give 3 poles but gives {len(self.observer_poles)}")
+        object.__setattr__(self, "reference_levels",
+                           tuple(float(r) for r in self.reference_levels))
+        object.__setattr__(self, "observer_poles",
+                           tuple(float(p) for p in self.observer_poles))
+
+
+def delay_steps_for(switch_on_time: float, switch_off_time: float, control_period: float) -> int:
+    """The delay-compensation policy: the mean of the solenoid on and off delays, in control
+    steps, rounded (30 ms on and 15 ms off at 10 ms: 2 steps)."""
+    for name, v in (("switch_on_time", switch_on_time), ("switch_off_time", switch_off_time)):
+        if not (math.isfinite(v) and v >= 0):
+            raise ParameterError(f"{name} must be >= 0 (seconds) but is {v!r}")
+    if not (math.isfinite(control_period) and control_period > 0):
+        raise ParameterError(f"control_period must be > 0 (seconds) but is {control_period!r}")
+    return round(0.5 * (switch_on_time + switch_off_time) / control_period)
+
+
+def make_mpc(
+    chains: Chain | Sequence[Chain],
+    load: Load,
+    settings: MPCSettings,
+    options: HybridMPCOptions | None = None,
+    *,
+    switch_on_time: float = SWITCH_ON_TIME,
+    switch_off_time: float = SWITCH_OFF_TIME,
+    reference: float | Callable[[float], float] | None = None,
+) -> HybridMPC:
+    """A :class:`HybridMPC` for a plant with these solenoid times: ``options`` (default
+    :class:`HybridMPCOptions`) with ``delay_steps`` set by :func:`delay_steps_for`.
+
+    Parameters
+    ----------
+    chains, load, settings, reference
+        As in :class:`HybridMPC`.
+    options : HybridMPCOptions, optional
+        Everything but the delay (its ``control_period`` is the plant's control period).
+    switch_on_time, switch_off_time : float
+        The plant's solenoid delays in s.
+    """
+    opts = options or HybridMPCOptions()
+    delay = delay_steps_for(switch_on_time, switch_off_time, opts.control_period)
+    return HybridMPC(chains, load, settings, replace(opts, delay_steps=delay),
+                     reference=reference)
+
+
 class HybridMPC:
     """Mixed-integer MPC over the piecewise class dynamics (see the module docstring).
 
     Parameters
     ----------
     chains : Chain or sequence of Chain
-        The actuator (chain A, or chains A and B for the antagonistic load).
-    load : ReturnSpringLoad or AntagonisticLoad
-        The load.
+        One chain per chain of the load (a single Chain for a one-chain load).
+    load : Load
+        Any load of :mod:`dma_opt.model.loads`.
     settings : MPCSettings
         The canonical problem's settings (horizon, weights, bounds, dwell, time limit).
-    solver : str
-        ``"search"`` (default, exact and fast) or a MIP backend name
-        (:func:`dma_opt.control.mpc.make_solver`).
-    solver_options : dict, optional
-        Passed to the solver's constructor.
-    control_period : float
-        Step of the prediction model in s (the control period).
+    options : HybridMPCOptions, optional
+        Solver, control period, estimation, delay compensation, fallback (defaults if omitted).
     reference : float or callable, optional
         Position reference: a number, or a function of time ``r(t)`` in m (default
         ``settings.reference``).
-    reference_levels : sequence of float, optional
-        Reference values to prepare cut tables for (a piecewise-constant reference), so no table
-        is built during a step.  Without levels, a reference function gets the reference-free
-        table, built here (seconds at T = 10); the constant reference's table is always built.
-    disturbance : float
-        Known part of the disturbance force (N) added to the estimate.
-    estimate_disturbance : bool
-        Offset-free: estimate a constant disturbance (default True).
-    observer_poles : tuple of float
-        Discrete poles of the estimator.
-    delay_steps : int
-        Solenoid delay to compensate, in control steps (0: none).
-    fallback : {"quantizer", "all_off"}
-        What to command when the solver has no plan: the Method II quantizer of the PD force law
-        ``m (-wn^2 (x - r) - 2 zeta wn v)`` (``"quantizer"``), or every motor unit off
-        (``"all_off"``).  Neither respects the minimum dwell nor the pull-out margin (the
-        quantizer checks pull-out on the nominal chain only; see the module docstring).
-    fallback_wn : float
-        Natural frequency ``wn`` of the fallback PD force law in rad/s (default ``2 pi 5``).
-    fallback_zeta : float
-        Damping ratio ``zeta`` of the fallback PD force law (default 0.8).
-    pullout_margin : float
-        Fraction in [0, 1) by which the holding force is derated in the controller's model: the
-        real plant's solenoids act late and the estimate is not exact, so a plan that only just
-        respects the ultimate length in prediction can pull out on the plant (default 0.1).
+
+    Attributes
+    ----------
+    records : StepRecords
+        One :class:`~dma_opt.control.records.MPCStepRecord` per step since the last reset.
+    last_info : MPCStepRecord or None
+        The latest record.
     """
 
     def __init__(
@@ -221,52 +334,30 @@ class HybridMPC:
         chains: Chain | Sequence[Chain],
         load: Load,
         settings: MPCSettings,
+        options: HybridMPCOptions | None = None,
         *,
-        solver: str = "search",
-        solver_options: dict[str, Any] | None = None,
-        control_period: float = 0.01,
         reference: float | Callable[[float], float] | None = None,
-        reference_levels: Sequence[float] | None = None,
-        disturbance: float = 0.0,
-        estimate_disturbance: bool = True,
-        observer_poles: tuple[float, float, float] = (0.55, 0.5, 0.6),
-        delay_steps: int = 0,
-        fallback: Literal["quantizer", "all_off"] = "quantizer",
-        pullout_margin: float = 0.1,
-        fallback_wn: float = 2 * math.pi * 5.0,
-        fallback_zeta: float = 0.8,
     ) -> None:
         if not isinstance(settings, MPCSettings):
             raise ParameterError(f"settings must be MPCSettings but is {type(settings).__name__}")
-        if fallback not in ("quantizer", "all_off"):
+        opts = HybridMPCOptions() if options is None else options
+        if not isinstance(opts, HybridMPCOptions):
             raise ParameterError(
-                f"fallback must be 'quantizer' or 'all_off' but is {fallback!r}"
-            )
-        if not (math.isfinite(fallback_wn) and fallback_wn > 0):
-            raise ParameterError(f"fallback_wn must be a finite number > 0 (rad/s) but is "
-                                 f"{fallback_wn!r}")
-        if not (math.isfinite(fallback_zeta) and fallback_zeta >= 0):
-            raise ParameterError(f"fallback_zeta must be a finite number >= 0 but is "
-                                 f"{fallback_zeta!r}")
-        self.fallback_wn = float(fallback_wn)
-        self.fallback_zeta = float(fallback_zeta)
-        if isinstance(delay_steps, bool) or int(delay_steps) != delay_steps or delay_steps < 0:
-            raise ParameterError(f"delay_steps must be an integer >= 0 but is {delay_steps!r}")
-        if not (0.0 <= pullout_margin < 1.0):
-            raise ParameterError(f"pullout_margin must be in [0, 1) but is {pullout_margin!r}")
-        self.pullout_margin = float(pullout_margin)
-        if not math.isfinite(disturbance):
-            raise ParameterError(f"disturbance must be finite but is {disturbance!r}")
+                f"options must be HybridMPCOptions but is {type(opts).__name__}")
+        self.options = opts
         self.settings = settings
         self.load = load
-        self.solver_name = solver
-        self.solver_options = dict(solver_options or {})
-        self.control_period = float(control_period)
-        self.delay_steps = int(delay_steps)
-        self.fallback = fallback
-        self.disturbance = float(disturbance)
-        self.estimate_disturbance = bool(estimate_disturbance)
-        self.observer_poles = observer_poles
+        self.solver_name = opts.solver
+        self.solver_options = dict(opts.solver_options)
+        self.control_period = float(opts.control_period)
+        self.delay_steps = int(opts.delay_steps)
+        self.fallback = opts.fallback
+        self.fallback_wn = float(opts.fallback_wn)
+        self.fallback_zeta = float(opts.fallback_zeta)
+        self.pullout_margin = float(opts.pullout_margin)
+        self.disturbance = float(opts.disturbance)
+        self.estimate_disturbance = bool(opts.estimate_disturbance)
+        self.observer_poles = opts.observer_poles
         if reference is None:
             reference = settings.reference
         self._ref_is_function = callable(reference)
@@ -276,7 +367,7 @@ class HybridMPC:
             r = float(reference)
             self._check_reference(r)
             self._ref_fn = lambda t, r=r: r
-        self.reference_levels = tuple(float(r) for r in (reference_levels or ()))
+        self.reference_levels = opts.reference_levels
         for r in self.reference_levels:
             self._check_reference(r)
         self.set_chains(chains)
@@ -345,8 +436,8 @@ class HybridMPC:
         self._held = HELD_LONG
         self._plan = None
         self._queue: deque[tuple[np.ndarray, ...]] = deque(maxlen=max(self.delay_steps, 1))
-        self.records: list[dict[str, Any]] = []
-        self.last_info: dict[str, Any] = {}
+        self.records: StepRecords = StepRecords()
+        self.last_info: MPCStepRecord | None = None
 
     # --- helpers -----------------------------------------------------------------------------
     def reference_at(self, t: float) -> float:
@@ -448,26 +539,14 @@ class HybridMPC:
         self._previous = pats
         if self.delay_steps > 0:
             self._queue.append(pats)
-        info = {
-            "t": t,
-            "x_hat": xh,
-            "v_hat": vh,
-            "d_hat": dh,
-            "x_pred": float(xp),
-            "v_pred": float(vp),
-            "reference": float(ref[0]),
-            "status": result.status,
-            "objective": float(result.objective),
-            "bound": float(result.bound),
-            "gap": float(result.gap),
-            "nodes": int(result.nodes),
-            "solve_time_s": float(result.solve_time_s),
-            "solver": result.solver,
-            "message": result.message,
-            "fallback": fallback,
-            "held": int(min(self._held, HELD_LONG)),
-            "pattern": [p.tolist() for p in pats],
-        }
+        info = MPCStepRecord(
+            t=t, x_hat=xh, v_hat=vh, d_hat=dh, x_pred=float(xp), v_pred=float(vp),
+            reference=float(ref[0]), status=result.status, objective=float(result.objective),
+            bound=float(result.bound), gap=float(result.gap), nodes=int(result.nodes),
+            solve_time_s=float(result.solve_time_s), solver=result.solver,
+            message=result.message, fallback=fallback, held=int(min(self._held, HELD_LONG)),
+            pattern=pattern_tuple(pats),
+        )
         self.last_info = info
         self.records.append(info)
         return pats if len(pats) > 1 else pats[0]
