@@ -37,10 +37,13 @@ import numpy as np
 from dma_opt.errors import ParameterError
 
 __all__ = [
+    "TABLE_FORMAT",
     "column_units",
     "dumps_json",
     "file_mode",
     "format_pattern",
+    "load_lookup_table",
+    "save_lookup_table",
     "to_jsonable",
     "write_bytes_atomic",
     "write_frame_atomic",
@@ -63,6 +66,10 @@ def file_mode() -> int:
         mask = os.umask(0o022)
         os.umask(mask)
     return 0o666 & ~mask
+
+
+TABLE_FORMAT = "dma_opt.lookup_table/1"
+"""Format tag stored in every lookup-table file (:func:`save_lookup_table`)."""
 
 
 def _write_atomic(path: str | os.PathLike[str], write: Callable[[Path], None]) -> Path:
@@ -331,3 +338,51 @@ def column_units(df: Any) -> Any:
             ren[c] = f"{c}_{unit}"
     return df.rename(columns=ren)
 
+
+# --- lookup tables (Method II quantizer) -----------------------------------------------------
+def save_lookup_table(table: Any, path: str | os.PathLike[str]) -> Path:
+    """Write a :class:`~dma_opt.control.quantize.LookupTable` as an ``.npz`` (no pickle).
+
+    The file holds the arrays ``patterns``, ``grid``, ``forces``, ``ultimate_length`` and
+    ``meta``, a JSON text ``{"format": TABLE_FORMAT, "config": <the actuator>}``; it is written
+    atomically (never a partial table).  A path without the ``.npz`` suffix gets it.
+    """
+    import io
+
+    p = Path(path)
+    if p.suffix != ".npz":
+        p = p.with_suffix(".npz")
+    meta = json.dumps({"format": TABLE_FORMAT, "config": table.config})
+    buf = io.BytesIO()  # whole file in memory, then an atomic write
+    np.savez_compressed(
+        buf, patterns=table.patterns, grid=table.grid, forces=table.forces,
+        ultimate_length=table.ultimate_length, meta=np.array(meta),
+    )
+    return write_bytes_atomic(p, buf.getvalue())
+
+
+def load_lookup_table(path: str | os.PathLike[str], chain: Any) -> Any:
+    """Read a table written by :func:`save_lookup_table` and check it belongs to ``chain``.
+
+    Raises
+    ------
+    TableMismatchError
+        If it was built for another actuator.
+    ParameterError
+        If the file is not a lookup table.
+    """
+    from dma_opt.control.quantize import LookupTable
+
+    p = Path(path)
+    with np.load(p, allow_pickle=False) as z:
+        try:
+            meta = json.loads(str(z["meta"]))
+            tab = LookupTable(z["patterns"].astype(np.int64), z["grid"].astype(float),
+                              z["forces"].astype(float), z["ultimate_length"].astype(float),
+                              meta["config"])
+        except KeyError as exc:
+            raise ParameterError(f"{p} is not a dma_opt lookup table (missing {exc})") from None
+    if meta.get("format") != TABLE_FORMAT:
+        raise ParameterError(f"{p}: format {meta.get('format')!r} but {TABLE_FORMAT!r} was expected")
+    tab.check(chain)
+    return tab

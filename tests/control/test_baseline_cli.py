@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 from dma_opt.cli import main
-from dma_opt.control.quantize import LookupTable
+from dma_opt.io import load_lookup_table
 from dma_opt.model import default_chain
 
 
@@ -19,7 +19,7 @@ def test_design_json(capsys):
 def test_table_written_and_loadable(tmp_path, capsys):
     path = tmp_path / "table.npz"
     assert main(["baseline", "table", "--points", "200", "--out", str(path)]) == 0
-    tab = LookupTable.load(path, default_chain())
+    tab = load_lookup_table(path, default_chain())
     assert tab.forces.shape == (210, 200)
     assert main(["baseline", "table", "--points", "1", "--out", str(path)]) == 2
     assert "--points" in capsys.readouterr().err

@@ -9,12 +9,12 @@ from hypothesis import strategies as st
 
 from dma_opt.control.quantize import (
     LinearQuantizer,
-    LookupTable,
     PairQuantizer,
     TableMismatchError,
     TableQuantizer,
     align_pattern,
 )
+from dma_opt.io import load_lookup_table, save_lookup_table
 from dma_opt.model import Chain, UnitParams, default_chain
 from dma_opt.model.loads import AntagonisticLoad
 from dma_opt.model.pattern_sets import chain_patterns
@@ -113,15 +113,15 @@ def test_saturation_is_reported(q2):
 
 
 def test_table_file_round_trip_and_refusal(tmp_path, chain, table):
-    path = table.save(tmp_path / "t.npz")
-    back = LookupTable.load(path, chain)
+    path = save_lookup_table(table, tmp_path / "t.npz")
+    back = load_lookup_table(path, chain)
     np.testing.assert_array_equal(back.forces, table.forces)
     np.testing.assert_array_equal(back.patterns, table.patterns)
     other = Chain(UnitParams(stiffness=110.0), n_units=4)
     with pytest.raises(TableMismatchError, match="stiffness"):
-        LookupTable.load(path, other)
+        load_lookup_table(path, other)
     with pytest.raises(TableMismatchError, match="n_units"):
-        LookupTable.load(path, default_chain(3))
+        load_lookup_table(path, default_chain(3))
     with pytest.raises(TableMismatchError):
         TableQuantizer(other, table)
     # stored as plain arrays: readable without pickle

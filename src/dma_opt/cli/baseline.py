@@ -62,7 +62,7 @@ def _cmd_baseline_run(args: argparse.Namespace) -> int:
 
     cfg = _load_config(args)
     chains, load, plant = cfg.chains(), cfg.load(), cfg.plant
-    anta = plant.load != "return_spring"
+    anta = len(chains) == 2  # the pair: the paper's Fig. 15 start and reference
     ref = (_length_arg(args.reference, "--reference", cfg) if args.reference is not None
            else (0.095 if anta else cfg.mpc.reference))
     x0 = _length_arg(args.x0, "--x0", cfg) if args.x0 is not None else (0.090 if anta else 0.095)
@@ -80,7 +80,7 @@ def _cmd_baseline_run(args: argparse.Namespace) -> int:
     from dma_opt.progress import ProgressController, progress
 
     with progress(int(np.ceil(tf / plant.control_period)), "baseline run", unit="step") as bar:
-        traj = run_closed_loop(chains if anta else chains[0], load, ProgressController(ctl, bar),
+        traj = run_closed_loop(chains, load, ProgressController(ctl, bar),
                                x0, v0, tf, control_period=plant.control_period, disturbance=d,
                                switch_on_time=plant.switch_on_time,
                                switch_off_time=plant.switch_off_time, sample_dt=1e-3)
@@ -107,12 +107,13 @@ def _cmd_baseline_run(args: argparse.Namespace) -> int:
 
 def _cmd_baseline_table(args: argparse.Namespace) -> int:
     from dma_opt.control.quantize import LookupTable
+    from dma_opt.io import save_lookup_table
 
     if args.points < 2:
         raise CliError(f"--points must be >= 2 but is {args.points}")
     cfg = _load_config(args)
     tab = LookupTable.build(cfg.chain(), n_points=args.points)
-    path = tab.save(args.out)
+    path = save_lookup_table(tab, args.out)
     print(f"wrote {path} ({tab.patterns.shape[0]} patterns x {tab.grid.size} lengths, "
           f"interpolation error <= {tab.interpolation_error_bound():.3g} N)")
     return 0

@@ -48,7 +48,7 @@ from dma_opt.control.records import BaselineStepRecord, StepRecords, pattern_tup
 from dma_opt.control.sea import DiscreteSEA, SEAModel
 from dma_opt.errors import ParameterError
 from dma_opt.model.chain import Chain
-from dma_opt.model.loads import Load
+from dma_opt.model.loads import Load, as_chains
 from dma_opt.sim.protocol import Measurement
 
 
@@ -253,11 +253,7 @@ class BaselineController:
         tables: LookupTable | Sequence[LookupTable] | None = None,
     ) -> None:
         self.settings = settings or BaselineSettings()
-        self.chains: tuple[Chain, ...] = (chains,) if isinstance(chains, Chain) else tuple(chains)
-        if len(self.chains) != load.n_chains:
-            raise ParameterError(
-                f"chains: the load needs {load.n_chains} chain(s) but {len(self.chains)} given"
-            )
+        self.chains: tuple[Chain, ...] = as_chains(chains, load)
         self.load = load
         s = self.settings
         self.design = design_baseline(self.chains, load, s)

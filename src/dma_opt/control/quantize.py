@@ -51,17 +51,14 @@ from __future__ import annotations
 import bisect
 import json
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import Literal, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
 from dma_opt.errors import ParameterError, PatternError
 from dma_opt.model.chain import Chain
-from dma_opt.model.loads import Load, LoadForm, is_load
+from dma_opt.model.loads import Load, LoadForm, as_chains, is_load
 from dma_opt.model.pattern_sets import chain_patterns, toggle_matrix
-
-TABLE_FORMAT = "dma_opt.lookup_table/1"
 
 
 class TableMismatchError(ParameterError):
@@ -347,51 +344,6 @@ class LookupTable:
         ds[:, 0] = s[:, 1] - s[:, 0] if s.shape[1] > 1 else 0.0
         ds[:, -1] = s[:, -1] - s[:, -2] if s.shape[1] > 1 else 0.0
         return float(np.max(np.abs(ds) * h / 4.0))
-
-    # --- files ---------------------------------------------------------------------------------
-    def save(self, path: str | Path) -> Path:
-        """Write an ``.npz`` (no pickle): arrays plus the actuator configuration as JSON text."""
-        p = Path(path)
-        if p.suffix != ".npz":
-            p = p.with_suffix(".npz")
-        import io
-
-        from dma_opt.io import write_bytes_atomic
-
-        meta = json.dumps({"format": TABLE_FORMAT, "config": self.config})
-        buf = io.BytesIO()  # whole file in memory, then an atomic write: never a partial table
-        np.savez_compressed(
-            buf, patterns=self.patterns, grid=self.grid, forces=self.forces,
-            ultimate_length=self.ultimate_length, meta=np.array(meta),
-        )
-        return write_bytes_atomic(p, buf.getvalue())
-
-    @classmethod
-    def load(cls, path: str | Path, chain: Chain) -> LookupTable:
-        """Read a table written by :meth:`save` and check it belongs to ``chain``.
-
-        Raises
-        ------
-        TableMismatchError
-            If it was built for another actuator.
-        ParameterError
-            If the file is not a lookup table.
-        """
-        p = Path(path)
-        with np.load(p, allow_pickle=False) as z:
-            try:
-                meta = json.loads(str(z["meta"]))
-                tab = cls(z["patterns"].astype(np.int64), z["grid"].astype(float),
-                          z["forces"].astype(float), z["ultimate_length"].astype(float),
-                          meta["config"])
-            except KeyError as exc:
-                raise ParameterError(f"{p} is not a dma_opt lookup table (missing {exc})") from None
-        if meta.get("format") != TABLE_FORMAT:
-            raise ParameterError(
-                f"{p}: format {meta.get('format')!r} but {TABLE_FORMAT!r} was expected"
-            )
-        tab.check(chain)
-        return tab
 
 
 class TableQuantizer:
@@ -764,12 +716,8 @@ def make_quantizer(
     n_points : int, optional
         Grid size of tables built here (default that of :meth:`LookupTable.build`).
     """
-    if not is_load(load):
-        raise ParameterError(f"load must be a load with a LoadForm but is {type(load).__name__}")
-    chs = (chains,) if isinstance(chains, Chain) else tuple(chains)
+    chs = as_chains(chains, load)
     form = load.form
-    if len(chs) != form.n_chains:
-        raise ParameterError(f"chains: the load needs {form.n_chains} chain(s) but {len(chs)} given")
     if method not in ("I", "II"):
         raise ParameterError(f"method must be 'I' or 'II' but is {method!r}")
     if isinstance(tables, LookupTable):

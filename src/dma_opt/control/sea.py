@@ -46,7 +46,7 @@ from dma_opt.control.feedback import (
 )
 from dma_opt.errors import ParameterError
 from dma_opt.model.chain import Chain
-from dma_opt.model.loads import Load
+from dma_opt.model.loads import Load, as_chains
 from dma_opt.model.pattern_sets import chain_patterns
 
 
@@ -183,11 +183,7 @@ class SEAModel:
         ``stiffness`` is a number (N/m, the whole actuator) or a ``kind`` of
         :func:`nominal_stiffness` applied to every chain and summed.
         """
-        chs = (chains,) if isinstance(chains, Chain) else tuple(chains)
-        if len(chs) != load.n_chains:
-            raise ParameterError(
-                f"chains: the load needs {load.n_chains} chain(s) but {len(chs)} given"
-            )
+        chs = as_chains(chains, load)
         if isinstance(stiffness, str):
             K = float(sum(nominal_stiffness(c, stiffness) for c in chs))
         else:
@@ -408,9 +404,7 @@ def dma_points(
     right derivatives).  With ``respect_pullout`` patterns whose ultimate length is below the
     chain's current length are left out.
     """
-    chs = (chains,) if isinstance(chains, Chain) else tuple(chains)
-    if len(chs) != load.n_chains:
-        raise ParameterError(f"chains: the load needs {load.n_chains} chain(s) but {len(chs)} given")
+    chs = as_chains(chains, load)
     pats = [chain_patterns(c) for c in chs] if patterns is None else [np.asarray(p) for p in patterns]
     form = load.form
     lens = form.chain_lengths(x)

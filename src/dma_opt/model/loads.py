@@ -40,6 +40,7 @@ __all__ = [
     "Load",
     "LoadForm",
     "ReturnSpringLoad",
+    "as_chains",
     "load_from_name",
 ]
 
@@ -340,3 +341,47 @@ def load_parameters(cls: type) -> list[str]:
 def is_load(obj: object) -> bool:
     """True if ``obj`` is a load: it carries a :class:`LoadForm` as ``form``."""
     return isinstance(getattr(obj, "form", None), LoadForm)
+
+
+def as_chains(chains: object, load: object | None = None, name: str = "chains") -> tuple:
+    """The chains as the tuple the library works with, checked against the load.
+
+    The public edge accepts one :class:`~dma_opt.model.Chain` for a one-chain load or a sequence
+    of chains (one per chain of the load, in the load's order); inside the library chains are
+    always a tuple.
+
+    Parameters
+    ----------
+    chains : Chain or sequence of Chain
+        What the caller gave.
+    load : Load, optional
+        If given, the number of chains must be ``load.n_chains``.
+    name : str
+        What to call the argument in an error message.
+    """
+    from dma_opt.model.chain import Chain
+
+    if isinstance(chains, Chain):
+        out: tuple = (chains,)
+    else:
+        try:
+            out = tuple(chains)  # type: ignore[call-overload]
+        except TypeError:
+            raise ParameterError(
+                f"{name} must be a Chain or a sequence of Chain but is {type(chains).__name__}"
+            ) from None
+    for i, c in enumerate(out):
+        if not isinstance(c, Chain):
+            raise ParameterError(f"{name}[{i}] must be a Chain but is {type(c).__name__}")
+    if load is not None:
+        if not is_load(load):
+            raise ParameterError(
+                "load must be a load of dma_opt.model.loads (ReturnSpringLoad, AntagonisticLoad, "
+                f"HangingLoad: anything with a LoadForm) but is {type(load).__name__}"
+            )
+        n = load.form.n_chains  # type: ignore[attr-defined]
+        if len(out) != n:
+            raise ParameterError(
+                f"{name}: the {type(load).__name__} needs {n} chain(s) but {len(out)} given"
+            )
+    return out

@@ -20,7 +20,7 @@ import numpy as np
 
 from dma_opt.errors import ParameterError, PatternError
 from dma_opt.model.chain import ArrayLike, Chain
-from dma_opt.model.loads import Load, LoadForm
+from dma_opt.model.loads import Load, LoadForm, as_chains
 
 
 class PredictionModel:
@@ -42,11 +42,7 @@ class PredictionModel:
         load: Load,
         dt: float,
     ) -> None:
-        self.chains: tuple[Chain, ...] = (chains,) if isinstance(chains, Chain) else tuple(chains)
-        if len(self.chains) != load.n_chains:
-            raise ParameterError(
-                f"chains: the load needs {load.n_chains} chain(s) but {len(self.chains)} given"
-            )
+        self.chains: tuple[Chain, ...] = as_chains(chains, load)
         if not np.isfinite(dt) or dt <= 0:
             raise ParameterError(f"dt must be > 0 (seconds) but is {dt!r}")
         self.load = load

@@ -38,7 +38,7 @@ import numpy as np
 
 from dma_opt.errors import DmaOptError, ParameterError, PatternError
 from dma_opt.model.chain import Chain
-from dma_opt.model.loads import Load, is_load
+from dma_opt.model.loads import Load, as_chains
 from dma_opt.sim.disturbance import Disturbance, as_disturbance
 from dma_opt.sim.energy import chain_elastic_energy
 from dma_opt.sim.kernel import Piece
@@ -77,20 +77,7 @@ class _PatternData:
 
 
 def _as_chains(chains: Chain | Sequence[Chain], load: Load) -> tuple[Chain, ...]:
-    ch = (chains,) if isinstance(chains, Chain) else tuple(chains)
-    for i, c in enumerate(ch):
-        if not isinstance(c, Chain):
-            raise ParameterError(f"chains[{i}] must be a Chain but is {type(c).__name__}")
-    if not is_load(load):
-        raise ParameterError(
-            "load must be a load of dma_opt.model.loads (ReturnSpringLoad, AntagonisticLoad, "
-            f"HangingLoad: anything with a LoadForm) but is {type(load).__name__}"
-        )
-    if len(ch) != load.n_chains:
-        raise ParameterError(
-            f"chains: the {type(load).__name__} needs {load.n_chains} chain(s) but {len(ch)} given"
-        )
-    return ch
+    return as_chains(chains, load)
 
 
 def normalize_patterns(

@@ -117,7 +117,7 @@ def run_scenario(sc: Scenario, chain: Chain | None = None, table: LookupTable | 
         load = AntagonisticLoad(fixture_distance=P2_FIXTURE_DISTANCE) if p2 else AntagonisticLoad()
         chains = (chain, chain)
     ctl = BaselineController(chains, load, scenario_settings(sc), tables=table)
-    traj = run_closed_loop(chains if len(chains) > 1 else chains[0], load, ctl, sc.x0, 0.0,
+    traj = run_closed_loop(chains, load, ctl, sc.x0, 0.0,
                            t_final, disturbance=sc.disturbance, sample_dt=1e-3)
     return traj, ctl
 

@@ -60,7 +60,7 @@ import numpy as np
 from dma_opt.control.records import MPCStepRecord, StepRecords, pattern_tuple
 from dma_opt.errors import ParameterError
 from dma_opt.model.chain import Chain
-from dma_opt.model.loads import Load
+from dma_opt.model.loads import Load, as_chains
 from dma_opt.model.prediction import PredictionModel
 from dma_opt.sim.protocol import SWITCH_OFF_TIME, SWITCH_ON_TIME, Measurement
 
@@ -390,7 +390,7 @@ class HybridMPC:
         """
         from . import make_solver
 
-        chs = (chains,) if isinstance(chains, Chain) else tuple(chains)
+        chs = as_chains(chains, self.load)
         self.chains = chs
         self.model_chains = tuple(_derated(ch, self.pullout_margin) for ch in chs)
         self.model = PredictionModel(self.model_chains, self.load, self.control_period)
