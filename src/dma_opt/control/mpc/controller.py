@@ -347,17 +347,6 @@ class HybridMPC:
         self.options = opts
         self.settings = settings
         self.load = load
-        self.solver_name = opts.solver
-        self.solver_options = dict(opts.solver_options)
-        self.control_period = float(opts.control_period)
-        self.delay_steps = int(opts.delay_steps)
-        self.fallback = opts.fallback
-        self.fallback_wn = float(opts.fallback_wn)
-        self.fallback_zeta = float(opts.fallback_zeta)
-        self.pullout_margin = float(opts.pullout_margin)
-        self.disturbance = float(opts.disturbance)
-        self.estimate_disturbance = bool(opts.estimate_disturbance)
-        self.observer_poles = opts.observer_poles
         if reference is None:
             reference = settings.reference
         self._ref_is_function = callable(reference)
@@ -367,13 +356,17 @@ class HybridMPC:
             r = float(reference)
             self._check_reference(r)
             self._ref_fn = lambda t, r=r: r
-        self.reference_levels = opts.reference_levels
-        for r in self.reference_levels:
+        for r in opts.reference_levels:
             self._check_reference(r)
         self.set_chains(chains)
         self.reset()
 
     # --- construction ------------------------------------------------------------------------
+    @property
+    def delay_steps(self) -> int:
+        """Solenoid delay compensated, in control steps (``options.delay_steps``)."""
+        return self.options.delay_steps
+
     def _check_reference(self, r: float) -> None:
         s = self.settings
         if not math.isfinite(r) or not (s.x_min <= r <= s.x_max):
@@ -392,15 +385,15 @@ class HybridMPC:
 
         chs = as_chains(chains, self.load)
         self.chains = chs
-        self.model_chains = tuple(_derated(ch, self.pullout_margin) for ch in chs)
-        self.model = PredictionModel(self.model_chains, self.load, self.control_period)
-        self.solver = make_solver(self.solver_name, self.model, self.settings,
-                                  **self.solver_options)
+        self.model_chains = tuple(_derated(ch, self.options.pullout_margin) for ch in chs)
+        self.model = PredictionModel(self.model_chains, self.load, self.options.control_period)
+        self.solver = make_solver(self.options.solver, self.model, self.settings,
+                                  **self.options.solver_options)
         if hasattr(self.solver, "prepare"):
             # everything the search can build ahead is built here, not in the first step: the
             # kernels' warm-up, the cut tables of the known reference levels, and, for a reference
             # function without levels, the reference-free table
-            levels = sorted(set(self.reference_levels))
+            levels = sorted(set(self.options.reference_levels))
             ivs: list = [(r, r) for r in levels] + list(itertools.pairwise(levels))
             if self._ref_is_function and not levels:
                 ivs.append(None)
@@ -410,12 +403,12 @@ class HybridMPC:
         if hasattr(self.solver, "prepare_root"):
             self.solver.prepare_root()  # the infeasibility proof's LP, never built in a step
         self.observer = DisturbanceObserver(
-            self.model, self.observer_poles, measure_velocity=True,
-            estimate_disturbance=self.estimate_disturbance, d0=0.0,
+            self.model, self.options.observer_poles, measure_velocity=True,
+            estimate_disturbance=self.options.estimate_disturbance, d0=0.0,
         )
         self._observer_pos = DisturbanceObserver(
-            self.model, self.observer_poles, measure_velocity=False,
-            estimate_disturbance=self.estimate_disturbance, d0=0.0,
+            self.model, self.options.observer_poles, measure_velocity=False,
+            estimate_disturbance=self.options.estimate_disturbance, d0=0.0,
         )
         self._quantizer = None
         self._plan: np.ndarray | None = None
@@ -448,7 +441,7 @@ class HybridMPC:
 
     def _fallback_pattern(self, x: float, v: float, d: float, r: float) -> tuple[np.ndarray, ...]:
         chs = self.chains
-        if self.fallback == "all_off":
+        if self.options.fallback == "all_off":
             return tuple(np.zeros(ch.n_units, dtype=np.int64) for ch in chs)
         from dma_opt.control.quantize import make_quantizer
 
@@ -457,11 +450,11 @@ class HybridMPC:
         # PD force law around the reference: the net force on the mass the actuator should add
         form = self.load.form
         m = form.mass
-        wn, zeta = self.fallback_wn, self.fallback_zeta
+        wn, zeta = self.options.fallback_wn, self.options.fallback_zeta
         want = m * (-(wn**2) * (x - r) - 2 * zeta * wn * v)
         spring = float(form.spring_force(x)) + d
         net = want - spring  # what sum_c sigma_c F_c must be
-        x_next = x + self.control_period * v
+        x_next = x + self.options.control_period * v
         q = self._quantizer.quantize_net(net, x, self._previous, x_next)
         return tuple(np.asarray(p, dtype=np.int64) for p in q.patterns)
 
@@ -496,19 +489,20 @@ class HybridMPC:
         self._last_acting = acting
         xh = x
         vh = float(vmeas) if vmeas is not None else float(z[1])
-        dh = float(z[2]) + self.disturbance if self.estimate_disturbance else self.disturbance
+        opts = self.options
+        dh = float(z[2]) + opts.disturbance if opts.estimate_disturbance else opts.disturbance
         t = float(measurement.t)
-        dt = self.control_period
+        dt = self.options.control_period
         # delay compensation: predict with the commands already in flight
         pm = self.model
         xp, vp = xh, vh
-        if self.delay_steps > 0:
+        if self.options.delay_steps > 0:
             inflight = list(self._queue)
-            while len(inflight) < self.delay_steps:
+            while len(inflight) < self.options.delay_steps:
                 inflight.insert(0, acting if acting is not None else self._previous)
-            for pats in inflight[-self.delay_steps:]:
+            for pats in inflight[-self.options.delay_steps:]:
                 xp, vp = pm.step(xp, vp, pats if len(pats) > 1 else pats[0], dh)
-        t_eff = t + self.delay_steps * dt
+        t_eff = t + self.options.delay_steps * dt
         T = s.horizon
         ref = np.array([self.reference_at(t_eff + (i + 1) * dt) for i in range(T)])
         problem = MPCProblem(pm, s, float(xp), float(vp), self._previous,
@@ -523,7 +517,7 @@ class HybridMPC:
             self._plan = result.plan
         else:
             pats = self._fallback_pattern(float(xp), float(vp), dh, float(ref[0]))
-            fallback = f"{self.fallback} ({result.status}: {result.message})"
+            fallback = f"{self.options.fallback} ({result.status}: {result.message})"
             self._plan = None
         pats = tuple(np.asarray(p, dtype=np.int64)[: ch.n_units]
                      for p, ch in zip(pats, self.chains, strict=True))
@@ -537,7 +531,7 @@ class HybridMPC:
         )
         self._held = self._held + 1 if same else 1
         self._previous = pats
-        if self.delay_steps > 0:
+        if self.options.delay_steps > 0:
             self._queue.append(pats)
         info = MPCStepRecord(
             t=t, x_hat=xh, v_hat=vh, d_hat=dh, x_pred=float(xp), v_pred=float(vp),
