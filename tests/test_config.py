@@ -93,10 +93,10 @@ def test_missing_and_malformed_files(tmp_path: Path) -> None:
 def test_prediction_model_from_config_uses_the_plant() -> None:
     cfg = config_from_dict({"plant": {"disturbance": 0.3, "control_period": 0.005}}, "mem")
     m = cfg.prediction_model()
-    assert m.dt == 0.005 and m.disturbance == 0.3
+    assert m.dt == 0.005 and cfg.plant.disturbance == 0.3  # d is data of each prediction
     # one step from rest, all off, at the return spring's unloaded length: only the chain and d act
     x0 = 0.100
     F = cfg.chain().force(x0, np.zeros(4, int))
-    x1, v1 = m.step(x0, 0.0, np.zeros(4, int))
+    x1, v1 = m.step(x0, 0.0, np.zeros(4, int), cfg.plant.disturbance)
     assert v1 == pytest.approx(0.005 / 0.5 * (0.3 - F), rel=1e-14)
     assert x1 == pytest.approx(x0 + 0.005 * v1, rel=1e-14)

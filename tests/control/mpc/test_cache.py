@@ -28,7 +28,7 @@ from dma_opt.control.mpc.cache import (
 from dma_opt.control.mpc.search import SearchSolver
 from dma_opt.errors import ConfigError
 from dma_opt.model.chain import Chain
-from dma_opt.model.loads import ReturnSpringLoad
+from dma_opt.model.loads import HangingLoad, ReturnSpringLoad
 from dma_opt.model.prediction import PredictionModel
 from dma_opt.model.unit import UnitParams
 
@@ -39,7 +39,7 @@ SETTINGS = MPCSettings(horizon=3, min_dwell=1)
 def _model(stiffness: float = 105.0) -> PredictionModel:
     chain = Chain(UnitParams(stiffness=stiffness), n_units=4)
     return PredictionModel((chain,), ReturnSpringLoad(mass=0.5, return_stiffness=100.0,
-                                                       return_length=0.1), 0.01, 0.0)
+                                                       return_length=0.1), 0.01)
 
 
 @pytest.fixture
@@ -92,7 +92,7 @@ def test_second_process_reuses_the_table(tmp_path: Path) -> None:
         from dma_opt.model import default_chain
         from dma_opt.model.loads import ReturnSpringLoad
         from dma_opt.model.prediction import PredictionModel
-        m = PredictionModel((default_chain(),), ReturnSpringLoad(0.5, 100.0, 0.1), 0.01, 0.0)
+        m = PredictionModel((default_chain(),), ReturnSpringLoad(0.5, 100.0, 0.1), 0.01)
         s = SearchSolver(m, MPCSettings(horizon=3, min_dwell=1), grid={GRID!r})
         print(s.cut_origin, float(s.tables.cuts.const[0].max()))
     """)
@@ -105,7 +105,7 @@ def test_second_process_reuses_the_table(tmp_path: Path) -> None:
     assert outs[0][1] == outs[1][1]
 
 
-@pytest.mark.parametrize("change", ["q_x", "horizon", "reference", "stiffness", "disturbance",
+@pytest.mark.parametrize("change", ["q_x", "horizon", "reference", "stiffness", "load",
                                     "max_level", "grid"])
 def test_a_changed_ingredient_is_another_key(change: str) -> None:
     m, s, grid = _model(), SETTINGS, GRID
@@ -119,8 +119,8 @@ def test_a_changed_ingredient_is_another_key(change: str) -> None:
         s = replace(s, reference=0.091)
     elif change == "stiffness":
         m = _model(stiffness=106.0)
-    elif change == "disturbance":
-        m = PredictionModel(m.chains, m.load, m.dt, 0.1)
+    elif change == "load":  # (the disturbance is problem data: the tables are built at d = 0)
+        m = PredictionModel(m.chains, HangingLoad(mass=0.1), m.dt)
     elif change == "max_level":
         s = replace(s, max_level=12)
         pats = SearchSolver(m, s, cuts=False)._pats
