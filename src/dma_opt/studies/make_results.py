@@ -21,6 +21,7 @@ STUDIES: dict[str, str] = {
     "mpc_study": "mpc",
     "findings": "baseline",  # after paper_baseline: reads its metrics.csv, rewrites README.md
     "peer_study": "mpc",
+    "hanging": "hanging",
 }
 
 
