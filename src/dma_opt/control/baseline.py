@@ -230,7 +230,8 @@ class BaselineController:
     ----------
     chains : Chain or sequence of Chain
         One chain per chain of the load (a single Chain for a one-chain load).
-    load : ReturnSpringLoad or AntagonisticLoad
+    load : Load
+        Any load of :mod:`dma_opt.model.loads`.
     settings : BaselineSettings, optional
     tables : LookupTable or tuple of LookupTable, optional
         Prebuilt Method II tables (one per chain); built when omitted.

@@ -517,8 +517,9 @@ class PairQuantizer:
     ----------
     chains : tuple of Chain
         Chains A and B.
-    load : AntagonisticLoad
-        Gives the fixture distance ``D``.
+    load : Load
+        A two-chain antagonistic load (its form: chain A of length ``x`` pulling towards ``-x``,
+        chain B of length ``D - x`` pulling towards ``+x``); gives the fixture distance ``D``.
     method : {"I", "II"}
     tables : tuple of LookupTable, optional
         Method II tables (built when omitted).

@@ -3,7 +3,8 @@ r"""The series elastic actuator (SEA) model that stands in for the DMA in the pa
 Paper Sec. 3.3: a linear motor, a spring of the actuator's nominal stiffness ``K`` and the load
 mass.  The motor is a position source ``y`` (the "rest length" the solenoids impose), so the spring
 pulls the mass with the net actuator force ``G = K (y - x)``; with the load's own spring
-``s(x) = s_0 - k_s x`` (return spring ``k_s = k_r``, ``s_0 = k_r x_r``; antagonistic: 0) and a
+``s(x) = s_0 - k_s x`` (the load form's spring: return spring ``k_s = k_r``, ``s_0 = k_r x_r``;
+hanging mass ``k_s = 0``, ``s_0 = m g``; antagonistic: 0) and a
 disturbance ``d``:
 
 .. math::
@@ -146,9 +147,11 @@ class SEAModel:
     actuator_stiffness : float
         Nominal actuator stiffness ``K`` in N/m (sum over the chains of an antagonistic pair).
     load_stiffness : float
-        Stiffness ``k_s`` of the load's own spring (return spring ``k_r``; 0 antagonistic).
+        Stiffness ``k_s`` of the load's own spring (return spring ``k_r``; 0 antagonistic and
+        hanging).
     load_offset : float
-        ``s_0 = s(0)``, the load spring's force at ``x = 0`` (``k_r x_r``; 0 antagonistic), in N.
+        ``s_0 = s(0)``, the load's own force at ``x = 0`` (``k_r x_r``; ``m g`` hanging;
+        0 antagonistic), in N.
     damping : float
         Viscous damping ``c`` in N s/m.
     """

@@ -81,12 +81,12 @@ def run_closed_loop(
     Parameters
     ----------
     chains : Chain or sequence of Chain
-        Chain A (return-spring load) or chains A and B (antagonistic load).
-    load : ReturnSpringLoad or AntagonisticLoad
-        The load.
+        One chain per chain of the load, as a tuple; a single Chain for a one-chain load.
+    load : Load
+        Any load of :mod:`dma_opt.model.loads` (the plant reads its ``LoadForm``).
     controller : Controller
         Anything with ``reset()`` and ``step(measurement) -> pattern`` (one pattern for one chain,
-        a tuple of two for the antagonistic load); counts per unit or boolean masks.
+        a tuple of one per chain for a load with several chains); counts per unit or boolean masks.
     x0, v0 : float
         Initial position (m) and velocity (m/s).
     t_final : float

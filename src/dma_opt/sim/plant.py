@@ -143,7 +143,7 @@ class Plant:
     Parameters
     ----------
     chains : Chain or sequence of Chain
-        Chain A (return spring) or chains A and B (antagonistic).
+        One chain per chain of the load (a single Chain for a one-chain load).
     load : Load
         The load (any of :mod:`dma_opt.model.loads`; the plant reads its ``form``).
     x0, v0 : float

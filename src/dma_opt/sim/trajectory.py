@@ -103,7 +103,7 @@ class Trajectory:
     ----------
     chains : tuple of Chain
         The chains (A, or A and B).
-    load : ReturnSpringLoad or AntagonisticLoad
+    load : Load
         The load.
     t, x, v : ndarray, shape (n,)
         Time (s), position (m), velocity (m/s).
