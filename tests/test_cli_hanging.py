@@ -38,7 +38,7 @@ def test_config_builds_the_hanging_load(cfg_file: Path) -> None:
 def test_simulate_command(cfg_file: Path, tmp_path: Path, capsys) -> None:
     out = tmp_path / "sim"
     assert main(["simulate", "--config", str(cfg_file), "--pattern", "3,3,3,3", "--x0", "0.09",
-                 "--t-final", "0.3", "--out", str(out), "--no-plots"]) == 0
+                 "--t-final", "0.3", "--out", str(out), "--no-plots", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     # no damping, no switching: the energy (with the gravity potential -m g x) is conserved
     assert res["energy_end_J"] == pytest.approx(res["energy_start_J"], abs=1e-12)
@@ -46,8 +46,8 @@ def test_simulate_command(cfg_file: Path, tmp_path: Path, capsys) -> None:
 
 
 def test_mpc_step_matches_the_solver(cfg_file: Path, capsys) -> None:
-    assert main(["mpc", "step", "--config", str(cfg_file), "--position", "0.095",
-                 "--velocity", "0", "--json"]) == 0
+    assert main(["mpc", "step", "--config", str(cfg_file), "--x0", "0.095", "--v0", "0",
+                 "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     cfg = load_config(cfg_file)
     model = cfg.prediction_model()
@@ -60,11 +60,11 @@ def test_mpc_step_matches_the_solver(cfg_file: Path, capsys) -> None:
 
 def test_baseline_and_mpc_runs(cfg_file: Path, tmp_path: Path, capsys) -> None:
     assert main(["baseline", "run", "--config", str(cfg_file), "--t-final", "0.3",
-                 "--out", str(tmp_path / "b")]) == 0
+                 "--out", str(tmp_path / "b"), "--json", "-q"]) == 0
     base = json.loads(capsys.readouterr().out)
     assert base["metrics"]["pullouts"] == 0
-    assert main(["mpc", "run", "--config", str(cfg_file), "--steps", "30", "--no-plots",
-                 "--out", str(tmp_path / "m")]) == 0
+    assert main(["mpc", "run", "--config", str(cfg_file), "--t-final", "0.3", "--no-plots",
+                 "--out", str(tmp_path / "m"), "--json", "-q"]) == 0
     run = json.loads(capsys.readouterr().out)
     assert run["steps"] == 30 and run["solver"]["statuses"] == {"optimal": 30}
-    assert abs(run["x_final"] - 0.090) < 2e-3
+    assert abs(run["x_final_m"] - 0.090) < 2e-3

@@ -346,6 +346,18 @@ def save_lookup_table(table: Any, path: str | os.PathLike[str]) -> Path:
     The file holds the arrays ``patterns``, ``grid``, ``forces``, ``ultimate_length`` and
     ``meta``, a JSON text ``{"format": TABLE_FORMAT, "config": <the actuator>}``; it is written
     atomically (never a partial table).  A path without the ``.npz`` suffix gets it.
+
+    Parameters
+    ----------
+    table : LookupTable
+        The table to write.
+    path : path-like
+        Destination file.
+
+    Returns
+    -------
+    pathlib.Path
+        The path written.
     """
     import io
 
@@ -363,6 +375,13 @@ def save_lookup_table(table: Any, path: str | os.PathLike[str]) -> Path:
 
 def load_lookup_table(path: str | os.PathLike[str], chain: Any) -> Any:
     """Read a table written by :func:`save_lookup_table` and check it belongs to ``chain``.
+
+    Parameters
+    ----------
+    path : path-like
+        The ``.npz`` file.
+    chain : Chain
+        The actuator the table must have been built for.
 
     Raises
     ------

@@ -20,7 +20,13 @@ __all__ = ["BaselineStepRecord", "MPCStepRecord", "StepRecords", "pattern_tuple"
 
 
 def pattern_tuple(patterns: tuple[np.ndarray, ...] | list) -> tuple[tuple[int, ...], ...]:
-    """One pattern per chain as nested tuples of int (hashable, immutable, JSON-ready)."""
+    """One pattern per chain as nested tuples of int (hashable, immutable, JSON-ready).
+
+    Parameters
+    ----------
+    patterns : sequence of array_like
+        Counts per unit, one array per chain.
+    """
     return tuple(tuple(int(v) for v in np.asarray(p).ravel()) for p in patterns)
 
 
@@ -135,7 +141,13 @@ class StepRecords(list):
     """The records of one run (a list), with :meth:`to_frame` and :meth:`column`."""
 
     def column(self, name: str) -> np.ndarray:
-        """One field over every record as an array (``pattern``: shape (n, n_chains, P))."""
+        """One field over every record as an array (``pattern``: shape (n, n_chains, P)).
+
+        Parameters
+        ----------
+        name : str
+            A field of the records (e.g. ``"solve_time_s"``).
+        """
         return np.array([getattr(r, name) for r in self])
 
     def to_frame(self) -> Any:
@@ -155,7 +167,13 @@ class StepRecords(list):
 
 def solve_stats(records: Sequence[MPCStepRecord]) -> dict[str, Any]:
     """Median, p95 and max of the per-step solve times (ms), median nodes, the largest finite
-    gap, the count of each status and of fallbacks, over MPC step records."""
+    gap, the count of each status and of fallbacks, over MPC step records.
+
+    Parameters
+    ----------
+    records : sequence of MPCStepRecord
+        The records of a run (``HybridMPC.records``).
+    """
     st = np.array([r.solve_time_s for r in records]) * 1e3
     gaps = np.array([r.gap for r in records if math.isfinite(r.gap)])
     statuses: dict[str, int] = {}

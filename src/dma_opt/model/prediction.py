@@ -50,7 +50,13 @@ class PredictionModel:
         self.dt = float(dt)
 
     def same_as(self, other: PredictionModel) -> bool:
-        """True if ``other`` predicts the same: the same chains, load and step."""
+        """True if ``other`` predicts the same: the same chains, load and step.
+
+        Parameters
+        ----------
+        other : PredictionModel
+            The model to compare with.
+        """
         return other is self or (
             len(other.chains) == len(self.chains)
             and all(a is b or a == b or repr(a) == repr(b)

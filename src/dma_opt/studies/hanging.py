@@ -38,7 +38,13 @@ WINDOW = 0.5
 
 
 def run(t_final: float = T_FINAL) -> dict:
-    """Both closed loops from the all-off rest position; ``{name: (trajectory, controller)}``."""
+    """Both closed loops from the all-off rest position; ``{name: (trajectory, controller)}``.
+
+    Parameters
+    ----------
+    t_final : float
+        Length of each run in s.
+    """
     chains = (default_chain(),)
     x0 = static_equilibrium(chains, LOAD, np.zeros(4, dtype=int))
     mpc = make_mpc(chains, LOAD, MPCSettings(reference=REFERENCE, min_dwell=3))
@@ -52,7 +58,13 @@ def run(t_final: float = T_FINAL) -> dict:
 
 
 def main(out_dir: Path) -> list[Path]:
-    """Run both controllers and write the figure and the metrics table."""
+    """Run both controllers and write the figure and the metrics table.
+
+    Parameters
+    ----------
+    out_dir : path-like
+        Folder for ``fig_hanging.png``, ``hanging.csv`` and ``hanging.md``.
+    """
     import pandas as pd
 
     from dma_opt.plots import _plt, save_figure

@@ -267,7 +267,20 @@ class HybridMPCOptions:
 
 def delay_steps_for(switch_on_time: float, switch_off_time: float, control_period: float) -> int:
     """The delay-compensation policy: the mean of the solenoid on and off delays, in control
-    steps, rounded (30 ms on and 15 ms off at 10 ms: 2 steps)."""
+    steps, rounded (30 ms on and 15 ms off at 10 ms: 2 steps).
+
+    Parameters
+    ----------
+    switch_on_time, switch_off_time : float
+        The plant's solenoid delays in s, >= 0.
+    control_period : float
+        The control period in s, > 0.
+
+    Returns
+    -------
+    int
+        ``round((switch_on_time + switch_off_time) / 2 / control_period)``.
+    """
     for name, v in (("switch_on_time", switch_on_time), ("switch_off_time", switch_off_time)):
         if not (math.isfinite(v) and v >= 0):
             raise ParameterError(f"{name} must be >= 0 (seconds) but is {v!r}")
