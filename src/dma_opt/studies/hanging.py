@@ -83,10 +83,10 @@ def main(out_dir: Path) -> list[Path]:
         rows.append(row)
     files = [write_frame_atomic(pd.DataFrame(rows), out_dir / "hanging.csv")]
     md = ["# Hanging mass (0.1 kg, default actuator): lift from 98.2 mm to 90 mm and hold", "",
-          "Exact plant, solenoid delays 30/15 ms, 10 ms period, 2 s; metrics over the last 0.5 s "
-          "(lengths in mm).", "",
-          "| controller | position radius | offset | limit-cycle amplitude | settling (s) | "
-          "toggles/s | pull-outs | solve ms median / max |", "|---|---|---|---|---|---|---|---|"]
+          ("Exact plant, solenoid delays 30/15 ms, 10 ms period, 2 s; metrics over the last 0.5 s "
+          "(lengths in mm)."), "",
+          ("| controller | position radius | offset | limit-cycle amplitude | settling (s) | "
+          "toggles/s | pull-outs | solve ms median / max |"), "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         solve = (f"{r['solve_ms_median']:.1f} / {r['solve_ms_max']:.1f}" if "solve_ms_median" in r
                  else "-")
