@@ -95,11 +95,12 @@ def test_save_round_trips_strictly_with_umask_modes(tmp_path: Path) -> None:
 
 @pytest.fixture(scope="module")
 def mpc_run():
-    from dma_opt.control.mpc import HybridMPC, MPCSettings
+    from dma_opt.control.mpc import HybridMPC, HybridMPCOptions, MPCSettings
 
     cfg = default_config()
     s = MPCSettings(horizon=3, min_dwell=3)
-    mpc = HybridMPC(cfg.chains(), cfg.load(), s, control_period=cfg.plant.control_period)
+    mpc = HybridMPC(cfg.chains(), cfg.load(), s,
+                    HybridMPCOptions(control_period=cfg.plant.control_period))
     return mpc, closed_loop(mpc, cfg, x0=0.095, t_final=0.08)
 
 

@@ -4,11 +4,12 @@ Build a configuration (the actuator, load and plant), a controller, run them, ge
 :class:`ClosedLoopResult`::
 
     from dma_opt.config import default_config
-    from dma_opt.control.mpc import HybridMPC
+    from dma_opt.control.mpc import HybridMPCOptions, make_mpc
     from dma_opt.loop import closed_loop
 
     cfg = default_config()
-    mpc = HybridMPC(cfg.chains(), cfg.load(), cfg.mpc, control_period=cfg.plant.control_period)
+    mpc = make_mpc(cfg.chains(), cfg.load(), cfg.mpc,
+                   HybridMPCOptions(control_period=cfg.plant.control_period))
     res = closed_loop(mpc, cfg, x0=0.095, t_final=0.5)
     res.metrics.position_radius      # closed-loop metrics (dma_opt.control.metrics)
     res.to_frame()                   # the trajectory as a pandas DataFrame
@@ -373,7 +374,7 @@ def closed_loop(
     on, off = (0.0, 0.0) if ideal_solenoids else (pl.switch_on_time, pl.switch_off_time)
     n = int(np.ceil(float(t_final) / pl.control_period)) if t_final > 0 else 0
     with progress(n, "closed loop", unit="step") as bar:
-        traj = run_closed_loop(chains if len(chains) > 1 else chains[0], cfg.load(),
+        traj = run_closed_loop(chains, cfg.load(),
                                ProgressController(controller, bar), x0, v0, t_final,
                                control_period=pl.control_period, disturbance=d,
                                switch_on_time=on, switch_off_time=off, sample_dt=sample_dt)
