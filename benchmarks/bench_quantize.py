@@ -118,6 +118,29 @@ def main() -> None:
                  f"exact evaluation + lexsort {tn * 1e6:.1f} us",
                  f"{tn / t2:.1f}x; target <= 20 us; same choice {agree}/{checked}"))
 
+    # --- the same through the Quantizer protocol (what the baseline controller calls) ----------
+    from dma_opt.control.quantize import ChainQuantizer
+    from dma_opt.model.loads import ReturnSpringLoad
+
+    qp = ChainQuantizer(q2, ReturnSpringLoad().form)
+    prevs = [(pats[p],) for p in prev[:n].tolist()]
+    net_cmds = [(-u, ell, pp) for (u, ell, _), pp in zip(cmds, prevs, strict=True)]
+    q2_pat = [(u, ell, pp[0]) for (u, ell, _), pp in zip(cmds, prevs, strict=True)]
+
+    def run_proto() -> None:
+        for g, x, pp in net_cmds:
+            qp.quantize_net(g, x, pp)
+
+    def run_q2_pat() -> None:
+        for u, ell, pp in q2_pat:
+            q2.quantize(u, ell, pp)
+
+    tq = best_of(run_proto, args.repeat) / n
+    tqd = best_of(run_q2_pat, args.repeat) / n
+    rows.append(("Method II via the Quantizer protocol (quantize_net, return spring)",
+                 f"{tq * 1e6:.1f} us", f"TableQuantizer.quantize, same calls {tqd * 1e6:.1f} us",
+                 f"{tq / tqd:.2f}x"))
+
     # --- Method I ------------------------------------------------------------------------------
     q1 = LinearQuantizer(chain)
 
@@ -143,7 +166,11 @@ def main() -> None:
     rows.append(("antagonistic pair search per step (44100 pairs)", f"{tp * 1e6:.1f} us",
                  f"single chain {t2 * 1e6:.1f} us", f"{tp / t2:.1f}x the single chain"))
 
+    import os
+
+    load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     head = (f"# Quantization benchmark\n\nMachine: {platform.processor() or platform.machine()}, "
+            f"load average {load}, "
             f"Python {platform.python_version()}, NumPy {np.__version__}; best of {args.repeat}; "
             f"{n} Method II steps, interpolation bound {bound:.2e} N.\n"
             "Regenerate: `.venv/bin/python benchmarks/bench_quantize.py`\n\n")

@@ -472,9 +472,11 @@ class TableQuantizer:
 # =============================================================================================
 # antagonistic pairs
 # =============================================================================================
-@dataclass(frozen=True)
-class NetQuantization:
+class NetQuantization(NamedTuple):
     """The outcome of quantizing a net actuator force into one pattern per chain.
+
+    A named tuple (immutable and cheap to create on the per-step path, like
+    :class:`Quantization`).
 
     Attributes
     ----------
