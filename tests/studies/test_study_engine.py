@@ -39,7 +39,7 @@ def test_baseline_run_equals_the_hand_built_loop(spec_dict):
 
 
 def test_mpc_run_equals_the_hand_built_loop(spec_dict):
-    from dma_opt.studies.mpc_study import make_mpc
+    from dma_opt.control.mpc import make_mpc
 
     spec_dict["controllers"] = [{"name": "mpc", "type": "mpc", "settings": {"r_toggle": 0.05}}]
     run = spec_from_dict(spec_dict).runs()[1]
@@ -55,7 +55,7 @@ def test_mpc_run_equals_the_hand_built_loop(spec_dict):
     assert res.row["coil_on_time"] == m.coil_on_time
     assert res.row["optimal_fraction"] == 1.0 and res.row["fallbacks"] == 0
     assert res.steps["status"].eq("optimal").all()
-    assert list(res.steps["nodes"]) == [r["nodes"] for r in ctl.records]
+    assert list(res.steps["nodes"]) == [r.nodes for r in ctl.records]
 
 
 def test_failed_motor_unit_never_energises_after_its_time():

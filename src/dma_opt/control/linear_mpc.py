@@ -251,7 +251,7 @@ class LinearMPC:
             r = float(reference)
             self._check_reference(r)
             self._ref_fn = lambda t, r=r: r
-        self.model = PredictionModel(chs, load, self.dt, 0.0)
+        self.model = PredictionModel(chs, load, self.dt)
         qchs = tuple(_derated(ch, self.pullout_margin) for ch in chs)
         tabs = [LookupTable.build(ch, n_points=n_grid) for ch in qchs]
         if self.antagonistic:
@@ -526,14 +526,14 @@ class LinearMPC:
         self._last_acting = acting
         vh = float(vmeas) if vmeas is not None else float(z[1])
         dh = (float(z[2]) if self.estimate_disturbance else 0.0) + self.disturbance
-        pm = PredictionModel(self.chains, self.load, self.dt, dh)
+        pm = PredictionModel(self.chains, self.load, self.dt)
         xp, vp = x, vh
         if self.delay_steps > 0:
             inflight = list(self._queue)
             while len(inflight) < self.delay_steps:
                 inflight.insert(0, acting)
             for pats in inflight[-self.delay_steps:]:
-                xp, vp = pm.step(xp, vp, pats if len(pats) > 1 else pats[0])
+                xp, vp = pm.step(xp, vp, pats if len(pats) > 1 else pats[0], dh)
         t = float(measurement.t)
         T = self.settings.horizon
         t_eff = t + self.delay_steps * self.dt

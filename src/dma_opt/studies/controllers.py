@@ -172,18 +172,18 @@ def _validate_mpc(spec: ControllerSpec, cfg: Config, sc: Scenario, where: str) -
 
 
 def _build_mpc(spec: ControllerSpec, cfg: Config, sc: Scenario, chains, load, cache: dict) -> Any:
-    from dma_opt.control.mpc.controller import HybridMPC
-    from dma_opt.studies.mpc_study import make_mpc
+    from dma_opt.control.mpc.controller import HybridMPC, HybridMPCOptions, make_mpc
 
     where = f"controllers[{spec.name}]"
     s = _mpc_settings(spec, cfg, sc, where)
     opts = _mpc_options(spec, cfg, where)
     p = cfg.plant
+    ref = opts.pop("reference", None)
+    options = HybridMPCOptions(control_period=p.control_period, **opts)
     if "delay_steps" in opts:
-        return HybridMPC(chains if len(chains) > 1 else chains[0], load, s,
-                         control_period=p.control_period, **opts)
-    return make_mpc(tuple(chains), load, s, control_period=p.control_period,
-                    switch_on_time=p.switch_on_time, switch_off_time=p.switch_off_time, **opts)
+        return HybridMPC(tuple(chains), load, s, options, reference=ref)
+    return make_mpc(tuple(chains), load, s, options, switch_on_time=p.switch_on_time,
+                    switch_off_time=p.switch_off_time, reference=ref)
 
 
 CONTROLLER_TYPES: dict[str, ControllerType] = {

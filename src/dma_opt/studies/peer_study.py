@@ -26,6 +26,7 @@ from __future__ import annotations
 import logging
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -103,20 +104,26 @@ def run_hybrid_step(t_final: float = T_FINAL, time_limit: float | None = None):
     time_limit : float or None
         Limit per solve (s).
     """
+    from dma_opt.control.mpc import HybridMPCOptions, make_mpc
     from dma_opt.sim.closed_loop import run_closed_loop
-    from dma_opt.studies.mpc_study import default_settings, make_mpc
+    from dma_opt.studies.mpc_study import default_settings
 
     ch = default_chain()
     load = ReturnSpringLoad()
     ctl = make_mpc((ch,), load, default_settings(STEP_LEVELS[0], time_limit=time_limit),
-                   reference=step_reference,
-                   reference_levels=STEP_LEVELS)
+                   HybridMPCOptions(reference_levels=tuple(STEP_LEVELS)),
+                   reference=step_reference)
     traj = run_closed_loop(ch, load, ctl, 0.095, 0.0, t_final, sample_dt=1e-3)
     return traj, ctl
 
 
+def _field(record: Any, name: str) -> Any:
+    """A field of a step record: typed (the hybrid MPC's) or a mapping (the linear MPC's)."""
+    return record.get(name) if isinstance(record, dict) else getattr(record, name, None)
+
+
 def _solve_ms(records: list[dict]) -> tuple[float, float, float]:
-    st = np.array([r["solve_time_s"] for r in records]) * 1e3
+    st = np.array([_field(r, "solve_time_s") for r in records]) * 1e3
     return float(np.median(st)), float(np.percentile(st, 95)), float(st.max())
 
 
@@ -152,8 +159,8 @@ def main(out_dir: Path) -> list[Path]:
         if records is not None:
             med, p95, mx = _solve_ms(records)
             row.update(solve_ms_median=med, solve_ms_p95=p95, solve_ms_max=mx)
-            row["fallbacks"] = sum(1 for r in records if r.get("fallback"))
-            row["stopped"] = sum(1 for r in records if r.get("status") in ("time_limit",
+            row["fallbacks"] = sum(1 for r in records if _field(r, "fallback"))
+            row["stopped"] = sum(1 for r in records if _field(r, "status") in ("time_limit",
                                                                           "node_limit"))
         rows.append(row)
         logger.info("peer_study: %s / %s: radius %.3f mm, toggles %.0f/s", scenario, controller,

@@ -402,7 +402,7 @@ class SearchSolver:
         ref = np.asarray(problem.reference, dtype=float)
         levels = [float(np.sum(p)) for p in problem.previous]
         theta = np.array([problem.x0, problem.v0, *levels, ref.min(), ref.max(),
-                          problem.model.disturbance], dtype=float)
+                          problem.disturbance], dtype=float)
         val, _ = self._root_lp.value(theta)
         # the LP solver's tolerance: the same margin as the offline cuts
         self._root_value = float(val - (1e-8 + 1e-7 * abs(val))) if np.isfinite(val) else val
@@ -422,7 +422,7 @@ class SearchSolver:
         s = self.settings
         form = self.model.form
         inside = s.x_min <= problem.x0 <= s.x_max
-        accel = ((self._max_push + abs(float(problem.model.disturbance))) / float(form.mass)
+        accel = ((self._max_push + abs(float(problem.disturbance))) / float(form.mass)
                  if inside else np.inf)
         prev_max = int(self._prev_toggles(problem.previous).max())
         return plan_cost_bound(s, float(self.model.dt), float(problem.x0), float(problem.v0),
