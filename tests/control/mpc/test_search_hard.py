@@ -23,8 +23,8 @@ from dma_opt.model.prediction import PredictionModel
 GRID = (5, 7, 3)
 
 
-def _model(d: float = 0.0) -> PredictionModel:
-    return PredictionModel(default_chain(2), ReturnSpringLoad(return_length=0.060), 0.01, d)
+def _model() -> PredictionModel:
+    return PredictionModel(default_chain(2), ReturnSpringLoad(return_length=0.060), 0.01)
 
 
 def _settings(**kw) -> MPCSettings:
@@ -78,9 +78,10 @@ def _doomed(T: int, dwell: int = 3) -> MPCProblem:
 
     The return spring (100 N/m to 100 mm) and the disturbance leave about 1 N to stop the mass;
     a tension-only chain can only pull it further down, so every plan leaves [76, 100] mm."""
-    model = PredictionModel(default_chain(), ReturnSpringLoad(), 0.01, -1.0575)
+    model = PredictionModel(default_chain(), ReturnSpringLoad(), 0.01)
     st = MPCSettings(horizon=T, min_dwell=dwell, time_limit=30.0)
-    return MPCProblem(model, st, 0.083724, -0.177522, (np.zeros(4, dtype=int),), held=4)
+    return MPCProblem(model, st, 0.083724, -0.177522, (np.zeros(4, dtype=int),), held=4,
+                      disturbance=-1.0575)
 
 
 def test_deep_infeasibility_is_proven_in_few_nodes() -> None:
@@ -102,7 +103,8 @@ def test_infeasibility_agrees_with_enumeration(T: int, dwell: int) -> None:
     from _enumerate import enumerate_optimum
 
     faster = _doomed(T, dwell)
-    faster = MPCProblem(faster.model, faster.settings, 0.0790, -0.40, faster.previous, held=4)
+    faster = MPCProblem(faster.model, faster.settings, 0.0790, -0.40, faster.previous, held=4,
+                        disturbance=faster.disturbance)
     verdicts = []
     for pr in (_doomed(T, dwell), faster):
         res = SearchSolver(pr.model, pr.settings, grid=GRID).solve(pr)
@@ -155,14 +157,14 @@ def test_cutoff_and_first_incumbent_keep_the_optimum(dwell: int) -> None:
     """Random instances at T = 3, disturbed: same optimum as enumeration, bound below it."""
     rng = np.random.default_rng(zlib.crc32(b"hard") + dwell)
     for d in (0.0, 0.4, -0.4):
-        model = _model(d)
+        model = _model()
         st = _settings(horizon=3, min_dwell=dwell)
         solver = SearchSolver(model, st, grid=GRID)
         pats = chain_patterns(model.chains[0], None)
         for _ in range(4):
             pr = MPCProblem(model, st, float(rng.uniform(0.039, 0.051)),
                             float(rng.uniform(-0.2, 0.2)), (pats[rng.integers(len(pats))],),
-                            held=int(rng.integers(0, 4)))
+                            held=int(rng.integers(0, 4)), disturbance=d)
             res = solver.solve(pr)
             opt, _ = enumerate_problem(pr)
             if not np.isfinite(opt):
