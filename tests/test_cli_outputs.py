@@ -34,7 +34,8 @@ def test_simulate_table_failing_midway_leaves_no_partial_csv(
         raise KeyboardInterrupt
 
     monkeypatch.setattr(pd.DataFrame, "to_csv", partial)
-    with pytest.raises(KeyboardInterrupt):
-        main(["simulate", "--pattern", "3,3,3,3", "--x0", "0.095", "--t-final", "0.05",
-              "--no-plots", "--out", str(tmp_path / "o")])
-    assert [f.name for f in (tmp_path / "o").iterdir()] == []
+    # Ctrl-C mid-write: one line, exit 130, and the output folder never appears (whole or nothing)
+    assert main(["simulate", "--pattern", "3,3,3,3", "--x0", "0.095", "--t-final", "0.05",
+                 "--no-plots", "--out", str(tmp_path / "o")]) == 130
+    assert capsys.readouterr().err.count("\n") == 1
+    assert [f.name for f in tmp_path.iterdir()] == []

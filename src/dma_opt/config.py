@@ -33,6 +33,16 @@ types and impossible values are :class:`~dma_opt.errors.ConfigError` naming the 
     solver = "search"
     horizon = 10
     ...
+
+    [budget]                     # resource limits (dma_opt.budget.Budget), checked up front
+    memory_gib = 6.0
+    max_patterns = 50000
+    ...
+
+Physical ranges are checked here too (:mod:`dma_opt.model.ranges`): the MPC window and
+reference must be possible positions, the disturbance within a hundred times the actuator's
+largest force, solenoid delays at most 1 s and the control period between 1 us and 10 s, each
+with a hint when the value looks like a unit mistake (milliseconds for seconds).
 """
 
 from __future__ import annotations
@@ -44,12 +54,21 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from dma_opt.budget import Budget
 from dma_opt.control.mpc.problem import MPCSettings
 from dma_opt.errors import ConfigError, DmaOptError
 from dma_opt.io import write_text_atomic  # noqa: F401 - re-exported, moved to dma_opt.io
-from dma_opt.model.chain import Chain
+from dma_opt.model.chain import MAX_UNITS, Chain
 from dma_opt.model.loads import AntagonisticLoad, Load, ReturnSpringLoad
 from dma_opt.model.prediction import PredictionModel
+from dma_opt.model.ranges import (
+    STRETCH,
+    chain_scales,
+    check_force,
+    check_position,
+    omega_max,
+    position_range,
+)
 from dma_opt.model.unit import UnitParams
 
 _UNIT_KEYS: dict[str, tuple[type, ...]] = {
@@ -73,6 +92,22 @@ _PLANT_KEYS: dict[str, tuple[type, ...]] = {
     "switch_on_time": (float, int),
     "switch_off_time": (float, int),
 }
+
+
+MIN_CONTROL_PERIOD = 1e-6
+"""Shortest control period accepted (s)."""
+MAX_CONTROL_PERIOD = 10.0
+"""Longest control period accepted (s)."""
+MAX_SWITCH_TIME = 1.0
+"""Longest solenoid switching delay accepted (s); the default actuator's is 0.03 s."""
+MAX_MASS = 1000.0
+"""Largest load mass accepted (kg); the default load is 0.5 kg."""
+MAX_STIFFNESS = 1e7
+"""Largest return-spring stiffness accepted (N/m); the default is 100 N/m."""
+MAX_LENGTH = 10.0
+"""Largest load length (return-spring rest length, fixture distance) accepted (m)."""
+DAMPING_FACTOR = 1e4
+"""Largest damping accepted, as a multiple of the critical damping ``2 sqrt(K_max m)``."""
 
 
 @dataclass(frozen=True)
@@ -109,16 +144,49 @@ class PlantConfig:
             raise ConfigError(
                 f"plant.load must be 'return_spring' or 'antagonistic' but is {self.load!r}"
             )
-        for name in ("control_period",):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ConfigError(f"plant.{name} must be > 0 (seconds) but is {v!r}")
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name == "load":
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise ConfigError(f"plant.{f.name} must be a number but is {v!r}")
+            if not math.isfinite(v):
+                raise ConfigError(f"plant.{f.name} must be finite but is {v!r}")
+        cp = self.control_period
+        if not cp > 0:
+            raise ConfigError(f"plant.control_period must be > 0 (seconds) but is {cp!r}")
+        if not MIN_CONTROL_PERIOD <= cp <= MAX_CONTROL_PERIOD:
+            hint = " (did you give milliseconds?)" if cp > MAX_CONTROL_PERIOD else ""
+            raise ConfigError(
+                f"plant.control_period = {cp!r} s is outside [{MIN_CONTROL_PERIOD:g}, "
+                f"{MAX_CONTROL_PERIOD:g}] s, the range of a solenoid controller{hint}")
         for name in ("switch_on_time", "switch_off_time", "damping"):
             v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
+            if not v >= 0:
                 raise ConfigError(f"plant.{name} must be >= 0 but is {v!r}")
-        if not math.isfinite(self.disturbance):
-            raise ConfigError(f"plant.disturbance must be finite but is {self.disturbance!r}")
+        for name in ("switch_on_time", "switch_off_time"):
+            v = getattr(self, name)
+            if v > MAX_SWITCH_TIME:
+                raise ConfigError(
+                    f"plant.{name} = {v!r} s is beyond {MAX_SWITCH_TIME:g} s, not a solenoid's "
+                    f"switching delay (the default is 0.03 s); did you give milliseconds? "
+                    f"{v:g} ms = {v * 1e-3:g} s")
+        for name in ("mass", "return_stiffness", "fixture_distance"):
+            v = getattr(self, name)
+            if not v > 0:
+                raise ConfigError(f"plant.{name} must be > 0 but is {v!r}")
+        if not self.return_length >= 0:
+            raise ConfigError(f"plant.return_length must be >= 0 (m) but is {self.return_length!r}")
+        for name, hi, unit, hint in (("mass", MAX_MASS, "kg", "grams"),
+                                     ("return_stiffness", MAX_STIFFNESS, "N/m", ""),
+                                     ("return_length", MAX_LENGTH, "m", "millimetres"),
+                                     ("fixture_distance", MAX_LENGTH, "m", "millimetres")):
+            v = getattr(self, name)
+            if v > hi:
+                extra = (f"; did you give {hint}? {v:g} -> {v * 1e-3:g} {unit}"
+                         if hint and v * 1e-3 <= hi else "")
+                raise ConfigError(f"plant.{name} = {v!r} {unit} is beyond any DMA load (at most "
+                                  f"{hi:g} {unit}){extra}")
 
     @property
     def dwell_steps(self) -> int:
@@ -147,6 +215,8 @@ class Config:
         Name of the MPC solver (``"search"`` or a backend name).
     source : str
         Where the configuration came from (a path or ``"<default>"``).
+    budget : Budget
+        Resource limits (``[budget]``), see :mod:`dma_opt.budget`.
     """
 
     unit: UnitParams = field(default_factory=UnitParams)
@@ -156,6 +226,7 @@ class Config:
     mpc: MPCSettings = field(default_factory=lambda: MPCSettings(min_dwell=3))
     mpc_solver: str = "search"
     source: str = "<default>"
+    budget: Budget = field(default_factory=Budget)
 
     def chain(self) -> Chain:
         """The chain of the configuration (chain A of an antagonistic pair)."""
@@ -167,6 +238,22 @@ class Config:
         """One chain per chain of the load (two identical chains for the antagonistic pair)."""
         c = self.chain()
         return (c,) if self.plant.load == "return_spring" else (c, self.chain())
+
+    @property
+    def warnings(self) -> tuple[str, ...]:
+        """What makes this configuration useless though valid: a chain with no healthy motor
+        unit (it can only ever be all off), or a controller with a single pattern to choose."""
+        out = []
+        names = ("A", "B")
+        for c, ch in enumerate(self.chains()):
+            if int(sum(ch.n_healthy)) == 0:
+                which = f"chain {names[c]}" if len(self.chains()) > 1 else "the chain"
+                out.append(f"{which} has no healthy motor unit (every motor unit has failed): "
+                           "it can only be all off, so no controller can move it")
+        if self.mpc.max_level == 0:
+            out.append("mpc.max_level = 0 leaves the controller a single pattern (all off): "
+                       "nothing to choose")
+        return tuple(out)
 
     def load(self) -> Load:
         """The load object."""
@@ -200,6 +287,7 @@ class Config:
             "chain": chain,
             "plant": {f.name: getattr(self.plant, f.name) for f in fields(PlantConfig)},
             "mpc": mpc,
+            "budget": {f.name: getattr(self.budget, f.name) for f in fields(Budget)},
         }
 
     def to_toml(self) -> str:
@@ -267,10 +355,28 @@ def _check_table(
             raise ConfigError(
                 f"{src}: '{name}.{key}' must be {want} but is {type(value).__name__} ({value!r})"
             )
+        if isinstance(value, list):
+            value = _check_list(value, f"{name}.{key}", key, src)
         if isinstance(value, int) and not isinstance(value, bool) and float in types:
             value = float(value)
         out[key] = value
     return out
+
+
+def _check_list(value: list, where: str, key: str, src: str) -> list:
+    """Elements of a list value: booleans for ``failed``, tables for ``units``, else numbers."""
+    for i, v in enumerate(value):
+        if key == "failed":
+            ok, want = isinstance(v, bool), "a boolean (true/false)"
+        elif key == "units":
+            ok, want = isinstance(v, dict), "a table ([[chain.units]])"
+        else:
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool)
+            want = "a number"
+        if not ok:
+            raise ConfigError(
+                f"{src}: '{where}[{i}]' must be {want} but is {type(v).__name__} ({v!r})")
+    return value
 
 
 def _unit_from(table: dict[str, Any], where: str, src: str, base: UnitParams | None) -> UnitParams:
@@ -290,7 +396,7 @@ def _unit_from(table: dict[str, Any], where: str, src: str, base: UnitParams | N
 
 def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> Config:
     """Build a :class:`Config` from parsed TOML tables, validating every key."""
-    allowed_tables = {"unit", "chain", "plant", "mpc"}
+    allowed_tables = {"unit", "chain", "plant", "mpc", "budget"}
     for key in data:
         if key not in allowed_tables:
             raise ConfigError(
@@ -303,6 +409,9 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> Config:
     n_units = chain_t.get("n_units", 4)
     if n_units < 1:
         raise ConfigError(f"{source}: 'chain.n_units' must be >= 1 but is {n_units}")
+    if n_units > MAX_UNITS:
+        raise ConfigError(f"{source}: 'chain.n_units' = {n_units} is beyond any chain (at most "
+                          f"{MAX_UNITS} units in series; the paper's chain has 4)")
     if "units" in chain_t:
         rows = chain_t["units"]
         if "n_units" in chain_t and len(rows) != n_units:
@@ -331,11 +440,37 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> Config:
         mpc = MPCSettings(**mpc_t)
     except DmaOptError as exc:
         raise ConfigError(f"{source}: [mpc]: {exc}") from None
-    cfg = Config(unit=unit, n_units=n_units, units=units, plant=plant, mpc=mpc,
-                 mpc_solver=solver, source=source)
+    budget_allowed = {f.name: ((float, int) if f.type == "float" else (int,))
+                      for f in fields(Budget)}
+    budget_t = _check_table(data.get("budget", {}), "budget", budget_allowed, source)
     try:
-        cfg.chain()
-        cfg.load()
+        bud = Budget(**budget_t)
+    except DmaOptError as exc:
+        raise ConfigError(f"{source}: [budget]: {exc}") from None
+    if not isinstance(solver, str) or not solver.strip():
+        raise ConfigError(f"{source}: 'mpc.solver' must name a solver but is {solver!r}")
+    cfg = Config(unit=unit, n_units=n_units, units=units, plant=plant, mpc=mpc,
+                 mpc_solver=solver, source=source, budget=bud)
+    try:
+        chains = cfg.chains()
+        load = cfg.load()
+        check_force(chains, load, plant.disturbance, "plant.disturbance")
+        lo, hi = position_range(chains, load)
+        if lo > hi:
+            raise ConfigError(
+                f"plant.fixture_distance = {plant.fixture_distance:g} m: the two chains cannot "
+                f"span it (each reaches at most {STRETCH:g} x its rest length, together "
+                f"{sum(STRETCH * chain_scales(c)[1] for c in chains):.4g} m)")
+        k_max = omega_max(chains, load) ** 2 * plant.mass
+        c_crit = 2.0 * (k_max * plant.mass) ** 0.5
+        if plant.damping > DAMPING_FACTOR * c_crit:
+            raise ConfigError(
+                f"plant.damping = {plant.damping:g} N s/m is {plant.damping / c_crit:.3g} times "
+                f"the critical damping 2 sqrt(K m) = {c_crit:.3g} N s/m of this load; beyond "
+                f"{DAMPING_FACTOR:g} x it nothing moves")
+        for key in ("x_min", "x_max", "reference"):  # the window, where the file sets it
+            if key in mpc_t:
+                check_position(chains, load, getattr(mpc, key), f"mpc.{key}")
     except DmaOptError as exc:
         raise ConfigError(f"{source}: {exc}") from None
     return cfg

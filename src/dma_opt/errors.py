@@ -27,6 +27,22 @@ class InfeasibleError(DmaOptError, ValueError):
     """An optimisation or simulation request has no feasible answer; the message says why."""
 
 
+class BudgetError(DmaOptError, ValueError):
+    """A request would exceed the resource budget (:mod:`dma_opt.budget`).
+
+    Parameters
+    ----------
+    message : str
+        What was asked, the estimate, the limit and how to raise it.
+    key : str
+        The ``[budget]`` key of the limit (``"max_patterns"``).
+    """
+
+    def __init__(self, message: str, key: str = "") -> None:
+        super().__init__(message)
+        self.key = key
+
+
 class MissingExtraError(DmaOptError, ImportError):
     """An optional dependency is not installed; the message names the extra to install."""
 

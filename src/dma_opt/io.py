@@ -1,5 +1,6 @@
-"""Atomic file writes for every user-facing output (text, bytes, JSON, tables), strict JSON and
-the one text encoding of patterns.
+"""Atomic file writes for every user-facing output (text, bytes, JSON, tables), strict JSON,
+the one text encoding of patterns, and whole output folders (:class:`OutputFolder`: a set of
+files that appears together or not at all).
 
 Each writer puts the content in a temporary file in the destination folder, flushes it to disk and
 then renames it over the destination with :func:`os.replace`, which is atomic on POSIX and Windows
@@ -30,18 +31,22 @@ import tempfile
 import threading
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, Self
 
 import numpy as np
 
 from dma_opt.errors import ParameterError
 
 __all__ = [
+    "MANIFEST",
+    "OutputFolder",
+    "check_output_folder",
     "column_units",
     "dumps_json",
     "file_mode",
     "format_pattern",
     "to_jsonable",
+    "verify_output_folder",
     "write_bytes_atomic",
     "write_frame_atomic",
     "write_json_atomic",
@@ -331,3 +336,245 @@ def column_units(df: Any) -> Any:
             ren[c] = f"{c}_{unit}"
     return df.rename(columns=ren)
 
+
+# --- whole output folders -----------------------------------------------------------------------
+MANIFEST = "manifest.json"
+"""Name of the file an :class:`OutputFolder` writes last: the list of the folder's files."""
+
+_LIVE: set[Path] = set()  # temporary folders of this process, removed on an emergency exit
+
+
+def live_temporaries() -> list[Path]:
+    """Temporary output folders this process is writing (for a last-moment cleanup)."""
+    return sorted(_LIVE)
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # pragma: no cover - another user's process
+        return True
+    return True
+
+
+def check_output_folder(path: str | os.PathLike[str] | None, option: str = "--out") -> Path:
+    """Check, before any work, that ``path`` can become a whole output folder.
+
+    The folder must be new, empty, or an earlier output of dma_opt (it holds a ``manifest.json``),
+    so that replacing it never deletes anything else; its parent must be a writable folder (or
+    creatable).
+
+    Parameters
+    ----------
+    path : path-like
+        The folder the user asked for.
+    option : str
+        How the user named it (``"--out"``), for the message.
+
+    Returns
+    -------
+    pathlib.Path
+
+    Raises
+    ------
+    ParameterError
+        Empty name, an existing file, a folder with other content, or an unwritable parent.
+    """
+    if path is None or str(path).strip() == "":
+        raise ParameterError(f"{option} must name an output folder but is empty")
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise ParameterError(f"{option} {str(p)!r} is an existing file, not a folder")
+    if p.is_dir():
+        try:
+            entries = [e for e in p.iterdir() if not e.name.startswith(".")]
+        except OSError as exc:
+            raise ParameterError(f"{option} {str(p)!r} cannot be read: {exc.strerror}") from None
+        if entries and not (p / MANIFEST).is_file():
+            raise ParameterError(
+                f"{option} {str(p)!r} already holds {len(entries)} file(s) that are not a dma_opt "
+                f"output (no {MANIFEST}); give a new or empty folder so nothing is overwritten")
+        if p.resolve() == Path.cwd().resolve() or p.resolve() == Path(p.resolve().anchor):
+            raise ParameterError(f"{option} {str(p)!r} is the current or root folder; give a "
+                                 "new folder for the outputs")
+    parent = p.absolute().parent
+    probe = parent
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir() or not os.access(probe, os.W_OK | os.X_OK):
+        raise ParameterError(f"{option} {str(p)!r}: cannot write in {str(probe)!r} "
+                             "(not a writable folder)")
+    return p
+
+
+class OutputFolder:
+    """Write a set of output files so that it appears as a whole or not at all.
+
+    Inside the ``with`` block every file goes into a fresh hidden temporary folder next to the
+    destination (``.NAME.tmp-PID-XXXX``).  On success a ``manifest.json`` listing every file with
+    its size and SHA-256 is written last, and the temporary folder replaces the destination by
+    renames (an earlier output there is moved aside first and then removed).  On an exception,
+    Ctrl-C or SIGTERM the temporary folder is removed and the destination is untouched, so stale
+    files of an earlier run are never mixed with new ones.  A ``SIGKILL`` can leave the hidden
+    temporary folder (never a partial destination); the next run into the same place removes it.
+
+    Parameters
+    ----------
+    path : path-like
+        The destination folder (checked by :func:`check_output_folder`).
+    option : str
+        How the user named it, for messages.
+
+    Examples
+    --------
+    >>> with OutputFolder("out/run") as out:          # doctest: +SKIP
+    ...     write_text_atomic(out / "a.txt", "...")
+    ...     files = [out.final(p) for p in written]
+    """
+
+    def __init__(self, path: str | os.PathLike[str], option: str = "--out") -> None:
+        self.path = check_output_folder(path, option)
+        self.option = option
+        self.tmp: Path | None = None
+
+    # --- use --------------------------------------------------------------------------------
+    def __truediv__(self, name: str) -> Path:
+        if self.tmp is None:
+            raise ParameterError("OutputFolder: use it inside its with block")
+        return self.tmp / name
+
+    def final(self, p: str | os.PathLike[str]) -> Path:
+        """Where a file written under the temporary folder will be once committed.
+
+        Parameters
+        ----------
+        p : path-like
+            A path inside the temporary folder.
+
+        Returns
+        -------
+        pathlib.Path
+        """
+        q = Path(p)
+        if self.tmp is not None:
+            try:
+                return self.path / q.relative_to(self.tmp)
+            except ValueError:
+                return q
+        return q
+
+    def _clear_stale(self) -> None:
+        parent = self.path.absolute().parent
+        if not parent.is_dir():
+            return
+        prefix = f".{self.path.name}."
+        import shutil
+
+        for e in parent.iterdir():
+            if not (e.name.startswith(prefix) and e.is_dir()):
+                continue
+            rest = e.name[len(prefix):]
+            kind, _, tail = rest.partition("-")
+            if kind not in ("tmp", "old"):
+                continue
+            pid = tail.split("-", 1)[0]
+            if pid.isdigit() and not _pid_alive(int(pid)):
+                shutil.rmtree(e, ignore_errors=True)
+
+    def __enter__(self) -> Self:
+        parent = self.path.absolute().parent
+        parent.mkdir(parents=True, exist_ok=True)
+        self._clear_stale()
+        self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.tmp-{os.getpid()}-",
+                                         dir=parent))
+        _LIVE.add(self.tmp)
+        return self
+
+    def _manifest(self) -> dict[str, Any]:
+        import hashlib
+
+        if self.tmp is None:
+            raise ParameterError("OutputFolder: nothing to list outside its with block")
+        files = []
+        for f in sorted(self.tmp.rglob("*")):
+            if f.is_file() and f.name != MANIFEST and not f.name.endswith(".tmp"):
+                h = hashlib.sha256(f.read_bytes()).hexdigest()
+                files.append({"path": f.relative_to(self.tmp).as_posix(),
+                              "bytes": f.stat().st_size, "sha256": h})
+        return {"complete": True, "files": files}
+
+    def commit(self) -> Path:
+        """Write the manifest and move the folder into place (called by a clean exit)."""
+        import shutil
+
+        from dma_opt import interrupt
+
+        if self.tmp is None:
+            raise ParameterError("OutputFolder: commit() outside its with block, or twice")
+        write_json_atomic(self._manifest(), self.tmp / MANIFEST)
+        with interrupt.deferred():  # a signal now waits until the folder is in place
+            old = None
+            if self.path.exists():
+                old = self.path.absolute().parent / f".{self.path.name}.old-{os.getpid()}-" \
+                    f"{os.urandom(4).hex()}"
+                os.replace(self.path, old)
+            os.replace(self.tmp, self.path)
+            _LIVE.discard(self.tmp)
+            self.tmp = None
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+        return self.path
+
+    def discard(self) -> None:
+        """Remove the temporary folder (called on an exception)."""
+        import shutil
+
+        if self.tmp is not None:
+            shutil.rmtree(self.tmp, ignore_errors=True)
+            _LIVE.discard(self.tmp)
+            self.tmp = None
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.commit()
+        else:
+            self.discard()
+
+
+def verify_output_folder(path: str | os.PathLike[str]) -> list[str]:
+    """Problems of an output folder against its manifest (empty list: complete and unchanged).
+
+    Parameters
+    ----------
+    path : path-like
+        A folder written by :class:`OutputFolder`.
+
+    Returns
+    -------
+    list of str
+        One line per missing manifest, missing, changed or unlisted file.
+    """
+    import hashlib
+
+    p = Path(path)
+    m = p / MANIFEST
+    if not m.is_file():
+        return [f"{p}: no {MANIFEST} (not a complete dma_opt output)"]
+    data = json.loads(m.read_text(encoding="utf-8"))
+    listed = {f["path"]: f for f in data.get("files", [])}
+    out = []
+    for rel, f in listed.items():
+        q = p / rel
+        if not q.is_file():
+            out.append(f"{rel}: missing")
+        elif hashlib.sha256(q.read_bytes()).hexdigest() != f["sha256"]:
+            out.append(f"{rel}: changed since it was written")
+    for q in p.rglob("*"):
+        rel = q.relative_to(p).as_posix()
+        if q.is_file() and rel != MANIFEST and rel not in listed:
+            out.append(f"{rel}: not listed in the manifest")
+    return out

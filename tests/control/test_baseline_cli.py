@@ -31,4 +31,4 @@ def test_run_writes_metrics(tmp_path, capsys):
     out = json.loads(capsys.readouterr().out)
     assert out["metrics"]["pullouts"] == 0
     assert {p.name for p in tmp_path.iterdir()} == {"metrics.json", "steps.csv", "phase.png",
-                                                    "closed_loop.png"}
+                                                    "closed_loop.png", "manifest.json"}

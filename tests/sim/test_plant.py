@@ -239,9 +239,15 @@ PATS2 = enumerate_patterns(6, 2, ordered=True)
        v0=st.floats(-0.2, 0.2), kr=st.sampled_from([0.0, 20.0, 100.0]))
 def test_energy_ledger_closes_for_random_patterns_and_states(i, x0, v0, kr):
     load = ReturnSpringLoad(mass=0.5, return_stiffness=kr, return_length=0.04)
+    t_final = 1.0
     if kr == 0.0:
         v0 = abs(v0) + 0.01  # no spring: the mass must be heading into the chain
-    tr = simulate(CH2, load, PATS2[i], x0, v0, 1.0)
+        # it leaves the chain at the slack length L0 no faster than sqrt(2 E0 / m) and coasts:
+        # stop before the chain length would pass through zero (a physically impossible state,
+        # which stops a run)
+        e0 = simulate(CH2, load, PATS2[i], x0, v0, 0.0).total_energy()[0]
+        t_final = min(1.0, float(CH2.slack_length(PATS2[i])) / np.sqrt(2.0 * e0 / load.mass))
+    tr = simulate(CH2, load, PATS2[i], x0, v0, t_final)
     e = tr.total_energy()
     err = np.abs(tr.energy_balance_error()).max()
     assert err <= 1e-10 * max(e.max(), 1e-12)

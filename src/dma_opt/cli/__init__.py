@@ -11,9 +11,15 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import math
 import os
+import shutil
+import signal
+import socket
 import sys
+import threading
 from collections.abc import Callable, Iterator, Sequence
+from typing import Self
 
 import numpy as np
 
@@ -34,8 +40,14 @@ def _json_default(o: object) -> object:
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
+_WARNINGS: list[str] = []  # this command's configuration warnings (also in its JSON output)
+
+
 def print_json(obj: object) -> None:
     """Print one strict JSON object on stdout (non-finite floats as ``null``, see ``dma_opt.io``).
+
+    A dict gets a ``warnings`` entry when the configuration raised any (see
+    :attr:`dma_opt.config.Config.warnings`), so the warning travels with the result.
 
     Parameters
     ----------
@@ -44,6 +56,8 @@ def print_json(obj: object) -> None:
     """
     from dma_opt.io import dumps_json
 
+    if isinstance(obj, dict) and _WARNINGS:
+        obj = {**obj, "warnings": list(_WARNINGS)}
     print(dumps_json(obj, default=_json_default), flush=True)
 
 
@@ -100,9 +114,17 @@ def _config_arg(p: argparse.ArgumentParser) -> None:
 
 
 def _load_config(args: argparse.Namespace):
+    """The configuration of ``--config``; its ``[budget]`` is in force for the command."""
+    from dma_opt import budget
     from dma_opt.config import load_config
 
-    return load_config(args.config)
+    cfg = load_config(args.config)
+    budget._CURRENT.set(cfg.budget)
+    for w in cfg.warnings:
+        if w not in _WARNINGS:
+            _WARNINGS.append(w)
+            print(f"dma-opt: warning: {w}", file=sys.stderr)
+    return cfg
 
 
 _COMMAND_MODULES = ("model", "baseline", "simulate", "mpc", "study")
@@ -121,11 +143,15 @@ class _HelpFormatter(argparse.HelpFormatter):
 
 
 class _Parser(argparse.ArgumentParser):
-    """Every ``dma-opt`` parser: defaults in the help, a description, ``-q/--quiet``."""
+    """Every ``dma-opt`` parser: defaults in the help, a description, ``-q/--quiet``, and usage
+    errors in one line on stderr (exit 2)."""
 
     def __init__(self, *args: object, **kwargs: object) -> None:
         kwargs.setdefault("formatter_class", _HelpFormatter)
         super().__init__(*args, **kwargs)  # type: ignore[arg-type]
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def _finish_parsers(parser: argparse.ArgumentParser, top: bool = True) -> None:
@@ -176,6 +202,113 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    if isinstance(exc, KeyError) and len(exc.args) == 1:
+        text = f"missing key {exc.args[0]!r}"
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+class _SignalGuard:
+    """SIGINT/SIGTERM during a command: one line on stderr, no traceback, no partial outputs.
+
+    The Python handler records the signal (:func:`dma_opt.interrupt.request`) and raises
+    :class:`~dma_opt.interrupt.Interrupted` unless compiled code is running (which polls the
+    request and returns).  The handler only runs between Python bytecodes, so a watchdog thread,
+    woken through :func:`signal.set_wakeup_fd` even while the main thread is inside a solver's C
+    code, finishes the job after a grace period: it prints the line, removes the temporary
+    output folders of :mod:`dma_opt.io` and ends the process.
+    """
+
+    GRACE_S = 0.6
+
+    def __init__(self, command: str) -> None:
+        self.command = command
+        self.active = False
+        self.reported = threading.Event()
+        self.finished = threading.Event()
+
+    def message(self, signum: int) -> str:
+        from dma_opt.interrupt import signal_name
+
+        who = f"dma-opt {self.command}" if self.command else "dma-opt"
+        return f"{who}: interrupted by {signal_name(signum)}; no output was written"
+
+    def _handler(self, signum: int, frame: object) -> None:
+        from dma_opt import interrupt
+
+        interrupt.request(signum)
+        if not interrupt.deferring():
+            raise interrupt.Interrupted(signum)
+
+    def _watch(self) -> None:
+        try:
+            data = self._r.recv(1)
+        except OSError:
+            return
+        if not data or self.finished.is_set():
+            return
+        signum = data[0]
+        if self.finished.wait(self.GRACE_S):
+            return
+        # the main thread is stuck in C code: report, clean up and leave now
+        if not self.reported.is_set():
+            self.reported.set()
+            from dma_opt.io import live_temporaries
+
+            for tmp in live_temporaries():
+                shutil.rmtree(tmp, ignore_errors=True)
+            try:
+                os.write(2, (self.message(signum) + "\n").encode())
+            except OSError:
+                pass
+        os._exit(128 + signum)
+
+    def __enter__(self) -> Self:
+        from dma_opt import interrupt
+
+        interrupt.clear()
+        if threading.current_thread() is not threading.main_thread():
+            return self
+        try:
+            self._old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+            self._r, self._w = socket.socketpair()
+            self._w.setblocking(False)
+            self._old_fd = signal.set_wakeup_fd(self._w.fileno(), warn_on_full_buffer=False)
+            for s in self._old:
+                signal.signal(s, self._handler)
+        except (ValueError, OSError):  # pragma: no cover - no signals here
+            return self
+        self.active = True
+        self._thread = threading.Thread(target=self._watch, name="dma-opt-signals", daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.finished.set()
+        if not self.active:
+            return
+        for s, h in self._old.items():
+            signal.signal(s, h)
+        signal.set_wakeup_fd(self._old_fd)
+        self._w.close()
+        self._thread.join(timeout=1.0)
+        self._r.close()
+        self.active = False
+
+
+_UNSET = object()
+
+
+def _who(command: str) -> str:
+    return f"dma-opt {command}" if command else "dma-opt"
+
+
+def _warning_line(message, category, filename, lineno, file=None, line=None) -> None:
+    text = str(message).strip().splitlines()
+    print(f"dma-opt: warning: {text[0] if text else category.__name__}", file=sys.stderr)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``dma-opt`` console script.
 
@@ -187,17 +320,57 @@ def main(argv: Sequence[str] | None = None) -> int:
     Returns
     -------
     int
-        The exit code: 0 on success, 2 for bad input (one line on stderr), 3 for a missing
-        optional package.
-    """
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if getattr(args, "quiet", False):
-        from dma_opt.progress import set_enabled
+        The exit code (below).
 
-        set_enabled(False)
+    Notes
+    -----
+    Every outcome is an exit code: 0 success, 1 a result that is not a success (e.g. an
+    infeasible solve, printed in full), 2 bad input or a refused request (one line on stderr),
+    3 a missing optional package, 70 an internal error (one line; a bug to report), 130/143
+    interrupted by SIGINT/SIGTERM.  Never a traceback.
+    """
+    import warnings
+
+    from dma_opt import budget
+    from dma_opt.interrupt import Interrupted
+
+    guard = _SignalGuard("")  # first, so a signal while the commands load is handled too
+    quiet_before: object = _UNSET
+    command = ""
+    _WARNINGS.clear()
+    token = budget._CURRENT.set(budget.current())
+    old_show = warnings.showwarning
+    warnings.showwarning = _warning_line
     try:
-        return int(args.func(args) or 0)
+        with guard:
+            try:
+                parser = build_parser()
+                try:
+                    args = parser.parse_args(argv)
+                except SystemExit as exc:  # a one-line usage error; --help and --version exit
+                    if not exc.code:
+                        raise
+                    return int(exc.code) if isinstance(exc.code, int) else 2
+                command = " ".join(
+                    str(v) for v in (args.command, *(getattr(args, k, None) for k in (
+                        "config_command", "baseline_command", "mpc_command",
+                        "plot_command"))) if v)
+                guard.command = command
+                if getattr(args, "quiet", False):
+                    from dma_opt import progress
+
+                    quiet_before = progress._OVERRIDE
+                    progress.set_enabled(False)
+                return int(args.func(args) or 0)
+            except Interrupted as exc:
+                signum = exc.signum
+            except KeyboardInterrupt:
+                signum = signal.SIGINT
+        # interrupted: outputs were discarded on the way out
+        if not guard.reported.is_set():
+            guard.reported.set()
+            print(guard.message(signum), file=sys.stderr)
+        return 128 + int(signum)
     except BrokenPipeError:  # output piped into head & co.: not an error
         try:
             sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - silence the flush at exit
@@ -205,12 +378,33 @@ def main(argv: Sequence[str] | None = None) -> int:
             pass
         return 0
     except (DmaOptError, ValueError, OSError, KeyError) as exc:
-        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        print(f"dma-opt {args.command}: error: {msg}", file=sys.stderr)
+        print(f"{_who(command)}: error: {_one_line(exc)}", file=sys.stderr)
         return 2
     except ImportError as exc:
-        print(f"dma-opt {args.command}: error: {exc}", file=sys.stderr)
+        print(f"{_who(command)}: error: {_one_line(exc)}", file=sys.stderr)
         return 3
+    except MemoryError:
+        print(f"{_who(command)}: error: out of memory; the request is larger than this "
+              "machine (lower [budget] memory_gib so such requests are refused up front)",
+              file=sys.stderr)
+        return 2
+    except RecursionError:
+        print(f"{_who(command)}: internal error: recursion too deep (please report)",
+              file=sys.stderr)
+        return 70
+    except Exception as exc:  # a bug: still one line, never a traceback
+        if os.environ.get("DMA_OPT_TRACEBACK"):
+            raise
+        print(f"{_who(command)}: internal error: {type(exc).__name__}: {_one_line(exc)} "
+              "(please report it; set DMA_OPT_TRACEBACK=1 for the traceback)", file=sys.stderr)
+        return 70
+    finally:
+        warnings.showwarning = old_show
+        budget._CURRENT.reset(token)
+        if quiet_before is not _UNSET:  # --quiet lasts one command (main may be called again)
+            from dma_opt import progress
+
+            progress.set_enabled(quiet_before)
 
 
 # --- argument helpers shared by the subcommand modules -------------------------------------
@@ -220,11 +414,15 @@ def _pattern_arg(text: str) -> np.ndarray:
     return parse_pattern(text, "--pattern")
 
 
-def _float_arg(text: str, name: str) -> float:
+def _float_arg(text: str, name: str, finite: bool = True) -> float:
+    """A number given on the command line; ``nan``, ``inf`` and overflow are refused unless
+    ``finite`` is False (the caller then says what kind of finite number it needs)."""
     try:
         v = float(text)
-    except ValueError:
+    except (TypeError, ValueError):
         raise CliError(f"{name} must be a number but is {text!r}") from None
+    if finite and not math.isfinite(v):
+        raise CliError(f"{name} must be finite but is {text!r}")
     return v
 
 
@@ -305,7 +503,7 @@ def _length_arg(text: str, name: str, cfg) -> float:
     and the antagonistic fixture distance).  A value beyond it that is plausible once divided by
     1000 gets the hint ``did you mean 0.095 m (95 mm)?``.
     """
-    v = _float_arg(text, name)
+    v = _float_arg(text, name, finite=False)
     if not np.isfinite(v):
         raise CliError(f"{name} must be a finite length in m but is {text!r}")
     scale = max(sum(float(np.max(np.atleast_1d(u.rest_inactive))) for u in ch.units)

@@ -54,24 +54,33 @@ def _add_baseline(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_baseline_run(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     from dma_opt.control.baseline import BaselineController, BaselineSettings
     from dma_opt.control.metrics import trajectory_metrics
+    from dma_opt.io import OutputFolder
+    from dma_opt.model.ranges import check_force, check_in_window, check_position, check_velocity
     from dma_opt.sim.closed_loop import run_closed_loop
 
+    out_folder = OutputFolder(args.out) if args.out is not None else None  # before the work
     cfg = _load_config(args)
     chains, load, plant = cfg.chains(), cfg.load(), cfg.plant
     anta = plant.load != "return_spring"
     ref = (_length_arg(args.reference, "--reference", cfg) if args.reference is not None
            else (0.095 if anta else cfg.mpc.reference))
+    check_in_window(ref, cfg.mpc.x_min, cfg.mpc.x_max, "--reference")
     x0 = _length_arg(args.x0, "--x0", cfg) if args.x0 is not None else (0.090 if anta else 0.095)
-    v0 = _float_arg(args.v0, "--v0")
+    check_position(chains, load, x0, "--x0")
+    v0 = check_velocity(chains, load, _float_arg(args.v0, "--v0"), "--v0")
     d = (_float_arg(args.disturbance, "--disturbance") if args.disturbance is not None
          else plant.disturbance)
+    check_force(chains, load, d, "--disturbance")
     tf = _float_arg(args.t_final, "--t-final")
     if not tf > 0:
         raise CliError(f"--t-final must be > 0 (seconds) but is {args.t_final}")
+    from dma_opt.budget import check_simulation
+    from dma_opt.model.ranges import omega_max
+
+    check_simulation(tf, sample_dt=1e-3, control_period=plant.control_period,
+                     omega_max=omega_max(chains, load))  # before any loop or progress bar
     settings = BaselineSettings(
         method=args.method, reference=ref, control_period=plant.control_period,
         estimate_disturbance=args.estimate_disturbance,
@@ -87,29 +96,37 @@ def _cmd_baseline_run(args: argparse.Namespace) -> int:
     m = trajectory_metrics(traj, ref)
     out = {"method": args.method, "reference": ref, "x0": x0, "disturbance": d,
            "metrics": m.to_dict(), "design": ctl.design.to_dict()}
-    if args.out:
+    if out_folder is not None:
         from dma_opt.io import column_units, write_frame_atomic, write_json_atomic
         from dma_opt.plots import closed_loop_figure, phase_portrait, save_figure
 
-        od = Path(args.out)
-        od.mkdir(parents=True, exist_ok=True)
-        files = [write_json_atomic(out, od / "metrics.json", indent=1, default=_json_default),
-                 write_frame_atomic(column_units(traj.steps_frame()), od / "steps.csv")]
-        title = f"baseline, Method {args.method}, d = {d:+g} N"
-        files.append(save_figure(phase_portrait([(traj, f"Method {args.method}")], title=title),
-                                 od / "phase.png", dpi=120))
-        files.append(save_figure(closed_loop_figure(traj, reference=ref, title=title),
-                                 od / "closed_loop.png", dpi=120))
+        with out_folder as od:  # the whole folder appears at once, or nothing
+            files = [write_json_atomic(out, od / "metrics.json", indent=1,
+                                       default=_json_default),
+                     write_frame_atomic(column_units(traj.steps_frame()), od / "steps.csv")]
+            title = f"baseline, Method {args.method}, d = {d:+g} N"
+            files.append(save_figure(phase_portrait([(traj, f"Method {args.method}")],
+                                                    title=title), od / "phase.png", dpi=120))
+            files.append(save_figure(closed_loop_figure(traj, reference=ref, title=title),
+                                     od / "closed_loop.png", dpi=120))
+            files = [od.final(f) for f in files]
         out["files"] = [str(f) for f in files]
     emit(args, out, title=f"dma-opt baseline run: Method {args.method}, {tf:g} s")
     return 0
 
 
 def _cmd_baseline_table(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
     from dma_opt.control.quantize import LookupTable
 
     if args.points < 2:
         raise CliError(f"--points must be >= 2 but is {args.points}")
+    out = Path(args.out)
+    if out.suffix != ".npz":
+        raise CliError(f"--out must be a file name ending in .npz but is {args.out!r}")
+    if out.is_dir():
+        raise CliError(f"--out {args.out!r} is a folder; give a file name ending in .npz")
     cfg = _load_config(args)
     tab = LookupTable.build(cfg.chain(), n_points=args.points)
     path = tab.save(args.out)

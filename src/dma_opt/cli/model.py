@@ -72,8 +72,10 @@ def _cmd_force(args: argparse.Namespace) -> int:
 
     cfg = _load_config(args)
     chain = cfg.chain()
+    from dma_opt.model.ranges import check_length
+
     pattern = _pattern_arg(args.pattern)
-    length = _length_arg(args.length, "--length", cfg)
+    length = check_length(chain, _length_arg(args.length, "--length", cfg), "--length")
     tab = chain.table(pattern)
     out = {
         "force": float(tab.force(length)[0]),
@@ -171,6 +173,8 @@ def _add_plot(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_plot_force_length(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
     from dma_opt.plots import force_length_figure, save_figure
 
     cfg = _load_config(args)
@@ -181,6 +185,10 @@ def _cmd_plot_force_length(args: argparse.Namespace) -> int:
         raise CliError(f"--pattern must have {chain.n_units} entries each but has {sorted(lens)}")
     for p in pats:
         chain.active_masks(p)  # validate before drawing
+    if Path(args.out).suffix.lower() not in (".png", ".pdf", ".svg"):
+        raise CliError(f"--out must end in .png, .pdf or .svg but is {args.out!r}")
+    if Path(args.out).is_dir():
+        raise CliError(f"--out {args.out!r} is a folder; give an image file name")
     fig = force_length_figure(chain, np.array(pats), classes=args.classes)
     out = save_figure(fig, args.out)
     print(f"wrote {out}")

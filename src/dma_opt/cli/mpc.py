@@ -27,8 +27,32 @@ from dma_opt.cli.simulate import _plant_from_args
 from dma_opt.control.mpc.problem import HELD_LONG
 from dma_opt.io import format_pattern
 
-
 # --- mpc and demo (hybrid MPC: control/mpc, studies/mpc_study) --------------------------------
+MAX_HELD = HELD_LONG
+"""Largest ``--held`` (steps): any longer hold satisfies every dwell constraint."""
+
+
+def _solver_name(args: argparse.Namespace, cfg) -> str:
+    """``--solver`` if given (an empty name is an error, not the default), else the config's."""
+    if args.solver is None:
+        return cfg.mpc_solver
+    if not args.solver.strip():
+        from dma_opt.control.mpc import solver_names
+
+        raise CliError(f"--solver must name a solver ({', '.join(solver_names())}) but is empty")
+    return args.solver
+
+
+def _with_time_limit(cfg, settings):
+    """``settings`` with the budget's default time limit if neither the configuration nor
+    ``--time-limit`` set one: no solve the command line starts runs unbounded."""
+    import dataclasses
+
+    if settings.time_limit is not None:
+        return settings
+    return dataclasses.replace(settings, time_limit=cfg.budget.solve_time_limit)
+
+
 def _mpc_previous(text: str | None, chains: tuple) -> tuple:
     """``--previous 0,0,0,0`` (one chain) or ``0,0,0,0+1,0,0,0`` (chains A and B)."""
     if text is None:
@@ -79,17 +103,18 @@ def _cmd_mpc_step(args: argparse.Namespace) -> int:
     from dma_opt.control.mpc import make_solver
     from dma_opt.control.mpc.problem import MPCProblem
     from dma_opt.model.prediction import PredictionModel
+    from dma_opt.model.ranges import check_position, check_velocity
 
     cfg, chains, load, d = _plant_from_args(args)
-    x = _length_arg(args.x0, "--x0", cfg)
-    v = _float_arg(args.v0, "--v0")
-    settings = _mpc_settings(cfg, args)
+    x = check_position(chains, load, _length_arg(args.x0, "--x0", cfg), "--x0")
+    v = check_velocity(chains, load, _float_arg(args.v0, "--v0"), "--v0")
     model = PredictionModel(chains, load, cfg.plant.control_period, d)
     prev = _mpc_previous(args.previous, chains)
-    if args.held < 0:
-        raise CliError(f"--held must be >= 0 but is {args.held}")
+    if not 0 <= args.held <= MAX_HELD:
+        raise CliError(f"--held must be a number of steps in [0, {MAX_HELD}] but is {args.held}")
+    settings = _with_time_limit(cfg, _mpc_settings(cfg, args))
     with stdout_to_stderr():  # solver banners (HiGHS, SCIP) must not mix with the result
-        solver = make_solver(args.solver or cfg.mpc_solver, model, settings)
+        solver = make_solver(_solver_name(args, cfg), model, settings)
         res = solver.solve(MPCProblem(model, settings, x, v, prev, held=args.held))
     out = res.to_dict()
     if args.json:
@@ -103,7 +128,13 @@ def _cmd_mpc_step(args: argparse.Namespace) -> int:
             x_t, v_t = res.states[t + 1]
             print(f"  step {t}: {format_pattern(p)}  ->  x = {x_t:.6f} m, "
                   f"v = {v_t:+.5f} m/s")
-    return 0 if res.status != "error" else 1
+    if res.status in ("optimal", "time_limit", "node_limit") and len(res.plan):
+        return 0
+    import sys
+
+    why = (res.message or res.status).strip().splitlines()
+    print(f"dma-opt mpc step: {res.status}: {why[0] if why else res.status}", file=sys.stderr)
+    return 1
 
 
 def _last_solve(ctl) -> str:
@@ -113,27 +144,32 @@ def _last_solve(ctl) -> str:
 def _cmd_mpc_run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from dma_opt.budget import check_simulation
+    from dma_opt.io import OutputFolder
+    from dma_opt.model.ranges import check_force, check_in_window, check_velocity
     from dma_opt.progress import ProgressController, progress
     from dma_opt.sim.closed_loop import run_closed_loop
     from dma_opt.studies.mpc_study import make_mpc, solve_stats, write_run
 
+    out_folder = OutputFolder(args.out)  # checked before any work
     cfg = _load_config(args)
     chains = cfg.chains()
     load = cfg.load()
-    s = _mpc_settings(cfg, args)
+    s = _with_time_limit(cfg, _mpc_settings(cfg, args))
     pl = cfg.plant
     tf = _float_arg(args.t_final, "--t-final")
     if not tf > 0:
         raise CliError(f"--t-final must be > 0 (seconds) but is {args.t_final}")
+    check_simulation(tf, sample_dt=1e-3, control_period=pl.control_period)  # before the loop
     x0 = (min(s.x_max, s.reference + 0.005) if args.x0 is None
-          else _length_arg(args.x0, "--x0", cfg))
-    v0 = _float_arg(args.v0, "--v0")
-    d = pl.disturbance if args.disturbance is None else _float_arg(args.disturbance,
-                                                                   "--disturbance")
+          else check_in_window(_length_arg(args.x0, "--x0", cfg), s.x_min, s.x_max, "--x0"))
+    v0 = check_velocity(chains, load, _float_arg(args.v0, "--v0"), "--v0")
+    d = pl.disturbance if args.disturbance is None else check_force(
+        chains, load, _float_arg(args.disturbance, "--disturbance"), "--disturbance")
     with stdout_to_stderr():
         ctl = make_mpc(chains, load, s, control_period=pl.control_period,
                        switch_on_time=pl.switch_on_time, switch_off_time=pl.switch_off_time,
-                       solver=args.solver or cfg.mpc_solver)
+                       solver=_solver_name(args, cfg))
         n_steps = int(np.ceil(tf / pl.control_period - 1e-9))
         with progress(n_steps, "mpc run", unit="step") as bar:
             traj = run_closed_loop(
@@ -142,9 +178,11 @@ def _cmd_mpc_run(args: argparse.Namespace) -> int:
                 x0, v0, tf, control_period=pl.control_period, disturbance=d,
                 switch_on_time=pl.switch_on_time, switch_off_time=pl.switch_off_time,
                 sample_dt=1e-3)
-    files = write_run(Path(args.out), traj, ctl, s.reference,
-                      f"dma-opt mpc run: {tf:g} s from x0 = {x0} m, "
-                      f"disturbance {d:+.2f} N", plots=not args.no_plots)
+    with out_folder as od:  # the whole folder appears at once, or nothing
+        files = [od.final(f) for f in write_run(
+            Path(od.tmp), traj, ctl, s.reference,
+            f"dma-opt mpc run: {tf:g} s from x0 = {x0} m, disturbance {d:+.2f} N",
+            plots=not args.no_plots)]
     emit(args, {"steps": len(ctl.records), "x_final_m": float(traj.x[-1]),
                 "solver": solve_stats(ctl.records), "files": [str(f) for f in files]},
          title=f"dma-opt mpc run: {len(ctl.records)} steps, horizon {s.horizon}")
@@ -167,11 +205,14 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     import logging
     from pathlib import Path
 
+    from dma_opt.io import OutputFolder
     from dma_opt.studies.mpc_study import demo
 
+    out_folder = OutputFolder(args.out)  # checked before any work
     # progress lines (one per run, several seconds apart) on stderr; stdout stays the result
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    files = demo(Path(args.out))
+    with out_folder as od:  # the whole folder appears at once, or nothing
+        files = [od.final(f) for f in demo(Path(od.tmp))]
     if args.json:
         print_json({"summary": str(Path(args.out) / "summary.md"),
                     "files": [str(f) for f in files]})

@@ -90,32 +90,57 @@ def _plant_from_args(args: argparse.Namespace) -> tuple:
 
     The disturbance is ``--disturbance`` when given, else the config's ``[plant] disturbance``.
     """
+    from dma_opt.model.ranges import check_force
+
     cfg = _load_config(args)
-    d = cfg.plant.disturbance if args.disturbance is None else _float_arg(
-        args.disturbance, "--disturbance")
-    return cfg, cfg.chains(), cfg.load(), d
+    chains, load = cfg.chains(), cfg.load()
+    d = cfg.plant.disturbance if args.disturbance is None else check_force(
+        chains, load, _float_arg(args.disturbance, "--disturbance"), "--disturbance")
+    return cfg, chains, load, d
+
+
+def _control_period_arg(text: str) -> float:
+    """``--control-period``: the same range as ``[plant] control_period``."""
+    from dma_opt.config import MAX_CONTROL_PERIOD, MIN_CONTROL_PERIOD
+
+    cp = _float_arg(text, "--control-period")
+    if not MIN_CONTROL_PERIOD <= cp <= MAX_CONTROL_PERIOD:
+        raise CliError(f"--control-period must lie in [{MIN_CONTROL_PERIOD:g}, "
+                       f"{MAX_CONTROL_PERIOD:g}] s but is {text!r}")
+    return cp
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     from dma_opt.errors import require
-    from dma_opt.io import column_units, write_frame_atomic
+    from dma_opt.io import OutputFolder, column_units, write_frame_atomic
+    from dma_opt.model.ranges import check_position, check_velocity
     from dma_opt.sim import run_closed_loop, simulate
 
+    out_folder = OutputFolder(args.out)  # checked before any work
     cfg, chains, load, d = _plant_from_args(args)
     n = len(chains)
-    x0 = _length_arg(args.x0, "--x0", cfg)
-    v0 = _float_arg(args.v0, "--v0")
+    x0 = check_position(chains, load, _length_arg(args.x0, "--x0", cfg), "--x0")
+    v0 = check_velocity(chains, load, _float_arg(args.v0, "--v0"), "--v0")
     tf = _float_arg(args.t_final, "--t-final")
     dt = _float_arg(args.sample_dt, "--sample-dt")
-    cp = cfg.plant.control_period if args.control_period is None else _float_arg(
-        args.control_period, "--control-period")
+    cp = cfg.plant.control_period if args.control_period is None else _control_period_arg(
+        args.control_period)
+    if args.format == "parquet":
+        require("pyarrow", "parquet", "writing Parquet files")
     pattern = None if args.pattern is None else _sim_patterns(args.pattern, n, "--pattern")
     if args.switch is None and pattern is None:
         raise CliError("give --pattern (held from t = 0) or --switch (a switching law)")
     if pattern is not None:
         _warn_beyond_ultimate(chains, load, pattern, x0)
+    if not tf >= 0:
+        raise CliError(f"--t-final must be >= 0 (seconds) but is {args.t_final!r}")
+    if not dt > 0:
+        raise CliError(f"--sample-dt must be > 0 (seconds) but is {args.sample_dt!r}")
+    from dma_opt.budget import check_simulation
+    from dma_opt.model.ranges import omega_max
+
+    check_simulation(tf, sample_dt=dt, control_period=None if args.switch is None else cp,
+                     omega_max=omega_max(chains, load))  # before any loop or progress bar
     if args.switch is None:
         traj = simulate(chains, load, pattern, x0, v0, tf, disturbance=d, sample_dt=dt)
         what = f"pattern {args.pattern}"
@@ -131,25 +156,23 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
                                    switch_on_time=delays[0], switch_off_time=delays[1],
                                    initial_pattern=pattern, sample_dt=dt)
         what = f"switch {args.switch}"
-    od = Path(args.out)
-    od.mkdir(parents=True, exist_ok=True)
     frames = {"trajectory": traj.to_frame(), "events": traj.events_frame()}
     if traj.steps:
         frames["steps"] = traj.steps_frame()
     written = []
-    if args.format == "parquet":
-        require("pyarrow", "parquet", "writing Parquet files")
-    for name, df in frames.items():
-        path = write_frame_atomic(column_units(df), od / f"{name}.{args.format}",
-                                  fmt=args.format)
-        written.append(str(path))
-    if not args.no_plots:
-        from dma_opt.plots import save_figure
-        from dma_opt.studies.sim_plots import phase_portrait, time_plot
+    with out_folder as od:  # the whole folder appears at once, or nothing
+        for name, df in frames.items():
+            path = write_frame_atomic(column_units(df), od / f"{name}.{args.format}",
+                                      fmt=args.format)
+            written.append(str(od.final(path)))
+        if not args.no_plots:
+            from dma_opt.plots import save_figure
+            from dma_opt.studies.sim_plots import phase_portrait, time_plot
 
-        fig = phase_portrait([(traj, what)], title=f"dma-opt simulate: {what}")
-        written.append(str(save_figure(fig, od / "phase.png")))
-        written.append(str(save_figure(time_plot(traj, title=what), od / "time.png")))
+            fig = phase_portrait([(traj, what)], title=f"dma-opt simulate: {what}")
+            written.append(str(od.final(save_figure(fig, od / "phase.png"))))
+            written.append(str(od.final(save_figure(time_plot(traj, title=what),
+                                                    od / "time.png"))))
     kinds: dict[str, int] = {}
     for e in traj.events:
         kinds[e.kind] = kinds.get(e.kind, 0) + 1

@@ -295,6 +295,12 @@ class LookupTable:
         linear, so the end cells extrapolate exactly.
         """
         pats = chain_patterns(chain) if patterns is None else np.asarray(patterns, dtype=np.int64)
+        if grid is None:
+            from dma_opt.budget import check_lookup_table
+
+            if isinstance(n_points, bool) or not isinstance(n_points, (int, np.integer)):
+                raise ParameterError(f"n_points must be an integer >= 2 but is {n_points!r}")
+            check_lookup_table(len(pats), n_points)  # before the table is built
         tab = chain.table(pats)
         if grid is None:
             if n_points < 2:

@@ -36,6 +36,9 @@ from dma_opt.model.unit import UnitClass, UnitParams
 
 ArrayLike = float | Sequence[float] | np.ndarray
 
+MAX_UNITS = 1000
+"""Most units one chain may have in series: beyond any DMA (the paper's chain has 4)."""
+
 
 def _where(name: str, arr: np.ndarray, flat_index: int) -> str:
     if arr.ndim == 0:
@@ -330,11 +333,18 @@ class Chain:
                 raise ParameterError(f"n_units must be an integer >= 1 but is {n_units!r}")
             if n_units < 1:
                 raise ParameterError(f"n_units must be >= 1 but is {n_units}")
+            if n_units > MAX_UNITS:
+                raise ParameterError(
+                    f"n_units = {n_units} is beyond any chain (at most {MAX_UNITS} units in "
+                    "series; the paper's chain has 4)")
             unit_list = [units] * int(n_units)
         else:
             unit_list = list(units)
             if not unit_list:
                 raise ParameterError("units must name at least one UnitParams")
+            if len(unit_list) > MAX_UNITS:
+                raise ParameterError(
+                    f"{len(unit_list)} units is beyond any chain (at most {MAX_UNITS} in series)")
             for i, u in enumerate(unit_list):
                 if not isinstance(u, UnitParams):
                     raise ParameterError(f"units[{i}] must be a UnitParams but is {type(u).__name__}")

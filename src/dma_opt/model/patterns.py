@@ -9,17 +9,37 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Sequence
-from math import comb
+from math import comb, prod
 
 import numpy as np
 
 from dma_opt.errors import ParameterError, PatternError
 
+MAX_COUNT = 1000
+"""Largest count a parsed pattern may hold (a unit has at most 1000 motor units)."""
 
-def _positive_int(name: str, value: int, minimum: int = 1) -> int:
+
+def _positive_int(name: str, value: int, minimum: int = 1, maximum: int | None = None) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
         raise ParameterError(f"{name} must be an integer >= {minimum} but is {value!r}")
+    if maximum is not None and value > maximum:
+        raise ParameterError(f"{name} = {value} is beyond any actuator (at most {maximum})")
     return int(value)
+
+
+def _check_count(n_rows: int, n_units: int, what: str) -> None:
+    """Refuse an enumeration beyond the budget before building it (:mod:`dma_opt.budget`)."""
+    from dma_opt.budget import current, format_bytes
+    from dma_opt.errors import BudgetError
+
+    b = current()
+    need = 8.0 * n_rows * max(n_units, 1) * 3  # rows, the sort keys and the sorted copy
+    if n_rows > b.max_patterns or need > b.memory_bytes:
+        raise BudgetError(
+            f"enumerate_patterns: {what} = {n_rows} patterns (about {format_bytes(need)}) is "
+            f"over the budget of {b.max_patterns} patterns / "
+            f"{b.memory_gib:g} GiB; raise [budget] max_patterns (Python: "
+            "dma_opt.budget.use(Budget(max_patterns=...)))", key="max_patterns")
 
 
 def n_distinct_patterns(n_motor_units: int, n_units: int) -> int:
@@ -53,16 +73,26 @@ def enumerate_patterns(
     -------
     ndarray of int, shape (n_patterns, P)
     """
-    if np.ndim(n_motor_units) == 1:
-        sizes = [_positive_int(f"n_motor_units[{i}]", int(v), 0) for i, v in enumerate(n_motor_units)]  # type: ignore[union-attr]
+    if isinstance(n_motor_units, (list, tuple, np.ndarray)):
+        if np.ndim(n_motor_units) != 1 or len(n_motor_units) == 0:
+            raise ParameterError(f"n_motor_units must be an integer or a non-empty list of "
+                                 f"integers but is {n_motor_units!r}")
+        sizes = []
+        for i, v in enumerate(n_motor_units):
+            if isinstance(v, (float, np.floating)) and float(v).is_integer():
+                v = int(v)
+            sizes.append(_positive_int(f"n_motor_units[{i}]", v, 0, MAX_COUNT))
         if n_units is not None and n_units != len(sizes):
             raise ParameterError(f"n_units = {n_units} but {len(sizes)} unit sizes were given")
+        _check_count(prod(s + 1 for s in sizes), len(sizes), "prod(n_motor_units + 1)")
         pats = np.array(list(itertools.product(*[range(s + 1) for s in sizes])), dtype=np.int64)
     else:
-        N = _positive_int("n_motor_units", n_motor_units, 0)  # type: ignore[arg-type]
+        N = _positive_int("n_motor_units", n_motor_units, 0, MAX_COUNT)  # type: ignore[arg-type]
         if n_units is None:
             raise ParameterError("n_units is required with a single n_motor_units")
-        P = _positive_int("n_units", n_units)
+        P = _positive_int("n_units", n_units, 1, MAX_COUNT)
+        _check_count((N + 1) ** P if ordered else comb(N + P, P), P,
+                     f"({N} + 1)^{P}" if ordered else f"C({N} + {P}, {P})")
         if ordered:
             pats = np.array(list(itertools.product(range(N + 1), repeat=P)), dtype=np.int64)
         else:
@@ -131,4 +161,8 @@ def parse_pattern(text: str, name: str = "pattern") -> np.ndarray:
         raise PatternError(
             f"{name} must list integer counts such as 4,0,1,3 but is {text!r}"
         ) from None
+    for i, v in enumerate(vals):
+        if not 0 <= v <= MAX_COUNT:
+            raise PatternError(
+                f"{name}[{i}] = {v} is not a count of active motor units (0 to {MAX_COUNT})")
     return np.array(vals, dtype=np.int64)

@@ -34,8 +34,33 @@ class UnitClass(IntEnum):
     III = 3
 
 
+MAX_MOTOR_UNITS = 1000
+"""Most motor units one unit may have: beyond any DMA (the paper's units have 6)."""
+MAX_LOBE_STIFFNESS = 1e7
+"""Stiffest lobe accepted (N/m); the default actuator's lobes are 105 N/m."""
+MAX_REST_LENGTH = 1.0
+"""Longest lobe rest length accepted (m); the default actuator's are 19 and 23 mm."""
+MAX_HOLDING_FORCE = 1e5
+"""Largest finite holding force accepted (N); ``inf`` disables pull-out."""
+
+
+def _as_numbers(name: str, value: object) -> np.ndarray:
+    """``value`` as a float array; booleans, strings and nested tables are refused by name."""
+    items = value if isinstance(value, (list, tuple, np.ndarray)) else [value]
+    for j, v in enumerate(np.asarray(items, dtype=object).ravel()):
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer,
+                                                                  np.floating)):
+            where = name if not isinstance(value, (list, tuple, np.ndarray)) else f"{name}[{j}]"
+            raise ParameterError(
+                f"{where} must be a number but is {type(v).__name__} ({v!r})")
+    try:
+        return np.asarray(value, dtype=float)
+    except (TypeError, ValueError, OverflowError):
+        raise ParameterError(f"{name} must be one number or one per lobe but is {value!r}") from None
+
+
 def _per_lobe(name: str, value: float | Sequence[float], n: int) -> tuple[float, ...]:
-    arr = np.asarray(value, dtype=float)
+    arr = _as_numbers(name, value)
     if arr.ndim == 0:
         arr = np.full(n, float(arr))
     elif arr.shape != (n,):
@@ -82,11 +107,15 @@ class UnitParams:
         n = self.n_motor_units
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
             raise ParameterError(f"n_motor_units must be an integer >= 1 but is {n!r}")
+        if n > MAX_MOTOR_UNITS:
+            raise ParameterError(
+                f"n_motor_units = {n} is beyond any actuation unit (at most {MAX_MOTOR_UNITS} "
+                "motor units; the paper's units have 6)")
         object.__setattr__(self, "n_motor_units", int(n))
         k = _per_lobe("stiffness", self.stiffness, n)
         la = _per_lobe("rest_active", self.rest_active, n)
         lo = _per_lobe("rest_inactive", self.rest_inactive, n)
-        fh_arr = np.asarray(self.holding_force, dtype=float)
+        fh_arr = _as_numbers("holding_force", self.holding_force)
         if fh_arr.ndim == 0:
             fh_arr = np.full(n, float(fh_arr))
         if fh_arr.shape != (n,) or np.any(np.isnan(fh_arr)):
@@ -97,13 +126,28 @@ class UnitParams:
         for j in range(n):
             if k[j] <= 0:
                 raise ParameterError(f"stiffness[{j}] = {k[j]} but lobe stiffness must be > 0")
+            if k[j] > MAX_LOBE_STIFFNESS:
+                raise ParameterError(
+                    f"stiffness[{j}] = {k[j]:g} N/m is beyond any spring lobe (at most "
+                    f"{MAX_LOBE_STIFFNESS:g} N/m; the default is 105 N/m)")
             if la[j] <= 0:
                 raise ParameterError(f"rest_active[{j}] = {la[j]} but it must be > 0")
+            for name, v in (("rest_active", la[j]), ("rest_inactive", lo[j])):
+                if v > MAX_REST_LENGTH:
+                    hint = (f"; did you give millimetres? {v:g} mm = {v * 1e-3:g} m"
+                            if v * 1e-3 <= MAX_REST_LENGTH else "")
+                    raise ParameterError(
+                        f"{name}[{j}] = {v:g} m is beyond any actuation unit (at most "
+                        f"{MAX_REST_LENGTH:g} m; the default is 0.019 / 0.023 m){hint}")
             if lo[j] <= la[j]:
                 raise ParameterError(
                     f"rest_inactive[{j}] = {lo[j]} must exceed rest_active[{j}] = {la[j]} "
                     "(the stroke l_o - l_a must be positive)"
                 )
+            if MAX_HOLDING_FORCE < fh_arr[j] < np.inf:
+                raise ParameterError(
+                    f"holding_force[{j}] = {fh_arr[j]:g} N is beyond any solenoid (at most "
+                    f"{MAX_HOLDING_FORCE:g} N; inf disables pull-out)")
             if fh_arr[j] <= 0:
                 raise ParameterError(
                     f"holding_force[{j}] = {fh_arr[j]} but it must be > 0 (inf disables pull-out)"
@@ -112,8 +156,9 @@ class UnitParams:
         if failed is None:
             fm: tuple[bool, ...] = (False,) * n
         else:
-            farr = np.asarray(failed)
-            if farr.shape != (n,) or farr.dtype.kind not in "bi":
+            farr = np.asarray(failed, dtype=object)
+            if farr.shape != (n,) or not all(isinstance(v, (bool, np.bool_)) or (
+                    isinstance(v, (int, np.integer)) and v in (0, 1)) for v in farr):
                 raise ParameterError(
                     f"failed must be {n} booleans (one per motor unit) but is {failed!r}"
                 )

@@ -23,9 +23,11 @@ from typing import Any
 
 import numpy as np
 
+from dma_opt.budget import check_simulation
 from dma_opt.errors import ParameterError
 from dma_opt.model.chain import Chain
 from dma_opt.model.loads import Load
+from dma_opt.model.ranges import omega_max
 from dma_opt.sim.disturbance import Disturbance
 from dma_opt.sim.plant import Plant, normalize_patterns
 from dma_opt.sim.protocol import SWITCH_OFF_TIME, SWITCH_ON_TIME, Controller, PlantInterface
@@ -108,10 +110,12 @@ def run_closed_loop(
     PatternError
         The controller returned a pattern the actuator cannot realise.
     """
-    _check_times(t_final, control_period)
+    tf, cp = _check_times(t_final, control_period)
     plant = Plant(chains, load, x0, v0, disturbance=disturbance, switch_on_time=switch_on_time,
                   switch_off_time=switch_off_time, initial_pattern=initial_pattern,
                   sample_dt=sample_dt, max_events=max_events)
+    check_simulation(tf, sample_dt=sample_dt, control_period=cp,
+                     omega_max=omega_max(plant.chains, load))  # before the loop starts
     return run_loop(plant, controller, t_final, control_period=control_period,
                     measure_velocity=measure_velocity)
 
@@ -225,6 +229,7 @@ def simulate(
     tf, _ = _check_times(t_final, 1.0)
     plant = Plant(chains, load, x0, v0, disturbance=disturbance, initial_pattern=pattern,
                   sample_dt=sample_dt, max_events=max_events)
+    check_simulation(tf, sample_dt=sample_dt, omega_max=omega_max(plant.chains, load))
     plant.advance(tf)
     plant.record("end")
     return plant.trajectory()

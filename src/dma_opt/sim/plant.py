@@ -204,6 +204,10 @@ class Plant:
                 )
         elif x0 < x_lo:
             raise ParameterError(f"x0 = {x0} m but the chain length must be >= 0")
+        from dma_opt.model.ranges import check_position, position_range
+
+        check_position(self.chains, load, x0, "x0")
+        self._x_lo, self._x_hi = position_range(self.chains, load)
         self.x, self.v = x0, v0
         self.dist = as_disturbance(disturbance)
         self.t_on = _nonneg("switch_on_time", switch_on_time)
@@ -295,6 +299,8 @@ class Plant:
         return i
 
     def _record(self, kind: str) -> None:
+        if not self._x_lo <= self.x <= self._x_hi:
+            self._impossible()
         self._rt.append(self.t)
         self._rx.append(self.x)
         self._rv.append(self.v)
@@ -306,6 +312,16 @@ class Plant:
         self._rwd.append(self.w_dist)
         self._rwc.append(self.w_damp)
         self._rd.append(self._d_now)
+
+    def _impossible(self) -> None:
+        """Stop the run: the state is not a possible configuration of the actuator."""
+        from dma_opt.model.ranges import STRETCH
+
+        raise SimulationError(
+            f"the plant reached a physically impossible state at t = {self.t:.6g} s: x = "
+            f"{self.x:.6g} m is outside the possible positions [{self._x_lo:.4g}, "
+            f"{self._x_hi:.4g}] m (a chain length below 0 or beyond {STRETCH:g} x its rest "
+            "length); the load or the disturbance is beyond what this actuator can hold")
 
     def _lengths(self) -> list[float]:
         return [a + b * self.x for a, b in self._ab]

@@ -32,8 +32,11 @@ def test_mpc_step_json_reproduces_the_known_optimum(capsys) -> None:
 
 
 def test_mpc_step_infeasible_names_the_cause(capsys) -> None:
-    assert main(["mpc", "step", "--x0", "0.095", "--v0", "0.3", "--json"]) == 0
-    out = json.loads(capsys.readouterr().out)
+    # an infeasible solve is not a success: exit 1, the full result on stdout, the cause on stderr
+    assert main(["mpc", "step", "--x0", "0.095", "--v0", "0.3", "--json"]) == 1
+    cap = capsys.readouterr()
+    assert cap.err.startswith("dma-opt mpc step: infeasible:") and len(cap.err.splitlines()) == 1
+    out = json.loads(cap.out)
     assert out["status"] == "infeasible" and "position bounds" in out["message"]
     assert out["patterns"] == []
 

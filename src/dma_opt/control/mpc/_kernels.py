@@ -26,6 +26,8 @@ from typing import NamedTuple
 import numba as nb
 import numpy as np
 
+from dma_opt import interrupt as _interrupt
+
 
 class KModel(NamedTuple):
     """The prediction model: the load form as arrays and scalars, and the step ``dt``."""
@@ -109,6 +111,7 @@ class KLimits(NamedTuple):
 STATUS_DONE = 0
 STATUS_TIME = 1
 STATUS_NODES = 2
+STATUS_INTERRUPT = 3
 
 
 @nb.njit(cache=True)
@@ -116,6 +119,18 @@ def _now() -> float:
     with nb.objmode(t="float64"):
         t = time.perf_counter()
     return t
+
+
+@nb.njit(cache=True)
+def _poll(t_start: float, time_limit: float) -> int:
+    """STATUS_INTERRUPT on a pending Ctrl-C/SIGTERM, STATUS_TIME past the limit, else 0."""
+    with nb.objmode(code="int64"):
+        code = 0
+        if _interrupt.poll():
+            code = 3
+        elif time_limit > 0.0 and time.perf_counter() - t_start > time_limit:
+            code = 1
+    return code
 
 
 @nb.njit(cache=True, inline="always")
@@ -461,9 +476,11 @@ def search(model, tab, cost, state, cuts, limits):
             cnt[t] = n
             ptr[t] = 0
             expand = False
-            if nodes % check_every == 0 and time_limit > 0.0 and _now() - t_start > time_limit:
-                status = STATUS_TIME
-                break
+            if nodes % check_every == 0:
+                code = _poll(t_start, time_limit)  # a pending signal, or the deadline
+                if code != 0:
+                    status = code
+                    break
             if node_limit > 0 and nodes >= node_limit:
                 status = STATUS_NODES
                 break

@@ -339,6 +339,11 @@ class MIPFormulation:
                 f"every chain must have the same number of units for a (T, n_chains, P) plan, "
                 f"but they have {sorted(P)}"
             )
+        from dma_opt.budget import check_mip
+        from dma_opt.model.pattern_sets import chain_patterns
+
+        check_mip([len(chain_patterns(c, settings.max_level)) for c in model.chains],
+                  settings.horizon)
         self.model = model
         self.settings = settings
         self.formulation = formulation

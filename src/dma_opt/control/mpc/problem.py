@@ -36,6 +36,13 @@ HELD_LONG = 10**9
 """``held`` meaning "the previous pattern has been applied long enough for any dwell": the
 default of :class:`MPCProblem` and what a controller reports before its first change."""
 
+MAX_HORIZON = 100_000
+"""Longest horizon (and dwell) accepted, in steps."""
+MAX_WEIGHT = 1e9
+"""Largest cost weight accepted."""
+MAX_TIME_LIMIT = 1e6
+"""Longest solve time limit accepted (s)."""
+
 Status = Literal["optimal", "time_limit", "node_limit", "infeasible", "error"]
 
 
@@ -86,8 +93,41 @@ class MPCSettings:
     mip_gap: float = 1e-4
 
     def __post_init__(self) -> None:
+        if not isinstance(self.pullout, (bool, np.bool_)):
+            raise ParameterError(f"pullout must be True or False but is {self.pullout!r}")
+        for name in ("q_x", "q_v", "r_level", "r_toggle", "reference", "x_min", "x_max",
+                     "mip_gap", "time_limit"):
+            v = getattr(self, name)
+            if v is None and name == "time_limit":
+                continue
+            if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer,
+                                                                      np.floating)):
+                raise ParameterError(f"{name} must be a number but is {v!r}")
+        for name in ("min_dwell", "max_level"):
+            v = getattr(self, name)
+            if v is None and name == "max_level":
+                continue
+            if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
+                raise ParameterError(f"{name} must be an integer but is {v!r}")
         if isinstance(self.horizon, bool) or not isinstance(self.horizon, (int, np.integer)):
             raise ParameterError(f"horizon must be an integer >= 1 but is {self.horizon!r}")
+        if self.horizon > MAX_HORIZON:
+            raise ParameterError(f"horizon = {self.horizon} is beyond {MAX_HORIZON} steps "
+                                 "(no MPC looks that far ahead)")
+        if self.min_dwell > MAX_HORIZON:
+            raise ParameterError(f"min_dwell = {self.min_dwell} is beyond {MAX_HORIZON} steps")
+        if self.time_limit is not None and not (np.isfinite(self.time_limit)
+                                                and self.time_limit <= MAX_TIME_LIMIT):
+            raise ParameterError(f"time_limit must be at most {MAX_TIME_LIMIT:g} s or None but "
+                                 f"is {self.time_limit!r}")
+        for name in ("q_x", "q_v", "r_level", "r_toggle"):
+            if abs(getattr(self, name)) > MAX_WEIGHT:
+                raise ParameterError(
+                    f"{name} = {getattr(self, name)!r} is beyond {MAX_WEIGHT:g}: the cost would "
+                    "lose every digit of its other terms (scale the weights down together)")
+        if not 0 <= self.mip_gap <= 1:
+            raise ParameterError(f"mip_gap must be a relative gap in [0, 1] but is "
+                                 f"{self.mip_gap!r}")
         if self.horizon < 1:
             raise ParameterError(f"horizon must be >= 1 but is {self.horizon}")
         for name in ("q_x", "q_v", "r_level", "r_toggle"):
@@ -147,6 +187,11 @@ class MPCProblem:
     reference: np.ndarray = field(default=None)  # type: ignore[assignment]
 
     def __post_init__(self) -> None:
+        for name in ("x0", "v0"):
+            v = getattr(self, name)
+            if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer,
+                                                                      np.floating)):
+                raise ParameterError(f"{name} must be a number but is {v!r}")
         if not (np.isfinite(self.x0) and np.isfinite(self.v0)):
             raise ParameterError(f"state (x0, v0) must be finite but is ({self.x0}, {self.v0})")
         chains = self.model.chains
@@ -169,6 +214,8 @@ class MPCProblem:
         if ref.shape != (T,) or not np.all(np.isfinite(ref)):
             raise ParameterError(f"reference must be finite with shape ({T},) but has {ref.shape}")
         object.__setattr__(self, "reference", ref)
+        if isinstance(self.held, (bool, np.bool_)) or not isinstance(self.held, (int, np.integer)):
+            raise ParameterError(f"held must be an integer number of steps but is {self.held!r}")
         if self.held < 0:
             raise ParameterError(f"held must be >= 0 but is {self.held}")
 

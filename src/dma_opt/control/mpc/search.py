@@ -52,6 +52,8 @@ from itertools import product
 
 import numpy as np
 
+from dma_opt import interrupt
+from dma_opt.budget import check_search
 from dma_opt.errors import ParameterError, PatternError
 from dma_opt.model.pattern_sets import chain_patterns, toggle_matrix
 from dma_opt.model.prediction import PredictionModel
@@ -181,6 +183,7 @@ class SearchSolver:
         self.first_incumbent = bool(first_incumbent)
         s = settings
         self._pats = [chain_patterns(c, s.max_level) for c in model.chains]
+        check_search([len(p) for p in self._pats], s.horizon)  # before any table is built
         for c, p in enumerate(self._pats):
             if len(p) == 0:
                 raise ParameterError(f"chain {c} has no pattern within max_level = {s.max_level}")
@@ -593,8 +596,9 @@ class SearchSolver:
             max(1, 8192 // self.n_joint),  # read the clock every few thousand children
             cutoff,
         )
-        best, val, bound, nodes, status, rej, deepest = K.search(
-            self._kmodel, self._ktab, self._kcost, state, cuts, limits)
+        with interrupt.deferred():  # Ctrl-C/SIGTERM: the kernel polls, stops, and this raises
+            best, val, bound, nodes, status, rej, deepest = K.search(
+                self._kmodel, self._ktab, self._kcost, state, cuts, limits)
         elapsed = time.perf_counter() - t0
         self.last_expansions = rej[:, 3].copy()
         P = max(p.shape[1] for p in self._pats)

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dma_opt import budget
 from dma_opt.control.mpc.formulations import FORMULATIONS, Bounds, MIPFormulation
 from dma_opt.control.mpc.problem import MPCProblem, MPCResult, MPCSettings, evaluate_plan
 from dma_opt.errors import ParameterError
@@ -114,10 +115,12 @@ class MIPSolverBase:
             start = self.form.start_from_plan(problem, warm_start)
             if start is None:
                 notes.append("warm start ignored: the plan is infeasible for this problem")
-        raw = self._run(bounds, start, s.time_limit, s.mip_gap)
+        # no time limit in the settings: the budget's default, so no solve runs unbounded
+        tl = s.time_limit if s.time_limit is not None else budget.current().mip_time_limit
+        raw = self._run(bounds, start, tl, s.mip_gap)
         result = self._result(problem, raw, t0, notes)
         if result.status == "infeasible":
-            deadline = None if s.time_limit is None else t0 + s.time_limit
+            deadline = t0 + tl
             why = self.diagnose(problem, theta, deadline)
             result = MPCResult(**{**result.__dict__, "message": why,
                                   "solve_time_s": time.perf_counter() - t0})

@@ -1,0 +1,141 @@
+"""Ctrl-C and SIGTERM: inside the compiled search loop (which polls for them), and against real
+processes: one line on stderr, exit 128 + signal, no traceback, and no partial or mixed output
+folder (the previous output stays whole; a SIGKILL's hidden leftover is removed by the next run)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dma_opt import interrupt
+from dma_opt.io import MANIFEST, verify_output_folder
+
+SRC = str(Path(__file__).resolve().parents[2] / "src")
+HARD = {"x0": 0.0769, "v0": 0.2257, "previous": np.array([5, 5, 4, 4])}  # > 10 min without a limit
+
+
+def _signal_when_in_kernel(monkeypatch: pytest.MonkeyPatch, signum: int) -> threading.Event:
+    """Send ``signum`` to this process 0.3 s after the search enters its compiled loop."""
+    entered = threading.Event()
+    real = interrupt.deferred
+
+    def spy():
+        entered.set()
+        return real()
+
+    monkeypatch.setattr(interrupt, "deferred", spy)
+
+    def fire() -> None:
+        if entered.wait(120):
+            time.sleep(0.3)
+            os.kill(os.getpid(), signum)
+
+    threading.Thread(target=fire, daemon=True).start()
+    return entered
+
+
+def test_ctrl_c_stops_the_compiled_search(monkeypatch: pytest.MonkeyPatch) -> None:
+    from dma_opt.control.mpc import MPCProblem, MPCSettings, SearchSolver
+    from dma_opt.model import default_chain
+    from dma_opt.model.loads import ReturnSpringLoad
+    from dma_opt.model.prediction import PredictionModel
+
+    model = PredictionModel(default_chain(), ReturnSpringLoad(), 0.01)
+    s = MPCSettings(min_dwell=1)  # no time limit: only the interrupt can stop it
+    solver = SearchSolver(model, s)
+    solver.warmup()
+    entered = _signal_when_in_kernel(monkeypatch, signal.SIGINT)
+    t0 = time.perf_counter()
+    with pytest.raises(KeyboardInterrupt) as e:
+        solver.solve(MPCProblem(model, s, HARD["x0"], HARD["v0"], (HARD["previous"],)))
+    assert entered.is_set() and isinstance(e.value, interrupt.Interrupted)
+    assert time.perf_counter() - t0 < 60  # a hang guard, not a speed claim: unstopped it runs >10 min
+    assert interrupt.pending() == 0  # consumed: the next solve is not interrupted
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_cli_sigterm_inside_the_search_is_one_line(monkeypatch, capsys, tmp_path) -> None:
+    from dma_opt.cli import _SignalGuard, main
+
+    monkeypatch.setattr(_SignalGuard, "GRACE_S", 120.0)  # the graceful path, not the watchdog
+    cfg = tmp_path / "d.toml"
+    cfg.write_text("[mpc]\nmin_dwell = 1\ntime_limit = 600.0\n")
+    _signal_when_in_kernel(monkeypatch, signal.SIGTERM)
+    rc = main(["mpc", "step", "--config", str(cfg), "--x0", str(HARD["x0"]),
+               "--v0", str(HARD["v0"]), "--previous", "5,5,4,4"])
+    cap = capsys.readouterr()
+    assert rc == 128 + signal.SIGTERM and cap.out == ""
+    assert cap.err == "dma-opt mpc step: interrupted by SIGTERM; no output was written\n"
+
+
+def _catches(pid: int, signum: int) -> bool:
+    try:
+        text = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return False
+    mask = int(next(ln.split()[1] for ln in text.splitlines() if ln.startswith("SigCgt")), 16)
+    return bool(mask >> (signum - 1) & 1)
+
+
+def _start(args: list[str], cwd: Path) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONPATH": SRC}
+    return subprocess.Popen([sys.executable, "-m", "dma_opt", *args], cwd=cwd, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_ready(p: subprocess.Popen) -> None:
+    """Until the command line has installed its handlers (Python itself only catches SIGINT)."""
+    deadline = time.monotonic() + 120
+    while not _catches(p.pid, signal.SIGTERM):
+        if p.poll() is not None or time.monotonic() > deadline:
+            pytest.fail(f"the command ended or never installed its handler: {p.communicate()}")
+        time.sleep(0.05)
+    time.sleep(1.0)  # into the work
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs Linux /proc")
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_killed_mpc_run_leaves_nothing_and_keeps_the_old_output(tmp_path: Path, signum) -> None:
+    old = tmp_path / "run"
+    old.mkdir()
+    (old / "trajectory.csv").write_text("t,x\n0,0.095\n")
+    (old / MANIFEST).write_text('{"complete": true, "files": []}\n')  # an earlier dma_opt output
+    before = sorted(p.name for p in old.iterdir())
+    p = _start(["mpc", "run", "--t-final", "1000", "--out", "run", "--no-plots"], tmp_path)
+    _wait_ready(p)
+    p.send_signal(signum)
+    try:
+        out, err = p.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        pytest.fail("the run did not stop after the signal")
+    assert p.returncode == 128 + signum
+    assert err.splitlines() == [(f"dma-opt mpc run: interrupted by {signal.Signals(signum).name}; "
+                                "no output was written")]
+    assert out == ""
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["run"]  # no temporary left
+    assert sorted(q.name for q in old.iterdir()) == before  # nothing new mixed in
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs Linux /proc")
+def test_sigkill_leftover_is_hidden_and_cleared_by_the_next_run(tmp_path: Path) -> None:
+    args = ["simulate", "--pattern", "3,3,3,3", "--x0", "0.095", "--t-final", "0.2",
+            "--no-plots", "--out", "sim"]
+    p = _start(args, tmp_path)
+    _wait_ready(p)
+    p.kill()
+    p.communicate()
+    assert not (tmp_path / "sim").exists() or verify_output_folder(tmp_path / "sim") == []
+    p = _start(args, tmp_path)
+    _out, err = p.communicate(timeout=120)
+    assert p.returncode == 0, err
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["sim"]  # a dead run's temporary is gone
+    assert verify_output_folder(tmp_path / "sim") == []
