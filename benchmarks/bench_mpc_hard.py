@@ -104,7 +104,7 @@ def enumerate_t3(problem: MPCProblem, enumerate_optimum) -> float:
         # first step by evaluate_plan on a T = 1 problem (the reference definition)
         one = MPCProblem(problem.model, dataclasses.replace(s, horizon=1, time_limit=None),
                          problem.x0, problem.v0, problem.previous, held=problem.held,
-                         reference=problem.reference[:1])
+                         reference=problem.reference[:1], disturbance=problem.disturbance)
         ev = evaluate_plan(one, [p])
         if not ev.feasible:
             continue
@@ -114,7 +114,7 @@ def enumerate_t3(problem: MPCProblem, enumerate_optimum) -> float:
         held = problem.held + 1 if same else 1
         x1, v1 = ev.states[1]
         sub = MPCProblem(problem.model, sub_st, float(x1), float(v1), (p,), held=int(held),
-                         reference=problem.reference[1:])
+                         reference=problem.reference[1:], disturbance=problem.disturbance)
         val, _ = enumerate_optimum(sub, max_sequences=10_000_000)
         best = min(best, ev.objective + val)
     return best
@@ -222,7 +222,7 @@ def make_transient(n: int, T: int, dwell: int, tl: float) -> list[Instance]:
         run_closed_loop(chain, load, rec, 0.095, 0.0, 0.6, disturbance=d)
         meas = rec.seen
         idx = np.unique(np.linspace(1, len(meas) - 1, per).astype(int))
-        model = PredictionModel(chain, load, DT, d)
+        model = PredictionModel(chain, load, DT)
         for i in idx:
             m = meas[i]
             prev = np.asarray(m.commanded[0], dtype=np.int64)
@@ -232,7 +232,8 @@ def make_transient(n: int, T: int, dwell: int, tl: float) -> list[Instance]:
                     held += 1
                 else:
                     break
-            pr = MPCProblem(model, st, float(m.position), float(m.velocity), (prev,), held=held)
+            pr = MPCProblem(model, st, float(m.position), float(m.velocity), (prev,), held=held,
+                            disturbance=d)
             out.append(Instance(("spring", repr(chain), st), pr))
     return out[:n]
 
@@ -439,7 +440,9 @@ def anytime_rows(insts: list[Instance], solvers: Solvers, deadlines: list[float]
 
 def closed_loop_rows(steps: int, quick: bool) -> list[str]:
     from dma_opt.sim.closed_loop import run_closed_loop
-    from dma_opt.studies.mpc_study import default_settings, make_mpc, solve_stats
+    from dma_opt.control.mpc import make_mpc
+    from dma_opt.control.records import solve_stats
+    from dma_opt.studies.mpc_study import default_settings
 
     rows = []
     chain = default_chain()

@@ -38,8 +38,8 @@ import numpy as np
 from dma_opt.errors import ParameterError
 
 __all__ = [
-    "TABLE_FORMAT",
     "MANIFEST",
+    "TABLE_FORMAT",
     "OutputFolder",
     "check_output_folder",
     "column_units",
