@@ -228,7 +228,9 @@ class _Informed:
 
 def _stats(steps) -> dict[str, float]:
     wall = np.array([s.wall_time for s in steps], dtype=float) * 1e3
-    infos = [s.info for s in steps if isinstance(s.info, dict) and "solve_time_s" in s.info]
+    # typed step records (the MPC's) as mappings; dicts (other controllers) as they are
+    infos = [s.info.to_dict() if hasattr(s.info, "to_dict") else s.info for s in steps]
+    infos = [i for i in infos if isinstance(i, dict) and "solve_time_s" in i]
     out = {"steps": float(len(steps)),
            "step_ms_median": float(np.median(wall)) if wall.size else math.nan,
            "step_ms_p95": float(np.percentile(wall, 95)) if wall.size else math.nan,
@@ -256,7 +258,8 @@ def _steps_frame(traj) -> Any:
 
     rows = []
     for k, s in enumerate(traj.steps):
-        info = s.info if isinstance(s.info, dict) else {}
+        info = s.info.to_dict() if hasattr(s.info, "to_dict") else s.info
+        info = info if isinstance(info, dict) else {}
         rows.append({
             "k": k, "t": float(s.t), "x": float(s.x), "v": float(s.v),
             "level": int(sum(int(np.sum(c)) for c in s.commanded)),
