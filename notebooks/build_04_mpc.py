@@ -11,39 +11,54 @@ cells = [
         "mixed-integer problem of `docs/mpc.md` over a horizon: semi-implicit Euler prediction, "
         "`l1` cost on position error and velocity plus level and toggle costs, position bounds, "
         "no pull-out, a minimum dwell (the solenoids need 30 ms to switch on).  This notebook "
-        "solves one problem, checks it against brute force, then runs the controller in closed "
-        "loop on the exact plant next to the paper's baseline."
+        "solves one problem and draws its predicted horizon, checks the solver against brute "
+        "force, then runs the controller in closed loop on the exact plant next to the paper's "
+        "baseline.  Only the public API is used."
     ),
     nbf.v4.new_code_cell(
+        "import time\n"
         "import numpy as np\n"
-        "import matplotlib.pyplot as plt\n"
-        "from dma_opt.model import default_chain\n"
-        "from dma_opt.model.loads import ReturnSpringLoad\n"
+        "from dma_opt.config import default_config\n"
+        "from dma_opt.control.mpc import HybridMPC, MPCProblem, MPCSettings, evaluate_plan, make_solver\n"
         "from dma_opt.model.prediction import PredictionModel\n"
-        "from dma_opt.control.mpc import MPCSettings, MPCProblem, evaluate_plan, make_solver\n"
-        "chain, load = default_chain(), ReturnSpringLoad()\n"
-        "model = PredictionModel(chain, load, 0.01)"
+        "cfg = default_config()                      # the default actuator and plant\n"
+        "model = PredictionModel(cfg.chains(), cfg.load(), cfg.plant.control_period)"
     ),
     nbf.v4.new_markdown_cell(
         "## One solve\n"
         "From 0.095 m at rest, all motor units off, to the reference 0.090 m, horizon 10, dwell 3. "
         "The exact search (`make_solver('search', ...)`) returns the plan, the predicted states, "
-        "the objective and a *proven* lower bound: the gap is certified, not estimated.  Building "
-        "the solver computes its offline cut tables once (about a second)."
+        "the objective and a *proven* lower bound: the gap is certified, not estimated.\n\n"
+        "Building the solver needs its offline cut tables: 12,285 small LPs for this problem, "
+        "about 6 s on a quiet machine the first time (plus about 12 s, once per machine, to "
+        "compile the search kernels).  The tables are then stored in the user cache folder "
+        "(`~/.cache/dma_opt`), so every later build, in any process, reads them in "
+        "milliseconds.  The cell prints what it took this time and where the tables came from."
     ),
     nbf.v4.new_code_cell(
         "st = MPCSettings(horizon=10, min_dwell=3)\n"
+        "t0 = time.perf_counter()\n"
         "solver = make_solver('search', model, st)\n"
+        "print(f'solver built in {time.perf_counter() - t0:.1f} s; cut tables: {solver.cut_origin}, '\n"
+        "      f'{solver.tables.cuts.n_lp} LPs')\n"
         "problem = MPCProblem(model, st, 0.095, 0.0, (np.zeros(4, dtype=int),))\n"
         "res = solver.solve(problem)\n"
         "print(res.status, 'objective', round(res.objective, 6), 'bound', round(res.bound, 6),\n"
-        "      'gap', f'{res.gap:.1e}', 'nodes', res.nodes, f'{res.solve_time_s*1e3:.1f} ms')\n"
-        "for t, p in enumerate(res.plan):\n"
-        "    print(t, p[0], f'x = {res.states[t+1, 0]*1e3:.3f} mm')"
+        "      'gap', f'{res.gap:.1e}', 'nodes', res.nodes, f'{res.solve_time_s*1e3:.1f} ms')"
+    ),
+    nbf.v4.new_markdown_cell(
+        "The predicted horizon against the position bounds, the reference and the pull-out limit "
+        "of each planned pattern (`MPCResult.plot`): three steps of `6,6,6,0` pull the mass in, "
+        "then everything off lets the return spring catch it at the reference."
+    ),
+    nbf.v4.new_code_cell(
+        "%matplotlib inline\n"
+        "fig = res.plot(problem)"
     ),
     nbf.v4.new_markdown_cell(
         "The reference evaluator `evaluate_plan` (the definition every solver is checked against) "
-        "prices the plan at the same objective.  The known optimum of this problem is 2.969669."
+        "prices the plan at the same objective.  The known optimum of this problem is 2.969669 "
+        "(`docs/mpc.md`)."
     ),
     nbf.v4.new_code_cell(
         "ev = evaluate_plan(problem, [tuple(p) for p in res.plan])\n"
@@ -58,6 +73,8 @@ cells = [
     ),
     nbf.v4.new_code_cell(
         "import itertools\n"
+        "from dma_opt.model import default_chain\n"
+        "from dma_opt.model.loads import ReturnSpringLoad\n"
         "from dma_opt.model.pattern_sets import chain_patterns\n"
         "small = PredictionModel(default_chain(2), ReturnSpringLoad(return_length=0.060), 0.01)\n"
         "st2 = MPCSettings(horizon=3, reference=0.045, x_min=0.038, x_max=0.052, mip_gap=1e-9)\n"
@@ -74,70 +91,68 @@ cells = [
         "    assert abs(best.objective - r.objective) <= 1e-6 * best.objective"
     ),
     nbf.v4.new_markdown_cell(
-        "## How the search is fast\n"
-        "A depth-first branch and bound over patterns per step, children ordered by a lower bound "
-        "on the rest of the horizon.  The bound comes from a linear relaxation of the remaining "
-        "steps in which each step's (length, force, level, position error) is only required to "
-        "lie in the convex hull of what the patterns can do: it prices force in activation level "
-        "and toggles.  Its value function is convex in the state, so affine cuts are computed "
-        "offline on a grid and evaluated online for all children at once (numba).  The hull "
-        "facets of the default actuator:"
-    ),
-    nbf.v4.new_code_cell(
-        "from dma_opt.control.mpc.bounds import chain_hull\n"
-        "h = chain_hull(chain, chain_patterns(chain), load, 0, st.x_min, st.x_max, True)\n"
-        "ha = chain_hull(chain, chain_patterns(chain), load, 0, st.x_min, st.x_max, True,\n"
-        "                error=('l1', 0.090, 0.090))\n"
-        "print(len(h.b), 'facets over (x, F, level);', len(ha.b), 'with the position error')\n"
-        "print('cut tables:', {k: v.n_lp for k, v in solver._cut_tables.items()}, 'LPs')"
-    ),
-    nbf.v4.new_markdown_cell(
         "## Closed loop on the exact plant\n"
-        "`HybridMPC` follows the controller protocol.  It estimates a constant disturbance "
-        "(offset-free), compensates the solenoid delay by predicting two steps ahead with the "
-        "commands in flight, tracks the dwell, warm-starts each solve from the previous plan, and "
-        "derates the holding force by 10 % so the real plant never pulls out.  Here with a "
-        "+0.5 N disturbance, next to the paper's Method II baseline on the same plant."
+        "`HybridMPC` follows the controller protocol (`reset()`, `step(measurement)`).  It "
+        "estimates a constant disturbance (offset-free), predicts over the solenoid delay with "
+        "the commands already in flight (`delay_steps`), tracks the dwell, warm-starts each "
+        "solve from the previous plan, and derates the holding force by 10 % so the real plant "
+        "does not pull out.  `dma_opt.loop.closed_loop` runs it on the exact plant of the "
+        "configuration (solenoid delays, pull-out) and returns one result: trajectory, per-step "
+        "records, settings and metrics.  Here with a +0.5 N disturbance, next to the paper's "
+        "Method II baseline on the same plant."
     ),
     nbf.v4.new_code_cell(
-        "from dma_opt.control.metrics import trajectory_metrics\n"
-        "from dma_opt.studies.mpc_study import SCENARIOS, run_scenario, solve_stats\n"
-        "from dma_opt.studies.paper_baseline import SCENARIOS as BASE, run_scenario as run_base\n"
-        "sc = next(s for s in SCENARIOS if s.name == 'return_dist+0.5')\n"
-        "traj, ctl = run_scenario(sc, t_final=1.5)\n"
-        "btraj, _ = run_base(next(b for b in BASE if b.name == sc.baselines[0]), t_final=1.5)\n"
-        "m = trajectory_metrics(traj, sc.reference, window=0.5)\n"
-        "mb = trajectory_metrics(btraj, sc.reference, window=0.5)\n"
-        "print(f'MPC      offset {m.offset*1e3:+.3f} mm, radius {m.position_radius*1e3:.3f} mm, '\n"
-        "      f'pull-outs {m.pullouts}, estimate d = {ctl.records[-1][\"d_hat\"]:+.3f} N')\n"
-        "print(f'baseline offset {mb.offset*1e3:+.3f} mm, radius {mb.position_radius*1e3:.3f} mm')\n"
-        "print(solve_stats(ctl.records))"
-    ),
-    nbf.v4.new_code_cell(
-        "fig, axs = plt.subplots(1, 2, figsize=(11, 4))\n"
-        "axs[0].plot(btraj.x*1e3, btraj.v*1e3, lw=0.7, label='baseline (Method II)')\n"
-        "axs[0].plot(traj.x*1e3, traj.v*1e3, lw=0.9, label='hybrid MPC')\n"
-        "axs[0].plot([sc.reference*1e3], [0], 'r+', ms=12, mew=2)\n"
-        "axs[0].set_xlabel('x (mm)'); axs[0].set_ylabel('v (mm/s)'); axs[0].legend()\n"
-        "t = np.array([r['t'] for r in ctl.records])\n"
-        "axs[1].semilogy(t, [r['solve_time_s']*1e3 for r in ctl.records], '.', ms=3)\n"
-        "axs[1].set_xlabel('time (s)'); axs[1].set_ylabel('solve time per step (ms)')\n"
-        "fig.tight_layout()"
+        "from dma_opt.control.baseline import BaselineController, BaselineSettings\n"
+        "from dma_opt.loop import closed_loop\n"
+        "# the solenoids act late: (30 ms on + 15 ms off) / 2 = 2 control periods on average\n"
+        "mpc = HybridMPC(cfg.chains(), cfg.load(), st, delay_steps=2)\n"
+        "res_mpc = closed_loop(mpc, cfg, x0=0.095, t_final=1.0, disturbance=0.5)\n"
+        "base = BaselineController(cfg.chains(), cfg.load(), BaselineSettings(method='II', reference=0.090))\n"
+        "res_base = closed_loop(base, cfg, x0=0.095, t_final=1.0, disturbance=0.5)\n"
+        "for name, r in (('MPC', res_mpc), ('baseline', res_base)):\n"
+        "    m = r.metrics\n"
+        "    print(f'{name:9s} offset {m.offset*1e3:+.3f} mm, radius {m.position_radius*1e3:.3f} mm, '\n"
+        "          f'{m.toggles_per_second:.0f} toggles/s, pull-outs {m.pullouts}')\n"
+        "print(res_mpc.solve_stats())"
     ),
     nbf.v4.new_markdown_cell(
-        "## Deadline mode and failures\n"
-        "With `time_limit` the solver stops and returns its best plan with the proven gap; with no "
-        "plan at all the controller falls back to the Method II quantizer and records it.  After "
-        "a failure, `set_chains` re-plans with the motor units that are left.  The full study "
-        "(Figures 10, 12 and 15, solve-time tables) is `python -m dma_opt.studies.make_results "
-        "mpc_study`; the per-step benchmark is `benchmarks/bench_mpc.py`."
+        "The MPC run against time: position with the reference and bounds, velocity, the count "
+        "of every unit (solid: what the plant has; dotted: what was commanded, the solenoids "
+        "lag), the count changes commanded, and the solve time of every step."
+    ),
+    nbf.v4.new_code_cell("fig = res_mpc.plot(title='hybrid MPC, +0.5 N disturbance')"),
+    nbf.v4.new_code_cell(
+        "res_mpc.to_frame('records')[['t', 'status', 'objective', 'gap', 'nodes', 'solve_time_s',\n"
+        "                             'd_hat', 'pattern']].tail()"
+    ),
+    nbf.v4.new_markdown_cell(
+        "## A failed motor unit\n"
+        "After a failure, `set_chains` re-plans with the motor units that are left.  With three "
+        "motor units of unit 0 broken the units are no longer identical, so their order matters "
+        "and the search branches over ordered patterns: 4 x 7^3 = 1372 of them (the intact "
+        "chain has 2401 ordered patterns, 210 distinct once order is ignored)."
     ),
     nbf.v4.new_code_cell(
         "from dma_opt.model import Chain, UnitParams\n"
         "broken = Chain([UnitParams(failed=(True,)*3 + (False,)*3)] + [UnitParams()]*3)\n"
-        "ctl.set_chains(broken)\n"
-        "print('patterns left:', len(ctl.solver.tables.patterns[0]), 'of 210 ->',\n"
-        "      'unit 0 at most', ctl.solver.tables.patterns[0][:, 0].max(), 'motor units')"
+        "mpc.set_chains(broken)\n"
+        "left = mpc.solver.tables.patterns[0]\n"
+        "print(len(left), 'ordered patterns; unit 0 at most', left[:, 0].max(), 'motor units')"
+    ),
+    nbf.v4.new_markdown_cell(
+        "## What to try next\n"
+        "- Deadline mode: `MPCSettings(time_limit=0.005)` returns the best plan found within 5 ms "
+        "with its proven gap; without any plan the controller falls back to the quantizer and "
+        "says so in its records (`fallback`).\n"
+        "- Another horizon or reference from the shell: `dma-opt mpc step --x0 0.095 --horizon 5 "
+        "--reference 0.088`, or a closed loop: `dma-opt mpc run --t-final 3 --out out/mpc`.\n"
+        "- The antagonistic pair: a configuration with `[plant] load = \"antagonistic\"` "
+        "(`dma-opt config show` for the keys); the search then branches over pattern pairs.\n"
+        "- Save a run with `res_mpc.save('out/run')`: tables with units in their column names, "
+        "`metrics.json`, figures.\n"
+        "- The full study (Figures 10, 12 and 15, solve-time tables) is "
+        "`python -m dma_opt.studies.make_results mpc_study`; the per-step benchmark is "
+        "`benchmarks/bench_mpc.py`; `docs/mpc.md` states the problem and the method."
     ),
 ]
 
