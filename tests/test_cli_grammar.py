@@ -130,3 +130,31 @@ def test_start_beyond_pullout_is_said_on_stderr(tmp_path, capsys) -> None:
     out, err = capsys.readouterr()
     assert "beyond the ultimate length 0.0911905 m of pattern 4,0,1,3" in err
     assert json.loads(out)["events"]["pullout"] == 1
+
+
+def test_cvxpy_backend_json_is_one_clean_object() -> None:
+    """The cvxpy backends print HiGHS's banner from C on fd 1; stdout must stay one object."""
+    import subprocess
+    import sys
+
+    pytest.importorskip("cvxpy")
+    proc = subprocess.run(
+        [sys.executable, "-m", "dma_opt", "mpc", "step", "--x0", "0.095", "--horizon", "2",
+         "--min-dwell", "1", "--solver", "cvxpy-hull", "--json"],
+        capture_output=True, text=True, check=False, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    obj = json.loads(proc.stdout)
+    assert obj["status"] == "optimal" and abs(obj["objective"] - 1.003793) < 1e-6
+
+
+def test_simulate_writes_the_uniform_grid_separately(tmp_path) -> None:
+    import numpy as np
+    import pandas as pd
+
+    assert main(["simulate", "--pattern", "3,3,3,3", "--switch", "velocity:3,3,3,3/5,1,0,0",
+                 "--x0", "0.085", "--t-final", "0.1", "--no-plots", "--out", str(tmp_path),
+                 "--quiet"]) == 0
+    full = pd.read_csv(tmp_path / "trajectory.csv")
+    grid = pd.read_csv(tmp_path / "trajectory_grid.csv")
+    assert len(full) > len(grid) and full["t_s"].duplicated().any()  # switch rows repeat t
+    np.testing.assert_allclose(np.diff(grid["t_s"]), 1e-3, rtol=0, atol=1e-12)

@@ -156,7 +156,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
                                    switch_on_time=delays[0], switch_off_time=delays[1],
                                    initial_pattern=pattern, sample_dt=dt)
         what = f"switch {args.switch}"
-    frames = {"trajectory": traj.to_frame(), "events": traj.events_frame()}
+    full = traj.to_frame()
+    grid = full[full["kind"].isin(("start", "sample", "end"))].drop_duplicates("t")
+    # trajectory: every recorded instant (column kind); trajectory_grid: the uniform grid alone
+    frames = {"trajectory": full, "trajectory_grid": grid, "events": traj.events_frame()}
     if traj.steps:
         frames["steps"] = traj.steps_frame()
     written = []
