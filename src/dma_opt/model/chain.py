@@ -589,41 +589,141 @@ class Chain:
         return arr.ndim == (3 if arr.dtype == bool else 2)
 
     def force(self, length: ArrayLike, pattern: ArrayLike) -> np.ndarray | float:
-        """Chain force (N) at chain length(s) ``length`` (m); exact."""
+        """Chain force (N) at chain length(s) ``length`` (m); exact.
+
+        Parameters
+        ----------
+        length : float or array_like
+            Chain length(s) in m (any shape).
+        pattern : array_like
+            Counts per unit, shape (P,), or boolean masks (P, N); a batch adds a leading axis B.
+
+        Returns
+        -------
+        float or ndarray
+            Force in N: a float for one pattern at one length, else shape
+            ``(B, *length.shape)`` (no B axis for one pattern).
+        """
         if isinstance(length, (float, int)) and not self._batched(pattern):
             return self.table(pattern).force_scalar(length)
         return self._out(self.table(pattern).force(length), self._batched(pattern))
 
     def stiffness(self, length: ArrayLike, pattern: ArrayLike) -> np.ndarray | float:
-        """Chain stiffness ``1 / sum_i 1/K_i`` (N/m) at ``length`` (right derivative, 0 slack)."""
+        """Chain stiffness ``1 / sum_i 1/K_i`` (N/m) at ``length`` (right derivative, 0 slack).
+
+        Parameters
+        ----------
+        length : float or array_like
+            Chain length(s) in m (any shape).
+        pattern : array_like
+            Counts per unit, shape (P,), or boolean masks (P, N); a batch adds a leading axis B.
+
+        Returns
+        -------
+        float or ndarray
+            Stiffness in N/m, shaped as :meth:`force`.
+        """
         return self._out(self.table(pattern).stiffness(length), self._batched(pattern))
 
     def unit_lengths(self, length: ArrayLike, pattern: ArrayLike) -> np.ndarray:
-        """Length of every unit (m), last axis over units."""
+        """Length of every unit (m), last axis over units.
+
+        Parameters
+        ----------
+        length : float or array_like
+            Chain length(s) in m (any shape).
+        pattern : array_like
+            Counts per unit, shape (P,), or boolean masks (P, N); a batch adds a leading axis B.
+
+        Returns
+        -------
+        ndarray
+            Unit lengths in m: the shape of :meth:`force` plus a last axis over units.
+        """
         return self._out(self.table(pattern).unit_lengths(length), self._batched(pattern))
 
     def unit_classes(self, length: ArrayLike, pattern: ArrayLike) -> np.ndarray:
-        """:class:`UnitClass` value of every unit, last axis over units."""
+        """:class:`UnitClass` value of every unit, last axis over units.
+
+        Parameters
+        ----------
+        length : float or array_like
+            Chain length(s) in m (any shape).
+        pattern : array_like
+            Counts per unit, shape (P,), or boolean masks (P, N); a batch adds a leading axis B.
+
+        Returns
+        -------
+        ndarray
+            Class values (0 to 3): the shape of :meth:`force` plus a last axis over units.
+        """
         return self._out(self.table(pattern).unit_classes(length), self._batched(pattern))
 
     def lobe_forces(self, length: ArrayLike, pattern: ArrayLike) -> np.ndarray:
-        """Force in every lobe (N), last two axes (units, motor units)."""
+        """Force in every lobe (N), last two axes (units, motor units).
+
+        Parameters
+        ----------
+        length : float or array_like
+            Chain length(s) in m (any shape).
+        pattern : array_like
+            Counts per unit, shape (P,), or boolean masks (P, N); a batch adds a leading axis B.
+
+        Returns
+        -------
+        ndarray
+            Lobe forces in N: the shape of :meth:`force` plus axes (units, motor units).
+        """
         return self._out(self.table(pattern).lobe_forces(length), self._batched(pattern))
 
     def length_at_force(self, force: ArrayLike, pattern: ArrayLike) -> np.ndarray | float:
-        """Chain length carrying force ``F >= 0`` (the inverse of :meth:`force` for F > 0)."""
+        """Chain length carrying force ``F >= 0`` (the inverse of :meth:`force` for F > 0).
+
+        Parameters
+        ----------
+        force : float or array_like
+            Chain force(s) in N, >= 0.
+        pattern : array_like
+            Counts per unit, shape (P,), or boolean masks (P, N); a batch adds a leading axis B.
+
+        Returns
+        -------
+        float or ndarray
+            Chain length in m, shaped as :meth:`force` with ``force`` for ``length``.
+        """
         return self._out(self.table(pattern).length_at_force(force), self._batched(pattern))
 
     def slack_length(self, pattern: ArrayLike) -> np.ndarray | float:
-        """Longest chain length with zero force, ``L0 = sum_i g_i(0+)``."""
+        """Longest chain length with zero force, ``L0 = sum_i g_i(0+)``.
+
+        Parameters
+        ----------
+        pattern : array_like
+            Counts per unit, shape (P,), or boolean masks (P, N); a batch adds a leading axis B.
+
+        Returns
+        -------
+        float or ndarray
+            ``L0`` in m; one per pattern for a batch.
+        """
         return self._out(self.table(pattern).slack_length, self._batched(pattern))
 
     def critical_lengths(self, pattern: ArrayLike) -> np.ndarray:
         """Sorted chain lengths where a unit moves from Class II to Class III.
 
         One entry per unit with both active and inactive motor units (equal counts give equal
-        lengths).  For a single pattern a 1-D array of just those; for a batch a (B, P) array
-        padded with ``nan``.
+        lengths).
+
+        Parameters
+        ----------
+        pattern : array_like
+            Counts per unit, shape (P,), or boolean masks (P, N); a batch adds a leading axis B.
+
+        Returns
+        -------
+        ndarray
+            Lengths in m: for a single pattern a 1-D array of just those; for a batch a (B, P)
+            array padded with ``nan``.
         """
         tab = self.table(pattern)
         cl = tab.critical_lengths()
@@ -633,9 +733,31 @@ class Chain:
         return row[~np.isnan(row)]
 
     def ultimate_length(self, pattern: ArrayLike) -> np.ndarray | float:
-        """Largest chain length at which every active lobe holds (docs/actuator.md)."""
+        """Largest chain length at which every active lobe holds (docs/actuator.md).
+
+        Parameters
+        ----------
+        pattern : array_like
+            Counts per unit, shape (P,), or boolean masks (P, N); a batch adds a leading axis B.
+
+        Returns
+        -------
+        float or ndarray
+            Length in m (``inf`` when no lobe is active); one per pattern for a batch.
+        """
         return self._out(self.table(pattern).ultimate_length(), self._batched(pattern))
 
     def ultimate_force(self, pattern: ArrayLike) -> np.ndarray | float:
-        """Chain force at the ultimate length."""
+        """Chain force at the ultimate length.
+
+        Parameters
+        ----------
+        pattern : array_like
+            Counts per unit, shape (P,), or boolean masks (P, N); a batch adds a leading axis B.
+
+        Returns
+        -------
+        float or ndarray
+            Force in N at the ultimate length; one per pattern for a batch.
+        """
         return self._out(self.table(pattern).ultimate_force, self._batched(pattern))
