@@ -238,7 +238,8 @@ def phase_portrait(
                 ax.axvline(1e3 * (xu - origin), color="tab:red", lw=0.9, ls="--",
                            label="ultimate length (pull-out)" if i == 0 else None)
     ax.axhline(0.0, color="0.8", lw=0.6, zorder=0)
-    ax.set_xlabel(f"position x - {1e3 * origin:.1f} mm  [mm]")
+    ax.set_xlabel("position x [mm]" if origin == 0.0
+                  else f"position x - {1e3 * origin:.1f} mm  [mm]")
     ax.set_ylabel("velocity [mm/s]")
     if title:
         ax.set_title(title, fontsize=10)
