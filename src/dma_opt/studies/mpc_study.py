@@ -158,6 +158,29 @@ def records_frame(records: list[dict]):
     return pd.DataFrame(rows)
 
 
+def legend_label(name: str) -> str:
+    """What a run is, for a legend: ``"MPC"``, or a baseline scenario name made readable.
+
+    Parameters
+    ----------
+    name : str
+        ``"MPC"`` or a scenario name of :mod:`dma_opt.studies.paper_baseline` (``return_II``,
+        ``antag_II_dist+tuned``, ...).
+
+    Returns
+    -------
+    str
+        ``"hybrid MPC (T = 10)"``, ``"baseline as in the paper (Method II)"`` or ``"baseline
+        + disturbance observer, dead band, look-ahead (Method II)"``.
+    """
+    if name == "MPC":
+        return "hybrid MPC (T = 10)"
+    method = "I" if "_I" in name.replace("_II", "") else "II"
+    if name.endswith("+tuned"):
+        return f"baseline + disturbance observer, dead band, look-ahead (Method {method})"
+    return f"baseline as in the paper (Method {method})"
+
+
 def _phase(ax, traj, reference: float, label: str, color: str) -> None:
     ax.plot(traj.x * 1e3, traj.v * 1e3, lw=0.8, color=color, label=label)
     ax.plot([reference * 1e3], [0], "r+", ms=10, mew=2)
@@ -312,8 +335,10 @@ def main(out_dir: Path) -> list[Path]:
         for ax, name in zip(axs[0], names, strict=True):
             sc = next(s for s in SCENARIOS if s.name == name)
             for i, (lab, tr) in enumerate(runs[name].items()):
-                _phase(ax, tr, sc.reference, lab, f"C{i}")
-            ax.set_title(f"{name}: disturbance {sc.disturbance:+.1f} N", fontsize=10)
+                _phase(ax, tr, sc.reference, legend_label(lab), f"C{i}")
+            where = "return spring" if sc.load == "return_spring" else "antagonistic pair"
+            ax.set_title(f"Fig. {sc.figure[3:]}: {where}, disturbance {sc.disturbance:+.1f} N",
+                         fontsize=10)
             ax.legend(fontsize=7)
         fig.tight_layout()
         files.append(save_figure(fig, out_dir / f"{fig_name}_mpc.png", dpi=130))
