@@ -14,6 +14,7 @@ from dma_opt.errors import ConfigError
 
 @pytest.fixture(autouse=True)
 def _restore():
+    pg.set_enabled(None)
     yield
     pg.set_enabled(None)
 
@@ -104,3 +105,4 @@ def test_cli_quiet_and_forced_bars_never_touch_stdout(tmp_path, capsys, monkeypa
     out, err = capsys.readouterr()
     json.loads(out)
     assert err == ""
+    assert pg.enabled() is True  # --quiet held for that call only

@@ -24,7 +24,7 @@ from typing import Any
 
 from dma_opt.errors import ConfigError
 
-__all__ = ["ProgressController", "enabled", "progress", "set_enabled"]
+__all__ = ["ProgressController", "enabled", "progress", "quiet", "set_enabled"]
 
 _OVERRIDE: bool | None = None
 DELAY_S = 1.0
@@ -44,6 +44,30 @@ def set_enabled(flag: bool | None) -> None:
     """
     global _OVERRIDE
     _OVERRIDE = flag
+
+
+@contextmanager
+def quiet(flag: bool = True) -> Iterator[None]:
+    """Silence progress bars inside the block when ``flag`` is true, then restore the setting.
+
+    Parameters
+    ----------
+    flag : bool
+        Silence (True) or leave the setting as it is (False).
+
+    Yields
+    ------
+    None
+        Nothing; the block runs with bars off.
+    """
+    global _OVERRIDE
+    before = _OVERRIDE
+    if flag:
+        _OVERRIDE = False
+    try:
+        yield
+    finally:
+        _OVERRIDE = before
 
 
 def enabled() -> bool:
