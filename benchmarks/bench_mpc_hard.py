@@ -497,7 +497,7 @@ def main() -> None:
     args = ap.parse_args()
     quick = args.quick
     rng = np.random.default_rng(args.seed)
-    n = 4 if quick else 20
+    n = 4 if quick else 12
     tl = 0.3 if quick else 1.0
     peer_tl = 3.0 if quick else 10.0
     horizons = [5, 10] if quick else [5, 10, 20, 30]
@@ -511,6 +511,56 @@ def main() -> None:
     cold_sets: dict = {}
 
     anytime: list[str] = []
+    peer_lines: list[str] = []
+    loop_lines: list[str] = []
+
+    def write(done: bool) -> list[str]:
+        """The tables so far (rewritten after every part, so a stopped run keeps its results)."""
+        lines = [
+            "# Benchmark: the exact MPC search on hard instances", "",
+            (f"`benchmarks/bench_mpc_hard.py{' --quick' if quick else ''} --seed {args.seed}`; "
+             f"{platform.processor() or platform.machine()}, Python {platform.python_version()}, "
+             f"load average at start {load0[0]:.2f} / {load0[1]:.2f} / {load0[2]:.2f} (2 cores "
+             "shared with other jobs)."), "",
+            (f"Search: exact branch and bound, proven relative gap 1e-4, time limit {tl:g} s per "
+             "solve, no warm start; times exclude the offline cut tables and JIT (build "
+             "list)."), "",
+            ("| cell | T | dwell | n | median ms | p95 ms | max ms | nodes median / max | largest "
+             "gap | statuses | re-priced | enumeration | peak RSS MiB | target |"),
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for r in results:
+            lines.append(
+                f"| {r.name} | {r.T} | {r.dwell} | {r.n} | {np.median(r.times_ms):.2f} | "
+                f"{_pct(r.times_ms, 95):.2f} | {r.times_ms.max():.1f} | "
+                f"{np.median(r.nodes):.0f} / {r.nodes.max()} | {r.gap_max:.2g} | {r.statuses} | "
+                f"{r.reprice} | {r.enum} | {r.rss:.0f} | {_target_note(r)} |")
+        lines += ["", ("Solver builds (cut tables + kernel warm-up, once per actuator and "
+                       "settings; not part of any solve time):"), ""]
+        lines.append("; ".join(f"{k[0]} T={k[1]} dwell={k[2]}: {b:.1f} s"
+                               for k, b in solvers.build_s.items()))
+        lines += ["", "## Anytime: proven gap at a deadline (cold states)", "",
+                  ("| cell | deadline ms | n | gap median | gap p95 | gap max | proven (gap <= "
+                   "1e-4) | no plan | max ms |"), "|---|---|---|---|---|---|---|---|---|"]
+        lines += anytime
+        lines += ["", (f"## Peers: MIP solvers on the per-unit hull, time limit {peer_tl:g} s "
+                       "(same instances, same process)"), "",
+                  "| solver | instance | s | objective | vs search |", "|---|---|---|---|---|"]
+        lines += peer_lines
+        lines += ["", "## Closed loop on the exact plant (HybridMPC as in the MPC study)", "",
+                  ("| scenario | T | steps | median ms | p95 ms | max ms | nodes median | largest "
+                   "gap | statuses | fallbacks | build s | peak RSS MiB |"),
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        lines += loop_lines
+        lines += ["", (f"{'Whole run' if done else 'Partial run (still going)'}: "
+                       f"{time.perf_counter() - t_start:.0f} s, peak RSS {peak_rss_mib():.0f} MiB, "
+                       f"load average now {os.getloadavg()[0]:.2f}.")]
+        from dma_opt.io import write_text_atomic
+
+        out.parent.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(out, "\n".join(lines) + "\n")
+        return lines
+
 
     def cell(name, insts, enum_=None):
         r = run_cell(name, insts, solvers, enum_)
@@ -519,12 +569,13 @@ def main() -> None:
         if name == "cold" and key in ((10, 3), (10, 1), (20, 3)):
             anytime.extend(anytime_rows(insts, solvers, [0.002, 0.005, 0.010]))
         solvers.clear()
+        write(False)
         print(f"{name} T={r.T} dwell={r.dwell}: median {np.median(r.times_ms):.1f} ms, "
               f"max {r.times_ms.max():.1f} ms, {r.statuses}", file=sys.stderr, flush=True)
         return r
 
     for dw in (1, 3):
-        cell("cold", make_cold(rng, 3 if quick else 10, 3, dw, tl), enum)
+        cell("cold", make_cold(rng, 3 if quick else 6, 3, dw, tl), enum)
     for T in horizons:
         for dw in (1, 3):
             insts = make_cold(rng, n, T, dw, tl)
@@ -544,58 +595,17 @@ def main() -> None:
         cell("infeasible", make_infeasible(rng, n, 10, dw, tl))
         cell("infeasible_deep", make_infeasible(rng, n, 10, dw, tl, deep=True))
 
-    lines = [
-        "# Benchmark: the exact MPC search on hard instances", "",
-        (f"`benchmarks/bench_mpc_hard.py{' --quick' if quick else ''} --seed {args.seed}`; "
-         f"{platform.processor() or platform.machine()}, Python {platform.python_version()}, "
-         f"load average at start {load0[0]:.2f} / {load0[1]:.2f} / {load0[2]:.2f} (2 cores "
-         "shared with other jobs)."), "",
-        (f"Search: exact branch and bound, proven relative gap 1e-4, time limit {tl:g} s per "
-         "solve, no warm start; times exclude the offline cut tables and JIT (build column)."), "",
-        ("| cell | T | dwell | n | median ms | p95 ms | max ms | nodes median / max | largest "
-         "gap | statuses | re-priced | enumeration | peak RSS MiB | target |"),
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for r in results:
-        lines.append(
-            f"| {r.name} | {r.T} | {r.dwell} | {r.n} | {np.median(r.times_ms):.2f} | "
-            f"{_pct(r.times_ms, 95):.2f} | {r.times_ms.max():.1f} | {np.median(r.nodes):.0f} / "
-            f"{r.nodes.max()} | {r.gap_max:.2g} | {r.statuses} | {r.reprice} | {r.enum} | "
-            f"{r.rss:.0f} | {_target_note(r)} |")
-    lines += ["", ("Solver builds (cut tables + kernel warm-up, once per actuator and settings; "
-                   "not part of any solve time):"), ""]
-    lines.append("; ".join(f"{k[0]} T={k[1]} dwell={k[2]}: {b:.1f} s"
-                           for k, b in solvers.build_s.items()))
-
-    lines += ["", "## Anytime: proven gap at a deadline (cold states)", "",
-              ("| cell | deadline ms | n | gap median | gap p95 | gap max | proven (gap <= 1e-4) | "
-               "no plan | max ms |"), "|---|---|---|---|---|---|---|---|---|"]
-    lines += anytime
-
-    lines += ["", (f"## Peers: MIP solvers on the per-unit hull, time limit {peer_tl:g} s "
-                   "(same instances, same process)"), "",
-              "| solver | instance | s | objective | vs search |", "|---|---|---|---|---|"]
+    write(False)
     peers = ["highs-hull", "scip-hull"]
     n_peer = 1 if quick else 3
     for key in ((5, 1), (10, 3)):
         insts = cold_sets[key][:n_peer]
         objs = next(r.objectives for r in results
                     if r.name == "cold" and (r.T, r.dwell) == key)[:n_peer]
-        lines += peer_rows(insts, objs, peers, peer_tl)
-
-    lines += ["", "## Closed loop on the exact plant (HybridMPC as in the MPC study)", "",
-              ("| scenario | T | steps | median ms | p95 ms | max ms | nodes median | largest gap "
-               "| statuses | fallbacks | build s | peak RSS MiB |"),
-              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    lines += closed_loop_rows(40 if quick else 150, quick)
-    lines += ["", (f"Whole run: {time.perf_counter() - t_start:.0f} s, peak RSS "
-                   f"{peak_rss_mib():.0f} MiB, load average at the end "
-                   f"{os.getloadavg()[0]:.2f}.")]
-    from dma_opt.io import write_text_atomic
-
-    out.parent.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(out, "\n".join(lines) + "\n")
-    print("\n".join(lines))
+        peer_lines.extend(peer_rows(insts, objs, peers, peer_tl))
+        write(False)
+    loop_lines.extend(closed_loop_rows(40 if quick else 150, quick))
+    print("\n".join(write(True)))
 
 
 if __name__ == "__main__":
