@@ -3,7 +3,9 @@
 Tries what a hostile or careless user would type, one input at a time, and classifies each
 outcome:
 
-* CLI: ``clean error`` (non-zero exit, one line on stderr, no traceback), ``accepted`` (exit 0 on
+* CLI (every option of every command, and every configuration key: a bad value must be refused
+  by ``config show``, i.e. when the file is read; valid values go through six commands):
+  ``clean error`` (non-zero exit, one line on stderr, no traceback), ``accepted`` (exit 0 on
   an input that is valid), ``traceback`` (a traceback or an internal error, exit 70), ``not one
   line`` (several stderr lines), ``memory`` (out of memory), ``hang`` (past the time limit),
   ``silent`` (exit 0 on nonsense or a physically impossible input), ``refused valid`` (an error on
@@ -520,7 +522,12 @@ def main() -> int:
                         "area": case["command"]})
         shutil.rmtree(d, ignore_errors=True)
     for case in config_cases():
+        # a bad value must be refused when the file is read, so `config show` decides; only a
+        # bad value it accepts (and every valid one) goes on through the other commands
+        first = None
         for cmd in CONFIG_COMMANDS:
+            if cmd is not CONFIG_COMMANDS[0] and case["expect"] == "bad" and first != "silent":
+                break
             d = Path(tempfile.mkdtemp(dir=tmp))
             (d / "c.toml").write_text(case["toml"])
             argv = [*cmd[:2 if cmd[0] in ("config", "mpc", "baseline") else 1], "--config",
@@ -535,6 +542,8 @@ def main() -> int:
             cls = classify_cli(c, ans, left)
             if cls == "refused valid":
                 cls = "clean error"
+            if first is None:
+                first = cls
             records.append({**c, "class": cls, "rc": None if ans is None else ans["rc"],
                             "stderr": None if ans is None else ans["err"].strip()[:300],
                             "area": f"config [{case['key'].split('.')[0]}]",
