@@ -410,7 +410,7 @@ def classify_cli(case: dict, ans: dict | None, out_left: bool) -> str:
         return "memory"
     if rc == 0:
         return "silent" if case["expect"] == "bad" else "accepted"
-    lines = [ln for ln in err.splitlines() if " warning: " not in ln]
+    lines = [ln for ln in err.splitlines() if not (ln.startswith("warning:") or " warning: " in ln)]
     if len(lines) != 1:
         return "not one line"
     if out_left:
@@ -494,10 +494,20 @@ def main() -> int:
     ap.add_argument("--out", default="results/badinput")
     ap.add_argument("--timeout", type=float, default=60.0, help="seconds before a hang")
     ap.add_argument("--no-signals", action="store_true")
+    ap.add_argument("--reclassify", action="store_true",
+                    help="re-render probe.md from probe.json (classes recomputed, nothing rerun)")
     a = ap.parse_args()
     if a.worker:
         worker()
         return 0
+    if a.reclassify:
+        data = json.loads((Path(a.out) / "probe.json").read_text())
+        for r in data["cli"]:
+            if r["rc"] is not None and r["class"] not in ("hang", "memory", "partial output"):
+                r["class"] = classify_cli(r, {"rc": r["rc"], "err": r["stderr"] or ""}, False)
+                if r["class"] == "refused valid" and r["expect"] == "any":
+                    r["class"] = "clean error"
+        return render(a, data["cli"], data["api"], data["signals"], None, None, reclassified=True)
     sys.path.insert(0, str(SRC))
     from dma_opt.io import verify_output_folder
 
@@ -558,7 +568,12 @@ def main() -> int:
     sig_rows = [] if a.no_signals else signal_cases(tmp)
     shutil.rmtree(tmp, ignore_errors=True)
     elapsed = time.perf_counter() - t_start
+    return render(a, records, api, sig_rows, load, elapsed)
 
+
+def render(a, records: list[dict], api: list[dict], sig_rows: list[dict], load, elapsed,
+           reclassified: bool = False) -> int:
+    """Write probe.md (tables and misses) and probe.json into ``a.out``."""
     od = Path(a.out)
     od.mkdir(parents=True, exist_ok=True)
     cli_cols = ["clean error", "accepted", "traceback", "not one line", "memory", "hang",
@@ -580,10 +595,16 @@ def main() -> int:
                      + " | ".join(f"**{tot[c]}**" for c in cols) + " |")
         return lines
 
-    md = ["# Bad-input probe", "",
-          f"`PYTHONPATH=src python benchmarks/badinput_probe.py --out {a.out}`; load average "
-          f"at start {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} (2 cores), {elapsed:.0f} s, "
-          f"hang limit {a.timeout:g} s, memory cap {MEM_CAP / 1024**3:g} GiB.", "",
+    if load is None:  # re-rendered: keep the run's own header line
+        head = (od / "probe.md").read_text().splitlines()[2]
+        head += (" Classes recomputed from probe.json by `--reclassify` (warning lines on "
+                 "stderr are not error lines).")
+    else:
+        head = (f"`PYTHONPATH=src python benchmarks/badinput_probe.py --out {a.out}`; load "
+                f"average at start {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} (2 cores), "
+                f"{elapsed:.0f} s, hang limit {a.timeout:g} s, memory cap "
+                f"{MEM_CAP / 1024**3:g} GiB.")
+    md = ["# Bad-input probe", "", head, "",
           "Targets: 0 tracebacks, 0 hangs, 0 memory blow-ups, 0 silent acceptances, 0 partial "
           "outputs, every error one line.", "",
           "## Command line (options and configuration keys)", "",
@@ -602,8 +623,9 @@ def main() -> int:
     bad_api = [r for r in api if r["class"] != "named error"]
     if bad or bad_api:
         md += ["## Every input that missed the target", ""]
-        md += [f"- `{' '.join(r['argv'])}` ({r.get('value', '')}): {r['class']}: "
-               f"{(r['stderr'] or '')[:160]}" for r in bad]
+        md += [(f"- {r['command']} = {r['value']}: " if "value" in r else "- ")
+               + f"`{' '.join(r['argv'])}`: {r['class']}: {(r['stderr'] or '')[:160]}"
+               for r in bad]
         md += [f"- `{r['expr']}`: {r['class']}: {(r['msg'] or '')[:160]}" for r in bad_api]
         md.append("")
     (od / "probe.md").write_text("\n".join(md))
