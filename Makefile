@@ -12,7 +12,7 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --upgrade pip
-	$(BIN)/pip install -e ".[dev,miqp,parquet,docs,cluster]"
+	$(BIN)/pip install -e ".[dev,miqp,parquet,docs,cluster,hardware]"
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -1,0 +1,503 @@
+"""CLI hardware: schedule export/validate/convert/show, execute, run (closed loop on a device),
+emulator.  Controllers are built here and handed to :mod:`dma_opt.hardware`."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dma_opt.cli import (
+    CliError,
+    _config_arg,
+    _float_arg,
+    _load_config,
+    print_json,
+    subcommand,
+)
+
+_BACKENDS = "serial:PORT, nidaq:WIRING.toml, emulator or dry-run"
+
+
+# --- helpers --------------------------------------------------------------------------------------
+def _assignment(args: argparse.Namespace, cfg: Any):
+    from dma_opt.hardware import AssignmentSettings
+
+    return AssignmentSettings(duty_limit=args.duty_limit, duty_window=args.duty_window,
+                              force_tolerance=args.force_tolerance,
+                              switch_on_time=cfg.plant.switch_on_time,
+                              switch_off_time=cfg.plant.switch_off_time)
+
+
+def _assignment_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--duty-limit", type=float, default=1.0,
+                   help="largest on-fraction of any motor unit over the duty window (default 1)")
+    p.add_argument("--duty-window", type=int, default=100, help="duty window in steps (100)")
+    p.add_argument("--force-tolerance", type=float, default=None,
+                   help="per-lobe units: largest force deviation (N) from the planned pattern")
+
+
+def _x0(args: argparse.Namespace, cfg: Any) -> float:
+    if getattr(args, "x0", None) is not None:
+        return _float_arg(args.x0, "--x0")
+    s = cfg.mpc
+    return min(s.x_max, s.reference + 0.005)
+
+
+def _controller(name: str, cfg: Any, solver: str | None = None):
+    """Build the controller (the CLI builds optimizers; dma_opt.hardware never does)."""
+    chains, load, pl = cfg.chains(), cfg.load(), cfg.plant
+    if name == "mpc":
+        from dma_opt.studies.mpc_study import make_mpc
+
+        ctl = make_mpc(chains, load, cfg.mpc, control_period=pl.control_period,
+                       switch_on_time=pl.switch_on_time, switch_off_time=pl.switch_off_time,
+                       solver=solver or cfg.mpc_solver)
+        settings = {"solver": solver or cfg.mpc_solver, **dataclasses.asdict(cfg.mpc)}
+        return ctl, settings
+    if name == "baseline":
+        from dma_opt.control.baseline import BaselineController, BaselineSettings
+
+        bs = BaselineSettings(reference=cfg.mpc.reference, control_period=pl.control_period)
+        return BaselineController(chains, load, bs), {
+            k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(bs).items()}
+    raise CliError(f"--controller must be 'mpc' or 'baseline' but is {name!r}")
+
+
+def _clean(obj: Any) -> Any:
+    """JSON-able, finite (provenance must hash canonically)."""
+    if isinstance(obj, dict):
+        return {str(k): _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        f = float(obj)
+        return f if math.isfinite(f) else str(f)
+    if obj is None or isinstance(obj, (bool, int, str)):
+        return obj
+    return str(obj)
+
+
+def _counts_cell(text: str, where: str) -> list[int]:
+    parts = [p for p in text.replace(",", " ").split() if p]
+    try:
+        return [int(p) for p in parts]
+    except ValueError:
+        raise CliError(f"{where}: counts must be integers separated by ',' or ' ' but are "
+                       f"{text!r}") from None
+
+
+def _read_table(path: str, cfg: Any) -> tuple[np.ndarray | None, np.ndarray]:
+    """A hand-written table: CSV with columns ``A`` (and ``B``), optional ``t``; ``#`` comments."""
+    import csv
+
+    p = Path(path)
+    if not p.is_file():
+        raise CliError(f"--table file {path!r} does not exist")
+    lines = [ln for ln in p.read_text(encoding="utf-8").splitlines()
+             if ln.strip() and not ln.lstrip().startswith("#")]
+    rows = list(csv.DictReader(lines))
+    if not rows:
+        raise CliError(f"{path}: no rows")
+    C = len(cfg.chains())
+    need = ["A", "B"][:C]
+    cols = set(rows[0])
+    for c in need:
+        if c not in cols:
+            raise CliError(f"{path}: needs column {c!r} (counts per unit, e.g. \"4 0 1 3\")")
+    unknown = cols - {"t", *need}
+    if unknown:
+        raise CliError(f"{path}: unknown column(s) {', '.join(sorted(unknown))}; known: t, "
+                       + ", ".join(need))
+    counts = np.array([[_counts_cell(r[c], f"{path}: row {n + 2} column {c}") for c in need]
+                       for n, r in enumerate(rows)])
+    times = None
+    if "t" in cols:
+        times = np.array([_float_arg(r["t"], f"{path}: column t") for r in rows])
+    return times, counts
+
+
+def _write_schedule(sched: Any, out: str, fmt: str | None) -> Path:
+    from dma_opt.hardware.formats import save_schedule
+
+    _fmt_name = {"h": "header", "c": "header"}.get(fmt or "", fmt)
+    return save_schedule(sched, out, _fmt_name)
+
+
+# --- schedule ------------------------------------------------------------------------------------
+@subcommand
+def _add_schedule(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("schedule", help="pattern schedules: export, validate, convert, show")
+    ssub = p.add_subparsers(dest="schedule_command", metavar="ACTION")
+    ssub.required = True
+    ex = ssub.add_parser("export", help="make a schedule from a closed-loop run, an MPC plan or a "
+                         "hand-written table, and write it (.json .csv .parquet .h)")
+    _config_arg(ex)
+    ex.add_argument("--source", choices=["closed-loop", "plan", "table"], default="closed-loop",
+                    help="closed-loop run on the simulator (default), one open-loop MPC plan, "
+                         "or --table")
+    ex.add_argument("--controller", choices=["mpc", "baseline"], default="mpc",
+                    help="controller of the closed-loop run (default mpc)")
+    ex.add_argument("--steps", type=int, default=200, help="control steps of the run (200)")
+    ex.add_argument("--x0", default=None, help="initial position in m (default reference + 5 mm)")
+    ex.add_argument("--table", default=None, help="CSV with columns A[,B][,t] of counts per unit")
+    ex.add_argument("--solver", default=None, help="MPC solver (default [mpc] solver)")
+    ex.add_argument("--format", choices=["json", "csv", "parquet", "header"], default=None,
+                    help="file format (default from the extension of --out)")
+    ex.add_argument("--out", required=True, help="output file")
+    _assignment_args(ex)
+    ex.set_defaults(func=_cmd_schedule_export)
+    va = ssub.add_parser("validate", help="check a schedule file against the actuator and rules")
+    _config_arg(va)
+    va.add_argument("schedule", help="schedule file")
+    va.add_argument("--json", action="store_true", help="print one JSON object")
+    va.set_defaults(func=_cmd_schedule_validate)
+    cv = ssub.add_parser("convert", help="convert a schedule between formats (exactly)")
+    cv.add_argument("input", help="schedule file")
+    cv.add_argument("output", help="output file (.json .csv .parquet .h)")
+    cv.set_defaults(func=_cmd_schedule_convert)
+    sh = ssub.add_parser("show", help="summary of a schedule file and its first steps")
+    sh.add_argument("schedule", help="schedule file")
+    sh.add_argument("--rows", type=int, default=10, help="steps to list (10)")
+    sh.add_argument("--json", action="store_true", help="print one JSON object")
+    sh.set_defaults(func=_cmd_schedule_show)
+
+
+def _cmd_schedule_export(args: argparse.Namespace) -> int:
+    from dma_opt.hardware import schedule_from_counts, schedule_from_plan, schedule_from_trajectory
+
+    cfg = _load_config(args)
+    chains, load, pl = cfg.chains(), cfg.load(), cfg.plant
+    asg = _assignment(args, cfg)
+    notes = {"command": "dma-opt " + " ".join(sys.argv[1:]) if sys.argv else "", "config":
+             cfg.source}
+    if args.source == "table":
+        if not args.table:
+            raise CliError("--source table needs --table FILE")
+        times, counts = _read_table(args.table, cfg)
+        sched = schedule_from_counts(chains, load, counts, pl.control_period, times=times,
+                                     switch_on_time=pl.switch_on_time,
+                                     switch_off_time=pl.switch_off_time, controller="hand",
+                                     source="table", assignment=asg,
+                                     notes={**notes, "table": args.table})
+    elif args.source == "plan":
+        from dma_opt.control.mpc import make_solver
+        from dma_opt.control.mpc.problem import MPCProblem
+        from dma_opt.model.prediction import PredictionModel
+
+        model = PredictionModel(chains, load, pl.control_period, pl.disturbance)
+        prev = tuple(np.zeros(c.n_units, dtype=np.int64) for c in chains)
+        solver = make_solver(args.solver or cfg.mpc_solver, model, cfg.mpc)
+        res = solver.solve(MPCProblem(model, cfg.mpc, _x0(args, cfg), 0.0, prev))
+        sched = schedule_from_plan(chains, load, res, pl.control_period,
+                                   switch_on_time=pl.switch_on_time,
+                                   switch_off_time=pl.switch_off_time,
+                                   controller_settings=_clean(dataclasses.asdict(cfg.mpc)),
+                                   assignment=asg, notes=notes)
+    else:
+        from dma_opt.sim.closed_loop import run_closed_loop
+
+        if args.steps < 1:
+            raise CliError(f"--steps must be >= 1 but is {args.steps}")
+        ctl, settings = _controller(args.controller, cfg, args.solver)
+        x0 = _x0(args, cfg)
+        tf = (args.steps - 0.5) * pl.control_period
+        traj = run_closed_loop(chains if len(chains) > 1 else chains[0], load, ctl, x0, 0.0, tf,
+                               control_period=pl.control_period, disturbance=pl.disturbance,
+                               switch_on_time=pl.switch_on_time,
+                               switch_off_time=pl.switch_off_time)
+        sched = schedule_from_trajectory(traj, pl.control_period,
+                                         switch_on_time=pl.switch_on_time,
+                                         switch_off_time=pl.switch_off_time,
+                                         controller=args.controller,
+                                         controller_settings=_clean(settings), assignment=asg,
+                                         notes={**notes, "x0": x0})
+    from dma_opt.hardware import validate_schedule
+
+    path = _write_schedule(sched, args.out, args.format)
+    rep = validate_schedule(sched)
+    print_json({"file": str(path), "steps": sched.n_steps, "checksum": sched.checksum(),
+                "valid": rep.ok, "issues": [str(i) for i in rep.issues[:5]]})
+    if not rep.ok:
+        print(f"dma-opt schedule export: warning: the schedule breaks {len(rep.issues)} rule(s); "
+              f"first: {rep.issues[0]}", file=sys.stderr)
+    return 0
+
+
+def _cmd_schedule_validate(args: argparse.Namespace) -> int:
+    from dma_opt.hardware import load_schedule, validate_schedule
+
+    cfg = _load_config(args)
+    sched = load_schedule(args.schedule)
+    rep = validate_schedule(sched, cfg.chains(), cfg.load(),
+                            switch_on_time=cfg.plant.switch_on_time,
+                            switch_off_time=cfg.plant.switch_off_time)
+    if args.json:
+        print_json({"file": args.schedule, "ok": rep.ok, "checked": list(rep.checked),
+                    "issues": [{"step": i.step, "rule": i.rule, "message": i.message}
+                               for i in rep.issues]})
+    elif rep.ok:
+        print(f"ok: {args.schedule}: {sched.n_steps} steps, checksum {sched.checksum()}; rules "
+              f"checked: {', '.join(rep.checked)}")
+    else:
+        for i in rep.issues:
+            print(f"{args.schedule}: {i}")
+    return 0 if rep.ok else 1
+
+
+def _cmd_schedule_convert(args: argparse.Namespace) -> int:
+    from dma_opt.hardware import load_schedule, save_schedule
+
+    sched = load_schedule(args.input)
+    path = save_schedule(sched, args.output)
+    print(f"wrote {path} ({sched.n_steps} steps, checksum {sched.checksum()})")
+    return 0
+
+
+def _cmd_schedule_show(args: argparse.Namespace) -> int:
+    from dma_opt.hardware import load_schedule
+
+    s = load_schedule(args.schedule)
+    C, P, N = s.shape
+    summary = {"file": args.schedule, "checksum": s.checksum(), "steps": s.n_steps,
+               "control_period_s": s.control_period, "duration_s": float(
+                   s.times[-1] - s.times[0] + s.control_period),
+               "shape": [C, P, N], "controller": s.controller, "source": s.source,
+               "tool_version": s.tool_version, "actuator_hash": s.actuator_hash,
+               "predicted": s.has_predicted, "toggles": int(s.toggles().sum()),
+               "controller_settings": s.controller_settings, "notes": s.notes}
+    if args.json:
+        print_json(summary)
+        return 0
+    for k in ("file", "checksum", "steps", "control_period_s", "duration_s", "shape",
+              "controller", "source", "tool_version", "actuator_hash", "predicted", "toggles"):
+        print(f"{k:>18}: {summary[k]}")
+    print("  step       t (s)  " + "  ".join(f"chain {'AB'[c]} (counts)" for c in range(C))
+          + ("   x (m)" if s.has_predicted else ""))
+    for k in range(min(args.rows, s.n_steps)):
+        cells = "  ".join(f"{','.join(str(int(n)) for n in s.masks[k, c].sum(-1)):>16}"
+                          for c in range(C))
+        x = f"  {s.predicted_x[k]:.6f}" if s.has_predicted else ""
+        print(f"  {k:4d}  {s.times[k]:10.4f}  {cells}{x}")
+    if s.n_steps > args.rows:
+        print(f"  ... {s.n_steps - args.rows} more")
+    return 0
+
+
+# --- backends -----------------------------------------------------------------------------------
+def _backend(spec: str, cfg: Any, args: argparse.Namespace, x0: float | None = None):
+    from dma_opt.hardware.backends import DryRunBackend, EmulatorBackend, SerialBackend
+
+    chains = cfg.chains()
+    kind, _, rest = spec.partition(":")
+    ack = args.ack_timeout
+    if kind == "serial":
+        if not rest:
+            raise CliError(f"--backend serial needs a port, e.g. serial:/dev/ttyACM0; backends: "
+                           f"{_BACKENDS}")
+        return SerialBackend(rest, chains, ack_timeout=ack, retries=args.retries)
+    if kind == "nidaq":
+        from dma_opt.hardware.nidaq import NidaqBackend, parse_wiring
+
+        p = Path(rest)
+        if not rest or not p.is_file():
+            raise CliError(f"--backend nidaq needs a wiring file, e.g. nidaq:wiring.toml "
+                           f"({rest!r} does not exist)")
+        return NidaqBackend(parse_wiring(p.read_text(encoding="utf-8"), chains, str(p)), chains)
+    if kind == "emulator" and not rest:
+        from dma_opt.hardware.emulator import DeviceEmulator
+
+        pl = cfg.plant
+        emu = DeviceEmulator(chains if len(chains) > 1 else chains[0], cfg.load(),
+                             _x0(args, cfg) if x0 is None else x0, disturbance=pl.disturbance,
+                             switch_on_time=pl.switch_on_time,
+                             switch_off_time=pl.switch_off_time)
+        return EmulatorBackend(emu, chains, ack_timeout=ack, retries=args.retries)
+    if kind == "dry-run" and not rest:
+        return DryRunBackend(chains)
+    raise CliError(f"--backend must be one of {_BACKENDS} but is {spec!r}")
+
+
+def _backend_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--backend", required=True, help=f"where to play it: {_BACKENDS}")
+    p.add_argument("--ack-timeout", type=float, default=0.02,
+                   help="seconds to wait for each acknowledgement (serial; default 0.02)")
+    p.add_argument("--retries", type=int, default=2,
+                   help="retransmissions before the link is lost (serial; default 2)")
+    p.add_argument("--log", default=None, help="per-step CSV log (appended, flushed every step)")
+
+
+def _interrupted(name: str, exc: BaseException) -> int:
+    print(f"dma-opt {name}: stopped ({type(exc).__name__}); every solenoid was switched off",
+          file=sys.stderr)
+    return 130
+
+
+@subcommand
+def _add_execute(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("execute", help="play a schedule open loop on a device (fail safe)")
+    _config_arg(p)
+    _backend_args(p)
+    p.add_argument("schedule", help="schedule file (.json .csv .parquet .h)")
+    p.add_argument("--x0", default=None, help="emulator: initial position (default: the "
+                   "schedule's first predicted position, else reference + 5 mm)")
+    p.add_argument("--deadline", type=float, default=None,
+                   help="a step acknowledged later than this after its time is a missed "
+                        "deadline (default one control period)")
+    p.add_argument("--reset", action="store_true",
+                   help="serial: clear a latched emergency stop on the device first")
+    p.add_argument("--buffered", action="store_true",
+                   help="nidaq: hardware-timed buffered output instead of on-demand writes")
+    p.set_defaults(func=_cmd_execute)
+
+
+def _cmd_execute(args: argparse.Namespace) -> int:
+    from dma_opt.hardware import load_schedule
+    from dma_opt.hardware.executor import execute_schedule
+
+    cfg = _load_config(args)
+    sched = load_schedule(args.schedule)
+    x0 = float(sched.predicted_x[0]) if sched.has_predicted and args.x0 is None else None
+    be = _backend(args.backend, cfg, args, x0)
+    if args.reset:
+        from dma_opt.hardware.backends import SerialBackend
+
+        if not isinstance(be, SerialBackend):
+            raise CliError("--reset applies to serial backends")
+        be.reset_device()
+    try:
+        rep = execute_schedule(sched, be, chains=cfg.chains(), load=cfg.load(), log=args.log,
+                               deadline=args.deadline, buffered=args.buffered)
+    except KeyboardInterrupt as exc:
+        return _interrupted("execute", exc)
+    print_json({"backend": rep.backend, "schedule": sched.checksum(),
+                "timing_ms": {k: (v * 1e3 if isinstance(v, float) and k != "steps" else v)
+                              for k, v in rep.timing.to_dict().items()}})
+    return 0 if rep.timing.missed == 0 else 1
+
+
+@subcommand
+def _add_run(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="closed loop on a device: measure, control, assign, write")
+    _config_arg(p)
+    _backend_args(p)
+    p.add_argument("--controller", choices=["mpc", "baseline"], default="mpc",
+                   help="controller (default mpc)")
+    p.add_argument("--fallback", choices=["baseline", "all-off", "none"], default="baseline",
+                   help="used when the controller misses its deadline (default baseline)")
+    p.add_argument("--deadline", type=float, default=None,
+                   help="seconds the controller may take per step (default half the period)")
+    p.add_argument("--steps", type=int, default=200, help="control steps (200)")
+    p.add_argument("--x0", default=None, help="emulator: initial position in m")
+    p.add_argument("--solver", default=None, help="MPC solver (default [mpc] solver)")
+    _assignment_args(p)
+    p.set_defaults(func=_cmd_run)
+
+
+class _AllOff:
+    """The simplest fallback: every motor unit off."""
+
+    def __init__(self, chains: tuple) -> None:
+        self.chains = chains
+
+    def reset(self) -> None:
+        """Nothing to reset."""
+
+    def step(self, measurement: Any) -> Any:
+        """All off."""
+        pats = tuple(np.zeros(c.n_units, dtype=np.int64) for c in self.chains)
+        return pats if len(pats) > 1 else pats[0]
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from dma_opt.hardware.executor import run_on_device
+
+    cfg = _load_config(args)
+    if args.steps < 1:
+        raise CliError(f"--steps must be >= 1 but is {args.steps}")
+    pl = cfg.plant
+    ctl, _ = _controller(args.controller, cfg, args.solver)
+    fb = None
+    if args.fallback == "baseline":
+        fb, _ = _controller("baseline", cfg)
+    elif args.fallback == "all-off":
+        fb = _AllOff(cfg.chains())
+    be = _backend(args.backend, cfg, args)
+    try:
+        run = run_on_device(be, cfg.chains(), ctl, (args.steps - 0.5) * pl.control_period,
+                            control_period=pl.control_period, assignment=_assignment(args, cfg),
+                            fallback=fb, deadline=args.deadline, log=args.log)
+    except KeyboardInterrupt as exc:
+        return _interrupted("run", exc)
+    print_json({"backend": be.name, "steps": len(run.steps), "x_final": float(run.x[-1]),
+                "fell_back": run.fell_back,
+                "timing_ms": {k: (v * 1e3 if isinstance(v, float) else v)
+                              for k, v in run.timing.to_dict().items()}})
+    return 0
+
+
+@subcommand
+def _add_emulator(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("emulator", help="a device emulator on a pseudo-terminal (prints its port)")
+    _config_arg(p)
+    p.add_argument("--x0", default=None, help="initial position in m (default reference + 5 mm)")
+    p.add_argument("--watchdog", type=float, default=0.1, help="watchdog timeout in s (0.1)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="plant time from the frames' t_us instead of the clock")
+    p.add_argument("--no-sensor", action="store_true", help="report no position")
+    p.add_argument("--drop-every", type=int, default=0, help="drop every n-th received frame")
+    p.add_argument("--corrupt-every", type=int, default=0, help="corrupt every n-th reply")
+    p.add_argument("--delay", type=float, default=0.0, help="delay every reply by s")
+    p.add_argument("--mute-after", type=int, default=None,
+                   help="stop answering after n frames")
+    p.add_argument("--duration", type=float, default=None,
+                   help="exit after this many seconds (default: until Ctrl-C or SIGTERM)")
+    p.set_defaults(func=_cmd_emulator)
+
+
+def _cmd_emulator(args: argparse.Namespace) -> int:
+    from dma_opt.hardware.emulator import DeviceEmulator, EmulatorFaults
+
+    cfg = _load_config(args)
+    pl = cfg.plant
+    chains = cfg.chains()
+    faults = EmulatorFaults(drop_rx_every=args.drop_every, corrupt_tx_every=args.corrupt_every,
+                            delay_tx=args.delay, mute_after=args.mute_after)
+    emu = DeviceEmulator(chains if len(chains) > 1 else chains[0], cfg.load(), _x0(args, cfg),
+                         disturbance=pl.disturbance, switch_on_time=pl.switch_on_time,
+                         switch_off_time=pl.switch_off_time, watchdog_timeout=args.watchdog,
+                         lockstep=args.lockstep, faults=faults, sensor=not args.no_sensor)
+    stop = {"flag": False}
+
+    def _term(signum: int, frame: Any) -> None:
+        stop["flag"] = True
+
+    old = signal.signal(signal.SIGTERM, _term)
+    port = emu.start()
+    print(port, flush=True)
+    print(f"dma-opt emulator: serving on {port} (watchdog {args.watchdog:g} s"
+          f"{', lockstep' if args.lockstep else ''}); Ctrl-C to stop", file=sys.stderr,
+          flush=True)
+    t_end = math.inf if args.duration is None else time.monotonic() + args.duration
+    try:
+        while not stop["flag"] and time.monotonic() < t_end:
+            time.sleep(0.05)
+            if emu.error is not None:
+                raise CliError(f"emulator failed: {emu.error}")
+    except KeyboardInterrupt:
+        pass
+    finally:
+        emu.stop()
+        signal.signal(signal.SIGTERM, old)
+    print(f"dma-opt emulator: stopped after {emu.rx_frames} frames, {emu.watchdog_trips} "
+          "watchdog trip(s)", file=sys.stderr)
+    return 0

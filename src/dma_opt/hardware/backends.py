@@ -1,0 +1,478 @@
+"""Device backends behind one interface: ``serial`` (pyserial), ``emulator`` (in process, over a
+real pseudo-terminal and the serial path), ``dry-run``, and ``nidaq`` (:mod:`.nidaq`).
+
+Every backend has :meth:`Backend.open` (connect and check the device matches the actuator,
+before anything is energised), :meth:`Backend.write` (one step's solenoid state, acknowledged),
+:meth:`Backend.measure` (the position now), :meth:`Backend.heartbeat`, :meth:`Backend.all_off`
+(every solenoid off; retried, never raises while there is a chance it worked),
+:meth:`Backend.emergency_stop` (off and latched on both sides until :meth:`Backend.reset`) and
+:meth:`Backend.close`.
+
+The serial host (:class:`SerialBackend`) numbers every request, waits ``ack_timeout`` for the ACK
+with that number, retransmits up to ``retries`` times (the device answers a retransmission
+without acting twice), and then raises :class:`~dma_opt.hardware.errors.LinkError` (a missed
+acknowledgement is a lost link).  A NACK or a FAULT frame raises
+:class:`~dma_opt.hardware.errors.DeviceFault`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from dma_opt.errors import ParameterError, require
+from dma_opt.hardware.errors import DeviceFault, EmergencyStopLatched, LinkError
+from dma_opt.hardware.protocol import (
+    PROTOCOL_VERSION,
+    FaultCode,
+    Flag,
+    FrameReader,
+    Message,
+    MsgType,
+    NackReason,
+    encode_frame,
+    mask_bytes,
+)
+from dma_opt.hardware.schedule import pack_masks, unpack_masks
+from dma_opt.model.chain import Chain
+
+__all__ = [
+    "Ack",
+    "Backend",
+    "DeviceInfo",
+    "DryRunBackend",
+    "EmulatorBackend",
+    "SerialBackend",
+    "actuator_shape",
+]
+
+
+def actuator_shape(chains: Chain | Sequence[Chain]) -> tuple[int, int, int]:
+    """``(C, P, N)`` of an actuator: chains, units per chain, widest unit's motor units."""
+    chs = (chains,) if isinstance(chains, Chain) else tuple(chains)
+    return (len(chs), max(c.n_units for c in chs), max(c.max_motor_units for c in chs))
+
+
+def _healthy(chains: Sequence[Chain], shape: tuple[int, int, int]) -> np.ndarray:
+    ok = np.zeros(shape, dtype=bool)
+    for c, ch in enumerate(chains):
+        for i, u in enumerate(ch.units):
+            ok[c, i, : u.n_motor_units] = ~u.failed_mask
+    return ok
+
+
+@dataclass(frozen=True)
+class Ack:
+    """A device's acknowledgement of one request.
+
+    Attributes
+    ----------
+    device_time : float
+        The device clock when it acted, in s.
+    position : float
+        Position sensor reading in m (NaN: no sensor).
+    flags : int
+        :class:`~dma_opt.hardware.protocol.Flag` bits.
+    sent : float
+        Host ``time.perf_counter()`` the request was (last) sent, in s.
+    received : float
+        Host ``time.perf_counter()`` the acknowledgement arrived, in s.
+    retries : int
+        Retransmissions needed.
+    """
+
+    device_time: float
+    position: float
+    flags: int = 0
+    sent: float = 0.0
+    received: float = 0.0
+    retries: int = 0
+
+
+@dataclass(frozen=True)
+class DeviceInfo:
+    """What :meth:`Backend.open` learnt about the device.
+
+    Attributes
+    ----------
+    name : str
+        Backend and port.
+    shape : tuple of int
+        ``(C, P, N)`` the device drives.
+    watchdog_timeout : float or None
+        The device's watchdog in s (None: none, e.g. dry run).
+    failed : ndarray of bool, shape (C, P, N)
+        Motor units the device reports failed.
+    """
+
+    name: str
+    shape: tuple[int, int, int]
+    watchdog_timeout: float | None
+    failed: np.ndarray = field(repr=False)
+
+
+@runtime_checkable
+class Backend(Protocol):
+    """The interface every device backend implements (module docstring)."""
+
+    name: str
+
+    def open(self) -> DeviceInfo:
+        """Connect; check the device matches the actuator; nothing is energised."""
+
+    def write(self, step: int, t: float, masks: np.ndarray) -> Ack:
+        """Drive one step's (C, P, N) solenoid state (planned time ``t`` s); acknowledged."""
+
+    def measure(self, t: float) -> Ack:
+        """Read the position at planned time ``t`` (s)."""
+
+    def heartbeat(self) -> Ack:
+        """Keep the device's watchdog fed."""
+
+    def all_off(self) -> None:
+        """Every solenoid off (best effort, retried)."""
+
+    def emergency_stop(self) -> None:
+        """Every solenoid off and latched until :meth:`reset`."""
+
+    def reset(self) -> None:
+        """Clear a latched emergency stop (explicit)."""
+
+    def close(self) -> None:
+        """Release the device (after :meth:`all_off`)."""
+
+
+class SerialBackend:
+    """The host end of the wire protocol on a serial port (pyserial).
+
+    Parameters
+    ----------
+    port : str
+        Serial port (``/dev/ttyACM0``, ``COM3``, an emulator's ``/dev/pts/N``).
+    chains : Chain or sequence of Chain
+        The actuator the device must drive (checked against its STATUS).
+    baudrate : int
+        Baud rate (ignored by USB CDC devices and pseudo-terminals).
+    ack_timeout : float
+        Seconds to wait for each acknowledgement (> 0).
+    retries : int
+        Retransmissions before the link is declared lost (>= 0).
+    """
+
+    def __init__(self, port: str, chains: Chain | Sequence[Chain], *, baudrate: int = 115200,
+                 ack_timeout: float = 0.02, retries: int = 2) -> None:
+        if not (math.isfinite(ack_timeout) and ack_timeout > 0):
+            raise ParameterError(f"ack_timeout must be > 0 (s) but is {ack_timeout!r}")
+        if isinstance(retries, bool) or int(retries) != retries or retries < 0:
+            raise ParameterError(f"retries must be an integer >= 0 but is {retries!r}")
+        self.port = str(port)
+        self.name = f"serial:{self.port}"
+        self.chains = (chains,) if isinstance(chains, Chain) else tuple(chains)
+        self.shape = actuator_shape(self.chains)
+        self.n_mask_bytes = mask_bytes(*self.shape)
+        self._healthy = _healthy(self.chains, self.shape)
+        self.baudrate = int(baudrate)
+        self.ack_timeout = float(ack_timeout)
+        self.retries = int(retries)
+        self._ser: Any = None
+        self._reader = FrameReader(None)
+        self._seq = 0
+        self.estop_latched = False
+        self.faults: list[Message] = []
+        self.retransmissions = 0
+        self.watchdog_timeout: float | None = None
+
+    # --- link -------------------------------------------------------------------------------
+    def open(self) -> DeviceInfo:
+        """Open the port (exclusive), say HELLO and check the STATUS against the actuator.
+
+        Raises
+        ------
+        LinkError
+            The port does not exist, is busy, or the device does not answer.
+        DeviceFault
+            The device drives another shape, speaks another protocol version, or reports a
+            failed motor unit the actuator does not know about, or a latched stop.
+        """
+        self._connect()
+        self._ser.reset_input_buffer()
+        reply = self._request(MsgType.HELLO, {}, want=MsgType.STATUS)
+        return self._check_status(reply)
+
+    def _connect(self) -> None:
+        serial = require("serial", "hardware", "the serial backend")
+        try:
+            self._ser = serial.Serial(self.port, self.baudrate, timeout=0, write_timeout=1.0,
+                                      exclusive=True)
+        except serial.SerialException as exc:
+            msg = str(exc)
+            why = "is busy (open in another program)" if ("busy" in msg.lower()
+                                                         or "lock" in msg.lower()) else \
+                "cannot be opened (does it exist?)"
+            raise LinkError(f"serial port {self.port!r} {why}: {msg}") from None
+
+    def reset_device(self) -> None:
+        """Open the port, send RESET (clears a latched stop or watchdog trip), close it."""
+        self._connect()
+        try:
+            self._request(MsgType.RESET, {})
+        finally:
+            self.close()
+
+    def _check_status(self, reply: Message) -> DeviceInfo:
+        f = reply.fields
+        shape = (f["chains"], f["units"], f["motor_units"])
+        if f["version"] != PROTOCOL_VERSION:
+            self.close()
+            raise DeviceFault(f"device on {self.port} speaks protocol version {f['version']} but "
+                              f"this host speaks {PROTOCOL_VERSION}")
+        if shape != self.shape:
+            self.close()
+            raise DeviceFault(f"device on {self.port} drives (chains, units, motor units) = "
+                              f"{shape} but the actuator has {self.shape}")
+        failed = unpack_masks(f["failed"], shape)
+        unknown = failed & self._healthy
+        if unknown.any():
+            c, i, j = (int(v) for v in np.argwhere(unknown)[0])
+            self.close()
+            raise DeviceFault(f"device reports chain {'AB'[c]} unit {i} motor unit {j} failed but "
+                              "the actuator's configuration has it healthy; update the "
+                              "configuration (failed = [...]) first")
+        if f["flags"] & (Flag.ESTOP | Flag.WATCHDOG):
+            self.close()
+            raise DeviceFault(f"device on {self.port} has a latched "
+                              f"{'emergency stop' if f['flags'] & Flag.ESTOP else 'watchdog trip'}"
+                              "; reset it explicitly (dma-opt execute --reset) first")
+        self.watchdog_timeout = f["watchdog_ms"] * 1e-3
+        return DeviceInfo(self.name, shape, self.watchdog_timeout, failed)
+
+    def _next_seq(self) -> int:
+        self._seq = (self._seq + 1) & 0xFFFF
+        return self._seq
+
+    def _read_messages(self, deadline: float) -> list[Message]:
+        ser = self._ser
+        remaining = deadline - time.perf_counter()
+        if remaining <= 0:
+            data = ser.read(ser.in_waiting or 0) if ser.in_waiting else b""
+        else:
+            ser.timeout = remaining
+            data = ser.read(1)
+            if data and ser.in_waiting:
+                data += ser.read(ser.in_waiting)
+        return self._reader.feed(data) if data else []
+
+    def _request(self, mtype: MsgType, fields: dict[str, Any], *,
+                 want: MsgType = MsgType.ACK) -> Message:
+        if self._ser is None:
+            raise LinkError(f"{self.name}: not open")
+        seq = self._next_seq()
+        frame = encode_frame(mtype, seq, **fields)
+        for attempt in range(self.retries + 1):
+            sent = time.perf_counter()
+            try:
+                self._ser.write(frame)
+            except Exception as exc:  # noqa: BLE001 - pyserial raises several kinds
+                raise LinkError(f"{self.name}: write failed: {exc}") from None
+            deadline = sent + self.ack_timeout
+            while True:
+                msgs = self._read_messages(deadline)
+                for m in msgs:
+                    if m.type is MsgType.FAULT:
+                        self.faults.append(m)
+                        continue
+                    if want is MsgType.STATUS and m.type is MsgType.STATUS and m.seq == seq:
+                        return m
+                    if m.type in (MsgType.ACK, MsgType.NACK) and m["acked_seq"] == seq:
+                        if m.type is MsgType.NACK:
+                            self._raise_faults()  # a fault explains the refusal best
+                            reason = NackReason(m["reason"]) if m["reason"] in \
+                                NackReason._value2member_map_ else m["reason"]
+                            raise DeviceFault(f"{self.name}: device refused {mtype.name} "
+                                              f"(seq {seq}): {getattr(reason, 'name', reason)}")
+                        self._last_sent, self._last_attempts = sent, attempt
+                        return m
+                    # stale acknowledgements of earlier requests are ignored
+                if time.perf_counter() >= deadline:
+                    break
+            if attempt < self.retries:
+                self.retransmissions += 1
+        raise LinkError(f"{self.name}: no acknowledgement of {mtype.name} (seq {seq}) within "
+                        f"{self.ack_timeout * 1e3:.0f} ms after {self.retries + 1} attempt(s); "
+                        "the link is lost")
+
+    def _ack(self, m: Message) -> Ack:
+        self._raise_faults()
+        return Ack(device_time=m["device_time_us"] * 1e-6, position=float(m["position"]),
+                   flags=int(m["flags"]), sent=self._last_sent, received=time.perf_counter(),
+                   retries=self._last_attempts)
+
+    def _raise_faults(self) -> None:
+        if self.faults:
+            f = self.faults[0]
+            code = FaultCode(f["code"]) if f["code"] in FaultCode._value2member_map_ else f["code"]
+            if code is FaultCode.MOTOR_UNIT_FAILED:
+                raise DeviceFault(f"{self.name}: device reports chain {'AB'[f['chain']]} unit "
+                                  f"{f['unit']} motor unit {f['motor_unit']} failed at device "
+                                  f"time {f['device_time_us'] * 1e-6:.6f} s")
+            raise DeviceFault(f"{self.name}: device fault {getattr(code, 'name', code)} at device "
+                              f"time {f['device_time_us'] * 1e-6:.6f} s (every solenoid is off)")
+
+    # --- the backend interface --------------------------------------------------------------
+    def write(self, step: int, t: float, masks: np.ndarray) -> Ack:
+        """Send SET_PATTERN for step ``step`` (planned time ``t``) and wait for its ACK."""
+        if self.estop_latched:
+            raise EmergencyStopLatched(f"{self.name}: emergency stop latched; call reset() first")
+        m = np.asarray(masks, dtype=bool)
+        if m.shape != self.shape:
+            raise ParameterError(f"masks must have shape {self.shape} but have {m.shape}")
+        bad = m & ~self._healthy
+        if bad.any():
+            c, i, j = (int(v) for v in np.argwhere(bad)[0])
+            raise DeviceFault(f"step {step}: chain {'AB'[c]} unit {i} motor unit {j} is failed or "
+                              "missing; refusing to energise it")
+        reply = self._request(MsgType.SET_PATTERN, {"step": int(step) & 0xFFFFFFFF,
+                                                    "t_us": max(0, round(t * 1e6)),
+                                                    "mask": pack_masks(m)})
+        return self._ack(reply)
+
+    def measure(self, t: float) -> Ack:
+        """Send MEASURE (planned time ``t``) and return the ACK with the position."""
+        return self._ack(self._request(MsgType.MEASURE, {"t_us": max(0, round(t * 1e6))}))
+
+    def heartbeat(self) -> Ack:
+        """Send HEARTBEAT."""
+        return self._ack(self._request(MsgType.HEARTBEAT, {}))
+
+    def all_off(self) -> None:
+        """ALL_OFF, retried; raises LinkError only if no attempt was acknowledged."""
+        if self._ser is None:
+            return
+        self._request(MsgType.ALL_OFF, {})
+
+    def emergency_stop(self) -> None:
+        """ESTOP: the device switches off and latches; the host latches too."""
+        self.estop_latched = True
+        if self._ser is not None:
+            self._request(MsgType.ESTOP, {})
+
+    def reset(self) -> None:
+        """RESET: clear the latched stop on the device and the host (explicit only)."""
+        self._request(MsgType.RESET, {})
+        self.estop_latched = False
+        self.faults.clear()
+
+    def close(self) -> None:
+        """Close the port."""
+        if self._ser is not None:
+            try:
+                self._ser.close()
+            finally:
+                self._ser = None
+
+
+class EmulatorBackend(SerialBackend):
+    """An in-process :class:`~dma_opt.hardware.emulator.DeviceEmulator` on a pseudo-terminal,
+    driven through the serial path (pyserial, COBS, CRC) exactly like a device.
+
+    Parameters
+    ----------
+    emulator : DeviceEmulator
+        The emulator (started by :meth:`open` if needed, stopped by :meth:`close`).
+    chains : Chain or sequence of Chain
+        The actuator the host believes it drives.
+    **link
+        ``ack_timeout``, ``retries`` of :class:`SerialBackend`.
+    """
+
+    def __init__(self, emulator: Any, chains: Chain | Sequence[Chain], *,
+                 ack_timeout: float = 0.02, retries: int = 2) -> None:
+        self.emulator = emulator
+        super().__init__("<emulator>", chains, ack_timeout=ack_timeout, retries=retries)
+        self.name = "emulator"
+
+    def open(self) -> DeviceInfo:
+        """Start the emulator, then open its port like a device."""
+        self.port = self.emulator.start()
+        return super().open()
+
+    def close(self) -> None:
+        """Close the port and stop the emulator (its thread joined, its pty closed)."""
+        try:
+            super().close()
+        finally:
+            self.emulator.stop()
+
+
+class DryRunBackend:
+    """No device: checks and records every write (for rehearsing a schedule's timing).
+
+    Parameters
+    ----------
+    chains : Chain or sequence of Chain
+        The actuator.
+    """
+
+    def __init__(self, chains: Chain | Sequence[Chain]) -> None:
+        self.name = "dry-run"
+        self.chains = (chains,) if isinstance(chains, Chain) else tuple(chains)
+        self.shape = actuator_shape(self.chains)
+        self._healthy = _healthy(self.chains, self.shape)
+        self.outputs = np.zeros(self.shape, dtype=bool)
+        self.writes: list[tuple[int, float, np.ndarray]] = []
+        self.estop_latched = False
+        self._t0 = time.perf_counter()
+
+    def open(self) -> DeviceInfo:
+        """Nothing to connect."""
+        self._t0 = time.perf_counter()
+        return DeviceInfo(self.name, self.shape, None, ~self._healthy & False)
+
+    def _ack(self) -> Ack:
+        now = time.perf_counter()
+        return Ack(device_time=now - self._t0, position=math.nan, flags=0, sent=now,
+                   received=now)
+
+    def write(self, step: int, t: float, masks: np.ndarray) -> Ack:
+        """Check and record the state."""
+        if self.estop_latched:
+            raise EmergencyStopLatched("dry-run: emergency stop latched; call reset() first")
+        m = np.asarray(masks, dtype=bool)
+        if m.shape != self.shape:
+            raise ParameterError(f"masks must have shape {self.shape} but have {m.shape}")
+        if (m & ~self._healthy).any():
+            c, i, j = (int(v) for v in np.argwhere(m & ~self._healthy)[0])
+            raise DeviceFault(f"step {step}: chain {'AB'[c]} unit {i} motor unit {j} is failed "
+                              "or missing; refusing to energise it")
+        self.outputs = m.copy()
+        self.writes.append((int(step), float(t), m.copy()))
+        return self._ack()
+
+    def measure(self, t: float) -> Ack:
+        """No sensor: position NaN."""
+        return self._ack()
+
+    def heartbeat(self) -> Ack:
+        """Nothing to feed."""
+        return self._ack()
+
+    def all_off(self) -> None:
+        """Record all off."""
+        self.outputs = np.zeros(self.shape, dtype=bool)
+
+    def emergency_stop(self) -> None:
+        """Off and latched."""
+        self.all_off()
+        self.estop_latched = True
+
+    def reset(self) -> None:
+        """Unlatch."""
+        self.estop_latched = False
+
+    def close(self) -> None:
+        """Nothing to release."""

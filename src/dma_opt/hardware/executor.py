@@ -1,0 +1,747 @@
+r"""The executor: play a schedule open loop, or run a controller closed loop, on a backend; fail safe.
+
+Open loop (:func:`execute_schedule`): step ``k`` is written at ``t_0 + times[k]`` on the host's
+monotonic clock (sleep, then spin the last ``spin`` seconds).  For every step the log records the
+planned time, the actual send time, the acknowledgement time and the device time; the
+:class:`TimingSummary` gives the lateness ``send - planned`` (median, p99, max) and the missed
+deadlines (steps acknowledged later than ``planned + deadline``, default one control period).
+One control period after the last step every solenoid is switched off.
+
+Closed loop (:class:`DevicePlant`, :func:`run_on_device`): the device is a
+:class:`~dma_opt.sim.protocol.PlantInterface` for :func:`dma_opt.sim.run_loop`: ``advance(t)``
+waits on the clock (heartbeats while waiting), ``measure()`` reads the position, ``command``
+assigns motor units and writes.  :class:`DeadlineController` gives the controller a deadline per
+step and uses a fallback controller's pattern when it passes, recording which steps fell back.
+
+Safety (:func:`safe_session`): on any exception, Ctrl-C (``KeyboardInterrupt``), SIGTERM (turned
+into :class:`Terminated`), a lost link or a missed acknowledgement, every solenoid is switched off
+(ALL_OFF, retried; if the link is gone the device's watchdog does it) and then the error is
+raised.  Logs (:class:`StepLog`) are appended and flushed after every step, so a crash loses at
+most the step in flight.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import math
+import os
+import signal
+import threading
+import time
+from collections.abc import Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Self
+
+import numpy as np
+
+from dma_opt.errors import DmaOptError, ParameterError
+from dma_opt.hardware.assign import Assigner, AssignmentSettings
+from dma_opt.hardware.backends import Backend, actuator_shape
+from dma_opt.hardware.errors import LinkError
+from dma_opt.hardware.schedule import Schedule, check_schedule
+from dma_opt.model.chain import Chain
+from dma_opt.sim.protocol import Measurement
+
+__all__ = [
+    "DeadlineController",
+    "DevicePlant",
+    "DeviceRun",
+    "ExecutionReport",
+    "StepLog",
+    "Terminated",
+    "TimingSummary",
+    "execute_schedule",
+    "run_on_device",
+    "safe_session",
+]
+
+
+class Terminated(DmaOptError, RuntimeError):
+    """The process received SIGTERM during a run (every solenoid was switched off)."""
+
+
+# --- logs ---------------------------------------------------------------------------------------
+class StepLog:
+    """A CSV log appended and flushed one row at a time (``fsync`` optional).
+
+    Parameters
+    ----------
+    path : path-like or None
+        The file (appended to; the header is written when the file is new or empty).  None keeps
+        rows in memory only.
+    columns : sequence of str
+        Column names.
+    fsync : bool
+        Also ``os.fsync`` after every row (survives a power cut, costs a disk flush per step).
+    """
+
+    def __init__(self, path: str | os.PathLike[str] | None, columns: Sequence[str], *,
+                 fsync: bool = False) -> None:
+        self.columns = list(columns)
+        self.rows: list[dict[str, Any]] = []
+        self.path = None if path is None else Path(path)
+        self._fh: Any = None
+        self._fsync = bool(fsync)
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            new = not self.path.exists() or self.path.stat().st_size == 0
+            self._fh = open(self.path, "a", encoding="utf-8", newline="")  # noqa: SIM115
+            self._w = csv.writer(self._fh, lineterminator="\n")
+            if new:
+                self._w.writerow(self.columns)
+                self._flush()
+
+    def _flush(self) -> None:
+        self._fh.flush()
+        if self._fsync:
+            os.fsync(self._fh.fileno())
+
+    def append(self, row: dict[str, Any]) -> None:
+        """Add one row (missing columns empty) and flush it."""
+        self.rows.append(row)
+        if self._fh is not None:
+            self._w.writerow(["" if row.get(c) is None else
+                              (repr(row[c]) if isinstance(row[c], float) else row[c])
+                              for c in self.columns])
+            self._flush()
+
+    def note(self, text: str) -> None:
+        """A comment line (``# ...``), e.g. the fail-safe event; flushed."""
+        if self._fh is not None:
+            self._fh.write("# " + text.replace("\n", " ") + "\n")
+            self._flush()
+
+    def close(self) -> None:
+        """Close the file."""
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
+
+
+# --- timing -------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class TimingSummary:
+    """Lateness of the writes (send time minus planned time) and acknowledgement latency.
+
+    Attributes
+    ----------
+    steps : int
+        Steps written.
+    lateness_median, lateness_p99, lateness_max : float
+        Seconds late of the sends.
+    ack_median, ack_p99, ack_max : float
+        Seconds from send to acknowledgement.
+    missed : int
+        Steps acknowledged after their deadline.
+    deadline : float
+        The deadline after the planned time, in s.
+    """
+
+    steps: int
+    lateness_median: float
+    lateness_p99: float
+    lateness_max: float
+    ack_median: float
+    ack_p99: float
+    ack_max: float
+    missed: int
+    deadline: float
+
+    @classmethod
+    def from_rows(cls, planned: np.ndarray, sent: np.ndarray, acked: np.ndarray,
+                  deadline: float) -> TimingSummary:
+        """From per-step planned, send and acknowledgement times (s, same clock)."""
+        late = np.asarray(sent) - np.asarray(planned)
+        ack = np.asarray(acked) - np.asarray(sent)
+
+        def q(a: np.ndarray, p: float) -> float:
+            return float(np.percentile(a, p)) if a.size else math.nan
+
+        return cls(steps=int(late.size), lateness_median=q(late, 50), lateness_p99=q(late, 99),
+                   lateness_max=float(late.max()) if late.size else math.nan,
+                   ack_median=q(ack, 50), ack_p99=q(ack, 99),
+                   ack_max=float(ack.max()) if ack.size else math.nan,
+                   missed=int(np.sum(np.asarray(acked) - np.asarray(planned) > deadline)),
+                   deadline=float(deadline))
+
+    def to_dict(self) -> dict[str, Any]:
+        """As plain data (seconds)."""
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+    def describe(self) -> str:
+        """One line in milliseconds."""
+        return (f"{self.steps} steps; lateness median {self.lateness_median * 1e3:.3f} ms, p99 "
+                f"{self.lateness_p99 * 1e3:.3f} ms, max {self.lateness_max * 1e3:.3f} ms; ack "
+                f"median {self.ack_median * 1e3:.3f} ms, p99 {self.ack_p99 * 1e3:.3f} ms; "
+                f"missed deadlines {self.missed}")
+
+
+class Clock:
+    """The host's monotonic clock with a precise wait (sleep, then spin the last ``spin`` s)."""
+
+    def __init__(self, spin: float = 0.002) -> None:
+        self.spin = float(spin)
+
+    @staticmethod
+    def now() -> float:
+        """Monotonic seconds."""
+        return time.perf_counter()
+
+    def wait_until(self, t: float, idle: Any = None, idle_every: float = math.inf) -> None:
+        """Return at ``t`` (perf-counter seconds); call ``idle()`` at most every ``idle_every``
+        seconds while waiting (heartbeats)."""
+        last_idle = time.perf_counter()
+        while True:
+            now = time.perf_counter()
+            rem = t - now
+            if rem <= 0:
+                return
+            if idle is not None and now - last_idle >= idle_every:
+                idle()
+                last_idle = time.perf_counter()
+                continue
+            if rem > self.spin:
+                time.sleep(min(rem - self.spin, idle_every, 0.05))
+
+
+# --- safety -------------------------------------------------------------------------------------
+@contextlib.contextmanager
+def safe_session(backend: Backend, log: StepLog | None = None) -> Iterator[None]:
+    """Run the body; on any exception (or Ctrl-C, or SIGTERM) switch every solenoid off, then
+    re-raise.  On normal exit every solenoid is switched off too.
+
+    SIGTERM is turned into :class:`Terminated` while the body runs (main thread only; the previous
+    handler is restored).
+
+    Parameters
+    ----------
+    backend : Backend
+        The open backend.
+    log : StepLog, optional
+        Gets a comment line when the session ends on an error.
+    """
+    old = None
+    in_main = threading.current_thread() is threading.main_thread()
+    if in_main:
+        def _term(signum: int, frame: Any) -> None:
+            raise Terminated("SIGTERM received: every solenoid switched off")
+
+        old = signal.signal(signal.SIGTERM, _term)
+    try:
+        yield
+    except BaseException as exc:
+        err = _all_off(backend)
+        if log is not None:
+            log.note(f"fail-safe: every solenoid off{'' if err is None else ' FAILED: ' + err} "
+                     f"after {type(exc).__name__}: {exc}")
+        raise
+    else:
+        err = _all_off(backend)
+        if err is not None:
+            raise LinkError(f"{backend.name}: could not switch every solenoid off at the end: "
+                            f"{err} (the device's watchdog will)")
+    finally:
+        if in_main and old is not None:
+            signal.signal(signal.SIGTERM, old)
+
+
+def _all_off(backend: Backend) -> str | None:
+    """Switch everything off, retrying; the error text if every attempt failed."""
+    last = None
+    for _ in range(3):
+        try:
+            backend.all_off()
+            return None
+        except BaseException as exc:  # noqa: BLE001 - keep trying, even on a second Ctrl-C
+            last = f"{type(exc).__name__}: {exc}"
+    return last
+
+
+# --- open loop ----------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ExecutionReport:
+    """What :func:`execute_schedule` did.
+
+    Attributes
+    ----------
+    backend : str
+        The backend's name.
+    schedule_checksum : str
+        The content checksum of the schedule played.
+    timing : TimingSummary
+        Lateness and deadlines.
+    rows : list of dict
+        The per-step log rows.
+    """
+
+    backend: str
+    schedule_checksum: str
+    timing: TimingSummary
+    rows: list[dict[str, Any]] = field(repr=False)
+
+
+_OPEN_COLUMNS = ("step", "planned_s", "sent_s", "acked_s", "device_s", "lateness_s", "ack_s",
+                 "retries", "position_m", "counts")
+
+
+def execute_schedule(
+    schedule: Schedule,
+    backend: Backend,
+    *,
+    chains: Chain | Sequence[Chain] | None = None,
+    load: Any = None,
+    log: str | os.PathLike[str] | None = None,
+    deadline: float | None = None,
+    clock: Clock | None = None,
+    heartbeat_interval: float | None = None,
+    fsync: bool = False,
+    buffered: bool = False,
+) -> ExecutionReport:
+    """Validate, then play ``schedule`` open loop on ``backend`` (module docstring).
+
+    Parameters
+    ----------
+    schedule : Schedule
+        The schedule.
+    backend : Backend
+        Not yet open: :meth:`Backend.open` is called after validation and before any write.
+    chains, load : optional
+        The actuator the schedule must be for (its hash must match); default its own.
+    log : path-like, optional
+        CSV log, appended and flushed per step.
+    deadline : float, optional
+        A step is missed when acknowledged later than ``planned + deadline`` (default one control
+        period).
+    clock : Clock, optional
+        The clock (default: sleep then spin the last 2 ms).
+    heartbeat_interval : float, optional
+        Heartbeat while waiting longer than this (default a quarter of the device's watchdog).
+    fsync : bool
+        ``os.fsync`` the log after every row.
+    buffered : bool
+        Hardware-timed buffered output (backends with ``play_buffered``, e.g. nidaq): the whole
+        schedule is handed to the device's sample clock; the log then holds the planned times
+        and the wall time of the whole playback.
+
+    Returns
+    -------
+    ExecutionReport
+
+    Raises
+    ------
+    ScheduleError
+        The schedule fails validation (nothing was energised).
+    LinkError, DeviceFault, Terminated, KeyboardInterrupt
+        After every solenoid was switched off.
+    """
+    check_schedule(schedule, chains, load)
+    chs, _ = schedule.chains_and_load()
+    if actuator_shape(chs) != schedule.shape:
+        raise ParameterError(f"schedule shape {schedule.shape} is not the actuator's "
+                             f"{actuator_shape(chs)}")
+    clock = clock or Clock()
+    dl = schedule.control_period if deadline is None else float(deadline)
+    slog = StepLog(log, _OPEN_COLUMNS, fsync=fsync)
+    slog.note(f"execute {schedule.checksum()} on {backend.name}: {schedule.n_steps} steps at "
+              f"{schedule.control_period * 1e3:g} ms")
+    if buffered and not hasattr(backend, "play_buffered"):
+        raise ParameterError(f"buffered output needs a backend with hardware timing (nidaq), "
+                             f"not {backend.name}")
+    info = backend.open()
+    if buffered:
+        try:
+            with safe_session(backend, slog):
+                wall = backend.play_buffered(schedule)  # type: ignore[attr-defined]
+            for k in range(schedule.n_steps):
+                slog.append({"step": k, "planned_s": float(schedule.times[k] - schedule.times[0]),
+                             "counts": " ".join(",".join(str(int(n)) for n in ch)
+                                                for ch in schedule.masks[k].sum(axis=-1))})
+            slog.note(f"done: buffered playback took {wall:.6f} s (hardware-timed)")
+        finally:
+            slog.close()
+            backend.close()
+        nan = np.full(schedule.n_steps, np.nan)
+        return ExecutionReport(backend.name, schedule.checksum(),
+                               TimingSummary.from_rows(nan, nan, nan, dl), slog.rows)
+    try:
+        hb = heartbeat_interval if heartbeat_interval is not None else (
+            info.watchdog_timeout / 4 if info.watchdog_timeout else math.inf)
+        planned, sent, acked = [], [], []
+        with safe_session(backend, slog):
+            t0 = clock.now() + 0.05  # time to settle before step 0
+            base = float(schedule.times[0])
+            for k in range(schedule.n_steps):
+                tk = t0 + float(schedule.times[k]) - base
+                clock.wait_until(tk, backend.heartbeat, hb)
+                ack = backend.write(k, float(schedule.times[k]), schedule.masks[k])
+                ps, ss, rs = tk - t0, ack.sent - t0, ack.received - t0
+                planned.append(ps)
+                sent.append(ss)
+                acked.append(rs)
+                slog.append({"step": k, "planned_s": ps, "sent_s": ss, "acked_s": rs,
+                             "device_s": ack.device_time, "lateness_s": ss - ps,
+                             "ack_s": rs - ss, "retries": ack.retries,
+                             "position_m": ack.position,
+                             "counts": " ".join(",".join(str(int(n)) for n in ch)
+                                                for ch in schedule.masks[k].sum(axis=-1))})
+            clock.wait_until(t0 + float(schedule.times[-1]) - base + schedule.control_period,
+                             backend.heartbeat, hb)
+        timing = TimingSummary.from_rows(np.array(planned), np.array(sent), np.array(acked), dl)
+        slog.note("done: " + timing.describe())
+    finally:
+        slog.close()
+        backend.close()
+    return ExecutionReport(backend.name, schedule.checksum(), timing, slog.rows)
+
+
+# --- closed loop --------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class DeviceRun:
+    """What a closed loop on a device returns (``DevicePlant.finish``).
+
+    Attributes
+    ----------
+    steps : list of ControlStep
+        One per controller call (as in a simulated trajectory).
+    rows : list of dict
+        The per-step log rows (planned / sent / acknowledged times, position, masks).
+    timing : TimingSummary
+        Lateness of the writes.
+    fell_back : list of int
+        Steps where the controller missed its deadline and the fallback's pattern was used.
+    t : ndarray
+        Measurement times (s).
+    x : ndarray
+        Measured positions (m).
+    """
+
+    steps: list[Any] = field(repr=False)
+    rows: list[dict[str, Any]] = field(repr=False)
+    timing: TimingSummary
+    fell_back: list[int]
+    t: np.ndarray = field(repr=False)
+    x: np.ndarray = field(repr=False)
+
+
+_CLOSED_COLUMNS = ("step", "planned_s", "sent_s", "acked_s", "device_s", "lateness_s", "ack_s",
+                   "position_m", "counts", "fallback")
+
+
+class DevicePlant:
+    """A device as a :class:`~dma_opt.sim.protocol.PlantInterface` for :func:`dma_opt.sim.run_loop`.
+
+    Parameters
+    ----------
+    backend : Backend
+        Open backend with a position sensor.
+    chains : Chain or sequence of Chain
+        The actuator.
+    control_period : float
+        Step in s (the assigner's time step).
+    assignment : AssignmentSettings, optional
+        How counts become motor units (when the controller returns counts).
+    log : StepLog, optional
+        Per-step log (appended and flushed).
+    clock : Clock, optional
+        The clock.
+    heartbeat_interval : float
+        Heartbeat while waiting longer than this (s).
+    deadline : float, optional
+        Missed-deadline threshold after the planned time (default the control period).
+    """
+
+    def __init__(self, backend: Backend, chains: Chain | Sequence[Chain], control_period: float,
+                 *, assignment: AssignmentSettings | None = None, log: StepLog | None = None,
+                 clock: Clock | None = None, heartbeat_interval: float = 0.025,
+                 deadline: float | None = None) -> None:
+        self.backend = backend
+        self.chains = (chains,) if isinstance(chains, Chain) else tuple(chains)
+        self.shape = actuator_shape(self.chains)
+        self.assigner = Assigner(self.chains, control_period, assignment)
+        self.control_period = float(control_period)
+        self.log = log or StepLog(None, _CLOSED_COLUMNS)
+        self.clock = clock or Clock()
+        self.heartbeat_interval = float(heartbeat_interval)
+        self.deadline = self.control_period if deadline is None else float(deadline)
+        self._t = 0.0
+        self._t0 = self.clock.now() + 0.05
+        self._k = 0
+        self._commanded = tuple(np.zeros(c.n_units, dtype=np.int64) for c in self.chains)
+        self._pending: dict[str, Any] = {}
+        self._planned: list[float] = []
+        self._sent: list[float] = []
+        self._acked: list[float] = []
+        self.fallback_flags: list[bool] = []
+
+    @property
+    def t(self) -> float:
+        """The current control instant (s since the run start)."""
+        return self._t
+
+    def advance(self, t: float) -> None:
+        """Wait on the clock until ``t`` (heartbeats while waiting)."""
+        if t < self._t:
+            raise ParameterError(f"t = {t} s is before the current time {self._t} s")
+        self._t = float(t)
+        self.clock.wait_until(self._t0 + self._t, self.backend.heartbeat, self.heartbeat_interval)
+
+    def measure(self) -> Measurement:
+        """Read the position now (the device's sensor).
+
+        Raises
+        ------
+        LinkError
+            The backend has no position sensor (NaN).
+        """
+        ack = self.backend.measure(self._t)
+        if not math.isfinite(ack.position):
+            raise LinkError(f"{self.backend.name} gives no position; the closed loop needs a "
+                            "position sensor")
+        self._pending = {"position_m": ack.position}
+        return Measurement(t=self._t, position=float(ack.position), velocity=None,
+                           commanded=self._commanded, effective=())
+
+    def command(self, patterns: Any, name: str = "pattern") -> tuple[np.ndarray, ...]:
+        """Assign (counts) or take (masks) the pattern(s), write them and wait for the ACK."""
+        from dma_opt.sim.plant import normalize_patterns
+
+        given = normalize_patterns(self.chains, patterns, name)
+        raw = patterns if isinstance(patterns, (tuple, list)) and len(self.chains) > 1 \
+            else (patterns,)
+        is_mask = all(np.asarray(p).dtype == bool for p in raw)
+        if is_mask:
+            full = np.zeros(self.shape, dtype=bool)
+            for c, m in enumerate(given):
+                full[c, : m.shape[0], : m.shape[1]] = m
+            self.assigner.mask = full.copy()
+        else:
+            full = self.assigner.step([m.sum(axis=-1) for m in given], self._t)
+        planned = self._t0 + self._t
+        ack = self.backend.write(self._k, self._t, full)
+        sent, rec = ack.sent - self._t0, ack.received - self._t0
+        self._planned.append(self._t)
+        self._sent.append(sent)
+        self._acked.append(rec)
+        fb = bool(self._pending.pop("fallback", False))
+        self.fallback_flags.append(fb)
+        self.log.append({"step": self._k, "planned_s": planned - self._t0, "sent_s": sent,
+                         "acked_s": rec, "device_s": ack.device_time, "lateness_s": sent - self._t,
+                         "ack_s": rec - sent, "position_m": self._pending.get("position_m"),
+                         "counts": " ".join(",".join(str(int(n)) for n in ch)
+                                            for ch in full.sum(axis=-1)), "fallback": int(fb)})
+        self._k += 1
+        self._commanded = tuple(full[c, : ch.n_units].sum(axis=-1)
+                                for c, ch in enumerate(self.chains))
+        return tuple(full[c, : ch.n_units, : ch.max_motor_units]
+                     for c, ch in enumerate(self.chains))
+
+    def mark_fallback(self) -> None:
+        """The pattern about to be commanded came from the fallback controller."""
+        self._pending["fallback"] = True
+
+    def finish(self, steps: list[Any]) -> DeviceRun:
+        """Switch every solenoid off and return the :class:`DeviceRun`."""
+        self.backend.all_off()
+        timing = TimingSummary.from_rows(np.array(self._planned), np.array(self._sent),
+                                         np.array(self._acked), self.deadline)
+        self.log.note("done: " + timing.describe())
+        fell = [k for k, f in enumerate(self.fallback_flags) if f]
+        return DeviceRun(steps=list(steps), rows=list(self.log.rows), timing=timing,
+                         fell_back=fell, t=np.array([s.t for s in steps]),
+                         x=np.array([s.x for s in steps]))
+
+
+class AssignedController:
+    """A controller whose counts are turned into motor-unit masks by an :class:`Assigner`, so
+    a simulator and a device receive exactly the same solenoid states.
+
+    Parameters
+    ----------
+    controller : Controller
+        Returns counts (or masks, passed through).
+    chains : Chain or sequence of Chain
+        The actuator.
+    control_period : float
+        Step in s.
+    assignment : AssignmentSettings, optional
+        See :class:`Assigner`.
+    """
+
+    def __init__(self, controller: Any, chains: Chain | Sequence[Chain], control_period: float,
+                 assignment: AssignmentSettings | None = None) -> None:
+        self.controller = controller
+        self.chains = (chains,) if isinstance(chains, Chain) else tuple(chains)
+        self.assigner = Assigner(self.chains, control_period, assignment)
+        self.control_period = float(control_period)
+
+    @property
+    def last_info(self) -> Any:
+        """The wrapped controller's ``last_info``."""
+        return getattr(self.controller, "last_info", None)
+
+    def reset(self) -> None:
+        """Reset the controller and the assignment."""
+        self.controller.reset()
+        self.assigner.reset()
+
+    def step(self, measurement: Measurement) -> Any:
+        """The controller's pattern as masks (one (P, N) per chain)."""
+        from dma_opt.sim.plant import normalize_patterns
+
+        out = self.controller.step(measurement)
+        counts = [m.sum(axis=-1) for m in normalize_patterns(self.chains, out, "controller output")]
+        full = self.assigner.step(counts, measurement.t)
+        masks = tuple(full[c, : ch.n_units, : ch.max_motor_units]
+                      for c, ch in enumerate(self.chains))
+        return masks if len(masks) > 1 else masks[0]
+
+
+class DeadlineController:
+    """Run ``primary`` with a deadline per step; when it passes, use ``fallback``'s pattern.
+
+    The primary runs in one worker thread; at each step this waits at most ``deadline`` s for its
+    answer.  The fallback is stepped at every step (so its observer sees every measurement) and
+    its pattern is used when the primary is late, or still busy with an earlier step (a late
+    answer is discarded).  :attr:`fell_back` lists those steps.  Call :meth:`close` (or use it as
+    a context manager) to join the worker.
+
+    Parameters
+    ----------
+    primary, fallback : Controller
+        ``reset()`` / ``step(measurement)``.
+    deadline : float
+        Seconds the primary may take (> 0).
+    on_fallback : callable, optional
+        Called with no argument just before a fallback pattern is returned
+        (:meth:`DevicePlant.mark_fallback`).
+    """
+
+    def __init__(self, primary: Any, fallback: Any, deadline: float,
+                 on_fallback: Any = None) -> None:
+        if not (math.isfinite(deadline) and deadline > 0):
+            raise ParameterError(f"deadline must be > 0 (s) but is {deadline!r}")
+        self.primary = primary
+        self.fallback = fallback
+        self.deadline = float(deadline)
+        self.on_fallback = on_fallback
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dma-controller")
+        self._busy: Any = None
+        self.fell_back: list[int] = []
+        self._k = 0
+        self.last_info: Any = None
+
+    def reset(self) -> None:
+        """Reset both controllers."""
+        self.primary.reset()
+        self.fallback.reset()
+        self.fell_back = []
+        self._k = 0
+
+    def step(self, measurement: Measurement) -> Any:
+        """The primary's pattern if it answers within the deadline, else the fallback's."""
+        t_start = time.perf_counter()
+        fb = self.fallback.step(measurement)
+        pattern = None
+        if self._busy is None or self._busy.done():
+            self._busy = self._pool.submit(self.primary.step, measurement)
+            remaining = self.deadline - (time.perf_counter() - t_start)
+            try:
+                pattern = self._busy.result(timeout=max(0.0, remaining))
+                self._busy = None
+            except TimeoutError:
+                pattern = None
+        info = getattr(self.primary, "last_info", None)
+        if pattern is None:
+            self.fell_back.append(self._k)
+            if self.on_fallback is not None:
+                self.on_fallback()
+            pattern = fb
+            info = {"fallback": "deadline", "primary_info": info}
+        self.last_info = info
+        self._k += 1
+        return pattern
+
+    def close(self) -> None:
+        """Wait for the worker to finish and join it."""
+        self._pool.shutdown(wait=True)
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def run_on_device(
+    backend: Backend,
+    chains: Chain | Sequence[Chain],
+    controller: Any,
+    t_final: float,
+    *,
+    control_period: float = 0.01,
+    assignment: AssignmentSettings | None = None,
+    fallback: Any = None,
+    deadline: float | None = None,
+    log: str | os.PathLike[str] | None = None,
+    clock: Clock | None = None,
+    fsync: bool = False,
+) -> DeviceRun:
+    """Closed loop on a device: :func:`dma_opt.sim.run_loop` over a :class:`DevicePlant`.
+
+    Parameters
+    ----------
+    backend : Backend
+        Not yet open (opened here, closed at the end).
+    chains : Chain or sequence of Chain
+        The actuator.
+    controller : Controller
+        Built by the caller (this package never builds an optimizer).
+    t_final : float
+        Run length in s.
+    control_period : float
+        Step in s.
+    assignment : AssignmentSettings, optional
+        Counts to motor units.
+    fallback : Controller, optional
+        Used when ``controller`` misses ``deadline`` (requires ``deadline``).
+    deadline : float, optional
+        Seconds the controller may take per step (default: no deadline without a fallback,
+        half the control period with one).
+    log : path-like, optional
+        Per-step CSV log, appended and flushed.
+    clock : Clock, optional
+        The clock.
+    fsync : bool
+        ``os.fsync`` the log after every row.
+
+    Returns
+    -------
+    DeviceRun
+    """
+    from dma_opt.sim.closed_loop import run_loop
+
+    slog = StepLog(log, _CLOSED_COLUMNS, fsync=fsync)
+    info = backend.open()
+    dc = None
+    try:
+        hb = info.watchdog_timeout / 4 if info.watchdog_timeout else 0.025
+        plant = DevicePlant(backend, chains, control_period, assignment=assignment, log=slog,
+                            clock=clock, heartbeat_interval=hb)
+        ctl = controller
+        if fallback is not None:
+            dc = DeadlineController(controller, fallback,
+                                    deadline if deadline is not None else 0.5 * control_period,
+                                    on_fallback=plant.mark_fallback)
+            ctl = dc
+        with safe_session(backend, slog):
+            run = run_loop(plant, ctl, t_final, control_period=control_period,
+                           measure_velocity=False)
+    finally:
+        if dc is not None:
+            dc.close()
+        slog.close()
+        backend.close()
+    return run

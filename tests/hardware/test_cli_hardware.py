@@ -1,0 +1,117 @@
+"""The hardware commands as a user runs them: export, show, validate, convert, execute, emulator."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from dma_opt.cli import main
+
+pytest.importorskip("serial", reason="the hardware commands need the 'hardware' extra")
+pytest.importorskip("cobs", reason="the hardware commands need the 'hardware' extra")
+
+TABLE = """# a hand-written schedule: counts per unit of chain A
+A
+0 0 0 0
+2 1 0 0
+2 1 0 0
+2 1 0 0
+3 3 1 0
+3 3 1 0
+3 3 1 0
+3 3 1 0
+1 0 0 0
+1 0 0 0
+1 0 0 0
+"""
+
+
+@pytest.fixture
+def table_schedule(tmp_path):
+    t = tmp_path / "table.csv"
+    t.write_text(TABLE)
+    out = tmp_path / "s.json"
+    assert main(["schedule", "export", "--source", "table", "--table", str(t), "--out",
+                 str(out)]) == 0
+    return out
+
+
+def test_export_show_validate_convert(table_schedule, tmp_path, capsys):
+    capsys.readouterr()
+    assert main(["schedule", "show", str(table_schedule), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["steps"] == 11 and info["shape"] == [1, 4, 6] and info["source"] == "table"
+    assert info["toggles"] == 3 + 4 + 6  # 0->3, 3->7, 7->1 motor units (fewest toggles)
+    assert main(["schedule", "validate", str(table_schedule)]) == 0
+    assert capsys.readouterr().out.startswith("ok:")
+    back = tmp_path / "back.json"
+    for ext in ("csv", "parquet", "h"):
+        assert main(["schedule", "convert", str(table_schedule), str(tmp_path / f"s.{ext}")]) == 0
+        assert main(["schedule", "convert", str(tmp_path / f"s.{ext}"), str(back)]) == 0
+        assert back.read_bytes() == table_schedule.read_bytes()
+
+
+def test_tampered_and_foreign_refused(table_schedule, tmp_path, capsys):
+    doc = json.loads(table_schedule.read_text())
+    doc["steps"][4]["masks"][0][0] = "111111"
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(doc))
+    assert main(["execute", "--backend", "dry-run", str(bad)]) == 2
+    assert "does not match its checksum" in capsys.readouterr().err
+    cfg = tmp_path / "other.toml"
+    cfg.write_text("[unit]\nholding_force = 0.6\n")
+    assert main(["execute", "--config", str(cfg), "--backend", "dry-run",
+                 str(table_schedule)]) == 2
+    err = capsys.readouterr().err
+    assert "rule 'actuator'" in err and "holding_force" in err
+    assert main(["schedule", "validate", "--config", str(cfg), str(table_schedule)]) == 1
+    assert main(["execute", "--backend", "serial:/dev/dma-opt-none", str(table_schedule)]) == 2
+    assert "cannot be opened" in capsys.readouterr().err
+    assert main(["execute", "--backend", "tcp:1", str(table_schedule)]) == 2
+
+
+def test_bad_table_names_the_row(tmp_path, capsys):
+    t = tmp_path / "t.csv"
+    t.write_text("A\n0 0 0 0\n1 x 0 0\n")
+    assert main(["schedule", "export", "--source", "table", "--table", str(t), "--out",
+                 str(tmp_path / "s.json")]) == 2
+    assert "row 3 column A" in capsys.readouterr().err
+    t.write_text("A\n7 0 0 0\n")
+    assert main(["schedule", "export", "--source", "table", "--table", str(t), "--out",
+                 str(tmp_path / "s.json")]) == 2
+    assert "6 healthy" in capsys.readouterr().err
+
+
+def test_execute_dry_run_and_emulator(table_schedule, tmp_path, capsys):
+    capsys.readouterr()
+    rc = main(["execute", "--backend", "dry-run", str(table_schedule)])
+    out = json.loads(capsys.readouterr().out)
+    assert rc in (0, 1) and out["timing_ms"]["steps"] == 11  # 1 = a missed deadline (busy CPU)
+    log = tmp_path / "log.csv"
+    rc = main(["execute", "--backend", "emulator", "--log", str(log), str(table_schedule)])
+    assert rc in (0, 1)
+    assert sum(1 for ln in log.read_text().splitlines() if ln and ln[0].isdigit()) == 11
+
+
+def test_emulator_command_serves_a_port(table_schedule, tmp_path):
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(Path(__file__).resolve().parents[2] / "src") + os.pathsep + \
+        env.get("PYTHONPATH", "")
+    proc = subprocess.Popen([sys.executable, "-m", "dma_opt", "emulator", "--duration", "60"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        port = proc.stdout.readline().strip()
+        assert port.startswith("/dev/")
+        rc = main(["execute", "--backend", f"serial:{port}", str(table_schedule)])
+        assert rc in (0, 1)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=20)
+    assert proc.returncode == 0
+    assert "stopped after" in err and "0 watchdog trip(s)" in err

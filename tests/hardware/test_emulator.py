@@ -1,0 +1,233 @@
+"""The emulator and the serial path end to end, and every way a run can end leaving all off.
+
+Every check of "all off" is made on the emulator's side (its outputs and its output history).
+"""
+
+from __future__ import annotations
+
+import signal
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("serial", reason="the serial path needs the 'hardware' extra (pyserial)")
+pytest.importorskip("cobs", reason="the wire protocol needs the 'hardware' extra (cobs)")
+
+from dma_opt.hardware import ScheduleError, schedule_from_counts
+from dma_opt.hardware.backends import EmulatorBackend, SerialBackend
+from dma_opt.hardware.emulator import DeviceEmulator, EmulatorFaults
+from dma_opt.hardware.errors import (
+    DeviceFault,
+    EmergencyStopLatched,
+    LinkError,
+)
+from dma_opt.hardware.executor import Terminated, execute_schedule
+from dma_opt.model import default_chain
+from dma_opt.model.chain import Chain
+from dma_opt.model.loads import ReturnSpringLoad
+from dma_opt.model.unit import UnitParams
+
+CHAIN = default_chain()
+LOAD = ReturnSpringLoad()
+
+
+def _schedule(K=24):
+    counts = np.zeros((K, 4), dtype=int)
+    counts[2:] = [2, 1, 0, 0]
+    counts[8:] = [3, 3, 1, 0]
+    counts[16:] = [1, 0, 0, 0]
+    return schedule_from_counts(CHAIN, LOAD, counts, 0.01)
+
+
+def _emu(**kw):
+    return DeviceEmulator(CHAIN, LOAD, 0.095, **kw)
+
+
+def _assert_all_off(emu):
+    outs, _, hist = emu.snapshot()
+    assert not outs.any()
+    assert hist and not hist[-1].masks.any()
+    return hist
+
+
+class _Hooked(EmulatorBackend):
+    """Runs ``hook(step)`` after the device acknowledged that step."""
+
+    def __init__(self, emu, hook, **kw):
+        super().__init__(emu, CHAIN, **kw)
+        self.hook = hook
+
+    def write(self, step, t, masks):
+        ack = super().write(step, t, masks)
+        self.hook(step)
+        return ack
+
+
+def test_execute_end_to_end(tmp_path):
+    s = _schedule()
+    emu = _emu()
+    log = tmp_path / "run.csv"
+    rep = execute_schedule(s, EmulatorBackend(emu, CHAIN), log=log)
+    hist = _assert_all_off(emu)
+    # the device saw exactly the schedule's changes, in order, then the final all-off
+    changes = [k for k in range(s.n_steps) if k == 0 and s.masks[0].any()
+               or k > 0 and not np.array_equal(s.masks[k], s.masks[k - 1])]
+    assert [h.cause for h in hist] == ["set_pattern"] * len(changes) + ["all_off"]
+    for h, k in zip(hist, changes):
+        assert np.array_equal(h.masks, s.masks[k])
+    assert rep.timing.steps == s.n_steps
+    import pandas as pd
+
+    df = pd.read_csv(log, comment="#")
+    assert list(df["step"]) == list(range(s.n_steps))
+    assert df["position_m"].between(0.05, 0.12).all()
+    assert emu._thread is None  # joined
+
+
+def test_other_actuator_refused_before_anything_is_energised():
+    s = _schedule()
+    emu = _emu()
+    other = Chain(UnitParams(stiffness=110.0), n_units=4)
+    with pytest.raises(ScheduleError, match="actuator"):
+        execute_schedule(s, EmulatorBackend(emu, other), chains=other, load=LOAD)
+    assert emu.rx_frames == 0 and emu.history == []
+
+
+def test_device_of_other_shape_refused_at_open():
+    emu = DeviceEmulator(Chain(UnitParams(), n_units=3), LOAD, 0.095)
+    with pytest.raises(DeviceFault, match=r"\(1, 3, 6\) but the actuator has \(1, 4, 6\)"):
+        execute_schedule(_schedule(), EmulatorBackend(emu, CHAIN))
+    assert emu.history == []
+
+
+def test_port_missing_or_busy():
+    with pytest.raises(LinkError, match="cannot be opened"):
+        SerialBackend("/dev/dma-opt-no-such-port", CHAIN).open()
+    import serial
+
+    with _emu() as emu:
+        held = serial.Serial(emu.port, exclusive=True)
+        try:
+            with pytest.raises(LinkError, match="busy|cannot be opened"):
+                SerialBackend(emu.port, CHAIN).open()
+        finally:
+            held.close()
+        assert emu.history == []
+
+
+def test_watchdog_turns_everything_off_when_host_goes_silent():
+    timeout = 0.05
+    with _emu(watchdog_timeout=timeout) as emu:
+        be = SerialBackend(emu.port, CHAIN)
+        be.open()
+        on = np.zeros((1, 4, 6), dtype=bool)
+        on[0, 0, :3] = True
+        be.write(0, 0.0, on)
+        assert emu.snapshot()[0].any()
+        t_end = time.monotonic() + 5.0
+        while emu.watchdog_trips == 0 and time.monotonic() < t_end:
+            time.sleep(0.01)
+        hist = _assert_all_off(emu)
+        assert hist[-1].cause == "watchdog"
+        silent_for = hist[-1].device_time - emu.last_rx_time
+        # never early; late only by the emulator's poll interval and scheduling
+        assert timeout <= silent_for <= timeout + 0.5
+        # latched: the device refuses to energise until an explicit reset
+        with pytest.raises(DeviceFault, match="WATCHDOG|LATCHED"):
+            be.write(1, 0.01, on)
+        assert not emu.snapshot()[0].any()
+        be.faults.clear()
+        be.reset()
+        be.write(2, 0.02, on)
+        assert emu.snapshot()[0].any()
+        be.all_off()
+        be.close()
+        _assert_all_off(emu)
+
+
+def test_emergency_stop_latches_on_host_and_device():
+    with _emu() as emu:
+        be = SerialBackend(emu.port, CHAIN)
+        be.open()
+        on = np.zeros((1, 4, 6), dtype=bool)
+        on[0, 1, :2] = True
+        be.write(0, 0.0, on)
+        be.emergency_stop()
+        assert _assert_all_off(emu)[-1].cause == "estop"
+        with pytest.raises(EmergencyStopLatched):
+            be.write(1, 0.01, on)
+        be.estop_latched = False  # a host that forgot: the device still refuses
+        with pytest.raises(DeviceFault, match="LATCHED"):
+            be.write(2, 0.02, on)
+        assert not emu.snapshot()[0].any()
+        be.reset()
+        be.write(3, 0.03, on)
+        assert emu.snapshot()[0].any()
+        be.all_off()
+        be.close()
+
+
+@pytest.mark.parametrize("how", ["exception", "sigint", "sigterm"])
+def test_interrupted_run_leaves_everything_off(tmp_path, how):
+    def hook(step):
+        if step == 10:
+            if how == "exception":
+                raise RuntimeError("boom in the loop")
+            signal.raise_signal(signal.SIGINT if how == "sigint" else signal.SIGTERM)
+
+    before = signal.getsignal(signal.SIGTERM)
+    emu = _emu()
+    exc = {"exception": RuntimeError, "sigint": KeyboardInterrupt, "sigterm": Terminated}[how]
+    log = tmp_path / "log.csv"
+    with pytest.raises(exc):
+        execute_schedule(_schedule(), _Hooked(emu, hook), log=log)
+    hist = _assert_all_off(emu)
+    assert hist[-2].masks.any() and hist[-1].cause == "all_off"
+    text = log.read_text()
+    assert "fail-safe: every solenoid off after" in text
+    import pandas as pd
+
+    # every step before the one in flight (10, written but not yet logged) is in the log
+    assert list(pd.read_csv(log, comment="#")["step"]) == list(range(10))
+    assert signal.getsignal(signal.SIGTERM) is before  # the handler was restored
+
+
+def test_missed_acknowledgement_is_a_lost_link():
+    emu = _emu(faults=EmulatorFaults(mute_after=12))
+    with pytest.raises(LinkError, match="no acknowledgement"):
+        execute_schedule(_schedule(), EmulatorBackend(emu, CHAIN, ack_timeout=0.01, retries=1))
+    # the device still obeyed the host's ALL_OFF (its answers were lost)
+    assert _assert_all_off(emu)[-1].cause == "all_off"
+
+
+def test_delayed_frames_beyond_timeout_fail_safe():
+    emu = _emu(faults=EmulatorFaults(delay_tx=0.05))
+    with pytest.raises(LinkError):
+        execute_schedule(_schedule(), EmulatorBackend(emu, CHAIN, ack_timeout=0.01, retries=0))
+    assert not emu.snapshot()[0].any()
+
+
+def test_dropped_and_corrupted_frames_are_retransmitted_once_applied():
+    s = _schedule()
+    emu = _emu(faults=EmulatorFaults(drop_rx_every=5, corrupt_tx_every=7))
+    be = EmulatorBackend(emu, CHAIN, ack_timeout=0.01, retries=3)
+    execute_schedule(s, be)
+    assert be.retransmissions >= 4
+    hist = _assert_all_off(emu)
+    changes = [k for k in range(1, s.n_steps) if not np.array_equal(s.masks[k], s.masks[k - 1])]
+    assert len([h for h in hist if h.cause == "set_pattern"]) == len(changes)
+
+
+def test_failed_motor_unit_stops_the_run():
+    emu = _emu()
+
+    def hook(step):
+        if step == 9:
+            emu.fail_motor_unit(0, 0, 0)
+            time.sleep(0.02)
+
+    with pytest.raises(DeviceFault, match="unit 0 motor unit 0 failed"):
+        execute_schedule(_schedule(), _Hooked(emu, hook))
+    _assert_all_off(emu)
+    assert emu.failed[0, 0, 0]
