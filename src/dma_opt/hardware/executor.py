@@ -46,10 +46,12 @@ from dma_opt.model.chain import Chain
 from dma_opt.sim.protocol import Measurement
 
 __all__ = [
+    "AssignedController",
     "DeadlineController",
     "DevicePlant",
     "DeviceRun",
     "ExecutionReport",
+    "PositionOnlyPlant",
     "StepLog",
     "Terminated",
     "TimingSummary",
@@ -552,6 +554,46 @@ class DevicePlant:
         return DeviceRun(steps=list(steps), rows=list(self.log.rows), timing=timing,
                          fell_back=fell, t=np.array([s.t for s in steps]),
                          x=np.array([s.x for s in steps]))
+
+
+class PositionOnlyPlant:
+    """Wrap a plant so that it measures what a device measures: the position only.
+
+    ``measure()`` returns the wrapped plant's measurement without the velocity and without the
+    effective patterns (a device senses neither), so the same controller can be run on the
+    simulator and on a device with the same information (the emulator-vs-simulator check).
+
+    Parameters
+    ----------
+    plant : PlantInterface
+        Usually :class:`dma_opt.sim.Plant`.
+    """
+
+    def __init__(self, plant: Any) -> None:
+        self.plant = plant
+
+    @property
+    def t(self) -> float:
+        """The wrapped plant's time."""
+        return self.plant.t
+
+    def measure(self) -> Measurement:
+        """Position and commanded counts only."""
+        m = self.plant.measure()
+        return Measurement(t=m.t, position=m.position, velocity=None, commanded=m.commanded,
+                           effective=())
+
+    def command(self, patterns: Any, name: str = "pattern") -> tuple[np.ndarray, ...]:
+        """As the wrapped plant."""
+        return self.plant.command(patterns, name)
+
+    def advance(self, t: float) -> None:
+        """As the wrapped plant."""
+        self.plant.advance(t)
+
+    def finish(self, steps: list[Any]) -> Any:
+        """As the wrapped plant."""
+        return self.plant.finish(steps)
 
 
 class AssignedController:

@@ -1,0 +1,164 @@
+"""Closed loop on a device: the emulator matches the simulator; deadlines fall back; fail safe."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("serial", reason="the serial path needs the 'hardware' extra (pyserial)")
+pytest.importorskip("cobs", reason="the wire protocol needs the 'hardware' extra (cobs)")
+
+from dma_opt.control.baseline import BaselineController, BaselineSettings  # noqa: E402
+from dma_opt.hardware.backends import EmulatorBackend  # noqa: E402
+from dma_opt.hardware.emulator import DeviceEmulator  # noqa: E402
+from dma_opt.hardware.executor import (  # noqa: E402
+    AssignedController,
+    DeadlineController,
+    PositionOnlyPlant,
+    run_on_device,
+)
+from dma_opt.model import default_chain  # noqa: E402
+from dma_opt.model.loads import AntagonisticLoad, ReturnSpringLoad  # noqa: E402
+from dma_opt.sim import Plant, run_loop  # noqa: E402
+
+CHAIN = default_chain()
+DT = 0.01
+
+
+def _compare(chains, load, make_controller, x0, t_final):
+    ch = chains if len(chains) > 1 else chains[0]
+    sim = run_loop(PositionOnlyPlant(Plant(ch, load, x0, 0.0)),
+                   AssignedController(make_controller(), chains, DT), t_final, control_period=DT,
+                   measure_velocity=False)
+    emu = DeviceEmulator(ch, load, x0, lockstep=True)
+    dev = run_on_device(EmulatorBackend(emu, chains, ack_timeout=0.2), chains,
+                        AssignedController(make_controller(), chains, DT), t_final,
+                        control_period=DT)
+    assert len(dev.steps) == len(sim.steps) == round(t_final / DT)
+    xs = np.array([s.x for s in sim.steps])
+    # the same loop: positions agree to rounding (t_us is whole microseconds on the wire)
+    np.testing.assert_allclose(dev.x, xs, rtol=0, atol=1e-12)
+    for a, b in zip(sim.steps, dev.steps, strict=True):
+        for ca, cb in zip(a.commanded, b.commanded, strict=True):
+            assert np.array_equal(ca, cb)
+    # and the emulator's outputs were exactly the simulator's commanded masks
+    _, _, hist = emu.snapshot()
+    sim_masks = sim.command_masks_seq
+    dev_masks = [h.masks for h in hist if h.cause == "set_pattern"]
+    assert len(dev_masks) == len(sim_masks) - 1  # the simulator's first entry is its start state
+    for m_sim, m_dev in zip(sim_masks[1:], dev_masks, strict=True):
+        for c, mc in enumerate(m_sim):
+            assert np.array_equal(m_dev[c, : mc.shape[0], : mc.shape[1]], mc)
+    assert hist[-1].cause == "all_off" and not hist[-1].masks.any()
+    return sim, dev
+
+
+def test_baseline_on_emulator_matches_simulator():
+    load = ReturnSpringLoad()
+    bs = BaselineSettings(reference=0.09, control_period=DT)
+    sim, _ = _compare((CHAIN,), load, lambda: BaselineController((CHAIN,), load, bs), 0.095, 0.4)
+    assert len({tuple(s.commanded[0]) for s in sim.steps}) > 3  # the loop really switched
+
+
+def test_antagonistic_baseline_on_emulator_matches_simulator():
+    load = AntagonisticLoad()
+    bs = BaselineSettings(reference=0.095, control_period=DT)
+    chains = (CHAIN, CHAIN)
+    _compare(chains, load, lambda: BaselineController(chains, load, bs), 0.090, 0.25)
+
+
+@pytest.mark.slow
+def test_mpc_on_emulator_matches_simulator():
+    from dma_opt.studies.mpc_study import default_settings, make_mpc
+
+    load = ReturnSpringLoad()
+    s = default_settings(0.09, horizon=5)
+    _compare((CHAIN,), load, lambda: make_mpc((CHAIN,), load, s), 0.095, 0.2)
+
+
+class _Counts:
+    def __init__(self, pattern, hook=None):
+        self.pattern = np.asarray(pattern)
+        self.hook = hook
+        self.k = 0
+
+    def reset(self):
+        self.k = 0
+
+    def step(self, m):
+        if self.hook is not None:
+            self.hook(self.k)
+        self.k += 1
+        return self.pattern
+
+
+def test_deadline_falls_back_and_records_the_steps():
+    released = threading.Event()
+    holder = {}
+
+    def primary_hook(k):
+        if k == 2:
+            released.wait(10.0)  # the controller hangs at step 2
+
+    def fallback_hook(k):
+        if k == 4:  # let the hung call finish, and wait until it has
+            released.set()
+            while not holder["dc"]._busy.done():
+                time.sleep(0.001)
+
+    primary = _Counts([2, 0, 0, 0], primary_hook)
+    fallback = _Counts([0, 1, 0, 0], fallback_hook)
+    dc = DeadlineController(primary, fallback, deadline=0.05)
+    holder["dc"] = dc
+    emu = DeviceEmulator(CHAIN, ReturnSpringLoad(), 0.095, lockstep=True)
+    try:
+        run = run_on_device(EmulatorBackend(emu, (CHAIN,), ack_timeout=0.2), (CHAIN,), dc, 0.08,
+                            control_period=DT)
+    finally:
+        dc.close()
+    assert dc.fell_back == [2, 3]
+    got = [tuple(int(n) for n in s.commanded[0]) for s in run.steps]
+    assert got == [(2, 0, 0, 0)] * 2 + [(0, 1, 0, 0)] * 2 + [(2, 0, 0, 0)] * 4
+    assert not emu.snapshot()[0].any()
+
+
+def test_fallback_marked_in_device_log(tmp_path):
+    """run_on_device with fallback= wires the deadline controller to the log."""
+    ev = threading.Event()
+    primary = _Counts([1, 0, 0, 0], lambda k: ev.wait(10.0) if k == 1 else None)
+    fallback = _Counts([0, 0, 0, 0], lambda k: ev.set() if k == 3 else None)
+    emu = DeviceEmulator(CHAIN, ReturnSpringLoad(), 0.095, lockstep=True)
+    log = tmp_path / "loop.csv"
+    run = run_on_device(EmulatorBackend(emu, (CHAIN,), ack_timeout=0.2), (CHAIN,), primary, 0.05,
+                        control_period=DT, fallback=fallback, deadline=0.03, log=log)
+    assert 1 in run.fell_back and 2 in run.fell_back and 0 not in run.fell_back
+    import pandas as pd
+
+    df = pd.read_csv(log, comment="#")
+    assert list(df.loc[df["fallback"] == 1, "step"]) == run.fell_back
+
+
+def test_exception_in_controller_leaves_everything_off():
+    def boom(k):
+        if k == 5:
+            raise RuntimeError("controller crashed")
+
+    emu = DeviceEmulator(CHAIN, ReturnSpringLoad(), 0.095, lockstep=True)
+    with pytest.raises(RuntimeError, match="controller crashed"):
+        run_on_device(EmulatorBackend(emu, (CHAIN,)), (CHAIN,), _Counts([3, 3, 0, 0], boom), 0.2,
+                      control_period=DT)
+    _, _, hist = emu.snapshot()
+    assert hist[0].masks.any() and hist[-1].cause == "all_off" and not hist[-1].masks.any()
+
+
+def test_no_sensor_is_refused_before_energising():
+    from dma_opt.hardware.errors import LinkError
+
+    emu = DeviceEmulator(CHAIN, ReturnSpringLoad(), 0.095, sensor=False)
+    with pytest.raises(LinkError, match="no position"):
+        run_on_device(EmulatorBackend(emu, (CHAIN,)), (CHAIN,), _Counts([3, 0, 0, 0]), 0.1,
+                      control_period=DT)
+    assert not any(h.masks.any() for h in emu.history)
