@@ -11,18 +11,18 @@ import pytest
 pytest.importorskip("serial", reason="the serial path needs the 'hardware' extra (pyserial)")
 pytest.importorskip("cobs", reason="the wire protocol needs the 'hardware' extra (cobs)")
 
-from dma_opt.control.baseline import BaselineController, BaselineSettings  # noqa: E402
-from dma_opt.hardware.backends import EmulatorBackend  # noqa: E402
-from dma_opt.hardware.emulator import DeviceEmulator  # noqa: E402
-from dma_opt.hardware.executor import (  # noqa: E402
+from dma_opt.control.baseline import BaselineController, BaselineSettings
+from dma_opt.hardware.backends import EmulatorBackend
+from dma_opt.hardware.emulator import DeviceEmulator
+from dma_opt.hardware.executor import (
     AssignedController,
     DeadlineController,
     PositionOnlyPlant,
     run_on_device,
 )
-from dma_opt.model import default_chain  # noqa: E402
-from dma_opt.model.loads import AntagonisticLoad, ReturnSpringLoad  # noqa: E402
-from dma_opt.sim import Plant, run_loop  # noqa: E402
+from dma_opt.model import default_chain
+from dma_opt.model.loads import AntagonisticLoad, ReturnSpringLoad
+from dma_opt.sim import Plant, run_loop
 
 CHAIN = default_chain()
 DT = 0.01
