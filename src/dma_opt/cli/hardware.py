@@ -22,6 +22,7 @@ from dma_opt.cli import (
     print_json,
     subcommand,
 )
+from dma_opt.hardware.build import jsonable
 
 _BACKENDS = "serial:PORT, nidaq:WIRING.toml, emulator or dry-run"
 
@@ -69,22 +70,6 @@ def _controller(name: str, cfg: Any, solver: str | None = None):
         return BaselineController(chains, load, bs), {
             k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(bs).items()}
     raise CliError(f"--controller must be 'mpc' or 'baseline' but is {name!r}")
-
-
-def _clean(obj: Any) -> Any:
-    """JSON-able, finite (provenance must hash canonically)."""
-    if isinstance(obj, dict):
-        return {str(k): _clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_clean(v) for v in obj]
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        f = float(obj)
-        return f if math.isfinite(f) else str(f)
-    if obj is None or isinstance(obj, (bool, int, str)):
-        return obj
-    return str(obj)
 
 
 def _counts_cell(text: str, where: str) -> list[int]:
@@ -201,7 +186,7 @@ def _cmd_schedule_export(args: argparse.Namespace) -> int:
         sched = schedule_from_plan(chains, load, res, pl.control_period,
                                    switch_on_time=pl.switch_on_time,
                                    switch_off_time=pl.switch_off_time,
-                                   controller_settings=_clean(dataclasses.asdict(cfg.mpc)),
+                                   controller_settings=jsonable(dataclasses.asdict(cfg.mpc)),
                                    assignment=asg, notes=notes)
     else:
         from dma_opt.sim.closed_loop import run_closed_loop
@@ -219,7 +204,7 @@ def _cmd_schedule_export(args: argparse.Namespace) -> int:
                                          switch_on_time=pl.switch_on_time,
                                          switch_off_time=pl.switch_off_time,
                                          controller=args.controller,
-                                         controller_settings=_clean(settings), assignment=asg,
+                                         controller_settings=jsonable(settings), assignment=asg,
                                          notes={**notes, "x0": x0})
     from dma_opt.hardware import validate_schedule
 

@@ -17,7 +17,38 @@ from dma_opt.hardware.schedule import Schedule, describe_actuator
 from dma_opt.model.chain import Chain
 from dma_opt.model.loads import Load
 
-__all__ = ["schedule_from_counts", "schedule_from_plan", "schedule_from_trajectory"]
+__all__ = ["jsonable", "schedule_from_counts", "schedule_from_plan", "schedule_from_trajectory"]
+
+
+def jsonable(obj: Any) -> Any:
+    """Plain JSON data for provenance: dataclasses and mappings become dicts, tuples lists,
+    NumPy scalars numbers, non-finite floats the strings ``"inf"``, ``"-inf"``, ``"nan"``,
+    anything else its ``str``.
+
+    Parameters
+    ----------
+    obj : Any
+        Settings or notes.
+    """
+    import dataclasses
+    import math
+
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        obj = dataclasses.asdict(obj)
+    if isinstance(obj, dict):
+        return {str(k): jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple, np.ndarray)):
+        return [jsonable(v) for v in obj]
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        f = float(obj)
+        return f if math.isfinite(f) else str(f)
+    if obj is None or isinstance(obj, str):
+        return obj
+    return str(obj)
 
 
 def _settings_for(settings: AssignmentSettings | None, ton: float, toff: float
@@ -81,10 +112,10 @@ def schedule_from_counts(
     return Schedule(
         times=t, masks=masks, control_period=control_period,
         actuator=describe_actuator(chs, load, switch_on_time, switch_off_time),
-        controller=controller, controller_settings=dict(controller_settings or {}),
+        controller=controller, controller_settings=jsonable(dict(controller_settings or {})),
         source=source, predicted_x=None if predicted_x is None else np.asarray(predicted_x),
         predicted_v=None if predicted_v is None else np.asarray(predicted_v),
-        notes={**(notes or {}), "assignment": {"duty_limit": st.duty_limit,
+        notes={**jsonable(notes or {}), "assignment": {"duty_limit": st.duty_limit,
                                                "duty_window": st.duty_window,
                                                "force_tolerance": st.force_tolerance}},
     )

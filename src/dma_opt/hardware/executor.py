@@ -133,7 +133,8 @@ class TimingSummary:
     steps : int
         Steps written.
     lateness_median, lateness_p99, lateness_max : float
-        Seconds late of the sends.
+        Seconds late of the sends (open loop) or of the step starts, i.e. the measurement
+        requests (closed loop).
     ack_median, ack_p99, ack_max : float
         Seconds from send to acknowledgement.
     missed : int
@@ -154,9 +155,13 @@ class TimingSummary:
 
     @classmethod
     def from_rows(cls, planned: np.ndarray, sent: np.ndarray, acked: np.ndarray,
-                  deadline: float) -> TimingSummary:
-        """From per-step planned, send and acknowledgement times (s, same clock)."""
-        late = np.asarray(sent) - np.asarray(planned)
+                  deadline: float, started: np.ndarray | None = None) -> TimingSummary:
+        """From per-step planned, write-send and acknowledgement times (s, same clock).
+
+        ``started`` (closed loop): when the step began (its measurement was sent); the lateness
+        is then ``started - planned`` (the controller's time is not lateness).
+        """
+        late = np.asarray(sent if started is None else started) - np.asarray(planned)
         ack = np.asarray(acked) - np.asarray(sent)
 
         def q(a: np.ndarray, p: float) -> float:
@@ -428,7 +433,7 @@ class DeviceRun:
     x: np.ndarray = field(repr=False)
 
 
-_CLOSED_COLUMNS = ("step", "planned_s", "sent_s", "acked_s", "device_s", "lateness_s", "ack_s",
+_CLOSED_COLUMNS = ("step", "planned_s", "started_s", "sent_s", "acked_s", "device_s", "lateness_s", "ack_s",
                    "position_m", "counts", "fallback")
 
 
@@ -476,6 +481,7 @@ class DevicePlant:
         self._planned: list[float] = []
         self._sent: list[float] = []
         self._acked: list[float] = []
+        self._started: list[float] = []
         self.fallback_flags: list[bool] = []
 
     @property
@@ -502,7 +508,7 @@ class DevicePlant:
         if not math.isfinite(ack.position):
             raise LinkError(f"{self.backend.name} gives no position; the closed loop needs a "
                             "position sensor")
-        self._pending = {"position_m": ack.position}
+        self._pending = {"position_m": ack.position, "started": ack.sent - self._t0}
         return Measurement(t=self._t, position=float(ack.position), velocity=None,
                            commanded=self._commanded, effective=())
 
@@ -524,14 +530,17 @@ class DevicePlant:
         planned = self._t0 + self._t
         ack = self.backend.write(self._k, self._t, full)
         sent, rec = ack.sent - self._t0, ack.received - self._t0
+        started = float(self._pending.get("started", sent))
         self._planned.append(self._t)
         self._sent.append(sent)
         self._acked.append(rec)
+        self._started.append(started)
         fb = bool(self._pending.pop("fallback", False))
         self.fallback_flags.append(fb)
-        self.log.append({"step": self._k, "planned_s": planned - self._t0, "sent_s": sent,
-                         "acked_s": rec, "device_s": ack.device_time, "lateness_s": sent - self._t,
-                         "ack_s": rec - sent, "position_m": self._pending.get("position_m"),
+        self.log.append({"step": self._k, "planned_s": planned - self._t0, "started_s": started,
+                         "sent_s": sent, "acked_s": rec, "device_s": ack.device_time,
+                         "lateness_s": started - self._t, "ack_s": rec - sent,
+                         "position_m": self._pending.get("position_m"),
                          "counts": " ".join(",".join(str(int(n)) for n in ch)
                                             for ch in full.sum(axis=-1)), "fallback": int(fb)})
         self._k += 1
@@ -548,7 +557,8 @@ class DevicePlant:
         """Switch every solenoid off and return the :class:`DeviceRun`."""
         self.backend.all_off()
         timing = TimingSummary.from_rows(np.array(self._planned), np.array(self._sent),
-                                         np.array(self._acked), self.deadline)
+                                         np.array(self._acked), self.deadline,
+                                         started=np.array(self._started))
         self.log.note("done: " + timing.describe())
         fell = [k for k, f in enumerate(self.fallback_flags) if f]
         return DeviceRun(steps=list(steps), rows=list(self.log.rows), timing=timing,

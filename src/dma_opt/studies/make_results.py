@@ -22,6 +22,7 @@ STUDIES: dict[str, str] = {
     "findings": "baseline",  # after paper_baseline: reads its metrics.csv, rewrites README.md
     "peer_study": "mpc",
     "hanging": "hanging",
+    "hardware_study": "hardware",
 }
 
 
