@@ -94,7 +94,8 @@ def test_execute_dry_run_and_emulator(table_schedule, tmp_path, capsys):
     out = json.loads(capsys.readouterr().out)
     assert rc in (0, 1) and out["timing_ms"]["steps"] == 11  # 1 = a missed deadline (busy CPU)
     log = tmp_path / "log.csv"
-    rc = main(["execute", "--backend", "emulator", "--log", str(log), str(table_schedule)])
+    rc = main(["execute", "--backend", "emulator", "--ack-timeout", "0.5", "--log", str(log),
+               str(table_schedule)])
     assert rc in (0, 1)
     assert sum(1 for ln in log.read_text().splitlines() if ln and ln[0].isdigit()) == 11
 
@@ -108,7 +109,8 @@ def test_emulator_command_serves_a_port(table_schedule, tmp_path):
     try:
         port = proc.stdout.readline().strip()
         assert port.startswith("/dev/")
-        rc = main(["execute", "--backend", f"serial:{port}", str(table_schedule)])
+        rc = main(["execute", "--backend", f"serial:{port}", "--ack-timeout", "0.5",
+                   str(table_schedule)])
         assert rc in (0, 1)
     finally:
         proc.send_signal(signal.SIGTERM)

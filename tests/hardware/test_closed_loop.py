@@ -33,8 +33,9 @@ def _compare(chains, load, make_controller, x0, t_final):
     sim = run_loop(PositionOnlyPlant(Plant(ch, load, x0, 0.0)),
                    AssignedController(make_controller(), chains, DT), t_final, control_period=DT,
                    measure_velocity=False)
-    emu = DeviceEmulator(ch, load, x0, lockstep=True)
-    dev = run_on_device(EmulatorBackend(emu, chains, ack_timeout=0.2), chains,
+    # no deadline here: a slow step (busy CI machine) must not trip the watchdog
+    emu = DeviceEmulator(ch, load, x0, lockstep=True, watchdog_timeout=30.0)
+    dev = run_on_device(EmulatorBackend(emu, chains, ack_timeout=0.5), chains,
                         AssignedController(make_controller(), chains, DT), t_final,
                         control_period=DT)
     assert len(dev.steps) == len(sim.steps) == round(t_final / DT)
@@ -111,11 +112,11 @@ def test_deadline_falls_back_and_records_the_steps():
 
     primary = _Counts([2, 0, 0, 0], primary_hook)
     fallback = _Counts([0, 1, 0, 0], fallback_hook)
-    dc = DeadlineController(primary, fallback, deadline=0.05)
+    dc = DeadlineController(primary, fallback, deadline=0.5)
     holder["dc"] = dc
-    emu = DeviceEmulator(CHAIN, ReturnSpringLoad(), 0.095, lockstep=True)
+    emu = DeviceEmulator(CHAIN, ReturnSpringLoad(), 0.095, lockstep=True, watchdog_timeout=5.0)
     try:
-        run = run_on_device(EmulatorBackend(emu, (CHAIN,), ack_timeout=0.2), (CHAIN,), dc, 0.08,
+        run = run_on_device(EmulatorBackend(emu, (CHAIN,), ack_timeout=0.5), (CHAIN,), dc, 0.08,
                             control_period=DT)
     finally:
         dc.close()
@@ -130,15 +131,26 @@ def test_fallback_marked_in_device_log(tmp_path):
     ev = threading.Event()
     primary = _Counts([1, 0, 0, 0], lambda k: ev.wait(10.0) if k == 1 else None)
     fallback = _Counts([0, 0, 0, 0], lambda k: ev.set() if k == 3 else None)
-    emu = DeviceEmulator(CHAIN, ReturnSpringLoad(), 0.095, lockstep=True)
+    emu = DeviceEmulator(CHAIN, ReturnSpringLoad(), 0.095, lockstep=True, watchdog_timeout=5.0)
     log = tmp_path / "loop.csv"
-    run = run_on_device(EmulatorBackend(emu, (CHAIN,), ack_timeout=0.2), (CHAIN,), primary, 0.05,
-                        control_period=DT, fallback=fallback, deadline=0.03, log=log)
+    run = run_on_device(EmulatorBackend(emu, (CHAIN,), ack_timeout=0.5), (CHAIN,), primary, 0.05,
+                        control_period=DT, fallback=fallback, deadline=0.3, log=log)
     assert 1 in run.fell_back and 2 in run.fell_back and 0 not in run.fell_back
     import pandas as pd
 
     df = pd.read_csv(log, comment="#")
     assert list(df.loc[df["fallback"] == 1, "step"]) == run.fell_back
+
+
+def test_deadline_must_be_below_the_watchdog():
+    from dma_opt.errors import ParameterError
+
+    emu = DeviceEmulator(CHAIN, ReturnSpringLoad(), 0.095, watchdog_timeout=0.1)
+    with pytest.raises(ParameterError, match="watchdog"):
+        run_on_device(EmulatorBackend(emu, (CHAIN,), ack_timeout=0.5), (CHAIN,),
+                      _Counts([1, 0, 0, 0]), 0.05, control_period=DT,
+                      fallback=_Counts([0, 0, 0, 0]), deadline=0.08)
+    assert not any(h.masks.any() for h in emu.history)
 
 
 def test_exception_in_controller_leaves_everything_off():
@@ -148,7 +160,7 @@ def test_exception_in_controller_leaves_everything_off():
 
     emu = DeviceEmulator(CHAIN, ReturnSpringLoad(), 0.095, lockstep=True)
     with pytest.raises(RuntimeError, match="controller crashed"):
-        run_on_device(EmulatorBackend(emu, (CHAIN,)), (CHAIN,), _Counts([3, 3, 0, 0], boom), 0.2,
+        run_on_device(EmulatorBackend(emu, (CHAIN,), ack_timeout=0.5), (CHAIN,), _Counts([3, 3, 0, 0], boom), 0.2,
                       control_period=DT)
     _, _, hist = emu.snapshot()
     assert hist[0].masks.any() and hist[-1].cause == "all_off" and not hist[-1].masks.any()
@@ -159,6 +171,6 @@ def test_no_sensor_is_refused_before_energising():
 
     emu = DeviceEmulator(CHAIN, ReturnSpringLoad(), 0.095, sensor=False)
     with pytest.raises(LinkError, match="no position"):
-        run_on_device(EmulatorBackend(emu, (CHAIN,)), (CHAIN,), _Counts([3, 0, 0, 0]), 0.1,
+        run_on_device(EmulatorBackend(emu, (CHAIN,), ack_timeout=0.5), (CHAIN,), _Counts([3, 0, 0, 0]), 0.1,
                       control_period=DT)
     assert not any(h.masks.any() for h in emu.history)

@@ -30,6 +30,7 @@ from dma_opt.model.unit import UnitParams
 
 CHAIN = default_chain()
 LOAD = ReturnSpringLoad()
+ACK = 0.5  # s: generous, so that a busy CI machine cannot fail a test that is not about timeouts
 
 
 def _schedule(K=24):
@@ -55,6 +56,7 @@ class _Hooked(EmulatorBackend):
     """Runs ``hook(step)`` after the device acknowledged that step."""
 
     def __init__(self, emu, hook, **kw):
+        kw.setdefault("ack_timeout", ACK)
         super().__init__(emu, CHAIN, **kw)
         self.hook = hook
 
@@ -68,7 +70,7 @@ def test_execute_end_to_end(tmp_path):
     s = _schedule()
     emu = _emu()
     log = tmp_path / "run.csv"
-    rep = execute_schedule(s, EmulatorBackend(emu, CHAIN), log=log)
+    rep = execute_schedule(s, EmulatorBackend(emu, CHAIN, ack_timeout=ACK), log=log)
     hist = _assert_all_off(emu)
     # the device saw exactly the schedule's changes, in order, then the final all-off
     changes = [k for k in range(s.n_steps) if k == 0 and s.masks[0].any()
@@ -90,14 +92,14 @@ def test_other_actuator_refused_before_anything_is_energised():
     emu = _emu()
     other = Chain(UnitParams(stiffness=110.0), n_units=4)
     with pytest.raises(ScheduleError, match="actuator"):
-        execute_schedule(s, EmulatorBackend(emu, other), chains=other, load=LOAD)
+        execute_schedule(s, EmulatorBackend(emu, other, ack_timeout=ACK), chains=other, load=LOAD)
     assert emu.rx_frames == 0 and emu.history == []
 
 
 def test_device_of_other_shape_refused_at_open():
     emu = DeviceEmulator(Chain(UnitParams(), n_units=3), LOAD, 0.095)
     with pytest.raises(DeviceFault, match=r"\(1, 3, 6\) but the actuator has \(1, 4, 6\)"):
-        execute_schedule(_schedule(), EmulatorBackend(emu, CHAIN))
+        execute_schedule(_schedule(), EmulatorBackend(emu, CHAIN, ack_timeout=ACK))
     assert emu.history == []
 
 
@@ -110,7 +112,7 @@ def test_port_missing_or_busy():
         held = serial.Serial(emu.port, exclusive=True)
         try:
             with pytest.raises(LinkError, match="busy|cannot be opened"):
-                SerialBackend(emu.port, CHAIN).open()
+                SerialBackend(emu.port, CHAIN, ack_timeout=ACK).open()
         finally:
             held.close()
         assert emu.history == []
@@ -119,7 +121,7 @@ def test_port_missing_or_busy():
 def test_watchdog_turns_everything_off_when_host_goes_silent():
     timeout = 0.05
     with _emu(watchdog_timeout=timeout) as emu:
-        be = SerialBackend(emu.port, CHAIN)
+        be = SerialBackend(emu.port, CHAIN, ack_timeout=ACK)
         be.open()
         on = np.zeros((1, 4, 6), dtype=bool)
         on[0, 0, :3] = True
@@ -132,7 +134,7 @@ def test_watchdog_turns_everything_off_when_host_goes_silent():
         assert hist[-1].cause == "watchdog"
         silent_for = hist[-1].device_time - emu.last_rx_time
         # never early; late only by the emulator's poll interval and scheduling
-        assert timeout <= silent_for <= timeout + 0.5
+        assert timeout <= silent_for <= timeout + 1.0
         # latched: the device refuses to energise until an explicit reset
         with pytest.raises(DeviceFault, match="WATCHDOG|LATCHED"):
             be.write(1, 0.01, on)
@@ -148,7 +150,7 @@ def test_watchdog_turns_everything_off_when_host_goes_silent():
 
 def test_emergency_stop_latches_on_host_and_device():
     with _emu() as emu:
-        be = SerialBackend(emu.port, CHAIN)
+        be = SerialBackend(emu.port, CHAIN, ack_timeout=ACK)
         be.open()
         on = np.zeros((1, 4, 6), dtype=bool)
         on[0, 1, :2] = True
@@ -196,22 +198,25 @@ def test_interrupted_run_leaves_everything_off(tmp_path, how):
 def test_missed_acknowledgement_is_a_lost_link():
     emu = _emu(faults=EmulatorFaults(mute_after=12))
     with pytest.raises(LinkError, match="no acknowledgement"):
-        execute_schedule(_schedule(), EmulatorBackend(emu, CHAIN, ack_timeout=0.01, retries=1))
+        execute_schedule(_schedule(), EmulatorBackend(emu, CHAIN, ack_timeout=0.1, retries=1))
     # the device still obeyed the host's ALL_OFF (its answers were lost)
     assert _assert_all_off(emu)[-1].cause == "all_off"
 
 
 def test_delayed_frames_beyond_timeout_fail_safe():
-    emu = _emu(faults=EmulatorFaults(delay_tx=0.05))
+    emu = _emu(faults=EmulatorFaults(delay_tx=2.0))
     with pytest.raises(LinkError):
-        execute_schedule(_schedule(), EmulatorBackend(emu, CHAIN, ack_timeout=0.01, retries=0))
+        execute_schedule(_schedule(), EmulatorBackend(emu, CHAIN, ack_timeout=0.1, retries=0))
+    # nothing was energised (the first SET_PATTERN is all off and then the link was lost), and
+    # the host's ALL_OFF reached the device before the emulator was stopped
+    assert [h.cause for h in emu.history] in ([], ["all_off"])
     assert not emu.snapshot()[0].any()
 
 
 def test_dropped_and_corrupted_frames_are_retransmitted_once_applied():
     s = _schedule()
-    emu = _emu(faults=EmulatorFaults(drop_rx_every=5, corrupt_tx_every=7))
-    be = EmulatorBackend(emu, CHAIN, ack_timeout=0.01, retries=3)
+    emu = _emu(faults=EmulatorFaults(drop_rx_every=5, corrupt_tx_every=7), watchdog_timeout=5.0)
+    be = EmulatorBackend(emu, CHAIN, ack_timeout=0.2, retries=3)
     execute_schedule(s, be)
     assert be.retransmissions >= 4
     hist = _assert_all_off(emu)

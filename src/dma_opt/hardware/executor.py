@@ -784,9 +784,13 @@ def run_on_device(
                             clock=clock, heartbeat_interval=hb)
         ctl = controller
         if fallback is not None:
-            dc = DeadlineController(controller, fallback,
-                                    deadline if deadline is not None else 0.5 * control_period,
-                                    on_fallback=plant.mark_fallback)
+            dl = deadline if deadline is not None else 0.5 * control_period
+            if info.watchdog_timeout and dl >= 0.5 * info.watchdog_timeout:
+                raise ParameterError(
+                    f"deadline = {dl} s but it must be below half the device's watchdog "
+                    f"({info.watchdog_timeout} s): a controller that takes that long would trip "
+                    "the watchdog before the fallback acts")
+            dc = DeadlineController(controller, fallback, dl, on_fallback=plant.mark_fallback)
             ctl = dc
         with safe_session(backend, slog):
             run = run_loop(plant, ctl, t_final, control_period=control_period,

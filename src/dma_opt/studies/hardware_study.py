@@ -38,7 +38,7 @@ def _loops(make_controller, x0: float, t_final: float):
     sim = run_loop(PositionOnlyPlant(Plant(chain, load, x0, 0.0)),
                    AssignedController(make_controller(), chain, DT), t_final, control_period=DT,
                    measure_velocity=False)
-    emu = DeviceEmulator(chain, load, x0, lockstep=True)
+    emu = DeviceEmulator(chain, load, x0, lockstep=True, watchdog_timeout=30.0)  # no deadline
     dev = run_on_device(EmulatorBackend(emu, (chain,), ack_timeout=0.5), (chain,),
                         AssignedController(make_controller(), chain, DT), t_final,
                         control_period=DT)
@@ -91,7 +91,7 @@ def main(out_dir: Path) -> list[Path]:
     ax[0].axhline(90.0, color="k", lw=0.6, ls=":")
     ax[0].set_ylabel("position (mm)")
     ax[0].legend(fontsize=7)
-    ax[1].set_ylabel("|x_emulator - x_simulator| (m)")
+    ax[1].set_ylabel("|x_emulator - x_simulator| (m)\n(0 drawn at 1e-18)")
     ax[1].set_xlabel("time (s)")
     ax[1].legend(fontsize=7)
     ax[0].set_title("closed loop through the serial path to the emulator vs the simulator")
@@ -103,7 +103,9 @@ def main(out_dir: Path) -> list[Path]:
         "Default actuator, return spring, from 95 mm to the 90 mm reference, 10 ms period; both",
         "loops see the position only and get the same motor-unit assignment. The emulator's",
         "plant time comes from the frames (whole microseconds), so the two loops are the same",
-        "computation up to that rounding.",
+        "computation up to that rounding. The trajectories are the controllers' behaviour",
+        "with position-only measurement (a device senses neither the velocity nor the effective",
+        "solenoid state), not an artefact of the emulator: the simulator shows the same.",
         "",
         ("| controller | steps | max abs position difference (m) | steps with different "
          "solenoid states |"),
