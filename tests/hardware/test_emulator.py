@@ -101,6 +101,7 @@ def test_device_of_other_shape_refused_at_open():
     with pytest.raises(DeviceFault, match=r"\(1, 3, 6\) but the actuator has \(1, 4, 6\)"):
         execute_schedule(_schedule(), EmulatorBackend(emu, CHAIN, ack_timeout=ACK))
     assert emu.history == []
+    assert emu._thread is None and emu._master is None  # stopped and closed: no leaked port
 
 
 def test_port_missing_or_busy():
@@ -196,7 +197,7 @@ def test_interrupted_run_leaves_everything_off(tmp_path, how):
 
 
 def test_missed_acknowledgement_is_a_lost_link():
-    emu = _emu(faults=EmulatorFaults(mute_after=12))
+    emu = _emu(faults=EmulatorFaults(mute_after=12), watchdog_timeout=5.0)  # the host acts
     with pytest.raises(LinkError, match="no acknowledgement"):
         execute_schedule(_schedule(), EmulatorBackend(emu, CHAIN, ack_timeout=0.1, retries=1))
     # the device still obeyed the host's ALL_OFF (its answers were lost)

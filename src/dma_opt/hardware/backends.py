@@ -200,9 +200,13 @@ class SerialBackend:
             failed motor unit the actuator does not know about, or a latched stop.
         """
         self._connect()
-        self._ser.reset_input_buffer()
-        reply = self._request(MsgType.HELLO, {}, want=MsgType.STATUS)
-        return self._check_status(reply)
+        try:
+            self._ser.reset_input_buffer()
+            reply = self._request(MsgType.HELLO, {}, want=MsgType.STATUS)
+            return self._check_status(reply)
+        except BaseException:
+            self.close()  # never leave the port open behind a refusal
+            raise
 
     def _connect(self) -> None:
         serial = require("serial", "hardware", "the serial backend")
@@ -399,7 +403,11 @@ class EmulatorBackend(SerialBackend):
     def open(self) -> DeviceInfo:
         """Start the emulator, then open its port like a device."""
         self.port = self.emulator.start()
-        return super().open()
+        try:
+            return super().open()
+        except BaseException:
+            self.emulator.stop()  # its thread joined, its pseudo-terminal closed
+            raise
 
     def close(self) -> None:
         """Close the port and stop the emulator (its thread joined, its pty closed)."""

@@ -331,10 +331,10 @@ class DeviceEmulator:
 
     def _handle(self, msg: Message) -> None:
         self.rx_frames += 1
-        self.last_rx_time = self._now()
         f = self.faults
         if f.drop_rx_every and self.rx_frames % f.drop_rx_every == 0:
-            return
+            return  # lost on the wire: it does not feed the watchdog either
+        self.last_rx_time = self._now()
         key = (msg.seq, int(msg.type))
         if key == self._last_req and msg.type is not MsgType.HELLO:
             self._send(self._last_reply)  # a retransmission: answer again, do not act again

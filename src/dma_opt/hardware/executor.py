@@ -504,6 +504,8 @@ class DevicePlant:
         LinkError
             The backend has no position sensor (NaN).
         """
+        # the first instant has no advance() before it: wait for the run's start here
+        self.clock.wait_until(self._t0 + self._t, self.backend.heartbeat, self.heartbeat_interval)
         ack = self.backend.measure(self._t)
         if not math.isfinite(ack.position):
             raise LinkError(f"{self.backend.name} gives no position; the closed loop needs a "

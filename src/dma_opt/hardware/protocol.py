@@ -74,7 +74,7 @@ class NackReason(IntEnum):
     """Why a device refused a command."""
 
     LATCHED = 1  # emergency stop or watchdog latched: RESET first
-    BAD_BODY = 2  # wrong body length
+    BAD_BODY = 2  # reserved (a body of the wrong length fails the frame check and is dropped)
     BAD_MASK = 3  # the mask names a motor unit that does not exist or has failed
     UNKNOWN_TYPE = 4
 

@@ -289,6 +289,13 @@ class Schedule:
         if shape != want:
             raise ScheduleError(f"rule 'actuator': masks have shape (C, P, N) = {shape} but the "
                                 f"actuator described has {want}")
+        for name in ("actuator", "controller_settings", "notes"):
+            try:
+                _canonical(getattr(self, name))
+            except (TypeError, ValueError) as exc:
+                raise ScheduleError(f"{name} must be plain JSON data (finite numbers, strings, "
+                                    f"lists, dicts; see dma_opt.hardware.build.jsonable) but: "
+                                    f"{exc}") from None
 
     # --- views ------------------------------------------------------------------------------
     @property
