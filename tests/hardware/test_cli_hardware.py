@@ -90,7 +90,7 @@ def test_bad_table_names_the_row(tmp_path, capsys):
 
 def test_execute_dry_run_and_emulator(table_schedule, tmp_path, capsys):
     capsys.readouterr()
-    rc = main(["execute", "--backend", "dry-run", str(table_schedule)])
+    rc = main(["execute", "--backend", "dry-run", "--json", str(table_schedule)])
     out = json.loads(capsys.readouterr().out)
     assert rc in (0, 1) and out["timing_ms"]["steps"] == 11  # 1 = a missed deadline (busy CPU)
     log = tmp_path / "log.csv"

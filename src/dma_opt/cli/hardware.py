@@ -18,7 +18,10 @@ from dma_opt.cli import (
     CliError,
     _config_arg,
     _float_arg,
+    _json_arg,
     _load_config,
+    _state_args,
+    _t_final_arg,
     print_json,
     subcommand,
 )
@@ -50,6 +53,17 @@ def _x0(args: argparse.Namespace, cfg: Any) -> float:
         return _float_arg(args.x0, "--x0")
     s = cfg.mpc
     return min(s.x_max, s.reference + 0.005)
+
+
+def _v0(args: argparse.Namespace) -> float:
+    return _float_arg(getattr(args, "v0", "0"), "--v0")
+
+
+def _n_steps(args: argparse.Namespace, cfg: Any) -> int:
+    tf = _float_arg(args.t_final, "--t-final")
+    if not tf > 0:
+        raise CliError(f"--t-final must be > 0 (seconds) but is {args.t_final}")
+    return max(1, round(tf / cfg.plant.control_period))
 
 
 def _controller(name: str, cfg: Any, solver: str | None = None):
@@ -132,13 +146,14 @@ def _add_schedule(sub: argparse._SubParsersAction) -> None:
                          "or --table")
     ex.add_argument("--controller", choices=["mpc", "baseline"], default="mpc",
                     help="controller of the closed-loop run (default mpc)")
-    ex.add_argument("--steps", type=int, default=200, help="control steps of the run (200)")
-    ex.add_argument("--x0", default=None, help="initial position in m (default reference + 5 mm)")
+    _t_final_arg(ex, "2.0")
+    _state_args(ex, "initial position in m (default: the reference + 5 mm)")
     ex.add_argument("--table", default=None, help="CSV with columns A[,B][,t] of counts per unit")
     ex.add_argument("--solver", default=None, help="MPC solver (default [mpc] solver)")
     ex.add_argument("--format", choices=["json", "csv", "parquet", "header"], default=None,
                     help="file format (default from the extension of --out)")
     ex.add_argument("--out", required=True, help="output file")
+    _json_arg(ex)
     _assignment_args(ex)
     ex.set_defaults(func=_cmd_schedule_export)
     va = ssub.add_parser("validate", help="check a schedule file against the actuator and rules")
@@ -182,7 +197,7 @@ def _cmd_schedule_export(args: argparse.Namespace) -> int:
         model = PredictionModel(chains, load, pl.control_period, pl.disturbance)
         prev = tuple(np.zeros(c.n_units, dtype=np.int64) for c in chains)
         solver = make_solver(args.solver or cfg.mpc_solver, model, cfg.mpc)
-        res = solver.solve(MPCProblem(model, cfg.mpc, _x0(args, cfg), 0.0, prev))
+        res = solver.solve(MPCProblem(model, cfg.mpc, _x0(args, cfg), _v0(args), prev))
         sched = schedule_from_plan(chains, load, res, pl.control_period,
                                    switch_on_time=pl.switch_on_time,
                                    switch_off_time=pl.switch_off_time,
@@ -191,12 +206,12 @@ def _cmd_schedule_export(args: argparse.Namespace) -> int:
     else:
         from dma_opt.sim.closed_loop import run_closed_loop
 
-        if args.steps < 1:
-            raise CliError(f"--steps must be >= 1 but is {args.steps}")
+        steps = _n_steps(args, cfg)
         ctl, settings = _controller(args.controller, cfg, args.solver)
         x0 = _x0(args, cfg)
-        tf = (args.steps - 0.5) * pl.control_period
-        traj = run_closed_loop(chains if len(chains) > 1 else chains[0], load, ctl, x0, 0.0, tf,
+        tf = (steps - 0.5) * pl.control_period
+        traj = run_closed_loop(chains if len(chains) > 1 else chains[0], load, ctl, x0, _v0(args),
+                               tf,
                                control_period=pl.control_period, disturbance=pl.disturbance,
                                switch_on_time=pl.switch_on_time,
                                switch_off_time=pl.switch_off_time)
@@ -210,8 +225,12 @@ def _cmd_schedule_export(args: argparse.Namespace) -> int:
 
     path = _write_schedule(sched, args.out, args.format)
     rep = validate_schedule(sched)
-    print_json({"file": str(path), "steps": sched.n_steps, "checksum": sched.checksum(),
-                "valid": rep.ok, "issues": [str(i) for i in rep.issues[:5]]})
+    if args.json:
+        print_json({"file": str(path), "steps": sched.n_steps, "checksum": sched.checksum(),
+                    "valid": rep.ok, "issues": [str(i) for i in rep.issues[:5]]})
+    else:
+        print(f"wrote {path}: {sched.n_steps} steps, checksum {sched.checksum()}, "
+              f"{'valid' if rep.ok else f'breaks {len(rep.issues)} rule(s)'}")
     if not rep.ok:
         print(f"dma-opt schedule export: warning: the schedule breaks {len(rep.issues)} rule(s); "
               f"first: {rep.issues[0]}", file=sys.stderr)
@@ -303,7 +322,8 @@ def _backend(spec: str, cfg: Any, args: argparse.Namespace, x0: float | None = N
 
         pl = cfg.plant
         emu = DeviceEmulator(chains if len(chains) > 1 else chains[0], cfg.load(),
-                             _x0(args, cfg) if x0 is None else x0, disturbance=pl.disturbance,
+                             _x0(args, cfg) if x0 is None else x0, _v0(args),
+                             disturbance=pl.disturbance,
                              switch_on_time=pl.switch_on_time,
                              switch_off_time=pl.switch_off_time)
         return EmulatorBackend(emu, chains, ack_timeout=ack, retries=args.retries)
@@ -333,8 +353,9 @@ def _add_execute(sub: argparse._SubParsersAction) -> None:
     _config_arg(p)
     _backend_args(p)
     p.add_argument("schedule", help="schedule file (.json .csv .parquet .h)")
-    p.add_argument("--x0", default=None, help="emulator: initial position (default: the "
-                   "schedule's first predicted position, else reference + 5 mm)")
+    _state_args(p, "emulator: initial position in m (default: the schedule's first predicted "
+                "position, else the reference + 5 mm)")
+    _json_arg(p)
     p.add_argument("--deadline", type=float, default=None,
                    help="a step acknowledged later than this after its time is a missed "
                         "deadline (default one control period)")
@@ -364,9 +385,12 @@ def _cmd_execute(args: argparse.Namespace) -> int:
                                deadline=args.deadline, buffered=args.buffered)
     except KeyboardInterrupt as exc:
         return _interrupted("execute", exc)
-    print_json({"backend": rep.backend, "schedule": sched.checksum(),
-                "timing_ms": {k: (v * 1e3 if isinstance(v, float) and k != "steps" else v)
-                              for k, v in rep.timing.to_dict().items()}})
+    if args.json:
+        print_json({"backend": rep.backend, "schedule": sched.checksum(),
+                    "timing_ms": {k: (v * 1e3 if isinstance(v, float) else v)
+                                  for k, v in rep.timing.to_dict().items()}})
+    else:
+        print(f"{rep.backend}: {sched.checksum()}: {rep.timing.describe()}")
     return 0 if rep.timing.missed == 0 else 1
 
 
@@ -381,8 +405,9 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
                    help="used when the controller misses its deadline (default baseline)")
     p.add_argument("--deadline", type=float, default=None,
                    help="seconds the controller may take per step (default half the period)")
-    p.add_argument("--steps", type=int, default=200, help="control steps (200)")
-    p.add_argument("--x0", default=None, help="emulator: initial position in m")
+    _t_final_arg(p, "2.0")
+    _state_args(p, "emulator: initial position in m (default: the reference + 5 mm)")
+    _json_arg(p)
     p.add_argument("--solver", default=None, help="MPC solver (default [mpc] solver)")
     _assignment_args(p)
     p.set_defaults(func=_cmd_run)
@@ -407,8 +432,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from dma_opt.hardware.executor import run_on_device
 
     cfg = _load_config(args)
-    if args.steps < 1:
-        raise CliError(f"--steps must be >= 1 but is {args.steps}")
+    steps = _n_steps(args, cfg)
     pl = cfg.plant
     ctl, _ = _controller(args.controller, cfg, args.solver)
     fb = None
@@ -418,15 +442,19 @@ def _cmd_run(args: argparse.Namespace) -> int:
         fb = _AllOff(cfg.chains())
     be = _backend(args.backend, cfg, args)
     try:
-        run = run_on_device(be, cfg.chains(), ctl, (args.steps - 0.5) * pl.control_period,
+        run = run_on_device(be, cfg.chains(), ctl, (steps - 0.5) * pl.control_period,
                             control_period=pl.control_period, assignment=_assignment(args, cfg),
                             fallback=fb, deadline=args.deadline, log=args.log)
     except KeyboardInterrupt as exc:
         return _interrupted("run", exc)
-    print_json({"backend": be.name, "steps": len(run.steps), "x_final": float(run.x[-1]),
-                "fell_back": run.fell_back,
-                "timing_ms": {k: (v * 1e3 if isinstance(v, float) else v)
-                              for k, v in run.timing.to_dict().items()}})
+    if args.json:
+        print_json({"backend": be.name, "steps": len(run.steps), "x_final": float(run.x[-1]),
+                    "fell_back": run.fell_back,
+                    "timing_ms": {k: (v * 1e3 if isinstance(v, float) else v)
+                                  for k, v in run.timing.to_dict().items()}})
+    else:
+        print(f"{be.name}: {len(run.steps)} steps, final position {run.x[-1] * 1e3:.3f} mm, "
+              f"{len(run.fell_back)} fell back; {run.timing.describe()}")
     return 0
 
 
@@ -434,7 +462,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _add_emulator(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("emulator", help="a device emulator on a pseudo-terminal (prints its port)")
     _config_arg(p)
-    p.add_argument("--x0", default=None, help="initial position in m (default reference + 5 mm)")
+    _state_args(p, "initial position in m (default: the reference + 5 mm)")
     p.add_argument("--watchdog", type=float, default=0.1, help="watchdog timeout in s (0.1)")
     p.add_argument("--lockstep", action="store_true",
                    help="plant time from the frames' t_us instead of the clock")
@@ -458,7 +486,7 @@ def _cmd_emulator(args: argparse.Namespace) -> int:
     faults = EmulatorFaults(drop_rx_every=args.drop_every, corrupt_tx_every=args.corrupt_every,
                             delay_tx=args.delay, mute_after=args.mute_after)
     emu = DeviceEmulator(chains if len(chains) > 1 else chains[0], cfg.load(), _x0(args, cfg),
-                         disturbance=pl.disturbance, switch_on_time=pl.switch_on_time,
+                         _v0(args), disturbance=pl.disturbance, switch_on_time=pl.switch_on_time,
                          switch_off_time=pl.switch_off_time, watchdog_timeout=args.watchdog,
                          lockstep=args.lockstep, faults=faults, sensor=not args.no_sensor)
     stop = {"flag": False}

@@ -173,7 +173,13 @@ class Assigner:
                 self.failed[c, i, : u.n_motor_units] = u.failed_mask
 
     def mark_failed(self, chain: int, unit: int, motor_unit: int) -> None:
-        """Never use this motor unit again (a fault reported during a run)."""
+        """Never use this motor unit again (a fault reported during a run).
+
+        Parameters
+        ----------
+        chain, unit, motor_unit : int
+            Which motor unit (chain index, unit index, motor-unit index).
+        """
         self.failed[chain, unit, motor_unit] = True
 
     def _allowed_sets(self, c: int, i: int, n: int) -> list[tuple[int, ...]] | None:

@@ -53,7 +53,13 @@ __all__ = [
 
 
 def actuator_shape(chains: Chain | Sequence[Chain]) -> tuple[int, int, int]:
-    """``(C, P, N)`` of an actuator: chains, units per chain, widest unit's motor units."""
+    """``(C, P, N)`` of an actuator: chains, units per chain, widest unit's motor units.
+
+    Parameters
+    ----------
+    chains : Chain or sequence of Chain
+        The actuator.
+    """
     chs = (chains,) if isinstance(chains, Chain) else tuple(chains)
     return (len(chs), max(c.n_units for c in chs), max(c.max_motor_units for c in chs))
 
@@ -126,10 +132,26 @@ class Backend(Protocol):
         """Connect; check the device matches the actuator; nothing is energised."""
 
     def write(self, step: int, t: float, masks: np.ndarray) -> Ack:
-        """Drive one step's (C, P, N) solenoid state (planned time ``t`` s); acknowledged."""
+        """Drive one step's (C, P, N) solenoid state (planned time ``t`` s); acknowledged.
+
+        Parameters
+        ----------
+        step : int
+            Step index.
+        t : float
+            Planned time of the step, s since the run start.
+        masks : ndarray of bool, shape (C, P, N)
+            The solenoid state.
+        """
 
     def measure(self, t: float) -> Ack:
-        """Read the position at planned time ``t`` (s)."""
+        """Read the position at planned time ``t`` (s).
+
+        Parameters
+        ----------
+        t : float
+            Planned time of the reading, s since the run start.
+        """
 
     def heartbeat(self) -> Ack:
         """Keep the device's watchdog fed."""
@@ -329,7 +351,17 @@ class SerialBackend:
 
     # --- the backend interface --------------------------------------------------------------
     def write(self, step: int, t: float, masks: np.ndarray) -> Ack:
-        """Send SET_PATTERN for step ``step`` (planned time ``t``) and wait for its ACK."""
+        """Send SET_PATTERN for step ``step`` (planned time ``t``) and wait for its ACK.
+
+        Parameters
+        ----------
+        step : int
+            Step index (sent modulo 2^32).
+        t : float
+            Planned time in s (sent as whole microseconds).
+        masks : ndarray of bool, shape (C, P, N)
+            The solenoid state.
+        """
         if self.estop_latched:
             raise EmergencyStopLatched(f"{self.name}: emergency stop latched; call reset() first")
         m = np.asarray(masks, dtype=bool)
@@ -346,7 +378,13 @@ class SerialBackend:
         return self._ack(reply)
 
     def measure(self, t: float) -> Ack:
-        """Send MEASURE (planned time ``t``) and return the ACK with the position."""
+        """Send MEASURE (planned time ``t``) and return the ACK with the position.
+
+        Parameters
+        ----------
+        t : float
+            Planned time in s (sent as whole microseconds).
+        """
         return self._ack(self._request(MsgType.MEASURE, {"t_us": max(0, round(t * 1e6))}))
 
     def heartbeat(self) -> Ack:
@@ -390,8 +428,10 @@ class EmulatorBackend(SerialBackend):
         The emulator (started by :meth:`open` if needed, stopped by :meth:`close`).
     chains : Chain or sequence of Chain
         The actuator the host believes it drives.
-    **link
-        ``ack_timeout``, ``retries`` of :class:`SerialBackend`.
+    ack_timeout : float
+        Seconds to wait for each acknowledgement.
+    retries : int
+        Retransmissions before the link is declared lost.
     """
 
     def __init__(self, emulator: Any, chains: Chain | Sequence[Chain], *,
@@ -447,7 +487,17 @@ class DryRunBackend:
                    received=now)
 
     def write(self, step: int, t: float, masks: np.ndarray) -> Ack:
-        """Check and record the state."""
+        """Check and record the state.
+
+        Parameters
+        ----------
+        step : int
+            Step index.
+        t : float
+            Planned time in s.
+        masks : ndarray of bool, shape (C, P, N)
+            The solenoid state.
+        """
         if self.estop_latched:
             raise EmergencyStopLatched("dry-run: emergency stop latched; call reset() first")
         m = np.asarray(masks, dtype=bool)
@@ -462,7 +512,13 @@ class DryRunBackend:
         return self._ack()
 
     def measure(self, t: float) -> Ack:
-        """No sensor: position NaN."""
+        """No sensor: position NaN.
+
+        Parameters
+        ----------
+        t : float
+            Planned time (unused).
+        """
         return self._ack()
 
     def heartbeat(self) -> Ack:

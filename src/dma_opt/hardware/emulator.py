@@ -257,11 +257,23 @@ class DeviceEmulator:
             return self.outputs.copy(), self.flags, list(self.history)
 
     def mute(self, on: bool = True) -> None:
-        """Stop (or resume) answering; commands are still obeyed."""
+        """Stop (or resume) answering; commands are still obeyed.
+
+        Parameters
+        ----------
+        on : bool
+            True: stop answering; False: answer again.
+        """
         self._muted = bool(on)
 
     def fail_motor_unit(self, chain: int, unit: int, motor_unit: int) -> None:
-        """Make a motor unit fail now: held off, FAULT sent, later masks naming it refused."""
+        """Make a motor unit fail now: held off, FAULT sent, later masks naming it refused.
+
+        Parameters
+        ----------
+        chain, unit, motor_unit : int
+            Which motor unit fails.
+        """
         if not self.valid[chain, unit, motor_unit]:
             raise ParameterError(f"chain {chain} unit {unit} has no motor unit {motor_unit}")
         with self._lock:

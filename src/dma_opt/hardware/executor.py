@@ -102,7 +102,13 @@ class StepLog:
             os.fsync(self._fh.fileno())
 
     def append(self, row: dict[str, Any]) -> None:
-        """Add one row (missing columns empty) and flush it."""
+        """Add one row (missing columns empty) and flush it.
+
+        Parameters
+        ----------
+        row : dict
+            Values by column name.
+        """
         self.rows.append(row)
         if self._fh is not None:
             self._w.writerow(["" if row.get(c) is None else
@@ -111,7 +117,13 @@ class StepLog:
             self._flush()
 
     def note(self, text: str) -> None:
-        """A comment line (``# ...``), e.g. the fail-safe event; flushed."""
+        """A comment line (``# ...``), e.g. the fail-safe event; flushed.
+
+        Parameters
+        ----------
+        text : str
+            The comment (one line).
+        """
         if self._fh is not None:
             self._fh.write("# " + text.replace("\n", " ") + "\n")
             self._flush()
@@ -160,6 +172,15 @@ class TimingSummary:
 
         ``started`` (closed loop): when the step began (its measurement was sent); the lateness
         is then ``started - planned`` (the controller's time is not lateness).
+
+        Parameters
+        ----------
+        planned, sent, acked : ndarray
+            Per step: planned time, write sent, write acknowledged (s).
+        deadline : float
+            A step acknowledged later than ``planned + deadline`` is missed.
+        started : ndarray, optional
+            Per step: when the step began (closed loop).
         """
         late = np.asarray(sent if started is None else started) - np.asarray(planned)
         ack = np.asarray(acked) - np.asarray(sent)
@@ -187,7 +208,13 @@ class TimingSummary:
 
 
 class Clock:
-    """The host's monotonic clock with a precise wait (sleep, then spin the last ``spin`` s)."""
+    """The host's monotonic clock with a precise wait (sleep, then spin the last ``spin`` s).
+
+    Parameters
+    ----------
+    spin : float
+        Seconds before the target during which the wait spins instead of sleeping.
+    """
 
     def __init__(self, spin: float = 0.002) -> None:
         self.spin = float(spin)
@@ -199,7 +226,17 @@ class Clock:
 
     def wait_until(self, t: float, idle: Any = None, idle_every: float = math.inf) -> None:
         """Return at ``t`` (perf-counter seconds); call ``idle()`` at most every ``idle_every``
-        seconds while waiting (heartbeats)."""
+        seconds while waiting (heartbeats).
+
+        Parameters
+        ----------
+        t : float
+            Target ``time.perf_counter()`` in s.
+        idle : callable, optional
+            Called while waiting (a heartbeat).
+        idle_every : float
+            Least time between two ``idle()`` calls in s.
+        """
         last_idle = time.perf_counter()
         while True:
             now = time.perf_counter()
@@ -490,7 +527,13 @@ class DevicePlant:
         return self._t
 
     def advance(self, t: float) -> None:
-        """Wait on the clock until ``t`` (heartbeats while waiting)."""
+        """Wait on the clock until ``t`` (heartbeats while waiting).
+
+        Parameters
+        ----------
+        t : float
+            Time since the run start in s, >= the current time.
+        """
         if t < self._t:
             raise ParameterError(f"t = {t} s is before the current time {self._t} s")
         self._t = float(t)
@@ -515,7 +558,15 @@ class DevicePlant:
                            commanded=self._commanded, effective=())
 
     def command(self, patterns: Any, name: str = "pattern") -> tuple[np.ndarray, ...]:
-        """Assign (counts) or take (masks) the pattern(s), write them and wait for the ACK."""
+        """Assign (counts) or take (masks) the pattern(s), write them and wait for the ACK.
+
+        Parameters
+        ----------
+        patterns : pattern or tuple of patterns
+            Counts per unit (assigned here) or boolean masks (taken as they are), one per chain.
+        name : str
+            What to call ``patterns`` in an error message.
+        """
         from dma_opt.sim.plant import normalize_patterns
 
         given = normalize_patterns(self.chains, patterns, name)
@@ -556,7 +607,13 @@ class DevicePlant:
         self._pending["fallback"] = True
 
     def finish(self, steps: list[Any]) -> DeviceRun:
-        """Switch every solenoid off and return the :class:`DeviceRun`."""
+        """Switch every solenoid off and return the :class:`DeviceRun`.
+
+        Parameters
+        ----------
+        steps : list of ControlStep
+            One per controller call (from the harness).
+        """
         self.backend.all_off()
         timing = TimingSummary.from_rows(np.array(self._planned), np.array(self._sent),
                                          np.array(self._acked), self.deadline,
@@ -596,15 +653,35 @@ class PositionOnlyPlant:
                            effective=())
 
     def command(self, patterns: Any, name: str = "pattern") -> tuple[np.ndarray, ...]:
-        """As the wrapped plant."""
+        """As the wrapped plant.
+
+        Parameters
+        ----------
+        patterns : pattern or tuple of patterns
+            As the wrapped plant's.
+        name : str
+            What to call ``patterns`` in an error message.
+        """
         return self.plant.command(patterns, name)
 
     def advance(self, t: float) -> None:
-        """As the wrapped plant."""
+        """As the wrapped plant.
+
+        Parameters
+        ----------
+        t : float
+            Target time in s.
+        """
         self.plant.advance(t)
 
     def finish(self, steps: list[Any]) -> Any:
-        """As the wrapped plant."""
+        """As the wrapped plant.
+
+        Parameters
+        ----------
+        steps : list of ControlStep
+            One per controller call.
+        """
         return self.plant.finish(steps)
 
 
@@ -642,7 +719,13 @@ class AssignedController:
         self.assigner.reset()
 
     def step(self, measurement: Measurement) -> Any:
-        """The controller's pattern as masks (one (P, N) per chain)."""
+        """The controller's pattern as masks (one (P, N) per chain).
+
+        Parameters
+        ----------
+        measurement : Measurement
+            Passed to the wrapped controller.
+        """
         from dma_opt.sim.plant import normalize_patterns
 
         out = self.controller.step(measurement)
@@ -695,7 +778,13 @@ class DeadlineController:
         self._k = 0
 
     def step(self, measurement: Measurement) -> Any:
-        """The primary's pattern if it answers within the deadline, else the fallback's."""
+        """The primary's pattern if it answers within the deadline, else the fallback's.
+
+        Parameters
+        ----------
+        measurement : Measurement
+            Given to both controllers.
+        """
         t_start = time.perf_counter()
         fb = self.fallback.step(measurement)
         pattern = None

@@ -65,7 +65,13 @@ _EXT = {".json": "json", ".csv": "csv", ".parquet": "parquet", ".pq": "parquet",
 
 def crc32(data: bytes) -> int:
     """CRC-32 (ISO-HDLC: poly 0x04C11DB7 reflected, init and final XOR 0xFFFFFFFF; the CRC of
-    zlib, Ethernet and PNG) of ``data``, from the ``crc`` package."""
+    zlib, Ethernet and PNG) of ``data``, from the ``crc`` package.
+
+    Parameters
+    ----------
+    data : bytes
+        The bytes.
+    """
     return _crc32_calc().checksum(data)
 
 
@@ -82,6 +88,11 @@ def _crc32_calc() -> Any:
 
 def format_from_path(path: str | os.PathLike[str]) -> str:
     """The format name of a file from its extension (``.json .csv .parquet .h``).
+
+    Parameters
+    ----------
+    path : path-like
+        The file name.
 
     Raises
     ------
@@ -444,7 +455,17 @@ def loads_schedule(data: bytes, fmt: str, source: str = "<bytes>") -> Schedule:
 
 def save_schedule(schedule: Schedule, path: str | os.PathLike[str], fmt: str | None = None
                   ) -> Path:
-    """Write ``schedule`` to ``path`` atomically (format from the extension unless ``fmt``)."""
+    """Write ``schedule`` to ``path`` atomically (format from the extension unless ``fmt``).
+
+    Parameters
+    ----------
+    schedule : Schedule
+        The schedule.
+    path : path-like
+        Destination.
+    fmt : str, optional
+        Format (default from the extension).
+    """
     from dma_opt.io import write_bytes_atomic
 
     return write_bytes_atomic(path, dumps_schedule(schedule, fmt or format_from_path(path)))
@@ -452,7 +473,15 @@ def save_schedule(schedule: Schedule, path: str | os.PathLike[str], fmt: str | N
 
 def load_schedule(path: str | os.PathLike[str], fmt: str | None = None) -> Schedule:
     """Read a schedule file (format from the extension unless ``fmt``); see
-    :func:`loads_schedule`."""
+    :func:`loads_schedule`.
+
+    Parameters
+    ----------
+    path : path-like
+        The file.
+    fmt : str, optional
+        Format (default from the extension).
+    """
     p = Path(path)
     if not p.is_file():
         raise ScheduleFileError(f"schedule file {str(p)!r} does not exist")
@@ -460,5 +489,11 @@ def load_schedule(path: str | os.PathLike[str], fmt: str | None = None) -> Sched
 
 
 def file_checksum(data: bytes) -> str:
-    """SHA-256 of raw bytes (for logs: which file exactly was executed)."""
+    """SHA-256 of raw bytes (for logs: which file exactly was executed).
+
+    Parameters
+    ----------
+    data : bytes
+        The file content.
+    """
     return "sha256:" + hashlib.sha256(data).hexdigest()

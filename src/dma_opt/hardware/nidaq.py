@@ -280,7 +280,17 @@ class NidaqBackend:
         return m
 
     def write(self, step: int, t: float, masks: np.ndarray) -> Ack:
-        """On-demand write of every line."""
+        """On-demand write of every line.
+
+        Parameters
+        ----------
+        step : int
+            Step index.
+        t : float
+            Planned time in s.
+        masks : ndarray of bool, shape (C, P, N)
+            The solenoid state.
+        """
         m = self._check(step, masks)
         if self._do is None:
             raise LinkError(f"{self.name}: not open")
@@ -301,7 +311,13 @@ class NidaqBackend:
         return p.offset + p.metres_per_volt * v  # type: ignore[union-attr]
 
     def measure(self, t: float) -> Ack:
-        """Read the position sensor (NaN without one)."""
+        """Read the position sensor (NaN without one).
+
+        Parameters
+        ----------
+        t : float
+            Planned time (unused: the DAQ reads now).
+        """
         now = time.perf_counter()
         return Ack(device_time=now - self._t0, position=self._read_position(), sent=now,
                    received=time.perf_counter())
@@ -318,6 +334,13 @@ class NidaqBackend:
 
         The sample clock runs at ``1 / control_period``; sample ``n`` is the state of the step
         whose tick is ``n`` (steps held through gaps), plus one final all-off sample.
+
+        Parameters
+        ----------
+        schedule : Schedule
+            The (validated) schedule.
+        timeout : float, optional
+            Seconds to wait for the task (default its length + 5 s).
         """
         from nidaqmx.constants import AcquisitionType
 

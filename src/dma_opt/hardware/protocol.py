@@ -87,7 +87,13 @@ class FaultCode(IntEnum):
 
 
 def mask_bytes(n_chains: int, n_units: int, n_motor_units: int) -> int:
-    """Bytes of a packed mask: ``ceil(C P N / 8)``."""
+    """Bytes of a packed mask: ``ceil(C P N / 8)``.
+
+    Parameters
+    ----------
+    n_chains, n_units, n_motor_units : int
+        ``C, P, N``.
+    """
     return (n_chains * n_units * n_motor_units + 7) // 8
 
 
@@ -265,7 +271,13 @@ class FrameReader:
         self.last_error = ""
 
     def feed(self, data: bytes) -> list[Message]:
-        """Add received bytes; return the messages completed by them (valid ones only)."""
+        """Add received bytes; return the messages completed by them (valid ones only).
+
+        Parameters
+        ----------
+        data : bytes
+            Bytes as received (any split).
+        """
         self._buf += data
         out = []
         while True:

@@ -150,12 +150,23 @@ def describe_actuator(
 
 
 def actuator_hash(description: dict[str, Any]) -> str:
-    """SHA-256 (hex) of the canonical JSON of an actuator description."""
+    """SHA-256 (hex) of the canonical JSON of an actuator description.
+
+    Parameters
+    ----------
+    description : dict
+        From :func:`describe_actuator`.
+    """
     return hashlib.sha256(_canonical(description)).hexdigest()
 
 
 def actuator_from_description(description: dict[str, Any]) -> tuple[tuple[Chain, ...], Load]:
     """Rebuild the chains and the load from :func:`describe_actuator`'s output.
+
+    Parameters
+    ----------
+    description : dict
+        From :func:`describe_actuator`.
 
     Raises
     ------
@@ -180,13 +191,26 @@ def actuator_from_description(description: dict[str, Any]) -> tuple[tuple[Chain,
 def pack_masks(masks: np.ndarray) -> bytes:
     """Pack one solenoid state ``(C, P, N)`` into bytes: bit ``b = (c P + i) N + j`` of the
     state is bit ``b % 8`` (least significant first) of byte ``b // 8``; ``ceil(C P N / 8)``
-    bytes, unused high bits zero."""
+    bytes, unused high bits zero.
+
+    Parameters
+    ----------
+    masks : array_like of bool, shape (C, P, N)
+        One solenoid state.
+    """
     flat = np.asarray(masks, dtype=bool).reshape(-1)
     return np.packbits(flat, bitorder="little").tobytes()
 
 
 def unpack_masks(data: bytes, shape: tuple[int, int, int]) -> np.ndarray:
     """Inverse of :func:`pack_masks`.
+
+    Parameters
+    ----------
+    data : bytes
+        Packed state.
+    shape : tuple of int
+        ``(C, P, N)``.
 
     Raises
     ------
@@ -351,7 +375,13 @@ class Schedule:
         }
 
     def mask_strings(self, k: int) -> list[list[str]]:
-        """Step ``k``'s masks as one ``"0"/"1"`` string per unit (motor unit 0 first), per chain."""
+        """Step ``k``'s masks as one ``"0"/"1"`` string per unit (motor unit 0 first), per chain.
+
+        Parameters
+        ----------
+        k : int
+            Step index.
+        """
         return [["".join("1" if b else "0" for b in unit) for unit in chain]
                 for chain in self.masks[k]]
 
@@ -377,6 +407,13 @@ class Schedule:
     @classmethod
     def from_document(cls, doc: dict[str, Any], source: str = "<document>") -> Schedule:
         """Rebuild a schedule from :meth:`to_document` (the checksum is checked by the caller).
+
+        Parameters
+        ----------
+        doc : dict
+            The document (JSON data).
+        source : str
+            What to call it in error messages.
 
         Raises
         ------
@@ -424,12 +461,28 @@ class Schedule:
         return sched
 
     def equals(self, other: Schedule) -> bool:
-        """Exact equality of content (what a round trip must preserve)."""
+        """Exact equality of content (what a round trip must preserve).
+
+        Parameters
+        ----------
+        other : Schedule
+            The schedule to compare with.
+        """
         return self.canonical_bytes() == other.canonical_bytes()
 
 
 def parse_mask_strings(rows: Any, shape: tuple[int, ...], where: str) -> np.ndarray:
-    """Parse ``[["101000", ...], ...]`` (one string per unit, per chain) into a (C, P, N) mask."""
+    """Parse ``[["101000", ...], ...]`` (one string per unit, per chain) into a (C, P, N) mask.
+
+    Parameters
+    ----------
+    rows : list of list of str
+        One string per unit, per chain.
+    shape : tuple of int
+        ``(C, P, N)``.
+    where : str
+        Where the rows came from, for messages.
+    """
     from dma_opt.hardware.errors import ScheduleFileError
 
     C, P, N = shape

@@ -49,7 +49,18 @@ def _loops(make_controller, x0: float, t_final: float):
 
 
 def main(out_dir: Path) -> list[Path]:
-    """Write the files of the module docstring into ``out_dir``."""
+    """Write the files of the module docstring into ``out_dir``.
+
+    Parameters
+    ----------
+    out_dir : pathlib.Path
+        The folder (``results/hardware``).
+
+    Returns
+    -------
+    list of pathlib.Path
+        The files written.
+    """
     from dma_opt.control.baseline import BaselineController, BaselineSettings
     from dma_opt.hardware import save_schedule, schedule_from_trajectory, validate_schedule
     from dma_opt.hardware.build import jsonable
