@@ -71,6 +71,10 @@ def test_tampered_and_foreign_refused(table_schedule, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "rule 'actuator'" in err and "holding_force" in err
     assert main(["schedule", "validate", "--config", str(cfg), str(table_schedule)]) == 1
+    cfg.write_text("[plant]\nswitch_on_time = 0.04\n")  # other solenoids: another actuator
+    assert main(["execute", "--config", str(cfg), "--backend", "dry-run",
+                 str(table_schedule)]) == 2
+    assert "switch_on_time" in capsys.readouterr().err
     assert main(["execute", "--backend", "serial:/dev/dma-opt-none", str(table_schedule)]) == 2
     assert "cannot be opened" in capsys.readouterr().err
     assert main(["execute", "--backend", "tcp:1", str(table_schedule)]) == 2

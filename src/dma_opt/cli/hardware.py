@@ -382,7 +382,9 @@ def _cmd_execute(args: argparse.Namespace) -> int:
         be.reset_device()
     try:
         rep = execute_schedule(sched, be, chains=cfg.chains(), load=cfg.load(), log=args.log,
-                               deadline=args.deadline, buffered=args.buffered)
+                               deadline=args.deadline, buffered=args.buffered,
+                               switch_on_time=cfg.plant.switch_on_time,
+                               switch_off_time=cfg.plant.switch_off_time)
     except KeyboardInterrupt as exc:
         return _interrupted("execute", exc)
     if args.json:

@@ -343,6 +343,8 @@ def execute_schedule(
     heartbeat_interval: float | None = None,
     fsync: bool = False,
     buffered: bool = False,
+    switch_on_time: float | None = None,
+    switch_off_time: float | None = None,
 ) -> ExecutionReport:
     """Validate, then play ``schedule`` open loop on ``backend`` (module docstring).
 
@@ -365,6 +367,9 @@ def execute_schedule(
         Heartbeat while waiting longer than this (default a quarter of the device's watchdog).
     fsync : bool
         ``os.fsync`` the log after every row.
+    switch_on_time, switch_off_time : float, optional
+        The actuator's solenoid delays (s), part of the actuator the schedule must be for
+        (default: the schedule's own).
     buffered : bool
         Hardware-timed buffered output (backends with ``play_buffered``, e.g. nidaq): the whole
         schedule is handed to the device's sample clock; the log then holds the planned times
@@ -381,7 +386,8 @@ def execute_schedule(
     LinkError, DeviceFault, Terminated, KeyboardInterrupt
         After every solenoid was switched off.
     """
-    check_schedule(schedule, chains, load)
+    check_schedule(schedule, chains, load, switch_on_time=switch_on_time,
+                   switch_off_time=switch_off_time)
     chs, _ = schedule.chains_and_load()
     if actuator_shape(chs) != schedule.shape:
         raise ParameterError(f"schedule shape {schedule.shape} is not the actuator's "
