@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dma_opt.errors import DmaOptError
 from dma_opt.hardware import schedule_from_counts
 from dma_opt.hardware.backends import DryRunBackend, EmulatorBackend, SerialBackend
 from dma_opt.hardware.emulator import DeviceEmulator
@@ -88,6 +89,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--closed-seconds", type=float, default=20.0,
                     help="closed-loop run length (20)")
     ap.add_argument("--quick", action="store_true", help="5 s and 3 s (smoke run)")
+    ap.add_argument("--ack-timeout", type=float, default=0.02,
+                    help="serial acknowledgement timeout in s (default 0.02, the CLI's)")
     ap.add_argument("--out", default="results/hardware/bench_hardware.md")
     args = ap.parse_args(argv)
     if args.quick:
@@ -100,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
          f"{platform.python_version()}; load average at start {load0[0]:.2f} / {load0[1]:.2f} / "
          f"{load0[2]:.2f} (1 / 5 / 15 min)."),
         (f"Regenerate: `.venv/bin/python benchmarks/bench_hardware.py --seconds {args.seconds:g} "
-         f"--closed-seconds {args.closed_seconds:g}`."),
+         f"--closed-seconds {args.closed_seconds:g} --ack-timeout {args.ack_timeout:g}`."),
         "",
         ("Lateness = send time - planned time (ms; closed loop: the step's start, its MEASURE "
          "request); ack = write sent to acknowledged (ms); missed = steps whose write was "
@@ -117,17 +120,29 @@ def main(argv: list[str] | None = None) -> int:
         lines.append(line)
         print(line, flush=True)
 
-    rep = execute_schedule(sched, DryRunBackend(CHAIN))
-    emit(_row("open loop, dry-run (baseline: host clock only)", rep.rows, rep.timing.missed))
+    def attempt(name: str, fn) -> None:
+        """One row; a run that fails (e.g. the link is lost on a saturated machine) says so."""
+        try:
+            rows, missed = fn()
+            emit(_row(name, rows, missed))
+        except DmaOptError as exc:
+            emit(f"| {name} | failed: {str(exc).splitlines()[0]} | | | | | | | | |")
+
+    def open_loop(backend):
+        rep = execute_schedule(sched, backend)
+        return rep.rows, rep.timing.missed
+
+    attempt("open loop, dry-run (baseline: host clock only)",
+            lambda: open_loop(DryRunBackend(CHAIN)))
     emu = EmulatorProcess()
     try:
-        rep = execute_schedule(sched, SerialBackend(emu.port, CHAIN))
-        emit(_row("open loop, serial -> emulator process", rep.rows, rep.timing.missed))
+        attempt("open loop, serial -> emulator process",
+                lambda: open_loop(SerialBackend(emu.port, CHAIN, ack_timeout=args.ack_timeout)))
     finally:
         emu.close()
-    rep = execute_schedule(sched, EmulatorBackend(DeviceEmulator(CHAIN, LOAD, 0.095), CHAIN))
-    emit(_row("open loop, serial -> emulator thread (same process)", rep.rows,
-              rep.timing.missed))
+    attempt("open loop, serial -> emulator thread (same process)",
+            lambda: open_loop(EmulatorBackend(DeviceEmulator(CHAIN, LOAD, 0.095), CHAIN,
+                                              ack_timeout=args.ack_timeout)))
 
     from dma_opt.control.baseline import BaselineController, BaselineSettings
     from dma_opt.studies.mpc_study import default_settings, make_mpc
@@ -139,29 +154,33 @@ def main(argv: list[str] | None = None) -> int:
                                                                    control_period=DT))
 
     mpc = make_mpc((CHAIN,), LOAD, mpc_settings)  # built (and its kernels warmed) before the run
-    emu = EmulatorProcess("--x0", "0.095")
-    try:
-        run = run_on_device(SerialBackend(emu.port, CHAIN), (CHAIN,), mpc, args.closed_seconds,
-                            control_period=DT, fallback=baseline(), deadline=0.005)
-    finally:
-        emu.close()
-    emit(_row(f"closed loop, MPC (T = 10, deadline 5 ms, fallback baseline) -> emulator process;"
-              f" fell back {len(run.fell_back)}", run.rows, run.timing.missed))
+    runs: dict = {}
+
+    def closed(key, controller, fallback=None, deadline=None):
+        emu = EmulatorProcess("--x0", "0.095")
+        try:
+            run = run_on_device(SerialBackend(emu.port, CHAIN, ack_timeout=args.ack_timeout),
+                                (CHAIN,), controller, args.closed_seconds, control_period=DT,
+                                fallback=fallback, deadline=deadline)
+        finally:
+            emu.close()
+        runs[key] = run
+        return run.rows, run.timing.missed
+
+    attempt("closed loop, MPC (T = 10, deadline 5 ms, fallback baseline) -> emulator process",
+            lambda: closed("mpc", mpc, baseline(), 0.005))
+    if "mpc" in runs:
+        emit(f"| (MPC steps that fell back to the baseline: {len(runs['mpc'].fell_back)} of "
+             f"{len(runs['mpc'].steps)}) | | | | | | | | | |")
     solve = np.array([r["solve_time_s"] for r in mpc.records]) * 1e3 if mpc.records else \
         np.array([np.nan])
-    emu = EmulatorProcess("--x0", "0.095")
-    try:
-        run_b = run_on_device(SerialBackend(emu.port, CHAIN), (CHAIN,), baseline(),
-                              args.closed_seconds, control_period=DT)
-    finally:
-        emu.close()
-    emit(_row("closed loop, baseline controller -> emulator process", run_b.rows,
-              run_b.timing.missed))
+    attempt("closed loop, baseline controller -> emulator process",
+            lambda: closed("baseline", baseline()))
     load1 = os.getloadavg()
     emit("")
     emit(f"MPC solve time per step: median {np.median(solve):.2f} ms, p99 "
-         f"{np.percentile(solve, 99):.2f} ms, max {solve.max():.2f} ms over {solve.size} steps;"
-         f" final position {run.x[-1] * 1e3:.3f} mm (reference 90 mm).")
+         f"{np.percentile(solve, 99):.2f} ms, max {np.max(solve):.2f} ms over {solve.size} "
+         "steps (time limit 4 ms).")
     emit(f"Load average at the end: {load1[0]:.2f} / {load1[1]:.2f} / {load1[2]:.2f}.")
     out = Path(args.out)
     from dma_opt.io import write_text_atomic
