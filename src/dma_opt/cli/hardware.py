@@ -25,7 +25,6 @@ from dma_opt.cli import (
     print_json,
     subcommand,
 )
-from dma_opt.hardware.build import jsonable
 
 _BACKENDS = "serial:PORT, nidaq:WIRING.toml, emulator or dry-run"
 
@@ -84,6 +83,20 @@ def _controller(name: str, cfg: Any, solver: str | None = None):
         return BaselineController(chains, load, bs), {
             k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(bs).items()}
     raise CliError(f"--controller must be 'mpc' or 'baseline' but is {name!r}")
+
+
+def jsonable(obj: Any) -> Any:
+    """:func:`dma_opt.hardware.build.jsonable`, imported when used (keeps ``dma-opt`` start-up
+    fast: the hardware package is imported only by the hardware commands).
+
+    Parameters
+    ----------
+    obj : Any
+        Settings or notes.
+    """
+    from dma_opt.hardware.build import jsonable as _j
+
+    return _j(obj)
 
 
 def _counts_cell(text: str, where: str) -> list[int]:
