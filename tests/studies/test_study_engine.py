@@ -154,3 +154,34 @@ def test_mpc_tables_loaded_once_per_group(spec_dict):
     rows = [execute_run(r).row for r in spec_from_dict(spec_dict).runs()]
     assert all(r["status"] == "ok" for r in rows)
     assert [r["tables_loaded"] for r in rows] == [1.0, 0.0, 0.0]
+
+
+def test_linear_mpc_peer_run_equals_the_hand_built_loop(spec_dict):
+    from dma_opt.control.linear_mpc import LinearMPC, LinearMPCSettings
+    from dma_opt.studies.mpc_study import delay_steps_for
+
+    spec_dict["controllers"] = [{"name": "peer", "type": "linear_mpc",
+                                 "settings": {"r_du": 2.0}, "options": {"tie_tol": 0.02}}]
+    run = spec_from_dict(spec_dict).runs()[1]
+    res = execute_run(run, cache={})
+    assert res.row["status"] == "ok", res.row["error"]
+    cfg = config_from_dict({"mpc": {"horizon": 2}})
+    ctl = LinearMPC(cfg.chain(), cfg.load(), LinearMPCSettings(horizon=2, r_du=2.0,
+                                                                reference=0.090),
+                    tie_tol=0.02, delay_steps=delay_steps_for(0.030, 0.015, 0.01))
+    traj = run_closed_loop(cfg.chain(), cfg.load(), ctl, 0.095, 0.0, 0.5, sample_dt=1e-3)
+    m = trajectory_metrics(traj, 0.090, window=0.2)
+    assert res.row["radius"] == m.radius and res.row["toggles"] == m.toggles
+
+
+def test_linear_mpc_peer_bad_settings(spec_dict):
+    from dma_opt.errors import ConfigError
+
+    spec_dict["controllers"] = [{"name": "peer", "type": "linear_mpc",
+                                 "settings": {"q_z": 1.0}}]
+    with pytest.raises(ConfigError, match="'settings.q_z' of a linear_mpc"):
+        spec_from_dict(spec_dict, "spec.toml")
+    spec_dict["controllers"] = [{"name": "peer", "type": "linear_mpc",
+                                 "options": {"fallback": "all_off"}}]
+    with pytest.raises(ConfigError, match="'options.fallback' of a linear_mpc"):
+        spec_from_dict(spec_dict, "spec.toml")

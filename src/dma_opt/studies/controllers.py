@@ -2,11 +2,10 @@
 
 A :class:`ControllerType` checks a spec's ``[controllers.settings]`` and ``[controllers.options]``
 against a run's configuration and scenario before anything runs (:meth:`ControllerType.validate`)
-and builds the controller for a run (:meth:`ControllerType.build`).  Another controller (e.g. a
-continuous-MPC peer) is added with one more entry::
+and builds the controller for a run (:meth:`ControllerType.build`).  Another controller is added with one more entry::
 
-    CONTROLLER_TYPES["continuous_mpc"] = ControllerType(
-        "continuous_mpc", "continuous MPC + quantizer", validate=..., build=...)
+    CONTROLLER_TYPES["my_controller"] = ControllerType(
+        "my_controller", "one line", validate=..., build=...)
 
 Types here:
 
@@ -21,6 +20,12 @@ Types here:
   from the scenario); ``options`` are HybridMPC keyword arguments (:data:`MPC_OPTIONS`).  The
   search's offline cut tables are cached per (actuator, settings) inside each worker process, so
   only the first run of a group pays for them.
+* ``linear_mpc``: the continuous-input peer, :class:`~dma_opt.control.linear_mpc.LinearMPC`
+  (linear MPC on the SEA model with OSQP, then Method II); ``settings`` are
+  :class:`~dma_opt.control.linear_mpc.LinearMPCSettings` fields (``horizon``, ``x_min`` and
+  ``x_max`` default to the configuration's ``[mpc]``; ``reference`` comes from the scenario);
+  ``options`` are its keyword arguments (:data:`LINEAR_MPC_OPTIONS`; ``delay_steps`` defaults to
+  the mean solenoid delay, as for the hybrid MPC).
 """
 
 from __future__ import annotations
@@ -34,8 +39,8 @@ from dma_opt.config import Config
 from dma_opt.errors import ConfigError, DmaOptError
 from dma_opt.studies.spec import ControllerSpec, Scenario
 
-__all__ = ["CONTROLLER_TYPES", "MPC_OPTIONS", "ControllerType", "build_controller",
-           "validate_controller"]
+__all__ = ["CONTROLLER_TYPES", "LINEAR_MPC_OPTIONS", "MPC_OPTIONS", "ControllerType",
+           "build_controller", "validate_controller"]
 
 MPC_OPTIONS = ("solver", "solver_options", "estimate_disturbance", "observer_poles",
                "delay_steps", "fallback", "pullout_margin", "fallback_wn", "fallback_zeta")
@@ -186,11 +191,67 @@ def _build_mpc(spec: ControllerSpec, cfg: Config, sc: Scenario, chains, load, ca
                     switch_off_time=p.switch_off_time, reference=ref)
 
 
+# --- continuous-input MPC peer -----------------------------------------------------------------
+LINEAR_MPC_OPTIONS = ("estimate_disturbance", "observer_poles", "delay_steps", "n_grid",
+                      "pullout_margin", "tie_tol")
+
+
+def _linear_settings(spec: ControllerSpec, cfg: Config, sc: Scenario, where: str):
+    from dma_opt.control.linear_mpc import LinearMPCSettings
+
+    names = {f.name for f in dataclasses.fields(LinearMPCSettings)}
+    for k in spec.settings:
+        if k == "reference":
+            raise ConfigError(f"{where}: settings.reference is set by the scenario")
+        if k not in names:
+            raise ConfigError(f"{where}: unknown key 'settings.{k}' of a linear_mpc controller; "
+                              f"known: {', '.join(sorted(names - {'reference'}))}")
+    kw = {"horizon": cfg.mpc.horizon, "x_min": cfg.mpc.x_min, "x_max": cfg.mpc.x_max,
+          **spec.settings, "reference": sc.reference}
+    try:
+        return LinearMPCSettings(**kw)
+    except (DmaOptError, TypeError) as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+
+
+def _linear_options(spec: ControllerSpec, where: str) -> dict[str, Any]:
+    opts = dict(spec.options)
+    for k in opts:
+        if k not in LINEAR_MPC_OPTIONS:
+            raise ConfigError(f"{where}: unknown key 'options.{k}' of a linear_mpc controller; "
+                              "known: " + ", ".join(LINEAR_MPC_OPTIONS))
+    if "observer_poles" in opts:
+        opts["observer_poles"] = tuple(float(p) for p in opts["observer_poles"])
+    return opts
+
+
+def _validate_linear(spec: ControllerSpec, cfg: Config, sc: Scenario, where: str) -> None:
+    _linear_settings(spec, cfg, sc, where)
+    _linear_options(spec, where)
+
+
+def _build_linear(spec: ControllerSpec, cfg: Config, sc: Scenario, chains, load,
+                  cache: dict) -> Any:
+    from dma_opt.control.linear_mpc import LinearMPC
+    from dma_opt.studies.mpc_study import delay_steps_for
+
+    where = f"controllers[{spec.name}]"
+    p = cfg.plant
+    opts = _linear_options(spec, where)
+    opts.setdefault("delay_steps", delay_steps_for(p.switch_on_time, p.switch_off_time,
+                                                   p.control_period))
+    return LinearMPC(chains if len(chains) > 1 else chains[0], load,
+                     _linear_settings(spec, cfg, sc, where), control_period=p.control_period,
+                     **opts)
+
+
 CONTROLLER_TYPES: dict[str, ControllerType] = {
     "baseline": ControllerType("baseline", "the paper's SEA observer + feedback + quantizer",
                                _validate_baseline, _build_baseline),
     "mpc": ControllerType("mpc", "hybrid MPC (exact search or a MIP backend)", _validate_mpc,
                           _build_mpc),
+    "linear_mpc": ControllerType("linear_mpc", "continuous-input MPC peer (OSQP) + Method II",
+                                 _validate_linear, _build_linear),
 }
 
 

@@ -23,6 +23,7 @@ STUDIES: dict[str, str] = {
     "peer_study": "mpc",
     "hanging": "hanging",
     "hardware_study": "hardware",
+    "sweeps": "studies",
 }
 
 

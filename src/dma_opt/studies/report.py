@@ -10,9 +10,9 @@ r"""The report of a study store: ``report.md`` with tables, and the figures a re
   front per controller (radius, toggles per second and coil on-time, all minimised) and, for each
   numeric axis, a power-law fit ``metric ~ c * value^b`` of the means (the slope ``b`` of
   ``log metric`` against ``log value`` by least squares).
-* ``metric_<axis>.png``: the metrics against each axis, one line per controller, the band from
+* ``metric_<axis>.png``: the metrics against each axis, one line per controller (and scenario), the band from
   the smallest to the largest run at each value (:func:`dma_opt.plots.study_metric_figure`);
-* ``heatmap_<metric>.png``: over the first two axes, one panel per controller
+* ``heatmap_<metric>.png``: over the first two axes, one panel per controller (and scenario)
   (:func:`dma_opt.plots.study_heatmap_figure`);
 * ``pareto.png``: radius against toggles per second coloured by coil on-time, one front per
   controller (:func:`dma_opt.plots.study_pareto_figure`).
@@ -77,7 +77,8 @@ def power_law_slope(x: np.ndarray, y: np.ndarray) -> float:
 
 
 def pareto_table(means: Any, objectives: tuple[str, ...] = ("radius", "toggles_per_second",
-                                                            "coil_on_time")) -> Any:
+                                                            "coil_on_time"),
+                 by: str = "controller") -> Any:
     """The rows of ``means`` on the Pareto front of ``objectives`` (all minimised), per controller.
 
     Parameters
@@ -86,6 +87,8 @@ def pareto_table(means: Any, objectives: tuple[str, ...] = ("radius", "toggles_p
         One row per point and controller, with a ``controller`` column and the objectives.
     objectives : tuple of str
         The columns to minimise.
+    by : str
+        One front per value of this column.
 
     Returns
     -------
@@ -97,7 +100,7 @@ def pareto_table(means: Any, objectives: tuple[str, ...] = ("radius", "toggles_p
     from dma_opt.plots import pareto_mask
 
     parts = []
-    for _, g in means.groupby("controller", sort=False):
+    for _, g in means.groupby(by, sort=False):
         mask = pareto_mask(g[list(objectives)].to_numpy(dtype=float))
         parts.append(g[mask].sort_values(objectives[0]))
     return pd.concat(parts) if parts else means.iloc[:0]
@@ -239,16 +242,22 @@ def write_report(store: str | os.PathLike[str], out: str | os.PathLike[str] | No
              .mean().reset_index()) if group_cols else (
         ok.groupby(["controller"], sort=False)[["radius", "toggles_per_second", "coil_on_time"]]
         .mean().reset_index())
-    front = pareto_table(means)
+    # one front, line and panel per controller, and per scenario when there are several
+    by = "controller"
+    if len(scenarios) > 1:
+        by = "controller / scenario"
+        ok[by] = ok["controller"].astype(str) + " / " + ok["scenario"].astype(str)
+        means[by] = means["controller"].astype(str) + " / " + means["scenario"].astype(str)
+    front = pareto_table(means, by=by)
     lines += ["## Pareto fronts", "",
               ("Points (means over repeats) not dominated in phase-plane radius, toggles per "
-              "second and coil on-time (all three minimised), per controller."), ""]
+              "second and coil on-time (all three minimised), per controller (and scenario)."), ""]
     rows = [[str(r["controller"])] + [str(r[k]) for k in group_cols]
             + [_fmt("radius", r["radius"]), _fmt("", r["toggles_per_second"]),
                _fmt("", r["coil_on_time"])] for _, r in front.iterrows()]
     lines += _md_table(["controller", *group_cols, "radius (mm)", "toggles/s",
                         "coil on-time (coil-s)"], rows) + [""]
-    fig = study_pareto_figure(means, annotate=keys[:2])
+    fig = study_pareto_figure(means, annotate=keys[:2], by=by)
     files.append(save_figure(fig, out_dir / "pareto.png", dpi=120))
     # --- power laws
     numeric = [k for k in keys if np.issubdtype(ok[k].dtype, np.number)
@@ -272,14 +281,14 @@ def write_report(store: str | os.PathLike[str], out: str | os.PathLike[str] | No
     for k in keys:
         if not np.issubdtype(ok[k].dtype, np.number):
             continue
-        fig = study_metric_figure(ok, k, show, axis_label=labels[k])
+        fig = study_metric_figure(ok, k, show, axis_label=labels[k], by=by)
         name = f"metric_{_safe(k)}.png"
         files.append(save_figure(fig, out_dir / name, dpi=110))
         lines.append(f"![{k}]({name})")
     if len(keys) >= 2:
         for m in metrics[:2]:
             fig = study_heatmap_figure(ok, keys[0], keys[1], m, x_label=labels[keys[0]],
-                                       y_label=labels[keys[1]])
+                                       y_label=labels[keys[1]], by=by)
             name = f"heatmap_{_safe(m)}.png"
             files.append(save_figure(fig, out_dir / name, dpi=110))
             lines.append(f"![{m}]({name})")
