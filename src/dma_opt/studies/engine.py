@@ -389,11 +389,15 @@ def _worker_init() -> None:  # pragma: no cover - runs in the pool's processes
 
 
 # --- scheduling ---------------------------------------------------------------------------------
-def plan_chunks(runs: Sequence[RunSpec], workers: int, per_worker: int = 4) -> list[list[RunSpec]]:
+def plan_chunks(runs: Sequence[RunSpec], workers: int, per_worker: int = 4,
+                max_chunk: int = 4) -> list[list[RunSpec]]:
     """Split runs into tasks: each task holds runs of one table group (see :attr:`RunSpec.group`).
 
     Groups keep the order of their first run; a group larger than
-    ``ceil(len(runs) / (workers * per_worker))`` is split so that every worker gets work.
+    ``min(max_chunk, ceil(len(runs) / (workers * per_worker)))`` is split so that every worker
+    gets work and results (which come back per task) arrive steadily: a task's runs are what a
+    SIGKILL can lose.  A group split over workers still builds its tables once per machine (the
+    MPC's cut tables are cached on disk) unless two workers start it at the same instant.
 
     Parameters
     ----------
@@ -403,6 +407,8 @@ def plan_chunks(runs: Sequence[RunSpec], workers: int, per_worker: int = 4) -> l
         Worker processes.
     per_worker : int
         Tasks per worker to aim for (smaller tasks balance better, larger ones share tables).
+    max_chunk : int
+        Most runs in one task.
 
     Returns
     -------
@@ -410,7 +416,7 @@ def plan_chunks(runs: Sequence[RunSpec], workers: int, per_worker: int = 4) -> l
     """
     if not runs:
         return []
-    size = max(1, math.ceil(len(runs) / (max(1, workers) * per_worker)))
+    size = max(1, min(max_chunk, math.ceil(len(runs) / (max(1, workers) * per_worker))))
     groups: dict[Any, list[RunSpec]] = {}
     for r in runs:
         groups.setdefault(r.group, []).append(r)
