@@ -127,7 +127,7 @@ def _load_config(args: argparse.Namespace):
     return cfg
 
 
-_COMMAND_MODULES = ("model", "baseline", "simulate", "mpc", "study", "hardware")
+_COMMAND_MODULES = ("model", "baseline", "simulate", "mpc", "study", "hardware", "design")
 
 
 class _HelpFormatter(argparse.HelpFormatter):

@@ -1,0 +1,59 @@
+"""Offline actuator design and parameter identification.
+
+- :mod:`~dma_opt.design.spec`: the design specification (validated like the configuration).
+- :mod:`~dma_opt.design.law`: the chain law as smooth expressions within a fixed order of class
+  transitions (floats or CasADi symbols).
+- :mod:`~dma_opt.design.optimize`: integers enumerated, multistart IPOPT with an order walk, every
+  design re-checked with the exact model.
+- :mod:`~dma_opt.design.certify`: an independent global-optimality certificate (interval branch
+  and bound on monotone bounds).
+- :mod:`~dma_opt.design.identify`: nonlinear least-squares fit of stiffnesses and rest lengths to
+  force-length data, with intervals and an identifiability report.
+"""
+
+from dma_opt.design.certify import Certificate, certify
+from dma_opt.design.identify import (
+    FitResult,
+    FitSettings,
+    Measurements,
+    fit_parameters,
+    synthesize,
+)
+from dma_opt.design.optimize import (
+    Architecture,
+    Design,
+    DesignResult,
+    Evaluation,
+    evaluate_exact,
+    optimize_design,
+)
+from dma_opt.design.spec import (
+    Constraints,
+    CriticalTarget,
+    CurveTarget,
+    DesignSpec,
+    Robust,
+    spec_from_dict,
+)
+
+__all__ = [
+    "Architecture",
+    "Certificate",
+    "Constraints",
+    "CriticalTarget",
+    "CurveTarget",
+    "Design",
+    "DesignResult",
+    "DesignSpec",
+    "Evaluation",
+    "FitResult",
+    "FitSettings",
+    "Measurements",
+    "Robust",
+    "certify",
+    "evaluate_exact",
+    "fit_parameters",
+    "optimize_design",
+    "spec_from_dict",
+    "synthesize",
+]

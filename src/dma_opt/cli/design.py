@@ -1,0 +1,333 @@
+"""CLI design and identification: ``dma-opt design SPEC --out DIR`` and ``dma-opt fit DATA.csv``.
+
+The edge: the spec file and the measurement CSV are read and checked here (every error names the
+file, the row and the column), figures are drawn here; the optimisation and the fit live in
+:mod:`dma_opt.design`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import logging
+import math
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+from dma_opt.cli import CliError, _config_arg, _json_default, _load_config, print_json, subcommand
+from dma_opt.errors import ConfigError, ParameterError, PatternError
+
+log = logging.getLogger(__name__)
+
+
+# --- design ---------------------------------------------------------------------------------
+@subcommand
+def _add_design(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("design", help="optimise an actuator to a spec; writes design.toml, report, plots")
+    p.add_argument("spec", metavar="SPEC", help="design spec (TOML)")
+    p.add_argument("--out", required=True, help="output folder")
+    _config_arg(p)
+    p.add_argument("--starts", type=int, default=None, help="NLP starts per integer choice (default: the spec's)")
+    p.add_argument("--no-certify", action="store_true", help="skip the global-optimality certificate")
+    p.add_argument("--certify-time", type=float, default=60.0,
+                   help="time budget of the certificate in s (default 60)")
+    p.add_argument("--no-plots", action="store_true", help="skip the figures")
+    p.set_defaults(func=_cmd_design)
+
+
+def read_spec(path: str):
+    """Read and validate a design spec file."""
+    from dma_opt.design.spec import spec_from_dict
+
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"spec file {str(p)!r} does not exist")
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    return spec_from_dict(data, str(p))
+
+
+def design_config(result, base):
+    """The :class:`~dma_opt.config.Config` of a design (plant and MPC tables from ``base``)."""
+    from dma_opt.config import Config
+
+    units = tuple(result.design.equivalent_units())
+    return Config(unit=units[0], n_units=len(units), units=units, plant=base.plant, mpc=base.mpc,
+                  mpc_solver=base.mpc_solver, source="design")
+
+
+def _cmd_design(args: argparse.Namespace) -> int:
+    from dma_opt.config import load_config
+    from dma_opt.design import certify, optimize_design
+    from dma_opt.design.report import design_report, design_summary
+    from dma_opt.io import write_json_atomic, write_text_atomic
+
+    if args.starts is not None and args.starts < 1:
+        raise CliError(f"--starts must be >= 1 but is {args.starts}")
+    spec = read_spec(args.spec)
+    base = _load_config(args)
+    out = Path(args.out)
+    result = optimize_design(spec, starts=args.starts)
+    if not args.no_certify:
+        cert = certify(result, time_limit=args.certify_time)
+        result = _with_cert(result, cert)
+    cfg = design_config(result, base)
+    header = (f"# dma_opt design from {spec.source}: {result.design.arch.n_chains} chain(s) of "
+              f"{result.design.arch.n_units} units x {result.design.arch.n_motor_units} motor units\n")
+    if result.design.arch.n_chains > 1:
+        header += (f"# equivalent single chain of the {result.design.arch.n_chains} parallel chains "
+                   "driven alike (stiffness and holding force scaled by the number of chains)\n")
+    toml_path = write_text_atomic(out / "design.toml", header + cfg.to_toml())
+    load_config(toml_path)  # what every other command will read: it must load
+    write_text_atomic(out / "report.md", design_report(result, args.spec))
+    summary = design_summary(result)
+    summary["design_toml"] = str(toml_path)
+    if not args.no_plots:
+        summary["figures"] = [str(p) for p in _design_figures(result, out)]
+    write_json_atomic(summary, out / "summary.json", default=_json_default)
+    print_json(summary)
+    return 0
+
+
+def _with_cert(result, cert):
+    from dataclasses import replace
+
+    return replace(result, certificate=cert)
+
+
+def _design_figures(result, out: Path) -> list[Path]:
+    from dma_opt.plots import _plt, save_figure
+
+    plt = _plt()
+    spec, d = result.spec, result.design
+    C = d.arch.n_chains
+    chain = d.chain()
+    pats = spec.target_patterns() + [p for p in spec.pullout_patterns() if p not in spec.target_patterns()]
+    tab = chain.table(np.array(pats))
+    lo = float(np.min(tab.slack_length)) - 0.002
+    ult = tab.ultimate_length()
+    hi = float(np.max(np.where(np.isfinite(ult), ult, lo + 0.03))) + 0.003
+    for cv in spec.curves:
+        hi = max(hi, max(cv.lengths) + 0.001)
+    L = np.linspace(max(lo, 0.0), hi, 1500)
+    F = C * tab.force(L)
+    K = C * tab.stiffness(L)
+    crit = tab.critical_lengths()
+    paths = []
+    for what, Y, ylabel, name in (("force", F, "bundle force (N)", "force_length.png"),
+                                  ("stiffness", K, "bundle stiffness (N/m)", "stiffness_length.png")):
+        fig, ax = plt.subplots(figsize=(7.5, 4.2))
+        colours = {}
+        for b, p in enumerate(pats):
+            beyond = L > ult[b]
+            y_ok = np.where(beyond, np.nan, Y[b])
+            y_bad = np.where(beyond, Y[b], np.nan)
+            (line,) = (ax.step if what == "stiffness" else ax.plot)(L * 1e3, y_ok, label=str(list(p)))
+            col = line.get_color()
+            colours[p] = col
+            (ax.step if what == "stiffness" else ax.plot)(L * 1e3, y_bad, color=col, alpha=0.3, lw=1)
+            for c in crit[b][~np.isnan(crit[b])]:
+                ax.axvline(c * 1e3, color=col, ls=":", lw=1)
+            if np.isfinite(ult[b]):
+                ax.axvline(ult[b] * 1e3, color=col, ls="--", lw=1)
+        for t in spec.critical:
+            col = colours[t.pattern]
+            for tv in t.targets:
+                ax.plot([tv * 1e3], [0], marker="^", ms=9, color=col, clip_on=False, ls="none")
+        if what == "force":
+            for cv in spec.curves:
+                ax.plot(np.asarray(cv.lengths) * 1e3, cv.forces, "kx", ms=7,
+                        label=f"target curve {list(cv.pattern)}")
+        if spec.constraints.operating_max is not None:
+            lr = spec.constraints.operating_max + spec.constraints.pullout_margin
+            ax.axvspan(spec.constraints.operating_max * 1e3, lr * 1e3, color="red", alpha=0.08,
+                       label="pull-out margin")
+        ax.set_xlabel("chain length (mm)")
+        ax.set_ylabel(ylabel)
+        ax.set_title(f"design: {what} vs length (dotted: critical, triangles: targets, "
+                     "dashed: pull-out, faded: beyond)", fontsize=8)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+        paths.append(save_figure(fig, out / name))
+    return paths
+
+
+# --- fit ------------------------------------------------------------------------------------
+@subcommand
+def _add_fit(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("fit", help="fit lobe stiffness and rest lengths to force-length data (CSV)")
+    p.add_argument("data", metavar="DATA.csv",
+                   help="columns length_m, force_N, pattern (e.g. 4,0,1,3); optional mask, repeat")
+    p.add_argument("--out", required=True, help="parameters file to write (a configuration TOML)")
+    _config_arg(p)
+    p.add_argument("--per-lobe", action="store_true",
+                   help="fit one stiffness per lobe (needs data with different motor-unit choices)")
+    p.add_argument("--rest-per-unit", action="store_true",
+                   help="fit one active rest length per unit (the data determine only their sum)")
+    p.add_argument("--loss", default="linear",
+                   help="least-squares loss: linear, soft_l1, huber, cauchy, arctan (default linear)")
+    p.add_argument("--f-scale", type=float, default=0.01, help="residual scale of a robust loss in N")
+    p.add_argument("--keep-pullout", action="store_true",
+                   help="do not exclude points beyond the fitted pull-out length")
+    p.add_argument("--no-plots", action="store_true", help="skip the residual plot")
+    p.set_defaults(func=_cmd_fit)
+
+
+def read_measurements(path: str, chain):
+    """Read a force-length CSV and check every row against the chain.
+
+    Columns ``length_m``, ``force_N``, ``pattern`` (counts per unit, ``4,0,1,3``); optional
+    ``mask`` (motor units on per unit, ``0123;;0;012``) and ``repeat`` (an integer).
+    """
+    from dma_opt.design.identify import Measurements
+
+    p = Path(path)
+    if not p.is_file():
+        raise ParameterError(f"data file {str(p)!r} does not exist")
+    with open(p, newline="", encoding="utf-8") as fh:
+        reader = csv.DictReader(fh)
+        cols = reader.fieldnames or []
+        missing = [c for c in ("length_m", "force_N", "pattern") if c not in cols]
+        if missing:
+            raise ParameterError(f"{p}: missing column(s) {', '.join(missing)}; the header is "
+                                 f"{','.join(cols) or '(empty)'} and must name length_m, force_N, "
+                                 "pattern (optional: mask, repeat)")
+        unknown = [c for c in cols if c not in ("length_m", "force_N", "pattern", "mask", "repeat")]
+        if unknown:
+            raise ParameterError(f"{p}: unknown column(s) {', '.join(unknown)}; known: length_m, "
+                                 "force_N, pattern, mask, repeat")
+        P, N = chain.n_units, chain.max_motor_units
+        Ls, Fs, Ms, Rs = [], [], [], []
+        for r, row in enumerate(reader, start=2):  # row 1 is the header
+            def num(col: str, row=row, r=r) -> float:
+                txt = (row.get(col) or "").strip()
+                try:
+                    v = float(txt)
+                except ValueError:
+                    raise ParameterError(f"{p}: row {r}, column {col}: {txt!r} is not a number") from None
+                if not math.isfinite(v):
+                    raise ParameterError(f"{p}: row {r}, column {col}: {txt!r} is not finite")
+                return v
+
+            L = num("length_m")
+            if L < 0:
+                raise ParameterError(f"{p}: row {r}, column length_m: {L} is negative (a length in m)")
+            F = num("force_N")
+            ptxt = (row.get("pattern") or "").strip()
+            try:
+                cnt = [int(v) for v in ptxt.replace(" ", "").split(",")] if ptxt else []
+            except ValueError:
+                raise ParameterError(f"{p}: row {r}, column pattern: {ptxt!r} must be counts "
+                                     "such as 4,0,1,3") from None
+            if len(cnt) != P:
+                raise PatternError(f"{p}: row {r}, column pattern: {ptxt!r} has {len(cnt)} units "
+                                   f"but the actuator has {P}")
+            try:
+                mask, _ = chain.active_masks(np.array(cnt, dtype=np.int64))
+            except PatternError as exc:
+                raise PatternError(f"{p}: row {r}, column pattern: {exc}") from None
+            mask = mask[0]
+            mtxt = (row.get("mask") or "").strip() if "mask" in cols else ""
+            if mtxt:
+                parts = mtxt.split(";")
+                if len(parts) != P:
+                    raise PatternError(f"{p}: row {r}, column mask: {mtxt!r} has {len(parts)} "
+                                       f"units (separated by ';') but the actuator has {P}")
+                m2 = np.zeros((P, N), dtype=bool)
+                for i, part in enumerate(parts):
+                    for ch in part.strip():
+                        if not ch.isdigit() or int(ch) >= chain.units[i].n_motor_units:
+                            raise PatternError(
+                                f"{p}: row {r}, column mask: unit {i} names motor unit {ch!r} but "
+                                f"unit {i} has motor units 0..{chain.units[i].n_motor_units - 1}")
+                        if m2[i, int(ch)]:
+                            raise PatternError(f"{p}: row {r}, column mask: unit {i} names motor unit {ch} twice")
+                        m2[i, int(ch)] = True
+                    if m2[i].sum() != cnt[i]:
+                        raise PatternError(f"{p}: row {r}, column mask: unit {i} has {int(m2[i].sum())} "
+                                           f"motor units on but the pattern says {cnt[i]}")
+                try:
+                    chain.active_masks(m2)
+                except PatternError as exc:
+                    raise PatternError(f"{p}: row {r}, column mask: {exc}") from None
+                mask = m2
+            rep = 0
+            if "repeat" in cols and (row.get("repeat") or "").strip():
+                rv = num("repeat")
+                if rv != int(rv):
+                    raise ParameterError(f"{p}: row {r}, column repeat: {rv} is not an integer")
+                rep = int(rv)
+            Ls.append(L)
+            Fs.append(F)
+            Ms.append(mask)
+            Rs.append(rep)
+    if not Ls:
+        raise ParameterError(f"{p}: no data rows")
+    return Measurements(np.array(Ls), np.array(Fs), np.array(Ms), np.array(Rs, dtype=int))
+
+
+def _cmd_fit(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from dma_opt.config import load_config
+    from dma_opt.design.identify import FitSettings, fit_parameters
+    from dma_opt.design.report import fit_report, fit_summary
+    from dma_opt.io import write_text_atomic
+
+    base = _load_config(args)
+    chain = base.chain()
+    data = read_measurements(args.data, chain)
+    settings = FitSettings(per_lobe_stiffness=args.per_lobe, shared_rest_active=not args.rest_per_unit,
+                           loss=args.loss, f_scale=args.f_scale, exclude_pullout=not args.keep_pullout)
+    fit = fit_parameters(data, list(chain.units), settings)  # raises if it does not converge
+    units = tuple(fit.units)
+    cfg = replace(base, unit=units[0], n_units=len(units), units=units, source="fit")
+    out = Path(args.out)
+    header = f"# dma_opt parameters fitted to {args.data} (report: {out.stem}_report.md)\n"
+    path = write_text_atomic(out, header + cfg.to_toml())
+    load_config(path)
+    write_text_atomic(out.with_name(out.stem + "_report.md"), fit_report(fit, args.data))
+    summary = fit_summary(fit)
+    summary["params_toml"] = str(path)
+    if not args.no_plots:
+        summary["figures"] = [str(_fit_figure(fit, data, out.with_name(out.stem + "_residuals.png")))]
+    print_json(summary)
+    return 0
+
+
+def _fit_figure(fit, data, path: Path) -> Path:
+    from dma_opt.plots import _plt, save_figure
+
+    plt = _plt()
+    fig, axes = plt.subplots(2, 1, figsize=(7.5, 6.0), sharex=True)
+    chain = fit.chain()
+    keys: dict[bytes, list[int]] = {}
+    for n in range(data.n_points):
+        keys.setdefault(data.masks[n].tobytes(), []).append(n)
+    for idx in keys.values():
+        idx = np.asarray(idx)
+        m = data.masks[idx[0]]
+        lab = "[" + " ".join(str(int(v)) for v in m.sum(axis=1)) + "]"
+        order = np.argsort(data.length[idx])
+        ii = idx[order]
+        (pts,) = axes[0].plot(data.length[ii] * 1e3, data.force[ii], ".", ms=4, label=lab)
+        Lg = np.linspace(data.length[ii].min(), data.length[ii].max(), 300)
+        axes[0].plot(Lg * 1e3, chain.table(m).force(Lg)[0], "-", color=pts.get_color(), lw=1)
+        used = fit.used[ii]
+        axes[1].plot(data.length[ii][used] * 1e3, fit.residuals[ii][used] * 1e3, ".", ms=4, color=pts.get_color())
+        if (~used).any():
+            axes[1].plot(data.length[ii][~used] * 1e3, fit.residuals[ii][~used] * 1e3, "x", ms=5,
+                         color=pts.get_color())
+    axes[0].set_ylabel("force (N)")
+    axes[0].set_title("fit: data (dots) and fitted model (lines)", fontsize=9)
+    axes[0].legend(fontsize=6, ncol=3)
+    axes[1].axhline(0, color="k", lw=0.8)
+    axes[1].set_ylabel("residual, model - data (mN)")
+    axes[1].set_xlabel("chain length (mm)  (x: excluded, beyond pull-out)")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    return save_figure(fig, path)

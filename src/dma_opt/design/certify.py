@@ -1,0 +1,394 @@
+r"""An independent certificate of global optimality: interval branch and bound on monotone bounds.
+
+It applies when only lobe stiffnesses are free (``stiffness = "shared"`` or ``"per_unit"``, rest
+lengths and strokes fixed) and the sampled variation multiplies them.  Every quantity of the
+design problem is then monotone in the design variables ``k`` (one scale per unit) once it is
+written with the right arguments separated:
+
+- the chain length at a force, ``L(F; k)``, is increasing in ``F`` and decreasing in every ``k``
+  (stiffer lobes stretch less);
+- a critical force ``F^c_i = K^a_i t_i`` is increasing in unit ``i``'s scale, so a critical
+  length ``L(F^c_i(k_i); k)`` lies in ``[L(F^c_i(k^lo_i); k^hi), L(F^c_i(k^hi_i); k^lo)]`` on a
+  box ``[k^lo, k^hi]``, and so does each sorted critical length (order statistics are monotone);
+- the force at a chain length, ``F(L; k)``, and the blocked force are increasing in ``k``;
+- the ultimate (pull-out) length is non-increasing in ``k``: the force ``F^u`` at which the most
+  loaded active lobe reaches its holding force does not grow with the unit's scale (a Class II
+  lobe carries the fixed share ``k_{ij}/K^a_i`` of the force, a Class III lobe more as the unit
+  stiffens), and ``L(F^u; k)`` decreases in ``k``.
+
+So on each box, evaluating the chain law at its two extreme corners bounds every error and every
+constraint; the objective's lower bound follows (``|e| >= dist(0, [e^lo, e^hi])``), a box whose
+pull-out or force bound cannot be met is discarded, and boxes whose lower bound is not below the
+best exactly-checked design minus the tolerance are pruned.  What remains when the queue empties
+(or the budget ends) gives a proven lower bound on the global optimum; the gap to the design's
+exact objective is the certificate.  The chain law here is a vectorised closed form written
+independently of the NLP's expressions (and tested against :class:`dma_opt.model.Chain`).
+"""
+
+from __future__ import annotations
+
+import heapq
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from dma_opt.design.optimize import (
+    Architecture,
+    Design,
+    DesignResult,
+    _l_req,
+    draw_samples,
+    evaluate_exact,
+)
+from dma_opt.design.spec import DesignSpec
+
+
+@dataclass(frozen=True)
+class Certificate:
+    """The outcome of :func:`certify`.
+
+    Attributes
+    ----------
+    kind : str
+        ``"global"`` (lower bound within the tolerance of the design's objective), ``"gap"``
+        (a proven lower bound, but not within the tolerance when the budget ended) or
+        ``"not_applicable"`` (the problem lies outside what the method covers; ``reason`` says why).
+    method : str
+        How the bound was proved.
+    lower_bound : float
+        Proven lower bound on the global optimum over the architecture's box.
+    upper_bound : float
+        Best exactly-checked objective (the design's, or a better point found by the search).
+    gap : float
+        ``upper_bound - lower_bound``.
+    boxes : int
+        Boxes processed.
+    time_s : float
+        Wall time.
+    reason : str
+        Why the certificate is not applicable or not tight.
+    better_design : ndarray or None
+        A point found by the search that beats the design (should not happen; reported if it does).
+    """
+
+    kind: str
+    method: str
+    lower_bound: float
+    upper_bound: float
+    gap: float
+    boxes: int
+    time_s: float
+    reason: str = ""
+    better_design: np.ndarray | None = None
+
+
+def scale_invariant(spec: DesignSpec) -> bool:
+    """True when the objective depends on stiffness ratios only and every constraint survives a
+    common shrinking of the stiffnesses (critical-length targets only; pull-out, blocked-force
+    maximum and rest-length constraints only)."""
+    return (not spec.curves and spec.constraints.blocked_force_min is None)
+
+
+def applicable(spec: DesignSpec) -> str:
+    """Empty string if :func:`certify` covers the spec, else the reason it does not."""
+    if spec.stiffness not in ("shared", "per_unit"):
+        return "per-lobe stiffness is not monotone in the lobe shares (pull-out)"
+    if spec.rest_active_bounds is not None or spec.stroke_bounds is not None:
+        return "free rest lengths or strokes are not covered by the monotone bounds"
+    if len(spec.n_units) * len(spec.n_chains) * len(spec.n_motor_units) > 1:
+        return ""  # each architecture is certified separately by the caller
+    return ""
+
+
+# --- vectorised closed-form chain law over a batch of stiffness matrices -------------------
+class _Law:
+    """Chain law for a batch of lobe-stiffness matrices ``k`` (B, P, N), fixed rest lengths."""
+
+    def __init__(self, k: np.ndarray, la: np.ndarray, t: np.ndarray, fh: float) -> None:
+        self.k, self.la, self.t, self.fh = k, la, t, fh
+        self.lo = la + t
+
+    def sums(self, pattern):
+        M = np.asarray(pattern)
+        N = self.k.shape[2]
+        act = np.arange(N)[None, :] < M[:, None]  # (P, N)
+        ka = (self.k * act).sum(axis=2)  # (B, P)
+        kt = self.k.sum(axis=2)
+        return M, act, ka, kt
+
+    def length_at_force(self, pattern, F: np.ndarray, k_other: _Law | None = None) -> np.ndarray:
+        """``L(F; k)`` for forces ``F`` of shape (B, J); ``k_other`` supplies the stiffness."""
+        law = self if k_other is None else k_other
+        M, _, ka, kt = law.sums(pattern)
+        N = law.k.shape[2]
+        F3 = F[:, :, None]
+        la, lo, t = law.la[None, None, :], law.lo[None, None, :], law.t[None, None, :]
+        ka3, kt3 = ka[:, None, :], kt[:, None, :]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            line2 = la + F3 / ka3
+        line3 = lo + (F3 - ka3 * t) / kt3
+        g = np.where(M[None, None, :] == 0, lo + F3 / kt3,
+                     np.where(M[None, None, :] >= N, la + F3 / kt3, np.minimum(line2, line3)))
+        return g.sum(axis=2)
+
+    def critical(self, pattern) -> tuple[np.ndarray, np.ndarray]:
+        """Critical forces of the partially active units (B, n) and their unit indices."""
+        M, _, ka, _ = self.sums(pattern)
+        N = self.k.shape[2]
+        part = np.flatnonzero((M > 0) & (M < N))
+        return ka[:, part] * self.t[part][None, :], part
+
+    def force_at_length(self, pattern, L: np.ndarray) -> np.ndarray:
+        """``F(L)`` for lengths ``L`` (J,): the max of the segment lines (convex), >= 0."""
+        fc, _ = self.critical(pattern)
+        B = self.k.shape[0]
+        fb = np.concatenate([np.zeros((B, 1)), np.sort(fc, axis=1)], axis=1)  # (B, Q)
+        lb = self.length_at_force(pattern, fb)
+        # slope right of each breakpoint: 1 / sum_i b_i with unit i on its Class III line once
+        # the breakpoint force reaches its critical force
+        M, _, ka, kt = self.sums(pattern)
+        N = self.k.shape[2]
+        partial = (M > 0) & (M < N)
+        fcu = np.where(partial[None], ka * self.t[None], np.inf)  # (B, P)
+        with np.errstate(divide="ignore"):
+            b = np.where(partial[None, None] & (fb[:, :, None] < fcu[:, None, :]),
+                         1.0 / ka[:, None, :], 1.0 / kt[:, None, :])
+        slope = 1.0 / b.sum(axis=2)
+        lines = fb[:, :, None] + slope[:, :, None] * (L[None, None, :] - lb[:, :, None])
+        return np.maximum(0.0, lines.max(axis=1))
+
+    def ultimate_force(self, pattern) -> np.ndarray:
+        """Chain force at which the first active lobe reaches the holding force (B,)."""
+        M, act, ka, kt = self.sums(pattern)
+        N = self.k.shape[2]
+        kmax = np.where(act[None], self.k, 0.0).max(axis=2)  # (B, P)
+        out = np.full(self.k.shape[0], np.inf)
+        for i in range(len(M)):
+            if M[i] == 0:
+                continue
+            km = kmax[:, i]
+            if M[i] >= N:
+                fu = self.fh * kt[:, i] / km
+            else:
+                t = self.t[i]
+                fu = np.where(self.fh <= km * t, self.fh * ka[:, i] / km,
+                              ka[:, i] * t + kt[:, i] * (self.fh / km - t))
+            out = np.minimum(out, fu)
+        return out
+
+    def ultimate_length(self, pattern) -> np.ndarray:
+        fu = self.ultimate_force(pattern)
+        fin = np.isfinite(fu)
+        lu = self.length_at_force(pattern, np.where(fin, fu, 0.0)[:, None])[:, 0]
+        return np.where(fin, lu, np.inf)
+
+    def blocked_force(self) -> np.ndarray:
+        kt = self.k.sum(axis=2)
+        return self.t.sum() / (1.0 / kt).sum(axis=1)
+
+
+class _Bounder:
+    """Lower bound of the objective and feasibility status on a batch of boxes."""
+
+    def __init__(self, spec: DesignSpec, arch: Architecture) -> None:
+        self.spec, self.arch = spec, arch
+        self.eps, self.shift = draw_samples(spec, arch)
+        if np.any(self.shift != 0):
+            raise ValueError("rest-length variation is not covered by the monotone bounds")
+        self.la = np.full(arch.n_units, spec.rest_active)
+        self.t = np.full(arch.n_units, spec.stroke)
+        self.lreq = _l_req(spec)
+
+    def kmat(self, z: np.ndarray, s: int) -> np.ndarray:
+        """Lobe stiffness (B, P, N) of sample ``s`` for design variables z (B, n) in N/m."""
+        P, N = self.arch.n_units, self.arch.n_motor_units
+        per_unit = np.repeat(z, P, axis=1) if z.shape[1] == 1 else z
+        return per_unit[:, :, None] * self.eps[s][None]
+
+    def bounds(self, zlo: np.ndarray, zhi: np.ndarray):
+        """(objective lower bound, certainly infeasible, certainly feasible) per box."""
+        spec, C = self.spec, self.arch.n_chains
+        B = zlo.shape[0]
+        per_sample_lb = []
+        infeasible = np.zeros(B, dtype=bool)
+        feasible = np.ones(B, dtype=bool)
+        for s in range(self.eps.shape[0]):
+            lo = _Law(self.kmat(zlo, s), self.la, self.t, spec.holding_force)
+            hi = _Law(self.kmat(zhi, s), self.la, self.t, spec.holding_force)
+            dists = []
+            for tg in spec.critical:
+                fc_lo, _ = lo.critical(tg.pattern)
+                fc_hi, _ = hi.critical(tg.pattern)
+                l_lo = np.sort(lo.length_at_force(tg.pattern, fc_lo, k_other=hi), axis=1)
+                l_hi = np.sort(hi.length_at_force(tg.pattern, fc_hi, k_other=lo), axis=1)
+                T = np.asarray(tg.targets)[None]
+                e_lo, e_hi = tg.weight * (l_lo - T) / 1e-3, tg.weight * (l_hi - T) / 1e-3
+                dists.append(np.maximum(0.0, np.maximum(e_lo, -e_hi)))
+            for cv in spec.curves:
+                L = np.asarray(cv.lengths)
+                f_lo = C * lo.force_at_length(cv.pattern, L)
+                f_hi = C * hi.force_at_length(cv.pattern, L)
+                T = np.asarray(cv.forces)[None]
+                e_lo, e_hi = cv.weight * (f_lo - T), cv.weight * (f_hi - T)
+                dists.append(np.maximum(0.0, np.maximum(e_lo, -e_hi)))
+            d = np.concatenate(dists, axis=1)
+            per_sample_lb.append(d.max(axis=1) if spec.norm == "max" else (d * d).sum(axis=1))
+            if self.lreq is not None:
+                for p in spec.pullout_patterns():
+                    lu_best = lo.ultimate_length(p)  # non-increasing in k: largest at k_lo
+                    lu_worst = hi.ultimate_length(p)
+                    infeasible |= lu_best < self.lreq - 1e-12
+                    feasible &= lu_worst >= self.lreq
+            c = spec.constraints
+            if c.blocked_force_min is not None or c.blocked_force_max is not None:
+                bf_lo, bf_hi = C * lo.blocked_force(), C * hi.blocked_force()
+                if c.blocked_force_min is not None:
+                    infeasible |= bf_hi < c.blocked_force_min
+                    feasible &= bf_lo >= c.blocked_force_min
+                if c.blocked_force_max is not None:
+                    infeasible |= bf_lo > c.blocked_force_max
+                    feasible &= bf_hi <= c.blocked_force_max
+        lbs = np.array(per_sample_lb)
+        r = spec.robust
+        lb = lbs.max(axis=0) if (r is None or r.mode == "worst") else lbs.mean(axis=0)
+        return lb, infeasible, feasible
+
+
+def certify(result: DesignResult, tol: float = 1e-6, max_boxes: int = 200_000,
+            time_limit: float = 120.0, batch: int = 256) -> Certificate:
+    """Prove (or bound) the global optimality of a design by interval branch and bound.
+
+    Parameters
+    ----------
+    result : DesignResult
+        The design to certify (its architecture's box is searched).
+    tol : float
+        Accepted gap, relative to ``max(1, |objective|)``... absolute for objectives below 1.
+    max_boxes : int
+        Budget of boxes.
+    time_limit : float
+        Budget of wall time in s.
+    batch : int
+        Boxes bounded at once (vectorised).
+
+    Returns
+    -------
+    Certificate
+        ``kind == "global"`` when the proven lower bound is within ``tol`` of the design.
+    """
+    spec = result.spec
+    t0 = time.perf_counter()
+    why = applicable(spec)
+    if why:
+        return Certificate("not_applicable", "none", -np.inf, result.evaluation.objective, np.inf,
+                           0, 0.0, why)
+    arch = result.design.arch
+    try:
+        bd = _Bounder(spec, arch)
+    except ValueError as exc:
+        return Certificate("not_applicable", "none", -np.inf, result.evaluation.objective, np.inf,
+                           0, 0.0, str(exc))
+    n = 1 if spec.stiffness == "shared" else arch.n_units
+    lo0 = np.full(n, spec.stiffness_bounds[0])
+    hi0 = np.full(n, spec.stiffness_bounds[1])
+    ub = result.evaluation.objective
+    better = None
+    thr = tol * max(1.0, abs(ub))
+    heap: list[tuple[float, int, np.ndarray, np.ndarray]] = []
+    counter = 0
+    if scale_invariant(spec) and n > 1:
+        # the objective depends on stiffness ratios only and every constraint holds again when all
+        # stiffnesses shrink together: some optimum has a stiffness at its lower bound, so the
+        # faces {k_i = k_lo} hold the optimum (one dimension fewer, and no valley of equal designs)
+        starts = []
+        for i in range(n):
+            hi_f = hi0.copy()
+            hi_f[i] = lo0[i]
+            starts.append((lo0.copy(), hi_f))
+    else:
+        starts = [(lo0, hi0)]
+    L0 = np.array([a for a, _ in starts])
+    H0 = np.array([b for _, b in starts])
+    lb0, inf0, _ = bd.bounds(L0, H0)
+    for b in range(len(starts)):
+        if not inf0[b]:
+            counter += 1
+            heapq.heappush(heap, (float(lb0[b]), counter, L0[b], H0[b]))
+    if not heap:
+        return Certificate("global", "interval branch and bound (monotone bounds)", np.inf, ub,
+                           -np.inf, len(starts), time.perf_counter() - t0, "the whole box is infeasible")
+    boxes = len(starts)
+    global_lb = float(min(h[0] for h in heap))
+    pruned_lb = np.inf  # smallest lower bound of a box discarded for its bound
+    while heap:
+        if heap[0][0] >= ub - thr:
+            pruned_lb = min(pruned_lb, heap[0][0])
+            heap.clear()
+            break
+        if boxes >= max_boxes or time.perf_counter() - t0 > time_limit:
+            break
+        take = []
+        while heap and len(take) < batch:
+            item = heapq.heappop(heap)
+            if item[0] >= ub - thr:
+                pruned_lb = min(pruned_lb, item[0])
+                continue
+            take.append(item)
+        if not take:
+            continue
+        # split each box in half along its widest (log) dimension
+        los, his = [], []
+        for _, _, lo, hi in take:
+            w = np.log(hi / lo)
+            d = int(np.argmax(w))
+            mid = np.sqrt(lo[d] * hi[d])
+            hi1, lo2 = hi.copy(), lo.copy()
+            hi1[d], lo2[d] = mid, mid
+            los += [lo, lo2]
+            his += [hi1, hi]
+        L, H = np.array(los), np.array(his)
+        lb, infeas, feas = bd.bounds(L, H)
+        boxes += len(L)
+        # upper bounds: exact check of the centres of boxes that are certainly feasible
+        cand = np.flatnonzero(feas & ~infeas & (lb < ub - thr))
+        if cand.size:
+            centres = np.sqrt(L[cand] * H[cand])
+            clb, _, _ = bd.bounds(centres, centres)
+            j = int(np.argmin(clb))
+            if clb[j] < ub - thr:
+                d = _design_at(result.design, centres[j], spec)
+                ev = evaluate_exact(spec, d)
+                if ev.feasible and ev.objective < ub:
+                    ub, better = ev.objective, centres[j]
+                    thr = tol * max(1.0, abs(ub))
+        for b in range(len(L)):
+            if infeas[b]:
+                continue
+            if lb[b] >= ub - thr:
+                pruned_lb = min(pruned_lb, float(lb[b]))
+                continue
+            counter += 1
+            heapq.heappush(heap, (float(lb[b]), counter, L[b], H[b]))
+    open_lb = min((h[0] for h in heap), default=np.inf)
+    global_lb = min(pruned_lb, open_lb, ub)
+    if heap:
+        kind = "gap"
+        reason = f"budget ended ({boxes} boxes, {time.perf_counter() - t0:.1f} s) with {len(heap)} open boxes"
+    else:
+        kind = "global"
+        reason = ""
+    gap = ub - global_lb
+    if better is not None:
+        reason += (" the search found a better point than the NLP design: the NLP result is "
+                   "not the global optimum")
+    return Certificate(kind, "interval branch and bound on monotone bounds (exact corner "
+                       "evaluations of the chain law)", global_lb, ub, gap, boxes,
+                       time.perf_counter() - t0, reason.strip(), better)
+
+
+def _design_at(design: Design, z: np.ndarray, spec: DesignSpec) -> Design:
+    P, N = design.arch.n_units, design.arch.n_motor_units
+    per_unit = np.repeat(z, P) if z.size == 1 else z
+    return Design(design.arch, np.repeat(per_unit[:, None], N, axis=1).astype(float),
+                  design.rest_active, design.stroke, design.holding_force)

@@ -1,0 +1,781 @@
+r"""Design optimisation: integers enumerated, the continuous part an NLP solved by IPOPT.
+
+For every choice of the integers (units per chain ``P``, chains in parallel ``C``, motor units per
+unit ``N``) within the motor-unit budget, the continuous decisions ``z`` (lobe stiffnesses, and the
+active rest lengths and strokes where the spec frees them) solve
+
+.. math:: \min_z\ J(e(z)) \quad\text{s.t.}\quad h(z) \le 0,\ z_{lo} \le z \le z_{hi}
+
+with ``e`` the weighted errors (critical lengths against their targets in mm, forces against a
+target curve in N) and ``h`` the constraints (no active lobe above its holding force at
+``operating_max + pullout_margin``; blocked force and rest-length bounds).  ``J`` is the largest
+``|e|`` (``norm = "max"``, written as an epigraph so that it is smooth) or ``sum e^2``; under
+manufacturing variation the errors of every sampled actuator enter, and ``J`` is their worst case
+or mean while the constraints hold for every sample.
+
+Within a fixed order of class transitions (:mod:`dma_opt.design.law`) ``e`` and ``h`` are smooth
+rational functions: CasADi builds them with exact first and second derivatives, and the branch
+inequalities are constraints too, so IPOPT stays inside the order.  When a branch inequality is
+active at the solution the order is changed across it and the NLP solved again (an active-set walk
+over orders); starts are drawn from the box (multistart).  Every returned design is then evaluated
+again with the exact model (:class:`dma_opt.model.Chain`) and the objective and constraints are
+recomputed from it; the NLP's own numbers are never reported.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import logging
+import math
+import os
+import sys
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dma_opt.design import law as lw
+from dma_opt.design.spec import DesignSpec
+from dma_opt.errors import InfeasibleError, ParameterError
+from dma_opt.model.chain import Chain
+from dma_opt.model.unit import UnitParams
+
+log = logging.getLogger(__name__)
+
+K_SCALE = 100.0  # stiffness variables in units of 100 N/m
+L_SCALE = 1e-3  # length variables in mm
+FEAS_TOL = 1e-9  # exact re-check tolerance on constraints (N, m)
+
+
+@dataclass(frozen=True)
+class Architecture:
+    """The integer part of a design.
+
+    Parameters
+    ----------
+    n_units : int
+        Units in series per chain ``P``.
+    n_chains : int
+        Identical chains in parallel ``C`` (all driven with the same pattern).
+    n_motor_units : int
+        Motor units (lobes) per unit ``N``.
+    """
+
+    n_units: int
+    n_chains: int
+    n_motor_units: int
+
+    @property
+    def motor_units(self) -> int:
+        """Total motor units ``C P N``."""
+        return self.n_units * self.n_chains * self.n_motor_units
+
+
+@dataclass(frozen=True)
+class Design:
+    """A candidate actuator: integers and per-unit, per-lobe parameters of one chain.
+
+    Parameters
+    ----------
+    arch : Architecture
+        The integers.
+    lobe_k : ndarray, shape (P, N)
+        Lobe stiffnesses (N/m).
+    rest_active : ndarray, shape (P,)
+        Active rest length per unit (m).
+    stroke : ndarray, shape (P,)
+        Stroke ``l^o - l^a`` per unit (m).
+    holding_force : float
+        Holding force of an active lobe (N).
+    """
+
+    arch: Architecture
+    lobe_k: np.ndarray
+    rest_active: np.ndarray
+    stroke: np.ndarray
+    holding_force: float
+
+    def units(self, eps: np.ndarray | None = None, shift: np.ndarray | None = None) -> list[UnitParams]:
+        """UnitParams of one chain, optionally with lobe multipliers ``eps`` and rest shifts."""
+        k = self.lobe_k if eps is None else self.lobe_k * eps
+        la = self.rest_active if shift is None else self.rest_active + shift
+        out = []
+        for i in range(self.arch.n_units):
+            out.append(UnitParams(
+                n_motor_units=self.arch.n_motor_units,
+                stiffness=tuple(float(v) for v in k[i]),
+                rest_active=float(la[i]),
+                rest_inactive=float(la[i] + self.stroke[i]),
+                holding_force=self.holding_force,
+            ))
+        return out
+
+    def chain(self, eps: np.ndarray | None = None, shift: np.ndarray | None = None) -> Chain:
+        """The exact model of one chain (:class:`dma_opt.model.Chain`)."""
+        return Chain(self.units(eps, shift))
+
+    def equivalent_units(self) -> list[UnitParams]:
+        """One chain equivalent to the ``C`` parallel chains driven alike: ``C k``, ``C F_hold``."""
+        c = self.arch.n_chains
+        out = []
+        for u in self.units():
+            out.append(UnitParams(
+                n_motor_units=u.n_motor_units,
+                stiffness=tuple(float(v) * c for v in u.k),
+                rest_active=u.rest_active,
+                rest_inactive=u.rest_inactive,
+                holding_force=self.holding_force * c,
+            ))
+        return out
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """A design evaluated with the exact model over the nominal actuator and every sample.
+
+    Attributes
+    ----------
+    objective : float
+        ``J`` recomputed from the exact model.
+    errors : ndarray, shape (S, E)
+        Weighted errors per sample (mm for critical lengths, N for forces).
+    critical : list of list of ndarray
+        ``critical[s][t]``: sorted critical lengths of target ``t`` in sample ``s``.
+    curve_forces : list of list of ndarray
+        ``curve_forces[s][c]``: bundle force at the sample lengths of curve ``c``.
+    ultimate : list of dict
+        ``ultimate[s][pattern]``: ultimate length of each pull-out pattern.
+    blocked_force : ndarray, shape (S,)
+        Bundle blocked force per sample.
+    rest_length : float
+        All-off rest length of the nominal chain.
+    violations : list of str
+        Constraints the exact model finds violated (empty: feasible).
+    """
+
+    objective: float
+    errors: np.ndarray
+    critical: list[list[np.ndarray]]
+    curve_forces: list[list[np.ndarray]]
+    ultimate: list[dict[tuple[int, ...], float]]
+    blocked_force: np.ndarray
+    rest_length: float
+    violations: list[str]
+
+    @property
+    def feasible(self) -> bool:
+        """True when no constraint is violated."""
+        return not self.violations
+
+
+@dataclass(frozen=True)
+class DesignResult:
+    """The outcome of :func:`optimize_design`.
+
+    Attributes
+    ----------
+    spec : DesignSpec
+        The problem.
+    design : Design
+        The best design found (re-checked with the exact model).
+    evaluation : Evaluation
+        Its exact evaluation.
+    nlp_objective : float
+        The NLP's own objective at the design (agrees with ``evaluation.objective`` to rounding).
+    candidates : list of dict
+        One row per integer choice: architecture, best objective or the reason it failed.
+    n_solves : int
+        IPOPT solves run.
+    solve_time_s : float
+        Wall time of the whole optimisation.
+    starts_at_best : int
+        Starts whose result reached the best objective (to 1e-6 relative).
+    n_starts : int
+        Starts run for the winning architecture.
+    certificate : object or None
+        Filled by :func:`dma_opt.design.certify.certify` when a certificate was computed.
+    """
+
+    spec: DesignSpec
+    design: Design
+    evaluation: Evaluation
+    nlp_objective: float
+    candidates: list[dict]
+    n_solves: int
+    solve_time_s: float
+    starts_at_best: int
+    n_starts: int
+    certificate: object | None = field(default=None)
+
+
+# --- samples --------------------------------------------------------------------------------
+def draw_samples(spec: DesignSpec, arch: Architecture) -> tuple[np.ndarray, np.ndarray]:
+    """Lobe stiffness multipliers (S, P, N) and rest shifts (S, P); sample 0 is nominal only if
+    the spec is not robust.  Seeded by ``robust.seed``."""
+    P, N = arch.n_units, arch.n_motor_units
+    r = spec.robust
+    if r is None:
+        return np.ones((1, P, N)), np.zeros((1, P))
+    rng = np.random.default_rng(r.seed)
+    if r.distribution == "uniform":
+        eps = 1.0 + r.stiffness_spread * rng.uniform(-1.0, 1.0, (r.samples, P, N))
+        shift = r.rest_spread * rng.uniform(-1.0, 1.0, (r.samples, P))
+    else:
+        eps = 1.0 + r.stiffness_spread * rng.standard_normal((r.samples, P, N))
+        shift = r.rest_spread * rng.standard_normal((r.samples, P))
+        if np.any(eps <= 0.05):
+            raise ParameterError("robust.stiffness_spread is so large that a sampled lobe stiffness "
+                                 "is not positive; use a smaller spread or the uniform distribution")
+    return eps, shift
+
+
+# --- variables ------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class _Layout:
+    arch: Architecture
+    mode: str
+    free_la: bool
+    free_t: bool
+
+    @property
+    def n_k(self) -> int:
+        P, N = self.arch.n_units, self.arch.n_motor_units
+        return {"shared": 1, "per_unit": P, "per_lobe": P * N}[self.mode]
+
+    @property
+    def size(self) -> int:
+        P = self.arch.n_units
+        return self.n_k + (P if self.free_la else 0) + (P if self.free_t else 0)
+
+    def bounds(self, spec: DesignSpec) -> tuple[np.ndarray, np.ndarray]:
+        P = self.arch.n_units
+        lo = [spec.stiffness_bounds[0] / K_SCALE] * self.n_k
+        hi = [spec.stiffness_bounds[1] / K_SCALE] * self.n_k
+        if self.free_la:
+            lo += [spec.rest_active_bounds[0] / L_SCALE] * P  # type: ignore[index]
+            hi += [spec.rest_active_bounds[1] / L_SCALE] * P  # type: ignore[index]
+        if self.free_t:
+            lo += [spec.stroke_bounds[0] / L_SCALE] * P  # type: ignore[index]
+            hi += [spec.stroke_bounds[1] / L_SCALE] * P  # type: ignore[index]
+        return np.array(lo), np.array(hi)
+
+    def unpack(self, z, spec: DesignSpec):
+        """(lobe_k[i][j], rest_active[i], stroke[i]) in SI from scaled variables (any type)."""
+        P, N = self.arch.n_units, self.arch.n_motor_units
+        nk = self.n_k
+        if self.mode == "shared":
+            k = [[z[0] * K_SCALE] * N for _ in range(P)]
+        elif self.mode == "per_unit":
+            k = [[z[i] * K_SCALE] * N for i in range(P)]
+        else:
+            k = [[z[i * N + j] * K_SCALE for j in range(N)] for i in range(P)]
+        pos = nk
+        if self.free_la:
+            la = [z[pos + i] * L_SCALE for i in range(P)]
+            pos += P
+        else:
+            la = [spec.rest_active] * P
+        if self.free_t:
+            t = [z[pos + i] * L_SCALE for i in range(P)]
+        else:
+            t = [spec.stroke] * P
+        return k, la, t
+
+    def design(self, z: np.ndarray, spec: DesignSpec) -> Design:
+        k, la, t = self.unpack([float(v) for v in z], spec)
+        return Design(self.arch, np.array(k, dtype=float), np.array(la, dtype=float),
+                      np.array(t, dtype=float), spec.holding_force)
+
+
+def _sample_law(k, la, t, eps: np.ndarray, shift: np.ndarray, fh: float) -> lw.LawUnits:
+    P = len(k)
+    return lw.LawUnits(
+        lobe_k=[[k[i][j] * float(eps[i, j]) for j in range(len(k[i]))] for i in range(P)],
+        rest_active=[la[i] + float(shift[i]) for i in range(P)],
+        stroke=list(t),
+        holding_force=fh,
+    )
+
+
+# --- branch state ---------------------------------------------------------------------------
+def _l_req(spec: DesignSpec) -> float | None:
+    c = spec.constraints
+    return None if c.operating_max is None else c.operating_max + c.pullout_margin
+
+
+def _detect_state(spec: DesignSpec, laws: list[lw.LawUnits], prev: dict | None = None) -> dict:
+    """Branch choice of every evaluation at numeric parameters (the true order there)."""
+    st: dict = {}
+    lreq = _l_req(spec)
+    for s, law in enumerate(laws):
+        for ti, tg in enumerate(spec.critical):
+            st[("crit", s, ti)] = tuple(lw.critical_order(law, tg.pattern))
+        for ci, cv in enumerate(spec.curves):
+            for q, L in enumerate(cv.lengths):
+                key = ("curve", s, ci, q)
+                st[key] = lw.detect_length_branch(law, cv.pattern, L, (prev or {}).get(key))
+        if lreq is not None:
+            for pi, p in enumerate(spec.pullout_patterns()):
+                key = ("pull", s, pi)
+                st[key] = lw.detect_length_branch(law, p, lreq, (prev or {}).get(key))
+    return st
+
+
+def _crit_branch(order: tuple[int, ...], r: int, law: lw.LawUnits, pattern) -> lw.Branch:
+    unit = order[r]
+    d = {j: (lw.II if rr >= r else lw.III) for rr, j in enumerate(order)}
+    return lw.Branch("critical", tuple(sorted(d.items())), unit)
+
+
+def _build(spec: DesignSpec, laws: list[lw.LawUnits], state: dict, arch: Architecture,
+           la_sum):
+    """Errors (per sample), constraints ``h <= 0`` (named) and branch residuals ``<= 0``."""
+    C = arch.n_chains
+    lreq = _l_req(spec)
+    errors: list[list] = []
+    cons: list[tuple[str, object]] = []
+    branch_res: list[tuple[tuple, object]] = []
+    for s, law in enumerate(laws):
+        es = []
+        for ti, tg in enumerate(spec.critical):
+            order = state[("crit", s, ti)]
+            fc = lw.critical_forces(law, tg.pattern)
+            for r, tval in enumerate(tg.targets):
+                br = _crit_branch(order, r, law, tg.pattern)
+                lc = lw.critical_length(law, tg.pattern, br)
+                es.append(tg.weight * (lc - tval) / 1e-3)
+            for r in range(len(order) - 1):
+                branch_res.append((("crit", s, ti, r), fc[order[r]] - fc[order[r + 1]]))
+        for ci, cv in enumerate(spec.curves):
+            for q, (L, ftarget) in enumerate(zip(cv.lengths, cv.forces, strict=True)):
+                br = state[("curve", s, ci, q)]
+                f, _ = lw.force_at_length(law, cv.pattern, L, br)
+                es.append(cv.weight * (C * f - ftarget))
+                for m, res in enumerate(lw.branch_residuals(law, cv.pattern, L, br)):
+                    branch_res.append((("curve", s, ci, q, m), res))
+        errors.append(es)
+        if lreq is not None:
+            for pi, p in enumerate(spec.pullout_patterns()):
+                br = state[("pull", s, pi)]
+                for res_i, res in enumerate(lw.branch_residuals(law, p, lreq, br)):
+                    branch_res.append((("pull", s, pi, res_i), res))
+                for q, load in enumerate(lw.lobe_loads(law, p, lreq, br)):
+                    cons.append((f"pull-out of {list(p)} below {lreq:.6g} m" + (f" (sample {s})" if len(laws) > 1 else ""),
+                                 (load - law.holding_force) / law.holding_force))
+        c = spec.constraints
+        if c.blocked_force_min is not None or c.blocked_force_max is not None:
+            full = [law.n_lobes(i) for i in range(law.n_units)]
+            _, kt = law.sums(full)
+            bf = C * lw._sum(list(law.stroke)) / lw._sum([1.0 / v for v in kt])
+            tag = f" (sample {s})" if len(laws) > 1 else ""
+            if c.blocked_force_min is not None:
+                cons.append((f"blocked_force_min = {c.blocked_force_min} N{tag}", (c.blocked_force_min - bf)))
+            if c.blocked_force_max is not None:
+                cons.append((f"blocked_force_max = {c.blocked_force_max} N{tag}", (bf - c.blocked_force_max)))
+    c = spec.constraints
+    if c.length_min is not None:
+        cons.append((f"length_min = {c.length_min} m", (c.length_min - la_sum) / 1e-3))
+    if c.length_max is not None:
+        cons.append((f"length_max = {c.length_max} m", (la_sum - c.length_max) / 1e-3))
+    return errors, cons, branch_res
+
+
+@contextlib.contextmanager
+def _quiet_stdout() -> Iterator[None]:
+    """Silence C-level writes to stdout (IPOPT) so that the CLI's stdout stays one JSON object."""
+    try:
+        sys.stdout.flush()
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # pragma: no cover - captured stdout
+        yield
+        return
+    saved = os.dup(fd)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, fd)
+        yield
+    finally:
+        os.dup2(saved, fd)
+        os.close(saved)
+        os.close(devnull)
+
+
+@dataclass
+class _Solve:
+    z: np.ndarray
+    objective: float
+    success: bool
+    state: dict
+    active: list[tuple]
+
+
+class _NLP:
+    """The NLP of one architecture: builds and solves one CasADi problem per branch state."""
+
+    def __init__(self, spec: DesignSpec, arch: Architecture) -> None:
+        self.spec, self.arch = spec, arch
+        self.layout = _Layout(arch, spec.stiffness, spec.rest_active_bounds is not None,
+                              spec.stroke_bounds is not None)
+        self.lo, self.hi = self.layout.bounds(spec)
+        self.eps, self.shift = draw_samples(spec, arch)
+        self.n_solves = 0
+
+    def laws(self, z) -> list[lw.LawUnits]:
+        k, la, t = self.layout.unpack(z, self.spec)
+        return [_sample_law(k, la, t, self.eps[s], self.shift[s], self.spec.holding_force)
+                for s in range(self.eps.shape[0])]
+
+    def objective_of(self, errors: list[list]):
+        """``J`` of per-sample error lists (float version, for re-checks)."""
+        vals = []
+        for es in errors:
+            e = np.asarray(es, dtype=float)
+            vals.append(float(np.max(np.abs(e))) if self.spec.norm == "max" else float(e @ e))
+        r = self.spec.robust
+        if r is None or r.mode == "worst":
+            return max(vals)
+        return float(np.mean(vals))
+
+    def solve(self, z0: np.ndarray, state: dict) -> _Solve:
+        import casadi as ca
+
+        spec = self.spec
+        n = self.layout.size
+        z = ca.SX.sym("z", n)
+        laws = self.laws([z[i] for i in range(n)])
+        _, la, t = self.layout.unpack([z[i] for i in range(n)], spec)
+        la_sum = lw._sum([la[i] + t[i] for i in range(len(la))])
+        errors, cons, bres = _build(spec, laws, state, self.arch, la_sum)
+        S = len(errors)
+        robust_expected = spec.robust is not None and spec.robust.mode == "expected"
+        n_epi = S if robust_expected else 1
+        u = ca.SX.sym("u", n_epi)
+        g, lbg, ubg = [], [], []
+        for s, es in enumerate(errors):
+            us = u[s] if robust_expected else u[0]
+            if spec.norm == "max":
+                for e in es:
+                    g += [e - us, -e - us]
+                    lbg += [-ca.inf, -ca.inf]
+                    ubg += [0.0, 0.0]
+            else:
+                g.append(ca.sum1(ca.vertcat(*[e * e for e in es])) - us)
+                lbg.append(-ca.inf)
+                ubg.append(0.0)
+        for _, h in cons:
+            g.append(h)
+            lbg.append(-ca.inf)
+            ubg.append(0.0)
+        nb0 = len(g)
+        for _, r in bres:
+            g.append(r * 1e3 if not isinstance(r, float) else ca.SX(r))
+            lbg.append(-ca.inf)
+            ubg.append(0.0)
+        f = ca.sum1(u) / n_epi
+        x = ca.vertcat(z, u)
+        # starting epigraph value from the numeric errors at z0
+        num_err = _num_errors(self, z0, state)
+        u0 = [max(_err_norm(spec, es), 0.0) + 1e-3 for es in num_err]
+        u0 = u0 if robust_expected else [max(u0)]
+        opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
+                "ipopt.tol": 1e-12, "ipopt.acceptable_tol": 1e-9, "ipopt.max_iter": 500,
+                "ipopt.constr_viol_tol": 1e-12, "ipopt.bound_relax_factor": 0.0}
+        nlp = {"x": x, "f": f, "g": ca.vertcat(*g)}
+        with _quiet_stdout():
+            solver = ca.nlpsol("design", "ipopt", nlp, opts)
+            res = solver(x0=np.concatenate([z0, u0]),
+                         lbx=np.concatenate([self.lo, np.full(n_epi, -ca.inf if spec.norm == "max" else 0.0)]),
+                         ubx=np.concatenate([self.hi, np.full(n_epi, ca.inf)]),
+                         lbg=lbg, ubg=ubg)
+        self.n_solves += 1
+        st = solver.stats()
+        zopt = np.clip(np.asarray(res["x"]).ravel()[:n], self.lo, self.hi)
+        gval = np.asarray(res["g"]).ravel()
+        lam = np.asarray(res["lam_g"]).ravel()
+        active = []
+        for idx, (key, _) in enumerate(bres):
+            gi = gval[nb0 + idx]
+            if gi > -1e-7 and abs(lam[nb0 + idx]) > 1e-10:
+                active.append(key)
+        return _Solve(zopt, float(res["f"]), bool(st["success"]), state, active)
+
+
+def _err_norm(spec: DesignSpec, es: Sequence[float]) -> float:
+    e = np.asarray(es, dtype=float)
+    if e.size == 0:
+        return 0.0
+    return float(np.max(np.abs(e))) if spec.norm == "max" else float(e @ e)
+
+
+def _num_errors(nlp: _NLP, z: np.ndarray, state: dict) -> list[list[float]]:
+    laws = nlp.laws([float(v) for v in z])
+    _, la, t = nlp.layout.unpack([float(v) for v in z], nlp.spec)
+    errors, _, _ = _build(nlp.spec, laws, state, nlp.arch, sum(la) + sum(t))
+    return [[float(e) for e in es] for es in errors]
+
+
+def _flip(state: dict, key: tuple) -> dict:
+    """The neighbouring order across an active branch inequality."""
+    new = dict(state)
+    kind = key[0]
+    if kind == "crit":
+        _, s, ti, r = key
+        order = list(new[("crit", s, ti)])
+        order[r], order[r + 1] = order[r + 1], order[r]
+        new[("crit", s, ti)] = tuple(order)
+        return new
+    base = key[:-1]
+    br: lw.Branch = new[base]
+    m = key[-1]
+    if br.kind == "slack":
+        return new  # crossing to taut: re-detected from the point
+    if m == 0:
+        return new
+    unit, c = br.lines[m - 1]
+    d = br.as_dict()
+    d[unit] = lw.III if c == lw.II else lw.II
+    new[base] = lw.Branch("length", tuple(sorted(d.items())))
+    return new
+
+
+def _local(nlp: _NLP, z0: np.ndarray, max_walk: int = 12) -> _Solve | None:
+    """IPOPT within the order at ``z0``, then across active branch inequalities while it improves."""
+    state = _detect_state(nlp.spec, nlp.laws([float(v) for v in z0]))
+    best: _Solve | None = None
+    for _ in range(max_walk):
+        sol = nlp.solve(z0, state)
+        # re-detect the true order at the solution; a different one is solved again from there
+        true_state = _detect_state(nlp.spec, nlp.laws([float(v) for v in sol.z]), state)
+        if true_state != state:
+            if best is None or sol.objective < best.objective:
+                z0, state = sol.z, true_state
+                continue
+            break
+        if best is None or sol.objective < best.objective - 1e-10 * max(1.0, abs(best.objective)):
+            best = sol
+        else:
+            break
+        if not sol.active:
+            break
+        z0 = sol.z
+        state = _flip(state, sol.active[0])
+    return best
+
+
+def _starts(nlp: _NLP, n: int, seed: int) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    lo, hi = nlp.lo, nlp.hi
+    out = [np.sqrt(lo * hi)]
+    for _ in range(n - 1):
+        out.append(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+    return out
+
+
+def architectures(spec: DesignSpec) -> list[Architecture]:
+    """Integer choices compatible with the target patterns and within the motor-unit budget."""
+    out = []
+    budget = spec.constraints.motor_unit_budget
+    pats = spec.target_patterns() + spec.pullout_patterns()
+    for P, C, N in itertools.product(spec.n_units, spec.n_chains, spec.n_motor_units):
+        a = Architecture(P, C, N)
+        if budget is not None and a.motor_units > budget:
+            continue
+        if any(len(p) != P or max(p) > N for p in pats):
+            continue
+        if any(sum(1 for m in t.pattern if 0 < m < N) != len(t.targets) for t in spec.critical):
+            continue
+        out.append(a)
+    return out
+
+
+def evaluate_exact(spec: DesignSpec, design: Design) -> Evaluation:
+    """Objective and constraints of a design from the exact model, for every sample.
+
+    Parameters
+    ----------
+    spec : DesignSpec
+        The problem (targets, constraints, variation).
+    design : Design
+        The design to check.
+    """
+    eps, shift = draw_samples(spec, design.arch)
+    C = design.arch.n_chains
+    lreq = _l_req(spec)
+    errors, crit_all, curve_all, ult_all, bfs, viol = [], [], [], [], [], []
+    for s in range(eps.shape[0]):
+        chain = design.chain(eps[s], shift[s])
+        es: list[float] = []
+        crit, curves, ult = [], [], {}
+        for tg in spec.critical:
+            cl = np.asarray(chain.critical_lengths(list(tg.pattern)), dtype=float)
+            cl = cl[~np.isnan(cl)]
+            crit.append(cl)
+            es += [tg.weight * (a - b) / 1e-3 for a, b in zip(cl, tg.targets, strict=True)]
+        for cv in spec.curves:
+            fv = C * np.asarray(chain.force(np.asarray(cv.lengths), list(cv.pattern)), dtype=float)
+            curves.append(fv)
+            es += [cv.weight * (a - b) for a, b in zip(fv, cv.forces, strict=True)]
+        tag = f" (sample {s})" if eps.shape[0] > 1 else ""
+        if lreq is not None:
+            for p in spec.pullout_patterns():
+                lu = float(chain.ultimate_length(list(p)))
+                ult[p] = lu
+                if lu < lreq - FEAS_TOL:
+                    viol.append(f"pattern {list(p)} pulls out at {lu:.6g} m, below "
+                                f"operating_max + pullout_margin = {lreq:.6g} m{tag}")
+        full = [design.arch.n_motor_units] * design.arch.n_units
+        lo_sum = float(np.sum(design.rest_active + shift[s] + design.stroke))
+        bf = C * float(chain.force(lo_sum, full))
+        bfs.append(bf)
+        c = spec.constraints
+        if c.blocked_force_min is not None and bf < c.blocked_force_min - FEAS_TOL:
+            viol.append(f"blocked force {bf:.6g} N is below blocked_force_min = {c.blocked_force_min} N{tag}")
+        if c.blocked_force_max is not None and bf > c.blocked_force_max + FEAS_TOL:
+            viol.append(f"blocked force {bf:.6g} N is above blocked_force_max = {c.blocked_force_max} N{tag}")
+        errors.append(es)
+        crit_all.append(crit)
+        curve_all.append(curves)
+        ult_all.append(ult)
+    rest = float(np.sum(design.rest_active + design.stroke))
+    c = spec.constraints
+    if c.length_min is not None and rest < c.length_min - FEAS_TOL:
+        viol.append(f"rest length {rest:.6g} m is below length_min = {c.length_min} m")
+    if c.length_max is not None and rest > c.length_max + FEAS_TOL:
+        viol.append(f"rest length {rest:.6g} m is above length_max = {c.length_max} m")
+    lo_k, hi_k = spec.stiffness_bounds
+    if np.any(design.lobe_k < lo_k * (1 - 1e-12)) or np.any(design.lobe_k > hi_k * (1 + 1e-12)):
+        viol.append("a lobe stiffness lies outside stiffness_bounds")
+    vals = [_err_norm(spec, es) for es in errors]
+    r = spec.robust
+    obj = max(vals) if (r is None or r.mode == "worst") else float(np.mean(vals))
+    return Evaluation(obj, np.asarray(errors, dtype=float), crit_all, curve_all, ult_all,
+                      np.asarray(bfs), rest, viol)
+
+
+def optimize_design(spec: DesignSpec, starts: int | None = None, seed: int | None = None) -> DesignResult:
+    """Solve a design problem: integers enumerated, multistart IPOPT with the order walk.
+
+    Parameters
+    ----------
+    spec : DesignSpec
+        The problem.
+    starts : int, optional
+        Starting points per architecture (default ``spec.starts``).
+    seed : int, optional
+        Seed of the starting points (default ``spec.seed``).
+
+    Returns
+    -------
+    DesignResult
+        The best design found, re-checked with the exact model.
+
+    Raises
+    ------
+    InfeasibleError
+        No architecture admits a design meeting every constraint; the message names the
+        constraints that cannot hold together.
+    """
+    t0 = time.perf_counter()
+    n_starts = spec.starts if starts is None else starts
+    seed = spec.seed if seed is None else seed
+    archs = architectures(spec)
+    if not archs:
+        raise InfeasibleError(
+            f"{spec.source}: no integer choice fits: every (n_units, n_chains, n_motor_units) in "
+            f"{list(spec.n_units)} x {list(spec.n_chains)} x {list(spec.n_motor_units)} either exceeds "
+            f"motor_unit_budget = {spec.constraints.motor_unit_budget} or cannot realise the target "
+            "patterns")
+    best: tuple | None = None
+    candidates = []
+    n_solves = 0
+    for arch in archs:
+        nlp = _NLP(spec, arch)
+        results = []
+        for z0 in _starts(nlp, n_starts, seed):
+            sol = _local(nlp, z0)
+            if sol is None:
+                continue
+            d = nlp.layout.design(sol.z, spec)
+            ev = evaluate_exact(spec, d)
+            if ev.feasible:
+                results.append((ev.objective, sol, d, ev))
+        n_solves += nlp.n_solves
+        if not results:
+            candidates.append({"architecture": arch, "objective": None,
+                               "status": "infeasible"})
+            log.info("architecture %s: no feasible design from %d starts", arch, n_starts)
+            continue
+        results.sort(key=lambda r: r[0])
+        obj = results[0][0]
+        hits = sum(1 for r in results if r[0] <= obj + 1e-6 * max(abs(obj), 1e-9) + 1e-12)
+        candidates.append({"architecture": arch, "objective": obj, "status": "feasible",
+                           "starts_at_best": hits, "starts": n_starts})
+        log.info("architecture %s: objective %.9g (%d/%d starts)", arch, obj, hits, n_starts)
+        if best is None or obj < best[0]:
+            best = (obj, results[0][1], results[0][2], results[0][3], hits, n_starts)
+    if best is None:
+        raise InfeasibleError(_diagnose(spec, archs))
+    obj, sol, d, ev, hits, ns = best
+    return DesignResult(spec, d, ev, sol.objective, candidates, n_solves,
+                        time.perf_counter() - t0, hits, ns)
+
+
+def _diagnose(spec: DesignSpec, archs: list[Architecture]) -> str:
+    """Which constraints conflict: minimise their total violation and name the violated ones."""
+    import casadi as ca
+
+    msgs = []
+    for arch in archs[:4]:
+        nlp = _NLP(spec, arch)
+        best = None
+        for z0 in _starts(nlp, max(3, min(spec.starts, 6)), spec.seed):
+            state = _detect_state(spec, nlp.laws([float(v) for v in z0]))
+            n = nlp.layout.size
+            z = ca.SX.sym("z", n)
+            laws = nlp.laws([z[i] for i in range(n)])
+            _, la, t = nlp.layout.unpack([z[i] for i in range(n)], spec)
+            _, cons, _ = _build(spec, laws, state, arch, lw._sum([la[i] + t[i] for i in range(len(la))]))
+            if not cons:
+                continue
+            names = sorted({nm for nm, _ in cons})
+            v = ca.SX.sym("v", len(names))
+            g = [h - v[names.index(nm)] for nm, h in cons]
+            with _quiet_stdout():
+                solver = ca.nlpsol("phase1", "ipopt", {"x": ca.vertcat(z, v), "f": ca.sum1(v),
+                                                       "g": ca.vertcat(*g)},
+                                   {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes"})
+                res = solver(x0=np.concatenate([z0, np.ones(len(names))]),
+                             lbx=np.concatenate([nlp.lo, np.zeros(len(names))]),
+                             ubx=np.concatenate([nlp.hi, np.full(len(names), ca.inf)]),
+                             lbg=-ca.inf, ubg=0.0)
+            vv = np.asarray(res["x"]).ravel()[n:]
+            tot = float(np.sum(vv))
+            if best is None or tot < best[0]:
+                zz = np.asarray(res["x"]).ravel()[:n]
+                gv = np.asarray(res["g"]).ravel()
+                tight = sorted({nm for (nm, _), gi, in zip(cons, gv, strict=True)
+                                if gi + vv[names.index(nm)] > -1e-6})
+                best = (tot, [nm for nm, x in zip(names, vv, strict=True) if x > 1e-7], tight, zz)
+        if best is None:
+            continue
+        _, violated, tight, zz = best
+        bounds_hit = []
+        lo, hi = nlp.lo, nlp.hi
+        if np.any(np.isclose(zz[: nlp.layout.n_k], lo[: nlp.layout.n_k])):
+            bounds_hit.append("stiffness_bounds (lower)")
+        if np.any(np.isclose(zz[: nlp.layout.n_k], hi[: nlp.layout.n_k])):
+            bounds_hit.append("stiffness_bounds (upper)")
+        others = [t for t in tight if t not in violated]
+        msgs.append(f"n_units={arch.n_units}, n_chains={arch.n_chains}, n_motor_units={arch.n_motor_units}: "
+                    f"cannot meet {'; '.join(violated) or 'the constraints'}"
+                    + (f" together with {'; '.join(others + bounds_hit)}" if others or bounds_hit else ""))
+    if not msgs:
+        return f"{spec.source}: no feasible design found"
+    return f"{spec.source}: infeasible spec: " + " | ".join(msgs)
+
+
+def fmt_len(x: float) -> str:
+    """A length in mm for reports."""
+    return f"{x * 1e3:.4f} mm" if math.isfinite(x) else str(x)
