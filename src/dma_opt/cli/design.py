@@ -173,6 +173,7 @@ def _add_fit(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--f-scale", type=float, default=0.01, help="residual scale of a robust loss in N")
     p.add_argument("--keep-pullout", action="store_true",
                    help="do not exclude points beyond the fitted pull-out length")
+    p.add_argument("--max-nfev", type=int, default=200, help="largest number of model evaluations")
     p.add_argument("--no-plots", action="store_true", help="skip the residual plot")
     p.set_defaults(func=_cmd_fit)
 
@@ -282,7 +283,8 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     chain = base.chain()
     data = read_measurements(args.data, chain)
     settings = FitSettings(per_lobe_stiffness=args.per_lobe, shared_rest_active=not args.rest_per_unit,
-                           loss=args.loss, f_scale=args.f_scale, exclude_pullout=not args.keep_pullout)
+                           loss=args.loss, f_scale=args.f_scale, exclude_pullout=not args.keep_pullout,
+                           max_nfev=args.max_nfev)
     fit = fit_parameters(data, list(chain.units), settings)  # raises if it does not converge
     units = tuple(fit.units)
     cfg = replace(base, unit=units[0], n_units=len(units), units=units, source="fit")

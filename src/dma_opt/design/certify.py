@@ -202,7 +202,7 @@ class _Bounder:
 
     def kmat(self, z: np.ndarray, s: int) -> np.ndarray:
         """Lobe stiffness (B, P, N) of sample ``s`` for design variables z (B, n) in N/m."""
-        P, N = self.arch.n_units, self.arch.n_motor_units
+        P = self.arch.n_units
         per_unit = np.repeat(z, P, axis=1) if z.shape[1] == 1 else z
         return per_unit[:, :, None] * self.eps[s][None]
 
@@ -297,7 +297,7 @@ def certify(result: DesignResult, tol: float = 1e-6, max_boxes: int = 200_000,
     thr = tol * max(1.0, abs(ub))
     heap: list[tuple[float, int, np.ndarray, np.ndarray]] = []
     counter = 0
-    if scale_invariant(spec) and n > 1:
+    if scale_invariant(spec):
         # the objective depends on stiffness ratios only and every constraint holds again when all
         # stiffnesses shrink together: some optimum has a stiffness at its lower bound, so the
         # faces {k_i = k_lo} hold the optimum (one dimension fewer, and no valley of equal designs)

@@ -262,63 +262,63 @@ class _Model:
         return out
 
     def predict(self, x: np.ndarray, data: Measurements, groups) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Forces, Jacobian (n, p) and ultimate length of each point's mask."""
+        """Forces, Jacobian (n, p) and ultimate length of each point's mask.
+
+        ``groups`` is ``(distinct masks (G, P, N), index of each point's mask (n,))``; one batched
+        table of the exact model serves every point.
+        """
         ks, la, lo = self.split(x)
         chain = Chain(self.units(x))
-        n, p = data.n_points, len(self.names)
-        F = np.empty(n)
-        J = np.zeros((n, p))
-        ult = np.empty(n)
-        P = self.n_units
+        distinct, which = groups
+        n, p, P = data.n_points, len(self.names), self.n_units
+        Nmax = chain.max_motor_units
+        tab = chain.table(distinct)
+        cols = np.arange(n)
+        L = data.length
+        F = tab.force(L)[which, cols]
+        ult = tab.ultimate_length()[which]
+        lu = tab.unit_lengths(L)[which, cols]  # (n, P)
+        act = distinct[which]  # (n, P, Nmax)
+        kmat = np.zeros((P, Nmax))
+        valid = np.zeros((P, Nmax), dtype=bool)
+        for i, u in enumerate(self.base):
+            kmat[i, : u.n_motor_units] = ks[i]
+            valid[i, : u.n_motor_units] = True
+        rest = np.where(act, la[None, :, None], lo[None, :, None])  # (n, P, N)
+        ext = lu[:, :, None] - rest
+        on = (ext > 0) & valid[None]
+        Ki = (kmat[None] * on).sum(axis=2)  # (n, P)
+        invK = np.where(Ki > 0, 1.0 / np.where(Ki > 0, Ki, 1.0), 0.0)
+        inv_sum = invK.sum(axis=1)
+        taut = (F > 0) & (inv_sum > 0)
+        num = np.zeros((n, p))
+        dk = np.where(on, ext, 0.0) * invK[:, :, None]  # (n, P, N): (df_i/dk_ij) / K_i
         nk = self.n_k
-        kofs = np.cumsum([0] + [u.n_motor_units for u in self.base])
-        for mask, idx in groups:
-            tab = chain.table(mask)
-            L = data.length[idx]
-            F[idx] = tab.force(L)[0]
-            ult[idx] = tab.ultimate_length()[0]
-            lu = tab.unit_lengths(L)[0]  # (m, P)
-            taut = F[idx] > 0
-            if not np.any(taut):
-                continue
-            # per unit: stiffness K_i, df_i/dtheta
-            inv_sum = np.zeros(idx.size)
-            num = np.zeros((idx.size, p))
-            for i in range(P):
-                Nn = self.base[i].n_motor_units
-                act = mask[i, :Nn]
-                r = np.where(act, la[i], lo[i])  # (N,)
-                ext = lu[:, i][:, None] - r[None, :]  # (m, N)
-                on = ext > 0
-                Ki = (ks[i][None, :] * on).sum(axis=1)
-                with np.errstate(divide="ignore"):
-                    invK = np.where(Ki > 0, 1.0 / np.where(Ki > 0, Ki, 1.0), 0.0)
-                inv_sum += invK
-                dk = np.maximum(ext, 0.0)  # df/dk_ij
-                if self.per_lobe:
-                    num[:, kofs[i]:kofs[i] + Nn] += dk * invK[:, None]
-                else:
-                    num[:, i] += dk.sum(axis=1) * invK
-                # l^a_i moves every lobe's rest length, the stroke t_i only the stops
-                dla = -Ki
-                dt = -(ks[i][None, :] * on * ~act[None, :]).sum(axis=1)
-                num[:, nk + (0 if self.shared_la else i)] += dla * invK
-                num[:, nk + self.n_la + i] += dt * invK
-            with np.errstate(divide="ignore", invalid="ignore"):
-                Jg = np.where(taut[:, None] & (inv_sum[:, None] > 0), num / inv_sum[:, None], 0.0)
-            J[idx] = Jg
+        if self.per_lobe:
+            pos = 0
+            for i, u in enumerate(self.base):
+                m = u.n_motor_units
+                num[:, pos:pos + m] = dk[:, i, :m]
+                pos += m
+        else:
+            num[:, :P] = dk.sum(axis=2)
+        # l^a_i moves every lobe's rest length (df_i/dl^a_i = -K_i), the stroke only the stops
+        dla = -Ki * invK
+        if self.shared_la:
+            num[:, nk] = dla.sum(axis=1)
+        else:
+            num[:, nk:nk + P] = dla
+        dt = -(kmat[None] * on * ~act).sum(axis=2) * invK
+        num[:, nk + self.n_la:nk + self.n_la + P] = dt
+        J = np.where(taut[:, None], num / np.where(taut, inv_sum, 1.0)[:, None], 0.0)
         return F, J, ult
 
 
-def _groups(masks: np.ndarray):
-    keys: dict[bytes, list[int]] = {}
-    for n in range(masks.shape[0]):
-        keys.setdefault(masks[n].tobytes(), []).append(n)
-    out = []
-    for idx in keys.values():
-        arr = np.asarray(idx)
-        out.append((masks[arr[0]], arr))
-    return out
+def _groups(masks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distinct masks (G, P, N) and the index of each point's mask."""
+    flat = masks.reshape(masks.shape[0], -1)
+    distinct, which = np.unique(flat, axis=0, return_inverse=True)
+    return distinct.reshape((-1, *masks.shape[1:])), np.asarray(which).ravel()
 
 
 def fit_parameters(data: Measurements, base: list[UnitParams],
@@ -366,25 +366,27 @@ def fit_parameters(data: Measurements, base: list[UnitParams],
         sub = Measurements(data.length[idx], data.force[idx], data.masks[idx], data.repeat[idx])
         sub_groups = _groups(sub.masks)
 
-        def fun(z, sub=sub, sub_groups=sub_groups):
-            xx = z * scale
-            try:
-                F, _, _ = model.predict(xx, sub, sub_groups)
-            except ParameterError:
-                return np.full(sub.n_points, 1e6)
-            return F - sub.force
+        cache: dict = {}
 
-        def jac(z, sub=sub, sub_groups=sub_groups):
-            xx = z * scale
-            try:
-                _, J, _ = model.predict(xx, sub, sub_groups)
-            except ParameterError:
-                return np.zeros((sub.n_points, p))
-            return J * scale[None, :]
+        def evaluate(z, sub=sub, sub_groups=sub_groups, cache=cache):
+            key = z.tobytes()
+            if cache.get("key") != key:
+                try:
+                    F, J, _ = model.predict(z * scale, sub, sub_groups)
+                    cache.update(key=key, r=F - sub.force, J=J * scale[None, :])
+                except ParameterError:  # a step left the physical domain: a large residual
+                    cache.update(key=key, r=np.full(sub.n_points, 1e6), J=np.zeros((sub.n_points, p)))
+            return cache
+
+        def fun(z):
+            return evaluate(z)["r"]
+
+        def jac(z):
+            return evaluate(z)["J"]
 
         res = optimize.least_squares(fun, x / scale, jac=jac, bounds=(lo_b / scale, hi_b),
                                      loss=st.loss, f_scale=st.f_scale, x_scale="jac",
-                                     max_nfev=st.max_nfev, xtol=1e-15, ftol=1e-15, gtol=1e-15,
+                                     max_nfev=st.max_nfev, xtol=1e-10, ftol=1e-10, gtol=1e-10,
                                      method="trf")
         if res.status <= 0:
             raise InfeasibleError(f"the fit did not converge: {res.message} "
@@ -418,7 +420,7 @@ def fit_parameters(data: Measurements, base: list[UnitParams],
     sigma = float(np.sqrt(r @ r / dof)) if dof > 0 else float("nan")
     Js = J * model.scale[None, :]
     sv = np.linalg.svd(Js, compute_uv=False) if n else np.zeros(0)
-    U, S, Vt = np.linalg.svd(Js, full_matrices=False)
+    _, S, Vt = np.linalg.svd(Js, full_matrices=False)
     smax = S[0] if S.size else 0.0
     rel = S / smax if smax > 0 else np.zeros_like(S)
     unident = []
@@ -427,7 +429,7 @@ def fit_parameters(data: Measurements, base: list[UnitParams],
         big = np.argsort(-np.abs(v))
         terms = [f"{v[b]:+.3f} {model.names[b]}" for b in big[:4] if abs(v[b]) > 0.1]
         unident.append("the data do not determine " + " ".join(terms)
-                       + " (relative singular value %.1e)" % rel[q])
+                       + f" (relative singular value {rel[q]:.1e})")
     if S.size < p:
         unident.append(f"{p - S.size} parameters more than points")
     # covariance from the pseudo-inverse on the identified subspace
@@ -452,14 +454,14 @@ def fit_parameters(data: Measurements, base: list[UnitParams],
     # largest active-lobe force carried at a used point
     chain = Chain(units)
     fmax = 0.0
-    for mask, gidx in groups:
-        g = gidx[used[gidx]]
-        if g.size == 0:
+    distinct, which = groups
+    for gi in range(distinct.shape[0]):
+        g = np.flatnonzero((which == gi) & used)
+        mask = distinct[gi]
+        if g.size == 0 or not mask.any():
             continue
         lf = chain.table(mask).lobe_forces(data.length[g])[0]  # (m, P, N)
-        act = mask[None]
-        if act.any():
-            fmax = max(fmax, float(np.max(np.where(act, lf, 0.0))))
+        fmax = max(fmax, float(np.max(np.where(mask[None], lf, 0.0))))
     return FitResult(
         units=tuple(units), names=model.names, values=x, std=std, ci_low=x - half, ci_high=x + half,
         residuals=resid, used=used, rms=float(np.sqrt(np.mean(r * r))) if n else float("nan"),

@@ -191,7 +191,7 @@ def unit_lengths_at_force(law: LawUnits, pattern: Sequence[int], force: Expr, br
 
 
 def lobe_loads(law: LawUnits, pattern: Sequence[int], length: Expr, br: Branch) -> list[Expr]:
-    """Force in the stiffest... every active lobe at chain ``length`` (one entry per active lobe)."""
+    """Force in every active lobe at chain ``length`` on the branch (one entry per active lobe)."""
     f, _ = force_at_length(law, pattern, length, br)
     if br.kind == "slack":
         return []

@@ -362,7 +362,7 @@ def _build(spec: DesignSpec, laws: list[lw.LawUnits], state: dict, arch: Archite
                 for res_i, res in enumerate(lw.branch_residuals(law, p, lreq, br)):
                     branch_res.append((("pull", s, pi, res_i), res))
                 for q, load in enumerate(lw.lobe_loads(law, p, lreq, br)):
-                    cons.append((f"pull-out of {list(p)} below {lreq:.6g} m" + (f" (sample {s})" if len(laws) > 1 else ""),
+                    cons.append((f"no pull-out of {list(p)} up to {lreq:.6g} m" + (f" (sample {s})" if len(laws) > 1 else ""),
                                  (load - law.holding_force) / law.holding_force))
         c = spec.constraints
         if c.blocked_force_min is not None or c.blocked_force_max is not None:

@@ -42,7 +42,7 @@ def design_summary(result: DesignResult) -> dict:
         "stiffness": d.lobe_k.tolist(),
         "rest_active": d.rest_active.tolist(),
         "stroke": d.stroke.tolist(),
-        "critical_lengths": [[c_.tolist() for c_ in s] for s in ev.critical][0],
+        "critical_lengths": [c_.tolist() for c_ in ev.critical[0]],
         "blocked_force": float(ev.blocked_force[0]),
         "violations": ev.violations,
         "n_solves": result.n_solves,
@@ -64,13 +64,13 @@ def design_report(result: DesignResult, spec_path: str = "") -> str:
     out = [f"# Design report{(' for ' + spec_path) if spec_path else ''}", ""]
     out += [f"**Optimum: {kind}.** {expl}.", ""]
     out += ["## Architecture", "",
-            f"- units per chain P = {a.n_units}, chains in parallel C = {a.n_chains}, motor units per "
-            f"unit N = {a.n_motor_units}: {a.motor_units} motor units",
+            (f"- units per chain P = {a.n_units}, chains in parallel C = {a.n_chains}, motor units per "
+             f"unit N = {a.n_motor_units}: {a.motor_units} motor units"),
             f"- holding force {d.holding_force} N per active lobe", ""]
     if a.n_chains > 1:
-        out += [f"The {a.n_chains} chains are identical and driven with the same pattern; `design.toml` "
-                f"describes the equivalent single chain ({a.n_chains} x lobe stiffness, {a.n_chains} x "
-                "holding force), which has the same force, stiffness, critical and ultimate lengths.", ""]
+        out += [(f"The {a.n_chains} chains are identical and driven with the same pattern; `design.toml` "
+                 f"describes the equivalent single chain ({a.n_chains} x lobe stiffness, {a.n_chains} x "
+                 "holding force), which has the same force, stiffness, critical and ultimate lengths."), ""]
     out += ["| unit | lobe stiffness (N/m) | rest_active (mm) | stroke (mm) | rest_inactive (mm) |",
             "|---|---|---|---|---|"]
     for i in range(a.n_units):
@@ -82,10 +82,10 @@ def design_report(result: DesignResult, spec_path: str = "") -> str:
     S = len(ev.critical)
     if spec.robust is not None:
         r = spec.robust
-        out += [f"Manufacturing variation: {r.samples} sampled actuators ({r.distribution}, lobe "
-                f"stiffness spread {r.stiffness_spread:g}, rest spread {r.rest_spread:g} m, seed "
-                f"{r.seed}); objective = {r.mode} case over the samples; constraints hold for every "
-                "sample. The nominal design (no variation) is listed separately below.", ""]
+        out += [(f"Manufacturing variation: {r.samples} sampled actuators ({r.distribution}, lobe "
+                 f"stiffness spread {r.stiffness_spread:g}, rest spread {r.rest_spread:g} m, seed "
+                 f"{r.seed}); objective = {r.mode} case over the samples; constraints hold for every "
+                 "sample. The columns give sample 0 and the worst over the samples."), ""]
     if spec.critical:
         out += ["| pattern | target (mm) | achieved (mm) | error (mm) |" + (" worst over samples (mm) |" if S > 1 else ""),
                 "|---|---|---|---|" + ("---|" if S > 1 else "")]
@@ -105,9 +105,9 @@ def design_report(result: DesignResult, spec_path: str = "") -> str:
                 fv = ev.curve_forces[0][c][q]
                 out.append(f"| {list(cv.pattern)} | {L * 1e3:.3f} | {ft:.5g} | {fv:.5g} | {fv - ft:+.4g} |")
         out.append("")
-    out += [f"Objective ({spec.norm} of weighted errors; mm for lengths, N for forces): "
-            f"**{ev.objective:.9g}** from the exact model; the NLP reported {result.nlp_objective:.9g} "
-            f"(difference {abs(ev.objective - result.nlp_objective):.1e}).", ""]
+    out += [(f"Objective ({spec.norm} of weighted errors; mm for lengths, N for forces): "
+             f"**{ev.objective:.9g}** from the exact model; the NLP reported {result.nlp_objective:.9g} "
+             f"(difference {abs(ev.objective - result.nlp_objective):.1e})."), ""]
     out += ["## Constraints (exact model)", ""]
     lreq = _l_req(spec)
     cons = spec.constraints
@@ -115,8 +115,8 @@ def design_report(result: DesignResult, spec_path: str = "") -> str:
     if lreq is not None:
         for p in spec.pullout_patterns():
             lu = min(ev.ultimate[s][p] for s in range(S))
-            rows.append((f"no pull-out of {list(p)} up to {lreq * 1e3:.4f} mm "
-                         f"(operating_max {cons.operating_max * 1e3:.4f} + margin {cons.pullout_margin * 1e3:.4f})",
+            rows.append(((f"no pull-out of {list(p)} up to {lreq * 1e3:.4f} mm "
+                          f"(operating_max {cons.operating_max * 1e3:.4f} + margin {cons.pullout_margin * 1e3:.4f})"),
                          f"ultimate length {lu * 1e3:.4f} mm" + (" (shortest over samples)" if S > 1 else ""),
                          f"{(lu - lreq) * 1e3:+.4f} mm"))
     bf = ev.blocked_force
@@ -163,9 +163,9 @@ def fit_report(fit: FitResult, data_path: str = "") -> str:
     out = [f"# Fit report{(' for ' + data_path) if data_path else ''}", ""]
     n = fit.residuals.size
     used = int(fit.used.sum())
-    out += [f"{used} of {n} points used; {fit.pullout_excluded} excluded as beyond the fitted "
-            f"pull-out length. Residual RMS {fit.rms:.4g} N, sigma {fit.sigma:.4g} N. "
-            f"{fit.nfev} model evaluations ({fit.status}).", ""]
+    out += [(f"{used} of {n} points used; {fit.pullout_excluded} excluded as beyond the fitted "
+             f"pull-out length. Residual RMS {fit.rms:.4g} N, sigma {fit.sigma:.4g} N. "
+             f"{fit.nfev} model evaluations ({fit.status})."), ""]
     out += ["| parameter | estimate | std. error | 95 % interval |", "|---|---|---|---|"]
     for name, v, s, lo, hi in zip(fit.names, fit.values, fit.std, fit.ci_low, fit.ci_high, strict=True):
         unit = "N/m" if name.startswith("stiffness") else "m"
@@ -184,8 +184,8 @@ def fit_report(fit: FitResult, data_path: str = "") -> str:
         out += ["", "Strongly correlated pairs (|r| > 0.99):"]
         out += [f"- {a} and {b}: {r:+.4f}" for a, b, r in fit.correlated]
     out += ["", "## Pull-out", "",
-            f"Largest active-lobe force carried at a used point: {fit.holding_force_lower_bound:.4g} N "
-            "(the holding force is at least this)."]
+            (f"Largest active-lobe force carried at a used point: {fit.holding_force_lower_bound:.4g} N "
+             "(the holding force is at least this).")]
     hold = [float(np.max(u.f_hold)) for u in fit.units]
     if hold and fit.holding_force_lower_bound > max(hold) + 1e-9:
         out.append(f"This exceeds the configured holding force {max(hold):g} N: the configuration "

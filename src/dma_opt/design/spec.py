@@ -50,6 +50,7 @@ every key and value and names the key and the file in its errors.  The format::
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -328,7 +329,7 @@ def _curve(row: Any, i: int, src: str) -> CurveTarget:
             raise _err(src, f"{name}.force", f"must list [length, force] points (at least 2) but is {pts!r}")
         xs = [_num(p[0], f"{name}.force[{j}][0]", src, positive=True) for j, p in enumerate(pts)]
         ys = [_num(p[1], f"{name}.force[{j}][1]", src, nonneg=True) for j, p in enumerate(pts)]
-        if any(b <= a for a, b in zip(xs, xs[1:], strict=False)):
+        if any(b <= a for a, b in itertools.pairwise(xs)):
             raise _err(src, f"{name}.force", f"lengths must increase but are {xs}")
         if lengths[0] < xs[0] or lengths[-1] > xs[-1]:
             raise _err(src, f"{name}.lengths", f"[{lo}, {hi}] must lie within the force points' "
@@ -403,7 +404,7 @@ def spec_from_dict(data: dict[str, Any], source: str = "<spec>") -> DesignSpec:
         if not isinstance(tg, list) or not tg:
             raise _err(src, f"{name}.targets", f"must list target lengths but is {tg!r}")
         targets = tuple(_num(v, f"{name}.targets[{j}]", src, positive=True) for j, v in enumerate(tg))
-        if any(b < a for a, b in zip(targets, targets[1:], strict=False)):
+        if any(b < a for a, b in itertools.pairwise(targets)):
             raise _err(src, f"{name}.targets", f"must be in increasing order (they are matched to "
                        f"the sorted critical lengths) but are {list(targets)}")
         w = _num(t.get("weight", 1.0), f"{name}.weight", src, positive=True)
@@ -467,8 +468,6 @@ def spec_from_dict(data: dict[str, Any], source: str = "<spec>") -> DesignSpec:
 
 def _check_consistency(spec: DesignSpec) -> None:
     src = spec.source
-    if spec.rest_active_bounds is not None and spec.stroke_bounds is None and False:
-        pass
     for i, t in enumerate(spec.critical):
         if len(t.pattern) not in spec.n_units:
             raise ConfigError(f"{src}: 'critical[{i}].pattern' has {len(t.pattern)} units but "

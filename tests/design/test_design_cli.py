@@ -1,0 +1,208 @@
+"""``dma-opt design`` and ``dma-opt fit`` end to end: one JSON object on stdout, the files they
+write, every other command accepting design.toml / params.toml with --config, and bad input."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dma_opt.cli import main
+from dma_opt.config import load_config
+from dma_opt.design import synthesize
+from dma_opt.model import Chain, UnitParams
+
+SRC = Path(__file__).resolve().parents[2] / "src"
+
+SPEC = """
+[design]
+stiffness = "per_unit"
+starts = 3
+
+[[critical]]
+pattern = [4, 0, 1, 3]
+targets = [0.0865, 0.0935, 0.0975]
+
+[[critical]]
+pattern = [6, 2, 0, 0]
+targets = [0.091]
+
+[constraints]
+operating_max = 0.090
+pullout_margin = 0.0005
+"""
+
+
+def _run_design(d: Path, spec: str) -> tuple[Path, dict]:
+    (d / "spec.toml").write_text(spec)
+    env = {**os.environ, "PYTHONPATH": str(SRC), "MPLBACKEND": "Agg"}
+    proc = subprocess.run([sys.executable, "-m", "dma_opt", "design", str(d / "spec.toml"),
+                           "--out", str(d / "out")], check=False, capture_output=True, text=True, env=env,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout)  # one JSON object and nothing else (IPOPT is silent)
+    assert proc.stdout.count("\n") == 1
+    return d / "out", summary
+
+
+@pytest.fixture(scope="module")
+def designed(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    """A per-unit design (units differ: [[chain.units]] tables with their own stiffness)."""
+    return _run_design(tmp_path_factory.mktemp("design"), SPEC)
+
+
+@pytest.fixture(scope="module")
+def designed_shared(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    """A shared-stiffness design (identical units): the MPC's fast identical-unit path applies.
+
+    The MPC on a chain of differing units searches all 2401 ordered patterns and takes minutes
+    to build its tables on this machine, too long for a test; ``mpc step`` is run on this one.
+    """
+    return _run_design(tmp_path_factory.mktemp("design_shared"),
+                       SPEC.replace('stiffness = "per_unit"', 'stiffness = "shared"'))
+
+
+def test_design_writes_its_files_and_a_certified_summary(designed: tuple[Path, dict]) -> None:
+    out, summary = designed
+    for name in ("design.toml", "report.md", "force_length.png", "stiffness_length.png", "summary.json"):
+        assert (out / name).is_file(), name
+    assert summary["status"] == "feasible" and summary["optimum"] == "global"
+    assert summary["objective"] >= summary["lower_bound"] - 1e-12
+    report = (out / "report.md").read_text()
+    assert "**Optimum: global.**" in report and "All constraints hold." in report
+    # design.toml is the design: its chain reproduces the reported critical lengths exactly
+    cfg = load_config(out / "design.toml")
+    chain = cfg.chain()
+    np.testing.assert_allclose(chain.critical_lengths([4, 0, 1, 3]), summary["critical_lengths"][0], atol=1e-15)
+    np.testing.assert_allclose([u.stiffness for u in cfg.units], [k[0] for k in summary["stiffness"]], rtol=1e-15)
+
+
+COMMANDS = [
+    ["config", "show"],
+    ["force", "--pattern", "4,0,1,3", "--length", "0.088", "--json"],
+    ["patterns", "--level", "8", "--csv"],
+    ["plot", "force-length", "--pattern", "4,0,1,3", "--out", "{tmp}/fl.png"],
+    ["simulate", "--pattern", "4,0,1,3", "--x0", "0.09", "--t-final", "0.05", "--no-plots", "--out", "{tmp}/sim"],
+    ["baseline", "run", "--t-final", "0.05", "--out", "{tmp}/base"],
+]
+
+
+@pytest.mark.parametrize("cmd", COMMANDS, ids=lambda c: " ".join(c[:2]))
+def test_every_command_accepts_design_toml(designed: tuple[Path, dict], cmd: list[str], tmp_path: Path,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    out, _ = designed
+    args = [a.replace("{tmp}", str(tmp_path)) for a in cmd] + ["--config", str(out / "design.toml")]
+    if cmd[0] == "plot":
+        args = [cmd[0], cmd[1], "--config", str(out / "design.toml")] + [a.replace("{tmp}", str(tmp_path)) for a in cmd[2:]]
+    elif cmd[0] in ("baseline", "mpc", "config"):
+        args = cmd[:2] + ["--config", str(out / "design.toml")] + [a.replace("{tmp}", str(tmp_path)) for a in cmd[2:]]
+    assert main(args) == 0, capsys.readouterr().err
+
+
+def test_mpc_step_accepts_a_shared_design_toml(designed_shared: tuple[Path, dict],
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    out, _ = designed_shared
+    cfg = load_config(out / "design.toml")
+    assert cfg.units is not None and cfg.chain().identical
+    assert main(["mpc", "step", "--config", str(out / "design.toml"), "--position", "0.092", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["status"] == "optimal"
+
+
+TRUE = [UnitParams(stiffness=k, rest_active=0.0191, rest_inactive=0.0191 + t)
+        for k, t in [(98, 0.0041), (110, 0.0039), (104, 0.0040), (95, 0.0042)]]
+
+
+def _write_csv(path: Path, rows: list[dict], columns: list[str]) -> Path:
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=columns)
+        w.writeheader()
+        w.writerows(rows)
+    return path
+
+
+def _synthetic_rows(mask_column: bool = False) -> list[dict]:
+    chain = Chain(TRUE)
+    pats = [[4, 0, 1, 3], [6, 2, 0, 0], [3, 3, 1, 1], [2, 2, 2, 2], [0, 0, 0, 0]]
+    data = synthesize(chain, pats, np.linspace(0.075, 0.1, 30))
+    rows = []
+    for L, F, m in zip(data.length, data.force, data.masks, strict=True):
+        row = {"length_m": repr(float(L)), "force_N": repr(float(F)),
+               "pattern": ",".join(str(int(v)) for v in m.sum(axis=1))}
+        if mask_column:
+            row["mask"] = ";".join("".join(str(j) for j in np.flatnonzero(u)) for u in m)
+        rows.append(row)
+    return rows
+
+
+def test_fit_recovers_writes_params_and_params_work_everywhere(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    data = _write_csv(tmp_path / "data.csv", _synthetic_rows(mask_column=True), ["length_m", "force_N", "pattern", "mask"])
+    assert main(["fit", str(data), "--out", str(tmp_path / "params.toml")]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["parameters"]["stiffness[1]"] == pytest.approx(110.0, rel=1e-9)
+    assert summary["parameters"]["stroke[3]"] == pytest.approx(0.0042, rel=1e-9)
+    for name in ("params.toml", "params_report.md", "params_residuals.png"):
+        assert (tmp_path / name).is_file()
+    cfg = load_config(tmp_path / "params.toml")
+    assert [u.stiffness for u in cfg.units] == pytest.approx([98, 110, 104, 95], rel=1e-9)
+    for cmd in (["config", "show"], ["force", "--pattern", "4,0,1,3", "--length", "0.088", "--json"],
+                ["simulate", "--pattern", "4,0,1,3", "--x0", "0.09", "--t-final", "0.05", "--no-plots",
+                 "--out", str(tmp_path / "sim")]):
+        args = cmd[:2] + ["--config", str(tmp_path / "params.toml")] + cmd[2:] if cmd[0] in ("config", "mpc") \
+            else cmd + ["--config", str(tmp_path / "params.toml")]
+        assert main(args) == 0
+
+
+@pytest.mark.parametrize("edit, needle", [
+    (lambda rows, cols: (rows, [c for c in cols if c != "force_N"]), "missing column(s) force_N"),
+    (lambda rows, cols: ([{**r, "force_N": "nan"} if i == 3 else r for i, r in enumerate(rows)], cols),
+     "row 5, column force_N: 'nan' is not finite"),
+    (lambda rows, cols: ([{**r, "length_m": "-0.08"} if i == 0 else r for i, r in enumerate(rows)], cols),
+     "row 2, column length_m: -0.08 is negative"),
+    (lambda rows, cols: ([{**r, "pattern": "7,0,1,3"} if i == 1 else r for i, r in enumerate(rows)], cols),
+     "row 3, column pattern: pattern[0] = 7 but unit 0 has only 6"),
+    (lambda rows, cols: ([{**r, "pattern": "4,0,1"} if i == 1 else r for i, r in enumerate(rows)], cols),
+     "row 3, column pattern: '4,0,1' has 3 units but the actuator has 4"),
+    (lambda rows, cols: ([{**r, "mask": "0123;;0;01"} if i == 0 else r for i, r in enumerate(rows)], cols),
+     "row 2, column mask: unit 3 has 2 motor units on but the pattern says 3"),
+    (lambda rows, cols: ([{**r, "length_m": "abc"} if i == 2 else r for i, r in enumerate(rows)], cols),
+     "row 4, column length_m: 'abc' is not a number"),
+])
+def test_bad_data_names_the_row_and_column(tmp_path: Path, capsys: pytest.CaptureFixture[str], edit, needle: str) -> None:
+    rows = _synthetic_rows(mask_column=True)
+    cols = ["length_m", "force_N", "pattern", "mask"]
+    rows, cols = edit(rows, cols)
+    rows = [{k: v for k, v in r.items() if k in cols} for r in rows]
+    data = _write_csv(tmp_path / "bad.csv", rows, cols)
+    assert main(["fit", str(data), "--out", str(tmp_path / "p.toml")]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and "Traceback" not in err
+    assert not (tmp_path / "p.toml").exists()
+
+
+def test_fit_that_does_not_converge_writes_no_parameters(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    data = _write_csv(tmp_path / "data.csv", _synthetic_rows(), ["length_m", "force_N", "pattern"])
+    assert main(["fit", str(data), "--out", str(tmp_path / "p.toml"), "--max-nfev", "1"]) == 2
+    assert "did not converge" in capsys.readouterr().err
+    assert not (tmp_path / "p.toml").exists()
+
+
+def test_design_bad_and_infeasible_specs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text(SPEC.replace("starts = 3", "starts = 3\nfoo = 1"))
+    assert main(["design", str(bad), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "unknown key 'design.foo'" in err and str(bad) in err
+    inf = tmp_path / "inf.toml"
+    inf.write_text(SPEC.replace("operating_max = 0.090", "operating_max = 0.0935\nblocked_force_min = 3.0")
+                   .replace('stiffness = "per_unit"', 'stiffness = "shared"'))
+    assert main(["design", str(inf), "--out", str(tmp_path / "o2")]) == 2
+    err = capsys.readouterr().err
+    assert "infeasible spec" in err and "blocked_force_min = 3.0" in err
+    assert not (tmp_path / "o2" / "design.toml").exists()
