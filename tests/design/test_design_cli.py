@@ -206,3 +206,24 @@ def test_design_bad_and_infeasible_specs(tmp_path: Path, capsys: pytest.CaptureF
     err = capsys.readouterr().err
     assert "infeasible spec" in err and "blocked_force_min = 3.0" in err
     assert not (tmp_path / "o2" / "design.toml").exists()
+
+
+def test_design_stiffness_range_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    spec = tmp_path / "range.toml"
+    spec.write_text("""
+[design]
+stiffness = "shared"
+n_units = [4]
+n_motor_units = [4, 6]
+
+[stiffness_range]
+length = 0.090
+force_window = [0.3, 1.5]
+pullout_margin = 0.0005
+""")
+    assert main(["design", str(spec), "--out", str(tmp_path / "o")]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["optimum"] == "global" and summary["stiffness_ratio"] > 1
+    cfg = load_config(tmp_path / "o" / "design.toml")
+    assert cfg.chain().identical and cfg.units[0].stiffness == pytest.approx(summary["stiffness"], rel=1e-15)
+    assert (tmp_path / "o" / "stiffness_range.png").is_file() and (tmp_path / "o" / "report.md").is_file()

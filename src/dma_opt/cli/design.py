@@ -71,6 +71,8 @@ def _cmd_design(args: argparse.Namespace) -> int:
     spec = read_spec(args.spec)
     base = _load_config(args)
     out = Path(args.out)
+    if spec.stiffness_range is not None:
+        return _cmd_design_range(args, spec, base, out)
     result = optimize_design(spec, starts=args.starts)
     if not args.no_certify:
         cert = certify(result, time_limit=args.certify_time)
@@ -91,6 +93,67 @@ def _cmd_design(args: argparse.Namespace) -> int:
     write_json_atomic(summary, out / "summary.json", default=_json_default)
     print_json(summary)
     return 0
+
+
+def _cmd_design_range(args: argparse.Namespace, spec, base, out: Path) -> int:
+    from dma_opt.config import load_config
+    from dma_opt.design.report import range_report, range_summary
+    from dma_opt.design.stiffness import stiffness_range_design
+    from dma_opt.io import write_json_atomic, write_text_atomic
+
+    result = stiffness_range_design(spec)
+    cfg = design_config(result, base)
+    a = result.design.arch
+    header = (f"# dma_opt design from {spec.source}: {a.n_chains} chain(s) of {a.n_units} units x "
+              f"{a.n_motor_units} motor units (widest stiffness range at {spec.stiffness_range.length} m)\n")
+    toml_path = write_text_atomic(out / "design.toml", header + cfg.to_toml())
+    load_config(toml_path)
+    write_text_atomic(out / "report.md", range_report(result, args.spec))
+    summary = range_summary(result)
+    summary["design_toml"] = str(toml_path)
+    if not args.no_plots:
+        summary["figures"] = [str(_range_figure(result, out / "stiffness_range.png"))]
+    write_json_atomic(summary, out / "summary.json", default=_json_default)
+    print_json(summary)
+    return 0
+
+
+def _range_figure(result, path: Path) -> Path:
+    from dma_opt.plots import _plt, save_figure
+
+    plt = _plt()
+    ev, sr, C = result.evaluation, result.spec.stiffness_range, result.design.arch.n_chains
+    chain = result.design.chain()
+    fig, axes = plt.subplots(1, 2, figsize=(11.0, 4.2))
+    ax = axes[0]
+    ax.scatter(ev.force[~ev.available], ev.stiffness[~ev.available], s=10, color="0.75",
+               label="not counted (force window or pull-out)")
+    ax.scatter(ev.force[ev.available], ev.stiffness[ev.available], s=18, color="C0", label="counted")
+    ax.axvspan(sr.force_window[0], sr.force_window[1], color="C0", alpha=0.08, label="force window")
+    ax.set_yscale("log")
+    ax.set_xlabel(f"bundle force at {sr.length * 1e3:.2f} mm (N)")
+    ax.set_ylabel("bundle stiffness (N/m)")
+    ax.set_title(f"every pattern at the operating length: ratio {ev.ratio:.4g}", fontsize=9)
+    ax.set_xlim(0, max(sr.force_window[1] * 1.6, 1e-3))
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    ax = axes[1]
+    idx = np.flatnonzero(ev.available)
+    lo_b = idx[np.argmin(ev.stiffness[idx])]
+    hi_b = idx[np.argmax(ev.stiffness[idx])]
+    tab = chain.table(ev.patterns[[lo_b, hi_b]])
+    L = np.linspace(sr.length - 0.006, sr.length + 0.004, 800)
+    for r, name in ((0, "softest"), (1, "stiffest")):
+        ax.plot(L * 1e3, C * tab.force(L)[r], label=f"{name} {list(map(int, ev.patterns[[lo_b, hi_b][r]]))}")
+    ax.axvline(sr.length * 1e3, color="k", lw=0.8)
+    ax.axhspan(sr.force_window[0], sr.force_window[1], color="C0", alpha=0.08)
+    ax.set_xlabel("chain length (mm)")
+    ax.set_ylabel("bundle force (N)")
+    ax.set_title("the two extreme counted patterns", fontsize=9)
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return save_figure(fig, path)
 
 
 def _with_cert(result, cert):

@@ -7,6 +7,8 @@
   design re-checked with the exact model.
 - :mod:`~dma_opt.design.certify`: an independent global-optimality certificate (interval branch
   and bound on monotone bounds).
+- :mod:`~dma_opt.design.stiffness`: widest stiffness range at an operating length and the fewest
+  motor units, by exact enumeration.
 - :mod:`~dma_opt.design.identify`: nonlinear least-squares fit of stiffnesses and rest lengths to
   force-length data, with intervals and an identifiability report.
 """
@@ -35,6 +37,7 @@ from dma_opt.design.spec import (
     Robust,
     spec_from_dict,
 )
+from dma_opt.design.stiffness import RangeResult, evaluate_range, stiffness_range_design
 
 __all__ = [
     "Architecture",
@@ -49,11 +52,14 @@ __all__ = [
     "FitResult",
     "FitSettings",
     "Measurements",
+    "RangeResult",
     "Robust",
     "certify",
     "evaluate_exact",
+    "evaluate_range",
     "fit_parameters",
     "optimize_design",
     "spec_from_dict",
+    "stiffness_range_design",
     "synthesize",
 ]

@@ -409,6 +409,7 @@ class _Solve:
     success: bool
     state: dict
     active: list[tuple]
+    status: str = ""
 
 
 class _NLP:
@@ -480,8 +481,8 @@ class _NLP:
         u0 = [max(_err_norm(spec, es), 0.0) + 1e-3 for es in num_err]
         u0 = u0 if robust_expected else [max(u0)]
         opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
-                "ipopt.tol": 1e-12, "ipopt.acceptable_tol": 1e-9, "ipopt.max_iter": 500,
-                "ipopt.constr_viol_tol": 1e-12, "ipopt.bound_relax_factor": 0.0}
+                "ipopt.tol": 1e-11, "ipopt.acceptable_tol": 1e-9, "ipopt.max_iter": 500,
+                "ipopt.constr_viol_tol": 1e-11, "ipopt.bound_relax_factor": 0.0}
         nlp = {"x": x, "f": f, "g": ca.vertcat(*g)}
         with _quiet_stdout():
             solver = ca.nlpsol("design", "ipopt", nlp, opts)
@@ -491,6 +492,7 @@ class _NLP:
                          lbg=lbg, ubg=ubg)
         self.n_solves += 1
         st = solver.stats()
+        log.debug("IPOPT: %s after %s iterations", st.get("return_status"), st.get("iter_count"))
         zopt = np.clip(np.asarray(res["x"]).ravel()[:n], self.lo, self.hi)
         gval = np.asarray(res["g"]).ravel()
         lam = np.asarray(res["lam_g"]).ravel()
@@ -499,7 +501,10 @@ class _NLP:
             gi = gval[nb0 + idx]
             if gi > -1e-7 and abs(lam[nb0 + idx]) > 1e-10:
                 active.append(key)
-        return _Solve(zopt, float(res["f"]), bool(st["success"]), state, active)
+        # the objective of the NLP's own expressions at the returned point (IPOPT's epigraph value
+        # is not tight when it stops early)
+        obj = self.objective_of(_num_errors(self, zopt, state))
+        return _Solve(zopt, obj, bool(st["success"]), state, active, str(st.get("return_status", "")))
 
 
 def _err_norm(spec: DesignSpec, es: Sequence[float]) -> float:
@@ -546,8 +551,13 @@ def _local(nlp: _NLP, z0: np.ndarray, max_walk: int = 12) -> _Solve | None:
     best: _Solve | None = None
     for _ in range(max_walk):
         sol = nlp.solve(z0, state)
+        if not sol.success:  # IPOPT stopped early (often a spurious local infeasibility): warm restart
+            again = nlp.solve(sol.z, _detect_state(nlp.spec, nlp.laws([float(v) for v in sol.z]), state))
+            if again.success or again.objective < sol.objective:
+                sol = again
         # re-detect the true order at the solution; a different one is solved again from there
         true_state = _detect_state(nlp.spec, nlp.laws([float(v) for v in sol.z]), state)
+        state = sol.state
         if true_state != state:
             if best is None or sol.objective < best.objective:
                 z0, state = sol.z, true_state

@@ -8,6 +8,7 @@ import numpy as np
 
 from dma_opt.design.identify import FitResult
 from dma_opt.design.optimize import DesignResult, _l_req
+from dma_opt.design.stiffness import RangeResult
 
 
 def optimum_kind(result: DesignResult) -> tuple[str, str]:
@@ -208,3 +209,74 @@ def fit_summary(fit: FitResult) -> dict:
         "unidentified": fit.unidentified,
         "holding_force_lower_bound_N": fit.holding_force_lower_bound,
     }
+
+
+def range_summary(result: RangeResult) -> dict:
+    """The JSON summary of a stiffness-range (or fewest-motor-units) design."""
+    d, ev, a = result.design, result.evaluation, result.design.arch
+    return {
+        "status": "feasible",
+        "objective": result.objective,
+        "stiffness_ratio": ev.ratio,
+        "max_log_gap": ev.max_gap,
+        "stiffness_levels": ev.n_levels,
+        "available_patterns": int(ev.available.sum()),
+        "optimum": "global",
+        "certificate": (f"exact enumeration of {result.breakpoints} stiffness intervals between "
+                        "breakpoints over every integer choice"),
+        "n_units": a.n_units, "n_chains": a.n_chains, "n_motor_units": a.n_motor_units,
+        "motor_units": a.motor_units,
+        "stiffness": float(d.lobe_k[0, 0]),
+        "stiffness_interval": list(result.k_interval),
+        "blocked_force": ev.blocked_force,
+        "solve_time_s": result.solve_time_s,
+    }
+
+
+def range_report(result: RangeResult, spec_path: str = "") -> str:
+    """``report.md`` of a stiffness-range design."""
+    spec, d, ev, a = result.spec, result.design, result.evaluation, result.design.arch
+    sr = spec.stiffness_range
+    assert sr is not None
+    out = [f"# Design report{(' for ' + spec_path) if spec_path else ''}", ""]
+    goal = ("the fewest motor units with a stiffness ratio of at least "
+            f"{sr.min_ratio:g}" if result.objective == "motor_units"
+            else "the widest stiffness range, then the most even spread")
+    out += [(f"Goal: {goal} at {sr.length * 1e3:.3f} mm, counting the patterns whose bundle force "
+             f"there lies in [{sr.force_window[0]:g}, {sr.force_window[1]:g}] N and that do not pull "
+             f"out up to {(sr.length + sr.pullout_margin) * 1e3:.3f} mm."), ""]
+    out += [(f"**Optimum: global.** Exact enumeration: with identical units of one lobe stiffness "
+             "the forces, stiffnesses and lobe loads at a fixed length are proportional to it, so "
+             "the set of counted patterns changes only at finitely many stiffness values; one "
+             f"stiffness inside each of the {result.breakpoints} intervals between them, over every "
+             "integer choice, was evaluated with the exact model."), ""]
+    out += ["## Design", "",
+            (f"- units per chain P = {a.n_units}, chains in parallel C = {a.n_chains}, motor units "
+             f"per unit N = {a.n_motor_units}: {a.motor_units} motor units"),
+            (f"- lobe stiffness {d.lobe_k[0, 0]:.6g} N/m (the same optimum holds on "
+             f"[{result.k_interval[0]:.6g}, {result.k_interval[1]:.6g}] N/m; the design takes its "
+             "geometric middle)"),
+            (f"- rest_active {spec.rest_active * 1e3:g} mm, stroke {spec.stroke * 1e3:g} mm, holding "
+             f"force {spec.holding_force:g} N"),
+            f"- blocked force {ev.blocked_force:.5g} N", ""]
+    K = ev.stiffness[ev.available]
+    out += ["## Available stiffness (exact model)", "",
+            (f"{int(ev.available.sum())} patterns counted, {ev.n_levels} distinct stiffness values from "
+             f"{K.min():.5g} to {K.max():.5g} N/m: ratio **{ev.ratio:.6g}**, largest gap between "
+             f"neighbouring values {ev.max_gap:.4g} in ln K (a factor {np.exp(ev.max_gap):.4g})."), "",
+            "| pattern | force (N) | stiffness (N/m) | ultimate length (mm) |", "|---|---|---|---|"]
+    order = np.argsort(ev.stiffness[ev.available], kind="stable")
+    idx = np.flatnonzero(ev.available)[order]
+    for b in idx:
+        out.append(f"| {list(map(int, ev.patterns[b]))} | {ev.force[b]:.4g} | {ev.stiffness[b]:.5g} | "
+                   f"{ev.ultimate[b] * 1e3:.4f} |")
+    out += ["", "## Integer choices", "", "| P | C | N | motor units | status | ratio | largest ln-gap |",
+            "|---|---|---|---|---|---|---|"]
+    for row in result.candidates:
+        ar = row["architecture"]
+        ratio = "" if row.get("ratio") is None else f"{row['ratio']:.6g}"
+        gap = "" if row.get("max_gap") is None else f"{row['max_gap']:.4g}"
+        out.append(f"| {ar.n_units} | {ar.n_chains} | {ar.n_motor_units} | {ar.motor_units} | "
+                   f"{row['status']} | {ratio} | {gap} |")
+    out += ["", f"Solved in {result.solve_time_s:.2f} s.", ""]
+    return "\n".join(out)

@@ -39,6 +39,12 @@ every key and value and names the key and the file in its errors.  The format::
     length_max = 0.100
     motor_unit_budget = 24        # total motor units n_chains * n_units * n_motor_units
 
+    [stiffness_range]             # instead of targets: widest stiffness set at a length
+    length = 0.090                # m, operating length
+    force_window = [0.3, 1.5]     # N: a pattern counts if its force there lies in the window
+    pullout_margin = 0.0005       # m: ... and it does not pull out up to length + margin
+    min_ratio = 3.0               # required max/min stiffness (with design.minimize = "motor_units")
+
     [robust]                      # manufacturing variation (sample average / worst case)
     samples = 16
     stiffness_spread = 0.05       # relative, per lobe
@@ -132,6 +138,28 @@ class Constraints:
 
 
 @dataclass(frozen=True)
+class StiffnessRange:
+    """The stiffness values available at an operating length (objective or requirement).
+
+    Parameters
+    ----------
+    length : float
+        Operating chain length (m).
+    force_window : tuple of float
+        Bundle force a pattern must produce there to count (N).
+    pullout_margin : float
+        A counted pattern must not pull out up to ``length + pullout_margin`` (m).
+    min_ratio : float or None
+        Required ``max K / min K`` (a requirement for ``minimize = "motor_units"``, else a bound).
+    """
+
+    length: float
+    force_window: tuple[float, float]
+    pullout_margin: float = 0.0
+    min_ratio: float | None = None
+
+
+@dataclass(frozen=True)
 class Robust:
     """Manufacturing variation for a robust design.
 
@@ -185,6 +213,11 @@ class DesignSpec:
         The constraints.
     robust : Robust or None
         Manufacturing variation, or ``None`` for a nominal design.
+    stiffness_range : StiffnessRange or None
+        Widest stiffness set at an operating length (solved by exact enumeration,
+        :mod:`dma_opt.design.stiffness`).
+    minimize : {"error", "motor_units"}
+        ``motor_units``: the fewest motor units meeting ``stiffness_range.min_ratio``.
     starts : int
         NLP starting points per integer choice.
     seed : int
@@ -208,6 +241,8 @@ class DesignSpec:
     norm: str = "max"
     constraints: Constraints = field(default_factory=Constraints)
     robust: Robust | None = None
+    stiffness_range: StiffnessRange | None = None
+    minimize: str = "error"
     starts: int = 8
     seed: int = 0
     source: str = "<spec>"
@@ -234,7 +269,9 @@ class DesignSpec:
 _DESIGN_KEYS = {
     "n_units", "n_chains", "n_motor_units", "stiffness", "stiffness_bounds", "rest_active",
     "stroke", "rest_active_bounds", "stroke_bounds", "holding_force", "norm", "starts", "seed",
+    "minimize",
 }
+_RANGE_KEYS = {"length", "force_window", "pullout_margin", "min_ratio"}
 _CRITICAL_KEYS = {"pattern", "targets", "weight"}
 _CURVE_KEYS = {"pattern", "lengths", "n_points", "force", "exponential", "weight"}
 _CONSTRAINT_KEYS = {
@@ -366,9 +403,9 @@ def spec_from_dict(data: dict[str, Any], source: str = "<spec>") -> DesignSpec:
     """
     src = source
     for k in data:
-        if k not in ("design", "critical", "curve", "constraints", "robust"):
+        if k not in ("design", "critical", "curve", "constraints", "robust", "stiffness_range"):
             raise ConfigError(f"{src}: unknown table or key '{k}'; known tables: constraints, "
-                              "critical, curve, design, robust")
+                              "critical, curve, design, robust, stiffness_range")
     d = _table(data.get("design", {}), "design", _DESIGN_KEYS, src)
     kw: dict[str, Any] = {"source": src}
     for key in ("n_units", "n_chains", "n_motor_units"):
@@ -413,8 +450,40 @@ def spec_from_dict(data: dict[str, Any], source: str = "<spec>") -> DesignSpec:
     if not isinstance(curve_rows, list):
         raise ConfigError(f"{src}: 'curve' must be an array of tables ([[curve]])")
     curves = [_curve(r, i, src) for i, r in enumerate(curve_rows)]
-    if not crits and not curves:
-        raise ConfigError(f"{src}: the spec has no objective: add a [[critical]] or a [[curve]] table")
+    if "minimize" in d:
+        kw["minimize"] = _choice(d["minimize"], "design.minimize", src, ("error", "motor_units"))
+    if "stiffness_range" in data:
+        t = _table(data["stiffness_range"], "stiffness_range", _RANGE_KEYS, src)
+        for req in ("length", "force_window"):
+            if req not in t:
+                raise ConfigError(f"{src}: [stiffness_range] needs '{req}'")
+        rk: dict[str, Any] = {
+            "length": _num(t["length"], "stiffness_range.length", src, positive=True),
+            "force_window": _bounds(t["force_window"], "stiffness_range.force_window", src),
+        }
+        if "pullout_margin" in t:
+            rk["pullout_margin"] = _num(t["pullout_margin"], "stiffness_range.pullout_margin", src, nonneg=True)
+        if "min_ratio" in t:
+            rk["min_ratio"] = _num(t["min_ratio"], "stiffness_range.min_ratio", src, positive=True)
+        kw["stiffness_range"] = StiffnessRange(**rk)
+        if crits or curves:
+            raise ConfigError(f"{src}: [stiffness_range] is its own objective; it cannot be combined "
+                              "with [[critical]] or [[curve]] tables")
+        if d.get("stiffness", "shared") != "shared":
+            raise ConfigError(f"{src}: [stiffness_range] needs design.stiffness = \"shared\" (identical "
+                              f"units, solved exactly by enumeration) but it is {d.get('stiffness')!r}")
+        if "rest_active_bounds" in d or "stroke_bounds" in d:
+            raise ConfigError(f"{src}: [stiffness_range] needs fixed rest lengths and stroke "
+                              "(remove design.rest_active_bounds / design.stroke_bounds)")
+        if "robust" in data:
+            raise ConfigError(f"{src}: [stiffness_range] does not support [robust] variation")
+        kw["stiffness"] = "shared"
+    elif not crits and not curves:
+        raise ConfigError(f"{src}: the spec has no objective: add a [[critical]], [[curve]] or "
+                          "[stiffness_range] table")
+    if kw.get("minimize") == "motor_units" and ("stiffness_range" not in kw or kw["stiffness_range"].min_ratio is None):
+        raise ConfigError(f"{src}: design.minimize = \"motor_units\" needs [stiffness_range] with "
+                          "'min_ratio' (the requirement the fewest motor units must meet)")
     kw["critical"], kw["curves"] = tuple(crits), tuple(curves)
 
     c = _table(data.get("constraints", {}), "constraints", _CONSTRAINT_KEYS, src)

@@ -1,0 +1,77 @@
+"""Widest stiffness range and fewest motor units: the breakpoint enumeration against a dense
+brute-force scan of the lobe stiffness with the exact model, and the scaling law it rests on."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dma_opt.design.optimize import Architecture
+from dma_opt.design.spec import spec_from_dict
+from dma_opt.design.stiffness import _chain, evaluate_range, stiffness_range_design
+from dma_opt.errors import ConfigError, InfeasibleError
+from dma_opt.model.patterns import enumerate_patterns
+
+SPEC = {"design": {"stiffness": "shared", "n_units": [4], "n_motor_units": [4, 6],
+                   "stiffness_bounds": [60.0, 200.0]},
+        "stiffness_range": {"length": 0.090, "force_window": [0.3, 1.5], "pullout_margin": 0.0005}}
+
+
+def test_force_and_stiffness_scale_with_the_lobe_stiffness() -> None:
+    # the law the enumeration rests on: at a fixed length F(L; c k) = c F(L; k), same for S
+    spec = spec_from_dict(SPEC)
+    arch = Architecture(4, 1, 6)
+    pats = enumerate_patterns(6, 4)
+    t1, t2 = _chain(arch, spec, 80.0).table(pats), _chain(arch, spec, 80.0 * 1.7).table(pats)
+    np.testing.assert_allclose(t2.force(0.09), 1.7 * t1.force(0.09), rtol=1e-12)
+    np.testing.assert_allclose(t2.stiffness(0.09), 1.7 * t1.stiffness(0.09), rtol=1e-12)
+    np.testing.assert_allclose(t2.lobe_forces(0.0905), 1.7 * t1.lobe_forces(0.0905), rtol=1e-12, atol=1e-15)
+
+
+def test_enumeration_beats_or_ties_a_dense_exact_scan() -> None:
+    spec = spec_from_dict(SPEC)
+    res = stiffness_range_design(spec)
+    best = res.evaluation.ratio
+    # brute force: 150 stiffness values per architecture, each evaluated with the exact model
+    # (one-sided: a scan can miss a narrow interval, it can never beat a complete enumeration)
+    scan = 0.0
+    for N in (4, 6):
+        arch = Architecture(4, 1, N)
+        for k in np.geomspace(60.0, 200.0, 150):
+            scan = max(scan, evaluate_range(spec, arch, float(k)).ratio)
+    assert best >= scan - 1e-9
+    # and the design itself, re-evaluated with the exact model at its own stiffness, has it
+    again = evaluate_range(spec, res.design.arch, float(res.design.lobe_k[0, 0]))
+    assert again.ratio == pytest.approx(best, rel=1e-12)
+    lo, hi = res.k_interval
+    for k in np.geomspace(lo, hi, 7)[1:-1]:  # the whole reported interval has the optimum
+        assert evaluate_range(spec, res.design.arch, float(k)).ratio == pytest.approx(best, rel=1e-12)
+    # every counted pattern is in the window and holds to length + margin
+    ev = res.evaluation
+    assert np.all(ev.force[ev.available] >= 0.3 - 1e-12) and np.all(ev.force[ev.available] <= 1.5 + 1e-12)
+    assert np.all(ev.ultimate[ev.available] >= 0.0905 - 1e-12)
+
+
+def test_fewest_motor_units_meeting_a_ratio() -> None:
+    data = {**SPEC, "design": {**SPEC["design"], "n_units": [3, 4], "n_motor_units": [2, 3, 4, 5, 6],
+                               "minimize": "motor_units"},
+            "stiffness_range": {**SPEC["stiffness_range"], "min_ratio": 3.5}}
+    spec = spec_from_dict(data)
+    res = stiffness_range_design(spec)
+    assert res.evaluation.ratio >= 3.5
+    # every architecture with fewer motor units fails on a dense exact scan
+    for row in res.candidates:
+        a = row["architecture"]
+        if a.motor_units < res.design.arch.motor_units:
+            scan = max(evaluate_range(spec, a, float(k)).ratio for k in np.geomspace(60, 200, 120))
+            assert scan < 3.5
+
+
+def test_stiffness_range_infeasible_and_bad_specs() -> None:
+    data = {**SPEC, "stiffness_range": {**SPEC["stiffness_range"], "force_window": [40.0, 50.0]}}
+    with pytest.raises(InfeasibleError, match=r"force in \[40.0, 50.0\] N"):
+        stiffness_range_design(spec_from_dict(data, "r.toml"))
+    with pytest.raises(ConfigError, match='needs design.stiffness = "shared"'):
+        spec_from_dict({**SPEC, "design": {"stiffness": "per_unit"}}, "r.toml")
+    with pytest.raises(ConfigError, match="needs \\[stiffness_range\\] with 'min_ratio'"):
+        spec_from_dict({**SPEC, "design": {**SPEC["design"], "minimize": "motor_units"}}, "r.toml")
