@@ -110,7 +110,7 @@ def test_mpc_step_accepts_a_shared_design_toml(designed_shared: tuple[Path, dict
     out, _ = designed_shared
     cfg = load_config(out / "design.toml")
     assert cfg.units is not None and cfg.chain().identical
-    assert main(["mpc", "step", "--config", str(out / "design.toml"), "--position", "0.092", "--json"]) == 0
+    assert main(["mpc", "step", "--config", str(out / "design.toml"), "--x0", "0.092", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["status"] == "optimal"
 

@@ -38,7 +38,13 @@ def _add_design(sub: argparse._SubParsersAction) -> None:
 
 
 def read_spec(path: str):
-    """Read and validate a design spec file."""
+    """Read and validate a design spec file.
+
+    Parameters
+    ----------
+    path : str
+        The TOML spec.
+    """
     from dma_opt.design.spec import spec_from_dict
 
     p = Path(path)
@@ -52,7 +58,15 @@ def read_spec(path: str):
 
 
 def design_config(result, base):
-    """The :class:`~dma_opt.config.Config` of a design (plant and MPC tables from ``base``)."""
+    """The :class:`~dma_opt.config.Config` of a design (plant and MPC tables from ``base``).
+
+    Parameters
+    ----------
+    result : DesignResult or RangeResult
+        The design.
+    base : Config
+        The configuration whose plant and MPC tables are kept.
+    """
     from dma_opt.config import Config
 
     units = tuple(result.design.equivalent_units())
@@ -62,7 +76,8 @@ def design_config(result, base):
 
 def _cmd_design(args: argparse.Namespace) -> int:
     from dma_opt.config import load_config
-    from dma_opt.design import certify, optimize_design
+    from dma_opt.design import optimize_design
+    from dma_opt.design.certify import certify_design
     from dma_opt.design.report import design_report, design_summary
     from dma_opt.io import write_json_atomic, write_text_atomic
 
@@ -75,8 +90,7 @@ def _cmd_design(args: argparse.Namespace) -> int:
         return _cmd_design_range(args, spec, base, out)
     result = optimize_design(spec, starts=args.starts)
     if not args.no_certify:
-        cert = certify(result, time_limit=args.certify_time)
-        result = _with_cert(result, cert)
+        result = certify_design(result, time_limit=args.certify_time)
     cfg = design_config(result, base)
     header = (f"# dma_opt design from {spec.source}: {result.design.arch.n_chains} chain(s) of "
               f"{result.design.arch.n_units} units x {result.design.arch.n_motor_units} motor units\n")
@@ -154,12 +168,6 @@ def _range_figure(result, path: Path) -> Path:
     ax.grid(alpha=0.3)
     fig.tight_layout()
     return save_figure(fig, path)
-
-
-def _with_cert(result, cert):
-    from dataclasses import replace
-
-    return replace(result, certificate=cert)
 
 
 def _design_figures(result, out: Path) -> list[Path]:
@@ -246,6 +254,13 @@ def read_measurements(path: str, chain):
 
     Columns ``length_m``, ``force_N``, ``pattern`` (counts per unit, ``4,0,1,3``); optional
     ``mask`` (motor units on per unit, ``0123;;0;012``) and ``repeat`` (an integer).
+
+    Parameters
+    ----------
+    path : str
+        The CSV file.
+    chain : Chain
+        The actuator the rows are checked against (units, motor units, failures).
     """
     from dma_opt.design.identify import Measurements
 

@@ -13,7 +13,7 @@
   force-length data, with intervals and an identifiability report.
 """
 
-from dma_opt.design.certify import Certificate, certify
+from dma_opt.design.certify import Certificate, certify, certify_design
 from dma_opt.design.identify import (
     FitResult,
     FitSettings,
@@ -55,6 +55,7 @@ __all__ = [
     "RangeResult",
     "Robust",
     "certify",
+    "certify_design",
     "evaluate_exact",
     "evaluate_range",
     "fit_parameters",

@@ -86,12 +86,24 @@ class Certificate:
 def scale_invariant(spec: DesignSpec) -> bool:
     """True when the objective depends on stiffness ratios only and every constraint survives a
     common shrinking of the stiffnesses (critical-length targets only; pull-out, blocked-force
-    maximum and rest-length constraints only)."""
+    maximum and rest-length constraints only).
+
+    Parameters
+    ----------
+    spec : DesignSpec
+        The problem.
+    """
     return (not spec.curves and spec.constraints.blocked_force_min is None)
 
 
 def applicable(spec: DesignSpec) -> str:
-    """Empty string if :func:`certify` covers the spec, else the reason it does not."""
+    """Empty string if :func:`certify` covers the spec, else the reason it does not.
+
+    Parameters
+    ----------
+    spec : DesignSpec
+        The problem.
+    """
     if spec.stiffness not in ("shared", "per_unit"):
         return "per-lobe stiffness is not monotone in the lobe shares (pull-out)"
     if spec.rest_active_bounds is not None or spec.stroke_bounds is not None:
@@ -392,3 +404,39 @@ def _design_at(design: Design, z: np.ndarray, spec: DesignSpec) -> Design:
     per_unit = np.repeat(z, P) if z.size == 1 else z
     return Design(design.arch, np.repeat(per_unit[:, None], N, axis=1).astype(float),
                   design.rest_active, design.stroke, design.holding_force)
+
+
+def certify_design(result: DesignResult, time_limit: float = 60.0, rounds: int = 3,
+                   tol: float = 1e-6) -> DesignResult:
+    """Certify a design; when the search meets a better point, restart the NLP there and repeat.
+
+    Parameters
+    ----------
+    result : DesignResult
+        The multistart's design.
+    time_limit : float
+        Budget of each certificate run in s.
+    rounds : int
+        Largest number of certificate-guided restarts.
+    tol : float
+        Accepted gap (see :func:`certify`).
+
+    Returns
+    -------
+    DesignResult
+        The (possibly improved) design with its certificate attached.
+    """
+    from dataclasses import replace
+
+    from dma_opt.design.optimize import polish_from
+
+    cert = certify(result, tol=tol, time_limit=time_limit)
+    for _ in range(rounds):
+        if cert.better_design is None:
+            break
+        improved = polish_from(result, cert.better_design)
+        if improved is result:
+            break
+        result = improved
+        cert = certify(result, tol=tol, time_limit=time_limit)
+    return replace(result, certificate=cert)

@@ -167,6 +167,8 @@ class FitResult:
         scipy's message.
     nfev : int
         Model evaluations.
+    covariance : ndarray
+        Parameter covariance (``s^2 (J^T J)^+`` on the identified subspace).
     """
 
     units: tuple[UnitParams, ...]

@@ -72,7 +72,13 @@ class LawUnits:
         return len(self.lobe_k)
 
     def sums(self, pattern: Sequence[int]) -> tuple[list[Expr], list[Expr]]:
-        """``(K^a_i, K_i)`` per unit for a count pattern (first ``M_i`` lobes active)."""
+        """``(K^a_i, K_i)`` per unit for a count pattern (first ``M_i`` lobes active).
+
+        Parameters
+        ----------
+        pattern : sequence of int
+            Active motor units per unit.
+        """
         ka, kt = [], []
         for i, m in enumerate(pattern):
             row = list(self.lobe_k[i])
@@ -81,7 +87,13 @@ class LawUnits:
         return ka, kt
 
     def n_lobes(self, i: int) -> int:
-        """Lobes of unit ``i``."""
+        """Lobes of unit ``i``.
+
+        Parameters
+        ----------
+        i : int
+            Unit index.
+        """
         return len(self.lobe_k[i])
 
 
@@ -93,7 +105,15 @@ def _sum(items: Sequence[Expr]) -> Expr:
 
 
 def partial_units(law: LawUnits, pattern: Sequence[int]) -> list[int]:
-    """Units that are partially active (``0 < M_i < N_i``): the ones with a critical length."""
+    """Units that are partially active (``0 < M_i < N_i``): the ones with a critical length.
+
+    Parameters
+    ----------
+    law : LawUnits
+        The chain's parameters.
+    pattern : sequence of int
+        Active motor units per unit.
+    """
     return [i for i, m in enumerate(pattern) if 0 < m < law.n_lobes(i)]
 
 
@@ -125,7 +145,15 @@ def lines(law: LawUnits, pattern: Sequence[int], branch: dict[int, int]) -> list
 
 
 def critical_forces(law: LawUnits, pattern: Sequence[int]) -> dict[int, Expr]:
-    """``F^c_i = K^a_i t_i`` for every partially active unit."""
+    """``F^c_i = K^a_i t_i`` for every partially active unit.
+
+    Parameters
+    ----------
+    law : LawUnits
+        The chain's parameters.
+    pattern : sequence of int
+        Active motor units per unit.
+    """
     ka, _ = law.sums(pattern)
     return {i: ka[i] * law.stroke[i] for i in partial_units(law, pattern)}
 
@@ -155,12 +183,32 @@ class Branch:
 
 
 def length_at_force(law: LawUnits, pattern: Sequence[int], force: Expr, branch: dict[int, int]) -> Expr:
-    """Chain length ``sum_i (a_i + b_i F)`` on the chosen lines."""
+    """Chain length ``sum_i (a_i + b_i F)`` on the chosen lines.
+
+    Parameters
+    ----------
+    law : LawUnits
+        The chain's parameters.
+    pattern : sequence of int
+        Active motor units per unit.
+    force : Expr
+        Chain force (N).
+    branch : dict of int to int
+        ``II`` or ``III`` for every partially active unit.
+    """
     return _sum([a + b * force for a, b in lines(law, pattern, branch)])
 
 
 def slack_length(law: LawUnits, pattern: Sequence[int]) -> Expr:
-    """``L0 = sum_i g_i(0+)``: ``l^a_i`` for units with an active motor unit, ``l^o_i`` otherwise."""
+    """``L0 = sum_i g_i(0+)``: ``l^a_i`` for units with an active motor unit, ``l^o_i`` otherwise.
+
+    Parameters
+    ----------
+    law : LawUnits
+        The chain's parameters.
+    pattern : sequence of int
+        Active motor units per unit.
+    """
     return _sum([law.rest_active[i] + (law.stroke[i] if m == 0 else 0.0) for i, m in enumerate(pattern)])
 
 
@@ -168,6 +216,17 @@ def force_at_length(law: LawUnits, pattern: Sequence[int], length: Expr, br: Bra
     """Chain force and stiffness at ``length`` on a fixed branch: ``((L - A)/B, 1/B)``.
 
     A ``"slack"`` branch gives ``(0, 0)``.
+
+    Parameters
+    ----------
+    law : LawUnits
+        The chain's parameters.
+    pattern : sequence of int
+        Active motor units per unit.
+    length : Expr
+        Chain length (m).
+    br : Branch
+        The line of every partially active unit.
     """
     if br.kind == "slack":
         return 0.0, 0.0
@@ -178,7 +237,17 @@ def force_at_length(law: LawUnits, pattern: Sequence[int], length: Expr, br: Bra
 
 
 def critical_length(law: LawUnits, pattern: Sequence[int], br: Branch) -> Expr:
-    """Critical length of unit ``br.unit``: ``L(F^c_i)`` with the other units on their lines."""
+    """Critical length of unit ``br.unit``: ``L(F^c_i)`` with the other units on their lines.
+
+    Parameters
+    ----------
+    law : LawUnits
+        The chain's parameters.
+    pattern : sequence of int
+        Active motor units per unit.
+    br : Branch
+        A ``"critical"`` branch naming the unit.
+    """
     fc = critical_forces(law, pattern)[br.unit]
     d = br.as_dict()
     d[br.unit] = II  # at F^c_i both lines of unit i give l^o_i
@@ -186,12 +255,36 @@ def critical_length(law: LawUnits, pattern: Sequence[int], br: Branch) -> Expr:
 
 
 def unit_lengths_at_force(law: LawUnits, pattern: Sequence[int], force: Expr, br: Branch) -> list[Expr]:
-    """Unit lengths ``a_i + b_i F`` on the branch."""
+    """Unit lengths ``a_i + b_i F`` on the branch.
+
+    Parameters
+    ----------
+    law : LawUnits
+        The chain's parameters.
+    pattern : sequence of int
+        Active motor units per unit.
+    force : Expr
+        Chain force (N).
+    br : Branch
+        The line of every partially active unit.
+    """
     return [a + b * force for a, b in lines(law, pattern, br.as_dict())]
 
 
 def lobe_loads(law: LawUnits, pattern: Sequence[int], length: Expr, br: Branch) -> list[Expr]:
-    """Force in every active lobe at chain ``length`` on the branch (one entry per active lobe)."""
+    """Force in every active lobe at chain ``length`` on the branch (one entry per active lobe).
+
+    Parameters
+    ----------
+    law : LawUnits
+        The chain's parameters.
+    pattern : sequence of int
+        Active motor units per unit.
+    length : Expr
+        Chain length (m).
+    br : Branch
+        The line of every partially active unit.
+    """
     f, _ = force_at_length(law, pattern, length, br)
     if br.kind == "slack":
         return []
@@ -209,6 +302,17 @@ def branch_residuals(law: LawUnits, pattern: Sequence[int], length: Expr | None,
     Length branches: ``F - F^c_j <= 0`` (Class II) or ``F^c_j - F <= 0`` (Class III) for every
     partially active unit, and ``L0 - L <= 0`` (taut); slack: ``L - L0 <= 0``.  Critical branches:
     ``F^c_i - F^c_j <= 0`` (unit ``j`` still Class II) or the reverse.
+
+    Parameters
+    ----------
+    law : LawUnits
+        The chain's parameters.
+    pattern : sequence of int
+        Active motor units per unit.
+    length : Expr or None
+        Chain length (m) of a length or slack branch; unused for a critical branch.
+    br : Branch
+        The branch.
     """
     fc = critical_forces(law, pattern)
     if br.kind == "slack":
@@ -231,7 +335,17 @@ def branch_residuals(law: LawUnits, pattern: Sequence[int], length: Expr | None,
 # --- branch detection at numeric parameters ---------------------------------------------------
 def numeric_law(lobe_k: np.ndarray, rest_active: np.ndarray, stroke: np.ndarray,
                 holding_force: float) -> LawUnits:
-    """A :class:`LawUnits` of plain floats (``lobe_k`` is a list of per-unit arrays)."""
+    """A :class:`LawUnits` of plain floats.
+
+    Parameters
+    ----------
+    lobe_k : array_like
+        Lobe stiffnesses per unit (N/m), one row (or list) per unit.
+    rest_active, stroke : ndarray
+        Per unit (m).
+    holding_force : float
+        Holding force of an active lobe (N).
+    """
     return LawUnits(
         lobe_k=[[float(v) for v in row] for row in lobe_k],
         rest_active=[float(v) for v in rest_active],
@@ -242,7 +356,21 @@ def numeric_law(lobe_k: np.ndarray, rest_active: np.ndarray, stroke: np.ndarray,
 
 def detect_length_branch(law: LawUnits, pattern: Sequence[int], length: float,
                          prefer: Branch | None = None, tol: float = 1e-12) -> Branch:
-    """The true branch at a chain length, from the concave law (ties keep ``prefer``'s choice)."""
+    """The true branch at a chain length, from the concave law (ties keep ``prefer``'s choice).
+
+    Parameters
+    ----------
+    law : LawUnits
+        The chain's parameters.
+    pattern : sequence of int
+        Active motor units per unit.
+    length : float
+        Chain length (m).
+    prefer : Branch, optional
+        The branch to keep for units exactly at their critical force.
+    tol : float
+        Relative tolerance of the segment test.
+    """
     part = partial_units(law, pattern)
     if length <= float(slack_length(law, pattern)):
         return Branch("slack", ())
@@ -274,7 +402,17 @@ def detect_length_branch(law: LawUnits, pattern: Sequence[int], length: float,
 
 
 def detect_critical_branch(law: LawUnits, pattern: Sequence[int], unit: int) -> Branch:
-    """Branch of the critical length of ``unit``: units with a larger critical force are Class II."""
+    """Branch of the critical length of ``unit``: units with a larger critical force are Class II.
+
+    Parameters
+    ----------
+    law : LawUnits
+        The chain's parameters.
+    pattern : sequence of int
+        Active motor units per unit.
+    unit : int
+        The partially active unit whose critical length is wanted.
+    """
     fc = critical_forces(law, pattern)
     ref = float(fc[unit])
     d = {j: (II if float(fc[j]) >= ref else III) for j in fc}
@@ -282,6 +420,14 @@ def detect_critical_branch(law: LawUnits, pattern: Sequence[int], unit: int) -> 
 
 
 def critical_order(law: LawUnits, pattern: Sequence[int]) -> list[int]:
-    """Partially active units in increasing critical force (= increasing critical length)."""
+    """Partially active units in increasing critical force (= increasing critical length).
+
+    Parameters
+    ----------
+    law : LawUnits
+        The chain's parameters.
+    pattern : sequence of int
+        Active motor units per unit.
+    """
     fc = critical_forces(law, pattern)
     return sorted(fc, key=lambda j: (float(fc[j]), j))

@@ -98,7 +98,15 @@ class Design:
     holding_force: float
 
     def units(self, eps: np.ndarray | None = None, shift: np.ndarray | None = None) -> list[UnitParams]:
-        """UnitParams of one chain, optionally with lobe multipliers ``eps`` and rest shifts."""
+        """UnitParams of one chain, optionally with lobe multipliers and rest shifts.
+
+        Parameters
+        ----------
+        eps : ndarray, shape (P, N), optional
+            Lobe stiffness multipliers (a sampled actuator).
+        shift : ndarray, shape (P,), optional
+            Rest length shifts per unit (m).
+        """
         k = self.lobe_k if eps is None else self.lobe_k * eps
         la = self.rest_active if shift is None else self.rest_active + shift
         out = []
@@ -113,7 +121,15 @@ class Design:
         return out
 
     def chain(self, eps: np.ndarray | None = None, shift: np.ndarray | None = None) -> Chain:
-        """The exact model of one chain (:class:`dma_opt.model.Chain`)."""
+        """The exact model of one chain (:class:`dma_opt.model.Chain`).
+
+        Parameters
+        ----------
+        eps : ndarray, shape (P, N), optional
+            Lobe stiffness multipliers (a sampled actuator).
+        shift : ndarray, shape (P,), optional
+            Rest length shifts per unit (m).
+        """
         return Chain(self.units(eps, shift))
 
     def equivalent_units(self) -> list[UnitParams]:
@@ -212,8 +228,17 @@ class DesignResult:
 
 # --- samples --------------------------------------------------------------------------------
 def draw_samples(spec: DesignSpec, arch: Architecture) -> tuple[np.ndarray, np.ndarray]:
-    """Lobe stiffness multipliers (S, P, N) and rest shifts (S, P); sample 0 is nominal only if
-    the spec is not robust.  Seeded by ``robust.seed``."""
+    """Lobe stiffness multipliers (S, P, N) and rest shifts (S, P), seeded by ``robust.seed``.
+
+    Without ``[robust]`` there is one sample, the nominal actuator.
+
+    Parameters
+    ----------
+    spec : DesignSpec
+        The problem (its ``robust`` table).
+    arch : Architecture
+        The integers (shapes).
+    """
     P, N = arch.n_units, arch.n_motor_units
     r = spec.robust
     if r is None:
@@ -584,7 +609,13 @@ def _starts(nlp: _NLP, n: int, seed: int) -> list[np.ndarray]:
 
 
 def architectures(spec: DesignSpec) -> list[Architecture]:
-    """Integer choices compatible with the target patterns and within the motor-unit budget."""
+    """Integer choices compatible with the target patterns and within the motor-unit budget.
+
+    Parameters
+    ----------
+    spec : DesignSpec
+        The problem.
+    """
     out = []
     budget = spec.constraints.motor_unit_budget
     pats = spec.target_patterns() + spec.pullout_patterns()
@@ -732,6 +763,40 @@ def optimize_design(spec: DesignSpec, starts: int | None = None, seed: int | Non
                         time.perf_counter() - t0, hits, ns)
 
 
+def polish_from(result: DesignResult, k: np.ndarray) -> DesignResult:
+    """Run the NLP (with its order walk) from a given stiffness point and keep it if better.
+
+    Used when the certificate's search meets a point better than the multistart's design: the
+    NLP is started there, so the design reported is again a KKT point (re-checked exactly).
+
+    Parameters
+    ----------
+    result : DesignResult
+        The current design.
+    k : ndarray
+        Stiffness design variables in N/m (one shared value or one per unit).
+    """
+    spec, arch = result.spec, result.design.arch
+    nlp = _NLP(spec, arch)
+    z0 = np.clip(np.asarray(k, dtype=float) / K_SCALE, nlp.lo, nlp.hi)
+    t0 = time.perf_counter()
+    sol = _local(nlp, z0)
+    if sol is None:
+        return result
+    d = nlp.layout.design(sol.z, spec)
+    ev = evaluate_exact(spec, d)
+    elapsed = result.solve_time_s + time.perf_counter() - t0
+    if ev.feasible and ev.objective < result.evaluation.objective:
+        cands = [dict(c) for c in result.candidates]
+        for c in cands:
+            if c["architecture"] == arch:
+                c["objective"] = ev.objective
+                c["note"] = "improved from the certificate's point"
+        return DesignResult(spec, d, ev, sol.objective, cands, result.n_solves + nlp.n_solves,
+                            elapsed, 0, result.n_starts)
+    return result
+
+
 def _diagnose(spec: DesignSpec, archs: list[Architecture]) -> str:
     """Which constraints conflict: minimise their total violation and name the violated ones."""
     import casadi as ca
@@ -787,5 +852,11 @@ def _diagnose(spec: DesignSpec, archs: list[Architecture]) -> str:
 
 
 def fmt_len(x: float) -> str:
-    """A length in mm for reports."""
+    """A length in mm for reports.
+
+    Parameters
+    ----------
+    x : float
+        Length in m.
+    """
     return f"{x * 1e3:.4f} mm" if math.isfinite(x) else str(x)

@@ -12,7 +12,13 @@ from dma_opt.design.stiffness import RangeResult
 
 
 def optimum_kind(result: DesignResult) -> tuple[str, str]:
-    """``(kind, explanation)`` of the design's optimum: ``global``, ``global_gap`` or ``local``."""
+    """``(kind, explanation)`` of the design's optimum: ``global``, ``global_gap`` or ``local``.
+
+    Parameters
+    ----------
+    result : DesignResult
+        The optimised design.
+    """
     c = result.certificate
     starts = f"best of {result.n_starts} IPOPT starts ({result.starts_at_best} reached it)"
     if c is not None and getattr(c, "kind", "") == "global" and getattr(c, "better_design", None) is None:
@@ -27,7 +33,13 @@ def optimum_kind(result: DesignResult) -> tuple[str, str]:
 
 
 def design_summary(result: DesignResult) -> dict:
-    """The JSON summary printed by ``dma-opt design``."""
+    """The JSON summary printed by ``dma-opt design``.
+
+    Parameters
+    ----------
+    result : DesignResult
+        The optimised design.
+    """
     d, ev, a = result.design, result.evaluation, result.design.arch
     kind, expl = optimum_kind(result)
     c = result.certificate
@@ -58,7 +70,15 @@ def _f(x: float, unit: str = "", digits: int = 6) -> str:
 
 
 def design_report(result: DesignResult, spec_path: str = "") -> str:
-    """``report.md``: the design against every target and constraint, and the optimum's kind."""
+    """``report.md``: the design against every target and constraint, and the optimum's kind.
+
+    Parameters
+    ----------
+    result : DesignResult
+        The optimised design.
+    spec_path : str
+        The spec file named in the title.
+    """
     spec, d, ev = result.spec, result.design, result.evaluation
     a = d.arch
     kind, expl = optimum_kind(result)
@@ -160,7 +180,15 @@ def design_report(result: DesignResult, spec_path: str = "") -> str:
 
 
 def fit_report(fit: FitResult, data_path: str = "") -> str:
-    """The fit's text report: parameters with intervals, residuals, identifiability, pull-out."""
+    """The fit's text report: parameters with intervals, residuals, identifiability, pull-out.
+
+    Parameters
+    ----------
+    fit : FitResult
+        The fit.
+    data_path : str
+        The data file named in the title.
+    """
     out = [f"# Fit report{(' for ' + data_path) if data_path else ''}", ""]
     n = fit.residuals.size
     used = int(fit.used.sum())
@@ -197,7 +225,13 @@ def fit_report(fit: FitResult, data_path: str = "") -> str:
 
 
 def fit_summary(fit: FitResult) -> dict:
-    """The JSON summary printed by ``dma-opt fit``."""
+    """The JSON summary printed by ``dma-opt fit``.
+
+    Parameters
+    ----------
+    fit : FitResult
+        The fit.
+    """
     return {
         "status": "converged",
         "parameters": {n: float(v) for n, v in zip(fit.names, fit.values, strict=True)},
@@ -212,7 +246,13 @@ def fit_summary(fit: FitResult) -> dict:
 
 
 def range_summary(result: RangeResult) -> dict:
-    """The JSON summary of a stiffness-range (or fewest-motor-units) design."""
+    """The JSON summary of a stiffness-range (or fewest-motor-units) design.
+
+    Parameters
+    ----------
+    result : RangeResult
+        The enumerated design.
+    """
     d, ev, a = result.design, result.evaluation, result.design.arch
     return {
         "status": "feasible",
@@ -234,7 +274,15 @@ def range_summary(result: RangeResult) -> dict:
 
 
 def range_report(result: RangeResult, spec_path: str = "") -> str:
-    """``report.md`` of a stiffness-range design."""
+    """``report.md`` of a stiffness-range design.
+
+    Parameters
+    ----------
+    result : RangeResult
+        The enumerated design.
+    spec_path : str
+        The spec file named in the title.
+    """
     spec, d, ev, a = result.spec, result.design, result.evaluation, result.design.arch
     sr = spec.stiffness_range
     assert sr is not None
