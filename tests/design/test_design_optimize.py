@@ -185,3 +185,19 @@ def test_bad_specs_name_the_key_and_the_file(data: dict, needle: str) -> None:
     with pytest.raises(ConfigError) as err:
         spec_from_dict(data, "bad.toml")
     assert "bad.toml" in str(err.value) and needle in str(err.value)
+
+
+def test_per_lobe_stiffness_does_at_least_as_well_as_per_unit() -> None:
+    # more freedom can only help: per-lobe optimum <= per-unit optimum (hand value above), and the
+    # exact re-check of the per-lobe design agrees with the NLP
+    delta = 0.0008
+    _, J = _two_unit_minimax(delta)
+    spec = spec_from_dict({
+        "design": {"n_units": 2, "stiffness": "per_lobe", "starts": 3},
+        "critical": [{"pattern": [3, 3], "targets": [2 * LO - delta, 2 * LO + delta]}],
+    })
+    res = optimize_design(spec)
+    assert res.evaluation.feasible
+    assert res.evaluation.objective <= J + 1e-9
+    assert res.evaluation.objective == pytest.approx(res.nlp_objective, abs=1e-9)
+    assert certify(res).kind == "not_applicable"

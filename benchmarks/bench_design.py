@@ -1,0 +1,323 @@
+"""Worked designs to their certified optimum, against scipy peers on the same problems; fit speed.
+
+For each worked design of ``results/design/specs`` this runs, in one process:
+
+- **ours**: ``optimize_design`` (multistart IPOPT on the fixed-order NLP, exact re-check) followed
+  by the certificate (interval branch and bound), or the exact enumeration of the stiffness-range
+  problem; the time is to the *certified* optimum;
+- **differential_evolution** (``scipy.optimize``) on the same variables and bounds, the objective
+  and the constraints evaluated with the exact model (``evaluate_exact`` / ``evaluate_range``),
+  constraints as ``NonlinearConstraint``; several seeds;
+- **multistart SLSQP** (``scipy.optimize.minimize``) on the same problem in epigraph form
+  (``min s`` with ``-s <= e_j(k) <= s``) with finite-difference gradients of the exact model;
+  random log-uniform starts.
+
+A peer *reaches* the certified objective when its best exactly-evaluated feasible objective is
+within ``1e-6 * max(1, J*)`` (the certificate's tolerance); the looser ``1e-3`` relative is also
+counted.  The table gives the time to the first reach (median over the runs that reach it) and
+how often the peer reaches it.  Then the fit of 1000 synthetic points is timed.
+
+    python benchmarks/bench_design.py [--quick] [--budget 60]
+
+Writes ``results/design/bench_design.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+from scipy import optimize
+
+from dma_opt.design import (
+    certify_design,
+    evaluate_exact,
+    evaluate_range,
+    fit_parameters,
+    optimize_design,
+    spec_from_dict,
+    stiffness_range_design,
+    synthesize,
+)
+from dma_opt.design.optimize import Architecture, Design, _l_req
+from dma_opt.model import Chain, UnitParams
+
+ROOT = Path(__file__).resolve().parents[1]
+SPECS = ROOT / "results" / "design" / "specs"
+
+
+class _Tracker:
+    """Exact-model objective of a design vector with the time of the first reach."""
+
+    def __init__(self, fn, target: float, t0: float) -> None:
+        self.fn, self.target, self.t0 = fn, target, t0
+        self.best = np.inf
+        self.t_tight = None
+        self.t_loose = None
+        self.evals = 0
+
+    def __call__(self, x: np.ndarray) -> tuple[float, bool]:
+        obj, feasible = self.fn(x)
+        self.evals += 1
+        if feasible and obj < self.best:
+            self.best = obj
+            now = time.perf_counter() - self.t0
+            if self.t_tight is None and obj <= self.target + 1e-6 * max(1.0, abs(self.target)):
+                self.t_tight = now
+            if self.t_loose is None and obj <= self.target + 1e-3 * max(1.0, abs(self.target)):
+                self.t_loose = now
+        return obj, feasible
+
+
+def _target_problem(spec, arch: Architecture):
+    """Objective/feasibility of per-unit stiffness vectors for a target (critical) spec."""
+    P, N = arch.n_units, arch.n_motor_units
+
+    def design(x):
+        return Design(arch, np.repeat(np.asarray(x, float)[:, None], N, axis=1),
+                      np.full(P, spec.rest_active), np.full(P, spec.stroke), spec.holding_force)
+
+    def fn(x):
+        ev = evaluate_exact(spec, design(x))
+        return ev.objective, ev.feasible
+
+    def errors(x):
+        ev = evaluate_exact(spec, design(x))
+        return ev.errors.ravel()
+
+    def pull(x):
+        ev = evaluate_exact(spec, design(x))
+        lreq = _l_req(spec)
+        return np.array([ev.ultimate[s][p] - lreq for s in range(len(ev.ultimate))
+                         for p in spec.pullout_patterns()]) * 1e3
+
+    return fn, errors, pull, P
+
+
+def _de_runs(fn_track, bounds, n_runs: int, budget: float, constraints=()):
+    out = []
+    for seed in range(n_runs):
+        tr = fn_track()
+        deadline = tr.t0 + budget
+
+        def f(x, tr=tr):
+            obj, feas = tr(x)
+            return obj if feas else obj + 1e3
+
+        def stop(*_a, deadline=deadline, **_k):
+            return time.perf_counter() > deadline
+
+        optimize.differential_evolution(f, bounds, seed=seed, maxiter=100000, tol=1e-12,
+                                        atol=0.0, polish=True, callback=stop, updating="deferred",
+                                        constraints=constraints)
+        out.append(tr)
+    return out
+
+
+def _slsqp_runs(fn_track, errors, pull, lo, hi, n_starts: int, budget: float, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    tr = fn_track()
+    reached = 0
+    n_done = 0
+    for _ in range(n_starts):
+        if time.perf_counter() - tr.t0 > budget:
+            break
+        x0 = np.exp(rng.uniform(np.log(lo), np.log(hi)))
+        e0 = errors(x0)
+        z0 = np.concatenate([x0, [np.max(np.abs(e0))]])
+        n = x0.size
+        cons = [{"type": "ineq", "fun": lambda z, n=n: np.concatenate([z[n] - errors(z[:n]), z[n] + errors(z[:n])])}]
+        if pull is not None:
+            cons.append({"type": "ineq", "fun": lambda z, n=n: pull(z[:n])})
+        res = optimize.minimize(lambda z, n=n: z[n], z0, method="SLSQP", constraints=cons,
+                                bounds=[(a, b) for a, b in zip(lo, hi, strict=True)] + [(0, None)],
+                                options={"maxiter": 200, "ftol": 1e-12})
+        obj, feas = tr(res.x[:n])
+        n_done += 1
+        if feas and obj <= tr.target + 1e-6 * max(1.0, abs(tr.target)):
+            reached += 1
+    return tr, reached, n_done
+
+
+def bench_target(name: str, spec, budget: float, de_runs: int, slsqp_starts: int) -> list[dict]:
+    rows = []
+    t0 = time.perf_counter()
+    res = optimize_design(spec)
+    t_nlp = time.perf_counter() - t0
+    res = certify_design(res, time_limit=budget)
+    cert = res.certificate
+    t_ours = time.perf_counter() - t0
+    target = res.evaluation.objective
+    rows.append({"design": name, "method": "ours: IPOPT multistart + B&B certificate",
+                 "objective": target, "time_s": t_ours,
+                 "reach": f"certified {cert.kind} (gap {cert.gap:.1e})",
+                 "note": f"NLP {t_nlp:.2f} s + certificate {cert.time_s:.2f} s, {res.n_solves} IPOPT solves"})
+    arch = res.design.arch
+    fn, errors, pull, P = _target_problem(spec, arch)
+    lo = np.full(P, spec.stiffness_bounds[0])
+    hi = np.full(P, spec.stiffness_bounds[1])
+
+    def track():
+        return _Tracker(fn, target, time.perf_counter())
+
+    des = _de_runs(track, list(zip(lo, hi, strict=True)), de_runs, budget)
+    tt = [d.t_tight for d in des if d.t_tight is not None]
+    tl = [d.t_loose for d in des if d.t_loose is not None]
+    rows.append({"design": name, "method": "scipy differential_evolution (exact model)",
+                 "objective": min(d.best for d in des),
+                 "time_s": statistics.median(tt) if tt else float("nan"),
+                 "reach": f"{len(tt)}/{len(des)} to 1e-6, {len(tl)}/{len(des)} to 1e-3",
+                 "note": (f"budget {budget:.0f} s per run, median {statistics.median(d.evals for d in des):.0f} evaluations; "
+                          f"median time to 1e-3: {statistics.median(tl) if tl else float('nan'):.2f} s")})
+    tr, reached, n_done = _slsqp_runs(track, errors, pull if spec.pullout_patterns() else None, lo, hi,
+                                      slsqp_starts, budget)
+    rows.append({"design": name, "method": "multistart SLSQP (exact model, FD gradients)",
+                 "objective": tr.best,
+                 "time_s": tr.t_tight if tr.t_tight is not None else float("nan"),
+                 "reach": f"{reached}/{n_done} starts to 1e-6",
+                 "note": (f"time to 1e-3: {tr.t_loose if tr.t_loose is not None else float('nan'):.2f} s, "
+                          f"{tr.evals} best-of checks")})
+    return rows
+
+
+def bench_range(name: str, spec, budget: float, de_runs: int, slsqp_starts: int) -> list[dict]:
+    rows = []
+    t0 = time.perf_counter()
+    res = stiffness_range_design(spec)
+    t_ours = time.perf_counter() - t0
+    target = -res.evaluation.ratio  # peers minimise the negative ratio
+    rows.append({"design": name, "method": "ours: exact breakpoint enumeration",
+                 "objective": res.evaluation.ratio, "time_s": t_ours,
+                 "reach": "global (complete enumeration)",
+                 "note": f"{res.breakpoints} intervals over {len(res.candidates)} integer choices"})
+    archs = [c["architecture"] for c in res.candidates]
+    lo, hi = spec.stiffness_bounds
+    # peers: one run per architecture (the integers enumerated as for us), k continuous
+    de_t, de_hits, de_best = [], 0, 0.0
+    for seed in range(de_runs):
+        t1 = time.perf_counter()
+        first = None
+        best = 0.0
+        for a in archs:
+            def f(x, a=a):
+                return -evaluate_range(spec, a, float(x[0])).ratio
+
+            deadline = t1 + budget
+
+            def stop(*_a, deadline=deadline, **_k):
+                return time.perf_counter() > deadline
+
+            r = optimize.differential_evolution(f, [(lo, hi)], seed=seed, maxiter=200, tol=1e-12,
+                                                polish=False, callback=stop)
+            best = max(best, -r.fun)
+            if first is None and best >= res.evaluation.ratio * (1 - 1e-9):
+                first = time.perf_counter() - t1
+        de_best = max(de_best, best)
+        if first is not None:
+            de_hits += 1
+            de_t.append(first)
+    rows.append({"design": name, "method": "scipy differential_evolution (exact model)",
+                 "objective": de_best, "time_s": statistics.median(de_t) if de_t else float("nan"),
+                 "reach": f"{de_hits}/{de_runs} runs", "note": "one run per integer choice, maxiter 200"})
+    rng = np.random.default_rng(0)
+    t1 = time.perf_counter()
+    hits, first, best = 0, None, 0.0
+    for _ in range(slsqp_starts):
+        a = archs[int(rng.integers(len(archs)))]
+        x0 = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+        r = optimize.minimize(lambda x, a=a: -evaluate_range(spec, a, float(x[0])).ratio, [x0],
+                              method="SLSQP", bounds=[(lo, hi)])
+        val = -float(r.fun)
+        best = max(best, val)
+        if val >= res.evaluation.ratio * (1 - 1e-9):
+            hits += 1
+            if first is None:
+                first = time.perf_counter() - t1
+    rows.append({"design": name, "method": "multistart SLSQP (exact model, FD gradients)",
+                 "objective": best, "time_s": first if first is not None else float("nan"),
+                 "reach": f"{hits}/{slsqp_starts} starts",
+                 "note": "the objective is piecewise constant: zero gradient, SLSQP stays at its start"})
+    del target
+    return rows
+
+
+def bench_fit(n_points: int = 1000, repeats: int = 3) -> dict:
+    true = [UnitParams(stiffness=k, rest_active=0.0191, rest_inactive=0.0191 + t)
+            for k, t in [(98, 0.0041), (110, 0.0039), (104, 0.0040), (95, 0.0042)]]
+    chain = Chain(true)
+    pats = [[4, 0, 1, 3], [6, 2, 0, 0], [3, 3, 1, 1], [2, 2, 2, 2], [0, 0, 0, 0], [5, 1, 0, 2]]
+    per = int(np.ceil(n_points / len(pats) * 1.3))
+    data = synthesize(chain, pats, np.linspace(0.075, 0.100, per), noise=0.003, seed=1)
+    idx = np.arange(min(n_points, data.n_points))
+    from dma_opt.design import Measurements
+
+    data = Measurements(data.length[idx], data.force[idx], data.masks[idx], data.repeat[idx])
+    base = [UnitParams()] * 4
+    fit_parameters(data, base)  # warm-up (imports)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fit = fit_parameters(data, base)
+        times.append(time.perf_counter() - t0)
+    return {"points": data.n_points, "median_s": statistics.median(times), "nfev": fit.nfev,
+            "max_rel_err": float(np.max(np.abs(fit.values / np.array([98, 110, 104, 95, 0.0191, 0.0041, 0.0039, 0.004, 0.0042]) - 1)))}
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer peer runs (a smoke test)")
+    ap.add_argument("--budget", type=float, default=60.0, help="time budget per peer run in s")
+    ap.add_argument("--de-runs", type=int, default=5, help="differential_evolution seeds per design")
+    ap.add_argument("--starts", type=int, default=40, help="SLSQP starts per design")
+    args = ap.parse_args(argv)
+    de_runs, starts = (2, 10) if args.quick else (args.de_runs, args.starts)
+    load0 = os.getloadavg()
+    rows: list[dict] = []
+    for name in ("critical_level8", "stiffness_range", "robust_level8"):
+        data = tomllib.loads((SPECS / f"{name}.toml").read_text())
+        spec = spec_from_dict(data, f"results/design/specs/{name}.toml")
+        print(f"running {name} ...", file=sys.stderr, flush=True)
+        if spec.stiffness_range is not None:
+            rows += bench_range(name, spec, args.budget, de_runs, starts)
+        else:
+            rows += bench_target(name, spec, args.budget, de_runs, starts)
+    fit = bench_fit()
+    lines = [
+        "# Design benchmark: worked designs to their certified optimum, against scipy peers",
+        "",
+        (f"Machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; "
+         f"load average at start {load0[0]:.1f} / {load0[1]:.1f} / {load0[2]:.1f}, at end "
+         f"{os.getloadavg()[0]:.1f} (other jobs share the machine: absolute times are inflated)."),
+        (f"Peers: {de_runs} differential_evolution runs (seeds 0..{de_runs - 1}) and up to {starts} SLSQP "
+         f"starts per design, {args.budget:.0f} s budget each; reach = best feasible exact objective within "
+         "1e-6 (relative to max(1, J*)) of the certified optimum."),
+        "",
+        "| design | method | objective | time to certified objective (s) | reached | note |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(f"| {r['design']} | {r['method']} | {r['objective']:.9g} | {r['time_s']:.3g} | "
+                     f"{r['reach']} | {r['note']} |")
+    lines += ["", ("Objectives: critical and robust designs, the largest critical-length error in mm "
+                   "(lower is better); stiffness range, the ratio max K / min K (higher is better)."), ""]
+    lines += [(f"Fit of {fit['points']} synthetic points (four units, nine parameters, 3 mN noise): "
+               f"median {fit['median_s']:.3f} s over 3 runs, {fit['nfev']} model evaluations, largest "
+               f"relative parameter error {fit['max_rel_err']:.1e}."), ""]
+    text = "\n".join(lines)
+    print(text)
+    out = ROOT / "results" / "design" / "bench_design.md"
+    from dma_opt.io import write_text_atomic
+
+    write_text_atomic(out, text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
