@@ -9,7 +9,7 @@ disturbance estimator and delay compensation as :class:`~dma_opt.control.mpc.Hyb
 Model (force as the input)
 --------------------------
 With ``u_t`` the net actuator force on the mass (``sum_c sigma_c F_c``; chain A of a return
-spring pulls, ``u = -F_A``), the canonical semi-implicit Euler step (``model.md`` section 6, the
+spring pulls, ``u = -F_A``), the canonical semi-implicit Euler step (``docs/mpc.md``, the
 prediction model of every controller here) is linear:
 
 .. math::
