@@ -158,7 +158,7 @@ def test_mpc_tables_loaded_once_per_group(spec_dict):
 
 def test_linear_mpc_peer_run_equals_the_hand_built_loop(spec_dict):
     from dma_opt.control.linear_mpc import LinearMPC, LinearMPCSettings
-    from dma_opt.studies.mpc_study import delay_steps_for
+    from dma_opt.control.mpc.controller import delay_steps_for
 
     spec_dict["controllers"] = [{"name": "peer", "type": "linear_mpc",
                                  "settings": {"r_du": 2.0}, "options": {"tie_tol": 0.02}}]

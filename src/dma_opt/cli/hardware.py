@@ -69,7 +69,7 @@ def _controller(name: str, cfg: Any, solver: str | None = None):
     """Build the controller (the CLI builds optimizers; dma_opt.hardware never does)."""
     chains, load, pl = cfg.chains(), cfg.load(), cfg.plant
     if name == "mpc":
-        from dma_opt.studies.mpc_study import make_mpc
+        from dma_opt.control.mpc.controller import make_mpc
 
         ctl = make_mpc(chains, load, cfg.mpc, control_period=pl.control_period,
                        switch_on_time=pl.switch_on_time, switch_off_time=pl.switch_off_time,

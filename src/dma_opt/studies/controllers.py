@@ -233,7 +233,7 @@ def _validate_linear(spec: ControllerSpec, cfg: Config, sc: Scenario, where: str
 def _build_linear(spec: ControllerSpec, cfg: Config, sc: Scenario, chains, load,
                   cache: dict) -> Any:
     from dma_opt.control.linear_mpc import LinearMPC
-    from dma_opt.studies.mpc_study import delay_steps_for
+    from dma_opt.control.mpc.controller import delay_steps_for
 
     where = f"controllers[{spec.name}]"
     p = cfg.plant

@@ -81,8 +81,8 @@ def run_linear(chains, load, x0: float, disturbance: float, reference, t_final: 
     t_final : float
         Duration (s).
     """
+    from dma_opt.control.mpc.controller import delay_steps_for
     from dma_opt.sim.closed_loop import run_closed_loop
-    from dma_opt.studies.mpc_study import delay_steps_for
 
     ref0, lo, hi = _window(load)
     st = LinearMPCSettings(reference=ref0 if callable(reference) else reference, x_min=lo,
