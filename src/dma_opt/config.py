@@ -455,8 +455,11 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> Config:
         bud = Budget(**budget_t)
     except DmaOptError as exc:
         raise ConfigError(f"{source}: [budget]: {exc}") from None
-    if not isinstance(solver, str) or not solver.strip():
-        raise ConfigError(f"{source}: 'mpc.solver' must name a solver but is {solver!r}")
+    from dma_opt.control.mpc import solver_names
+
+    if solver not in solver_names():
+        raise ConfigError(f"{source}: 'mpc.solver' must be one of {', '.join(solver_names())} "
+                          f"but is {solver!r}")
     cfg = Config(unit=unit, n_units=n_units, units=units, plant=plant, mpc=mpc,
                  mpc_solver=solver, source=source, budget=bud)
     try:

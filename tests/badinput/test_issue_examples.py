@@ -206,3 +206,14 @@ def test_api_examples() -> None:
     with pytest.raises(ParameterError, match=r"n_motor_units\[0\] must be an integer"):
         enumerate_patterns([1.5, 2])
     assert enumerate_patterns([1.0, 2]).shape == (6, 2)  # an integral float is a count
+
+
+def test_config_solver_name_and_boolean_length(cli) -> None:
+    from dma_opt.errors import ParameterError
+    from dma_opt.model import default_chain
+
+    cfg = cli.toml("s.toml", '[mpc]\nsolver = "nope"\n')
+    line = cli.error("config", "show", "--config", cfg)
+    assert "'mpc.solver' must be one of search" in line and "'nope'" in line
+    with pytest.raises(ParameterError, match="length must be a length in metres but is a boolean"):
+        default_chain().force(True, [4, 0, 1, 3])

@@ -47,6 +47,8 @@ def _where(name: str, arr: np.ndarray, flat_index: int) -> str:
 
 
 def _check_scalar_length(length: float, name: str = "length") -> float:
+    if isinstance(length, (bool, np.bool_)):
+        raise ParameterError(f"{name} must be a length in metres but is a boolean ({length!r})")
     v = float(length)
     if not math.isfinite(v):
         raise ParameterError(f"{name} must be finite (a length in metres) but {name} = {v}")
@@ -56,6 +58,8 @@ def _check_scalar_length(length: float, name: str = "length") -> float:
 
 
 def _check_lengths(length: ArrayLike, name: str = "length") -> np.ndarray:
+    if isinstance(length, (bool, np.bool_)) or np.asarray(length).dtype == bool:
+        raise ParameterError(f"{name} must be a length in metres but is a boolean ({length!r})")
     try:
         arr = np.asarray(length, dtype=float)
     except (TypeError, ValueError):
