@@ -172,8 +172,7 @@ def main(argv: list[str] | None = None) -> int:
     if "mpc" in runs:
         emit(f"| (MPC steps that fell back to the baseline: {len(runs['mpc'].fell_back)} of "
              f"{len(runs['mpc'].steps)}) | | | | | | | | | |")
-    solve = np.array([r["solve_time_s"] for r in mpc.records]) * 1e3 if mpc.records else \
-        np.array([np.nan])
+    solve = mpc.records.column("solve_time_s") * 1e3 if len(mpc.records) else np.array([np.nan])
     attempt("closed loop, baseline controller -> emulator process",
             lambda: closed("baseline", baseline()))
     load1 = os.getloadavg()
