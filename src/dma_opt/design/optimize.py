@@ -407,6 +407,154 @@ def _build(spec: DesignSpec, laws: list[lw.LawUnits], state: dict, arch: Archite
     return errors, cons, branch_res
 
 
+# --- the parametric NLP: one CasADi problem per architecture, the order as parameters ---------
+class _ParamLayout:
+    """Where each branch choice of a state lives in the parameter vector ``p``.
+
+    A critical target with ``n`` partially active units takes ``2 n^2`` entries: the one-hot
+    rank matrix ``R[r, j]`` (unit ``j`` has the ``r``-th smallest critical force) and the class
+    matrix ``c[r, j]`` (1: unit ``j`` on its Class II line at the ``r``-th critical force, else
+    Class III).  A length evaluation takes ``1 + n`` entries: ``tau`` (1 taut, 0 slack) and the
+    class ``c_j`` of every partially active unit.
+    """
+
+    def __init__(self) -> None:
+        self.slots: list[tuple[tuple, str, int, list[int]]] = []
+        self.size = 0
+
+    def add(self, key: tuple, kind: str, part: list[int]) -> int:
+        n = len(part)
+        width = 2 * n * n if kind == "crit" else 1 + n
+        off = self.size
+        self.slots.append((key, kind, off, part))
+        self.size += width
+        return off
+
+    def values(self, state: dict) -> np.ndarray:
+        p = np.zeros(max(1, self.size))
+        for key, kind, off, part in self.slots:
+            n = len(part)
+            if kind == "crit":
+                order = state[key]
+                pos = {j: a for a, j in enumerate(part)}
+                for r, j in enumerate(order):
+                    p[off + r * n + pos[j]] = 1.0
+                    for rr, jj in enumerate(order):
+                        p[off + n * n + r * n + pos[jj]] = 1.0 if rr >= r else 0.0
+            else:
+                br: lw.Branch = state[key]
+                if br.kind == "slack":
+                    p[off] = 0.0
+                    p[off + 1: off + 1 + n] = 1.0
+                else:
+                    p[off] = 1.0
+                    d = br.as_dict()
+                    for a, j in enumerate(part):
+                        p[off + 1 + a] = 1.0 if d[j] == lw.II else 0.0
+        return p
+
+
+def _param_lines(law: lw.LawUnits, pattern, cvals):
+    """``(a_i, b_i)`` per unit with a partially active unit's line mixed by ``c`` (1 II, 0 III)."""
+    ka, kt = law.sums(pattern)
+    out = []
+    part = lw.partial_units(law, pattern)
+    for i, m in enumerate(pattern):
+        la, t = law.rest_active[i], law.stroke[i]
+        if m == 0:
+            out.append((la + t, 1.0 / kt[i]))
+        elif m >= law.n_lobes(i):
+            out.append((la, 1.0 / kt[i]))
+        else:
+            c = cvals[part.index(i)]
+            a2, b2 = la, 1.0 / ka[i]
+            a3, b3 = la + t - ka[i] * t / kt[i], 1.0 / kt[i]
+            out.append((c * a2 + (1 - c) * a3, c * b2 + (1 - c) * b3))
+    return out
+
+
+def _build_param(spec: DesignSpec, laws: list[lw.LawUnits], arch: Architecture, la_sum, p,
+                 layout: _ParamLayout):
+    """As :func:`_build`, with every branch choice read from the parameter symbols ``p``.
+
+    The branch residuals keep the keys of :func:`_build` (so :func:`_flip` applies); a slack
+    length evaluation has force 0, its class residuals are the constant ``-1`` and its lobe loads
+    zero.  For numeric ``p`` of a state this equals :func:`_build` on that state.
+    """
+    C = arch.n_chains
+    lreq = _l_req(spec)
+    errors: list[list] = []
+    cons: list[tuple[str, object]] = []
+    branch_res: list[tuple[tuple, object]] = []
+
+    def length_eval(key, law, pattern, L):
+        part = lw.partial_units(law, pattern)
+        off = layout.add(key, "len", part)
+        tau = p[off]
+        cv = [p[off + 1 + a] for a in range(len(part))]
+        ln = _param_lines(law, pattern, cv)
+        A = lw._sum([v[0] for v in ln])
+        B = lw._sum([v[1] for v in ln])
+        f = tau * (L - A) / B
+        fc = lw.critical_forces(law, pattern)
+        res = [(2 * tau - 1) * (lw.slack_length(law, pattern) - L)]
+        for a, j in enumerate(part):
+            res.append(tau * (2 * cv[a] - 1) * (f - fc[j]) - (1 - tau))
+        return f, ln, res
+
+    for s, law in enumerate(laws):
+        es = []
+        for ti, tg in enumerate(spec.critical):
+            part = lw.partial_units(law, tg.pattern)
+            n = len(part)
+            off = layout.add(("crit", s, ti), "crit", part)
+            fcd = lw.critical_forces(law, tg.pattern)
+            fc = [fcd[j] for j in part]
+            Fr = [lw._sum([p[off + r * n + a] * fc[a] for a in range(n)]) for r in range(n)]
+            for r, tval in enumerate(tg.targets):
+                cv = [p[off + n * n + r * n + a] for a in range(n)]
+                lc = lw._sum([a_ + b_ * Fr[r] for a_, b_ in _param_lines(law, tg.pattern, cv)])
+                es.append(tg.weight * (lc - tval) / 1e-3)
+            for r in range(n - 1):
+                branch_res.append((("crit", s, ti, r), Fr[r] - Fr[r + 1]))
+        for ci, cv in enumerate(spec.curves):
+            for q, (L, ftarget) in enumerate(zip(cv.lengths, cv.forces, strict=True)):
+                f, _, res = length_eval(("curve", s, ci, q), law, cv.pattern, L)
+                es.append(cv.weight * (C * f - ftarget))
+                for m, r_ in enumerate(res):
+                    branch_res.append((("curve", s, ci, q, m), r_))
+        errors.append(es)
+        if lreq is not None:
+            for pi, pat in enumerate(spec.pullout_patterns()):
+                f, ln, res = length_eval(("pull", s, pi), law, pat, lreq)
+                for res_i, r_ in enumerate(res):
+                    branch_res.append((("pull", s, pi, res_i), r_))
+                tau = p[layout.slots[-1][2]]
+                for i, m in enumerate(pat):
+                    ul = ln[i][0] + ln[i][1] * f
+                    for j in range(int(m)):
+                        load = tau * law.lobe_k[i][j] * (ul - law.rest_active[i])
+                        cons.append((f"no pull-out of {list(pat)} up to {lreq:.6g} m"
+                                     + (f" (sample {s})" if len(laws) > 1 else ""),
+                                     (load - law.holding_force) / law.holding_force))
+        c = spec.constraints
+        if c.blocked_force_min is not None or c.blocked_force_max is not None:
+            full = [law.n_lobes(i) for i in range(law.n_units)]
+            _, kt = law.sums(full)
+            bf = C * lw._sum(list(law.stroke)) / lw._sum([1.0 / v for v in kt])
+            tag = f" (sample {s})" if len(laws) > 1 else ""
+            if c.blocked_force_min is not None:
+                cons.append((f"blocked_force_min = {c.blocked_force_min} N{tag}", (c.blocked_force_min - bf)))
+            if c.blocked_force_max is not None:
+                cons.append((f"blocked_force_max = {c.blocked_force_max} N{tag}", (bf - c.blocked_force_max)))
+    c = spec.constraints
+    if c.length_min is not None:
+        cons.append((f"length_min = {c.length_min} m", (c.length_min - la_sum) / 1e-3))
+    if c.length_max is not None:
+        cons.append((f"length_max = {c.length_max} m", (la_sum - c.length_max) / 1e-3))
+    return errors, cons, branch_res
+
+
 @contextlib.contextmanager
 def _quiet_stdout() -> Iterator[None]:
     """Silence C-level writes to stdout (IPOPT) so that the CLI's stdout stays one JSON object."""
@@ -447,6 +595,7 @@ class _NLP:
         self.lo, self.hi = self.layout.bounds(spec)
         self.eps, self.shift = draw_samples(spec, arch)
         self.n_solves = 0
+        self._solver = None
 
     def laws(self, z) -> list[lw.LawUnits]:
         k, la, t = self.layout.unpack(z, self.spec)
@@ -464,16 +613,26 @@ class _NLP:
             return max(vals)
         return float(np.mean(vals))
 
-    def solve(self, z0: np.ndarray, state: dict) -> _Solve:
+    def _compile(self) -> None:
+        """Build the one CasADi NLP of this architecture (the branch state enters as ``p``)."""
         import casadi as ca
 
         spec = self.spec
         n = self.layout.size
         z = ca.SX.sym("z", n)
-        laws = self.laws([z[i] for i in range(n)])
-        _, la, t = self.layout.unpack([z[i] for i in range(n)], spec)
+        zl = [z[i] for i in range(n)]
+        laws = self.laws(zl)
+        _, la, t = self.layout.unpack(zl, spec)
         la_sum = lw._sum([la[i] + t[i] for i in range(len(la))])
-        errors, cons, bres = _build(spec, laws, state, self.arch, la_sum)
+        # p: at most 2 P^2 entries per critical target and 1 + P per length evaluation and sample;
+        # the entries actually used are the first playout.size
+        P, S0 = self.arch.n_units, self.eps.shape[0]
+        n_len = sum(len(cv.lengths) for cv in spec.curves) + (
+            len(spec.pullout_patterns()) if _l_req(spec) is not None else 0)
+        p_all = ca.SX.sym("p", max(1, S0 * (2 * P * P * len(spec.critical) + (1 + P) * n_len)))
+        playout = _ParamLayout()
+        errors, cons, bres = _build_param(spec, laws, self.arch, la_sum, p_all, playout)
+        p = p_all[0:max(1, playout.size)]
         S = len(errors)
         robust_expected = spec.robust is not None and spec.robust.mode == "expected"
         n_epi = S if robust_expected else 1
@@ -494,41 +653,66 @@ class _NLP:
             g.append(h)
             lbg.append(-ca.inf)
             ubg.append(0.0)
-        nb0 = len(g)
+        self._nb0 = len(g)
         for _, r in bres:
-            g.append(r * 1e3 if not isinstance(r, float) else ca.SX(r))
+            g.append(r * 1e3 if not isinstance(r, float) else ca.SX(r * 1e3))
             lbg.append(-ca.inf)
             ubg.append(0.0)
-        f = ca.sum1(u) / n_epi
-        x = ca.vertcat(z, u)
-        # starting epigraph value from the numeric errors at z0
-        num_err = _num_errors(self, z0, state)
-        u0 = [max(_err_norm(spec, es), 0.0) + 1e-3 for es in num_err]
-        u0 = u0 if robust_expected else [max(u0)]
+        self._bkeys = [key for key, _ in bres]
+        self._lbg, self._ubg = lbg, ubg
+        self._n_epi, self._robust_expected = n_epi, robust_expected
+        self._sizes = [len(es) for es in errors]
+        flat = [e for es in errors for e in es]
+        self._f_err = ca.Function("errors", [z, p], [ca.vertcat(*flat) if flat else ca.SX(0, 1)])
+        self._playout = playout
         opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
                 "ipopt.tol": 1e-11, "ipopt.acceptable_tol": 1e-9, "ipopt.max_iter": 500,
                 "ipopt.constr_viol_tol": 1e-11, "ipopt.bound_relax_factor": 0.0}
-        nlp = {"x": x, "f": f, "g": ca.vertcat(*g)}
+        nlp = {"x": ca.vertcat(z, u), "f": ca.sum1(u) / n_epi, "p": p, "g": ca.vertcat(*g)}
         with _quiet_stdout():
-            solver = ca.nlpsol("design", "ipopt", nlp, opts)
-            res = solver(x0=np.concatenate([z0, u0]),
-                         lbx=np.concatenate([self.lo, np.full(n_epi, -ca.inf if spec.norm == "max" else 0.0)]),
-                         ubx=np.concatenate([self.hi, np.full(n_epi, ca.inf)]),
-                         lbg=lbg, ubg=ubg)
+            self._solver = ca.nlpsol("design", "ipopt", nlp, opts)
+        self._lbx = np.concatenate([self.lo, np.full(n_epi, -ca.inf if spec.norm == "max" else 0.0)])
+        self._ubx = np.concatenate([self.hi, np.full(n_epi, ca.inf)])
+
+    def errors_at(self, z: np.ndarray, state: dict) -> list[list[float]]:
+        """The NLP's errors per sample at ``z`` within the order ``state`` (numeric)."""
+        if self._solver is None:
+            self._compile()
+        flat = np.asarray(self._f_err(z, self._playout.values(state))).ravel()
+        out, pos = [], 0
+        for m in self._sizes:
+            out.append([float(v) for v in flat[pos: pos + m]])
+            pos += m
+        return out
+
+    def solve(self, z0: np.ndarray, state: dict) -> _Solve:
+        """IPOPT on the fixed-order NLP of ``state`` from ``z0`` (the one compiled solver)."""
+        if self._solver is None:
+            self._compile()
+        spec = self.spec
+        n = self.layout.size
+        pv = self._playout.values(state)
+        num_err = self.errors_at(z0, state)
+        u0 = [max(_err_norm(spec, es), 0.0) + 1e-3 for es in num_err]
+        u0 = u0 if self._robust_expected else [max(u0)]
+        with _quiet_stdout():
+            res = self._solver(x0=np.concatenate([z0, u0]), p=pv, lbx=self._lbx, ubx=self._ubx,
+                               lbg=self._lbg, ubg=self._ubg)
         self.n_solves += 1
-        st = solver.stats()
+        st = self._solver.stats()
         log.debug("IPOPT: %s after %s iterations", st.get("return_status"), st.get("iter_count"))
         zopt = np.clip(np.asarray(res["x"]).ravel()[:n], self.lo, self.hi)
         gval = np.asarray(res["g"]).ravel()
         lam = np.asarray(res["lam_g"]).ravel()
+        nb0 = self._nb0
         active = []
-        for idx, (key, _) in enumerate(bres):
+        for idx, key in enumerate(self._bkeys):
             gi = gval[nb0 + idx]
             if gi > -1e-7 and abs(lam[nb0 + idx]) > 1e-10:
                 active.append(key)
         # the objective of the NLP's own expressions at the returned point (IPOPT's epigraph value
         # is not tight when it stops early)
-        obj = self.objective_of(_num_errors(self, zopt, state))
+        obj = self.objective_of(self.errors_at(zopt, state))
         return _Solve(zopt, obj, bool(st["success"]), state, active, str(st.get("return_status", "")))
 
 
@@ -537,13 +721,6 @@ def _err_norm(spec: DesignSpec, es: Sequence[float]) -> float:
     if e.size == 0:
         return 0.0
     return float(np.max(np.abs(e))) if spec.norm == "max" else float(e @ e)
-
-
-def _num_errors(nlp: _NLP, z: np.ndarray, state: dict) -> list[list[float]]:
-    laws = nlp.laws([float(v) for v in z])
-    _, la, t = nlp.layout.unpack([float(v) for v in z], nlp.spec)
-    errors, _, _ = _build(nlp.spec, laws, state, nlp.arch, sum(la) + sum(t))
-    return [[float(e) for e in es] for es in errors]
 
 
 def _flip(state: dict, key: tuple) -> dict:
