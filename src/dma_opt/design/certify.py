@@ -212,59 +212,67 @@ class _Bounder:
         self.t = np.full(arch.n_units, spec.stroke)
         self.lreq = _l_req(spec)
 
-    def kmat(self, z: np.ndarray, s: int) -> np.ndarray:
-        """Lobe stiffness (B, P, N) of sample ``s`` for design variables z (B, n) in N/m."""
+    def kmat(self, z: np.ndarray) -> np.ndarray:
+        """Lobe stiffness (S B, P, N) of every sample for design variables z (B, n) in N/m.
+
+        The samples are stacked along the batch axis (sample-major) so that one vectorised
+        evaluation of the chain law covers every box and every sample.
+        """
         P = self.arch.n_units
-        per_unit = np.repeat(z, P, axis=1) if z.shape[1] == 1 else z
-        return per_unit[:, :, None] * self.eps[s][None]
+        per_unit = np.repeat(z, P, axis=1) if z.shape[1] == 1 else z  # (B, P)
+        k = per_unit[None, :, :, None] * self.eps[:, None]  # (S, B, P, N)
+        return k.reshape(-1, *k.shape[2:])
 
     def bounds(self, zlo: np.ndarray, zhi: np.ndarray):
         """(objective lower bound, certainly infeasible, certainly feasible) per box."""
         spec, C = self.spec, self.arch.n_chains
         B = zlo.shape[0]
-        per_sample_lb = []
-        infeasible = np.zeros(B, dtype=bool)
-        feasible = np.ones(B, dtype=bool)
-        for s in range(self.eps.shape[0]):
-            lo = _Law(self.kmat(zlo, s), self.la, self.t, spec.holding_force)
-            hi = _Law(self.kmat(zhi, s), self.la, self.t, spec.holding_force)
-            dists = []
-            for tg in spec.critical:
-                fc_lo, _ = lo.critical(tg.pattern)
-                fc_hi, _ = hi.critical(tg.pattern)
-                l_lo = np.sort(lo.length_at_force(tg.pattern, fc_lo, k_other=hi), axis=1)
-                l_hi = np.sort(hi.length_at_force(tg.pattern, fc_hi, k_other=lo), axis=1)
-                T = np.asarray(tg.targets)[None]
-                e_lo, e_hi = tg.weight * (l_lo - T) / 1e-3, tg.weight * (l_hi - T) / 1e-3
-                dists.append(np.maximum(0.0, np.maximum(e_lo, -e_hi)))
-            for cv in spec.curves:
-                L = np.asarray(cv.lengths)
-                f_lo = C * lo.force_at_length(cv.pattern, L)
-                f_hi = C * hi.force_at_length(cv.pattern, L)
-                T = np.asarray(cv.forces)[None]
-                e_lo, e_hi = cv.weight * (f_lo - T), cv.weight * (f_hi - T)
-                dists.append(np.maximum(0.0, np.maximum(e_lo, -e_hi)))
+        S = self.eps.shape[0]
+        lo = _Law(self.kmat(zlo), self.la, self.t, spec.holding_force)
+        hi = _Law(self.kmat(zhi), self.la, self.t, spec.holding_force)
+        dists = []
+        for tg in spec.critical:
+            fc_lo, _ = lo.critical(tg.pattern)
+            fc_hi, _ = hi.critical(tg.pattern)
+            l_lo = np.sort(lo.length_at_force(tg.pattern, fc_lo, k_other=hi), axis=1)
+            l_hi = np.sort(hi.length_at_force(tg.pattern, fc_hi, k_other=lo), axis=1)
+            T = np.asarray(tg.targets)[None]
+            e_lo, e_hi = tg.weight * (l_lo - T) / 1e-3, tg.weight * (l_hi - T) / 1e-3
+            dists.append(np.maximum(0.0, np.maximum(e_lo, -e_hi)))
+        for cv in spec.curves:
+            L = np.asarray(cv.lengths)
+            f_lo = C * lo.force_at_length(cv.pattern, L)
+            f_hi = C * hi.force_at_length(cv.pattern, L)
+            T = np.asarray(cv.forces)[None]
+            e_lo, e_hi = cv.weight * (f_lo - T), cv.weight * (f_hi - T)
+            dists.append(np.maximum(0.0, np.maximum(e_lo, -e_hi)))
+        if dists:
             d = np.concatenate(dists, axis=1)
-            per_sample_lb.append(d.max(axis=1) if spec.norm == "max" else (d * d).sum(axis=1))
-            if self.lreq is not None:
-                for p in spec.pullout_patterns():
-                    lu_best = lo.ultimate_length(p)  # non-increasing in k: largest at k_lo
-                    lu_worst = hi.ultimate_length(p)
-                    infeasible |= lu_best < self.lreq - 1e-12
-                    feasible &= lu_worst >= self.lreq
-            c = spec.constraints
-            if c.blocked_force_min is not None or c.blocked_force_max is not None:
-                bf_lo, bf_hi = C * lo.blocked_force(), C * hi.blocked_force()
-                if c.blocked_force_min is not None:
-                    infeasible |= bf_hi < c.blocked_force_min
-                    feasible &= bf_lo >= c.blocked_force_min
-                if c.blocked_force_max is not None:
-                    infeasible |= bf_lo > c.blocked_force_max
-                    feasible &= bf_hi <= c.blocked_force_max
-        lbs = np.array(per_sample_lb)
+            per = d.max(axis=1) if spec.norm == "max" else (d * d).sum(axis=1)
+        else:
+            per = np.zeros(S * B)
+        lbs = per.reshape(S, B)
+        infeasible = np.zeros((S, B), dtype=bool)
+        feasible = np.ones((S, B), dtype=bool)
+        if self.lreq is not None:
+            for p in spec.pullout_patterns():
+                lu_best = lo.ultimate_length(p).reshape(S, B)  # non-increasing in k: largest at k_lo
+                lu_worst = hi.ultimate_length(p).reshape(S, B)
+                infeasible |= lu_best < self.lreq - 1e-12
+                feasible &= lu_worst >= self.lreq
+        c = spec.constraints
+        if c.blocked_force_min is not None or c.blocked_force_max is not None:
+            bf_lo = (C * lo.blocked_force()).reshape(S, B)
+            bf_hi = (C * hi.blocked_force()).reshape(S, B)
+            if c.blocked_force_min is not None:
+                infeasible |= bf_hi < c.blocked_force_min
+                feasible &= bf_lo >= c.blocked_force_min
+            if c.blocked_force_max is not None:
+                infeasible |= bf_lo > c.blocked_force_max
+                feasible &= bf_hi <= c.blocked_force_max
         r = spec.robust
         lb = lbs.max(axis=0) if (r is None or r.mode == "worst") else lbs.mean(axis=0)
-        return lb, infeasible, feasible
+        return lb, infeasible.any(axis=0), feasible.all(axis=0)
 
 
 def certify(result: DesignResult, tol: float = 1e-6, max_boxes: int = 200_000,

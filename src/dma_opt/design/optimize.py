@@ -583,6 +583,9 @@ class _Solve:
     state: dict
     active: list[tuple]
     status: str = ""
+    x: np.ndarray | None = None  # the full IPOPT point (z, epigraph) and multipliers, for warm starts
+    lam_x: np.ndarray | None = None
+    lam_g: np.ndarray | None = None
 
 
 class _NLP:
@@ -669,8 +672,13 @@ class _NLP:
                 "ipopt.tol": 1e-11, "ipopt.acceptable_tol": 1e-9, "ipopt.max_iter": 500,
                 "ipopt.constr_viol_tol": 1e-11, "ipopt.bound_relax_factor": 0.0}
         nlp = {"x": ca.vertcat(z, u), "f": ca.sum1(u) / n_epi, "p": p, "g": ca.vertcat(*g)}
+        warm = dict(opts)
+        warm.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-6,
+                     "ipopt.warm_start_bound_push": 1e-9, "ipopt.warm_start_mult_bound_push": 1e-9,
+                     "ipopt.warm_start_slack_bound_push": 1e-9})
         with _quiet_stdout():
             self._solver = ca.nlpsol("design", "ipopt", nlp, opts)
+            self._warm_solver = ca.nlpsol("design_warm", "ipopt", nlp, warm)
         self._lbx = np.concatenate([self.lo, np.full(n_epi, -ca.inf if spec.norm == "max" else 0.0)])
         self._ubx = np.concatenate([self.hi, np.full(n_epi, ca.inf)])
 
@@ -685,8 +693,12 @@ class _NLP:
             pos += m
         return out
 
-    def solve(self, z0: np.ndarray, state: dict) -> _Solve:
-        """IPOPT on the fixed-order NLP of ``state`` from ``z0`` (the one compiled solver)."""
+    def solve(self, z0: np.ndarray, state: dict, warm: _Solve | None = None) -> _Solve:
+        """IPOPT on the fixed-order NLP of ``state`` from ``z0`` (the one compiled solver).
+
+        With ``warm`` (a previous solve of a neighbouring order at the same point) IPOPT starts
+        from its primal-dual point.
+        """
         if self._solver is None:
             self._compile()
         spec = self.spec
@@ -695,11 +707,18 @@ class _NLP:
         num_err = self.errors_at(z0, state)
         u0 = [max(_err_norm(spec, es), 0.0) + 1e-3 for es in num_err]
         u0 = u0 if self._robust_expected else [max(u0)]
+        solver = self._solver
+        args = {"x0": np.concatenate([z0, u0]), "p": pv, "lbx": self._lbx, "ubx": self._ubx,
+                "lbg": self._lbg, "ubg": self._ubg}
+        if warm is not None and warm.x is not None:
+            solver = self._warm_solver
+            x0 = warm.x.copy()
+            x0[n:] = np.maximum(x0[n:], u0)  # keep the epigraph feasible for the new order
+            args.update(x0=x0, lam_x0=warm.lam_x, lam_g0=warm.lam_g)
         with _quiet_stdout():
-            res = self._solver(x0=np.concatenate([z0, u0]), p=pv, lbx=self._lbx, ubx=self._ubx,
-                               lbg=self._lbg, ubg=self._ubg)
+            res = solver(**args)
         self.n_solves += 1
-        st = self._solver.stats()
+        st = solver.stats()
         log.debug("IPOPT: %s after %s iterations", st.get("return_status"), st.get("iter_count"))
         zopt = np.clip(np.asarray(res["x"]).ravel()[:n], self.lo, self.hi)
         gval = np.asarray(res["g"]).ravel()
@@ -713,7 +732,8 @@ class _NLP:
         # the objective of the NLP's own expressions at the returned point (IPOPT's epigraph value
         # is not tight when it stops early)
         obj = self.objective_of(self.errors_at(zopt, state))
-        return _Solve(zopt, obj, bool(st["success"]), state, active, str(st.get("return_status", "")))
+        return _Solve(zopt, obj, bool(st["success"]), state, active, str(st.get("return_status", "")),
+                      np.asarray(res["x"]).ravel(), np.asarray(res["lam_x"]).ravel(), lam)
 
 
 def _err_norm(spec: DesignSpec, es: Sequence[float]) -> float:
@@ -751,8 +771,11 @@ def _local(nlp: _NLP, z0: np.ndarray, max_walk: int = 12) -> _Solve | None:
     """IPOPT within the order at ``z0``, then across active branch inequalities while it improves."""
     state = _detect_state(nlp.spec, nlp.laws([float(v) for v in z0]))
     best: _Solve | None = None
+    warm: _Solve | None = None
     for _ in range(max_walk):
-        sol = nlp.solve(z0, state)
+        sol = nlp.solve(z0, state, warm)
+        if not sol.success and warm is not None:  # the warm start failed: cold start
+            sol = nlp.solve(z0, state)
         if not sol.success:  # IPOPT stopped early (often a spurious local infeasibility): warm restart
             again = nlp.solve(sol.z, _detect_state(nlp.spec, nlp.laws([float(v) for v in sol.z]), state))
             if again.success or again.objective < sol.objective:
@@ -773,6 +796,7 @@ def _local(nlp: _NLP, z0: np.ndarray, max_walk: int = 12) -> _Solve | None:
             break
         z0 = sol.z
         state = _flip(state, sol.active[0])
+        warm = sol
     return best
 
 
