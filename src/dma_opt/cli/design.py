@@ -88,7 +88,8 @@ def _cmd_design(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if spec.stiffness_range is not None:
         return _cmd_design_range(args, spec, base, out)
-    result = optimize_design(spec, starts=args.starts)
+    result = optimize_design(spec, starts=args.starts,
+                             certify_time=None if args.no_certify else args.certify_time)
     if not args.no_certify:
         result = certify_design(result, time_limit=args.certify_time)
     cfg = design_config(result, base)

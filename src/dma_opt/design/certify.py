@@ -120,14 +120,19 @@ class _Law:
     def __init__(self, k: np.ndarray, la: np.ndarray, t: np.ndarray, fh: float) -> None:
         self.k, self.la, self.t, self.fh = k, la, t, fh
         self.lo = la + t
+        self._kt = k.sum(axis=2)
+        self._sums: dict = {}
 
     def sums(self, pattern):
-        M = np.asarray(pattern)
-        N = self.k.shape[2]
-        act = np.arange(N)[None, :] < M[:, None]  # (P, N)
-        ka = (self.k * act).sum(axis=2)  # (B, P)
-        kt = self.k.sum(axis=2)
-        return M, act, ka, kt
+        key = tuple(int(m) for m in pattern)
+        got = self._sums.get(key)
+        if got is None:
+            M = np.asarray(key)
+            N = self.k.shape[2]
+            act = np.arange(N)[None, :] < M[:, None]  # (P, N)
+            ka = (self.k * act).sum(axis=2)  # (B, P)
+            got = self._sums[key] = (M, act, ka, self._kt)
+        return got
 
     def length_at_force(self, pattern, F: np.ndarray, k_other: _Law | None = None) -> np.ndarray:
         """``L(F; k)`` for forces ``F`` of shape (B, J); ``k_other`` supplies the stiffness."""
@@ -438,6 +443,9 @@ def certify_design(result: DesignResult, time_limit: float = 60.0, rounds: int =
 
     from dma_opt.design.optimize import polish_from
 
+    done = result.certificate
+    if isinstance(done, Certificate) and done.kind == "global" and done.better_design is None:
+        return result  # certified while the starts ran (optimize_design's certify_time)
     cert = certify(result, tol=tol, time_limit=time_limit)
     for _ in range(rounds):
         if cert.better_design is None:

@@ -454,6 +454,23 @@ class _ParamLayout:
         return p
 
 
+class _SumsCache:
+    """A :class:`~dma_opt.design.law.LawUnits` whose ``sums`` are built once per pattern."""
+
+    def __init__(self, law: lw.LawUnits) -> None:
+        self._law = law
+        self._sums: dict = {}
+
+    def __getattr__(self, name):
+        return getattr(self._law, name)
+
+    def sums(self, pattern):
+        key = tuple(int(m) for m in pattern)
+        if key not in self._sums:
+            self._sums[key] = self._law.sums(key)
+        return self._sums[key]
+
+
 def _param_lines(law: lw.LawUnits, pattern, cvals):
     """``(a_i, b_i)`` per unit with a partially active unit's line mixed by ``c`` (1 II, 0 III)."""
     ka, kt = law.sums(pattern)
@@ -474,12 +491,17 @@ def _param_lines(law: lw.LawUnits, pattern, cvals):
 
 
 def _build_param(spec: DesignSpec, laws: list[lw.LawUnits], arch: Architecture, la_sum, p,
-                 layout: _ParamLayout):
+                 layout: _ParamLayout, eps: np.ndarray | None = None):
     """As :func:`_build`, with every branch choice read from the parameter symbols ``p``.
 
     The branch residuals keep the keys of :func:`_build` (so :func:`_flip` applies); a slack
     length evaluation has force 0, its class residuals are the constant ``-1`` and its lobe loads
     zero.  For numeric ``p`` of a state this equals :func:`_build` on that state.
+
+    With ``eps`` (the samples' lobe multipliers, when every lobe of a unit shares one design
+    variable) only the most loaded active lobe of each unit gets a pull-out constraint: lobe
+    ``j`` carries ``eps_ij k_i (g_i - l^a_i)`` with ``g_i >= l^a_i`` on a taut branch, so the
+    largest ``eps_ij`` dominates the others.
     """
     C = arch.n_chains
     lreq = _l_req(spec)
@@ -532,7 +554,10 @@ def _build_param(spec: DesignSpec, laws: list[lw.LawUnits], arch: Architecture, 
                 tau = p[layout.slots[-1][2]]
                 for i, m in enumerate(pat):
                     ul = ln[i][0] + ln[i][1] * f
-                    for j in range(int(m)):
+                    lobes = range(int(m))
+                    if eps is not None and m > 0:
+                        lobes = [int(np.argmax(eps[s, i, : int(m)]))]
+                    for j in lobes:
                         load = tau * law.lobe_k[i][j] * (ul - law.rest_active[i])
                         cons.append((f"no pull-out of {list(pat)} up to {lreq:.6g} m"
                                      + (f" (sample {s})" if len(laws) > 1 else ""),
@@ -624,7 +649,7 @@ class _NLP:
         n = self.layout.size
         z = ca.SX.sym("z", n)
         zl = [z[i] for i in range(n)]
-        laws = self.laws(zl)
+        laws = [_SumsCache(law) for law in self.laws(zl)]
         _, la, t = self.layout.unpack(zl, spec)
         la_sum = lw._sum([la[i] + t[i] for i in range(len(la))])
         # p: at most 2 P^2 entries per critical target and 1 + P per length evaluation and sample;
@@ -634,7 +659,8 @@ class _NLP:
             len(spec.pullout_patterns()) if _l_req(spec) is not None else 0)
         p_all = ca.SX.sym("p", max(1, S0 * (2 * P * P * len(spec.critical) + (1 + P) * n_len)))
         playout = _ParamLayout()
-        errors, cons, bres = _build_param(spec, laws, self.arch, la_sum, p_all, playout)
+        dominant = self.eps if spec.stiffness != "per_lobe" else None
+        errors, cons, bres = _build_param(spec, laws, self.arch, la_sum, p_all, playout, dominant)
         p = p_all[0:max(1, playout.size)]
         S = len(errors)
         robust_expected = spec.robust is not None and spec.robust.mode == "expected"
@@ -767,7 +793,7 @@ def _flip(state: dict, key: tuple) -> dict:
     return new
 
 
-def _local(nlp: _NLP, z0: np.ndarray, max_walk: int = 12) -> _Solve | None:
+def _local(nlp: _NLP, z0: np.ndarray, max_walk: int = 100) -> _Solve | None:
     """IPOPT within the order at ``z0``, then across active branch inequalities while it improves."""
     state = _detect_state(nlp.spec, nlp.laws([float(v) for v in z0]))
     best: _Solve | None = None
@@ -896,8 +922,15 @@ def evaluate_exact(spec: DesignSpec, design: Design) -> Evaluation:
                       np.asarray(bfs), rest, viol)
 
 
-def optimize_design(spec: DesignSpec, starts: int | None = None, seed: int | None = None) -> DesignResult:
+def optimize_design(spec: DesignSpec, starts: int | None = None, seed: int | None = None,
+                    certify_time: float | None = None) -> DesignResult:
     """Solve a design problem: integers enumerated, multistart IPOPT with the order walk.
+
+    With ``certify_time`` and a single architecture that :mod:`dma_opt.design.certify` covers,
+    the starts run one at a time and the certificate is computed each time the best design
+    improves: the starts stop as soon as it proves the design globally optimal (so ``starts`` is
+    then the largest number of starts), and a better point met by its search is polished by the
+    NLP and certified again.  The result carries the certificate.
 
     Parameters
     ----------
@@ -907,6 +940,9 @@ def optimize_design(spec: DesignSpec, starts: int | None = None, seed: int | Non
         Starting points per architecture (default ``spec.starts``).
     seed : int, optional
         Seed of the starting points (default ``spec.seed``).
+    certify_time : float, optional
+        Budget (s) of each certificate run; ``None``: no certificate here (see
+        :func:`dma_opt.design.certify.certify_design`).
 
     Returns
     -------
@@ -932,18 +968,34 @@ def optimize_design(spec: DesignSpec, starts: int | None = None, seed: int | Non
     best: tuple | None = None
     candidates = []
     n_solves = 0
+    early = certify_time is not None and len(archs) == 1
+    if early:
+        from dma_opt.design.certify import applicable
+
+        early = not applicable(spec)
+    cert = None
     for arch in archs:
-        nlp = _NLP(spec, arch)
+        nlp = _nlp_for(spec, arch)
+        solves0 = nlp.n_solves
         results = []
+        n_run = 0
         for z0 in _starts(nlp, n_starts, seed):
+            n_run += 1
             sol = _local(nlp, z0)
             if sol is None:
                 continue
             d = nlp.layout.design(sol.z, spec)
             ev = evaluate_exact(spec, d)
-            if ev.feasible:
-                results.append((ev.objective, sol, d, ev))
-        n_solves += nlp.n_solves
+            if not ev.feasible:
+                continue
+            improved = not results or ev.objective < min(r[0] for r in results)
+            results.append((ev.objective, sol, d, ev))
+            if early and improved:
+                cert, extra = _certify_incumbent(nlp, results, certify_time, t0)
+                results += extra
+                if cert.kind == "global" and cert.better_design is None:
+                    break
+        n_solves += nlp.n_solves - solves0
         if not results:
             candidates.append({"architecture": arch, "objective": None,
                                "status": "infeasible"})
@@ -953,15 +1005,62 @@ def optimize_design(spec: DesignSpec, starts: int | None = None, seed: int | Non
         obj = results[0][0]
         hits = sum(1 for r in results if r[0] <= obj + 1e-6 * max(abs(obj), 1e-9) + 1e-12)
         candidates.append({"architecture": arch, "objective": obj, "status": "feasible",
-                           "starts_at_best": hits, "starts": n_starts})
-        log.info("architecture %s: objective %.9g (%d/%d starts)", arch, obj, hits, n_starts)
+                           "starts_at_best": hits, "starts": n_run})
+        log.info("architecture %s: objective %.9g (%d/%d starts)", arch, obj, hits, n_run)
         if best is None or obj < best[0]:
-            best = (obj, results[0][1], results[0][2], results[0][3], hits, n_starts)
+            best = (obj, results[0][1], results[0][2], results[0][3], hits, n_run)
     if best is None:
         raise InfeasibleError(_diagnose(spec, archs))
     obj, sol, d, ev, hits, ns = best
     return DesignResult(spec, d, ev, sol.objective, candidates, n_solves,
-                        time.perf_counter() - t0, hits, ns)
+                        time.perf_counter() - t0, hits, ns, cert if early else None)
+
+
+def _certify_incumbent(nlp: _NLP, results: list, certify_time: float, t0: float,
+                       rounds: int = 3) -> tuple:
+    """Certify the best design so far; polish (and certify again) from a better point it meets.
+
+    Returns the last certificate and the designs the polishing added to ``results``.
+    """
+    from dma_opt.design.certify import certify
+
+    extra: list = []
+    cert = None
+    for _ in range(rounds + 1):
+        allr = sorted(results + extra, key=lambda r: r[0])
+        obj, sol, d, ev = allr[0]
+        probe = DesignResult(nlp.spec, d, ev, sol.objective, [], nlp.n_solves,
+                             time.perf_counter() - t0, 1, 1)
+        cert = certify(probe, time_limit=certify_time)
+        if cert.better_design is None:
+            break
+        z0 = np.clip(np.asarray(cert.better_design, dtype=float) / K_SCALE, nlp.lo, nlp.hi)
+        s2 = _local(nlp, z0)
+        if s2 is None:
+            break
+        d2 = nlp.layout.design(s2.z, nlp.spec)
+        ev2 = evaluate_exact(nlp.spec, d2)
+        if not (ev2.feasible and ev2.objective < obj):
+            break
+        extra.append((ev2.objective, s2, d2, ev2))
+    return cert, extra
+
+
+_NLP_CACHE: dict = {}
+
+
+def _nlp_for(spec: DesignSpec, arch: Architecture) -> _NLP:
+    """The compiled NLP of ``(spec, arch)``, reused between the multistart and later polishing."""
+    try:
+        key = (hash(spec), spec, arch)
+    except TypeError:  # pragma: no cover - an unhashable spec field
+        return _NLP(spec, arch)
+    nlp = _NLP_CACHE.get(key)
+    if nlp is None:
+        if len(_NLP_CACHE) >= 8:
+            _NLP_CACHE.pop(next(iter(_NLP_CACHE)))
+        nlp = _NLP_CACHE[key] = _NLP(spec, arch)
+    return nlp
 
 
 def polish_from(result: DesignResult, k: np.ndarray) -> DesignResult:
@@ -978,7 +1077,8 @@ def polish_from(result: DesignResult, k: np.ndarray) -> DesignResult:
         Stiffness design variables in N/m (one shared value or one per unit).
     """
     spec, arch = result.spec, result.design.arch
-    nlp = _NLP(spec, arch)
+    nlp = _nlp_for(spec, arch)
+    n0 = nlp.n_solves
     z0 = np.clip(np.asarray(k, dtype=float) / K_SCALE, nlp.lo, nlp.hi)
     t0 = time.perf_counter()
     sol = _local(nlp, z0)
@@ -993,7 +1093,7 @@ def polish_from(result: DesignResult, k: np.ndarray) -> DesignResult:
             if c["architecture"] == arch:
                 c["objective"] = ev.objective
                 c["note"] = "improved from the certificate's point"
-        return DesignResult(spec, d, ev, sol.objective, cands, result.n_solves + nlp.n_solves,
+        return DesignResult(spec, d, ev, sol.objective, cands, result.n_solves + nlp.n_solves - n0,
                             elapsed, 0, result.n_starts)
     return result
 
