@@ -66,7 +66,7 @@ def worked_fit() -> None:
                         "pattern": ",".join(str(int(v)) for v in m.sum(axis=1)),
                         "mask": ";".join("".join(str(j) for j in np.flatnonzero(u)) for u in m),
                         "repeat": str(_choice_index(masks, m))})  # which motor-unit choice
-    run("fit", str(out / "data.csv"), "--out", str(out / "params.toml"), "--per-lobe")
+    run("fit", "results/design/fit/data.csv", "--out", "results/design/fit/params.toml", "--per-lobe")
     fitted = load_config(out / "params.toml").chain()
     report = (out / "params_report.md").read_text()
     lines = ["# Worked fit: recovery of the lobe stiffnesses", "",
@@ -105,7 +105,7 @@ def _choice_index(masks: list, m: np.ndarray) -> int:
 def main() -> int:
     for name in SPECS:
         print(f"design {name}", flush=True)
-        run("design", str(HERE / "specs" / f"{name}.toml"), "--out", str(HERE / name))
+        run("design", f"results/design/specs/{name}.toml", "--out", f"results/design/{name}")
     print("fit", flush=True)
     worked_fit()
     return 0

@@ -281,7 +281,7 @@ class _Bounder:
 
 
 def certify(result: DesignResult, tol: float = 1e-6, max_boxes: int = 200_000,
-            time_limit: float = 120.0, batch: int = 256) -> Certificate:
+            time_limit: float = 120.0, batch: int = 1024) -> Certificate:
     """Prove (or bound) the global optimality of a design by interval branch and bound.
 
     Parameters

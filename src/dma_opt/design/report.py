@@ -167,7 +167,12 @@ def design_report(result: DesignResult, spec_path: str = "") -> str:
         hits = row.get("starts_at_best", "")
         out.append(f"| {ar.n_units} | {ar.n_chains} | {ar.n_motor_units} | {ar.motor_units} | "
                    f"{row['status']} | {obj} | {hits}/{row.get('starts', '')} |")
-    out += ["", f"{result.n_solves} IPOPT solves in {result.solve_time_s:.2f} s.", ""]
+    out += ["", (f"{result.n_solves} IPOPT solves in {result.solve_time_s:.2f} s (certificate included "
+                 "when it ran with the starts).")]
+    if result.certificate is not None and result.n_starts < spec.starts:
+        out.append(f"The starts stopped after {result.n_starts} of {spec.starts}: the certificate had "
+                   "proven the design globally optimal.")
+    out.append("")
     c = result.certificate
     if c is not None:
         out += ["## Certificate", "", f"- method: {c.method}", f"- kind: {c.kind}",
