@@ -11,8 +11,9 @@ outcome:
   ``silent`` (exit 0 on nonsense or a physically impossible input), ``refused valid`` (an error on
   a valid input), and ``partial output`` (a failed command left files behind).
 * API: ``named error`` (a dma_opt error, a ValueError/TypeError subclass, naming the argument),
-  ``unnamed`` (a dma_opt error that does not name it), ``bare error`` (TypeError, AttributeError,
-  OverflowError... from numpy or Python), ``silent`` (accepted), ``hang``.
+  ``accepted`` (a valid edge value, marked ``expect="ok"``, accepted), ``unnamed`` (a dma_opt
+  error that does not name it), ``bare error`` (TypeError, AttributeError, OverflowError... from
+  numpy or Python), ``silent`` (bad input accepted), ``refused valid``, ``hang``.
 * Signals: SIGINT, SIGTERM and SIGKILL during ``mpc run`` and ``simulate``, into a new folder
   and into a finished run's folder: ``mixed or partial`` output sets, and whether the message
   came in one line.
@@ -241,16 +242,23 @@ CONFIG_COMMANDS = [
 
 # --- API probes -----------------------------------------------------------------------------------
 def api_cases() -> list[dict]:
-    """(call, expression, name the message must contain) for public constructors and functions."""
+    """(call, expression, name the message must contain) for public constructors and functions.
+
+    Every call is bad input (it must raise a named error) unless ``expect="ok"``: a valid edge
+    value that must be accepted.
+    """
     c: list[dict] = []
 
-    def add(area: str, expr: str, name: str) -> None:
-        c.append({"area": area, "expr": expr, "name": name})
+    def add(area: str, expr: str, name: str, expect: str = "bad") -> None:
+        c.append({"area": area, "expr": expr, "name": name, "expect": expect})
 
     for v in ["'x'", "True", "[1.0, 2.0]", "None", "float('nan')", "-1.0", "1e400", "{}"]:
         add("UnitParams", f"UnitParams(stiffness={v})", "stiffness")
         add("UnitParams", f"UnitParams(rest_active={v})", "rest_active")
-        add("UnitParams", f"UnitParams(holding_force={v})", "holding_force")
+        # 1e400 is the float inf, a holding force that never gives way (no pull-out, documented)
+        add("UnitParams", f"UnitParams(holding_force={v})", "holding_force",
+            "ok" if v == "1e400" else "bad")
+    add("UnitParams", "UnitParams(holding_force=1e300)", "holding_force")
     for v in ["0", "-1", "True", "2.5", "'6'", "10**30", "None"]:
         add("UnitParams", f"UnitParams(n_motor_units={v})", "n_motor_units")
         add("Chain", f"Chain(UnitParams(), n_units={v})", "n_units")
@@ -349,12 +357,12 @@ def worker() -> None:
         else:
             try:
                 eval(req["expr"], ns)
-                ans = {"outcome": "silent"}
+                ans = {"outcome": "accepted" if req.get("expect") == "ok" else "silent"}
             except DmaOptError as exc:
                 ok = isinstance(exc, (ValueError, TypeError))
                 named = req["name"].lower() in str(exc).lower()
-                ans = {"outcome": "named error" if ok and named else "unnamed",
-                       "msg": str(exc)[:300]}
+                ans = {"outcome": "refused valid" if req.get("expect") == "ok" else
+                       "named error" if ok and named else "unnamed", "msg": str(exc)[:300]}
             except Exception as exc:  # noqa: BLE001
                 ans = {"outcome": "bare error", "msg": f"{type(exc).__name__}: {exc}"[:300]}
         ans["seconds"] = time.perf_counter() - t0
@@ -578,7 +586,8 @@ def render(a, records: list[dict], api: list[dict], sig_rows: list[dict], load, 
     od.mkdir(parents=True, exist_ok=True)
     cli_cols = ["clean error", "accepted", "traceback", "not one line", "memory", "hang",
                 "silent", "refused valid", "partial output"]
-    api_cols = ["named error", "unnamed", "bare error", "silent", "hang"]
+    api_cols = ["named error", "accepted", "unnamed", "bare error", "silent", "refused valid",
+                "hang"]
 
     def table(rows: list[dict], key: str, cols: list[str]) -> list[str]:
         by: dict[str, Counter] = {}
@@ -620,7 +629,7 @@ def render(a, records: list[dict], api: list[dict], sig_rows: list[dict], load, 
                       f"{r['output_set_whole']} | {len(r['hidden_leftover'])} |")
         md.append("")
     bad = [r for r in records if r["class"] not in ("clean error", "accepted")]
-    bad_api = [r for r in api if r["class"] != "named error"]
+    bad_api = [r for r in api if r["class"] not in ("named error", "accepted")]
     if bad or bad_api:
         md += ["## Every input that missed the target", ""]
         md += [(f"- {r['command']} = {r['value']}: " if "value" in r else "- ")

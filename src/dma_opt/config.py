@@ -466,6 +466,14 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> Config:
         chains = cfg.chains()
         load = cfg.load()
         check_force(chains, load, plant.disturbance, "plant.disturbance")
+        if plant.load == "return_spring":
+            la = chain_scales(chains[0])[0]
+            if not plant.return_length > la:
+                raise ConfigError(
+                    f"plant.return_length = {plant.return_length:g} m is not beyond the chain's "
+                    f"fully contracted length {la:.4g} m: the return spring, unloaded there, "
+                    f"never pulls the chain taut (it pushes the load into the chain's fixture); "
+                    f"give a position beyond {la:.4g} m (the default is 0.1 m)")
         lo, hi = position_range(chains, load)
         if lo > hi:
             raise ConfigError(
@@ -482,9 +490,46 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> Config:
         for key in ("x_min", "x_max", "reference"):  # the window, where the file sets it
             if key in mpc_t:
                 check_position(chains, load, getattr(mpc, key), f"mpc.{key}")
+        _check_mpc_size(chains, mpc, solver, bud)
     except DmaOptError as exc:
         raise ConfigError(f"{source}: {exc}") from None
     return cfg
+
+
+def _check_mpc_size(chains: list[Chain], mpc: MPCSettings, solver: str, bud: Budget) -> None:
+    """Refuse ``[mpc] horizon`` when the configured solver's problem is over the file's budget.
+
+    The exact search branches over ``horizon x prod(patterns per chain)`` nodes per depth and a
+    MIP carries ``horizon x sum(patterns per chain)`` binaries (:mod:`dma_opt.budget`); such a
+    configuration can never run an MPC step, so it is refused when it is read, naming the key.
+    Chains whose pattern count alone is over the budget are left to the command that enumerates
+    them (``force`` and ``simulate`` need no enumeration).
+    """
+    from math import comb, prod
+
+    from dma_opt import budget
+    from dma_opt.errors import BudgetError
+    from dma_opt.model.pattern_sets import chain_patterns
+
+    counts = []
+    for ch in chains:
+        if ch.identical:
+            n = comb(ch.units[0].n_healthy + ch.n_units, ch.n_units)
+        else:
+            n = prod(int(v) + 1 for v in ch.n_healthy)
+        if n > bud.max_patterns:
+            return
+        counts.append(len(chain_patterns(ch, mpc.max_level)) if mpc.max_level is not None
+                      else n)
+    with budget.use(bud):
+        try:
+            if solver == "search":
+                budget.check_search(counts, mpc.horizon)
+            else:
+                budget.check_mip(counts, mpc.horizon)
+        except BudgetError as exc:
+            raise ConfigError(f"mpc.horizon = {mpc.horizon} is too long for solver "
+                              f"{solver!r}: {exc}") from None
 
 
 def default_config() -> Config:

@@ -9,7 +9,8 @@ from pathlib import Path
 
 import pytest
 
-BIG = "[unit]\nn_motor_units = 12\n[chain]\nn_units = 8\n"  # C(20, 8) = 125,970 patterns
+# C(20, 8) = 125,970 patterns; 8 units contract to 0.152 m, so the return spring sits beyond
+BIG = "[unit]\nn_motor_units = 12\n[chain]\nn_units = 8\n[plant]\nreturn_length = 0.2\n"
 
 
 # --- tracebacks -------------------------------------------------------------------------------

@@ -133,8 +133,7 @@ def _cmd_mpc_step(args: argparse.Namespace) -> int:
         return 0
     import sys
 
-    why = (res.message or res.status).strip().splitlines()
-    print(f"dma-opt mpc step: {res.status}: {why[0] if why else res.status}", file=sys.stderr)
+    print(f"dma-opt mpc step: {res.reason}", file=sys.stderr)
     return 1
 
 

@@ -28,9 +28,13 @@ def _sim_patterns(text: str, n_chains: int, name: str) -> object:
     return _joint_pattern_arg(text, n_chains, name)
 
 
-def _sim_switch(text: str, n_chains: int) -> object:
-    """``velocity:EXT/RET``, ``position:X:LEFT/RIGHT``, ``time:T:FIRST/SECOND``."""
+def _sim_switch(text: str, chains: list, load) -> object:
+    """``velocity:EXT/RET``, ``position:X:LEFT/RIGHT``, ``time:T:FIRST/SECOND``; a position
+    threshold must be a possible position of the load (:func:`check_position`)."""
+    from dma_opt.model.ranges import check_position
     from dma_opt.sim import PositionSwitch, TimeSwitch, VelocitySwitch
+
+    n_chains = len(chains)
 
     kind, _, rest = text.partition(":")
     usage = ("--switch must be velocity:EXTENDING/RETRACTING, position:X:LEFT/RIGHT or "
@@ -47,6 +51,8 @@ def _sim_switch(text: str, n_chains: int) -> object:
         if len(pair) != 2:
             raise CliError(usage)
         value = _float_arg(at, f"--switch {kind}")
+        if kind == "position":
+            value = check_position(chains, load, value, "--switch position threshold")
         a = _sim_patterns(pair[0], n_chains, "--switch")
         b = _sim_patterns(pair[1], n_chains, "--switch")
         return PositionSwitch(value, a, b) if kind == "position" else TimeSwitch([value], [a, b])
@@ -136,6 +142,11 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         raise CliError(f"--t-final must be >= 0 (seconds) but is {args.t_final!r}")
     if not dt > 0:
         raise CliError(f"--sample-dt must be > 0 (seconds) but is {args.sample_dt!r}")
+    if tf > 0 and dt > tf:
+        raise CliError(f"--sample-dt = {args.sample_dt} s is longer than the run (--t-final = "
+                       f"{args.t_final} s): the output grid would have no point between the "
+                       "start and the end; give a grid step of at most --t-final")
+    law = None if args.switch is None else _sim_switch(args.switch, chains, load)  # before work
     from dma_opt.budget import check_simulation
     from dma_opt.model.ranges import omega_max
 
@@ -147,7 +158,6 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     else:
         from dma_opt.progress import ProgressController, progress
 
-        law = _sim_switch(args.switch, n)
         delays = ((0.0, 0.0) if args.ideal
                   else (cfg.plant.switch_on_time, cfg.plant.switch_off_time))
         with progress(int(np.ceil(tf / cp)), "simulate", unit="step") as bar:

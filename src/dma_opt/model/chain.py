@@ -296,6 +296,24 @@ class ChainTable:
         return np.where(finite, lens, np.inf)
 
 
+def _refuse_boolean_counts(pattern: ArrayLike) -> None:
+    """Refuse a list of counts holding a boolean (``[True, 0, 0, 0]``): NumPy would read it as 1.
+
+    A boolean mask is all booleans (its array has dtype bool); a mix of booleans and numbers is
+    neither a mask nor counts.
+    """
+    try:
+        obj = np.asarray(pattern, dtype=object)
+    except ValueError:  # ragged: the shape check says what is wrong
+        return
+    for k, v in enumerate(obj.ravel()):
+        if isinstance(v, (bool, np.bool_)):
+            idx = ", ".join(str(int(i)) for i in np.unravel_index(k, obj.shape))
+            raise PatternError(
+                f"pattern[{idx}] = {v!r} is a boolean but a pattern holds integer counts (or is "
+                "a boolean mask of shape (units, motor units), all booleans)")
+
+
 def _count_key(pattern: ArrayLike, n_units: int) -> tuple[int, ...] | None:
     """A hashable key for a single count pattern of plain ints (fast cache path), else None."""
     if isinstance(pattern, np.ndarray):
@@ -445,6 +463,8 @@ class Chain:
                     f"pattern names motor unit {j} of unit {i} active, but it has failed"
                 )
             return masks.copy(), batched
+        if not isinstance(pattern, np.ndarray) and arr.dtype.kind in "iuf":
+            _refuse_boolean_counts(pattern)
         if arr.dtype.kind == "f":
             if arr.size and not np.all(np.isfinite(arr)):
                 raise PatternError(f"pattern must hold integer counts but holds {arr.ravel()}")

@@ -49,7 +49,13 @@ GRAVITY = 9.80665
 
 
 def _positive(name: str, value: float, allow_zero: bool = False) -> float:
-    v = float(value)
+    """``value`` as a float, refused (naming ``name``) unless a finite number ``> 0`` (``>= 0``)."""
+    if isinstance(value, (bool, np.bool_)):
+        raise ParameterError(f"{name} must be a number but is a boolean ({value!r})")
+    try:
+        v = float(value)
+    except (TypeError, ValueError, OverflowError):
+        raise ParameterError(f"{name} must be a number but is {value!r}") from None
     if not np.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
         raise ParameterError(f"{name} must be {'>= 0' if allow_zero else '> 0'} but is {value!r}")
     return v

@@ -530,7 +530,7 @@ class HybridMPC:
             self._plan = result.plan
         else:
             pats = self._fallback_pattern(float(xp), float(vp), dh, float(ref[0]))
-            fallback = f"{self.options.fallback} ({result.status}: {result.message})"
+            fallback = f"{self.options.fallback} ({result.reason})"
             self._plan = None
         pats = tuple(np.asarray(p, dtype=np.int64)[: ch.n_units]
                      for p, ch in zip(pats, self.chains, strict=True))

@@ -28,7 +28,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from dma_opt.errors import InfeasibleError, ParameterError, PatternError
+from dma_opt.errors import DmaOptError, InfeasibleError, ParameterError, PatternError
 from dma_opt.model.pattern_sets import chain_patterns
 from dma_opt.model.prediction import PredictionModel
 
@@ -209,7 +209,14 @@ class MPCProblem:
             raise PatternError(
                 f"previous must give one pattern per chain ({len(chains)}) but gives {len(prev)}"
             )
-        prev_c = tuple(np.asarray(c.counts(p), dtype=np.int64) for c, p in zip(chains, prev, strict=True))
+        prev_c = []
+        for i, (c, p) in enumerate(zip(chains, prev, strict=True)):
+            try:
+                prev_c.append(np.asarray(c.counts(p), dtype=np.int64))
+            except DmaOptError as exc:
+                where = "previous" if len(chains) == 1 else f"previous[{i}] (chain {'AB'[i]})"
+                raise PatternError(f"{where}: {exc}") from None
+        prev_c = tuple(prev_c)
         object.__setattr__(self, "previous", prev_c)
         T = self.settings.horizon
         ref = self.reference
@@ -364,10 +371,21 @@ class MPCResult:
     solver: str = ""
 
     @property
+    def reason(self) -> str:
+        """``"<status>: <why>"`` in one line (the message's first line).  The solvers' messages
+        may already begin with their status (``"infeasible: no plan keeps ..."``); it is not
+        repeated."""
+        lines = (self.message or "").strip().splitlines()
+        why = lines[0].strip() if lines else ""
+        if why.lower().startswith(f"{self.status.lower()}:"):
+            why = why[len(self.status) + 1:].strip()
+        return f"{self.status}: {why}" if why else str(self.status)
+
+    @property
     def first(self) -> tuple[np.ndarray, ...]:
         """The patterns to apply now (one per chain)."""
         if self.plan.size == 0:
-            raise InfeasibleError(f"no plan to apply: {self.status}: {self.message}")
+            raise InfeasibleError(f"no plan to apply: {self.reason}")
         return tuple(self.plan[0])
 
     def to_dict(self) -> dict:
