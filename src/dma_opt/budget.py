@@ -40,7 +40,12 @@ from dataclasses import dataclass, fields
 from dma_opt.errors import BudgetError, ParameterError
 
 __all__ = [
+    "BUILD_MARGIN",
+    "BUILD_PROBE_S",
     "Budget",
+    "BuildLimit",
+    "build_limit",
+    "check_build",
     "check_lookup_table",
     "check_mip",
     "check_pattern_count",
@@ -141,6 +146,99 @@ def use(budget: Budget) -> Iterator[Budget]:
         yield budget
     finally:
         _CURRENT.reset(token)
+
+
+@dataclass(frozen=True)
+class BuildLimit:
+    """A wall-clock limit on one-off builds (the exact search's cut tables), and how to raise it.
+
+    Parameters
+    ----------
+    seconds : float
+        Longest build allowed, in s (> 0).
+    how : str
+        What the user does to raise it, for the message (``"give --time-limit S"``).
+    """
+
+    seconds: float
+    how: str = "build it without a limit (dma_opt.budget.build_limit(None))"
+
+    def __post_init__(self) -> None:
+        v = self.seconds
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
+                math.isfinite(v) and v > 0):
+            raise ParameterError(f"seconds must be a finite number > 0 but is {v!r}")
+
+
+_BUILD_LIMIT: contextvars.ContextVar[BuildLimit | None] = contextvars.ContextVar(
+    "dma_opt_build_limit", default=None)
+
+#: Seconds of a build measured before its projected total may refuse it (earlier LPs are
+#: dominated by one-off start-up costs and would overestimate).
+BUILD_PROBE_S = 1.0
+#: A build projected past this many times its limit is refused at once; one projected within it
+#: runs on and is stopped only if it reaches the limit (early projections are off by up to
+#: about 2x either way: the first LPs pay start-up costs, later ones grow with the tail length).
+BUILD_MARGIN = 2.0
+
+
+@contextmanager
+def build_limit(limit: BuildLimit | None) -> Iterator[BuildLimit | None]:
+    """Put a wall-clock limit on the one-off builds started inside the ``with`` block.
+
+    A build (:func:`dma_opt.control.mpc.bounds.build_cut_table`) calls :func:`check_build` as
+    it goes: once :data:`BUILD_PROBE_S` seconds are measured it projects its total time from
+    the work done so far, ``elapsed * total / done``, and stops with a :class:`BudgetError`
+    as soon as that projection is over :data:`BUILD_MARGIN` times the limit (a build that
+    clearly cannot finish is refused within about a second) or the elapsed time reaches the
+    limit (the build never runs past it).
+    Library use has no limit (``None``); the command line sets its solve time limit.
+
+    Parameters
+    ----------
+    limit : BuildLimit or None
+        The limit (None: none).
+    """
+    if limit is not None and not isinstance(limit, BuildLimit):
+        raise ParameterError(f"limit must be a BuildLimit or None but is {type(limit).__name__}")
+    token = _BUILD_LIMIT.set(limit)
+    try:
+        yield limit
+    finally:
+        _BUILD_LIMIT.reset(token)
+
+
+def check_build(what: str, done: float, total: float, elapsed: float, asked: str) -> None:
+    """Refuse a build whose projected time is over the :func:`build_limit` in force.
+
+    The projection is ``elapsed * total / done`` in units of work, which the caller weights by
+    the cost of each item (the cut tables weight a tail LP of ``k`` steps by ``k``).
+
+    Parameters
+    ----------
+    what : str
+        The build, for the message (``"building the exact search's cut tables"``).
+    done, total : float
+        Work finished and in all (``total >= done >= 0``).
+    elapsed : float
+        Seconds since the build started.
+    asked : str
+        The size of the whole build, for the message (``"61425 LPs"``).
+    """
+    lim = _BUILD_LIMIT.get()
+    if lim is None or total <= 0:
+        return
+    over = elapsed > lim.seconds
+    if not over and (elapsed < BUILD_PROBE_S or done <= 0):
+        return
+    projected = elapsed * total / max(done, 1e-300)
+    if over or projected > BUILD_MARGIN * lim.seconds:
+        when = (f"stopped at the time limit of {lim.seconds:g} s" if over else
+                f"refused: more than {BUILD_MARGIN:g} x the time limit of {lim.seconds:g} s")
+        raise BudgetError(
+            f"{what}: {asked}, about {projected:.3g} s projected from the {elapsed:.3g} s its "
+            f"first {100.0 * done / total:.2g} % took, {when}; {lim.how}",
+            key="solve_time_limit")
 
 
 def format_bytes(n: float) -> str:

@@ -53,6 +53,19 @@ def _with_time_limit(cfg, settings):
     return dataclasses.replace(settings, time_limit=cfg.budget.solve_time_limit)
 
 
+def _build_limit(cfg, settings):
+    """The solve time limit (at least ``[budget] solve_time_limit``) also bounds the one-off
+    build of the search's cut tables: a build projected far past it is refused within about a
+    second, one that reaches it is stopped there; the message says how to raise it."""
+    from dma_opt.budget import BuildLimit, build_limit
+
+    return build_limit(BuildLimit(
+        max(float(settings.time_limit), float(cfg.budget.solve_time_limit)),
+        "raise it for this first build with --time-limit S (or [mpc] time_limit, or [budget] "
+        "solve_time_limit, in the configuration file); the tables are cached on disk, so later "
+        "runs start at once"))
+
+
 def _mpc_previous(text: str | None, chains: tuple) -> tuple:
     """``--previous 0,0,0,0`` (one chain) or ``0,0,0,0+1,0,0,0`` (chains A and B)."""
     if text is None:
@@ -113,7 +126,7 @@ def _cmd_mpc_step(args: argparse.Namespace) -> int:
     if not 0 <= args.held <= MAX_HELD:
         raise CliError(f"--held must be a number of steps in [0, {MAX_HELD}] but is {args.held}")
     settings = _with_time_limit(cfg, _mpc_settings(cfg, args))
-    with stdout_to_stderr():  # solver banners (HiGHS, SCIP) must not mix with the result
+    with stdout_to_stderr(), _build_limit(cfg, settings):  # banners (HiGHS, SCIP) stay off stdout
         solver = make_solver(_solver_name(args, cfg), model, settings)
         res = solver.solve(MPCProblem(model, settings, x, v, prev, held=args.held,
                                       disturbance=d))
@@ -171,8 +184,9 @@ def _cmd_mpc_run(args: argparse.Namespace) -> int:
     with stdout_to_stderr():
         opts = HybridMPCOptions(solver=_solver_name(args, cfg),
                                 control_period=pl.control_period)
-        ctl = make_mpc(chains, load, s, opts, switch_on_time=pl.switch_on_time,
-                       switch_off_time=pl.switch_off_time)
+        with _build_limit(cfg, s):
+            ctl = make_mpc(chains, load, s, opts, switch_on_time=pl.switch_on_time,
+                           switch_off_time=pl.switch_off_time)
         n_steps = int(np.ceil(tf / pl.control_period - 1e-9))
         with progress(n_steps, "mpc run", unit="step") as bar:
             traj = run_closed_loop(

@@ -604,6 +604,10 @@ def build_cut_table(
     With ``interval = (lo, hi)`` every step after the first also uses the hull with the position
     error to ``[lo, hi]`` (:func:`chain_hull` with ``error``), which is much tighter near the
     reference; such cuts are valid only for tails whose references lie in ``[lo, hi]``.
+
+    Inside :func:`dma_opt.budget.build_limit` (the command line's solve time limit) the build
+    projects its time from the LPs solved so far and stops with a
+    :class:`~dma_opt.errors.BudgetError` as soon as the projection is over the limit.
     """
     import time as _time
 
@@ -640,8 +644,14 @@ def build_cut_table(
     ref_lo = settings.reference if interval is None else float(interval[0])
     ref_hi = settings.reference if interval is None else float(interval[1])
     d = 0.0  # the cuts are affine in d: valid for every disturbance
+    from dma_opt.budget import check_build
     from dma_opt.progress import progress
 
+    what = "building the exact search's cut tables (once, then cached on disk)"
+    asked = f"{K * n_s} tail LPs ({K} depths x {n_s} samples)"
+    # a tail LP of k steps costs about k times one of a single step: the projection's weights
+    done_work, total_work = 0, n_s * K * (K + 1) // 2
+    check_build(what, done_work, total_work, _time.perf_counter() - t_build, asked)
     with progress(K * n_s, "MPC cut tables (built once, then cached)", unit="LP") as bar:
         for k in range(1, T):
             lp = TailRelaxation(model, settings, hulls, k, aug_hulls=aug)
@@ -658,6 +668,9 @@ def build_cut_table(
                             const[k - 1, s_idx] = val - g @ theta - (1e-8 + 1e-7 * abs(val))
                         s_idx += 1
                     bar.update(nlg**nc)
+                    done_work += k * nlg**nc
+                    check_build(what, done_work, total_work, _time.perf_counter() - t_build,
+                                asked)
     return CutTable(x_grid=xg, v_grid=vg, l_grid=lg, grad=grad, const=const, n_chains=nc,
                     n_lp=n_lp, interval=None if interval is None else (ref_lo, ref_hi),
                     build_time_s=_time.perf_counter() - t_build)
