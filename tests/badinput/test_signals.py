@@ -139,3 +139,65 @@ def test_sigkill_leftover_is_hidden_and_cleared_by_the_next_run(tmp_path: Path) 
     assert p.returncode == 0, err
     assert sorted(q.name for q in tmp_path.iterdir()) == ["sim"]  # a dead run's temporary is gone
     assert verify_output_folder(tmp_path / "sim") == []
+
+
+# --- Ctrl-C while the command line is still importing ----------------------------------------
+def _handler_installed(pid: int) -> bool:
+    """The entry point's first act: a handler for SIGTERM (Python itself catches only SIGINT)."""
+    return _catches(pid, signal.SIGTERM)
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs Linux /proc")
+@pytest.mark.parametrize("after", [0.0, 0.05, 0.1, 0.2, 0.35])
+def test_ctrl_c_during_the_imports_is_one_line(tmp_path: Path, after: float) -> None:
+    # the imports (NumPy, SciPy, numba) take about 0.3-0.5 s after the handler is in place; a
+    # Ctrl-C there used to print a KeyboardInterrupt traceback, or an ImportError NumPy made of it
+    p = _start(["simulate", "--pattern", "3,3,3,3", "--x0", "0.095", "--t-final", "2000",
+                "--switch", "velocity:3,3,3,3/5,1,0,0", "--no-plots", "--out", "run"], tmp_path)
+    deadline = time.monotonic() + 60
+    while not _handler_installed(p.pid):
+        assert p.poll() is None and time.monotonic() < deadline, p.communicate()
+        time.sleep(0.002)
+    time.sleep(after)
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 130, err
+    assert out == "" and "Traceback" not in err and "Error" not in err
+    lines = err.splitlines()
+    assert len(lines) == 1 and lines[0].endswith("interrupted by SIGINT; no output was written")
+    assert lines[0].split(":")[0] in ("dma-opt", "dma-opt simulate")
+    assert not (tmp_path / "run").exists()
+
+
+_AT_NUMPY = """
+import builtins, importlib, os, runpy, signal, sys, time
+real, fired = builtins.__import__, []
+def hook(name, *a, **k):  # Ctrl-C the moment the heavy imports begin
+    if name.split(".")[0] == "numpy" and not fired:
+        fired.append(1)
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.2)  # the handler runs here
+    return real(name, *a, **k)
+builtins.__import__ = hook
+if sys.argv[1] == "-m":
+    sys.argv[1:] = ["--version"]
+    runpy.run_module("dma_opt", run_name="__main__", alter_sys=True)
+module, _, func = sys.argv[1].partition(":")
+sys.exit(getattr(importlib.import_module(module), func)(["--version"]))
+"""
+
+
+@pytest.mark.parametrize("how", ["script", "-m"])
+def test_ctrl_c_when_numpy_starts_importing(tmp_path: Path, how: str) -> None:
+    # deterministic: the signal arrives exactly when the first NumPy import starts, through the
+    # console script's entry point (as pyproject names it) or through python -m dma_opt
+    import tomllib
+
+    meta = tomllib.loads((Path(SRC).parent / "pyproject.toml").read_text())
+    target = meta["project"]["scripts"]["dma-opt"] if how == "script" else "-m"
+    env = {**os.environ, "PYTHONPATH": SRC}
+    r = subprocess.run([sys.executable, "-c", _AT_NUMPY, target], cwd=tmp_path, env=env,
+                       capture_output=True, text=True, timeout=120, check=False)
+    assert r.returncode == 130, r.stderr
+    assert r.stdout == ""
+    assert r.stderr == "dma-opt: interrupted by SIGINT; no output was written\n"
