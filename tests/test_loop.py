@@ -141,3 +141,55 @@ def test_of_wraps_any_trajectory() -> None:
     res = ClosedLoopResult.of(tr)
     assert res.metrics is None and res.reference is None
     assert res.to_frame("metrics").empty
+
+
+# --- save() writes a whole output folder (dma_opt.io.OutputFolder), as the CLI runs do ------------
+def test_save_writes_a_manifest_and_replaces_an_earlier_output_whole(tmp_path: Path) -> None:
+    from dma_opt.io import MANIFEST, verify_output_folder
+
+    res = closed_loop(_law(), x0=0.085, t_final=0.12, reference=0.09)
+    run = tmp_path / "run"
+    files = res.save(run)
+    assert verify_output_folder(run) == []
+    listed = {e["path"] for e in json.loads((run / MANIFEST).read_text())["files"]}
+    assert listed == {f.name for f in files}
+    assert all(f.parent == run for f in files)
+    files = res.save(run, plots=False)  # the figures of the first save must not linger
+    assert sorted(p.name for p in run.iterdir()) == sorted([*(f.name for f in files), MANIFEST])
+    assert not any(p.suffix == ".png" for p in run.iterdir())
+    assert verify_output_folder(run) == []
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]  # no temporary folder left
+
+
+def test_save_that_fails_midway_leaves_the_earlier_output(tmp_path: Path, monkeypatch) -> None:
+    import dma_opt.plots
+    from dma_opt.io import verify_output_folder
+
+    res = closed_loop(_law(), x0=0.085, t_final=0.12, reference=0.09)
+    run = tmp_path / "run"
+    res.save(run, plots=False)
+    before = {p.name: p.read_bytes() for p in run.iterdir()}
+
+    def broken(*a, **k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(dma_opt.plots, "save_figure", broken)
+    with pytest.raises(OSError, match="disk full"):
+        res.save(run)  # the tables are written, then the first figure fails
+    assert {p.name: p.read_bytes() for p in run.iterdir()} == before
+    assert verify_output_folder(run) == []
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
+
+
+def test_save_refuses_a_folder_of_other_files_before_any_work(tmp_path: Path) -> None:
+    from dma_opt.errors import ParameterError
+
+    res = closed_loop(_law(), x0=0.085, t_final=0.12, reference=0.09)
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep me")
+    with pytest.raises(ParameterError, match=r"folder '.*mine' already holds 1 file\(s\) that are "
+                                             r"not a dma_opt output"):
+        res.save(tmp_path / "mine")
+    assert [p.name for p in (tmp_path / "mine").iterdir()] == ["notes.txt"]
+    with pytest.raises(ParameterError, match="folder must name an output folder but is empty"):
+        res.save("")

@@ -40,6 +40,10 @@ patterns as ``4,0,1,3`` / ``A+B``, units in the column names: ``t_s``, ``x_m``, 
     Metrics, settings and the solver statistics (``null`` where a value is missing).
 ``closed_loop.png``, ``phase.png``
     :func:`dma_opt.plots.closed_loop_figure` and :func:`dma_opt.plots.phase_portrait`.
+``manifest.json``
+    Written last: every file with its size and SHA-256.  The folder appears whole or not at
+    all (:class:`dma_opt.io.OutputFolder`, as for the command line's runs), so a failed or
+    interrupted save leaves an earlier output untouched and never mixes old and new files.
 """
 
 from __future__ import annotations
@@ -281,10 +285,17 @@ class ClosedLoopResult:
              plots: bool = True) -> list[Path]:
         """Write the run's tables, metrics and figures to ``folder`` (see the module docstring).
 
+        The folder appears as a whole or not at all, as the command line's outputs do
+        (:class:`dma_opt.io.OutputFolder`): the files go into a hidden temporary folder, a
+        ``manifest.json`` listing each with its size and SHA-256 is written last, and the folder
+        then replaces ``folder`` by renames.  An error or Ctrl-C on the way leaves ``folder``
+        as it was, and an earlier output there is replaced whole, never mixed with new files.
+
         Parameters
         ----------
         folder : path-like
-            Output folder; created if missing.
+            Output folder: new, empty, or an earlier dma_opt output (it holds a
+            ``manifest.json``); a folder with other files is refused so nothing is overwritten.
         fmt : {"csv", "parquet"}
             Table format (Parquet needs the ``parquet`` extra).
         plots : bool
@@ -293,34 +304,34 @@ class ClosedLoopResult:
         Returns
         -------
         list of pathlib.Path
-            The files written.
+            The files written, at their final place in ``folder`` (the manifest not listed).
         """
         from dma_opt.errors import require
-        from dma_opt.io import column_units, write_frame_atomic, write_json_atomic
+        from dma_opt.io import OutputFolder, column_units, write_frame_atomic, write_json_atomic
 
         if fmt not in ("csv", "parquet"):
             raise ParameterError(f"fmt must be 'csv' or 'parquet' but is {fmt!r}")
         if fmt == "parquet":
             require("pyarrow", "parquet", "writing Parquet files")
-        od = Path(folder)
-        od.mkdir(parents=True, exist_ok=True)
+        out = OutputFolder(folder, "folder")  # checked before any work
         tables = ["trajectory", "grid"] + (["steps"] if self.trajectory.steps else []) + (
             ["events"] if self.trajectory.events else []) + (["records"] if self.records else [])
-        files = []
-        for which in tables:
-            name = "trajectory_grid" if which == "grid" else which
-            files.append(write_frame_atomic(column_units(self.to_frame(which)),  # type: ignore[arg-type]
-                                            od / f"{name}.{fmt}", fmt))
         summary = {"metrics": None if self.metrics is None else self.metrics.to_dict(),
                    "solver": self.solve_stats() or None, "reference_m": self.reference,
                    "bounds_m": self.bounds, "settings": self.settings}
-        files.append(write_json_atomic(summary, od / "metrics.json", default=str))
-        if plots:
-            from dma_opt.plots import save_figure
+        with out as od:
+            files = []
+            for which in tables:
+                name = "trajectory_grid" if which == "grid" else which
+                files.append(write_frame_atomic(column_units(self.to_frame(which)),  # type: ignore[arg-type]
+                                                od / f"{name}.{fmt}", fmt))
+            files.append(write_json_atomic(summary, od / "metrics.json", default=str))
+            if plots:
+                from dma_opt.plots import save_figure
 
-            files.append(save_figure(self.plot("time"), od / "closed_loop.png"))
-            files.append(save_figure(self.plot("phase"), od / "phase.png"))
-        return files
+                files.append(save_figure(self.plot("time"), od / "closed_loop.png"))
+                files.append(save_figure(self.plot("phase"), od / "phase.png"))
+            return [od.final(f) for f in files]
 
 
 def closed_loop(
