@@ -445,26 +445,36 @@ def signal_cases(tmp: Path) -> list[dict]:
                      "--switch", "velocity:3,3,3,3/5,1,0,0", "--out", "run"],
         "mpc step (in the search)": ["mpc", "step", "--config", "dwell1.toml", "--x0",
                                      "0.0769", "--v0", "0.2257", "--previous", "5,5,4,4"],
+        # the antagonistic pair's 61425 tail LPs, built afresh (no disk cache): about 20 s
+        "mpc step (in the cut-table build)": ["mpc", "step", "--config", "pair.toml", "--x0",
+                                              "0.09", "--time-limit", "600"],
     }
+    envs = {"mpc step (in the cut-table build)": {**env, "DMA_OPT_CACHE": "off"}}
+    # Ctrl-C 0.05 s after the entry point's handler is in place: NumPy & co. still importing
+    cmds["simulate (while importing)"] = cmds["simulate"]
+    delays = {"simulate (while importing)": 0.05}
     for name, argv in cmds.items():
         for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
             for into in ("new folder", "finished run's folder"):
-                if name.startswith("mpc step") and into != "new folder":
+                if (name.startswith("mpc step") or name in delays) and into != "new folder":
                     continue
                 d = Path(tempfile.mkdtemp(dir=tmp))
                 (d / "dwell1.toml").write_text("[mpc]\nmin_dwell = 1\ntime_limit = 600.0\n")
+                (d / "pair.toml").write_text('[plant]\nload = "antagonistic"\n')
                 before = None
                 if into != "new folder":
                     subprocess.run([sys.executable, "-m", "dma_opt", "mpc", "run", "--t-final",
                                     "0.03", "--no-plots", "--out", "run"], cwd=d, env=env,
                                    capture_output=True, check=False)
                     before = sorted(p.name for p in (d / "run").iterdir())
-                p = subprocess.Popen([sys.executable, "-m", "dma_opt", *argv], cwd=d, env=env,
-                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                p = subprocess.Popen([sys.executable, "-m", "dma_opt", *argv], cwd=d,
+                                     env=envs.get(name, env), stdout=subprocess.PIPE,
+                                     stderr=subprocess.PIPE, text=True)
                 t_end = time.monotonic() + 120
                 while not catches(p.pid) and p.poll() is None and time.monotonic() < t_end:
-                    time.sleep(0.05)
-                time.sleep(6.0)  # well into the work (the search: past its cut tables)
+                    time.sleep(0.002)
+                # well into the work (the search: past its cut tables)
+                time.sleep(delays.get(name, 6.0))
                 t0 = time.monotonic()
                 p.send_signal(sig)
                 try:

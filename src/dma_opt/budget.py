@@ -40,12 +40,10 @@ from dataclasses import dataclass, fields
 from dma_opt.errors import BudgetError, ParameterError
 
 __all__ = [
-    "BUILD_MARGIN",
-    "BUILD_PROBE_S",
     "Budget",
     "BuildLimit",
     "build_limit",
-    "check_build",
+    "build_time_over",
     "check_lookup_table",
     "check_mip",
     "check_pattern_count",
@@ -157,11 +155,11 @@ class BuildLimit:
     seconds : float
         Longest build allowed, in s (> 0).
     how : str
-        What the user does to raise it, for the message (``"give --time-limit S"``).
+        What the user does to raise it, for the message (``"give a longer --time-limit"``).
     """
 
     seconds: float
-    how: str = "build it without a limit (dma_opt.budget.build_limit(None))"
+    how: str = "build it without a limit (outside dma_opt.budget.build_limit)"
 
     def __post_init__(self) -> None:
         v = self.seconds
@@ -173,26 +171,16 @@ class BuildLimit:
 _BUILD_LIMIT: contextvars.ContextVar[BuildLimit | None] = contextvars.ContextVar(
     "dma_opt_build_limit", default=None)
 
-#: Seconds of a build measured before its projected total may refuse it (earlier LPs are
-#: dominated by one-off start-up costs and would overestimate).
-BUILD_PROBE_S = 1.0
-#: A build projected past this many times its limit is refused at once; one projected within it
-#: runs on and is stopped only if it reaches the limit (early projections are off by up to
-#: about 2x either way: the first LPs pay start-up costs, later ones grow with the tail length).
-BUILD_MARGIN = 2.0
-
 
 @contextmanager
 def build_limit(limit: BuildLimit | None) -> Iterator[BuildLimit | None]:
     """Put a wall-clock limit on the one-off builds started inside the ``with`` block.
 
-    A build (:func:`dma_opt.control.mpc.bounds.build_cut_table`) calls :func:`check_build` as
-    it goes: once :data:`BUILD_PROBE_S` seconds are measured it projects its total time from
-    the work done so far, ``elapsed * total / done``, and stops with a :class:`BudgetError`
-    as soon as that projection is over :data:`BUILD_MARGIN` times the limit (a build that
-    clearly cannot finish is refused within about a second) or the elapsed time reaches the
-    limit (the build never runs past it).
-    Library use has no limit (``None``); the command line sets its solve time limit.
+    A build (:func:`dma_opt.control.mpc.bounds.build_cut_table`) asks :func:`build_time_over`
+    as it goes and stops once the limit has passed, keeping what it has built: a cut table
+    whose missing cuts are ``-inf`` is still a valid (weaker) bound, so the solve that needs
+    it stays exact and within its own time limit, only slower to prune; such a table is never
+    cached.  Library use has no limit (``None``); the command line sets its solve time limit.
 
     Parameters
     ----------
@@ -208,37 +196,21 @@ def build_limit(limit: BuildLimit | None) -> Iterator[BuildLimit | None]:
         _BUILD_LIMIT.reset(token)
 
 
-def check_build(what: str, done: float, total: float, elapsed: float, asked: str) -> None:
-    """Refuse a build whose projected time is over the :func:`build_limit` in force.
-
-    The projection is ``elapsed * total / done`` in units of work, which the caller weights by
-    the cost of each item (the cut tables weight a tail LP of ``k`` steps by ``k``).
+def build_time_over(elapsed: float) -> BuildLimit | None:
+    """The :func:`build_limit` in force if a build running for ``elapsed`` s has passed it.
 
     Parameters
     ----------
-    what : str
-        The build, for the message (``"building the exact search's cut tables"``).
-    done, total : float
-        Work finished and in all (``total >= done >= 0``).
     elapsed : float
         Seconds since the build started.
-    asked : str
-        The size of the whole build, for the message (``"61425 LPs"``).
+
+    Returns
+    -------
+    BuildLimit or None
+        The limit passed, or None (within it, or no limit in force).
     """
     lim = _BUILD_LIMIT.get()
-    if lim is None or total <= 0:
-        return
-    over = elapsed > lim.seconds
-    if not over and (elapsed < BUILD_PROBE_S or done <= 0):
-        return
-    projected = elapsed * total / max(done, 1e-300)
-    if over or projected > BUILD_MARGIN * lim.seconds:
-        when = (f"stopped at the time limit of {lim.seconds:g} s" if over else
-                f"refused: more than {BUILD_MARGIN:g} x the time limit of {lim.seconds:g} s")
-        raise BudgetError(
-            f"{what}: {asked}, about {projected:.3g} s projected from the {elapsed:.3g} s its "
-            f"first {100.0 * done / total:.2g} % took, {when}; {lim.how}",
-            key="solve_time_limit")
+    return lim if lim is not None and elapsed > lim.seconds else None
 
 
 def format_bytes(n: float) -> str:

@@ -2,8 +2,9 @@
 
 Two configurations the bad-input probe found running past the CLI's 30 s default (the
 antagonistic pair: 9 depths x 13 x 21 x 5^2 = 61425 tail LPs; the quadratic cost: 12285 tail LPs
-that grow with the tail length) are refused within about a second when their projected build is
-far over the limit, stopped at the limit otherwise, and stopped by Ctrl-C at once.
+that grow with the tail length) stop building at the limit and solve with the cuts built so far:
+still exact (a missing cut is ``-inf``, a valid weaker bound), with one warning line, never cached.
+Ctrl-C stops the build at once.
 """
 
 from __future__ import annotations
@@ -15,33 +16,24 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from dma_opt import budget
-from dma_opt.budget import BUILD_MARGIN, BuildLimit, build_limit, check_build
-from dma_opt.errors import BudgetError, ParameterError
+from dma_opt.budget import BuildLimit, build_limit, build_time_over
+from dma_opt.errors import ParameterError
 
 SRC = str(Path(__file__).resolve().parents[2] / "src")
 
 
-# --- the projection rule ------------------------------------------------------------------------
-def test_no_limit_never_refuses() -> None:
-    check_build("b", 1, 10**9, 1e6, "many LPs")  # library use: no limit in force
-
-
-def test_projection_rule_known_answers() -> None:
-    with build_limit(BuildLimit(10.0, "raise it")):
-        check_build("b", 1, 1000, 0.5, "1000 LPs")  # inside the probe window: not judged yet
-        check_build("b", 10, 100, 1.5, "100 LPs")  # 1.5 * 100 / 10 = 15 s <= 2 x 10 s: runs on
-        with pytest.raises(BudgetError) as e:  # 1.5 * 100 / 5 = 30 s > 20 s: refused now
-            check_build("b", 5, 100, 1.5, "100 LPs")
-        assert str(e.value) == ("b: 100 LPs, about 30 s projected from the 1.5 s its first 5 % "
-                                "took, refused: more than 2 x the time limit of 10 s; raise it")
-        assert e.value.key == "solve_time_limit"
-        with pytest.raises(BudgetError, match="stopped at the time limit of 10 s; raise it"):
-            check_build("b", 99, 100, 10.5, "100 LPs")  # never past the limit, even near done
-    check_build("b", 5, 100, 1.5, "100 LPs")  # the limit ended with its block
-    assert BUILD_MARGIN == 2.0 and budget.BUILD_PROBE_S == 1.0
+def test_build_time_over_known_answers() -> None:
+    assert build_time_over(1e9) is None  # library use: no limit in force
+    lim = BuildLimit(10.0, "raise it")
+    with build_limit(lim):
+        assert build_time_over(9.99) is None and build_time_over(10.0) is None
+        assert build_time_over(10.01) is lim
+        with build_limit(None):
+            assert build_time_over(1e9) is None
+    assert build_time_over(1e9) is None  # the limit ended with its block
 
 
 @pytest.mark.parametrize("bad", [0.0, -1.0, float("inf"), float("nan"), True, "30"])
@@ -50,7 +42,6 @@ def test_build_limit_must_be_a_positive_number(bad: object) -> None:
         BuildLimit(bad)  # type: ignore[arg-type]
 
 
-# --- the two configurations of the probe ----------------------------------------------------------
 @pytest.fixture
 def no_cache(monkeypatch: pytest.MonkeyPatch) -> None:
     """No disk cache and an empty in-process cache: the tables must be built."""
@@ -60,28 +51,63 @@ def no_cache(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(search, "_CUT_CACHE", {})
 
 
-@pytest.mark.parametrize("toml, asked", [
-    ('[plant]\nload = "antagonistic"\n', "61425 tail LPs (9 depths x 6825 samples)"),
-    ('[mpc]\ncost = "quadratic"\n', "12285 tail LPs (9 depths x 1365 samples)"),
+def test_a_build_cut_short_is_a_valid_weaker_table(no_cache) -> None:
+    # the same problem with the full table and with one stopped at once (a 1e-9 s limit: the
+    # first 5 level samples alone): the same optimum, the short table's cuts a subset of the full
+    # one's, never cached
+    from dma_opt.control.mpc import MPCProblem, MPCSettings, SearchSolver, search
+    from dma_opt.model import default_chain
+    from dma_opt.model.loads import ReturnSpringLoad
+    from dma_opt.model.prediction import PredictionModel
+
+    model = PredictionModel(default_chain(), ReturnSpringLoad(), 0.01)
+    s = MPCSettings(horizon=4)
+    full = SearchSolver(model, s)
+    search._CUT_CACHE.clear()
+    with build_limit(BuildLimit(1e-9, "raise it")), pytest.warns(
+            RuntimeWarning, match=r"stopped at the build time limit of 1e-09 s after 5 of "
+                                  r"4095 tail LPs \(0 of 3 depths complete\).*raise it$"):
+        short = SearchSolver(model, s)
+    assert short.cut_origin == "built-partial" and search._CUT_CACHE == {}
+    t_full, t_short = full.tables.cuts, short.tables.cuts
+    assert t_full.complete and not t_short.complete and t_short.n_lp == 5
+    assert np.isfinite(t_short.const).sum() <= 5
+    same = np.isfinite(t_short.const)
+    np.testing.assert_array_equal(t_short.const[same], t_full.const[same])
+    for x0, v0 in ((0.09, 0.0), (0.085, 0.1), (0.095, -0.2)):
+        pr = MPCProblem(model, s, x0, v0, (np.zeros(4, dtype=int),))
+        a, b = full.solve(pr), short.solve(pr)
+        assert a.status == b.status == "optimal"
+        assert b.objective == pytest.approx(a.objective, rel=2 * s.mip_gap, abs=1e-12)
+
+
+@pytest.mark.parametrize("toml, total", [
+    ('[plant]\nload = "antagonistic"\n', 61425),
+    ('[mpc]\ncost = "quadratic"\n', 12285),
 ])
-def test_cut_table_build_over_the_limit_is_one_line(cli, no_cache, toml: str, asked: str) -> None:
+def test_cli_build_stops_at_the_limit_and_solves(cli, no_cache, toml: str, total: int) -> None:
     # the limit is max(--time-limit, [budget] solve_time_limit): 1 s of each
     cfg = cli.toml("c.toml", toml + "[budget]\nsolve_time_limit = 1.0\n")
-    line = cli.error("mpc", "step", "--config", cfg, "--x0", "0.09", "--time-limit", "1")
-    assert line.startswith("dma-opt mpc step: error: building the exact search's cut tables "
-                           f"(once, then cached on disk): {asked}, about ")
-    assert "the time limit of 1 s" in line and "--time-limit S" in line
+    rc, out, err = cli("mpc", "step", "--config", cfg, "--x0", "0.09", "--time-limit", "1")
+    assert rc == 0, err
+    assert "Traceback" not in err
+    lines = err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith(
+        "dma-opt: warning: the exact search's cut tables stopped at the build time limit of 1 s")
+    assert f"of {total} tail LPs" in lines[0] and "--time-limit" in lines[0]
+    assert out.startswith("status ")
 
 
 def test_a_longer_time_limit_raises_the_build_limit(cli, no_cache, monkeypatch) -> None:
-    # the same build passes the check when --time-limit is raised: the limit the check sees
+    from dma_opt import budget
+
     seen: list[float] = []
 
-    def spy(*a, **k):
+    def spy(elapsed: float):
         seen.append(budget._BUILD_LIMIT.get().seconds)
         raise KeyboardInterrupt  # stop at the first look: the build itself is not the test
 
-    monkeypatch.setattr(budget, "check_build", spy)  # build_cut_table imports it when called
+    monkeypatch.setattr(budget, "build_time_over", spy)  # build_cut_table imports it when called
     rc, _, _ = cli("mpc", "step", "--x0", "0.09", "--time-limit", "456")
     assert rc == 130 and seen == [456.0]
     seen.clear()

@@ -55,15 +55,15 @@ def _with_time_limit(cfg, settings):
 
 def _build_limit(cfg, settings):
     """The solve time limit (at least ``[budget] solve_time_limit``) also bounds the one-off
-    build of the search's cut tables: a build projected far past it is refused within about a
-    second, one that reaches it is stopped there; the message says how to raise it."""
+    build of the search's cut tables: a build that reaches it stops there and the solve goes
+    on with the cuts built so far (exact, slower to prune), with a warning saying how to build
+    the whole table once."""
     from dma_opt.budget import BuildLimit, build_limit
 
     return build_limit(BuildLimit(
         max(float(settings.time_limit), float(cfg.budget.solve_time_limit)),
-        "raise it for this first build with --time-limit S (or [mpc] time_limit, or [budget] "
-        "solve_time_limit, in the configuration file); the tables are cached on disk, so later "
-        "runs start at once"))
+        "give a longer --time-limit (or [mpc] time_limit, or [budget] solve_time_limit, in the "
+        "configuration file) once to build and cache the whole table"))
 
 
 def _mpc_previous(text: str | None, chains: tuple) -> tuple:

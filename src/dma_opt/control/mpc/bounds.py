@@ -472,6 +472,10 @@ class CutTable:
         are valid only for tails whose references lie in it.  None: valid for any reference.
     build_time_s : float
         Wall-clock time spent building the table.
+    complete : bool
+        False when the build stopped at its time limit (:func:`dma_opt.budget.build_limit`):
+        the samples and depths it did not reach have no cut (``const = -inf``), which is still
+        a valid, weaker bound.  Such a table is never cached.
     """
 
     x_grid: np.ndarray
@@ -483,6 +487,7 @@ class CutTable:
     n_lp: int
     interval: tuple[float, float] | None = None
     build_time_s: float = 0.0
+    complete: bool = True
 
     def evaluate(self, k: int, theta: np.ndarray) -> float:
         """``max_s`` of the cuts of ``V_k`` at ``theta`` (a valid lower bound; 0 for k = 0)."""
@@ -606,8 +611,9 @@ def build_cut_table(
     reference; such cuts are valid only for tails whose references lie in ``[lo, hi]``.
 
     Inside :func:`dma_opt.budget.build_limit` (the command line's solve time limit) the build
-    projects its time from the LPs solved so far and stops with a
-    :class:`~dma_opt.errors.BudgetError` as soon as the projection is over the limit.
+    stops once the limit has passed and returns what it has (``complete=False``, with a
+    ``RuntimeWarning``): the samples and depths not reached keep ``const = -inf``, no cut, which
+    is a valid and weaker bound.
     """
     import time as _time
 
@@ -644,19 +650,19 @@ def build_cut_table(
     ref_lo = settings.reference if interval is None else float(interval[0])
     ref_hi = settings.reference if interval is None else float(interval[1])
     d = 0.0  # the cuts are affine in d: valid for every disturbance
-    from dma_opt.budget import check_build
+    from dma_opt.budget import build_time_over
     from dma_opt.progress import progress
 
-    what = "building the exact search's cut tables (once, then cached on disk)"
-    asked = f"{K * n_s} tail LPs ({K} depths x {n_s} samples)"
-    # a tail LP of k steps costs about k times one of a single step: the projection's weights
-    done_work, total_work = 0, n_s * K * (K + 1) // 2
-    check_build(what, done_work, total_work, _time.perf_counter() - t_build, asked)
+    stopped = None
     with progress(K * n_s, "MPC cut tables (built once, then cached)", unit="LP") as bar:
         for k in range(1, T):
+            if stopped is not None:
+                break
             lp = TailRelaxation(model, settings, hulls, k, aug_hulls=aug)
             s_idx = 0
             for ix in range(nx):
+                if stopped is not None:
+                    break
                 for iv in range(nv):
                     for il in np.ndindex(*([nlg] * nc)):
                         theta = np.concatenate([[xg[ix], vg[iv]], lg[list(il)],
@@ -668,9 +674,17 @@ def build_cut_table(
                             const[k - 1, s_idx] = val - g @ theta - (1e-8 + 1e-7 * abs(val))
                         s_idx += 1
                     bar.update(nlg**nc)
-                    done_work += k * nlg**nc
-                    check_build(what, done_work, total_work, _time.perf_counter() - t_build,
-                                asked)
+                    stopped = build_time_over(_time.perf_counter() - t_build)
+                    if stopped is not None:
+                        break
+    if stopped is not None:
+        import warnings
+
+        warnings.warn(
+            f"the exact search's cut tables stopped at the build time limit of "
+            f"{stopped.seconds:g} s after {n_lp} of {K * n_s} tail LPs ({n_lp // n_s} of {K} "
+            "depths complete): the solve stays exact but prunes less, and the table is not "
+            f"cached; {stopped.how}", RuntimeWarning, stacklevel=2)
     return CutTable(x_grid=xg, v_grid=vg, l_grid=lg, grad=grad, const=const, n_chains=nc,
                     n_lp=n_lp, interval=None if interval is None else (ref_lo, ref_hi),
-                    build_time_s=_time.perf_counter() - t_build)
+                    build_time_s=_time.perf_counter() - t_build, complete=stopped is None)

@@ -241,16 +241,20 @@ def cached_cut_table(key: str, build: Callable[[], CutTable]) -> tuple[CutTable,
     -------
     table : CutTable
         The table.
-    origin : {"disk", "built", "built-uncached"}
-        Read from the cache; built and stored; built with the cache disabled or not writable.
+    origin : {"disk", "built", "built-uncached", "built-partial"}
+        Read from the cache; built and stored; built with the cache disabled or not writable;
+        built only in part (stopped at a build time limit, not stored).
     """
     folder = cache_dir()
     if folder is None:
-        return build(), "built-uncached"
+        tab = build()
+        return tab, "built-uncached" if tab.complete else "built-partial"
     tab = load_cut_table(key, folder)
     if tab is not None:
         return tab, "disk"
     tab = build()
+    if not tab.complete:  # stopped at a build time limit: valid but weaker, never kept
+        return tab, "built-partial"
     try:
         save_cut_table(tab, key, folder)
     except OSError:  # read-only or full cache folder: the table is still correct, just not kept

@@ -221,7 +221,8 @@ class SearchSolver:
                               bool(s.pullout), int(s.min_dwell))
         self._grid = tuple(int(v) for v in grid)
         #: Where the last cut table came from: "memory" (this process), "disk" (the cache),
-        #: "built" (built and stored), "built-uncached" (built, disk cache off or read-only).
+        #: "built" (built and stored), "built-uncached" (built, disk cache off or read-only),
+        #: "built-partial" (stopped at a build time limit: valid, weaker, not stored).
         self.cut_origin = "memory"
         self._cut_tables: dict[tuple[float, float] | None, CutTable] = {}
         self._hulls = None  # computed on first need: a table read from the disk cache needs none
@@ -260,7 +261,8 @@ class SearchSolver:
             disk_key = cut_table_key(m, s, self._pats, self._grid, interval)
             tab, self.cut_origin = cached_cut_table(disk_key, lambda: build_cut_table(
                 m, s, self._chain_hulls(), self._pats, self._grid, interval=interval))
-            _CUT_CACHE[key] = tab
+            if tab.complete:  # a table cut short by a build limit serves this solver alone
+                _CUT_CACHE[key] = tab
         self._cut_tables[interval] = tab
         return tab
 
