@@ -128,3 +128,24 @@ def test_unreachable_scheduler_is_a_clear_error(spec_dict, tmp_path):
     with pytest.raises(EngineError, match="no Dask scheduler answered"):
         run_study(spec_from_dict(spec_dict), tmp_path / "s", engine="dask",
                   scheduler="tcp://127.0.0.1:9", progress=False)
+
+
+def _child_env() -> tuple:
+    return tuple(os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
+                                             "MKL_NUM_THREADS"))
+
+
+def test_local_pool_workers_get_one_math_thread_and_the_caller_env_is_restored(monkeypatch):
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from dma_opt.studies.engine import _ChildEnv
+
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    monkeypatch.delenv("MKL_NUM_THREADS", raising=False)
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")  # a caller's own choice is kept
+    with ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn")) as pool:
+        with _ChildEnv():
+            fut = pool.submit(_child_env)
+        assert fut.result(timeout=60) == ("3", "1", "1")
+    assert _child_env() == ("3", None, None)

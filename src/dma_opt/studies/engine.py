@@ -384,8 +384,32 @@ def execute_runs(runs: Sequence[RunSpec]) -> list[RunResult]:
     return [execute_run(r) for r in runs]
 
 
-def _worker_init() -> None:  # pragma: no cover - runs in the pool's processes
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
+WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+"""Environment of the local pool's worker processes (where the caller has not set these): one
+thread per math library, as Dask's nanny does for its workers.  A worker is one process per core;
+a BLAS thread pool in each, busy-waiting for work, would oversubscribe the cores (measured on two
+cores: two workers each ran their runs 2.3x slower than one alone before this, see
+``results/studies/bench_study.md``)."""
+
+
+class _ChildEnv:
+    """Set :data:`WORKER_ENV` in ``os.environ`` while the pool spawns, restore it afterwards.
+
+    A spawned child copies the parent's environment when it starts, before it imports anything;
+    an initializer would run too late (the child imports NumPy while unpickling it).
+    """
+
+    def __enter__(self) -> None:
+        self.saved = {k: os.environ.get(k) for k in WORKER_ENV}
+        for k, v in WORKER_ENV.items():
+            os.environ.setdefault(k, v)
+
+    def __exit__(self, *exc: object) -> None:
+        for k, v in self.saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 # --- scheduling ---------------------------------------------------------------------------------
@@ -462,9 +486,9 @@ def _local(chunks: list[list[RunSpec]], workers: int, scheduler: str | None) -> 
     from concurrent.futures.process import BrokenProcessPool
 
     ctx = mp.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
-                             initializer=_worker_init) as pool:
-        pending = {pool.submit(execute_runs, ch) for ch in chunks}
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        with _ChildEnv():  # the workers start on the first submissions
+            pending = {pool.submit(execute_runs, ch) for ch in chunks}
         try:
             while pending:
                 done, pending = wait(pending, return_when=FIRST_COMPLETED)
