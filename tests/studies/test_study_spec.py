@@ -115,6 +115,10 @@ def test_run_id_changes_with_what_determines_the_result(spec_dict):
     (lambda d: d["controllers"].append({"name": "baseline", "type": "baseline"}), "unique"),
     (lambda d: d.pop("scenarios"), "[[scenarios]]"),
     (lambda d: d["config"].update(unit={"n_motor_units": 0}), "n_motor_units"),
+    (lambda d: d["config"].update(budget={"max_patern": 5}), "max_patern"),
+    (lambda d: d["config"].update(budget={"memory_gib": -1.0}), "budget.memory_gib"),
+    (lambda d: d["config"].update(budget={"max_patterns": True}), "max_patterns"),
+    (lambda d: d["config"].update(budget=5), "[config.budget] must be a table"),
 ])
 def test_bad_spec_names_the_key(spec_dict, edit, needle):
     edit(spec_dict)
@@ -175,3 +179,42 @@ def test_linked_keys_move_with_their_axis():
     bad["axes"][0]["with"]["unit.colour"] = [1, 2]
     with pytest.raises(ConfigError, match="'unit.colour' is not a configuration key"):
         spec_from_dict(bad)
+
+
+def test_config_budget_is_read_like_a_configuration_file_and_in_force_for_the_runs(tmp_path):
+    from dma_opt import budget
+    from dma_opt.studies.engine import execute_run
+
+    base = {"study": {"name": "b", "t_final": 0.1, "window": 0.05, "steps": False},
+            "config": {"mpc": {"horizon": 2}, "budget": {"max_search_size": 100}},
+            "scenarios": [{"name": "s", "x0": 0.095, "reference": 0.090}],
+            "controllers": [{"name": "mpc", "type": "mpc"},
+                            {"name": "baseline", "type": "baseline"}]}
+    spec = spec_from_dict(copy.deepcopy(base), "spec.toml")
+    mpc, bl = spec.runs()
+    assert mpc.config["budget"]["max_search_size"] == 100
+    # the MPC's search is horizon 2 x 210 joint patterns = 420 > 100: refused by the budget,
+    # recorded as the run's error naming the key; the baseline needs no search and runs
+    r = execute_run(mpc, cache={})
+    assert r.row["status"] == "error" and "BudgetError" in r.row["error"]
+    assert "2 x 210 joint patterns = 420" in r.row["error"]
+    assert "max_search_size" in r.row["error"]
+    assert execute_run(bl, cache={}).row["status"] == "ok"
+    assert budget.current() == budget.Budget()  # in force for the run only
+    # the same limit from a configuration file's [budget] table
+    (tmp_path / "base.toml").write_text("[budget]\nmax_search_size = 100\n")
+    d = copy.deepcopy(base)
+    d["config"] = {"file": "base.toml", "mpc": {"horizon": 2}}
+    mpc_f, _ = spec_from_dict(d, "spec.toml", base_dir=tmp_path).runs()
+    assert mpc_f.config == mpc.config and mpc_f.run_id == mpc.run_id
+    # a budget large enough lets the MPC run (a different run: its configuration differs)
+    d = copy.deepcopy(base)
+    d["config"]["budget"]["max_search_size"] = 420
+    (ok,) = [r for r in spec_from_dict(d).runs() if r.controller.name == "mpc"]
+    assert ok.run_id != mpc.run_id
+    assert execute_run(ok, cache={}).row["status"] == "ok"
+    # and a budget key is a configuration value an axis can sweep
+    d = copy.deepcopy(base)
+    d["axes"] = [{"key": "budget.max_search_size", "values": [100, 420]}]
+    runs = [r for r in spec_from_dict(d).runs() if r.controller.name == "mpc"]
+    assert [execute_run(r, cache={}).row["status"] for r in runs] == ["error", "ok"]

@@ -14,7 +14,8 @@ One run (:func:`execute_run`) is a pure function of its :class:`~dma_opt.studies
    a unit with ``h`` healthy motor units gives ``min(k, h)``; the failed one releases after the
    switch-off delay) and the measured position carries the scenario's noise.  With
    ``inform_controller`` the controller is told (``set_chains``) at the failure time.
-4. :func:`dma_opt.sim.run_loop` runs the closed loop for ``t_final``;
+4. :func:`dma_opt.sim.run_loop` runs the closed loop for ``t_final``, with the configuration's
+   ``[budget]`` in force (:func:`dma_opt.budget.use`) while the controller is built and run;
    :func:`dma_opt.control.metrics.trajectory_metrics` measures it over the final window, and the
    per-step records give the solve statistics (:data:`SOLVE_COLUMNS`).
 
@@ -307,6 +308,7 @@ def execute_run(run: RunSpec, cache: dict | None = None) -> RunResult:
     RunResult
         ``row["status"]`` is ``"ok"`` or ``"error"`` (then ``row["error"]`` says what happened).
     """
+    from dma_opt import budget
     from dma_opt.config import config_from_dict
     from dma_opt.control.metrics import TrajectoryMetrics, trajectory_metrics
     from dma_opt.sim import run_loop
@@ -341,19 +343,21 @@ def execute_run(run: RunSpec, cache: dict | None = None) -> RunResult:
             dist: Any = PiecewiseConstantDisturbance(ts, vs)
         else:
             dist = d0
-        ctl = build_controller(run.controller, cfg, sc, nominal, load, cache)
-        p = cfg.plant
-        plant = Plant(plant_chains if len(plant_chains) > 1 else plant_chains[0], load, sc.x0,
-                      sc.v0, disturbance=dist, switch_on_time=p.switch_on_time,
-                      switch_off_time=p.switch_off_time,
-                      sample_dt=run.sample_dt if run.sample_dt > 0 else None)
-        splant = _StudyPlant(plant, fails, sc.position_noise, np.random.default_rng(ss_noise))
-        if fails and sc.inform_controller and hasattr(ctl, "set_chains"):
-            ctl = _Informed(ctl, splant)
-        t1 = time.perf_counter()
-        row["setup_s"] = t1 - t0
-        traj = run_loop(splant, ctl, run.t_final, control_period=p.control_period)
-        row["run_s"] = time.perf_counter() - t1
+        with budget.use(cfg.budget):
+            ctl = build_controller(run.controller, cfg, sc, nominal, load, cache)
+            p = cfg.plant
+            plant = Plant(plant_chains if len(plant_chains) > 1 else plant_chains[0], load,
+                          sc.x0, sc.v0, disturbance=dist, switch_on_time=p.switch_on_time,
+                          switch_off_time=p.switch_off_time,
+                          sample_dt=run.sample_dt if run.sample_dt > 0 else None)
+            splant = _StudyPlant(plant, fails, sc.position_noise,
+                                 np.random.default_rng(ss_noise))
+            if fails and sc.inform_controller and hasattr(ctl, "set_chains"):
+                ctl = _Informed(ctl, splant)
+            t1 = time.perf_counter()
+            row["setup_s"] = t1 - t0
+            traj = run_loop(splant, ctl, run.t_final, control_period=p.control_period)
+            row["run_s"] = time.perf_counter() - t1
         m = trajectory_metrics(traj, sc.reference, window=run.window)
         row.update({k: float(v) for k, v in m.to_dict().items()})
         row.update(_stats(traj.steps))

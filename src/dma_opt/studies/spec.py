@@ -24,6 +24,8 @@ each run one closed loop on the exact plant (:func:`dma_opt.sim.run_loop`).  A s
     file = "base.toml"           # relative to the spec (optional)
     [config.plant]
     mass = 0.5
+    [config.budget]              # resource limits (dma_opt.budget.Budget), in force for every run
+    max_joint_patterns = 100000
 
     [[axes]]                     # any configuration value, or a scenario field
     key = "unit.stiffness"       # table.key of the configuration, or scenario.<field>
@@ -97,7 +99,7 @@ __all__ = [
 _STUDY_KEYS = {"name", "description", "seed", "repeats", "t_final", "window", "sample_dt",
                "steps", "metrics"}
 _TOP_KEYS = {"study", "config", "axes", "scenarios", "controllers"}
-_CONFIG_TABLES = ("unit", "chain", "plant", "mpc")
+_CONFIG_TABLES = ("unit", "chain", "plant", "mpc", "budget")
 
 
 def _canonical(obj: Any) -> str:
