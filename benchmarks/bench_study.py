@@ -39,8 +39,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 
 def spec_dict(n_x0: int, repeats: int, t_final: float) -> dict:
     """The benchmark's study (see the module docstring)."""
@@ -52,6 +50,26 @@ def spec_dict(n_x0: int, repeats: int, t_final: float) -> dict:
         "scenarios": [{"name": "step", "reference": 0.090, "position_noise": 1e-5}],
         "controllers": [{"name": "MPC T=10", "type": "mpc"}],
     }
+
+
+def _cpu_marks() -> tuple[float, float]:
+    """(CPU seconds of this process and its reaped children, busy CPU seconds of the machine).
+
+    The machine's from ``/proc/stat`` (user, nice, system, irq, softirq; Linux), NaN elsewhere.
+    The workers of either pool are children of this process and are reaped when the pool
+    closes, so after a row the difference of the two is what other processes used.
+    """
+    import resource
+
+    own = sum(getattr(resource.getrusage(who), f) for who in
+              (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN) for f in ("ru_utime", "ru_stime"))
+    try:
+        with open("/proc/stat") as fh:
+            vals = [int(v) for v in fh.readline().split()[1:8]]
+        busy = (vals[0] + vals[1] + vals[2] + vals[5] + vals[6]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        busy = float("nan")
+    return own, busy
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -88,9 +106,12 @@ def main(argv: list[str] | None = None) -> int:
     results = {}
     drop = list(TIMING_COLUMNS)
     try:
+        c0 = _cpu_marks()
         t0 = time.perf_counter()
         plain = plain_loop(runs)
         t_plain = time.perf_counter() - t0
+        c1 = _cpu_marks()
+        others = {"plain loop (baseline)": ((c1[1] - c0[1]) - (c1[0] - c0[0])) / t_plain}
         plain_df = pd.DataFrame([r.row for r in plain])
         own_plain = float((plain_df["setup_s"] + plain_df["run_s"]).sum())
         rows.append(("plain loop (baseline)", 1, t_plain, own_plain))
@@ -100,9 +121,12 @@ def main(argv: list[str] | None = None) -> int:
             cases += [("dask", 1), ("dask", 2)]
         for engine, w in cases:
             out = tmp / f"{engine}{w}"
+            c0 = _cpu_marks()
             t0 = time.perf_counter()
             o = run_study(spec, out, engine=engine, workers=w, progress=False)
             wall = time.perf_counter() - t0
+            c1 = _cpu_marks()
+            others[(engine, w)] = ((c1[1] - c0[1]) - (c1[0] - c0[0])) / wall
             if o.n_run != n or o.n_failed:
                 print(f"{engine} x{w}: {o.n_run} runs, {o.n_failed} failed", file=sys.stderr)
                 return 1
@@ -133,18 +157,23 @@ def main(argv: list[str] | None = None) -> int:
         (f"Mean time of one run in the plain loop: {run_mean * 1e3:.0f} ms (setup + closed loop, "
          "as `execute_run` times it).  Overhead per run = (wall x workers - plain loop) / runs; "
          "its engine part = (wall x workers - the runs' own times in the workers) / runs; both "
-         "include the workers' start-up and first table load.  % of a run of 1 s."),
+         "include the workers' start-up and first table load.  % of a run of 1 s.  *Other "
+         "processes*: CPU the rest of the machine used during the row (busy CPU seconds of the "
+         "machine minus this process tree's, over the row's wall time, in cores of the "
+         f"{os.cpu_count()}): the engines cannot use what they take."),
         "",
         ("| engine | workers | wall (s) | runs/s | speed-up vs 1 worker | overhead per run (ms) |"
-         " overhead per 1 s run | engine part per run (ms) | mean run in the workers (ms) |"),
-        "|---|---|---|---|---|---|---|---|---|",
+         " overhead per 1 s run | engine part per run (ms) | mean run in the workers (ms) |"
+         " other processes (cores) |"),
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for e, w, wall, own in rows:
         over = (wall * w - t_plain) / n
         eng = (wall * w - own) / n
         sp = f"{one[e] / wall:.2f}x" if e in one else "-"
         lines.append(f"| {e} | {w} | {wall:.1f} | {n / wall:.3f} | {sp} | {over * 1e3:+.0f} | "
-                     f"{over * 100:+.1f} % | {eng * 1e3:+.0f} | {own / n * 1e3:.0f} |")
+                     f"{over * 100:+.1f} % | {eng * 1e3:+.0f} | {own / n * 1e3:.0f} | "
+                     f"{others[e if e.startswith('plain') else (e, w)]:.2f} |")
     ok = all(identical.values())
     lines += ["", ("Results identical to the plain loop's, bit for bit (every column but the "
                    "timings): " + ", ".join(f"{e} x{w} {'yes' if v else 'NO'}"
