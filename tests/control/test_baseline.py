@@ -159,3 +159,29 @@ def test_metrics_count_toggles_and_coil_time():
     assert m.energy_electrical == pytest.approx(1.2)
     with pytest.raises(ValueError, match="window"):
         trajectory_metrics(traj, 0.09, window=5.0)
+
+
+def test_metrics_count_latch_failures_apart_from_pullouts():
+    """A pattern commanded beyond its ultimate length fails to latch once and stays out."""
+    ch = default_chain(4)
+    p = np.array([6, 6, 6, 6])
+    # every lobe of [6 6 6 6] reaches its holding force at 95.05 mm (hand: 4 units of one
+    # lobe force law); at 97 mm the switch-on completing at t_on = 30 ms overloads all 24
+    assert ch.ultimate_length(p) == pytest.approx(0.0950476, abs=1e-6)
+
+    class Hold:
+        def reset(self):
+            pass
+
+        def step(self, m):
+            return p
+
+    # a 50 kg mass barely moves in 30 ms, so the length at the switch is still ~97 mm
+    tr = run_closed_loop((ch,), ReturnSpringLoad(mass=50.0), Hold(), 0.097, 0.0, 0.3)
+    (ev,) = tr.events_of("latch_failed")
+    assert ev.t == pytest.approx(0.03) and ev.x > ch.ultimate_length(p)
+    m = trajectory_metrics(tr, 0.09)
+    assert m.latch_failures == 1 and m.pullouts == 0
+    # still commanded, never latched again (it needs a new rising edge)
+    assert list(tr.commanded_counts()[-1]) == [6, 6, 6, 6]
+    assert list(tr.effective_counts()[-1]) == [0, 0, 0, 0]

@@ -20,6 +20,10 @@ MPC are measured the same way.  With ``x_ref`` the reference and the final windo
   electrical energy is this times the coil power, which is hardware-specific (``coil_power``);
 * ``switch_work``: mechanical energy the solenoid switches put into the lobes (J), and
   ``pullouts``: pull-out events (each one is a constraint violation of the canonical problem);
+  ``latch_failures``: the other way motor units drop out, ``latch_failed`` events of the plant
+  (a switch completes and leaves an active lobe above its holding force: a unit switched on at
+  a length where it cannot latch, or the lobes left after a switch-off overloaded).  A motor unit
+  that dropped out either way stays inactive until it is commanded off and on again;
 * ``saturated_fraction``: steps whose record says the command saturated (when recorded).
 
 Sample the trajectory finely (``run_closed_loop(..., sample_dt=1e-3)``) so that the window extrema
@@ -60,6 +64,7 @@ class TrajectoryMetrics:
     switch_work: float
     pullouts: int
     saturated_fraction: float
+    latch_failures: int
 
     def to_dict(self) -> dict:
         """Plain dict (floats and ints)."""
@@ -141,6 +146,7 @@ def trajectory_metrics(
            if isinstance(s.info, dict) or hasattr(s.info, "saturated")]
     sat_frac = float(np.mean([bool(s) for s in sat])) if sat else math.nan
     pullouts = len(traj.events_of("pullout"))  # type: ignore[attr-defined]
+    latch_failures = len(traj.events_of("latch_failed"))  # type: ignore[attr-defined]
     return TrajectoryMetrics(
         reference=float(reference),
         duration=duration,
@@ -161,4 +167,5 @@ def trajectory_metrics(
         switch_work=float(traj.work_switch[-1]),  # type: ignore[attr-defined]
         pullouts=pullouts,
         saturated_fraction=sat_frac,
+        latch_failures=latch_failures,
     )
