@@ -499,8 +499,11 @@ def _local(chunks: list[list[RunSpec]], workers: int, scheduler: str | None) -> 
                 for fut in done:
                     yield from fut.result()
         except BrokenProcessPool as exc:
-            raise EngineError(f"a worker process of the local pool died ({exc}); the runs "
-                              "finished so far are stored: run the study again to resume") from None
+            raise EngineError(
+                f"a worker process of the local pool died ({exc}); the runs finished so far are "
+                "stored: run the study again to resume.  A script that calls run_study must "
+                "do so under `if __name__ == \"__main__\":` (the pool's workers are spawned and "
+                "import the script again)") from None
         finally:
             for fut in pending:
                 fut.cancel()
