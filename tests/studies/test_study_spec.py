@@ -188,33 +188,30 @@ def test_config_budget_is_read_like_a_configuration_file_and_in_force_for_the_ru
     base = {"study": {"name": "b", "t_final": 0.1, "window": 0.05, "steps": False},
             "config": {"mpc": {"horizon": 2}, "budget": {"max_search_size": 100}},
             "scenarios": [{"name": "s", "x0": 0.095, "reference": 0.090}],
-            "controllers": [{"name": "mpc", "type": "mpc"},
-                            {"name": "baseline", "type": "baseline"}]}
-    spec = spec_from_dict(copy.deepcopy(base), "spec.toml")
-    mpc, bl = spec.runs()
-    assert mpc.config["budget"]["max_search_size"] == 100
-    # the MPC's search is horizon 2 x 210 joint patterns = 420 > 100: refused by the budget,
-    # recorded as the run's error naming the key; the baseline needs no search and runs
-    r = execute_run(mpc, cache={})
+            "controllers": [{"name": "mpc", "type": "mpc"}]}
+    # what the configuration refuses when it is read, the spec refuses before any run: the
+    # search is horizon 2 x 210 joint patterns = 420 > 100
+    with pytest.raises(ConfigError, match=r"2 x 210 joint patterns = 420.*max_search_size"):
+        spec_from_dict(copy.deepcopy(base), "spec.toml")
+    # what only a run meets is refused in the run, recorded as its error naming the key: the
+    # baseline's Method II table is 210 patterns x 1000 points
+    base["config"]["budget"] = {"max_table_points": 209_999}
+    base["controllers"] = [{"name": "baseline", "type": "baseline"}]
+    (run,) = spec_from_dict(copy.deepcopy(base), "spec.toml").runs()
+    assert run.config["budget"]["max_table_points"] == 209_999
+    r = execute_run(run, cache={})
     assert r.row["status"] == "error" and "BudgetError" in r.row["error"]
-    assert "2 x 210 joint patterns = 420" in r.row["error"]
-    assert "max_search_size" in r.row["error"]
-    assert execute_run(bl, cache={}).row["status"] == "ok"
+    assert "210 patterns x 1000 points = 210000" in r.row["error"]
+    assert "max_table_points" in r.row["error"]
     assert budget.current() == budget.Budget()  # in force for the run only
-    # the same limit from a configuration file's [budget] table
-    (tmp_path / "base.toml").write_text("[budget]\nmax_search_size = 100\n")
+    # the same limit from a configuration file's [budget] table: the same run
+    (tmp_path / "base.toml").write_text("[budget]\nmax_table_points = 209999\n")
     d = copy.deepcopy(base)
     d["config"] = {"file": "base.toml", "mpc": {"horizon": 2}}
-    mpc_f, _ = spec_from_dict(d, "spec.toml", base_dir=tmp_path).runs()
-    assert mpc_f.config == mpc.config and mpc_f.run_id == mpc.run_id
-    # a budget large enough lets the MPC run (a different run: its configuration differs)
+    (run_f,) = spec_from_dict(d, "spec.toml", base_dir=tmp_path).runs()
+    assert run_f.config == run.config and run_f.run_id == run.run_id
+    # a budget key is a configuration value an axis can sweep: at the limit the run goes through
     d = copy.deepcopy(base)
-    d["config"]["budget"]["max_search_size"] = 420
-    (ok,) = [r for r in spec_from_dict(d).runs() if r.controller.name == "mpc"]
-    assert ok.run_id != mpc.run_id
-    assert execute_run(ok, cache={}).row["status"] == "ok"
-    # and a budget key is a configuration value an axis can sweep
-    d = copy.deepcopy(base)
-    d["axes"] = [{"key": "budget.max_search_size", "values": [100, 420]}]
-    runs = [r for r in spec_from_dict(d).runs() if r.controller.name == "mpc"]
+    d["axes"] = [{"key": "budget.max_table_points", "values": [209_999, 210_000]}]
+    runs = spec_from_dict(d).runs()
     assert [execute_run(r, cache={}).row["status"] for r in runs] == ["error", "ok"]
