@@ -71,6 +71,7 @@ from dma_opt.model.ranges import (
     position_range,
 )
 from dma_opt.model.unit import UnitParams
+from dma_opt.sim.protocol import SWITCH_OFF_TIME, SWITCH_ON_TIME
 
 _UNIT_KEYS: dict[str, tuple[type, ...]] = {
     "n_motor_units": (int,),
@@ -143,8 +144,8 @@ class PlantConfig:
     damping: float = 0.0
     disturbance: float = 0.0
     control_period: float = 0.01
-    switch_on_time: float = 0.030
-    switch_off_time: float = 0.015
+    switch_on_time: float = SWITCH_ON_TIME
+    switch_off_time: float = SWITCH_OFF_TIME
 
     def __post_init__(self) -> None:
         if self.load not in LOADS:

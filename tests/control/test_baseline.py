@@ -185,3 +185,13 @@ def test_metrics_count_latch_failures_apart_from_pullouts():
     # still commanded, never latched again (it needs a new rising edge)
     assert list(tr.commanded_counts()[-1]) == [6, 6, 6, 6]
     assert list(tr.effective_counts()[-1]) == [0, 0, 0, 0]
+
+
+def test_paper_scenario_is_the_papers_start_and_reference() -> None:
+    from dma_opt.control.baseline import paper_scenario
+    from dma_opt.errors import ParameterError
+
+    assert paper_scenario(1, 0.088) == (0.095, 0.088)  # Figs. 10 and 12: from 95 mm
+    assert paper_scenario(2, 0.088) == (0.090, 0.095)  # Fig. 15: from 90 mm to the middle
+    with pytest.raises(ParameterError, match="n_chains must be 1 or 2 but is 3"):
+        paper_scenario(3, 0.09)

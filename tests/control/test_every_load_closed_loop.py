@@ -141,3 +141,26 @@ def test_a_recorded_trajectory_drives_run_loop() -> None:
         assert a.t == b.t and a.x == b.x
         assert [c.tolist() for c in a.commanded] == [c.tolist() for c in b.commanded]
         assert a.info == b.info  # the same typed record, field by field
+
+
+@pytest.mark.parametrize("name", list(BASE_CASES))
+def test_linear_mpc_regulates_every_load(name: str) -> None:
+    """The OSQP peer reads the load only through its form: on every load it regulates to well
+    under a millimetre without a pull-out once its delay matches the solenoids' (2 steps), each
+    step's QP force lies in that step's input bounds, and its records are typed."""
+    from dma_opt.control.linear_mpc import LinearMPC, LinearMPCSettings
+    from dma_opt.control.records import LinearMPCStepRecord
+
+    chains, load, x0, ref = BASE_CASES[name]
+    ctl = LinearMPC(chains, load, LinearMPCSettings(reference=ref), delay_steps=2)
+    traj = run_closed_loop(chains, load, ctl, x0, 0.0, 1.0)
+    m = trajectory_metrics(traj, ref, window=0.3)
+    assert m.pullouts == 0
+    assert m.position_radius < 1e-3
+    assert len(ctl.records) == 100
+    for step, rec in zip(traj.steps, ctl.records, strict=True):
+        assert isinstance(rec, LinearMPCStepRecord) and step.info is rec
+        assert rec.status == "solved"
+        assert rec.force_lo - 1e-6 <= rec.force <= rec.force_hi + 1e-6
+        assert tuple(tuple(c.tolist()) for c in step.commanded) == rec.pattern
+    assert {"force", "iterations", "pattern"} <= set(ctl.records.to_frame().columns)

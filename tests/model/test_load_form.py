@@ -85,3 +85,22 @@ def test_loads_compare_and_hash_by_their_parameters() -> None:
     assert HangingLoad(0.1) == HangingLoad(0.1) and HangingLoad(0.1) != HangingLoad(0.2)
     assert len({ReturnSpringLoad(), ReturnSpringLoad(), AntagonisticLoad()}) == 2
     assert "form" not in repr(HangingLoad())
+
+
+def test_position_range_reads_the_form_for_every_load() -> None:
+    """Each chain's length alpha + beta x in [0, STRETCH x its longest scale], intersected: the
+    return spring and the hanging mass [0, h]; the pair between max(0, D - h_B) and min(D, h_A)
+    (the formula written out per load before the form existed)."""
+    from dma_opt.model import Chain, UnitParams, default_chain
+    from dma_opt.model.ranges import STRETCH, chain_scales, position_range
+
+    ch = default_chain()
+    short = Chain(UnitParams(n_motor_units=3), n_units=2)
+    h, hs = STRETCH * chain_scales(ch)[1], STRETCH * chain_scales(short)[1]
+    assert position_range((ch,), ReturnSpringLoad()) == (0.0, h)
+    assert position_range((ch,), HangingLoad()) == (0.0, h)
+    D = 0.19
+    lo, hi = position_range((ch, short), AntagonisticLoad(fixture_distance=D))
+    assert lo == pytest.approx(max(0.0, D - hs), abs=1e-15)
+    assert hi == pytest.approx(min(D, h), abs=1e-15)
+    assert hi > lo

@@ -54,7 +54,7 @@ def _add_baseline(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_baseline_run(args: argparse.Namespace) -> int:
-    from dma_opt.control.baseline import BaselineController, BaselineSettings
+    from dma_opt.control.baseline import BaselineController, BaselineSettings, paper_scenario
     from dma_opt.control.metrics import trajectory_metrics
     from dma_opt.io import OutputFolder
     from dma_opt.model.ranges import check_force, check_in_window, check_position, check_velocity
@@ -63,11 +63,11 @@ def _cmd_baseline_run(args: argparse.Namespace) -> int:
     out_folder = OutputFolder(args.out) if args.out is not None else None  # before the work
     cfg = _load_config(args)
     chains, load, plant = cfg.chains(), cfg.load(), cfg.plant
-    anta = len(chains) == 2  # the pair: the paper's Fig. 15 start and reference
+    x0_paper, ref_paper = paper_scenario(len(chains), cfg.mpc.reference)
     ref = (_length_arg(args.reference, "--reference", cfg) if args.reference is not None
-           else (0.095 if anta else cfg.mpc.reference))
+           else ref_paper)
     check_in_window(ref, cfg.mpc.x_min, cfg.mpc.x_max, "--reference")
-    x0 = _length_arg(args.x0, "--x0", cfg) if args.x0 is not None else (0.090 if anta else 0.095)
+    x0 = _length_arg(args.x0, "--x0", cfg) if args.x0 is not None else x0_paper
     check_position(chains, load, x0, "--x0")
     v0 = check_velocity(chains, load, _float_arg(args.v0, "--v0"), "--v0")
     d = (_float_arg(args.disturbance, "--disturbance") if args.disturbance is not None

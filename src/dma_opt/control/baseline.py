@@ -51,6 +51,39 @@ from dma_opt.model.chain import Chain
 from dma_opt.model.loads import Load, as_chains
 from dma_opt.sim.protocol import Measurement
 
+PAPER_START_ONE_CHAIN = 0.095
+"""The paper's start for a one-chain load (Figs. 10 and 12): at rest at 95 mm."""
+PAPER_START_PAIR = 0.090
+"""The paper's start for the antagonistic pair (Fig. 15): chain A at 90 mm."""
+PAPER_REFERENCE_PAIR = 0.095
+"""The paper's reference for the pair (Fig. 15): the symmetric point, 95 mm."""
+
+
+def paper_scenario(n_chains: int, reference: float) -> tuple[float, float]:
+    """The start and reference of the paper's baseline runs for a load of ``n_chains`` chains.
+
+    A one-chain load starts at rest at :data:`PAPER_START_ONE_CHAIN` and regulates to
+    ``reference`` (the configuration's, 90 mm by default, as in Figs. 10 and 12); the pair starts
+    at :data:`PAPER_START_PAIR` and regulates to :data:`PAPER_REFERENCE_PAIR` (Fig. 15).
+
+    Parameters
+    ----------
+    n_chains : int
+        Chains of the load (1 or 2).
+    reference : float
+        The one-chain reference in m.
+
+    Returns
+    -------
+    tuple of float
+        ``(x0, reference)`` in m.
+    """
+    if n_chains == 2:
+        return PAPER_START_PAIR, PAPER_REFERENCE_PAIR
+    if n_chains == 1:
+        return PAPER_START_ONE_CHAIN, float(reference)
+    raise ParameterError(f"n_chains must be 1 or 2 but is {n_chains!r}")
+
 
 @dataclass(frozen=True)
 class BaselineSettings:

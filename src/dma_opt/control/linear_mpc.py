@@ -55,13 +55,13 @@ import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
+from dma_opt.control.records import LinearMPCStepRecord, StepRecords, pattern_tuple
 from dma_opt.errors import MissingExtraError, ParameterError
 from dma_opt.model.chain import Chain
-from dma_opt.model.loads import AntagonisticLoad, Load
+from dma_opt.model.loads import Load, as_chains
 from dma_opt.model.prediction import PredictionModel
 from dma_opt.sim.protocol import Measurement
 
@@ -169,8 +169,8 @@ class LinearMPC:
     ----------
     chains : Chain or sequence of Chain
         Chain A (return spring) or chains A and B (antagonistic pair).
-    load : ReturnSpringLoad or AntagonisticLoad
-        The load.
+    load : Load
+        Any load of :mod:`dma_opt.model.loads` (read through its :class:`LoadForm`).
     settings : LinearMPCSettings, optional
         Weights, horizon, window.
     control_period : float
@@ -217,15 +217,12 @@ class LinearMPC:
         except ImportError as exc:  # pragma: no cover - osqp is a core dependency
             raise MissingExtraError("osqp", "core", "the linear MPC") from exc
         from dma_opt.control.mpc.controller import DisturbanceObserver, _derated
-        from dma_opt.control.quantize import LookupTable, PairQuantizer, TableQuantizer
+        from dma_opt.control.quantize import LookupTable, Quantizer, TableQuantizer, make_quantizer
 
         s = settings or LinearMPCSettings()
         if not isinstance(s, LinearMPCSettings):
             raise ParameterError(f"settings must be LinearMPCSettings but is {type(s).__name__}")
-        chs = (chains,) if isinstance(chains, Chain) else tuple(chains)
-        if len(chs) != load.n_chains:
-            raise ParameterError(
-                f"chains: the load needs {load.n_chains} chain(s) but {len(chs)} given")
+        chs = as_chains(chains, load)
         if not (math.isfinite(control_period) and control_period > 0):
             raise ParameterError(f"control_period must be > 0 (s) but is {control_period!r}")
         if isinstance(delay_steps, bool) or int(delay_steps) != delay_steps or delay_steps < 0:
@@ -238,7 +235,7 @@ class LinearMPC:
         self.settings = s
         self.chains = chs
         self.load = load
-        self.antagonistic = isinstance(load, AntagonisticLoad)
+        self.form = load.form
         self.dt = float(control_period)
         self.delay_steps = int(delay_steps)
         self.estimate_disturbance = bool(estimate_disturbance)
@@ -254,13 +251,11 @@ class LinearMPC:
         self.model = PredictionModel(chs, load, self.dt)
         qchs = tuple(_derated(ch, self.pullout_margin) for ch in chs)
         tabs = [LookupTable.build(ch, n_points=n_grid) for ch in qchs]
-        if self.antagonistic:
-            self.quantizer: Any = PairQuantizer((qchs[0], qchs[1]), load, "II",
-                                                (tabs[0], tabs[1]), True, tie_tol)
-            self._qs = (self.quantizer.qa, self.quantizer.qb)
-        else:
-            self.quantizer = TableQuantizer(qchs[0], tabs[0], True, tie_tol)
-            self._qs = (self.quantizer,)
+        # the net-force quantizer of the load (any form), and one chain-force quantizer per
+        # chain on the same tables for the input bounds
+        self.quantizer: Quantizer = make_quantizer(qchs, load, "II", tuple(tabs), True, tie_tol)
+        self._qs = tuple(TableQuantizer(ch, tab, True, tie_tol) for ch, tab in zip(qchs, tabs,
+                                                                                 strict=True))
         self.observer = DisturbanceObserver(self.model, observer_poles, measure_velocity=True,
                                             estimate_disturbance=self.estimate_disturbance)
         self._observer_pos = DisturbanceObserver(self.model, observer_poles,
@@ -353,8 +348,8 @@ class LinearMPC:
         self._last_acting: tuple[np.ndarray, ...] | None = None
         self._last: LinearMPCSolution | None = None
         self._queue: deque = deque(maxlen=max(self.delay_steps, 1))
-        self.records: list[dict[str, Any]] = []
-        self.last_info: dict[str, Any] = {}
+        self.records: StepRecords = StepRecords()
+        self.last_info: LinearMPCStepRecord | None = None
 
     def holding_force(self, reference: float, disturbance: float) -> float:
         """Net actuator force that holds the mass at ``reference``: ``k_s r - s_0 - d``.
@@ -526,7 +521,7 @@ class LinearMPC:
         self._last_acting = acting
         vh = float(vmeas) if vmeas is not None else float(z[1])
         dh = (float(z[2]) if self.estimate_disturbance else 0.0) + self.disturbance
-        pm = PredictionModel(self.chains, self.load, self.dt)
+        pm = self.model
         xp, vp = x, vh
         if self.delay_steps > 0:
             inflight = list(self._queue)
@@ -545,27 +540,27 @@ class LinearMPC:
         sol = self.solve(float(xp), float(vp), ref, dh, u_prev, bounds)
         self._last = sol
         u0 = float(sol.forces[0])
-        # pull-out is tested at the measured length and the predicted ones
-        x_next = max(x, float(xp) + self.dt * float(vp)) if not self.antagonistic else \
-            float(xp) + self.dt * float(vp)
-        if self.antagonistic:
-            qz = self.quantizer.quantize(u0, float(xp), self._previous, x_next)
-            pats = tuple(np.asarray(p, dtype=np.int64) for p in qz.patterns)
-        else:
-            qz = self.quantizer.quantize(-u0, float(xp), self._previous[0], x_next)
-            pats = (np.asarray(qz.pattern, dtype=np.int64),)
+        # the pattern acts from the predicted state (xp, vp): pull-out is tested at the chain
+        # lengths there and one step on; one chain is also tested at the measured length when
+        # that is the longer (a margin against the prediction's error, which lets a lagging
+        # hanging mass pull out otherwise)
+        x_next = float(xp) + self.dt * float(vp)
+        if self.form.n_chains == 1:
+            a, b = self.form.alpha[0], self.form.beta[0]
+            x_next = max(x, x_next, key=lambda y: a + b * y)
+        qz = self.quantizer.quantize_net(u0, float(xp), self._previous, x_next)
+        pats = tuple(np.asarray(p, dtype=np.int64) for p in qz.patterns)
         pats = tuple(align_pattern(pv, p, ch.identical)
                      for pv, p, ch in zip(self._previous, pats, self.chains, strict=True))
         self._previous = pats
         if self.delay_steps > 0:
             self._queue.append(pats)
-        info = {
-            "t": t, "x_hat": x, "v_hat": vh, "d_hat": dh, "x_pred": float(xp),
-            "v_pred": float(vp), "reference": float(ref[0]), "force": u0,
-            "force_lo": float(bounds[0, 0]), "force_hi": float(bounds[0, 1]), "status": sol.status,
-            "iterations": sol.iterations, "solve_time_s": sol.solve_time_s,
-            "violation": float(sol.violation.max()), "pattern": [p.tolist() for p in pats],
-        }
+        info = LinearMPCStepRecord(
+            t=t, x_hat=x, v_hat=vh, d_hat=dh, x_pred=float(xp), v_pred=float(vp),
+            reference=float(ref[0]), force=u0, force_lo=float(bounds[0, 0]),
+            force_hi=float(bounds[0, 1]), status=str(sol.status), iterations=int(sol.iterations),
+            solve_time_s=float(sol.solve_time_s), violation=float(sol.violation.max()),
+            pattern=pattern_tuple(pats))
         self.last_info = info
         self.records.append(info)
-        return pats if self.antagonistic else pats[0]
+        return pats if len(pats) > 1 else pats[0]

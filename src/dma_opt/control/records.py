@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["BaselineStepRecord", "MPCStepRecord", "StepRecords", "pattern_tuple", "solve_stats"]
+__all__ = ["BaselineStepRecord", "LinearMPCStepRecord", "MPCStepRecord", "StepRecords", "pattern_tuple", "solve_stats"]
 
 
 def pattern_tuple(patterns: tuple[np.ndarray, ...] | list) -> tuple[tuple[int, ...], ...]:
@@ -134,6 +134,53 @@ class BaselineStepRecord(_Record):
     error: float
     saturated: str
     n_allowed: int
+    pattern: tuple[tuple[int, ...], ...]
+
+
+@dataclass(frozen=True)
+class LinearMPCStepRecord(_Record):
+    """What :class:`~dma_opt.control.linear_mpc.LinearMPC` did at one control instant.
+
+    Attributes
+    ----------
+    t : float
+        Control instant in s.
+    x_hat, v_hat, d_hat : float
+        Measured position (m), estimated velocity (m/s) and disturbance (N).
+    x_pred, v_pred : float
+        The state the QP was solved from (after delay compensation).
+    reference : float
+        Reference for the first predicted step, in m.
+    force : float
+        The QP's first net force ``u_0`` in N (before quantization).
+    force_lo, force_hi : float
+        The first step's input bounds in N (net forces of the patterns that do not pull out).
+    status : str
+        OSQP's status (``solved``, ``solved inaccurate``, ``maximum iterations reached``, ...).
+    iterations : int
+        OSQP iterations.
+    solve_time_s : float
+        Wall-clock time of the QP solve.
+    violation : float
+        Largest constraint violation of the returned solution.
+    pattern : tuple of tuple of int
+        The commanded pattern, one per chain.
+    """
+
+    t: float
+    x_hat: float
+    v_hat: float
+    d_hat: float
+    x_pred: float
+    v_pred: float
+    reference: float
+    force: float
+    force_lo: float
+    force_hi: float
+    status: str
+    iterations: int
+    solve_time_s: float
+    violation: float
     pattern: tuple[tuple[int, ...], ...]
 
 

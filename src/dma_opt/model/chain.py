@@ -404,6 +404,14 @@ class Chain:
         self._cache_size = 4096
 
     # --- description -----------------------------------------------------------------------
+    @cached_property
+    def length_scales(self) -> tuple[float, float]:
+        """``(L_a, L_o)``: the fully contracted length ``sum_i min_j l_{a,ij}`` and the rest
+        (all-off) length ``sum_i max_j l_{o,ij}`` of the chain, in m (computed once)."""
+        la = sum(float(np.min(u.l_a)) for u in self.units)
+        lo = sum(float(np.max(u.l_o)) for u in self.units)
+        return la, lo
+
     @property
     def n_units(self) -> int:
         """Number of units ``P`` in series."""

@@ -12,8 +12,9 @@ Scales of a chain of ``P`` units (lobe rest lengths ``l_a < l_o``):
 * the *plausible* lengths ``0 <= L <= STRETCH * L_o`` with ``STRETCH = 2``: a unit at twice its
   stop length stretches its lobes by a whole rest length, far past any pull-out;
 * the force scale ``F_s``: the chain force with every healthy motor unit on at ``STRETCH * L_o``
-  (the largest force the chain can exert in its plausible range) plus the return spring's force
-  there; a force beyond ``FORCE_FACTOR * F_s`` is refused;
+  (the largest force the chain can exert in its plausible range) plus the load's own force
+  there (its constant force, e.g. the weight of a hanging mass, and its spring at the longest
+  plausible position or its rest position, whichever is farther); a force beyond ``FORCE_FACTOR * F_s`` is refused;
 * the velocity scale ``v_s = sqrt(2 FORCE_FACTOR F_s STRETCH L_o / m)``: the speed at which the
   load's kinetic energy is ``FORCE_FACTOR`` times the work the actuator can do over its range.
 """
@@ -64,9 +65,7 @@ def chain_scales(chain) -> tuple[float, float]:
     chain : Chain
         The chain.
     """
-    la = sum(float(np.min(u.l_a)) for u in chain.units)
-    lo = sum(float(np.max(u.l_o)) for u in chain.units)
-    return la, lo
+    return chain.length_scales
 
 
 def _unit_hint(value: float, lo: float, hi: float, unit: str) -> str:
@@ -115,18 +114,17 @@ def position_range(chains: Sequence, load) -> tuple[float, float]:
     Parameters
     ----------
     chains : sequence of Chain
-        Chain A (and B for the antagonistic load).
+        One chain per chain of the load.
     load : Load
-        The load.
+        The load; its form gives each chain's length ``alpha_c + beta_c x``.
     """
-    from dma_opt.model.loads import AntagonisticLoad
-
-    hi_a = STRETCH * chain_scales(chains[0])[1]
-    if isinstance(load, AntagonisticLoad):
-        D = float(load.fixture_distance)
-        hi_b = STRETCH * chain_scales(chains[-1])[1]
-        return max(0.0, D - hi_b), min(D, hi_a)
-    return 0.0, hi_a
+    form = load.form
+    lo, hi = -math.inf, math.inf
+    for ch, a, b in zip(chains, form.alpha, form.beta, strict=True):
+        # lambda = a + b x must lie in [0, STRETCH * the chain's own longest scale]
+        ends = ((0.0 - a) / b, (STRETCH * chain_scales(ch)[1] - a) / b)
+        lo, hi = max(lo, min(ends)), min(hi, max(ends))
+    return lo, hi
 
 
 def check_position(chains: Sequence, load, x: object, name: str = "x0") -> float:
@@ -135,7 +133,7 @@ def check_position(chains: Sequence, load, x: object, name: str = "x0") -> float
     Parameters
     ----------
     chains : sequence of Chain
-        Chain A (and B for the antagonistic load).
+        One chain per chain of the load.
     load : Load
         The load.
     x : float
@@ -163,19 +161,21 @@ def force_scale(chains: Sequence, load) -> float:
     Parameters
     ----------
     chains : sequence of Chain
-        Chain A (and B for the antagonistic load).
+        One chain per chain of the load.
     load : Load
-        The load.
+        The load (its form).
     """
     total = 0.0
     for ch in chains:
         _, lo = chain_scales(ch)
         on = np.array(ch.n_healthy, dtype=np.int64)
         total += float(ch.force(STRETCH * lo, on))
-    ks = float(getattr(load, "return_stiffness", 0.0))
-    if ks:
-        _, lo = chain_scales(chains[0])
-        total += ks * max(STRETCH * lo, float(getattr(load, "return_length", 0.0)))
+    # the load's own force: its constant part and its spring over the plausible positions
+    form = load.form
+    total += abs(float(form.force))
+    if form.stiffness:
+        _, hi = position_range(chains, load)
+        total += float(form.stiffness) * max(hi, abs(float(form.rest)))
     return max(total, 1e-9)
 
 
@@ -213,13 +213,13 @@ def velocity_scale(chains: Sequence, load) -> float:
     Parameters
     ----------
     chains : sequence of Chain
-        Chain A (and B for the antagonistic load).
+        One chain per chain of the load.
     load : Load
         The load.
     """
     fs = force_scale(chains, load)
     lo = chain_scales(chains[0])[1]
-    return math.sqrt(2.0 * FORCE_FACTOR * fs * STRETCH * lo / float(load.mass))
+    return math.sqrt(2.0 * FORCE_FACTOR * fs * STRETCH * lo / float(load.form.mass))
 
 
 def check_velocity(chains: Sequence, load, v: object, name: str = "v0") -> float:
@@ -259,16 +259,17 @@ def omega_max(chains: Sequence, load) -> float:
     Parameters
     ----------
     chains : sequence of Chain
-        Chain A (and B for the antagonistic load).
+        One chain per chain of the load.
     load : Load
-        The load.
+        The load (its form's spring stiffness and mass).
     """
-    k = float(getattr(load, "return_stiffness", 0.0))
+    form = load.form
+    k = float(form.stiffness)
     for ch in chains:
         _, lo = chain_scales(ch)
         on = np.array(ch.n_healthy, dtype=np.int64)
         k += float(ch.stiffness(STRETCH * lo, on))
-    return math.sqrt(max(k, 0.0) / float(load.mass))
+    return math.sqrt(max(k, 0.0) / float(form.mass))
 
 
 def check_in_window(value: object, lo: float, hi: float, name: str,

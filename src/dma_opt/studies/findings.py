@@ -30,10 +30,6 @@ END = "<!-- /findings:baseline -->"
 WINDOW_S = 0.75
 
 
-def _field(record: Any, name: str) -> Any:
-    return record[name] if isinstance(record, dict) else getattr(record, name)
-
-
 def fig12_window(window: float = WINDOW_S) -> dict[str, Any]:
     """Measure the last ``window`` seconds of the paper's Fig. 12 runs (Methods I and II).
 
@@ -63,7 +59,7 @@ def fig12_window(window: float = WINDOW_S) -> dict[str, Any]:
         eff = traj.effective_counts(0)[w]
         pats, counts = np.unique(eff, axis=0, return_counts=True)
         steps = [s for s in traj.steps if s.t >= traj.t[-1] - window]
-        recs = [r for r in ctl.records if _field(r, "t") >= traj.t[-1] - window]
+        recs = [r for r in ctl.records if r.t >= traj.t[-1] - window]
         v_true = np.array([s.v for s in steps])
         x_true = np.array([s.x for s in steps])
         out[name] = {
@@ -72,9 +68,9 @@ def fig12_window(window: float = WINDOW_S) -> dict[str, Any]:
             "patterns": {format_pattern(p): float(c / counts.sum()) for p, c in zip(pats, counts,
                                                                                 strict=True)},
             "chain_force_min_N": float(traj.chain_force(0)[w].min()),
-            "v_hat_bias_mm_s": float(np.mean(np.array([_field(r, "v_hat") for r in recs])
+            "v_hat_bias_mm_s": float(np.mean(np.array([r.v_hat for r in recs])
                                              - v_true) * 1e3),
-            "x_hat_bias_mm": float(np.mean(np.array([_field(r, "x_hat") for r in recs])
+            "x_hat_bias_mm": float(np.mean(np.array([r.x_hat for r in recs])
                                            - x_true) * 1e3),
             "disturbance_N": sc.disturbance,
         }

@@ -59,6 +59,7 @@ from dma_opt.sim import (
     simulate,
 )
 from dma_opt.sim.energy import chain_elastic_energy
+from dma_opt.sim.protocol import SWITCH_OFF_TIME, SWITCH_ON_TIME
 from dma_opt.studies.sim_plots import phase_portrait, time_plot
 
 UNIT = UnitParams()
@@ -68,7 +69,8 @@ LOAD = ReturnSpringLoad(mass=MASS, return_stiffness=K_R, return_length=X_R)
 ORIGIN = X_R
 SOFT, MID, STIFF = [5, 1], [4, 2], [3, 3]
 IDEAL = {"control_period": 0.001, "switch_on_time": 0.0, "switch_off_time": 0.0}
-REAL = {"control_period": 0.01, "switch_on_time": 0.030, "switch_off_time": 0.015}
+REAL = {"control_period": 0.01, "switch_on_time": SWITCH_ON_TIME,
+        "switch_off_time": SWITCH_OFF_TIME}
 SAMPLE = 0.001
 D_FIG11 = -0.1
 

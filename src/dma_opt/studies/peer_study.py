@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import logging
 import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -58,7 +59,8 @@ def step_reference(t: float) -> float:
 
 
 def _window(load) -> tuple[float, float, float]:
-    if isinstance(load, AntagonisticLoad):
+    """Reference and position window of the comparison: the pair's middle, or 90 mm."""
+    if load.form.n_chains == 2:
         return 0.095, 0.084, 0.106
     return 0.090, 0.076, 0.100
 
@@ -83,12 +85,13 @@ def run_linear(chains, load, x0: float, disturbance: float, reference, t_final: 
     """
     from dma_opt.control.mpc.controller import delay_steps_for
     from dma_opt.sim.closed_loop import run_closed_loop
+    from dma_opt.sim.protocol import SWITCH_OFF_TIME, SWITCH_ON_TIME
 
     ref0, lo, hi = _window(load)
     st = LinearMPCSettings(reference=ref0 if callable(reference) else reference, x_min=lo,
                            x_max=hi)
     ctl = LinearMPC(chains, load, st, reference=reference,
-                    delay_steps=delay_steps_for(0.030, 0.015, 0.01))
+                    delay_steps=delay_steps_for(SWITCH_ON_TIME, SWITCH_OFF_TIME, 0.01))
     traj = run_closed_loop(chains if len(chains) > 1 else chains[0], load, ctl, x0, 0.0, t_final,
                            disturbance=disturbance, sample_dt=1e-3)
     return traj, ctl
@@ -118,11 +121,12 @@ def run_hybrid_step(t_final: float = T_FINAL, time_limit: float | None = None):
 
 
 def _field(record: Any, name: str) -> Any:
-    """A field of a step record: typed (the hybrid MPC's) or a mapping (the linear MPC's)."""
-    return record.get(name) if isinstance(record, dict) else getattr(record, name, None)
+    """A field of a typed step record, ``None`` where that controller's records lack it (the
+    linear MPC has no fallback)."""
+    return getattr(record, name, None)
 
 
-def _solve_ms(records: list[dict]) -> tuple[float, float, float]:
+def _solve_ms(records: Sequence[Any]) -> tuple[float, float, float]:
     st = np.array([_field(r, "solve_time_s") for r in records]) * 1e3
     return float(np.median(st)), float(np.percentile(st, 95)), float(st.max())
 
@@ -153,7 +157,7 @@ def main(out_dir: Path) -> list[Path]:
     ch = default_chain()
     rows = []
 
-    def add(scenario: str, controller: str, traj, ref: float, records: list[dict] | None) -> None:
+    def add(scenario: str, controller: str, traj, ref: float, records: Sequence[Any] | None) -> None:
         m = trajectory_metrics(traj, ref, window=WINDOW)
         row = {"scenario": scenario, "controller": controller, **m.to_dict()}
         if records is not None:

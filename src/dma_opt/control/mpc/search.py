@@ -144,7 +144,8 @@ class SearchSolver:
         Before the search, price a few cheap plans (the previous pattern held, every constant
         plan, PD-law rollouts; :func:`~._kernels.cheap_incumbent`) and start from the best
         feasible one (True), so that a solve stopped by a limit returns a plan whenever one of
-        them is feasible.  False: only the warm start (for comparison).
+        them is feasible; skipped when the warm start is feasible (already such a plan).
+        False: only the warm start (for comparison).
 
     Notes
     -----
@@ -298,7 +299,22 @@ class SearchSolver:
         return time.perf_counter() - t0
 
     def _depth_tables(self, problem: MPCProblem) -> tuple[np.ndarray, np.ndarray]:
-        """Per-depth cut slopes (T, S, 2+nc) and intercepts (T, S) for this problem."""
+        """Per-depth cut slopes (T, S, 2+nc) and intercepts (T, S) for this problem.
+
+        They depend only on the reference, the disturbance and the tables prepared, which stay
+        the same over most control steps: the last result is kept and reused (the kernel only
+        reads them).
+        """
+        ref = np.asarray(problem.reference, dtype=float)
+        key = (ref.tobytes(), float(problem.disturbance), len(self._cut_tables))
+        memo = getattr(self, "_depth_memo", None)
+        if memo is not None and memo[0] == key:
+            return memo[1]
+        out = self._assemble_depth_tables(problem)
+        self._depth_memo = (key, out)
+        return out
+
+    def _assemble_depth_tables(self, problem: MPCProblem) -> tuple[np.ndarray, np.ndarray]:
         T = problem.horizon
         nc = len(self.model.chains)
         S = self._n_samples
@@ -350,6 +366,17 @@ class SearchSolver:
         return idx
 
     def _prev_toggles(self, prev: tuple[np.ndarray, ...]) -> np.ndarray:
+        """Toggles from ``prev`` to every joint pattern (the last answer is kept: the previous
+        pattern changes only when the controller switches)."""
+        key = b"|".join(np.asarray(p, dtype=np.int64).tobytes() for p in prev)
+        memo = getattr(self, "_toggle_memo", None)
+        if memo is not None and memo[0] == key:
+            return memo[1]
+        out = self._count_prev_toggles(prev)
+        self._toggle_memo = (key, out)
+        return out
+
+    def _count_prev_toggles(self, prev: tuple[np.ndarray, ...]) -> np.ndarray:
         out = np.zeros(self.n_joint, dtype=np.int64)
         for c, (ch, p) in enumerate(zip(self.model.chains, prev, strict=True)):
             pats = self._pats[c]
@@ -561,8 +588,11 @@ class SearchSolver:
                 if code == 0:
                     inc_seq, inc_val = ws, float(J)
         # a cheap feasible plan first (held, constant and PD-rollout plans), so that a solve
-        # stopped by its limit still has a plan whenever one of them is feasible
-        if self.first_incumbent:
+        # stopped by its limit still has a plan whenever one of them is feasible; a feasible
+        # warm start (the closed loop's shifted plan) already is one, so it is skipped then
+        # (on the reference instances of docs/mpc.md the cost cutoff alone prunes to the same
+        # node counts: the cheap plans buy the guarantee, not speed)
+        if self.first_incumbent and not np.isfinite(inc_val):
             c_seq, c_val = K.cheap_incumbent(self._kmodel, self._ktab, self._kcost, state,
                                              _PD_GAINS, _MAX_CONSTANT)
             if c_val < inc_val:
