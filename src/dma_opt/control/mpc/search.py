@@ -144,8 +144,9 @@ class SearchSolver:
         Before the search, price a few cheap plans (the previous pattern held, every constant
         plan, PD-law rollouts; :func:`~._kernels.cheap_incumbent`) and start from the best
         feasible one (True), so that a solve stopped by a limit returns a plan whenever one of
-        them is feasible; skipped when the warm start is feasible (already such a plan).
-        False: only the warm start (for comparison).
+        them is feasible; priced only when the solve has a time or node limit and no feasible
+        warm start (which already is such a plan).  False: only the warm start (for
+        comparison).
 
     Notes
     -----
@@ -588,11 +589,13 @@ class SearchSolver:
                 if code == 0:
                     inc_seq, inc_val = ws, float(J)
         # a cheap feasible plan first (held, constant and PD-rollout plans), so that a solve
-        # stopped by its limit still has a plan whenever one of them is feasible; a feasible
-        # warm start (the closed loop's shifted plan) already is one, so it is skipped then
-        # (on the reference instances of docs/mpc.md the cost cutoff alone prunes to the same
-        # node counts: the cheap plans buy the guarantee, not speed)
-        if self.first_incumbent and not np.isfinite(inc_val):
+        # stopped by its limit still has a plan whenever one of them is feasible.  Only a solve
+        # that can be stopped needs it, and a feasible warm start (the closed loop's shifted
+        # plan) already is such a plan; on the reference instances of docs/mpc.md the cost
+        # cutoff alone prunes to the same node counts, so the cheap plans buy the guarantee,
+        # not speed, and cost 0.05-0.1 ms where they are priced
+        stoppable = s.time_limit is not None or bool(self.node_limit)
+        if self.first_incumbent and stoppable and not np.isfinite(inc_val):
             c_seq, c_val = K.cheap_incumbent(self._kmodel, self._ktab, self._kcost, state,
                                              _PD_GAINS, _MAX_CONSTANT)
             if c_val < inc_val:
