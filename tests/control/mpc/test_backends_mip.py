@@ -228,3 +228,20 @@ def test_problem_must_match_the_built_settings() -> None:
     assert solver.solve(MPCProblem(small_model(), loose, 0.045, 0.0, (np.array([0, 0]),))).status == "optimal"
     with pytest.raises(ParameterError, match="formulation must be one of"):
         BACKENDS["highs-hull"].func("convex", small_model(), st)
+
+
+def test_naming_a_backend_does_not_import_the_formulations() -> None:
+    """The registry spells the formulations itself (same names as the formulations module), so
+    `dma-opt mpc step` with the search validates a solver name without importing scipy.sparse
+    and the MIP formulations (a fresh interpreter shows it)."""
+    import subprocess
+    import sys
+
+    from dma_opt.control.mpc import backends, formulations
+
+    assert backends.FORMULATIONS == formulations.FORMULATIONS
+    code = ("import sys; from dma_opt.control.mpc.backends import BACKENDS; "
+            "assert 'highs-log' in BACKENDS; "
+            "print('dma_opt.control.mpc.formulations' in sys.modules, 'scipy.sparse' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False", "False"]

@@ -24,7 +24,10 @@ import importlib.util
 from collections.abc import Callable
 from functools import partial
 
-from dma_opt.control.mpc.formulations import FORMULATIONS
+#: the MIP formulations (:data:`dma_opt.control.mpc.formulations.FORMULATIONS`, spelled here so
+#: that naming a backend does not import the formulations and scipy.sparse: ``dma-opt mpc step``
+#: with the search validates the solver name on every call)
+FORMULATIONS = ("hull", "bigm", "log")
 
 
 def _highs(formulation: str, model, settings, **options):
