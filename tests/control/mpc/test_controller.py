@@ -228,3 +228,23 @@ def test_bad_input() -> None:
     ctl = HybridMPC(ch, load, SETTINGS)
     with pytest.raises(ParameterError, match="finite"):
         ctl.step(Measurement(t=0.0, position=float("nan"), velocity=0.0))
+
+
+def test_a_reference_jump_past_a_level_builds_no_table_in_a_step() -> None:
+    """Levels 85, 90, 93 mm: a reference function that jumps 85 -> 93 mm gives horizon tails
+    spanning [85, 93] mm; the table for that span is prepared at construction (every pair of
+    levels), so no step builds one (before: only neighbour pairs, and the step built the
+    reference-free table, 24 s on the default grid)."""
+    ch, load = default_chain(2), ReturnSpringLoad(return_length=0.060)
+    st = MPCSettings(reference=0.045, x_min=0.038, x_max=0.052, horizon=5, min_dwell=3)
+
+    def ref(t: float) -> float:
+        return 0.042 if t < 0.05 else 0.048
+
+    ctl = HybridMPC(ch, load, st, HybridMPCOptions(
+        delay_steps=2, solver_options={"grid": (5, 5, 3)},
+        reference_levels=(0.042, 0.045, 0.048)), reference=ref)
+    prepared = set(ctl.solver._cut_tables)
+    assert (0.042, 0.048) in prepared and None not in prepared
+    run_closed_loop(ch, load, ctl, 0.043, 0.0, 0.15)
+    assert set(ctl.solver._cut_tables) == prepared  # nothing built inside a step

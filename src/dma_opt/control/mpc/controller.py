@@ -406,8 +406,11 @@ class HybridMPC:
             # everything the search can build ahead is built here, not in the first step: the
             # kernels' warm-up, the cut tables of the known reference levels, and, for a reference
             # function without levels, the reference-free table
+            # every pair of levels, not only neighbours: a tail's references span [min, max] of
+            # the levels it passes, and a jump 85 -> 93 mm past 90 mm needs (85, 93) (a missing
+            # table was built inside a control step: 24 s in results/mpc/peer_comparison.md)
             levels = sorted(set(self.options.reference_levels))
-            ivs: list = [(r, r) for r in levels] + list(itertools.pairwise(levels))
+            ivs: list = [(r, r) for r in levels] + list(itertools.combinations(levels, 2))
             if self._ref_is_function and not levels:
                 ivs.append(None)
             self.solver.prepare(ivs)
