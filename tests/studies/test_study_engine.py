@@ -144,6 +144,18 @@ def test_chunks_keep_table_groups_together(spec_dict):
     assert max(len(c) for c in small) == 3
 
 
+def test_chunks_shrink_to_single_runs_at_the_end():
+    from types import SimpleNamespace
+
+    runs = [SimpleNamespace(group="g", run_id=str(i)) for i in range(200)]
+    chunks = plan_chunks(runs, workers=2, per_worker=4)
+    # guided: min(4, ceil(remaining / 8)) runs per task: 4 while at least 25 remain (44 tasks,
+    # 24 left), then 3 (at 24, 21, 18 remaining), 2 (at 15, 13, 11, 9) and 1 (the last 7)
+    sizes = [len(c) for c in chunks]
+    assert sum(sizes) == 200 and [r.run_id for c in chunks for r in c] == [str(i) for i in range(200)]
+    assert sizes == [4] * 44 + [3, 3, 3] + [2] * 4 + [1] * 7
+
+
 def test_mpc_tables_loaded_once_per_group(spec_dict):
     spec_dict["axes"] = []
     spec_dict["config"]["mpc"]["horizon"] = 3

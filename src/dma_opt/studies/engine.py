@@ -421,10 +421,11 @@ def plan_chunks(runs: Sequence[RunSpec], workers: int, per_worker: int = 4,
                 max_chunk: int = 4) -> list[list[RunSpec]]:
     """Split runs into tasks: each task holds runs of one table group (see :attr:`RunSpec.group`).
 
-    Groups keep the order of their first run; a group larger than
-    ``min(max_chunk, ceil(len(runs) / (workers * per_worker)))`` is split so that every worker
-    gets work and results (which come back per task) arrive steadily: a task's runs are what a
-    SIGKILL can lose.  A group split over workers still builds its tables once per machine (the
+    Groups keep the order of their first run and are cut into tasks of
+    ``min(max_chunk, ceil(remaining / (workers * per_worker)))`` runs, ``remaining`` the runs not
+    yet in a task (guided self-scheduling): every worker gets work, results (which come back per
+    task) arrive steadily, a task's runs are what a SIGKILL can lose, and the tasks shrink to
+    single runs at the end, so no worker idles long while another finishes a large last task.  A group split over workers still builds its tables once per machine (the
     MPC's cut tables are cached on disk) unless two workers start it at the same instant.
 
     Parameters
@@ -444,13 +445,19 @@ def plan_chunks(runs: Sequence[RunSpec], workers: int, per_worker: int = 4,
     """
     if not runs:
         return []
-    size = max(1, min(max_chunk, math.ceil(len(runs) / (max(1, workers) * per_worker))))
     groups: dict[Any, list[RunSpec]] = {}
     for r in runs:
         groups.setdefault(r.group, []).append(r)
     chunks = []
+    remaining = len(runs)
+    per = max(1, workers) * max(1, per_worker)
     for g in groups.values():
-        chunks += [g[i:i + size] for i in range(0, len(g), size)]
+        i = 0
+        while i < len(g):
+            size = max(1, min(max_chunk, math.ceil(remaining / per)))
+            chunks.append(g[i:i + size])
+            i += len(chunks[-1])
+            remaining -= len(chunks[-1])
     return chunks
 
 
