@@ -391,9 +391,8 @@ def execute_runs(runs: Sequence[RunSpec]) -> list[RunResult]:
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 """Environment of the local pool's worker processes (where the caller has not set these): one
 thread per math library, as Dask's nanny does for its workers.  A worker is one process per core;
-a BLAS thread pool in each, busy-waiting for work, would oversubscribe the cores (measured on two
-cores: two workers each ran their runs 2.3x slower than one alone before this, see
-``results/studies/bench_study.md``)."""
+a BLAS thread pool in each oversubscribes the cores (on two cores shared by two such processes
+and one other job, a 1.2 s MPC run took 2.7-3.0 s with the default threads, 2.4-2.5 s with one)."""
 
 
 class _ChildEnv:
