@@ -201,3 +201,48 @@ def test_ctrl_c_when_numpy_starts_importing(tmp_path: Path, how: str) -> None:
     assert r.returncode == 130, r.stderr
     assert r.stdout == ""
     assert r.stderr == "dma-opt: interrupted by SIGINT; no output was written\n"
+
+
+# --- a signal raised while numba code is being called ----------------------------------------
+def _system_error_from(cause: BaseException) -> SystemError:
+    try:
+        try:
+            raise cause
+        except BaseException as inner:
+            raise SystemError("CPUDispatcher(<function cheap_incumbent>) returned a result "
+                              "with an exception set") from inner
+    except SystemError as exc:
+        return exc
+
+
+@pytest.mark.parametrize("cause, code, name", [
+    (interrupt.Interrupted(signal.SIGTERM), 143, "SIGTERM"),
+    (KeyboardInterrupt(), 130, "SIGINT"),
+])
+def test_interrupt_inside_a_compiled_call_is_the_interrupt(monkeypatch, capsys, cause,
+                                                           code: int, name: str) -> None:
+    # the probe's mpc run into a finished folder: the handler raised while numba's dispatcher
+    # was calling cheap_incumbent, and CPython reported a SystemError (exit 70, "internal error")
+    import dma_opt.cli.model as model_cli
+    from dma_opt.cli import main
+
+    def boom(args) -> int:
+        raise _system_error_from(cause)
+
+    monkeypatch.setattr(model_cli, "_cmd_force", boom)
+    rc = main(["force", "--pattern", "4,0,1,3", "--length", "0.09"])
+    cap = capsys.readouterr()
+    assert rc == code and cap.out == ""
+    assert cap.err == f"dma-opt force: interrupted by {name}; no output was written\n"
+
+
+def test_an_unrelated_system_error_is_still_an_internal_error(monkeypatch, capsys) -> None:
+    import dma_opt.cli.model as model_cli
+    from dma_opt.cli import main
+
+    def boom(args) -> int:
+        raise _system_error_from(ValueError("x"))
+
+    monkeypatch.setattr(model_cli, "_cmd_force", boom)
+    rc = main(["force", "--pattern", "4,0,1,3", "--length", "0.09"])
+    assert rc == 70 and "internal error: SystemError" in capsys.readouterr().err

@@ -304,6 +304,23 @@ def _who(command: str) -> str:
     return f"dma-opt {command}" if command else "dma-opt"
 
 
+def _interrupt_behind(exc: BaseException) -> int | None:
+    """The signal number if ``exc`` was caused by an interrupt (:class:`Interrupted` or
+    ``KeyboardInterrupt`` in its cause or context chain), else None."""
+    from dma_opt.interrupt import Interrupted
+
+    seen = set()
+    e: BaseException | None = exc
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        if isinstance(e, Interrupted):
+            return int(e.signum)
+        if isinstance(e, KeyboardInterrupt):
+            return int(signal.SIGINT)
+        e = e.__cause__ or e.__context__
+    return None
+
+
 def _warning_line(message, category, filename, lineno, file=None, line=None) -> None:
     text = str(message).strip().splitlines()
     print(f"dma-opt: warning: {text[0] if text else category.__name__}", file=sys.stderr)
@@ -366,6 +383,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                 signum = exc.signum
             except KeyboardInterrupt:
                 signum = signal.SIGINT
+            except SystemError as exc:
+                # a signal handler that raised while compiled code (numba) was being called:
+                # CPython reports "returned a result with an exception set", the interrupt as
+                # its cause
+                signum = _interrupt_behind(exc)
+                if signum is None:
+                    raise
         # interrupted: outputs were discarded on the way out
         if not guard.reported.is_set():
             guard.reported.set()

@@ -584,8 +584,9 @@ class SearchSolver:
         if warm_start is not None:
             ws = self.plan_to_joint(np.asarray(warm_start))
             if len(ws) == T and np.all(ws >= 0):
-                J, _, code, _ = K.evaluate_sequence(ws, self._kmodel, self._ktab, self._kcost,
-                                                    state)
+                with interrupt.deferred():  # compiled: a signal is raised once it returns
+                    J, _, code, _ = K.evaluate_sequence(ws, self._kmodel, self._ktab,
+                                                        self._kcost, state)
                 if code == 0:
                     inc_seq, inc_val = ws, float(J)
         # a cheap feasible plan first (held, constant and PD-rollout plans), so that a solve
@@ -596,8 +597,9 @@ class SearchSolver:
         # not speed, and cost 0.05-0.1 ms where they are priced
         stoppable = s.time_limit is not None or bool(self.node_limit)
         if self.first_incumbent and stoppable and not np.isfinite(inc_val):
-            c_seq, c_val = K.cheap_incumbent(self._kmodel, self._ktab, self._kcost, state,
-                                             _PD_GAINS, _MAX_CONSTANT)
+            with interrupt.deferred():  # compiled: a signal is raised once it returns
+                c_seq, c_val = K.cheap_incumbent(self._kmodel, self._ktab, self._kcost, state,
+                                                 _PD_GAINS, _MAX_CONSTANT)
             if c_val < inc_val:
                 inc_seq, inc_val = c_seq, float(c_val)
         # without an incumbent, nodes are pruned above the cost of every feasible plan
@@ -636,8 +638,9 @@ class SearchSolver:
         P = max(p.shape[1] for p in self._pats)
         if np.isfinite(val):
             plan = self.joint_to_plan(best)
-            _, states, _, _ = K.evaluate_sequence(best, self._kmodel, self._ktab, self._kcost,
-                                                  state)
+            with interrupt.deferred():
+                _, states, _, _ = K.evaluate_sequence(best, self._kmodel, self._ktab,
+                                                      self._kcost, state)
             bound = float(min(bound, val))
             gap = (val - bound) / max(abs(val), 1e-9)
             st = {K.STATUS_DONE: "optimal", K.STATUS_TIME: "time_limit"}.get(status, "node_limit")
