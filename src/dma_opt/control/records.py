@@ -76,6 +76,10 @@ class MPCStepRecord(_Record):
         Steps the commanded pattern has been held (capped at ``HELD_LONG``).
     pattern : tuple of tuple of int
         The commanded pattern, one per chain.
+    rearmed : int
+        Units commanded off at this step, against the plan, to re-fire motor units the plant
+        dropped (commanded but not effective after the switch-on time; see
+        :class:`~dma_opt.control.mpc.HybridMPC`).
     """
 
     t: float
@@ -96,6 +100,7 @@ class MPCStepRecord(_Record):
     fallback: str
     held: int
     pattern: tuple[tuple[int, ...], ...]
+    rearmed: int = 0
 
 
 @dataclass(frozen=True)

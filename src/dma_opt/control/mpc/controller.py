@@ -35,6 +35,17 @@ pattern``).  At each instant ``t_k``:
    and :meth:`HybridMPC.set_chains`, so even the first step keeps to the limit.
 5. Apply the first pattern, ordered to toggle the fewest solenoids from the previous one.
 
+Dropped motor units: a motor unit that drops out (a latch failure, when its switch completes with
+the lobe above its holding force, or a pull-out) stays inactive while its command stays on and
+latches again only on a new rising edge.  When the measurement gives the effective pattern (the
+simulator does) and the command has been held past the switch-on delay, a unit with fewer
+effective than commanded motor units is taken at its effective count for the problem and the
+commands in flight, and is commanded off at that step against the plan (recorded as
+``rearmed``), so that the plan's next command on it re-fires it.  Without this the controller
+kept commanding motor units the plant did not have (the co-design study's 2.3 mm offset at
+130 N/m with four units).  A device without sensing gives no effective pattern, and then nothing
+is detected.
+
 Failed motor units: :meth:`HybridMPC.set_chains` rebuilds the model and the solver with what is
 left (the pattern sets exclude failed motor units, so a failed one is never commanded).
 
@@ -475,6 +486,21 @@ class HybridMPC:
         return tuple(np.asarray(p, dtype=np.int64) for p in q.patterns)
 
     # --- the protocol ------------------------------------------------------------------------
+    def _dropped_units(self, acting: tuple[np.ndarray, ...] | None) -> tuple[np.ndarray, ...] | None:
+        """Units (one bool array per chain) with fewer effective than commanded motor units
+        although the command has been held past the switch-on delay, or None if there are none.
+
+        Only measured effective counts tell (the simulator gives them; a device without sensing
+        does not, and then nothing is detected).
+        """
+        if acting is None or self._previous is None or acting is self._previous:
+            return None
+        if self._held <= self.options.delay_steps + 1:
+            return None  # a switch-on may still be in flight
+        out = tuple(np.asarray(e)[: len(p)] < p for p, e in zip(self._previous, acting,
+                                                                 strict=True))
+        return out if any(r.any() for r in out) else None
+
     def step(self, measurement: Measurement) -> np.ndarray | tuple[np.ndarray, ...]:
         """One control instant (module docstring steps 1-5); returns the pattern (or pair)."""
         s = self.settings
@@ -495,6 +521,20 @@ class HybridMPC:
             acting = tuple(np.asarray(p, dtype=np.int64) for p in measurement.effective)
         elif self._previous is not None:
             acting = self._previous
+        # motor units the plant dropped (a latch failure or a pull-out) stay inactive while their
+        # command stays on: once the pattern has been held past the switch-on time, a unit whose
+        # effective count is below its command is taken at its effective count, and commanded
+        # off at this step so that a later command gives the new rising edge it needs
+        rearm = self._dropped_units(acting)
+        if rearm is not None:
+            self._previous = tuple(np.where(r, np.minimum(p, e), p) for p, e, r in
+                                   zip(self._previous, acting, rearm, strict=True))
+            self._plan = None
+            # the commands in flight hold the dropped units at their effective counts too
+            self._queue = deque(
+                (tuple(np.where(r, np.minimum(q, e), q) for q, e, r in
+                       zip(pats_q, acting, rearm, strict=True)) for pats_q in self._queue),
+                maxlen=self._queue.maxlen)
         # the observer predicts over the last step with what acted then
         last = self._last_acting if self._last_acting is not None else acting
         obs = self.observer if vmeas is not None else self._observer_pos
@@ -541,11 +581,18 @@ class HybridMPC:
 
         pats = tuple(align_pattern(pv, p, ch.identical)
                      for pv, p, ch in zip(self._previous, pats, self.chains, strict=True))
+        n_rearmed = 0
+        if rearm is not None:
+            pats = tuple(np.where(r, 0, p) for p, r in zip(pats, rearm, strict=True))
+            n_rearmed = int(sum(int(r.sum()) for r in rearm))
+            self._plan = None  # the plan's first step was overridden
         same = all(
             np.array_equal(np.sort(a), np.sort(b)) if ch.identical else np.array_equal(a, b)
             for a, b, ch in zip(pats, self._previous, self.chains, strict=True)
         )
         self._held = self._held + 1 if same else 1
+        if n_rearmed:
+            self._held = 1  # the plant's command changed (the dropped units go off)
         self._previous = pats
         if self.options.delay_steps > 0:
             self._queue.append(pats)
@@ -555,7 +602,7 @@ class HybridMPC:
             bound=float(result.bound), gap=float(result.gap), nodes=int(result.nodes),
             solve_time_s=float(result.solve_time_s), solver=result.solver,
             message=result.message, fallback=fallback, held=int(min(self._held, HELD_LONG)),
-            pattern=pattern_tuple(pats),
+            pattern=pattern_tuple(pats), rearmed=n_rearmed,
         )
         self.last_info = info
         self.records.append(info)
