@@ -66,6 +66,15 @@ class MPCScenario:
     baselines: tuple[str, ...]
     time_limit: float | None = None  # deadline mode (s per step)
 
+    def describe(self) -> str:
+        """The scenario in words for a legend: load, disturbance and deadline."""
+        where = "return spring" if self.load == "return_spring" else (
+            "antagonistic pair" if self.load == "antagonistic" else self.load.replace("_", " "))
+        text = f"{where}, {self.disturbance:+.1f} N"
+        if self.time_limit is not None:
+            text += f", {self.time_limit * 1e3:.0f} ms deadline"
+        return text
+
 
 SCENARIOS = (
     MPCScenario("return", "fig10", "return_spring", 0.0, 0.095, 0.090,
@@ -297,8 +306,10 @@ def main(out_dir: Path) -> list[Path]:
         fig.tight_layout()
         files.append(save_figure(fig, out_dir / f"{fig_name}_mpc.png", dpi=130))
     fig, ax = plt.subplots(figsize=(6, 4))
+    described = {sc.name: sc.describe() for sc in SCENARIOS}
     for name, g in rec_df.groupby("scenario", sort=False):
-        ax.hist(g["solve_time_s"] * 1e3, bins=np.logspace(-1, 3, 50), histtype="step", label=name)
+        ax.hist(g["solve_time_s"] * 1e3, bins=np.logspace(-1, 3, 50), histtype="step",
+                label=described.get(name, name))
     ax.set_xscale("log")
     ax.set_xlabel("solve time per step (ms)")
     ax.set_ylabel("steps")
