@@ -149,16 +149,16 @@ def _slsqp_runs(fn_track, errors, pull, lo, hi, n_starts: int, budget: float, se
 def bench_target(name: str, spec, budget: float, de_runs: int, slsqp_starts: int) -> list[dict]:
     rows = []
     t0 = time.perf_counter()
-    res = optimize_design(spec)
-    t_nlp = time.perf_counter() - t0
-    res = certify_design(res, time_limit=budget)
+    res = optimize_design(spec, certify_time=budget)  # as `dma-opt design` runs it
+    res = certify_design(res, time_limit=budget)  # a no-op when the starts were already certified
     cert = res.certificate
     t_ours = time.perf_counter() - t0
     target = res.evaluation.objective
     rows.append({"design": name, "method": "ours: IPOPT multistart + B&B certificate",
                  "objective": target, "time_s": t_ours,
                  "reach": f"certified {cert.kind} (gap {cert.gap:.1e})",
-                 "note": f"NLP {t_nlp:.2f} s + certificate {cert.time_s:.2f} s, {res.n_solves} IPOPT solves"})
+                 "note": (f"{res.n_solves} IPOPT solves from {res.n_starts} of {spec.starts} starts "
+                          f"(stopped when certified), last certificate {cert.time_s:.2f} s")})
     arch = res.design.arch
     fn, errors, pull, P = _target_problem(spec, arch)
     lo = np.full(P, spec.stiffness_bounds[0])
@@ -294,7 +294,7 @@ def main(argv: list[str]) -> int:
         "",
         (f"Machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; "
          f"load average at start {load0[0]:.1f} / {load0[1]:.1f} / {load0[2]:.1f}, at end "
-         f"{os.getloadavg()[0]:.1f} (other jobs share the machine: absolute times are inflated)."),
+         f"{os.getloadavg()[0]:.1f} (run under the shared CPU lock; a load near 1 is this benchmark)."),
         (f"Peers: {de_runs} differential_evolution runs (seeds 0..{de_runs - 1}) and up to {starts} SLSQP "
          f"starts per design, {args.budget:.0f} s budget each; reach = best feasible exact objective within "
          "1e-6 (relative to max(1, J*)) of the certified optimum."),
@@ -305,6 +305,18 @@ def main(argv: list[str]) -> int:
     for r in rows:
         lines.append(f"| {r['design']} | {r['method']} | {r['objective']:.9g} | {r['time_s']:.3g} | "
                      f"{r['reach']} | {r['note']} |")
+    lines += ["", "Targets (every worked design to its certified optimum in under 60 s, and at least 10x "
+              "faster than the best peer to the same objective):", ""]
+    for name in dict.fromkeys(r["design"] for r in rows):
+        ours = next(r for r in rows if r["design"] == name and r["method"].startswith("ours"))
+        peers = [r["time_s"] for r in rows if r["design"] == name and not r["method"].startswith("ours")
+                 and np.isfinite(r["time_s"])]
+        best = min(peers) if peers else float("nan")
+        speed = best / ours["time_s"] if peers else float("inf")
+        lines.append(
+            f"- {name}: ours {ours['time_s']:.3g} s ({'met' if ours['time_s'] < 60 else 'NOT met'} < 60 s); "
+            + (f"best peer {best:.3g} s, {speed:.1f}x ({'met' if speed >= 10 else 'NOT met'} >= 10x)"
+               if peers else "no peer reached the certified objective within its budget (10x met)"))
     lines += ["", ("Objectives: critical and robust designs, the largest critical-length error in mm "
                    "(lower is better); stiffness range, the ratio max K / min K (higher is better)."), ""]
     lines += [(f"Fit of {fit['points']} synthetic points (four units, nine parameters, 3 mN noise): "

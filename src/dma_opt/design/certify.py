@@ -27,7 +27,6 @@ independently of the NLP's expressions (and tested against :class:`dma_opt.model
 
 from __future__ import annotations
 
-import heapq
 import time
 from dataclasses import dataclass
 
@@ -122,6 +121,10 @@ class _Law:
         self.lo = la + t
         self._kt = k.sum(axis=2)
         self._sums: dict = {}
+
+    def subset(self, rows: np.ndarray) -> _Law:
+        """The law of the batch rows ``rows`` only."""
+        return _Law(self.k[rows], self.la, self.t, self.fh)
 
     def sums(self, pattern):
         key = tuple(int(m) for m in pattern)
@@ -228,13 +231,21 @@ class _Bounder:
         k = per_unit[None, :, :, None] * self.eps[:, None]  # (S, B, P, N)
         return k.reshape(-1, *k.shape[2:])
 
-    def bounds(self, zlo: np.ndarray, zhi: np.ndarray):
-        """(objective lower bound, certainly infeasible, certainly feasible) per box."""
-        spec, C = self.spec, self.arch.n_chains
+    def bounds(self, zlo: np.ndarray, zhi: np.ndarray, known_feasible: np.ndarray | None = None):
+        """(objective lower bound, certainly infeasible, certainly feasible) per box.
+
+        ``known_feasible`` marks boxes inside a box already proven feasible (every constraint is
+        monotone, so they are too): their constraint bounds are not recomputed.
+        """
         B = zlo.shape[0]
         S = self.eps.shape[0]
-        lo = _Law(self.kmat(zlo), self.la, self.t, spec.holding_force)
-        hi = _Law(self.kmat(zhi), self.la, self.t, spec.holding_force)
+        lo = _Law(self.kmat(zlo), self.la, self.t, self.spec.holding_force)
+        hi = _Law(self.kmat(zhi), self.la, self.t, self.spec.holding_force)
+        check = None if known_feasible is None else ~known_feasible
+        return self._bounds(lo, hi, B, S, check)
+
+    def _bounds(self, lo: _Law, hi: _Law, B: int, S: int, check: np.ndarray | None):
+        spec, C = self.spec, self.arch.n_chains
         dists = []
         for tg in spec.critical:
             fc_lo, _ = lo.critical(tg.pattern)
@@ -257,6 +268,22 @@ class _Bounder:
         else:
             per = np.zeros(S * B)
         lbs = per.reshape(S, B)
+        r = spec.robust
+        lb = lbs.max(axis=0) if (r is None or r.mode == "worst") else lbs.mean(axis=0)
+        infeasible = np.zeros(B, dtype=bool)
+        feasible = np.ones(B, dtype=bool)
+        cols = np.arange(B) if check is None else np.flatnonzero(check)
+        if cols.size:
+            rows = (np.arange(S)[:, None] * B + cols[None, :]).ravel()  # sample-major rows
+            lo_c, hi_c = lo.subset(rows), hi.subset(rows)
+            inf_c, feas_c = self._constraints(lo_c, hi_c, S, cols.size)
+            infeasible[cols] = inf_c
+            feasible[cols] = feas_c
+        return lb, infeasible, feasible
+
+    def _constraints(self, lo: _Law, hi: _Law, S: int, B: int) -> tuple[np.ndarray, np.ndarray]:
+        """(certainly infeasible, certainly feasible) per box from the monotone constraint bounds."""
+        spec, C = self.spec, self.arch.n_chains
         infeasible = np.zeros((S, B), dtype=bool)
         feasible = np.ones((S, B), dtype=bool)
         if self.lreq is not None:
@@ -275,9 +302,7 @@ class _Bounder:
             if c.blocked_force_max is not None:
                 infeasible |= bf_lo > c.blocked_force_max
                 feasible &= bf_hi <= c.blocked_force_max
-        r = spec.robust
-        lb = lbs.max(axis=0) if (r is None or r.mode == "worst") else lbs.mean(axis=0)
-        return lb, infeasible.any(axis=0), feasible.all(axis=0)
+        return infeasible.any(axis=0), feasible.all(axis=0)
 
 
 def certify(result: DesignResult, tol: float = 1e-6, max_boxes: int = 200_000,
@@ -320,8 +345,6 @@ def certify(result: DesignResult, tol: float = 1e-6, max_boxes: int = 200_000,
     ub = result.evaluation.objective
     better = None
     thr = tol * max(1.0, abs(ub))
-    heap: list[tuple[float, int, np.ndarray, np.ndarray]] = []
-    counter = 0
     if scale_invariant(spec):
         # the objective depends on stiffness ratios only and every constraint holds again when all
         # stiffnesses shrink together: some optimum has a stiffness at its lower bound, so the
@@ -335,45 +358,42 @@ def certify(result: DesignResult, tol: float = 1e-6, max_boxes: int = 200_000,
         starts = [(lo0, hi0)]
     L0 = np.array([a for a, _ in starts])
     H0 = np.array([b for _, b in starts])
-    lb0, inf0, _ = bd.bounds(L0, H0)
-    for b in range(len(starts)):
-        if not inf0[b]:
-            counter += 1
-            heapq.heappush(heap, (float(lb0[b]), counter, L0[b], H0[b]))
-    if not heap:
+    lb0, inf0, feas0 = bd.bounds(L0, H0)
+    keep = ~inf0
+    # the open boxes as arrays (best first by taking the smallest lower bounds each round)
+    open_lb, open_lo, open_hi = lb0[keep], L0[keep], H0[keep]
+    open_feas = feas0[keep]
+    if open_lb.size == 0:
         return Certificate("global", "interval branch and bound (monotone bounds)", np.inf, ub,
                            -np.inf, len(starts), time.perf_counter() - t0, "the whole box is infeasible")
     boxes = len(starts)
-    global_lb = float(min(h[0] for h in heap))
     pruned_lb = np.inf  # smallest lower bound of a box discarded for its bound
-    while heap:
-        if heap[0][0] >= ub - thr:
-            pruned_lb = min(pruned_lb, heap[0][0])
-            heap.clear()
-            break
+    while open_lb.size:
+        dead = open_lb >= ub - thr
+        if dead.any():
+            pruned_lb = min(pruned_lb, float(open_lb[dead].min()))
+            open_lb, open_lo, open_hi = open_lb[~dead], open_lo[~dead], open_hi[~dead]
+            open_feas = open_feas[~dead]
+            if not open_lb.size:
+                break
         if boxes >= max_boxes or time.perf_counter() - t0 > time_limit:
             break
-        take = []
-        while heap and len(take) < batch:
-            item = heapq.heappop(heap)
-            if item[0] >= ub - thr:
-                pruned_lb = min(pruned_lb, item[0])
-                continue
-            take.append(item)
-        if not take:
-            continue
-        # split each box in half along its widest (log) dimension
-        los, his = [], []
-        for _, _, lo, hi in take:
-            w = np.log(hi / lo)
-            d = int(np.argmax(w))
-            mid = np.sqrt(lo[d] * hi[d])
-            hi1, lo2 = hi.copy(), lo.copy()
-            hi1[d], lo2[d] = mid, mid
-            los += [lo, lo2]
-            his += [hi1, hi]
-        L, H = np.array(los), np.array(his)
-        lb, infeas, feas = bd.bounds(L, H)
+        if open_lb.size > batch:
+            idx = np.argpartition(open_lb, batch)[:batch]
+            rest = np.ones(open_lb.size, dtype=bool)
+            rest[idx] = False
+        else:
+            idx = np.arange(open_lb.size)
+            rest = np.zeros(open_lb.size, dtype=bool)
+        lo, hi, pfeas = open_lo[idx], open_hi[idx], open_feas[idx]
+        open_lb, open_lo, open_hi = open_lb[rest], open_lo[rest], open_hi[rest]
+        open_feas = open_feas[rest]
+        # split each box in half along its q widest (log) dimensions: 2^q children.  q = 1 while
+        # the open set is large; when few boxes are open (the search has narrowed to the optimum)
+        # q grows so that one round of vectorised bounds goes several levels deeper
+        q = max(1, int(np.log2(max(1, batch // max(1, lo.shape[0])))))
+        L, H, parent = _split(lo, hi, q)
+        lb, infeas, feas = bd.bounds(L, H, known_feasible=pfeas[parent])
         boxes += len(L)
         # upper bounds: exact check of the centres of boxes that are certainly feasible
         cand = np.flatnonzero(feas & ~infeas & (lb < ub - thr))
@@ -382,24 +402,25 @@ def certify(result: DesignResult, tol: float = 1e-6, max_boxes: int = 200_000,
             clb, _, _ = bd.bounds(centres, centres)
             j = int(np.argmin(clb))
             if clb[j] < ub - thr:
-                d = _design_at(result.design, centres[j], spec)
-                ev = evaluate_exact(spec, d)
+                dsn = _design_at(result.design, centres[j], spec)
+                ev = evaluate_exact(spec, dsn)
                 if ev.feasible and ev.objective < ub:
                     ub, better = ev.objective, centres[j]
                     thr = tol * max(1.0, abs(ub))
-        for b in range(len(L)):
-            if infeas[b]:
-                continue
-            if lb[b] >= ub - thr:
-                pruned_lb = min(pruned_lb, float(lb[b]))
-                continue
-            counter += 1
-            heapq.heappush(heap, (float(lb[b]), counter, L[b], H[b]))
-    open_lb = min((h[0] for h in heap), default=np.inf)
-    global_lb = min(pruned_lb, open_lb, ub)
-    if heap:
+        alive = ~infeas
+        bounded = alive & (lb >= ub - thr)
+        if bounded.any():
+            pruned_lb = min(pruned_lb, float(lb[bounded].min()))
+        push = alive & ~bounded
+        open_lb = np.concatenate([open_lb, lb[push]])
+        open_lo = np.concatenate([open_lo, L[push]])
+        open_hi = np.concatenate([open_hi, H[push]])
+        open_feas = np.concatenate([open_feas, feas[push]])
+    n_open = int(open_lb.size)
+    global_lb = min(pruned_lb, float(open_lb.min()) if n_open else np.inf, ub)
+    if n_open:
         kind = "gap"
-        reason = f"budget ended ({boxes} boxes, {time.perf_counter() - t0:.1f} s) with {len(heap)} open boxes"
+        reason = f"budget ended ({boxes} boxes, {time.perf_counter() - t0:.1f} s) with {n_open} open boxes"
     else:
         kind = "global"
         reason = ""
@@ -410,6 +431,42 @@ def certify(result: DesignResult, tol: float = 1e-6, max_boxes: int = 200_000,
     return Certificate(kind, "interval branch and bound on monotone bounds (exact corner "
                        "evaluations of the chain law)", global_lb, ub, gap, boxes,
                        time.perf_counter() - t0, reason.strip(), better)
+
+
+def _split(lo: np.ndarray, hi: np.ndarray, q: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Children of boxes ``[lo, hi]`` (B, n) halved (geometric midpoint) along their ``q`` widest
+    dimensions of non-zero width (at least one; fewer when a box has fewer such dimensions).
+
+    Parameters
+    ----------
+    lo, hi : ndarray, shape (B, n)
+        Box corners (positive).
+    q : int
+        Dimensions to halve per box.
+
+    Returns
+    -------
+    tuple of ndarray
+        Lower and upper corners of the children and the index of each child's parent box.
+    """
+    w = np.log(hi / lo)
+    q = int(max(1, min(q, int((w > 0).sum(axis=1).max()), 6)))
+    dims = np.argsort(-w, axis=1)[:, :q]  # (B, q)
+    rows = np.arange(lo.shape[0])[:, None]
+    wide = w[rows, dims] > 0  # (B, q): halving a dimension of zero width would only duplicate
+    wide[:, 0] = True
+    mid = np.sqrt(lo[rows, dims] * hi[rows, dims])  # (B, q)
+    Ls, Hs, Ps = [], [], []
+    for code in range(2 ** q):
+        bits = np.array([(code >> b) & 1 for b in range(q)], dtype=bool)  # (q,)
+        keep = ~np.any(bits[None] & ~wide, axis=1)
+        lo_c, hi_c = lo.copy(), hi.copy()
+        lo_c[rows, dims] = np.where(bits[None], mid, lo[rows, dims])
+        hi_c[rows, dims] = np.where(bits[None], hi[rows, dims], mid)
+        Ls.append(lo_c[keep])
+        Hs.append(hi_c[keep])
+        Ps.append(np.flatnonzero(keep))
+    return np.concatenate(Ls), np.concatenate(Hs), np.concatenate(Ps)
 
 
 def _design_at(design: Design, z: np.ndarray, spec: DesignSpec) -> Design:
