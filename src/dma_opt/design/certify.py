@@ -397,6 +397,8 @@ def certify(result: DesignResult, tol: float = 1e-6, max_boxes: int = 200_000,
         boxes += len(L)
         # upper bounds: exact check of the centres of boxes that are certainly feasible
         cand = np.flatnonzero(feas & ~infeas & (lb < ub - thr))
+        if cand.size > 8:  # the most promising ones (smallest lower bounds)
+            cand = cand[np.argpartition(lb[cand], 8)[:8]]
         if cand.size:
             centres = np.sqrt(L[cand] * H[cand])
             clb, _, _ = bd.bounds(centres, centres)

@@ -704,7 +704,8 @@ class _NLP:
                      "ipopt.warm_start_slack_bound_push": 1e-9})
         with _quiet_stdout():
             self._solver = ca.nlpsol("design", "ipopt", nlp, opts)
-            self._warm_solver = ca.nlpsol("design_warm", "ipopt", nlp, warm)
+        self._warm_solver = None
+        self._warm_args = (nlp, warm)  # built at the first warm start (a walk across an order)
         self._lbx = np.concatenate([self.lo, np.full(n_epi, -ca.inf if spec.norm == "max" else 0.0)])
         self._ubx = np.concatenate([self.hi, np.full(n_epi, ca.inf)])
 
@@ -737,6 +738,11 @@ class _NLP:
         args = {"x0": np.concatenate([z0, u0]), "p": pv, "lbx": self._lbx, "ubx": self._ubx,
                 "lbg": self._lbg, "ubg": self._ubg}
         if warm is not None and warm.x is not None:
+            if self._warm_solver is None:
+                import casadi as ca
+
+                with _quiet_stdout():
+                    self._warm_solver = ca.nlpsol("design_warm", "ipopt", *self._warm_args)
             solver = self._warm_solver
             x0 = warm.x.copy()
             x0[n:] = np.maximum(x0[n:], u0)  # keep the epigraph feasible for the new order
