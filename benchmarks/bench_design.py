@@ -192,59 +192,88 @@ def bench_range(name: str, spec, budget: float, de_runs: int, slsqp_starts: int)
     t0 = time.perf_counter()
     res = stiffness_range_design(spec)
     t_ours = time.perf_counter() - t0
-    target = -res.evaluation.ratio  # peers minimise the negative ratio
     rows.append({"design": name, "method": "ours: exact breakpoint enumeration",
                  "objective": res.evaluation.ratio, "time_s": t_ours,
                  "reach": "global (complete enumeration)",
-                 "note": f"{res.breakpoints} intervals over {len(res.candidates)} integer choices"})
+                 "note": (f"{res.breakpoints} intervals over {len(res.candidates)} integer choices; "
+                          f"ratio {res.evaluation.ratio:.6g}, then largest ln-gap {res.evaluation.max_gap:.4f}")})
     archs = [c["architecture"] for c in res.candidates]
     lo, hi = spec.stiffness_bounds
+    R, G = res.evaluation.ratio, res.evaluation.max_gap
+    # the same objective as ours: the widest ratio, then the smallest largest ln-gap between
+    # neighbouring stiffness values (lexicographic; the gap is below ln R, so 0.01 gap never
+    # trades against a ratio step)
+
+    def value(a, x):
+        ev = evaluate_range(spec, a, float(x))
+        return -ev.ratio + 0.01 * ev.max_gap, ev.ratio, ev.max_gap
+
+    def reached(ratio, gap):
+        return ratio >= R * (1 - 1e-9) and gap <= G + 1e-9
+
     # peers: one run per architecture (the integers enumerated as for us), k continuous
-    de_t, de_hits, de_best = [], 0, 0.0
+    de_t, de_hits, de_ratio_t, de_best = [], 0, [], (0.0, np.inf)
     for seed in range(de_runs):
         t1 = time.perf_counter()
-        first = None
-        best = 0.0
+        first = first_ratio = None
         for a in archs:
-            def f(x, a=a):
-                return -evaluate_range(spec, a, float(x[0])).ratio
+            seen = {}
+
+            def f(x, a=a, seen=seen, t1=t1):
+                v, ratio, gap = value(a, x[0])
+                nonlocal first, first_ratio
+                now = time.perf_counter() - t1
+                if first_ratio is None and ratio >= R * (1 - 1e-9):
+                    first_ratio = now
+                if first is None and reached(ratio, gap):
+                    first = now
+                if v < seen.get("v", np.inf):
+                    seen.update(v=v, ratio=ratio, gap=gap)
+                return v
 
             deadline = t1 + budget
 
             def stop(*_a, deadline=deadline, **_k):
                 return time.perf_counter() > deadline
 
-            r = optimize.differential_evolution(f, [(lo, hi)], seed=seed, maxiter=200, tol=1e-12,
-                                                polish=False, callback=stop)
-            best = max(best, -r.fun)
-            if first is None and best >= res.evaluation.ratio * (1 - 1e-9):
-                first = time.perf_counter() - t1
-        de_best = max(de_best, best)
+            optimize.differential_evolution(f, [(lo, hi)], seed=seed, maxiter=200, tol=1e-12,
+                                            polish=False, callback=stop)
+            if (-seen["ratio"], seen["gap"]) < (-de_best[0], de_best[1]):
+                de_best = (seen["ratio"], seen["gap"])
         if first is not None:
             de_hits += 1
             de_t.append(first)
+        if first_ratio is not None:
+            de_ratio_t.append(first_ratio)
     rows.append({"design": name, "method": "scipy differential_evolution (exact model)",
-                 "objective": de_best, "time_s": statistics.median(de_t) if de_t else float("nan"),
-                 "reach": f"{de_hits}/{de_runs} runs", "note": "one run per integer choice, maxiter 200"})
+                 "objective": de_best[0], "time_s": statistics.median(de_t) if de_t else float("nan"),
+                 "reach": f"{de_hits}/{de_runs} runs",
+                 "note": (f"one run per integer choice, maxiter 200; best largest ln-gap {de_best[1]:.4f} "
+                          f"(ours {G:.4f}); median time to the ratio alone "
+                          f"{statistics.median(de_ratio_t) if de_ratio_t else float('nan'):.3g} s")})
     rng = np.random.default_rng(0)
     t1 = time.perf_counter()
-    hits, first, best = 0, None, 0.0
+    hits, first, first_ratio, best = 0, None, None, (0.0, np.inf)
     for _ in range(slsqp_starts):
         a = archs[int(rng.integers(len(archs)))]
         x0 = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
-        r = optimize.minimize(lambda x, a=a: -evaluate_range(spec, a, float(x[0])).ratio, [x0],
-                              method="SLSQP", bounds=[(lo, hi)])
-        val = -float(r.fun)
-        best = max(best, val)
-        if val >= res.evaluation.ratio * (1 - 1e-9):
+        r = optimize.minimize(lambda x, a=a: value(a, x[0])[0], [x0], method="SLSQP", bounds=[(lo, hi)])
+        _, ratio, gap = value(a, r.x[0])
+        if (-ratio, gap) < (-best[0], best[1]):
+            best = (ratio, gap)
+        now = time.perf_counter() - t1
+        if first_ratio is None and ratio >= R * (1 - 1e-9):
+            first_ratio = now
+        if reached(ratio, gap):
             hits += 1
             if first is None:
-                first = time.perf_counter() - t1
+                first = now
     rows.append({"design": name, "method": "multistart SLSQP (exact model, FD gradients)",
-                 "objective": best, "time_s": first if first is not None else float("nan"),
+                 "objective": best[0], "time_s": first if first is not None else float("nan"),
                  "reach": f"{hits}/{slsqp_starts} starts",
-                 "note": "the objective is piecewise constant: zero gradient, SLSQP stays at its start"})
-    del target
+                 "note": (f"piecewise-constant objective: zero gradient, SLSQP stays at its start; best "
+                          f"largest ln-gap {best[1]:.4f}; time to the ratio alone "
+                          f"{first_ratio if first_ratio is not None else float('nan'):.3g} s")})
     return rows
 
 
@@ -305,8 +334,8 @@ def main(argv: list[str]) -> int:
     for r in rows:
         lines.append(f"| {r['design']} | {r['method']} | {r['objective']:.9g} | {r['time_s']:.3g} | "
                      f"{r['reach']} | {r['note']} |")
-    lines += ["", "Targets (every worked design to its certified optimum in under 60 s, and at least 10x "
-              "faster than the best peer to the same objective):", ""]
+    lines += ["", ("Targets (every worked design to its certified optimum in under 60 s, and at least 10x "
+                   "faster than the best peer to the same objective):"), ""]
     for name in dict.fromkeys(r["design"] for r in rows):
         ours = next(r for r in rows if r["design"] == name and r["method"].startswith("ours"))
         peers = [r["time_s"] for r in rows if r["design"] == name and not r["method"].startswith("ours")
@@ -318,7 +347,9 @@ def main(argv: list[str]) -> int:
             + (f"best peer {best:.3g} s, {speed:.1f}x ({'met' if speed >= 10 else 'NOT met'} >= 10x)"
                if peers else "no peer reached the certified objective within its budget (10x met)"))
     lines += ["", ("Objectives: critical and robust designs, the largest critical-length error in mm "
-                   "(lower is better); stiffness range, the ratio max K / min K (higher is better)."), ""]
+                   "(lower is better); stiffness range, the ratio max K / min K (higher is better), "
+                   "then the largest ln-gap between neighbouring stiffness values (lower is better): "
+                   "a peer reaches it when it matches both."), ""]
     lines += [(f"Fit of {fit['points']} synthetic points (four units, nine parameters, 3 mN noise): "
                f"median {fit['median_s']:.3f} s over 3 runs, {fit['nfev']} model evaluations, largest "
                f"relative parameter error {fit['max_rel_err']:.1e}."), ""]
