@@ -689,10 +689,13 @@ class _NLP:
             ubg.append(0.0)
         self._bkeys = [key for key, _ in bres]
         self._lbg, self._ubg = lbg, ubg
+        self._ubg_free = list(ubg[: self._nb0]) + [ca.inf] * (len(ubg) - self._nb0)
         self._n_epi, self._robust_expected = n_epi, robust_expected
         self._sizes = [len(es) for es in errors]
         flat = [e for es in errors for e in es]
         self._f_err = ca.Function("errors", [z, p], [ca.vertcat(*flat) if flat else ca.SX(0, 1)])
+        hs = [h if not isinstance(h, float) else ca.SX(h) for _, h in cons]
+        self._f_con = ca.Function("constraints", [z, p], [ca.vertcat(*hs) if hs else ca.SX(0, 1)])
         self._playout = playout
         opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
                 "ipopt.tol": 1e-11, "ipopt.acceptable_tol": 1e-9, "ipopt.max_iter": 500,
@@ -720,11 +723,19 @@ class _NLP:
             pos += m
         return out
 
-    def solve(self, z0: np.ndarray, state: dict, warm: _Solve | None = None) -> _Solve:
+    def constraints_at(self, z: np.ndarray, state: dict) -> np.ndarray:
+        """The NLP's constraints ``h`` (``<= 0`` when met) at ``z`` within the order ``state``."""
+        if self._solver is None:
+            self._compile()
+        return np.asarray(self._f_con(z, self._playout.values(state))).ravel()
+
+    def solve(self, z0: np.ndarray, state: dict, warm: _Solve | None = None, free: bool = False) -> _Solve:
         """IPOPT on the fixed-order NLP of ``state`` from ``z0`` (the one compiled solver).
 
         With ``warm`` (a previous solve of a neighbouring order at the same point) IPOPT starts
-        from its primal-dual point.
+        from its primal-dual point.  With ``free`` the order inequalities are dropped (their
+        upper bounds set to infinity): the expressions of ``state`` are then extrapolated beyond
+        the order, and the caller re-detects the true order at the result.
         """
         if self._solver is None:
             self._compile()
@@ -736,7 +747,7 @@ class _NLP:
         u0 = u0 if self._robust_expected else [max(u0)]
         solver = self._solver
         args = {"x0": np.concatenate([z0, u0]), "p": pv, "lbx": self._lbx, "ubx": self._ubx,
-                "lbg": self._lbg, "ubg": self._ubg}
+                "lbg": self._lbg, "ubg": self._ubg_free if free else self._ubg}
         if warm is not None and warm.x is not None:
             if self._warm_solver is None:
                 import casadi as ca
@@ -799,8 +810,40 @@ def _flip(state: dict, key: tuple) -> dict:
     return new
 
 
+def _free_iteration(nlp: _NLP, z0: np.ndarray, max_iter: int = 8) -> np.ndarray:
+    """Fixed-point iteration over orders: solve with the order inequalities dropped, re-detect the
+    true order at the result, repeat; return the point of the lowest true objective seen.
+
+    A fixed point is a KKT point of its own order with every order inequality inactive.  Far from
+    the optimum this crosses many orders per solve, where the walk of :func:`_local` crosses one;
+    near a kink of the piecewise law it may cycle, which the walk that follows resolves.
+    """
+    z = np.asarray(z0, dtype=float)
+    state = _detect_state(nlp.spec, nlp.laws([float(v) for v in z]))
+    best_z, best_obj = z, nlp.objective_of(nlp.errors_at(z, state))
+    for _ in range(max_iter):
+        sol = nlp.solve(z, state, free=True)
+        true_state = _detect_state(nlp.spec, nlp.laws([float(v) for v in sol.z]), state)
+        obj = nlp.objective_of(nlp.errors_at(sol.z, true_state))
+        if _feasible_at(nlp, sol.z, true_state) and obj < best_obj:
+            best_z, best_obj = sol.z, obj
+        if true_state == state or np.allclose(sol.z, z, rtol=1e-12, atol=0.0):
+            break
+        z, state = sol.z, true_state
+    return best_z
+
+
+def _feasible_at(nlp: _NLP, z: np.ndarray, state: dict) -> bool:
+    """Constraints ``h <= 0`` of the NLP at ``z`` in its true order (a cheap pre-check)."""
+    return bool(np.all(nlp.constraints_at(z, state) <= 1e-9))
+
+
 def _local(nlp: _NLP, z0: np.ndarray, max_walk: int = 100) -> _Solve | None:
-    """IPOPT within the order at ``z0``, then across active branch inequalities while it improves."""
+    """IPOPT within the order at ``z0``, then across active branch inequalities while it improves.
+
+    The walk starts from the result of :func:`_free_iteration` from ``z0``.
+    """
+    z0 = _free_iteration(nlp, z0)
     state = _detect_state(nlp.spec, nlp.laws([float(v) for v in z0]))
     best: _Solve | None = None
     warm: _Solve | None = None
