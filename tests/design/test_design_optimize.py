@@ -178,7 +178,7 @@ def test_infeasible_budget_is_reported() -> None:
       "constraints": {"pullout_margin": 0.001}}, "need 'constraints.operating_max'"),
     ({"critical": [{"pattern": [4, 0, 1, 3], "targets": [0.087, 0.094, 0.097]}],
       "robust": {"mode": "average"}}, "'robust.mode' must be one of"),
-    ({"curve": [{"pattern": [6, 6, 6, 6], "lengths": [0.08, 0.09]}]}, "exactly one of 'force' or 'exponential'"),
+    ({"curve": [{"pattern": [6, 6, 6, 6], "lengths": [0.08, 0.09]}]}, "exactly one of 'force', 'exponential' or 'stiffness'"),
     ({"extra": {}}, "unknown table or key 'extra'"),
 ])
 def test_bad_specs_name_the_key_and_the_file(data: dict, needle: str) -> None:

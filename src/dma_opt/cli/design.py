@@ -210,8 +210,8 @@ def _design_figures(result, out: Path) -> list[Path]:
             col = colours[t.pattern]
             for tv in t.targets:
                 ax.plot([tv * 1e3], [0], marker="^", ms=9, color=col, clip_on=False, ls="none")
-        if what == "force":
-            for cv in spec.curves:
+        for cv in spec.curves:
+            if cv.quantity == what:
                 ax.plot(np.asarray(cv.lengths) * 1e3, cv.forces, "kx", ms=7,
                         label=f"target curve {list(cv.pattern)}")
         if spec.constraints.operating_max is not None:

@@ -107,6 +107,9 @@ def applicable(spec: DesignSpec) -> str:
         return "per-lobe stiffness is not monotone in the lobe shares (pull-out)"
     if spec.rest_active_bounds is not None or spec.stroke_bounds is not None:
         return "free rest lengths or strokes are not covered by the monotone bounds"
+    if any(cv.quantity == "stiffness" for cv in spec.curves):
+        return ("the stiffness at a length is not monotone in a unit's stiffness (a stiffer unit "
+                "can return from Class III to Class II, which is more compliant)")
     if len(spec.n_units) * len(spec.n_chains) * len(spec.n_motor_units) > 1:
         return ""  # each architecture is certified separately by the caller
     return ""
@@ -306,7 +309,7 @@ class _Bounder:
 
 
 def certify(result: DesignResult, tol: float = 1e-6, max_boxes: int = 200_000,
-            time_limit: float = 120.0, batch: int = 1024) -> Certificate:
+            time_limit: float = 120.0, batch: int = 4096) -> Certificate:
     """Prove (or bound) the global optimality of a design by interval branch and bound.
 
     Parameters

@@ -160,7 +160,8 @@ class Evaluation:
     critical : list of list of ndarray
         ``critical[s][t]``: sorted critical lengths of target ``t`` in sample ``s``.
     curve_forces : list of list of ndarray
-        ``curve_forces[s][c]``: bundle force at the sample lengths of curve ``c``.
+        ``curve_forces[s][c]``: bundle force (N) at the sample lengths of curve ``c``, or
+        bundle stiffness (N/m) for a stiffness curve.
     ultimate : list of dict
         ``ultimate[s][pattern]``: ultimate length of each pull-out pattern.
     blocked_force : ndarray, shape (S,)
@@ -376,8 +377,8 @@ def _build(spec: DesignSpec, laws: list[lw.LawUnits], state: dict, arch: Archite
         for ci, cv in enumerate(spec.curves):
             for q, (L, ftarget) in enumerate(zip(cv.lengths, cv.forces, strict=True)):
                 br = state[("curve", s, ci, q)]
-                f, _ = lw.force_at_length(law, cv.pattern, L, br)
-                es.append(cv.weight * (C * f - ftarget))
+                f, stiff = lw.force_at_length(law, cv.pattern, L, br)
+                es.append(cv.weight * (C * (stiff if cv.quantity == "stiffness" else f) - ftarget))
                 for m, res in enumerate(lw.branch_residuals(law, cv.pattern, L, br)):
                     branch_res.append((("curve", s, ci, q, m), res))
         errors.append(es)
@@ -518,11 +519,12 @@ def _build_param(spec: DesignSpec, laws: list[lw.LawUnits], arch: Architecture, 
         A = lw._sum([v[0] for v in ln])
         B = lw._sum([v[1] for v in ln])
         f = tau * (L - A) / B
+        stiff = tau / B  # the stiffness on the branch (0 while slack)
         fc = lw.critical_forces(law, pattern)
         res = [(2 * tau - 1) * (lw.slack_length(law, pattern) - L)]
         for a, j in enumerate(part):
             res.append(tau * (2 * cv[a] - 1) * (f - fc[j]) - (1 - tau))
-        return f, ln, res
+        return f, stiff, ln, res
 
     for s, law in enumerate(laws):
         es = []
@@ -541,14 +543,15 @@ def _build_param(spec: DesignSpec, laws: list[lw.LawUnits], arch: Architecture, 
                 branch_res.append((("crit", s, ti, r), Fr[r] - Fr[r + 1]))
         for ci, cv in enumerate(spec.curves):
             for q, (L, ftarget) in enumerate(zip(cv.lengths, cv.forces, strict=True)):
-                f, _, res = length_eval(("curve", s, ci, q), law, cv.pattern, L)
-                es.append(cv.weight * (C * f - ftarget))
+                f, stiff, _, res = length_eval(("curve", s, ci, q), law, cv.pattern, L)
+                val = stiff if cv.quantity == "stiffness" else f
+                es.append(cv.weight * (C * val - ftarget))
                 for m, r_ in enumerate(res):
                     branch_res.append((("curve", s, ci, q, m), r_))
         errors.append(es)
         if lreq is not None:
             for pi, pat in enumerate(spec.pullout_patterns()):
-                f, ln, res = length_eval(("pull", s, pi), law, pat, lreq)
+                f, _, ln, res = length_eval(("pull", s, pi), law, pat, lreq)
                 for res_i, r_ in enumerate(res):
                     branch_res.append((("pull", s, pi, res_i), r_))
                 tau = p[layout.slots[-1][2]]
@@ -931,7 +934,8 @@ def evaluate_exact(spec: DesignSpec, design: Design) -> Evaluation:
             crit.append(cl)
             es += [tg.weight * (a - b) / 1e-3 for a, b in zip(cl, tg.targets, strict=True)]
         for cv in spec.curves:
-            fv = C * np.asarray(chain.force(np.asarray(cv.lengths), list(cv.pattern)), dtype=float)
+            law_of = chain.stiffness if cv.quantity == "stiffness" else chain.force
+            fv = C * np.asarray(law_of(np.asarray(cv.lengths), list(cv.pattern)), dtype=float)
             curves.append(fv)
             es += [cv.weight * (a - b) for a, b in zip(fv, cv.forces, strict=True)]
         tag = f" (sample {s})" if eps.shape[0] > 1 else ""

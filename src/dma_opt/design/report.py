@@ -119,14 +119,18 @@ def design_report(result: DesignResult, spec_path: str = "") -> str:
                     row += f" {np.max(np.abs(vals - tv)) * 1e3:.4f} |"
                 out.append(row)
         out.append("")
-    if spec.curves:
-        out += ["| pattern | length (mm) | target force (N) | force (N) | error (N) |", "|---|---|---|---|---|"]
-        for c, cv in enumerate(spec.curves):
+    for quantity, unit in (("force", "N"), ("stiffness", "N/m")):
+        rows_c = [(c, cv) for c, cv in enumerate(spec.curves) if cv.quantity == quantity]
+        if not rows_c:
+            continue
+        out += [f"| pattern | length (mm) | target {quantity} ({unit}) | {quantity} ({unit}) | error ({unit}) |",
+                "|---|---|---|---|---|"]
+        for c, cv in rows_c:
             for q, (L, ft) in enumerate(zip(cv.lengths, cv.forces, strict=True)):
                 fv = ev.curve_forces[0][c][q]
                 out.append(f"| {list(cv.pattern)} | {L * 1e3:.3f} | {ft:.5g} | {fv:.5g} | {fv - ft:+.4g} |")
         out.append("")
-    out += [(f"Objective ({spec.norm} of weighted errors; mm for lengths, N for forces): "
+    out += [(f"Objective ({spec.norm} of weighted errors; mm for lengths, N for forces, N/m for stiffnesses): "
              f"**{ev.objective:.9g}** from the exact model; the NLP reported {result.nlp_objective:.9g} "
              f"(difference {abs(ev.objective - result.nlp_objective):.1e})."), ""]
     out += ["## Constraints (exact model)", ""]

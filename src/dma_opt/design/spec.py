@@ -21,12 +21,13 @@ every key and value and names the key and the file in its errors.  The format::
     targets = [0.0865, 0.0935, 0.0975]
     weight = 1.0                  # errors measured in mm
 
-    [[curve]]                     # a force-length curve of a pattern matched over a range
+    [[curve]]                     # a force- (or stiffness-) length curve of a pattern over a range
     pattern = [6, 6, 6, 6]
     lengths = [0.078, 0.086]      # range, sampled at n_points
     n_points = 9
     force = [[0.078, 0.2], [0.086, 1.9]]   # target points (linear between), or:
     # exponential = [amplitude_N, rate_per_m, onset_m]  F = A (exp(b (L - L0)) - 1), 0 below L0
+    # stiffness = [[0.080, 40.0], [0.090, 130.0]]   or a stiffness-length target (N/m)
     weight = 1.0                  # errors measured in N
 
     [constraints]
@@ -86,24 +87,29 @@ class CriticalTarget:
 
 @dataclass(frozen=True)
 class CurveTarget:
-    """A target force-length curve for one pattern over a length range.
+    """A target force-length or stiffness-length curve for one pattern over a length range.
 
     Parameters
     ----------
     pattern : tuple of int
-        The pattern whose force is matched.
+        The pattern whose force (or stiffness) is matched.
     lengths : tuple of float
         Sample chain lengths (m).
     forces : tuple of float
-        Target force (N) at each sample length.
+        Target value at each sample length: bundle force (N), or bundle stiffness (N/m) when
+        ``quantity == "stiffness"``.
     weight : float
-        Weight of the errors (measured in N).
+        Weight of the errors (measured in N, or N/m).
+    quantity : str
+        ``"force"`` or ``"stiffness"`` (the right derivative ``dF/dL`` of the bundle, 0 while
+        slack).
     """
 
     pattern: tuple[int, ...]
     lengths: tuple[float, ...]
     forces: tuple[float, ...]
     weight: float = 1.0
+    quantity: str = "force"
 
 
 @dataclass(frozen=True)
@@ -273,7 +279,7 @@ _DESIGN_KEYS = {
 }
 _RANGE_KEYS = {"length", "force_window", "pullout_margin", "min_ratio"}
 _CRITICAL_KEYS = {"pattern", "targets", "weight"}
-_CURVE_KEYS = {"pattern", "lengths", "n_points", "force", "exponential", "weight"}
+_CURVE_KEYS = {"pattern", "lengths", "n_points", "force", "exponential", "stiffness", "weight"}
 _CONSTRAINT_KEYS = {
     "operating_max", "pullout_margin", "pullout_patterns", "blocked_force_min",
     "blocked_force_max", "length_min", "length_max", "motor_unit_budget",
@@ -357,19 +363,22 @@ def _curve(row: Any, i: int, src: str) -> CurveTarget:
     lo, hi = _bounds(t["lengths"], f"{name}.lengths", src)
     n = _int(t.get("n_points", 9), f"{name}.n_points", src, minimum=1)
     lengths = [lo + (hi - lo) * s / max(1, n - 1) for s in range(n)] if n > 1 else [lo]
-    has_f, has_e = "force" in t, "exponential" in t
-    if has_f == has_e:
-        raise ConfigError(f"{src}: [[curve]] table {i} needs exactly one of 'force' or 'exponential'")
-    if has_f:
-        pts = t["force"]
+    given = [k for k in ("force", "exponential", "stiffness") if k in t]
+    if len(given) != 1:
+        raise ConfigError(f"{src}: [[curve]] table {i} needs exactly one of 'force', 'exponential' "
+                          f"or 'stiffness' but has {given or 'none'}")
+    quantity = "stiffness" if given[0] == "stiffness" else "force"
+    if given[0] in ("force", "stiffness"):
+        key = given[0]
+        pts = t[key]
         if not isinstance(pts, list) or len(pts) < 2 or not all(isinstance(p, list) and len(p) == 2 for p in pts):
-            raise _err(src, f"{name}.force", f"must list [length, force] points (at least 2) but is {pts!r}")
-        xs = [_num(p[0], f"{name}.force[{j}][0]", src, positive=True) for j, p in enumerate(pts)]
-        ys = [_num(p[1], f"{name}.force[{j}][1]", src, nonneg=True) for j, p in enumerate(pts)]
+            raise _err(src, f"{name}.{key}", f"must list [length, {key}] points (at least 2) but is {pts!r}")
+        xs = [_num(p[0], f"{name}.{key}[{j}][0]", src, positive=True) for j, p in enumerate(pts)]
+        ys = [_num(p[1], f"{name}.{key}[{j}][1]", src, nonneg=True) for j, p in enumerate(pts)]
         if any(b <= a for a, b in itertools.pairwise(xs)):
-            raise _err(src, f"{name}.force", f"lengths must increase but are {xs}")
+            raise _err(src, f"{name}.{key}", f"lengths must increase but are {xs}")
         if lengths[0] < xs[0] or lengths[-1] > xs[-1]:
-            raise _err(src, f"{name}.lengths", f"[{lo}, {hi}] must lie within the force points' "
+            raise _err(src, f"{name}.lengths", f"[{lo}, {hi}] must lie within the {key} points' "
                        f"range [{xs[0]}, {xs[-1]}]")
         import numpy as np
 
@@ -383,7 +392,7 @@ def _curve(row: Any, i: int, src: str) -> CurveTarget:
         l0 = _num(e[2], f"{name}.exponential[2]", src, positive=True)
         forces = [a * (math.exp(b * (x - l0)) - 1.0) if x > l0 else 0.0 for x in lengths]
     w = _num(t.get("weight", 1.0), f"{name}.weight", src, positive=True)
-    return CurveTarget(pat, tuple(lengths), tuple(forces), w)
+    return CurveTarget(pat, tuple(lengths), tuple(forces), w, quantity)
 
 
 def spec_from_dict(data: dict[str, Any], source: str = "<spec>") -> DesignSpec:

@@ -1,0 +1,87 @@
+"""Stiffness-length target curves: optima known by hand, the NLP's stiffness against the exact
+model, and the spec's and certificate's answers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dma_opt.design import certify, evaluate_exact, optimize_design, spec_from_dict
+from dma_opt.design import optimize as op
+from dma_opt.errors import ConfigError
+
+
+def test_one_fully_active_unit_by_hand() -> None:
+    # six active lobes in parallel: S = 6 k on the taut chain (l > l_a = 19 mm), so S = 720 N/m
+    # wants k = 120 N/m
+    spec = spec_from_dict({
+        "design": {"n_units": 1, "stiffness": "shared", "norm": "sum_squares", "starts": 2},
+        "curve": [{"pattern": [6], "lengths": [0.0195, 0.0215], "n_points": 3,
+                   "stiffness": [[0.0195, 720.0], [0.0215, 720.0]]}],
+    })
+    res = optimize_design(spec)
+    assert res.design.lobe_k[0, 0] == pytest.approx(120.0, rel=1e-9)
+    assert res.evaluation.objective == pytest.approx(0.0, abs=1e-12)
+    np.testing.assert_allclose(res.evaluation.curve_forces[0][0], 720.0, rtol=1e-12)
+
+
+def test_two_units_across_a_class_transition_by_hand() -> None:
+    # pattern [6, 3], one shared k: below the second unit's critical force 3 k t it is Class II
+    # (compliance 1/(3k)) and the chain stiffness is 1/(1/(6k) + 1/(3k)) = 2 k; above it the
+    # unit is on its Class III line (1/(6k)) and the stiffness is 3 k.  At 40 mm the chain
+    # (slack length 38 mm) carries 2 k * 2 mm < 3 k * 4 mm: Class II for every k; at 50 mm,
+    # 2 k * 12 mm > 12 mm k: Class III.  Targets 240 and 360 N/m are both met by k = 120 N/m.
+    spec = spec_from_dict({
+        "design": {"n_units": 2, "stiffness": "shared", "norm": "sum_squares", "starts": 3},
+        "curve": [{"pattern": [6, 3], "lengths": [0.040, 0.050], "n_points": 2,
+                   "stiffness": [[0.040, 240.0], [0.050, 360.0]]}],
+    })
+    res = optimize_design(spec)
+    assert res.design.lobe_k[0, 0] == pytest.approx(120.0, rel=1e-9)
+    assert res.evaluation.objective == pytest.approx(0.0, abs=1e-10)
+    # with targets that disagree (2k = 200, 3k = 360) least squares gives k = (2*200 + 3*360)/13
+    spec2 = spec_from_dict({
+        "design": {"n_units": 2, "stiffness": "shared", "norm": "sum_squares", "starts": 3},
+        "curve": [{"pattern": [6, 3], "lengths": [0.040, 0.050], "n_points": 2,
+                   "stiffness": [[0.040, 200.0], [0.050, 360.0]]}],
+    })
+    res2 = optimize_design(spec2)
+    assert res2.design.lobe_k[0, 0] == pytest.approx((2 * 200 + 3 * 360) / 13, rel=1e-9)
+
+
+STIFF = {
+    "design": {"n_units": 3, "stiffness": "per_unit", "norm": "sum_squares", "starts": 2},
+    "curve": [{"pattern": [4, 1, 3], "lengths": [0.0560, 0.0720], "n_points": 7,
+               "stiffness": [[0.0560, 0.0], [0.0720, 300.0]]}],
+}
+
+
+def test_nlp_stiffness_equals_the_exact_model() -> None:
+    spec = spec_from_dict(STIFF)
+    arch = op.architectures(spec)[0]
+    nlp = op._NLP(spec, arch)
+    rng = np.random.default_rng(11)
+    for _ in range(8):
+        z = np.exp(rng.uniform(np.log(nlp.lo), np.log(nlp.hi)))
+        state = op._detect_state(spec, nlp.laws([float(v) for v in z]))
+        ev = evaluate_exact(spec, nlp.layout.design(z, spec))
+        np.testing.assert_allclose(nlp.errors_at(z, state)[0], ev.errors[0], rtol=0, atol=1e-9)
+
+
+def test_stiffness_curves_are_not_certified_and_say_why() -> None:
+    spec = spec_from_dict(STIFF)
+    res = optimize_design(spec, starts=2)
+    cert = certify(res)
+    assert cert.kind == "not_applicable" and "not monotone" in cert.reason
+
+
+@pytest.mark.parametrize("curve, needle", [
+    ({"pattern": [6], "lengths": [0.02, 0.021], "force": [[0.02, 1], [0.021, 2]],
+      "stiffness": [[0.02, 1], [0.021, 2]]}, "exactly one of 'force', 'exponential' or 'stiffness'"),
+    ({"pattern": [6], "lengths": [0.02, 0.021], "stiffness": [[0.02, 1]]}, "curve[0].stiffness"),
+    ({"pattern": [6], "lengths": [0.02, 0.03], "stiffness": [[0.02, 1], [0.025, 2]]}, "curve[0].lengths"),
+])
+def test_bad_stiffness_curves_name_the_key(curve: dict, needle: str) -> None:
+    with pytest.raises(ConfigError, match=None) as exc:
+        spec_from_dict({"design": {"n_units": 1, "stiffness": "shared"}, "curve": [curve]}, "s.toml")
+    assert needle in str(exc.value) and "s.toml" in str(exc.value)
