@@ -15,9 +15,14 @@ or mean while the constraints hold for every sample.
 
 Within a fixed order of class transitions (:mod:`dma_opt.design.law`) ``e`` and ``h`` are smooth
 rational functions: CasADi builds them with exact first and second derivatives, and the branch
-inequalities are constraints too, so IPOPT stays inside the order.  When a branch inequality is
-active at the solution the order is changed across it and the NLP solved again (an active-set walk
-over orders); starts are drawn from the box (multistart).  Every returned design is then evaluated
+inequalities are constraints too, so IPOPT stays inside the order.  The order itself enters as
+numeric parameters (selectors mixing each unit's Class II and Class III lines, one-hot ranks of
+the critical forces), so one NLP is built per integer choice and reused for every order and start.
+Each local search first iterates solve-with-the-order-inequalities-dropped and re-detect-the-order
+to a fixed point; then, when a branch inequality is active at the solution, the order is changed
+across it and the NLP solved again, warm-started (an active-set walk over orders); starts are
+drawn from the box (multistart), and with ``certify_time`` they stop once the certificate of
+:mod:`dma_opt.design.certify` proves the incumbent global.  Every returned design is then evaluated
 again with the exact model (:class:`dma_opt.model.Chain`) and the objective and constraints are
 recomputed from it; the NLP's own numbers are never reported.
 """
