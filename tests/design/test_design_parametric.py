@@ -116,3 +116,24 @@ def test_split_tiles_each_box(q: int) -> None:
         for i in range(cl.shape[0]):  # each child's centre lies in no other child
             inside = np.all((centres[i] >= cl) & (centres[i] <= ch), axis=1)
             assert inside.sum() == 1
+
+
+def test_sample_by_sample_bounds_are_valid_lower_bounds() -> None:
+    # bounding the worst case over samples with the first samples only gives at most the full
+    # bound (a valid lower bound), and exactly the full bound when nothing is cut off
+    import sys
+
+    cm = sys.modules["dma_opt.design.certify"]
+    spec = spec_from_dict(ROBUST)
+    arch = op.architectures(spec)[0]
+    bd = cm._Bounder(spec, arch)
+    rng = np.random.default_rng(5)
+    lo = np.exp(rng.uniform(np.log(60), np.log(200), (40, 3)))
+    hi = lo * np.exp(rng.uniform(0.0, 0.3, (40, 3)))
+    full, _, _ = bd.bounds(lo, hi)
+    first = np.array([3, 1])
+    np.testing.assert_allclose(bd.objective_bounds(lo, hi, np.inf, first), full, rtol=0, atol=1e-12)
+    cut = float(np.median(full))
+    part = bd.objective_bounds(lo, hi, cut, first)
+    assert np.all(part <= full + 1e-12)
+    assert np.all((part >= cut) | np.isclose(part, full, rtol=0, atol=1e-12))

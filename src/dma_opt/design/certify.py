@@ -223,16 +223,41 @@ class _Bounder:
         self.t = np.full(arch.n_units, spec.stroke)
         self.lreq = _l_req(spec)
 
-    def kmat(self, z: np.ndarray) -> np.ndarray:
+    def kmat(self, z: np.ndarray, eps: np.ndarray | None = None) -> np.ndarray:
         """Lobe stiffness (S B, P, N) of every sample for design variables z (B, n) in N/m.
 
-        The samples are stacked along the batch axis (sample-major) so that one vectorised
-        evaluation of the chain law covers every box and every sample.
+        The samples (``eps``, default all) are stacked along the batch axis (sample-major) so
+        that one vectorised evaluation of the chain law covers every box and every sample.
         """
         P = self.arch.n_units
+        eps = self.eps if eps is None else eps
         per_unit = np.repeat(z, P, axis=1) if z.shape[1] == 1 else z  # (B, P)
-        k = per_unit[None, :, :, None] * self.eps[:, None]  # (S, B, P, N)
+        k = per_unit[None, :, :, None] * eps[:, None]  # (S, B, P, N)
         return k.reshape(-1, *k.shape[2:])
+
+    def objective_bounds(self, zlo: np.ndarray, zhi: np.ndarray, prune_at: float,
+                         first: np.ndarray) -> np.ndarray:
+        """Worst-case lower bounds of boxes, sample by sample with the ``first`` samples first.
+
+        The worst case over samples is at least the bound of any one sample, so a box whose bound
+        over the first samples already reaches ``prune_at`` is not bounded over the others (its
+        returned value is that partial, still valid, lower bound).
+        """
+        B = zlo.shape[0]
+        lb = np.zeros(B)
+        alive = np.arange(B)
+        rest = np.setdiff1d(np.arange(self.eps.shape[0]), first)
+        for group in (first, rest):
+            if not group.size or not alive.size:
+                continue
+            eps = self.eps[group]
+            fh = self.spec.holding_force
+            lo = _Law(self.kmat(zlo[alive], eps), self.la, self.t, fh)
+            hi = _Law(self.kmat(zhi[alive], eps), self.la, self.t, fh)
+            part = self._objective(lo, hi, alive.size, group.size).max(axis=0)
+            lb[alive] = np.maximum(lb[alive], part)
+            alive = alive[lb[alive] < prune_at]
+        return lb
 
     def bounds(self, zlo: np.ndarray, zhi: np.ndarray, known_feasible: np.ndarray | None = None):
         """(objective lower bound, certainly infeasible, certainly feasible) per box.
@@ -248,6 +273,22 @@ class _Bounder:
         return self._bounds(lo, hi, B, S, check)
 
     def _bounds(self, lo: _Law, hi: _Law, B: int, S: int, check: np.ndarray | None):
+        lbs = self._objective(lo, hi, B, S)
+        r = self.spec.robust
+        lb = lbs.max(axis=0) if (r is None or r.mode == "worst") else lbs.mean(axis=0)
+        infeasible = np.zeros(B, dtype=bool)
+        feasible = np.ones(B, dtype=bool)
+        cols = np.arange(B) if check is None else np.flatnonzero(check)
+        if cols.size:
+            rows = (np.arange(S)[:, None] * B + cols[None, :]).ravel()  # sample-major rows
+            lo_c, hi_c = lo.subset(rows), hi.subset(rows)
+            inf_c, feas_c = self._constraints(lo_c, hi_c, S, cols.size)
+            infeasible[cols] = inf_c
+            feasible[cols] = feas_c
+        return lb, infeasible, feasible
+
+    def _objective(self, lo: _Law, hi: _Law, B: int, S: int) -> np.ndarray:
+        """Lower bound of each sample's error norm on each box, shape (S, B)."""
         spec, C = self.spec, self.arch.n_chains
         dists = []
         for tg in spec.critical:
@@ -270,19 +311,7 @@ class _Bounder:
             per = d.max(axis=1) if spec.norm == "max" else (d * d).sum(axis=1)
         else:
             per = np.zeros(S * B)
-        lbs = per.reshape(S, B)
-        r = spec.robust
-        lb = lbs.max(axis=0) if (r is None or r.mode == "worst") else lbs.mean(axis=0)
-        infeasible = np.zeros(B, dtype=bool)
-        feasible = np.ones(B, dtype=bool)
-        cols = np.arange(B) if check is None else np.flatnonzero(check)
-        if cols.size:
-            rows = (np.arange(S)[:, None] * B + cols[None, :]).ravel()  # sample-major rows
-            lo_c, hi_c = lo.subset(rows), hi.subset(rows)
-            inf_c, feas_c = self._constraints(lo_c, hi_c, S, cols.size)
-            infeasible[cols] = inf_c
-            feasible[cols] = feas_c
-        return lb, infeasible, feasible
+        return per.reshape(S, B)
 
     def _constraints(self, lo: _Law, hi: _Law, S: int, B: int) -> tuple[np.ndarray, np.ndarray]:
         """(certainly infeasible, certainly feasible) per box from the monotone constraint bounds."""
@@ -362,6 +391,12 @@ def certify(result: DesignResult, tol: float = 1e-6, max_boxes: int = 200_000,
     L0 = np.array([a for a, _ in starts])
     H0 = np.array([b for _, b in starts])
     lb0, inf0, feas0 = bd.bounds(L0, H0)
+    first = None
+    r = spec.robust
+    if r is not None and r.mode == "worst" and bd.eps.shape[0] > 2:
+        e = np.abs(result.evaluation.errors)
+        per = e.max(axis=1) if spec.norm == "max" else (e * e).sum(axis=1)
+        first = np.argsort(-per)[:2]
     keep = ~inf0
     # the open boxes as arrays (best first by taking the smallest lower bounds each round)
     open_lb, open_lo, open_hi = lb0[keep], L0[keep], H0[keep]
@@ -396,8 +431,17 @@ def certify(result: DesignResult, tol: float = 1e-6, max_boxes: int = 200_000,
         # q grows so that one round of vectorised bounds goes several levels deeper
         q = max(1, int(np.log2(max(1, batch // max(1, lo.shape[0])))))
         L, H, parent = _split(lo, hi, q)
-        lb, infeas, feas = bd.bounds(L, H, known_feasible=pfeas[parent])
         boxes += len(L)
+        if first is not None:
+            # worst case over samples: the samples worst at the design bound most boxes out
+            part = bd.objective_bounds(L, H, ub - thr, first)
+            out = part >= ub - thr
+            if out.any():
+                pruned_lb = min(pruned_lb, float(part[out].min()))
+                L, H, parent = L[~out], H[~out], parent[~out]
+                if not L.shape[0]:
+                    continue
+        lb, infeas, feas = bd.bounds(L, H, known_feasible=pfeas[parent])
         # upper bounds: exact check of the centres of boxes that are certainly feasible
         cand = np.flatnonzero(feas & ~infeas & (lb < ub - thr))
         if cand.size > 8:  # the most promising ones (smallest lower bounds)
