@@ -17,6 +17,7 @@ keep Python's default Ctrl-C behaviour, extended into the compiled search.
 
 from __future__ import annotations
 
+import _signal
 import signal
 import threading
 from collections.abc import Iterator
@@ -24,6 +25,7 @@ from contextlib import contextmanager
 
 __all__ = ["Interrupted", "clear", "deferred", "deferring", "pending", "poll", "request"]
 
+_SIGINT = int(signal.SIGINT)
 _pending: int = 0
 _depth: int = 0
 
@@ -104,10 +106,12 @@ def deferred() -> Iterator[None]:
     """
     global _depth
     swapped = False
-    if threading.current_thread() is threading.main_thread() and _depth == 0:
+    # the C-level calls of the signal module (its Python wrappers convert to and from enums,
+    # tens of microseconds per block: this runs around every MPC solve)
+    if _depth == 0 and threading.current_thread() is threading.main_thread():
         try:
-            if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
-                signal.signal(signal.SIGINT, _record_only)
+            if _signal.getsignal(_SIGINT) is signal.default_int_handler:
+                _signal.signal(_SIGINT, _record_only)
                 swapped = True
         except (ValueError, OSError):  # pragma: no cover - no signal support here
             swapped = False
@@ -117,7 +121,7 @@ def deferred() -> Iterator[None]:
     finally:
         _depth -= 1
         if swapped:
-            signal.signal(signal.SIGINT, signal.default_int_handler)
+            _signal.signal(_SIGINT, signal.default_int_handler)
     if _pending and _depth == 0:
         signum = _pending
         clear()  # the request is consumed by raising it

@@ -144,7 +144,7 @@ class SearchSolver:
         Before the search, price a few cheap plans (the previous pattern held, every constant
         plan, PD-law rollouts; :func:`~._kernels.cheap_incumbent`) and start from the best
         feasible one (True), so that a solve stopped by a limit returns a plan whenever one of
-        them is feasible; priced only when the solve has a time or node limit and no feasible
+        them is feasible (and the infeasibility LP is skipped); priced only without a feasible
         warm start (which already is such a plan).  False: only the warm start (for
         comparison).
 
@@ -349,7 +349,22 @@ class SearchSolver:
         return int(self._JI.shape[0])
 
     def _joint_index(self, patterns: tuple[np.ndarray, ...]) -> int:
-        """Index of a joint pattern, or -1 if some chain's pattern is not a candidate."""
+        """Index of a joint pattern, or -1 if some chain's pattern is not a candidate (the
+        last answer is kept: the previous pattern changes only when the controller switches)."""
+        try:
+            key = b"|".join(np.asarray(p).tobytes() + np.asarray(p).dtype.str.encode()
+                            for p in patterns)
+        except (TypeError, ValueError):
+            key = None
+        memo = getattr(self, "_index_memo", None)
+        if key is not None and memo is not None and memo[0] == key:
+            return memo[1]
+        out = self._find_joint_index(patterns)
+        if key is not None:
+            self._index_memo = (key, out)
+        return out
+
+    def _find_joint_index(self, patterns: tuple[np.ndarray, ...]) -> int:
         idx = 0
         mult = 1
         ids = []
@@ -590,13 +605,10 @@ class SearchSolver:
                 if code == 0:
                     inc_seq, inc_val = ws, float(J)
         # a cheap feasible plan first (held, constant and PD-rollout plans), so that a solve
-        # stopped by its limit still has a plan whenever one of them is feasible.  Only a solve
-        # that can be stopped needs it, and a feasible warm start (the closed loop's shifted
-        # plan) already is such a plan; on the reference instances of docs/mpc.md the cost
-        # cutoff alone prunes to the same node counts, so the cheap plans buy the guarantee,
-        # not speed, and cost 0.05-0.1 ms where they are priced
-        stoppable = s.time_limit is not None or bool(self.node_limit)
-        if self.first_incumbent and stoppable and not np.isfinite(inc_val):
+        # stopped by its limit still has a plan whenever one of them is feasible, and so that
+        # the whole-horizon relaxation below (an LP, about 2.5 ms) is needed only when none is.
+        # A feasible warm start (the closed loop's shifted plan) already is such a plan.
+        if self.first_incumbent and not np.isfinite(inc_val):
             with interrupt.deferred():  # compiled: a signal is raised once it returns
                 c_seq, c_val = K.cheap_incumbent(self._kmodel, self._ktab, self._kcost, state,
                                                  _PD_GAINS, _MAX_CONSTANT)
