@@ -360,6 +360,29 @@ def _crit_branch(order: tuple[int, ...], r: int, law: lw.LawUnits, pattern) -> l
     return lw.Branch("critical", tuple(sorted(d.items())), unit)
 
 
+def _blocked_force_constraints(spec: DesignSpec, law, C, tag: str, cons: list) -> None:
+    """Append the blocked-force bounds (every lobe on, the chain at its stops) to ``cons``."""
+    c = spec.constraints
+    if c.blocked_force_min is None and c.blocked_force_max is None:
+        return
+    full = [law.n_lobes(i) for i in range(law.n_units)]
+    _, kt = law.sums(full)
+    bf = C * lw._sum(list(law.stroke)) / lw._sum([1.0 / v for v in kt])
+    if c.blocked_force_min is not None:
+        cons.append((f"blocked_force_min = {c.blocked_force_min} N{tag}", (c.blocked_force_min - bf)))
+    if c.blocked_force_max is not None:
+        cons.append((f"blocked_force_max = {c.blocked_force_max} N{tag}", (bf - c.blocked_force_max)))
+
+
+def _length_constraints(spec: DesignSpec, la_sum, cons: list) -> None:
+    """Append the total-length bounds (scaled to mm) to ``cons``."""
+    c = spec.constraints
+    if c.length_min is not None:
+        cons.append((f"length_min = {c.length_min} m", (c.length_min - la_sum) / 1e-3))
+    if c.length_max is not None:
+        cons.append((f"length_max = {c.length_max} m", (la_sum - c.length_max) / 1e-3))
+
+
 def _build(spec: DesignSpec, laws: list[lw.LawUnits], state: dict, arch: Architecture,
            la_sum):
     """Errors (per sample), constraints ``h <= 0`` (named) and branch residuals ``<= 0``."""
@@ -395,21 +418,9 @@ def _build(spec: DesignSpec, laws: list[lw.LawUnits], state: dict, arch: Archite
                 for q, load in enumerate(lw.lobe_loads(law, p, lreq, br)):
                     cons.append((f"no pull-out of {list(p)} up to {lreq:.6g} m" + (f" (sample {s})" if len(laws) > 1 else ""),
                                  (load - law.holding_force) / law.holding_force))
-        c = spec.constraints
-        if c.blocked_force_min is not None or c.blocked_force_max is not None:
-            full = [law.n_lobes(i) for i in range(law.n_units)]
-            _, kt = law.sums(full)
-            bf = C * lw._sum(list(law.stroke)) / lw._sum([1.0 / v for v in kt])
-            tag = f" (sample {s})" if len(laws) > 1 else ""
-            if c.blocked_force_min is not None:
-                cons.append((f"blocked_force_min = {c.blocked_force_min} N{tag}", (c.blocked_force_min - bf)))
-            if c.blocked_force_max is not None:
-                cons.append((f"blocked_force_max = {c.blocked_force_max} N{tag}", (bf - c.blocked_force_max)))
-    c = spec.constraints
-    if c.length_min is not None:
-        cons.append((f"length_min = {c.length_min} m", (c.length_min - la_sum) / 1e-3))
-    if c.length_max is not None:
-        cons.append((f"length_max = {c.length_max} m", (la_sum - c.length_max) / 1e-3))
+        _blocked_force_constraints(spec, law, C, f" (sample {s})" if len(laws) > 1 else "",
+                                   cons)
+    _length_constraints(spec, la_sum, cons)
     return errors, cons, branch_res
 
 
@@ -570,21 +581,9 @@ def _build_param(spec: DesignSpec, laws: list[lw.LawUnits], arch: Architecture, 
                         cons.append((f"no pull-out of {list(pat)} up to {lreq:.6g} m"
                                      + (f" (sample {s})" if len(laws) > 1 else ""),
                                      (load - law.holding_force) / law.holding_force))
-        c = spec.constraints
-        if c.blocked_force_min is not None or c.blocked_force_max is not None:
-            full = [law.n_lobes(i) for i in range(law.n_units)]
-            _, kt = law.sums(full)
-            bf = C * lw._sum(list(law.stroke)) / lw._sum([1.0 / v for v in kt])
-            tag = f" (sample {s})" if len(laws) > 1 else ""
-            if c.blocked_force_min is not None:
-                cons.append((f"blocked_force_min = {c.blocked_force_min} N{tag}", (c.blocked_force_min - bf)))
-            if c.blocked_force_max is not None:
-                cons.append((f"blocked_force_max = {c.blocked_force_max} N{tag}", (bf - c.blocked_force_max)))
-    c = spec.constraints
-    if c.length_min is not None:
-        cons.append((f"length_min = {c.length_min} m", (c.length_min - la_sum) / 1e-3))
-    if c.length_max is not None:
-        cons.append((f"length_max = {c.length_max} m", (la_sum - c.length_max) / 1e-3))
+        _blocked_force_constraints(spec, law, C, f" (sample {s})" if len(laws) > 1 else "",
+                                   cons)
+    _length_constraints(spec, la_sum, cons)
     return errors, cons, branch_res
 
 

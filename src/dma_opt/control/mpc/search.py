@@ -47,8 +47,10 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from itertools import product
+from typing import Any
 
 import numpy as np
 
@@ -227,6 +229,9 @@ class SearchSolver:
         #: "built-partial" (stopped at a build time limit: valid, weaker, not stored).
         self.cut_origin = "memory"
         self._cut_tables: dict[tuple[float, float] | None, CutTable] = {}
+        # the last result per slot of what depends only on slowly changing problem data
+        # (previous pattern, reference, disturbance): see _last
+        self._memo: dict[str, tuple[object, Any]] = {}
         self._hulls = None  # computed on first need: a table read from the disk cache needs none
         self._root_lp: TailRelaxation | None = None
         self._root_value = -np.inf
@@ -308,12 +313,7 @@ class SearchSolver:
         """
         ref = np.asarray(problem.reference, dtype=float)
         key = (ref.tobytes(), float(problem.disturbance), len(self._cut_tables))
-        memo = getattr(self, "_depth_memo", None)
-        if memo is not None and memo[0] == key:
-            return memo[1]
-        out = self._assemble_depth_tables(problem)
-        self._depth_memo = (key, out)
-        return out
+        return self._last("depth", key, lambda: self._assemble_depth_tables(problem))
 
     def _assemble_depth_tables(self, problem: MPCProblem) -> tuple[np.ndarray, np.ndarray]:
         T = problem.horizon
@@ -355,14 +355,8 @@ class SearchSolver:
             key = b"|".join(np.asarray(p).tobytes() + np.asarray(p).dtype.str.encode()
                             for p in patterns)
         except (TypeError, ValueError):
-            key = None
-        memo = getattr(self, "_index_memo", None)
-        if key is not None and memo is not None and memo[0] == key:
-            return memo[1]
-        out = self._find_joint_index(patterns)
-        if key is not None:
-            self._index_memo = (key, out)
-        return out
+            return self._find_joint_index(patterns)
+        return self._last("index", key, lambda: self._find_joint_index(patterns))
 
     def _find_joint_index(self, patterns: tuple[np.ndarray, ...]) -> int:
         idx = 0
@@ -385,11 +379,15 @@ class SearchSolver:
         """Toggles from ``prev`` to every joint pattern (the last answer is kept: the previous
         pattern changes only when the controller switches)."""
         key = b"|".join(np.asarray(p, dtype=np.int64).tobytes() for p in prev)
-        memo = getattr(self, "_toggle_memo", None)
-        if memo is not None and memo[0] == key:
-            return memo[1]
-        out = self._count_prev_toggles(prev)
-        self._toggle_memo = (key, out)
+        return self._last("toggles", key, lambda: self._count_prev_toggles(prev))
+
+    def _last(self, slot: str, key: object, compute: Callable[[], Any]) -> Any:
+        """``compute()``, or its last result for ``slot`` if it was computed for ``key``."""
+        hit = self._memo.get(slot)
+        if hit is not None and hit[0] == key:
+            return hit[1]
+        out = compute()
+        self._memo[slot] = (key, out)
         return out
 
     def _count_prev_toggles(self, prev: tuple[np.ndarray, ...]) -> np.ndarray:
