@@ -51,6 +51,7 @@ from dma_opt.model import Chain, UnitParams
 
 ROOT = Path(__file__).resolve().parents[1]
 SPECS = ROOT / "results" / "design" / "specs"
+OURS_RUNS = 3  # our method is deterministic: the median of 3 runs damps the machine's noise
 
 
 class _Tracker:
@@ -122,12 +123,14 @@ def _de_runs(fn_track, bounds, n_runs: int, budget: float, constraints=()):
 
 
 def _slsqp_runs(fn_track, errors, pull, lo, hi, n_starts: int, budget: float, seed: int = 0):
+    """One multistart SLSQP run (seeded starts) until the first start that reaches the certified
+    objective, ``n_starts`` starts or the budget; returns the tracker, reaching starts, starts run."""
     rng = np.random.default_rng(seed)
     tr = fn_track()
     reached = 0
     n_done = 0
     for _ in range(n_starts):
-        if time.perf_counter() - tr.t0 > budget:
+        if time.perf_counter() - tr.t0 > budget or reached:
             break
         x0 = np.exp(rng.uniform(np.log(lo), np.log(hi)))
         e0 = errors(x0)
@@ -146,13 +149,28 @@ def _slsqp_runs(fn_track, errors, pull, lo, hi, n_starts: int, budget: float, se
     return tr, reached, n_done
 
 
-def bench_target(name: str, spec, budget: float, de_runs: int, slsqp_starts: int) -> list[dict]:
+def _median_reach(times: list[float | None]) -> float:
+    """Median time to reach over seeds, a seed that never reaches counting as infinitely slow
+    (``nan`` when half or more never reach)."""
+    vals = sorted(np.inf if t is None else t for t in times)
+    med = statistics.median(vals) if vals else np.inf
+    return float(med) if np.isfinite(med) else float("nan")
+
+
+def bench_target(name: str, spec, budget: float, de_runs: int, slsqp_starts: int,
+                 slsqp_seeds: int) -> list[dict]:
+    from dma_opt.design import optimize as op
+
     rows = []
-    t0 = time.perf_counter()
-    res = optimize_design(spec, certify_time=budget)  # as `dma-opt design` runs it
-    res = certify_design(res, time_limit=budget)  # a no-op when the starts were already certified
+    times = []
+    for _ in range(OURS_RUNS):  # each from scratch: the compiled NLP is dropped between runs
+        op._NLP_CACHE.clear()
+        t0 = time.perf_counter()
+        res = optimize_design(spec, certify_time=budget)  # as `dma-opt design` runs it
+        res = certify_design(res, time_limit=budget)  # a no-op when the starts were already certified
+        times.append(time.perf_counter() - t0)
     cert = res.certificate
-    t_ours = time.perf_counter() - t0
+    t_ours = statistics.median(times)
     target = res.evaluation.objective
     rows.append({"design": name, "method": "ours: IPOPT multistart + B&B certificate",
                  "objective": target, "time_s": t_ours,
@@ -176,22 +194,36 @@ def bench_target(name: str, spec, budget: float, de_runs: int, slsqp_starts: int
                  "reach": f"{len(tt)}/{len(des)} to 1e-6, {len(tl)}/{len(des)} to 1e-3",
                  "note": (f"budget {budget:.0f} s per run, median {statistics.median(d.evals for d in des):.0f} evaluations; "
                           f"median time to 1e-3: {statistics.median(tl) if tl else float('nan'):.2f} s")})
-    tr, reached, n_done = _slsqp_runs(track, errors, pull if spec.pullout_patterns() else None, lo, hi,
-                                      slsqp_starts, budget)
+    runs = [_slsqp_runs(track, errors, pull if spec.pullout_patterns() else None, lo, hi,
+                        slsqp_starts, budget, seed=seed) for seed in range(slsqp_seeds)]
+    firsts = [tr.t_tight for tr, _, _ in runs]
+    hits = sum(1 for t in firsts if t is not None)
+    n_hit, n_run = sum(r for _, r, _ in runs), sum(n for _, _, n in runs)
+    ok = [t for t in firsts if t is not None]
     rows.append({"design": name, "method": "multistart SLSQP (exact model, FD gradients)",
-                 "objective": tr.best,
-                 "time_s": tr.t_tight if tr.t_tight is not None else float("nan"),
-                 "reach": f"{reached}/{n_done} starts to 1e-6",
-                 "note": (f"time to 1e-3: {tr.t_loose if tr.t_loose is not None else float('nan'):.2f} s, "
-                          f"{tr.evals} best-of checks")})
+                 "objective": min(tr.best for tr, _, _ in runs),
+                 "time_s": _median_reach(firsts),
+                 "reach": f"{hits}/{len(runs)} seeds; {n_hit}/{n_run} starts to 1e-6",
+                 "note": (f"each seed's starts until the first reach (at most {slsqp_starts}, {budget:.0f} s); "
+                          f"time = median over seeds; fastest seed {min(ok) if ok else float('nan'):.3g} s, "
+                          f"slowest {max(ok) if ok else float('nan'):.3g} s")})
     return rows
 
 
-def bench_range(name: str, spec, budget: float, de_runs: int, slsqp_starts: int) -> list[dict]:
+def _lex(ratio: float, gap: float) -> tuple[float, float]:
+    """Sort key of a (ratio, largest ln-gap) pair, both rounded to 9 decimals (as ours ranks them)."""
+    return (-round(ratio, 9), round(gap, 9))
+
+
+def bench_range(name: str, spec, budget: float, de_runs: int, slsqp_starts: int,
+                slsqp_seeds: int) -> list[dict]:
     rows = []
-    t0 = time.perf_counter()
-    res = stiffness_range_design(spec)
-    t_ours = time.perf_counter() - t0
+    times = []
+    for _ in range(OURS_RUNS):
+        t0 = time.perf_counter()
+        res = stiffness_range_design(spec)
+        times.append(time.perf_counter() - t0)
+    t_ours = statistics.median(times)
     rows.append({"design": name, "method": "ours: exact breakpoint enumeration",
                  "objective": res.evaluation.ratio, "time_s": t_ours,
                  "reach": "global (complete enumeration)",
@@ -238,7 +270,7 @@ def bench_range(name: str, spec, budget: float, de_runs: int, slsqp_starts: int)
 
             optimize.differential_evolution(f, [(lo, hi)], seed=seed, maxiter=200, tol=1e-12,
                                             polish=False, callback=stop)
-            if (-seen["ratio"], seen["gap"]) < (-de_best[0], de_best[1]):
+            if _lex(seen["ratio"], seen["gap"]) < _lex(*de_best):
                 de_best = (seen["ratio"], seen["gap"])
         if first is not None:
             de_hits += 1
@@ -251,30 +283,47 @@ def bench_range(name: str, spec, budget: float, de_runs: int, slsqp_starts: int)
                  "note": (f"one run per integer choice, maxiter 200; best largest ln-gap {de_best[1]:.4f} "
                           f"(ours {G:.4f}); median time to the ratio alone "
                           f"{statistics.median(de_ratio_t) if de_ratio_t else float('nan'):.3g} s")})
-    rng = np.random.default_rng(0)
-    t1 = time.perf_counter()
-    hits, first, first_ratio, best = 0, None, None, (0.0, np.inf)
-    for _ in range(slsqp_starts):
-        a = archs[int(rng.integers(len(archs)))]
-        x0 = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
-        r = optimize.minimize(lambda x, a=a: value(a, x[0])[0], [x0], method="SLSQP", bounds=[(lo, hi)])
-        _, ratio, gap = value(a, r.x[0])
-        if (-ratio, gap) < (-best[0], best[1]):
-            best = (ratio, gap)
-        now = time.perf_counter() - t1
-        if first_ratio is None and ratio >= R * (1 - 1e-9):
-            first_ratio = now
-        if reached(ratio, gap):
-            hits += 1
-            if first is None:
-                first = now
+    # SLSQP: each seed a multistart of random (architecture, k) starts, run in full to count how
+    # often a start reaches the optimum
+    firsts, n_hit, n_run, best = [], 0, 0, (0.0, np.inf)
+    for seed in range(slsqp_seeds):
+        rng = np.random.default_rng(seed)
+        t1 = time.perf_counter()
+        first = None
+        for _ in range(slsqp_starts):
+            a = archs[int(rng.integers(len(archs)))]
+            x0 = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+            r = optimize.minimize(lambda x, a=a: value(a, x[0])[0], [x0], method="SLSQP", bounds=[(lo, hi)])
+            _, ratio, gap = value(a, r.x[0])
+            n_run += 1
+            if _lex(ratio, gap) < _lex(*best):
+                best = (ratio, gap)
+            if reached(ratio, gap):
+                n_hit += 1
+                if first is None:
+                    first = time.perf_counter() - t1
+        firsts.append(first)
+    ok = [t for t in firsts if t is not None]
     rows.append({"design": name, "method": "multistart SLSQP (exact model, FD gradients)",
-                 "objective": best[0], "time_s": first if first is not None else float("nan"),
-                 "reach": f"{hits}/{slsqp_starts} starts",
-                 "note": (f"piecewise-constant objective: zero gradient, SLSQP stays at its start; best "
-                          f"largest ln-gap {best[1]:.4f}; time to the ratio alone "
-                          f"{first_ratio if first_ratio is not None else float('nan'):.3g} s")})
+                 "objective": best[0], "time_s": _median_reach(firsts),
+                 "reach": f"{len(ok)}/{slsqp_seeds} seeds; {n_hit}/{n_run} starts",
+                 "note": (f"{slsqp_starts} starts per seed, time = median over seeds of the first reach; "
+                          f"piecewise-constant objective: zero gradient, SLSQP stays at its start (a random "
+                          f"search); fastest seed {min(ok) if ok else float('nan'):.3g} s; best largest "
+                          f"ln-gap {best[1]:.4f}")})
     return rows
+
+
+def _warm_up() -> None:
+    """Load the libraries once (the casadi import and the IPOPT plugin, ~50 ms, paid once per
+    process by every caller) on a problem of its own, then drop its cached NLP, so that the
+    timed runs measure building, solving and certifying each design."""
+    from dma_opt.design import optimize as op
+
+    spec = spec_from_dict({"design": {"n_units": 1, "stiffness": "shared", "starts": 1},
+                           "critical": [{"pattern": [3], "targets": [0.0225]}]}, "<warm-up>")
+    optimize_design(spec)
+    op._NLP_CACHE.clear()
 
 
 def bench_fit(n_points: int = 1000, repeats: int = 3) -> dict:
@@ -304,19 +353,22 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--quick", action="store_true", help="fewer peer runs (a smoke test)")
     ap.add_argument("--budget", type=float, default=60.0, help="time budget per peer run in s")
     ap.add_argument("--de-runs", type=int, default=5, help="differential_evolution seeds per design")
-    ap.add_argument("--starts", type=int, default=40, help="SLSQP starts per design")
+    ap.add_argument("--starts", type=int, default=20, help="most SLSQP starts per seed")
+    ap.add_argument("--slsqp-seeds", type=int, default=5, help="SLSQP multistart seeds per design")
     args = ap.parse_args(argv)
     de_runs, starts = (2, 10) if args.quick else (args.de_runs, args.starts)
+    seeds = 2 if args.quick else args.slsqp_seeds
     load0 = os.getloadavg()
+    _warm_up()
     rows: list[dict] = []
     for name in ("critical_level8", "stiffness_range", "robust_level8"):
         data = tomllib.loads((SPECS / f"{name}.toml").read_text())
         spec = spec_from_dict(data, f"results/design/specs/{name}.toml")
         print(f"running {name} ...", file=sys.stderr, flush=True)
         if spec.stiffness_range is not None:
-            rows += bench_range(name, spec, args.budget, de_runs, starts)
+            rows += bench_range(name, spec, args.budget, de_runs, starts, seeds)
         else:
-            rows += bench_target(name, spec, args.budget, de_runs, starts)
+            rows += bench_target(name, spec, args.budget, de_runs, starts, seeds)
     fit = bench_fit()
     lines = [
         "# Design benchmark: worked designs to their certified optimum, against scipy peers",
@@ -324,9 +376,12 @@ def main(argv: list[str]) -> int:
         (f"Machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; "
          f"load average at start {load0[0]:.1f} / {load0[1]:.1f} / {load0[2]:.1f}, at end "
          f"{os.getloadavg()[0]:.1f} (run under the shared CPU lock; a load near 1 is this benchmark)."),
-        (f"Peers: {de_runs} differential_evolution runs (seeds 0..{de_runs - 1}) and up to {starts} SLSQP "
-         f"starts per design, {args.budget:.0f} s budget each; reach = best feasible exact objective within "
-         "1e-6 (relative to max(1, J*)) of the certified optimum."),
+        (f"Peers: {de_runs} differential_evolution runs (seeds 0..{de_runs - 1}) and {seeds} multistart "
+         f"SLSQP runs (seeds 0..{seeds - 1}, up to {starts} starts each), {args.budget:.0f} s budget per run; "
+         "reach = best feasible exact objective within 1e-6 (relative to max(1, J*)) of the certified "
+         "optimum. A peer's time is the median over its seeds of the time to the first reach (a seed "
+         "that never reaches counts as slowest; nan when half or more never reach). Ours: the median "
+         f"of {OURS_RUNS} runs from scratch, after a warm-up on another problem that loads casadi and the IPOPT plugin once (~50 ms)."),
         "",
         "| design | method | objective | time to certified objective (s) | reached | note |",
         "|---|---|---|---|---|---|",

@@ -75,3 +75,33 @@ def test_stiffness_range_infeasible_and_bad_specs() -> None:
         spec_from_dict({**SPEC, "design": {"stiffness": "per_unit"}}, "r.toml")
     with pytest.raises(ConfigError, match="needs \\[stiffness_range\\] with 'min_ratio'"):
         spec_from_dict({**SPEC, "design": {**SPEC["design"], "minimize": "motor_units"}}, "r.toml")
+
+
+@pytest.mark.parametrize("P, N", [(1, 1), (2, 3), (3, 6), (4, 6), (5, 2)])
+def test_closed_form_profile_equals_the_exact_model(P: int, N: int) -> None:
+    # the enumeration's vectorised law (force, right-derivative stiffness, largest active-lobe
+    # load) against dma_opt.model.Chain on every pattern, at lengths 1 nm either side of the
+    # slack length and of every breakpoint of the exact table (where the right derivative
+    # changes; exactly at one, the side is a matter of the last bit of two roundings)
+    from dma_opt.design.stiffness import _closed_form, _unit_profile
+
+    rng = np.random.default_rng(P * 10 + N)
+    la, t = float(rng.uniform(0.015, 0.022)), float(rng.uniform(0.002, 0.006))
+    spec = spec_from_dict({"design": {"stiffness": "shared", "n_units": [P], "n_motor_units": [N],
+                                      "rest_active": la, "stroke": t},
+                           "stiffness_range": {"length": P * (la + 0.6137 * t), "force_window": [0.1, 1.0],
+                                               "pullout_margin": 0.0004}})
+    arch = Architecture(P, 2, N)
+    pats = enumerate_patterns(N, P)
+    tab = _chain(arch, spec, 1.0).table(pats)
+    bl = tab.breaks_length[np.isfinite(tab.breaks_length)]
+    lengths = np.unique(np.concatenate([bl - 1e-9, bl + 1e-9, rng.uniform(P * la * 0.98, P * (la + t) * 1.05, 40)]))
+    f, s = _closed_form(pats, N, la, t, lengths)
+    np.testing.assert_allclose(f, tab.force(lengths), rtol=1e-11, atol=1e-13)
+    np.testing.assert_allclose(s, tab.stiffness(lengths), rtol=1e-11, atol=1e-13)
+    _, phi, kap, lam = _unit_profile(spec, arch)
+    L, Lp = spec.stiffness_range.length, spec.stiffness_range.length + 0.0004
+    np.testing.assert_allclose(phi, 2 * tab.force(L), rtol=1e-11, atol=1e-13)
+    np.testing.assert_allclose(kap, 2 * tab.stiffness(L), rtol=1e-11, atol=1e-13)
+    lf = np.where(tab.active, tab.lobe_forces(Lp), 0.0).reshape(len(pats), -1).max(axis=1)
+    np.testing.assert_allclose(lam, lf, rtol=1e-11, atol=1e-13)

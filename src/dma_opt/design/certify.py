@@ -123,6 +123,7 @@ class _Law:
         self.k, self.la, self.t, self.fh = k, la, t, fh
         self.lo = la + t
         self._kt = k.sum(axis=2)
+        self._cum: np.ndarray | None = None
         self._sums: dict = {}
 
     def subset(self, rows: np.ndarray) -> _Law:
@@ -136,24 +137,42 @@ class _Law:
             M = np.asarray(key)
             N = self.k.shape[2]
             act = np.arange(N)[None, :] < M[:, None]  # (P, N)
-            ka = (self.k * act).sum(axis=2)  # (B, P)
+            if self._cum is None:  # K^a for every count at once: cumulative sums over the lobes
+                self._cum = np.concatenate([np.zeros(self.k.shape[:2] + (1,)),
+                                            np.cumsum(self.k, axis=2)], axis=2)
+            ka = self._cum[:, np.arange(len(key)), M]  # (B, P)
             got = self._sums[key] = (M, act, ka, self._kt)
         return got
 
-    def length_at_force(self, pattern, F: np.ndarray, k_other: _Law | None = None) -> np.ndarray:
-        """``L(F; k)`` for forces ``F`` of shape (B, J); ``k_other`` supplies the stiffness."""
+    def length_at_force(self, pattern, F: np.ndarray, k_other: _Law | None = None,
+                        swap: bool = False) -> np.ndarray:
+        """``L(F; k)`` for forces ``F`` of shape (B, J); ``k_other`` supplies the stiffness.
+
+        With ``swap`` (a batch of two stacked halves, see :class:`_Pair`) row ``b`` of ``F`` is
+        evaluated with the stiffness of the other half's row ``b``.
+        """
         law = self if k_other is None else k_other
         M, _, ka, kt = law.sums(pattern)
         N = law.k.shape[2]
-        F3 = F[:, :, None]
-        la, lo, t = law.la[None, None, :], law.lo[None, None, :], law.t[None, None, :]
-        ka3, kt3 = ka[:, None, :], kt[:, None, :]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            line2 = la + F3 / ka3
-        line3 = lo + (F3 - ka3 * t) / kt3
-        g = np.where(M[None, None, :] == 0, lo + F3 / kt3,
-                     np.where(M[None, None, :] >= N, la + F3 / kt3, np.minimum(line2, line3)))
-        return g.sum(axis=2)
+        part = (M > 0) & (M < N)
+        # units off the critical lines contribute a_i + F / K_i (a_i = l^o_i inactive, l^a_i
+        # fully active); a partially active unit the lower of its Class II and III lines
+        const = float(np.where(M == 0, law.lo, law.la)[~part].sum())
+        inv = (1.0 / kt[:, ~part]).sum(axis=1)  # (B,)
+        ka_p, kt_p = ka[:, part], kt[:, part]
+        if swap:
+            h = ka.shape[0] // 2
+            inv = np.concatenate([inv[h:], inv[:h]])
+            ka_p = np.concatenate([ka_p[h:], ka_p[:h]])
+            kt_p = np.concatenate([kt_p[h:], kt_p[:h]])
+        out = const + F * inv[:, None]
+        if ka_p.shape[1]:
+            F3 = F[:, :, None]
+            la, lo, t = law.la[part], law.lo[part], law.t[part]
+            line2 = la + F3 / ka_p[:, None, :]
+            line3 = (lo - t * ka_p / kt_p)[:, None, :] + F3 / kt_p[:, None, :]
+            out = out + np.minimum(line2, line3).sum(axis=2)
+        return out
 
     def critical(self, pattern) -> tuple[np.ndarray, np.ndarray]:
         """Critical forces of the partially active units (B, n) and their unit indices."""
@@ -211,6 +230,27 @@ class _Law:
         return self.t.sum() / (1.0 / kt).sum(axis=1)
 
 
+class _Pair:
+    """The two extreme corners of a batch of boxes as one stacked law: rows ``[0, n)`` hold the
+    lower corners, rows ``[n, 2 n)`` the upper ones (one vectorised evaluation for both)."""
+
+    def __init__(self, k_lo: np.ndarray, k_hi: np.ndarray, la: np.ndarray, t: np.ndarray,
+                 fh: float) -> None:
+        self.n = k_lo.shape[0]
+        self.law = _Law(np.concatenate([k_lo, k_hi]), la, t, fh)
+
+    def split(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(lower-corner rows, upper-corner rows)`` of a stacked result."""
+        return a[: self.n], a[self.n:]
+
+    def subset(self, rows: np.ndarray) -> _Pair:
+        """The pair of the batch rows ``rows`` only."""
+        out = object.__new__(_Pair)
+        out.n = rows.size
+        out.law = self.law.subset(np.concatenate([rows, rows + self.n]))
+        return out
+
+
 class _Bounder:
     """Lower bound of the objective and feasibility status on a batch of boxes."""
 
@@ -252,9 +292,8 @@ class _Bounder:
                 continue
             eps = self.eps[group]
             fh = self.spec.holding_force
-            lo = _Law(self.kmat(zlo[alive], eps), self.la, self.t, fh)
-            hi = _Law(self.kmat(zhi[alive], eps), self.la, self.t, fh)
-            part = self._objective(lo, hi, alive.size, group.size).max(axis=0)
+            pair = _Pair(self.kmat(zlo[alive], eps), self.kmat(zhi[alive], eps), self.la, self.t, fh)
+            part = self._objective(pair, alive.size, group.size).max(axis=0)
             lb[alive] = np.maximum(lb[alive], part)
             alive = alive[lb[alive] < prune_at]
         return lb
@@ -267,13 +306,19 @@ class _Bounder:
         """
         B = zlo.shape[0]
         S = self.eps.shape[0]
-        lo = _Law(self.kmat(zlo), self.la, self.t, self.spec.holding_force)
-        hi = _Law(self.kmat(zhi), self.la, self.t, self.spec.holding_force)
+        pair = _Pair(self.kmat(zlo), self.kmat(zhi), self.la, self.t, self.spec.holding_force)
         check = None if known_feasible is None else ~known_feasible
-        return self._bounds(lo, hi, B, S, check)
+        return self._bounds(pair, B, S, check)
 
-    def _bounds(self, lo: _Law, hi: _Law, B: int, S: int, check: np.ndarray | None):
-        lbs = self._objective(lo, hi, B, S)
+    def objective_lb(self, z: np.ndarray) -> np.ndarray:
+        """The objective's lower bound on degenerate boxes ``[z, z]``: its value at the points."""
+        pair = _Pair(self.kmat(z), self.kmat(z), self.la, self.t, self.spec.holding_force)
+        lbs = self._objective(pair, z.shape[0], self.eps.shape[0])
+        r = self.spec.robust
+        return lbs.max(axis=0) if (r is None or r.mode == "worst") else lbs.mean(axis=0)
+
+    def _bounds(self, pair: _Pair, B: int, S: int, check: np.ndarray | None):
+        lbs = self._objective(pair, B, S)
         r = self.spec.robust
         lb = lbs.max(axis=0) if (r is None or r.mode == "worst") else lbs.mean(axis=0)
         infeasible = np.zeros(B, dtype=bool)
@@ -281,28 +326,27 @@ class _Bounder:
         cols = np.arange(B) if check is None else np.flatnonzero(check)
         if cols.size:
             rows = (np.arange(S)[:, None] * B + cols[None, :]).ravel()  # sample-major rows
-            lo_c, hi_c = lo.subset(rows), hi.subset(rows)
-            inf_c, feas_c = self._constraints(lo_c, hi_c, S, cols.size)
+            inf_c, feas_c = self._constraints(pair.subset(rows), S, cols.size)
             infeasible[cols] = inf_c
             feasible[cols] = feas_c
         return lb, infeasible, feasible
 
-    def _objective(self, lo: _Law, hi: _Law, B: int, S: int) -> np.ndarray:
+    def _objective(self, pair: _Pair, B: int, S: int) -> np.ndarray:
         """Lower bound of each sample's error norm on each box, shape (S, B)."""
         spec, C = self.spec, self.arch.n_chains
+        law = pair.law
         dists = []
         for tg in spec.critical:
-            fc_lo, _ = lo.critical(tg.pattern)
-            fc_hi, _ = hi.critical(tg.pattern)
-            l_lo = np.sort(lo.length_at_force(tg.pattern, fc_lo, k_other=hi), axis=1)
-            l_hi = np.sort(hi.length_at_force(tg.pattern, fc_hi, k_other=lo), axis=1)
+            # L(F^c(k_lo); k_hi) and L(F^c(k_hi); k_lo): the critical forces of one corner with
+            # the compliances of the other (the swap of the stacked halves)
+            fc, _ = law.critical(tg.pattern)
+            l_lo, l_hi = pair.split(np.sort(law.length_at_force(tg.pattern, fc, swap=True), axis=1))
             T = np.asarray(tg.targets)[None]
             e_lo, e_hi = tg.weight * (l_lo - T) / 1e-3, tg.weight * (l_hi - T) / 1e-3
             dists.append(np.maximum(0.0, np.maximum(e_lo, -e_hi)))
         for cv in spec.curves:
             L = np.asarray(cv.lengths)
-            f_lo = C * lo.force_at_length(cv.pattern, L)
-            f_hi = C * hi.force_at_length(cv.pattern, L)
+            f_lo, f_hi = pair.split(C * law.force_at_length(cv.pattern, L))
             T = np.asarray(cv.forces)[None]
             e_lo, e_hi = cv.weight * (f_lo - T), cv.weight * (f_hi - T)
             dists.append(np.maximum(0.0, np.maximum(e_lo, -e_hi)))
@@ -313,21 +357,22 @@ class _Bounder:
             per = np.zeros(S * B)
         return per.reshape(S, B)
 
-    def _constraints(self, lo: _Law, hi: _Law, S: int, B: int) -> tuple[np.ndarray, np.ndarray]:
+    def _constraints(self, pair: _Pair, S: int, B: int) -> tuple[np.ndarray, np.ndarray]:
         """(certainly infeasible, certainly feasible) per box from the monotone constraint bounds."""
         spec, C = self.spec, self.arch.n_chains
         infeasible = np.zeros((S, B), dtype=bool)
         feasible = np.ones((S, B), dtype=bool)
         if self.lreq is not None:
             for p in spec.pullout_patterns():
-                lu_best = lo.ultimate_length(p).reshape(S, B)  # non-increasing in k: largest at k_lo
-                lu_worst = hi.ultimate_length(p).reshape(S, B)
+                lu_best, lu_worst = pair.split(pair.law.ultimate_length(p))
+                lu_best = lu_best.reshape(S, B)  # non-increasing in k: largest at k_lo
+                lu_worst = lu_worst.reshape(S, B)
                 infeasible |= lu_best < self.lreq - 1e-12
                 feasible &= lu_worst >= self.lreq
         c = spec.constraints
         if c.blocked_force_min is not None or c.blocked_force_max is not None:
-            bf_lo = (C * lo.blocked_force()).reshape(S, B)
-            bf_hi = (C * hi.blocked_force()).reshape(S, B)
+            bf_lo, bf_hi = pair.split(C * pair.law.blocked_force())
+            bf_lo, bf_hi = bf_lo.reshape(S, B), bf_hi.reshape(S, B)
             if c.blocked_force_min is not None:
                 infeasible |= bf_hi < c.blocked_force_min
                 feasible &= bf_lo >= c.blocked_force_min
@@ -448,7 +493,7 @@ def certify(result: DesignResult, tol: float = 1e-6, max_boxes: int = 200_000,
             cand = cand[np.argpartition(lb[cand], 8)[:8]]
         if cand.size:
             centres = np.sqrt(L[cand] * H[cand])
-            clb, _, _ = bd.bounds(centres, centres)
+            clb = bd.objective_lb(centres)
             j = int(np.argmin(clb))
             if clb[j] < ub - thr:
                 dsn = _design_at(result.design, centres[j], spec)

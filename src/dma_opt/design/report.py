@@ -306,7 +306,9 @@ def range_report(result: RangeResult, spec_path: str = "") -> str:
              "the forces, stiffnesses and lobe loads at a fixed length are proportional to it, so "
              "the set of counted patterns changes only at finitely many stiffness values; one "
              f"stiffness inside each of the {result.breakpoints} intervals between them, over every "
-             "integer choice, was evaluated with the exact model."), ""]
+             "integer choice, was evaluated (with the chain law in closed form, vectorised over the "
+             "patterns and tested against the exact model), and the chosen design again with the "
+             "exact model, whose numbers are reported below."), ""]
     out += ["## Design", "",
             (f"- units per chain P = {a.n_units}, chains in parallel C = {a.n_chains}, motor units "
              f"per unit N = {a.n_motor_units}: {a.motor_units} motor units"),

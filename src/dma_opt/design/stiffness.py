@@ -10,7 +10,9 @@ With identical units whose lobes share one stiffness ``k`` (rest lengths fixed),
 ``L(F; c k) = L(F / c; k)``, so at a fixed length the force, the stiffness and every lobe's load
 are proportional to ``k`` (``C`` parallel chains multiply force and stiffness by ``C``).  With
 ``phi_p, kappa_p, lambda_p`` the force, stiffness and largest active-lobe load of pattern ``p``
-at ``k = 1`` (from the exact model), pattern ``p`` is available for ``k`` in
+at ``k = 1`` (the chain law in closed form, vectorised over the patterns; it equals
+:class:`dma_opt.model.Chain` to rounding, which the tests check), pattern ``p`` is available for
+``k`` in
 
 .. math:: F_{lo} \le C k \phi_p \le F_{hi}, \qquad k \lambda_p(L + \text{margin}) \le F_{hold},
 
@@ -18,8 +20,9 @@ and the stiffness ratio among the available patterns does not depend on ``k`` at
 objective is therefore piecewise constant in ``k``, changing only at the finitely many
 breakpoints ``F_lo / (C phi_p)``, ``F_hi / (C phi_p)``, ``F_hold / lambda_p``: evaluating one
 ``k`` inside every interval between consecutive breakpoints enumerates every possible value, which
-is a complete (global) search, exact up to the breakpoints themselves.  The integers are
-enumerated around it.  The chosen design is re-checked with the exact model at its own ``k``.
+is a complete (global) search, exact up to the breakpoints themselves; all intervals are scanned
+at once (their available sets as one boolean matrix).  The integers are enumerated around it.
+The chosen design is re-checked with the exact model at its own ``k``.
 
 For the fewest motor units, architectures are visited in increasing ``C P N``; the first with a
 stiffness ``k`` meeting the required ratio (and blocked force) is the answer, and every smaller
@@ -156,16 +159,79 @@ def evaluate_range(spec: DesignSpec, arch: Architecture, k: float) -> RangeEvalu
     return RangeEvaluation(pats, F, K, ult, avail, ratio, gap, n, bf)
 
 
+def _closed_form(pats: np.ndarray, N: int, la: float, t: float, lengths: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    r"""Force and stiffness of every pattern of one chain of identical units with lobe stiffness 1.
+
+    Unit ``i`` with ``M_i`` of ``N`` lobes active carries force ``F`` at length
+    ``g_i(F) = l^o + F / N`` (``M_i = 0``), ``l^a + F / N`` (``M_i = N``) or
+    ``min(l^a + F / M_i, l^o + (F - M_i t) / N)``; ``L(F) = sum_i g_i(F)`` is concave and
+    piecewise linear with breakpoints at ``F = 0`` and at the critical forces ``M_i t``, so
+    ``F(L)`` is found on the segment whose breakpoint lengths enclose ``L`` (slack, force 0,
+    below the first).  Vectorised over patterns and lengths; tested against
+    :class:`dma_opt.model.Chain`.
+
+    Parameters
+    ----------
+    pats : ndarray of int, shape (B, P)
+        Patterns.
+    N : int
+        Lobes per unit.
+    la, t : float
+        Active rest length and stroke (m).
+    lengths : ndarray, shape (J,)
+        Chain lengths (m).
+
+    Returns
+    -------
+    tuple of ndarray, shape (B, J)
+        Force (N) and stiffness (N/m, the right derivative, 0 while slack).
+    """
+    M = np.asarray(pats, dtype=float)
+    B = M.shape[0]
+    lo = la + t
+    part = (M > 0) & (M < N)
+    fb = np.concatenate([np.zeros((B, 1)), np.sort(np.where(part, M * t, np.inf), axis=1)], axis=1)
+    fin = np.isfinite(fb)
+    f3 = np.where(fin, fb, 0.0)[:, :, None]  # (B, Q, 1)
+    M3, part3 = M[:, None, :], part[:, None, :]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        line2 = la + f3 / M3
+    line3 = lo + (f3 - M3 * t) / N
+    g = np.where(M3 == 0, lo + f3 / N, np.where(M3 >= N, la + f3 / N, np.minimum(line2, line3)))
+    lb = np.where(fin, g.sum(axis=2), np.inf)  # (B, Q) breakpoint lengths
+    # compliance right of each breakpoint: Class II (1 / M_i) while F < M_i t, else 1 / N
+    with np.errstate(divide="ignore"):
+        comp = np.where(part3 & (f3 < M3 * t), 1.0 / M3, 1.0 / N).sum(axis=2)
+    slope = 1.0 / comp  # (B, Q)
+    x = np.asarray(lengths, dtype=float)
+    seg = (lb[:, :, None] <= x[None, None, :]).sum(axis=1) - 1  # (B, J); -1 while slack
+    q = np.maximum(seg, 0)
+    rows = np.arange(B)[:, None]
+    force = np.where(seg < 0, 0.0, fb[rows, q] + slope[rows, q] * (x[None, :] - lb[rows, q]))
+    stiff = np.where(seg < 0, 0.0, slope[rows, q])
+    return force, stiff
+
+
 def _unit_profile(spec: DesignSpec, arch: Architecture):
-    """Force, stiffness and largest active-lobe load of every pattern at k = 1 N/m."""
+    """Force, stiffness and largest active-lobe load of every pattern at k = 1 N/m.
+
+    Closed form (:func:`_closed_form`); the lobe load of an active unit at chain force ``F`` is
+    ``g_i(F) - l^a`` (lobe stiffness 1): ``F / N`` when fully active, ``min(F / M_i,
+    t + (F - M_i t) / N)`` when partially active.
+    """
     sr = spec.stiffness_range
-    chain = _chain(arch, spec, 1.0)
     pats = enumerate_patterns(arch.n_motor_units, arch.n_units)
-    tab = chain.table(pats)
-    phi = arch.n_chains * tab.force(sr.length)
-    kap = arch.n_chains * tab.stiffness(sr.length)
-    lf = tab.lobe_forces(sr.length + sr.pullout_margin)  # (B, P, N)
-    lam = np.where(tab.active, lf, 0.0).reshape(len(pats), -1).max(axis=1)
+    N, t = arch.n_motor_units, spec.stroke
+    lp = sr.length + sr.pullout_margin
+    f, s = _closed_form(pats, N, spec.rest_active, t, np.array([sr.length, lp]))
+    phi = arch.n_chains * f[:, 0]
+    kap = arch.n_chains * s[:, 0]
+    fp = f[:, 1:2]  # (B, 1) chain force at length + margin
+    M = pats.astype(float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        load = np.where(M >= N, fp / N, np.minimum(fp / M, t + (fp - M * t) / N))
+    lam = np.where(M > 0, load, 0.0).max(axis=1)
     return pats, phi, kap, lam
 
 
@@ -174,14 +240,20 @@ def _score(ratio: float, gap: float) -> tuple[float, float]:
 
 
 def _best_k(spec: DesignSpec, arch: Architecture) -> tuple[tuple | None, int]:
-    """Best (score, k interval) over the lobe stiffness box, by enumerating the breakpoints."""
+    """Best (score, k interval) over the lobe stiffness box, by enumerating the breakpoints.
+
+    Every interval between consecutive breakpoints is scanned at once: its set of available
+    patterns is fixed, the ratio ``max K / min K`` and the ln-gaps do not depend on ``k`` (they
+    are ratios of the ``kappa_p``), and the best interval is the lexicographic minimum of
+    ``(-ratio, largest ln-gap)`` (both rounded to 9 decimals), the widest interval among ties.
+    """
     sr = spec.stiffness_range
     _, phi, kap, lam = _unit_profile(spec, arch)
     k_lo, k_hi = spec.stiffness_bounds
-    bps = [k_lo, k_hi]
     with np.errstate(divide="ignore"):
-        for arr in (sr.force_window[0] / phi, sr.force_window[1] / phi, spec.holding_force / lam):
-            bps += [float(v) for v in arr if np.isfinite(v) and k_lo < v < k_hi]
+        arr = np.concatenate([sr.force_window[0] / phi, sr.force_window[1] / phi,
+                              spec.holding_force / lam])
+    bps = [k_lo, k_hi, *arr[np.isfinite(arr) & (arr > k_lo) & (arr < k_hi)].tolist()]
     c = spec.constraints
     N, C = arch.n_motor_units, arch.n_chains
     bf_unit = C * N * spec.stroke  # blocked force of the bundle per unit of k (identical units)
@@ -190,24 +262,47 @@ def _best_k(spec: DesignSpec, arch: Architecture) -> tuple[tuple | None, int]:
     if c.blocked_force_max is not None:
         bps.append(min(max(c.blocked_force_max / bf_unit, k_lo), k_hi))
     bps = np.unique(bps)
-    best = None
-    for a, b in itertools.pairwise(bps):
-        k = float(np.sqrt(a * b))
-        if c.blocked_force_min is not None and bf_unit * k < c.blocked_force_min:
-            continue
-        if c.blocked_force_max is not None and bf_unit * k > c.blocked_force_max:
-            continue
-        avail = (phi * k >= sr.force_window[0]) & (phi * k <= sr.force_window[1]) & (
-            lam * k <= spec.holding_force) & (kap > 0)
-        ratio, gap, n = _gap(kap[avail] * k)
-        if n == 0:
-            continue
-        if sr.min_ratio is not None and ratio < sr.min_ratio:
-            continue
-        sc = _score(ratio, gap)
-        if best is None or sc < best[0] or (sc == best[0] and np.log(b / a) > np.log(best[1][1] / best[1][0])):
-            best = (sc, (float(a), float(b)))
-    return best, len(bps) - 1
+    n_int = len(bps) - 1
+    a, b = bps[:-1], bps[1:]
+    k = np.sqrt(a * b)  # (I,) one stiffness inside each interval
+    ok = np.ones(k.size, dtype=bool)
+    if c.blocked_force_min is not None:
+        ok &= bf_unit * k >= c.blocked_force_min
+    if c.blocked_force_max is not None:
+        ok &= bf_unit * k <= c.blocked_force_max
+    pos = kap > 0
+    order = np.argsort(kap[pos])
+    kp = kap[pos][order]
+    lk = np.log(kp)  # sorted ln kappa of the patterns with a stiffness
+    kk = k[:, None]
+    avail = ((phi[pos][order] * kk >= sr.force_window[0]) & (phi[pos][order] * kk <= sr.force_window[1])
+             & (lam[pos][order] * kk <= spec.holding_force))  # (I, n)
+    n = kp.size
+    if n == 0:  # no pattern is taut at the operating length
+        return None, n_int
+    any_av = avail.any(axis=1)
+    first = np.argmax(avail, axis=1)
+    last = n - 1 - np.argmax(avail[:, ::-1], axis=1)
+    ratio = np.where(any_av, kp[last] / kp[first], 0.0)
+    # largest ln-gap between neighbouring distinct available values: the step from each available
+    # pattern back to the previous available one (equal values, a step below 1e-12, are one level)
+    idx = np.where(avail, np.arange(n)[None, :], -1)
+    prev = np.concatenate([np.full((k.size, 1), -1), np.maximum.accumulate(idx, axis=1)[:, :-1]], axis=1)
+    step = np.where(avail & (prev >= 0), lk[None, :] - lk[np.maximum(prev, 0)], 0.0)
+    distinct = step > 1e-12
+    levels = any_av.astype(int) + distinct.sum(axis=1)
+    gap = np.where(levels > 1, np.where(distinct, step, 0.0).max(axis=1, initial=0.0), np.inf)
+    ok &= any_av
+    if sr.min_ratio is not None:
+        ok &= ratio >= sr.min_ratio
+    if not ok.any():
+        return None, n_int
+    cand = np.flatnonzero(ok)
+    width = np.log(b[cand] / a[cand])
+    # ratios and gaps equal to rounding (the same pattern ratios met in several intervals) tie,
+    # and the widest interval wins (the most margin in k)
+    j = cand[np.lexsort((-width, np.round(gap[cand], 9), -np.round(ratio[cand], 9)))[0]]
+    return (_score(float(ratio[j]), float(gap[j])), (float(a[j]), float(b[j]))), n_int
 
 
 def stiffness_range_design(spec: DesignSpec) -> RangeResult:
