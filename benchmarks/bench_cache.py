@@ -26,10 +26,22 @@ ROOT = Path(__file__).resolve().parents[1]
 CMD = [sys.executable, "-m", "dma_opt", "mpc", "step", "--x0", "0.095", "--json", "--quiet"]
 
 
-def _wall(env: dict[str, str]) -> float:
+def _wall(env: dict[str, str], cmd: list[str] = CMD) -> float:
     t0 = time.perf_counter()
-    subprocess.run(CMD, env=env, check=True, capture_output=True, timeout=600)
+    subprocess.run(cmd, env=env, check=True, capture_output=True, timeout=600)
     return time.perf_counter() - t0
+
+
+# the floors under any ``mpc step`` process: the interpreter with NumPy, and a process that
+# calls one trivial cached numba function (numba's import and its first-dispatch set-up, which
+# every process that runs a compiled kernel pays whatever the kernel)
+_NUMBA_FLOOR = (
+    "import numba, sys\n"
+    "sys.path.insert(0, {d!r})\n"
+    "import _floor_kernel\n"
+    "_floor_kernel.f(1.0)\n"
+)
+_FLOOR_KERNEL = "import numba as nb\n@nb.njit(cache=True)\ndef f(x):\n    return x + 1.0\n"
 
 
 def main() -> None:
@@ -51,6 +63,22 @@ def main() -> None:
         rows.append(("cache empty (first run: builds and stores the tables)", first))
         warm = [_wall(warm_env) for _ in range(args.repeat)]
         rows.append(("cache filled (every later run)", warm))
+        kdir = Path(tmp) / "floor"
+        kdir.mkdir()
+        (kdir / "_floor_kernel.py").write_text(_FLOOR_KERNEL)
+        numba_cmd = [sys.executable, "-c", _NUMBA_FLOOR.format(d=str(kdir))]
+        _wall(base_env, numba_cmd)  # compile and cache the trivial kernel
+        floors = [
+            ("floor: `python -c 'import numpy'`",
+             [_wall(base_env, [sys.executable, "-c", "import numpy"])
+              for _ in range(args.repeat)]),
+            ("floor: one trivial cached numba function (numba start-up)",
+             [_wall(base_env, numba_cmd) for _ in range(args.repeat)]),
+            ("floor: `dma-opt --version` (the CLI's imports)",
+             [_wall(base_env, [sys.executable, "-m", "dma_opt", "--version"])
+              for _ in range(args.repeat)]),
+        ]
+        rows += floors
         # the read alone, in this process
         sys.path.insert(0, str(ROOT / "src"))
         os.environ["DMA_OPT_CACHE_DIR"] = tmp
@@ -96,7 +124,8 @@ def main() -> None:
         (f"Speed-up of a later run over the baseline: {base / statistics.median(warm):.1f}x.  "
         f"Reading the stored table alone: median {statistics.median(reads) * 1e3:.1f} ms "
         f"({size / 1e6:.2f} MB on disk, {tab.n_lp} LPs' cuts).  What remains of a later run is "
-        "Python, NumPy and numba start-up and loading the compiled kernels."),
+        "Python, NumPy and numba start-up and loading the compiled kernels: the floor rows "
+        "measure the first two in the same run."),
         "",
     ]
     text = "\n".join(lines)

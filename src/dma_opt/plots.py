@@ -596,7 +596,7 @@ def study_heatmap_figure(df: Any, x: str, y: str, metric: str, *, by: str = "con
     vals = vals[np.isfinite(vals)]
     vmin, vmax = (float(vals.min()), float(vals.max())) if vals.size else (0.0, 1.0)
     im = None
-    for ax, (name, _), tab in zip(axs[0], groups, tabs, strict=True):
+    for k, (ax, (name, _), tab) in enumerate(zip(axs[0], groups, tabs, strict=True)):
         arr = tab.to_numpy(dtype=float)
         im = ax.imshow(arr, origin="lower", aspect="auto", cmap="viridis", vmin=vmin, vmax=vmax)
         ax.set_xticks(range(arr.shape[1]), [f"{v:g}" for v in tab.columns])
@@ -607,7 +607,8 @@ def study_heatmap_figure(df: Any, x: str, y: str, metric: str, *, by: str = "con
                         color="w" if v < 0.5 * (vmin + vmax) else "k")
         ax.set_title(str(name), fontsize=9)
         ax.set_xlabel(x_label or x)
-        ax.set_ylabel(y_label or y)
+        if k == 0:  # one y label for the row of panels (beside every panel it ran into the next)
+            ax.set_ylabel(y_label or y)
     if im is not None:
         fig.colorbar(im, ax=axs[0].tolist(), label=label, shrink=0.9)
     return fig

@@ -92,3 +92,24 @@ def test_bad_arguments(tmp_path: Path, capsys) -> None:
     assert "--workers must be >= 1" in capsys.readouterr().err
     assert main(["study", "report", str(tmp_path)]) == 2
     assert "not a study store" in capsys.readouterr().err
+
+
+def test_heatmap_panels_share_one_y_label_and_cell_means() -> None:
+    """One panel per controller, one y label for the row (beside every panel it overlapped the
+    panel to its left), and each cell shows the mean over the repeats at that point."""
+    from dma_opt.plots import study_heatmap_figure
+
+    df = pd.DataFrame({
+        "controller": ["a"] * 4 + ["b"] * 4,
+        "x": [0, 1, 0, 1] * 2,
+        "y": [0, 0, 0, 0, 0, 0, 0, 0],
+        "radius": [1e-3, 2e-3, 3e-3, 4e-3, 5e-3, 6e-3, 7e-3, 8e-3],
+    })
+    fig = study_heatmap_figure(df, "x", "y", "radius", x_label="X", y_label="Y")
+    panels = [ax for ax in fig.axes if ax.get_title()]
+    assert [ax.get_title() for ax in panels] == ["a", "b"]
+    assert [ax.get_ylabel() for ax in panels] == ["Y", ""]
+    assert all(ax.get_xlabel() == "X" for ax in panels)
+    # mean of (1, 3) mm and (2, 4) mm in panel a; (5, 7) and (6, 8) in panel b, in mm
+    texts = [[t.get_text() for t in ax.texts] for ax in panels]
+    assert texts == [["2", "3"], ["6", "7"]]
