@@ -276,6 +276,7 @@ def _steps_frame(traj) -> Any:
             "gap": float(info.get("gap", math.nan)),
             "nodes": float(info.get("nodes", math.nan)),
             "fallback": bool(info.get("fallback", "")),
+            "rearmed": int(info.get("rearmed", 0) or 0),  # dropped motor units re-fired (MPC)
         })
     return pd.DataFrame(rows)
 

@@ -79,3 +79,63 @@ def test_the_codesign_point_that_lost_motor_units_reaches_the_reference() -> Non
     assert res.row["status"] == "ok"
     assert res.row["latch_failures"] >= 1  # the drop-outs still happen ...
     assert abs(res.row["offset"]) < 0.5e-3  # ... but no longer leave the mass 2.3 mm off
+
+
+_DEAD_UNIT_SPEC = """
+[study]
+name = "dead-unit"
+t_final = 3.0
+window = 0.75
+metrics = ["radius", "toggles_per_second"]
+
+[config.mpc]
+horizon = 10
+
+[[scenarios]]
+name = "step"
+x0 = 0.095
+reference = 0.090
+failures = [{time = 0.0, chain = 0, unit = 0, motor_unit = 0},
+            {time = 0.0, chain = 0, unit = 0, motor_unit = 1},
+            {time = 0.0, chain = 0, unit = 0, motor_unit = 2},
+            {time = 0.0, chain = 0, unit = 0, motor_unit = 3},
+            {time = 0.0, chain = 0, unit = 0, motor_unit = 4},
+            {time = 0.0, chain = 0, unit = 0, motor_unit = 5}]
+
+[[controllers]]
+name = "MPC"
+type = "mpc"
+"""
+
+
+def _dead_unit_run(tmp_path: Path):
+    from dma_opt.studies import engine
+    from dma_opt.studies.spec import load_spec
+
+    f = tmp_path / "spec.toml"
+    f.write_text(_DEAD_UNIT_SPEC)
+    (run,) = load_spec(f).runs()
+    res = engine.execute_run(run)
+    assert res.row["status"] == "ok", res.row["error"]
+    return res
+
+
+@pytest.mark.slow
+def test_a_unit_that_never_responds_is_re_fired_on_a_doubling_back_off(tmp_path: Path) -> None:
+    """Unit 0 has all six motor units failed and the MPC is not told: every command on it is
+    short.  Re-fires then follow the back-off (a first one, then waits of 0.25, 0.5, 1, 2 s
+    after each failed re-fire): at most 1 + 4 re-fire steps in 3 s, each step re-firing one
+    unit; without the back-off the unit was re-fired every few steps."""
+    from dma_opt.control.mpc import controller as C
+
+    res = _dead_unit_run(tmp_path)
+    steps = res.steps
+    dt = 0.01
+    base = round(C.REARM_BACKOFF_S / dt)
+    fires = steps.index[steps["rearmed"] > 0].to_numpy()
+    assert 1 <= len(fires) <= 5
+    assert (steps.loc[fires, "rearmed"] == 1).all()
+    # the gaps between re-fires grow at least as the back-off schedule: base, 2 base, 4 base
+    gaps = np.diff(fires)
+    for i, g in enumerate(gaps):
+        assert g >= base * 2**i, (fires, base)

@@ -43,8 +43,13 @@ effective than commanded motor units is taken at its effective count for the pro
 commands in flight, and is commanded off at that step against the plan (recorded as
 ``rearmed``), so that the plan's next command on it re-fires it.  Without this the controller
 kept commanding motor units the plant did not have (the co-design study's 2.3 mm offset at
-130 N/m with four units).  A device without sensing gives no effective pattern, and then nothing
-is detected.
+130 N/m with four units).  A re-fire that does not restore the unit (it is short again once the
+new command has been held past the delay: a failed motor unit the controller was not told of)
+starts a back-off: that unit is not commanded off again for :data:`REARM_BACKOFF_S` (0.25 s),
+doubling after every further failed re-fire up to :data:`REARM_BACKOFF_MAX_S` (4 s), and reset
+when the unit reaches its command.  Without the back-off each failed motor unit was switched off
+and on every few steps (the robustness study: 158 toggles/s with two failed of 24, against 49
+with none).  A device without sensing gives no effective pattern, and then nothing is detected.
 
 Failed motor units: :meth:`HybridMPC.set_chains` rebuilds the model and the solver with what is
 left (the pattern sets exclude failed motor units, so a failed one is never commanded).
@@ -76,6 +81,13 @@ from dma_opt.model.prediction import PredictionModel
 from dma_opt.sim.protocol import SWITCH_OFF_TIME, SWITCH_ON_TIME, Measurement
 
 from .problem import HELD_LONG, MPCProblem, MPCResult, MPCSettings
+
+#: After a re-fire of a dropped unit fails (it is short again), the unit is not commanded off
+#: again for this long (s); the wait doubles after each further failure up to
+#: :data:`REARM_BACKOFF_MAX_S` and resets when the unit reaches its command.
+REARM_BACKOFF_S = 0.25
+#: The longest wait between two re-fires of a unit that does not respond (s).
+REARM_BACKOFF_MAX_S = 4.0
 
 __all__ = ["DisturbanceObserver", "HybridMPC", "HybridMPCOptions", "delay_steps_for", "make_mpc"]
 
@@ -446,6 +458,8 @@ class HybridMPC:
                 for p, ch in zip(self._previous, chs, strict=True)
             )
             self._held = 0
+        if hasattr(self, "_k"):
+            self._reset_rearm()  # the units' healthy counts changed: a fresh re-fire history
 
     def reset(self) -> None:
         """Forget the estimate, the plan, the dwell counter and the records."""
@@ -456,6 +470,7 @@ class HybridMPC:
         self._held = HELD_LONG
         self._plan = None
         self._queue: deque[tuple[np.ndarray, ...]] = deque(maxlen=max(self.delay_steps, 1))
+        self._reset_rearm()
         self.records: StepRecords = StepRecords()
         self.last_info: MPCStepRecord | None = None
 
@@ -486,20 +501,50 @@ class HybridMPC:
         return tuple(np.asarray(p, dtype=np.int64) for p in q.patterns)
 
     # --- the protocol ------------------------------------------------------------------------
-    def _dropped_units(self, acting: tuple[np.ndarray, ...] | None) -> tuple[np.ndarray, ...] | None:
-        """Units (one bool array per chain) with fewer effective than commanded motor units
-        although the command has been held past the switch-on delay, or None if there are none.
+    def _reset_rearm(self) -> None:
+        """Forget the re-fire history (step counter, pending re-fires, back-off per unit)."""
+        dt = self.options.control_period
+        self._rearm_base = max(1, math.ceil(REARM_BACKOFF_S / dt - 1e-9))
+        self._rearm_max = max(self._rearm_base, math.ceil(REARM_BACKOFF_MAX_S / dt - 1e-9))
+        self._k = 0  # control steps taken
+        n = [ch.n_units for ch in self.chains]
+        self._rearm_at = tuple(np.full(u, -1, dtype=np.int64) for u in n)  # pending re-fire
+        self._rearm_until = tuple(np.zeros(u, dtype=np.int64) for u in n)  # no re-fire before
+        self._rearm_wait = tuple(np.full(u, self._rearm_base, dtype=np.int64) for u in n)
 
-        Only measured effective counts tell (the simulator gives them; a device without sensing
-        does not, and then nothing is detected).
+    def _dropped_units(self, acting: tuple[np.ndarray, ...] | None) -> tuple[np.ndarray, ...] | None:
+        """Units (one bool array per chain) to re-fire now, or None if there are none.
+
+        A unit is short when it has fewer effective than commanded motor units although the
+        command has been held past the switch-on delay.  Only measured effective counts tell (the
+        simulator gives them; a device without sensing does not, and then nothing is detected).
+        A short unit whose last re-fire is still pending failed to respond: it waits (the
+        back-off of the module docstring) and is not re-fired now; a unit at its command clears
+        its history.
         """
         if acting is None or self._previous is None or acting is self._previous:
             return None
         if self._held <= self.options.delay_steps + 1:
             return None  # a switch-on may still be in flight
-        out = tuple(np.asarray(e)[: len(p)] < p for p, e in zip(self._previous, acting,
-                                                                 strict=True))
-        return out if any(r.any() for r in out) else None
+        k = self._k
+        out = []
+        for p, e, at, until, wait in zip(self._previous, acting, self._rearm_at,
+                                         self._rearm_until, self._rearm_wait, strict=True):
+            e = np.asarray(e)[: len(p)]
+            short = e < p
+            reached = (p > 0) & ~short
+            at[reached] = -1
+            wait[reached] = self._rearm_base
+            # short again within the back-off base after its re-fire (a drop long after a
+            # pending re-fire that was never re-commanded is a new drop, not a failed re-fire)
+            failed = short & (at >= 0) & (k - at <= self._rearm_base)
+            until[failed] = k + wait[failed]
+            wait[failed] = np.minimum(2 * wait[failed], self._rearm_max)
+            at[failed] = -1
+            fire = short & ~failed & (k >= until)
+            at[fire] = k
+            out.append(fire)
+        return tuple(out) if any(r.any() for r in out) else None
 
     def step(self, measurement: Measurement) -> np.ndarray | tuple[np.ndarray, ...]:
         """One control instant (module docstring steps 1-5); returns the pattern (or pair)."""
@@ -606,4 +651,5 @@ class HybridMPC:
         )
         self.last_info = info
         self.records.append(info)
+        self._k += 1
         return pats if len(pats) > 1 else pats[0]
