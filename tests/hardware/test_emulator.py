@@ -60,9 +60,9 @@ class _Hooked(EmulatorBackend):
         super().__init__(emu, CHAIN, **kw)
         self.hook = hook
 
-    def write(self, step, t, masks):
-        ack = super().write(step, t, masks)
-        self.hook(step)
+    def send_prepared(self, fields):  # write() and the executor both send through here
+        ack = super().send_prepared(fields)
+        self.hook(fields["step"])
         return ack
 
 
@@ -237,3 +237,49 @@ def test_failed_motor_unit_stops_the_run():
         execute_schedule(_schedule(), _Hooked(emu, hook))
     _assert_all_off(emu)
     assert emu.failed[0, 0, 0]
+
+
+def test_acknowledges_while_the_plant_integration_is_slow():
+    """Answer first, simulate after: with 0.3 s of injected work in every integration of the
+    plant (holding the interpreter lock), every request is still acknowledged at the first
+    attempt within a 0.15 s bound, and the commands still reach the plant in order."""
+    emu = _emu(faults=EmulatorFaults(plant_work=0.3), watchdog_timeout=5.0)
+    with emu:
+        be = SerialBackend(emu.port, CHAIN, ack_timeout=0.15, retries=0)
+        be.open()
+        on = np.zeros((1, 4, 6), dtype=bool)
+        on[0, 0, :2] = True
+        for k in range(6):
+            be.write(k, 0.01 * k, on if k % 2 else ~on & emu.valid)
+            ack = be.measure(0.01 * k)
+            assert 0.05 < ack.position < 0.12
+        be.all_off()
+        assert be.retransmissions == 0
+        # the plant thread was busy all along: at most one integration per 0.3 s of work
+        assert emu.plant.t < emu.device_time() - emu._origin
+        be.close()
+    hist = _assert_all_off(emu)
+    assert [h.cause for h in hist] == ["set_pattern"] * 6 + ["all_off"]
+
+
+def test_real_time_plant_gets_every_output_change_at_its_time():
+    """The plant thread applies the outputs at the device time they changed: the plant's
+    command history is the device's output history."""
+    emu = _emu(watchdog_timeout=5.0)
+    with emu:
+        be = SerialBackend(emu.port, CHAIN, ack_timeout=ACK)
+        be.open()
+        on = np.zeros((1, 4, 6), dtype=bool)
+        for k in range(5):
+            on[0, k % 4, k % 6] = True
+            be.write(k, 0.01 * k, on)
+            time.sleep(0.005)
+        be.all_off()
+        be.close()
+    hist = _assert_all_off(emu)
+    plant = emu.plant
+    # the plant's commands, after its start state, are the device's outputs at their times
+    assert len(plant._cmd_seq) - 1 == len(hist)
+    for h, t_cmd, m in zip(hist, plant._cmd_times[1:], plant._cmd_seq[1:], strict=True):
+        assert t_cmd == pytest.approx(h.device_time - emu._origin, abs=1e-9)
+        assert np.array_equal(m[0], h.masks[0])

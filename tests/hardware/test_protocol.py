@@ -10,7 +10,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 pytest.importorskip("cobs", reason="the wire protocol needs the 'hardware' extra (cobs)")
-pytest.importorskip("crc", reason="the wire protocol needs the 'hardware' extra (crc)")
 
 from dma_opt.hardware.errors import FrameError
 from dma_opt.hardware.formats import crc32
@@ -43,11 +42,14 @@ def _examples():
     ]
 
 
-def test_crc_matches_zlib():
-    """The CRC package's CRC-32 equals zlib's (independent implementation), check value too."""
-    assert crc32(b"123456789") == 0xCBF43926 == zlib.crc32(b"123456789")
+def test_crc_matches_the_crc_package():
+    """The wire CRC equals the pure-Python ``crc`` package's CRC-32/ISO-HDLC (an independent
+    implementation), and the catalogue's check value."""
+    crc = pytest.importorskip("crc", reason="the independent CRC needs the 'dev' extra (crc)")
+    calc = crc.Calculator(crc.Crc32.CRC32)
+    assert crc32(b"123456789") == 0xCBF43926 == calc.checksum(b"123456789")
     for f in _examples():
-        assert crc32(f) == zlib.crc32(f)
+        assert crc32(f) == calc.checksum(f)
 
 
 def test_round_trip_every_message():

@@ -20,7 +20,6 @@ from dma_opt.model.chain import Chain
 from dma_opt.model.loads import AntagonisticLoad, ReturnSpringLoad
 from dma_opt.model.unit import UnitParams
 
-pytest.importorskip("crc", reason="the schedule formats need the 'hardware' extra (crc)")
 jsonschema = pytest.importorskip("jsonschema", reason="JSON schedules need the 'hardware' extra")
 
 FORMATS = ["json", "csv", "parquet", "header"]

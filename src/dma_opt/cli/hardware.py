@@ -510,6 +510,9 @@ def _cmd_emulator(args: argparse.Namespace) -> int:
         stop["flag"] = True
 
     old = signal.signal(signal.SIGTERM, _term)
+    # this process is the device: its serving thread must get the interpreter lock back from
+    # the plant thread within 0.5 ms (default 5 ms) to answer promptly
+    sys.setswitchinterval(0.0005)
     port = emu.start()
     print(port, flush=True)
     print(f"dma-opt emulator: serving on {port} (watchdog {args.watchdog:g} s"

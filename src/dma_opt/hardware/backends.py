@@ -6,7 +6,9 @@ before anything is energised), :meth:`Backend.write` (one step's solenoid state,
 :meth:`Backend.measure` (the position now), :meth:`Backend.heartbeat`, :meth:`Backend.all_off`
 (every solenoid off; retried, never raises while there is a chance it worked),
 :meth:`Backend.emergency_stop` (off and latched on both sides until :meth:`Backend.reset`) and
-:meth:`Backend.close`.
+:meth:`Backend.close`.  A backend may also split :meth:`Backend.write` into ``prepare_write(step,
+t, masks)`` (checks and packing) and ``send_prepared(prepared)``: the open-loop executor then
+prepares step ``k`` before waiting for its time, so that only the send is left at that time.
 
 The serial host (:class:`SerialBackend`) numbers every request, waits ``ack_timeout`` for the ACK
 with that number, retransmits up to ``retries`` times (the device answers a retransmission
@@ -18,6 +20,7 @@ acknowledgement is a lost link).  A NACK or a FAULT frame raises
 from __future__ import annotations
 
 import math
+import select
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -202,6 +205,7 @@ class SerialBackend:
         self.ack_timeout = float(ack_timeout)
         self.retries = int(retries)
         self._ser: Any = None
+        self._fd: int | None = None
         self._reader = FrameReader(None)
         self._seq = 0
         self.estop_latched = False
@@ -241,6 +245,10 @@ class SerialBackend:
                                                          or "lock" in msg.lower()) else \
                 "cannot be opened (does it exist?)"
             raise LinkError(f"serial port {self.port!r} {why}: {msg}") from None
+        try:
+            self._fd = int(self._ser.fileno())
+        except (AttributeError, OSError, TypeError, ValueError):  # pragma: no cover - Windows
+            self._fd = None
 
     def reset_device(self) -> None:
         """Open the port, send RESET (clears a latched stop or watchdog trip), close it."""
@@ -282,15 +290,29 @@ class SerialBackend:
         return self._seq
 
     def _read_messages(self, deadline: float) -> list[Message]:
+        """Wait until bytes arrive or ``deadline`` passes; decode what arrived.
+
+        The port stays non-blocking (``timeout=0``): on POSIX the wait is a ``select`` on the
+        port's descriptor (setting pyserial's ``timeout`` reconfigures the terminal with
+        ``tcsetattr`` every time); elsewhere pyserial's own timed read.
+        """
         ser = self._ser
         remaining = deadline - time.perf_counter()
-        if remaining <= 0:
-            data = ser.read(ser.in_waiting or 0) if ser.in_waiting else b""
-        else:
-            ser.timeout = remaining
-            data = ser.read(1)
-            if data and ser.in_waiting:
-                data += ser.read(ser.in_waiting)
+        if remaining > 0:
+            if self._fd is not None:
+                ready, _, _ = select.select([self._fd], [], [], remaining)
+                if not ready:
+                    return []
+            else:  # pragma: no cover - Windows: no selectable descriptor
+                ser.timeout = remaining
+                data = ser.read(1)
+                ser.timeout = 0
+                if not data:
+                    return []
+                n = ser.in_waiting
+                return self._reader.feed(data + ser.read(n) if n else data)
+        n = ser.in_waiting
+        data = ser.read(n) if n else b""
         return self._reader.feed(data) if data else []
 
     def _request(self, mtype: MsgType, fields: dict[str, Any], *,
@@ -362,8 +384,30 @@ class SerialBackend:
         masks : ndarray of bool, shape (C, P, N)
             The solenoid state.
         """
-        if self.estop_latched:
-            raise EmergencyStopLatched(f"{self.name}: emergency stop latched; call reset() first")
+        return self.send_prepared(self.prepare_write(step, t, masks))
+
+    def prepare_write(self, step: int, t: float, masks: np.ndarray) -> dict[str, Any]:
+        """Check and pack one step's state ahead of its time (see :meth:`send_prepared`).
+
+        Parameters
+        ----------
+        step : int
+            Step index (sent modulo 2^32).
+        t : float
+            Planned time in s (sent as whole microseconds).
+        masks : ndarray of bool, shape (C, P, N)
+            The solenoid state.
+
+        Returns
+        -------
+        dict
+            The SET_PATTERN fields.
+
+        Raises
+        ------
+        DeviceFault
+            The state energises a motor unit that is failed or missing.
+        """
         m = np.asarray(masks, dtype=bool)
         if m.shape != self.shape:
             raise ParameterError(f"masks must have shape {self.shape} but have {m.shape}")
@@ -372,10 +416,21 @@ class SerialBackend:
             c, i, j = (int(v) for v in np.argwhere(bad)[0])
             raise DeviceFault(f"step {step}: chain {'AB'[c]} unit {i} motor unit {j} is failed or "
                               "missing; refusing to energise it")
-        reply = self._request(MsgType.SET_PATTERN, {"step": int(step) & 0xFFFFFFFF,
-                                                    "t_us": max(0, round(t * 1e6)),
-                                                    "mask": pack_masks(m)})
-        return self._ack(reply)
+        return {"step": int(step) & 0xFFFFFFFF, "t_us": max(0, round(t * 1e6)),
+                "mask": pack_masks(m)}
+
+    def send_prepared(self, fields: dict[str, Any]) -> Ack:
+        """Send a SET_PATTERN made by :meth:`prepare_write` and wait for its ACK: at the
+        planned time only the framing (sequence number, CRC, COBS) and the write remain.
+
+        Parameters
+        ----------
+        fields : dict
+            From :meth:`prepare_write`.
+        """
+        if self.estop_latched:
+            raise EmergencyStopLatched(f"{self.name}: emergency stop latched; call reset() first")
+        return self._ack(self._request(MsgType.SET_PATTERN, fields))
 
     def measure(self, t: float) -> Ack:
         """Send MEASURE (planned time ``t``) and return the ACK with the position.
@@ -416,6 +471,7 @@ class SerialBackend:
                 self._ser.close()
             finally:
                 self._ser = None
+                self._fd = None
 
 
 class EmulatorBackend(SerialBackend):
@@ -498,18 +554,46 @@ class DryRunBackend:
         masks : ndarray of bool, shape (C, P, N)
             The solenoid state.
         """
-        if self.estop_latched:
-            raise EmergencyStopLatched("dry-run: emergency stop latched; call reset() first")
-        m = np.asarray(masks, dtype=bool)
+        return self.send_prepared(self.prepare_write(step, t, masks))
+
+    def prepare_write(self, step: int, t: float, masks: np.ndarray) -> tuple[int, float,
+                                                                              np.ndarray]:
+        """Check one step's state ahead of its time.
+
+        Parameters
+        ----------
+        step : int
+            Step index.
+        t : float
+            Planned time in s.
+        masks : ndarray of bool, shape (C, P, N)
+            The solenoid state.
+        """
+        m = np.array(masks, dtype=bool)
         if m.shape != self.shape:
             raise ParameterError(f"masks must have shape {self.shape} but have {m.shape}")
         if (m & ~self._healthy).any():
             c, i, j = (int(v) for v in np.argwhere(m & ~self._healthy)[0])
             raise DeviceFault(f"step {step}: chain {'AB'[c]} unit {i} motor unit {j} is failed "
                               "or missing; refusing to energise it")
-        self.outputs = m.copy()
-        self.writes.append((int(step), float(t), m.copy()))
-        return self._ack()
+        return int(step), float(t), m
+
+    def send_prepared(self, prepared: tuple[int, float, np.ndarray]) -> Ack:
+        """Record a state checked by :meth:`prepare_write` (the send time is now).
+
+        Parameters
+        ----------
+        prepared : tuple
+            From :meth:`prepare_write`.
+        """
+        if self.estop_latched:
+            raise EmergencyStopLatched("dry-run: emergency stop latched; call reset() first")
+        now = time.perf_counter()
+        step, t, m = prepared
+        self.outputs = m
+        self.writes.append((step, t, m))
+        return Ack(device_time=now - self._t0, position=math.nan, flags=0, sent=now,
+                   received=time.perf_counter())
 
     def measure(self, t: float) -> Ack:
         """No sensor: position NaN.

@@ -16,18 +16,32 @@ Clocks:
   so a closed loop through the emulator is the same loop as on the simulator, bit for bit up to
   the microsecond rounding of ``t_us`` (tests use this).  The watchdog still runs in real time.
 
+Answer first, simulate after (real time).  The serving thread never integrates the plant: it
+decodes a frame, changes the outputs, answers, and hands the new outputs with their time of
+arrival to a second thread, which integrates the exact plant up to each command's time, applies
+it, and keeps integrating to the present every ``plant_tick`` s.  The position a MEASURE reports
+is that thread's latest sample (one tick plus one integration old, typically about a
+millisecond), as a sensor sampled by a device's own loop would be.  So an acknowledgement waits
+for decoding, one CRC and the interpreter lock only -- not for the plant: in the ``dma-opt
+emulator`` process (which sets the interpreter's switch interval to 0.5 ms) about a
+millisecond however long the integration takes (tested with injected plant work,
+:attr:`EmulatorFaults.plant_work`).  In lockstep the plant is integrated to ``t_us`` before the
+answer (the answer carries the position at ``t_us``).
+
 Watchdog: armed while any solenoid is on; when no valid frame arrives for ``watchdog_timeout`` s
 while armed, every solenoid is switched off, the WATCHDOG flag latches and a FAULT frame is sent; SET_PATTERN
 is refused (NACK LATCHED) until RESET.  ESTOP likewise latches until RESET.
 
 Faults to inject (:class:`EmulatorFaults` and the methods :meth:`DeviceEmulator.mute`,
 :meth:`DeviceEmulator.fail_motor_unit`): drop every n-th received frame, corrupt every n-th
-reply, delay every reply, stop answering after n frames (commands are still obeyed), or a motor
-unit that fails (held off, FAULT sent, masks naming it refused).
+reply, delay every reply, stop answering after n frames (commands are still obeyed), extra work in every
+integration of the plant (a slow simulation), or a motor unit that fails (held off, FAULT sent,
+masks naming it refused).
 """
 
 from __future__ import annotations
 
+import collections
 import math
 import os
 import select
@@ -73,20 +87,26 @@ class EmulatorFaults:
         Delay every reply by this many seconds.
     mute_after : int or None
         Stop sending anything after this many received frames (still obeying commands).
+    plant_work : float
+        Seconds of extra computation (holding the interpreter lock, like a slow integration)
+        in every integration of the plant.
     """
 
     drop_rx_every: int = 0
     corrupt_tx_every: int = 0
     delay_tx: float = 0.0
     mute_after: int | None = None
+    plant_work: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("drop_rx_every", "corrupt_tx_every"):
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or v < 0:
                 raise ParameterError(f"{name} must be an integer >= 0 but is {v!r}")
-        if not (math.isfinite(self.delay_tx) and self.delay_tx >= 0):
-            raise ParameterError(f"delay_tx must be >= 0 (s) but is {self.delay_tx!r}")
+        for name in ("delay_tx", "plant_work"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ParameterError(f"{name} must be >= 0 (s) but is {v!r}")
         if self.mute_after is not None and (int(self.mute_after) != self.mute_after
                                             or self.mute_after < 0):
             raise ParameterError(f"mute_after must be an integer >= 0 or None but is "
@@ -135,6 +155,8 @@ class DeviceEmulator:
         Faults to inject.
     sensor : bool
         Report the position (else NaN: a driver without a sensor).
+    plant_tick : float
+        Real time: seconds between two integrations of the plant to the present (> 0).
     """
 
     def __init__(
@@ -151,6 +173,7 @@ class DeviceEmulator:
         lockstep: bool = False,
         faults: EmulatorFaults | None = None,
         sensor: bool = True,
+        plant_tick: float = 0.001,
     ) -> None:
         from dma_opt.sim.plant import Plant
 
@@ -158,6 +181,9 @@ class DeviceEmulator:
         if not (math.isfinite(watchdog_timeout) and watchdog_timeout > 0):
             raise ParameterError(f"watchdog_timeout must be > 0 (s) but is {watchdog_timeout!r}")
         self.watchdog_timeout = float(watchdog_timeout)
+        if not (math.isfinite(plant_tick) and plant_tick > 0):
+            raise ParameterError(f"plant_tick must be > 0 (s) but is {plant_tick!r}")
+        self.plant_tick = float(plant_tick)
         self.lockstep = bool(lockstep)
         self.faults = faults or EmulatorFaults()
         self.sensor = bool(sensor)
@@ -183,9 +209,18 @@ class DeviceEmulator:
         self.watchdog_trips = 0
         self.last_rx_time: float | None = None
         self.error: BaseException | None = None
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # the device's state: outputs, flags, history, failures
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        # real time: the plant thread's inbox (output changes with their device time), its lock
+        # (held while integrating; the serving thread never takes it) and its latest sample
+        self._plant_thread: threading.Thread | None = None
+        self._plant_lock = threading.Lock()
+        self._inbox_lock = threading.Lock()
+        self._plant_inbox: collections.deque[tuple[float, tuple[np.ndarray, ...]]] = \
+            collections.deque()
+        self._plant_wake = threading.Event()
+        self._sample = (0.0, float(self.plant.x))  # (device time, position), replaced whole
         self._master: int | None = None
         self._slave: int | None = None
         self._port = ""
@@ -217,17 +252,25 @@ class DeviceEmulator:
         self._master, self._slave = master, slave
         self._port = os.ttyname(slave)
         self._t0 = time.monotonic()
+        self._stop.clear()
         self._thread = threading.Thread(target=self._serve, name=f"dma-emulator {self._port}",
                                         daemon=True)
+        if not self.lockstep:
+            self._plant_thread = threading.Thread(target=self._integrate,
+                                                  name=f"dma-emulator plant {self._port}",
+                                                  daemon=True)
+            self._plant_thread.start()
         self._thread.start()
         return self._port
 
     def stop(self) -> None:
         """Switch every output off, stop the thread (joined) and close the pseudo-terminal."""
         self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
-            self._thread = None
+        self._plant_wake.set()
+        for th in (self._thread, self._plant_thread):
+            if th is not None:
+                th.join(timeout=5.0)
+        self._thread = self._plant_thread = None
         with self._lock:
             if self.outputs.any():
                 self._drive(np.zeros(self.shape, dtype=bool), "stop")
@@ -284,34 +327,72 @@ class DeviceEmulator:
         return time.monotonic() - self._t0
 
     def _advance_plant(self, t_plant: float | None) -> None:
-        if self.lockstep:
-            if t_plant is not None and t_plant > self.plant.t:
-                self.plant.advance(t_plant)
-            return
-        now = self._now()
-        if self._origin is None:
-            return
-        tp = now - self._origin
-        if tp > self.plant.t:
-            self.plant.advance(tp)
+        """Lockstep only: integrate the plant to the frame's time ``t_plant`` (s)."""
+        if self.lockstep and t_plant is not None and t_plant > self.plant.t:
+            self.plant.advance(t_plant)
 
     def _position(self) -> float:
-        return float(self.plant.x) if self.sensor else math.nan
+        if not self.sensor:
+            return math.nan
+        return float(self.plant.x) if self.lockstep else self._sample[1]
 
     def _drive(self, masks: np.ndarray, cause: str) -> None:
-        """Set the outputs (caller holds the lock and has advanced the plant)."""
+        """Set the outputs (caller holds the lock); the plant gets them now (lockstep, after
+        the caller advanced it) or from the plant thread at this device time (real time)."""
         masks = masks & self.valid & ~self.failed
         if np.array_equal(masks, self.outputs):
             return
         self.outputs = masks.copy()
-        pats = tuple(masks[c, : ch.n_units, : ch.max_motor_units]
+        pats = tuple(masks[c, : ch.n_units, : ch.max_motor_units].copy()
                      for c, ch in enumerate(self.chains))
-        self.plant.command(pats if len(pats) > 1 else pats[0], "device outputs")
+        if self.lockstep:
+            now = self._now()
+            self.plant.command(pats if len(pats) > 1 else pats[0], "device outputs")
+        else:
+            with self._inbox_lock:  # stamped and posted at once: the plant never passes it
+                now = self._now()
+                self._plant_inbox.append((now, pats))
+            self._plant_wake.set()
         if masks.any():
             self.flags |= Flag.ENERGISED
         else:
             self.flags &= ~Flag.ENERGISED
-        self.history.append(OutputChange(self._now(), masks.copy(), cause))
+        self.history.append(OutputChange(now, masks.copy(), cause))
+
+    def _integrate(self) -> None:
+        """Real time: the plant thread (module docstring)."""
+        try:
+            while not self._stop.is_set():
+                self._plant_wake.wait(self.plant_tick)
+                self._plant_wake.clear()
+                origin = self._origin
+                if origin is None:
+                    continue
+                with self._inbox_lock:  # every change stamped before `now` is in the inbox
+                    now = self._now()
+                    todo = list(self._plant_inbox)
+                    self._plant_inbox.clear()
+                with self._plant_lock:
+                    plant = self.plant
+                    for t_cmd, pats in todo:
+                        tp = t_cmd - origin
+                        if tp > plant.t:
+                            plant.advance(tp)
+                        plant.command(pats if len(pats) > 1 else pats[0], "device outputs")
+                    if now - origin > plant.t:
+                        plant.advance(now - origin)
+                    if self.faults.plant_work:
+                        end = time.perf_counter() + self.faults.plant_work
+                        while time.perf_counter() < end:  # a slow integration, holding the GIL
+                            pass
+                    self._sample = (origin + plant.t, float(plant.x))
+        except BaseException as exc:  # noqa: BLE001 - the device fails safe, then reports
+            self.error = exc
+            with self._lock:
+                self.outputs[:] = False
+                self.flags &= ~Flag.ENERGISED
+                self.history.append(OutputChange(self._now(), self.outputs.copy(), "fault"))
+            self._stop.set()
 
     def _send(self, frame: bytes) -> None:
         f = self.faults
@@ -381,10 +462,8 @@ class DeviceEmulator:
             self._advance_plant(msg["t_us"] * 1e-6)
             reply = self._ack(msg)
         elif t is MsgType.HEARTBEAT:
-            self._advance_plant(None)
             reply = self._ack(msg)
         elif t in (MsgType.ESTOP, MsgType.ALL_OFF):
-            self._advance_plant(None)
             if t is MsgType.ESTOP:
                 self.flags |= Flag.ESTOP
             self._drive(np.zeros(self.shape, dtype=bool), "estop" if t is MsgType.ESTOP
@@ -420,7 +499,6 @@ class DeviceEmulator:
                         data = b""
                 with self._lock:
                     for c, i, j in self._pending_failures:
-                        self._advance_plant(None)
                         self.failed[c, i, j] = True
                         self.flags |= Flag.FAULT
                         self._drive(self.outputs & ~self.failed, "fault")
@@ -433,7 +511,6 @@ class DeviceEmulator:
                     now = self._now()
                     if (self.last_rx_time is not None and self.outputs.any()
                             and now - self.last_rx_time > self.watchdog_timeout):
-                        self._advance_plant(None)
                         self.flags |= Flag.WATCHDOG
                         self.watchdog_trips += 1
                         self._drive(np.zeros(self.shape, dtype=bool), "watchdog")

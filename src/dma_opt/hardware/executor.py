@@ -23,10 +23,11 @@ most the step in flight.
 from __future__ import annotations
 
 import contextlib
-import csv
+import gc
 import math
 import os
 import signal
+import sys
 import threading
 import time
 from collections.abc import Iterator, Sequence
@@ -56,6 +57,7 @@ __all__ = [
     "Terminated",
     "TimingSummary",
     "execute_schedule",
+    "realtime_section",
     "run_on_device",
     "safe_session",
 ]
@@ -68,6 +70,10 @@ class Terminated(DmaOptError, RuntimeError):
 # --- logs ---------------------------------------------------------------------------------------
 class StepLog:
     """A CSV log appended and flushed one row at a time (``fsync`` optional).
+
+    Every row is formatted into one line and handed to the operating system with a single
+    ``os.write`` on a descriptor opened with ``O_APPEND`` (no Python buffer to flush): a crash
+    loses at most the row in flight, and a row costs one system call.
 
     Parameters
     ----------
@@ -85,24 +91,27 @@ class StepLog:
         self.columns = list(columns)
         self.rows: list[dict[str, Any]] = []
         self.path = None if path is None else Path(path)
-        self._fh: Any = None
+        self._fd: int | None = None
         self._fsync = bool(fsync)
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             new = not self.path.exists() or self.path.stat().st_size == 0
-            self._fh = open(self.path, "a", encoding="utf-8", newline="")  # noqa: SIM115
-            self._w = csv.writer(self._fh, lineterminator="\n")
+            self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
             if new:
-                self._w.writerow(self.columns)
-                self._flush()
+                self._write(",".join(_csv_field(c) for c in self.columns) + "\n")
 
-    def _flush(self) -> None:
-        self._fh.flush()
+    def _write(self, line: str) -> None:
+        if self._fd is None:
+            return
+        data = line.encode("utf-8")
+        while data:  # a regular file takes it whole; loop for the rare short write
+            n = os.write(self._fd, data)
+            data = data[n:]
         if self._fsync:
-            os.fsync(self._fh.fileno())
+            os.fsync(self._fd)
 
     def append(self, row: dict[str, Any]) -> None:
-        """Add one row (missing columns empty) and flush it.
+        """Add one row (missing columns empty) and write it through.
 
         Parameters
         ----------
@@ -110,29 +119,70 @@ class StepLog:
             Values by column name.
         """
         self.rows.append(row)
-        if self._fh is not None:
-            self._w.writerow(["" if row.get(c) is None else
-                              (repr(row[c]) if isinstance(row[c], float) else row[c])
-                              for c in self.columns])
-            self._flush()
+        if self._fd is not None:
+            self._write(",".join([_csv_field(row.get(c)) for c in self.columns]) + "\n")
 
     def note(self, text: str) -> None:
-        """A comment line (``# ...``), e.g. the fail-safe event; flushed.
+        """A comment line (``# ...``), e.g. the fail-safe event; written through.
 
         Parameters
         ----------
         text : str
             The comment (one line).
         """
-        if self._fh is not None:
-            self._fh.write("# " + text.replace("\n", " ") + "\n")
-            self._flush()
+        self._write("# " + text.replace("\n", " ") + "\n")
 
     def close(self) -> None:
         """Close the file."""
-        if self._fh is not None:
-            self._fh.close()
-            self._fh = None
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+
+def _csv_field(v: Any) -> str:
+    """One CSV field: empty for None, ``repr`` for floats (exact), quoted when needed."""
+    if v is None:
+        return ""
+    if isinstance(v, float):
+        return repr(v)
+    t = str(v)
+    if any(ch in t for ch in ',"\n\r'):
+        return '"' + t.replace('"', '""') + '"'
+    return t
+
+
+@contextlib.contextmanager
+def realtime_section(switch_interval: float = 0.0005) -> Iterator[None]:
+    """The timed loop's process settings, restored on exit.
+
+    * The garbage collector: one full collection, then the surviving objects frozen
+      (``gc.freeze``, so later collections never scan them) and automatic collection disabled;
+      :class:`Clock` collects the young generations while it waits with time to spare.  A
+      full collection of a large heap otherwise pauses the loop for milliseconds at a moment
+      chosen by the allocator.
+    * The interpreter's thread switch interval (``sys.setswitchinterval``, default 5 ms) is
+      shortened, so that a thread holding the interpreter lock (the controller's worker thread
+      still busy with a late answer, an in-process emulator) gives it up to the loop within
+      ``switch_interval`` s.
+
+    Parameters
+    ----------
+    switch_interval : float
+        Seconds (> 0).
+    """
+    was_enabled = gc.isenabled()
+    old_switch = sys.getswitchinterval()
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    sys.setswitchinterval(switch_interval)
+    try:
+        yield
+    finally:
+        sys.setswitchinterval(old_switch)
+        gc.unfreeze()
+        if was_enabled:
+            gc.enable()
 
 
 # --- timing -------------------------------------------------------------------------------------
@@ -208,16 +258,25 @@ class TimingSummary:
 
 
 class Clock:
-    """The host's monotonic clock with a precise wait (sleep, then spin the last ``spin`` s).
+    """The host's monotonic clock with a precise wait: sleep until ``spin`` s before the target,
+    then spin on ``time.perf_counter()`` (an operating-system sleep wakes up late by tens of
+    microseconds on a quiet machine and by milliseconds on a busy one; a spin does not).
 
     Parameters
     ----------
     spin : float
-        Seconds before the target during which the wait spins instead of sleeping.
+        Seconds before the target during which the wait spins instead of sleeping (>= 0).
+    collect_slack : float
+        While waiting with more than this many seconds to spare, collect the garbage collector's
+        young generations once per wait (inside :func:`realtime_section` automatic collection is
+        off); ``math.inf``: never.
     """
 
-    def __init__(self, spin: float = 0.002) -> None:
+    def __init__(self, spin: float = 0.002, collect_slack: float = 0.004) -> None:
+        if not (math.isfinite(spin) and spin >= 0):
+            raise ParameterError(f"spin must be >= 0 (s) but is {spin!r}")
         self.spin = float(spin)
+        self.collect_slack = float(collect_slack)
 
     @staticmethod
     def now() -> float:
@@ -237,15 +296,18 @@ class Clock:
         idle_every : float
             Least time between two ``idle()`` calls in s.
         """
-        last_idle = time.perf_counter()
+        pc = time.perf_counter
+        last_idle = pc()
+        if t - last_idle > self.collect_slack and not gc.isenabled():
+            gc.collect(1)
         while True:
-            now = time.perf_counter()
+            now = pc()
             rem = t - now
             if rem <= 0:
                 return
             if idle is not None and now - last_idle >= idle_every:
                 idle()
-                last_idle = time.perf_counter()
+                last_idle = pc()
                 continue
             if rem > self.spin:
                 time.sleep(min(rem - self.spin, idle_every, 0.05))
@@ -305,6 +367,11 @@ def _all_off(backend: Backend) -> str | None:
 
 
 # --- open loop ----------------------------------------------------------------------------------
+def _counts_text(masks: np.ndarray) -> str:
+    """Counts per unit of a (C, P, N) mask, for the log: ``"2,1,0,0"`` (chains space-separated)."""
+    return " ".join(",".join(str(int(n)) for n in ch) for ch in np.asarray(masks).sum(axis=-1))
+
+
 @dataclass(frozen=True)
 class ExecutionReport:
     """What :func:`execute_schedule` did.
@@ -407,8 +474,7 @@ def execute_schedule(
                 wall = backend.play_buffered(schedule)  # type: ignore[attr-defined]
             for k in range(schedule.n_steps):
                 slog.append({"step": k, "planned_s": float(schedule.times[k] - schedule.times[0]),
-                             "counts": " ".join(",".join(str(int(n)) for n in ch)
-                                                for ch in schedule.masks[k].sum(axis=-1))})
+                             "counts": _counts_text(schedule.masks[k])})
             slog.note(f"done: buffered playback took {wall:.6f} s (hardware-timed)")
         finally:
             slog.close()
@@ -420,25 +486,35 @@ def execute_schedule(
         hb = heartbeat_interval if heartbeat_interval is not None else (
             info.watchdog_timeout / 4 if info.watchdog_timeout else math.inf)
         planned, sent, acked = [], [], []
-        with safe_session(backend, slog):
+        # everything a step needs is prepared before the timed loop: it only waits, writes, logs
+        rel = [float(t) for t in schedule.times - schedule.times[0]]
+        times = [float(t) for t in schedule.times]
+        masks = [np.ascontiguousarray(m) for m in schedule.masks]
+        counts = [_counts_text(m) for m in schedule.masks]
+        prepare = getattr(backend, "prepare_write", None)
+        send = getattr(backend, "send_prepared", None)
+        if send is None:
+            prepare = None
+        with safe_session(backend, slog), realtime_section():
             t0 = clock.now() + 0.05  # time to settle before step 0
-            base = float(schedule.times[0])
             for k in range(schedule.n_steps):
-                tk = t0 + float(schedule.times[k]) - base
-                clock.wait_until(tk, backend.heartbeat, hb)
-                ack = backend.write(k, float(schedule.times[k]), schedule.masks[k])
-                ps, ss, rs = tk - t0, ack.sent - t0, ack.received - t0
+                tk = t0 + rel[k]
+                if prepare is not None:  # checked and packed before its time, sent at it
+                    ready = prepare(k, times[k], masks[k])
+                    clock.wait_until(tk, backend.heartbeat, hb)
+                    ack = send(ready)
+                else:
+                    clock.wait_until(tk, backend.heartbeat, hb)
+                    ack = backend.write(k, times[k], masks[k])
+                ps, ss, rs = rel[k], ack.sent - t0, ack.received - t0
                 planned.append(ps)
                 sent.append(ss)
                 acked.append(rs)
                 slog.append({"step": k, "planned_s": ps, "sent_s": ss, "acked_s": rs,
                              "device_s": ack.device_time, "lateness_s": ss - ps,
                              "ack_s": rs - ss, "retries": ack.retries,
-                             "position_m": ack.position,
-                             "counts": " ".join(",".join(str(int(n)) for n in ch)
-                                                for ch in schedule.masks[k].sum(axis=-1))})
-            clock.wait_until(t0 + float(schedule.times[-1]) - base + schedule.control_period,
-                             backend.heartbeat, hb)
+                             "position_m": ack.position, "counts": counts[k]})
+            clock.wait_until(t0 + rel[-1] + schedule.control_period, backend.heartbeat, hb)
         timing = TimingSummary.from_rows(np.array(planned), np.array(sent), np.array(acked), dl)
         slog.note("done: " + timing.describe())
     finally:
@@ -600,8 +676,7 @@ class DevicePlant:
                          "sent_s": sent, "acked_s": rec, "device_s": ack.device_time,
                          "lateness_s": started - self._t, "ack_s": rec - sent,
                          "position_m": self._pending.get("position_m"),
-                         "counts": " ".join(",".join(str(int(n)) for n in ch)
-                                            for ch in full.sum(axis=-1)), "fallback": int(fb)})
+                         "counts": _counts_text(full), "fallback": int(fb)})
         self._k += 1
         self._commanded = tuple(full[c, : ch.n_units].sum(axis=-1)
                                 for c, ch in enumerate(self.chains))

@@ -31,6 +31,7 @@ import io
 import json
 import os
 import re
+import zlib
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -65,25 +66,19 @@ _EXT = {".json": "json", ".csv": "csv", ".parquet": "parquet", ".pq": "parquet",
 
 def crc32(data: bytes) -> int:
     """CRC-32 (ISO-HDLC: poly 0x04C11DB7 reflected, init and final XOR 0xFFFFFFFF; the CRC of
-    zlib, Ethernet and PNG) of ``data``, from the ``crc`` package.
+    zlib, Ethernet and PNG) of ``data``.
+
+    Computed by the standard library's :func:`zlib.crc32` (C).  The pure-Python ``crc`` package
+    computes the same value (the tests check it against it) but takes about 100 us for a
+    24-byte frame, i.e. 0.4 ms per acknowledged request on the wire path (two frames, each
+    encoded once and decoded once), a tenth of a 10 ms control period.
 
     Parameters
     ----------
     data : bytes
         The bytes.
     """
-    return _crc32_calc().checksum(data)
-
-
-_CALC: Any = None
-
-
-def _crc32_calc() -> Any:
-    global _CALC
-    if _CALC is None:
-        crc = require("crc", "hardware", "the schedule header and the wire protocol's CRC")
-        _CALC = crc.Calculator(crc.Crc32.CRC32, optimized=True)
-    return _CALC
+    return zlib.crc32(data) & 0xFFFFFFFF
 
 
 def format_from_path(path: str | os.PathLike[str]) -> str:
