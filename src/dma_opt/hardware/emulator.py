@@ -274,6 +274,11 @@ class DeviceEmulator:
         with self._lock:
             if self.outputs.any():
                 self._drive(np.zeros(self.shape, dtype=bool), "stop")
+        if not self.lockstep and self.error is None:
+            try:  # the plant thread is gone: the last changes reach the plant too
+                self._plant_pass()
+            except Exception as exc:  # noqa: BLE001 - reported, the outputs are already off
+                self.error = exc
         for fd in (self._master, self._slave):
             if fd is not None:
                 try:
@@ -365,27 +370,7 @@ class DeviceEmulator:
             while not self._stop.is_set():
                 self._plant_wake.wait(self.plant_tick)
                 self._plant_wake.clear()
-                origin = self._origin
-                if origin is None:
-                    continue
-                with self._inbox_lock:  # every change stamped before `now` is in the inbox
-                    now = self._now()
-                    todo = list(self._plant_inbox)
-                    self._plant_inbox.clear()
-                with self._plant_lock:
-                    plant = self.plant
-                    for t_cmd, pats in todo:
-                        tp = t_cmd - origin
-                        if tp > plant.t:
-                            plant.advance(tp)
-                        plant.command(pats if len(pats) > 1 else pats[0], "device outputs")
-                    if now - origin > plant.t:
-                        plant.advance(now - origin)
-                    if self.faults.plant_work:
-                        end = time.perf_counter() + self.faults.plant_work
-                        while time.perf_counter() < end:  # a slow integration, holding the GIL
-                            pass
-                    self._sample = (origin + plant.t, float(plant.x))
+                self._plant_pass()
         except BaseException as exc:  # noqa: BLE001 - the device fails safe, then reports
             self.error = exc
             with self._lock:
@@ -393,6 +378,30 @@ class DeviceEmulator:
                 self.flags &= ~Flag.ENERGISED
                 self.history.append(OutputChange(self._now(), self.outputs.copy(), "fault"))
             self._stop.set()
+
+    def _plant_pass(self) -> None:
+        """Apply the output changes posted so far at their times, then integrate to now."""
+        origin = self._origin
+        if origin is None:
+            return
+        with self._inbox_lock:  # every change stamped before `now` is in the inbox
+            now = self._now()
+            todo = list(self._plant_inbox)
+            self._plant_inbox.clear()
+        with self._plant_lock:
+            plant = self.plant
+            for t_cmd, pats in todo:
+                tp = t_cmd - origin
+                if tp > plant.t:
+                    plant.advance(tp)
+                plant.command(pats if len(pats) > 1 else pats[0], "device outputs")
+            if now - origin > plant.t:
+                plant.advance(now - origin)
+            if self.faults.plant_work:
+                end = time.perf_counter() + self.faults.plant_work
+                while time.perf_counter() < end:  # a slow integration, holding the GIL
+                    pass
+            self._sample = (origin + plant.t, float(plant.x))
 
     def _send(self, frame: bytes) -> None:
         f = self.faults
