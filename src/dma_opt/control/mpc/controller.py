@@ -47,7 +47,7 @@ kept commanding motor units the plant did not have (the co-design study's 2.3 mm
 new command has been held past the delay: a failed motor unit the controller was not told of)
 starts a back-off: that unit is not commanded off again for :data:`REARM_BACKOFF_S` (0.25 s),
 doubling after every further failed re-fire up to :data:`REARM_BACKOFF_MAX_S` (4 s), and reset
-when the unit reaches its command.  Without the back-off each failed motor unit was switched off
+when the unit reaches a command at least as high as the one it failed at.  Without the back-off each failed motor unit was switched off
 and on every few steps (the robustness study: 158 toggles/s with two failed of 24, against 49
 with none).  A device without sensing gives no effective pattern, and then nothing is detected.
 
@@ -511,6 +511,7 @@ class HybridMPC:
         self._rearm_at = tuple(np.full(u, -1, dtype=np.int64) for u in n)  # pending re-fire
         self._rearm_until = tuple(np.zeros(u, dtype=np.int64) for u in n)  # no re-fire before
         self._rearm_wait = tuple(np.full(u, self._rearm_base, dtype=np.int64) for u in n)
+        self._rearm_level = tuple(np.zeros(u, dtype=np.int64) for u in n)  # count that failed
 
     def _dropped_units(self, acting: tuple[np.ndarray, ...] | None) -> tuple[np.ndarray, ...] | None:
         """Units (one bool array per chain) to re-fire now, or None if there are none.
@@ -528,17 +529,23 @@ class HybridMPC:
             return None  # a switch-on may still be in flight
         k = self._k
         out = []
-        for p, e, at, until, wait in zip(self._previous, acting, self._rearm_at,
-                                         self._rearm_until, self._rearm_wait, strict=True):
+        for p, e, at, until, wait, level in zip(self._previous, acting, self._rearm_at,
+                                                self._rearm_until, self._rearm_wait,
+                                                self._rearm_level, strict=True):
             e = np.asarray(e)[: len(p)]
             short = e < p
             reached = (p > 0) & ~short
             at[reached] = -1
-            wait[reached] = self._rearm_base
+            # a unit clears its back-off only at a count as high as the one it failed at (a
+            # unit with a failed motor unit reaches every lower count and would reset it)
+            cleared = reached & (p >= level)
+            wait[cleared] = self._rearm_base
+            level[cleared] = 0
             # short again within the back-off base after its re-fire (a drop long after a
             # pending re-fire that was never re-commanded is a new drop, not a failed re-fire)
             failed = short & (at >= 0) & (k - at <= self._rearm_base)
             until[failed] = k + wait[failed]
+            level[failed] = p[failed]
             wait[failed] = np.minimum(2 * wait[failed], self._rearm_max)
             at[failed] = -1
             fire = short & ~failed & (k >= until)
