@@ -98,8 +98,10 @@ class LawUnits:
 
 
 def _sum(items: Sequence[Expr]) -> Expr:
-    out: Expr = 0.0
-    for v in items:
+    if not items:
+        return 0.0
+    out: Expr = items[0]  # not 0.0 + items[0]: on symbols, one operation fewer
+    for v in items[1:]:
         out = out + v
     return out
 

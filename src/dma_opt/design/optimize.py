@@ -323,8 +323,10 @@ class _Layout:
 def _sample_law(k, la, t, eps: np.ndarray, shift: np.ndarray, fh: float) -> lw.LawUnits:
     P = len(k)
     return lw.LawUnits(
-        lobe_k=[[k[i][j] * float(eps[i, j]) for j in range(len(k[i]))] for i in range(P)],
-        rest_active=[la[i] + float(shift[i]) for i in range(P)],
+        # (a factor or shift of exactly 1 or 0 is not applied: on symbols, one expression fewer)
+        lobe_k=[[k[i][j] if eps[i, j] == 1.0 else k[i][j] * float(eps[i, j]) for j in range(len(k[i]))]
+                for i in range(P)],
+        rest_active=[la[i] if shift[i] == 0.0 else la[i] + float(shift[i]) for i in range(P)],
         stroke=list(t),
         holding_force=fh,
     )
@@ -472,38 +474,80 @@ class _ParamLayout:
 
 
 class _SumsCache:
-    """A :class:`~dma_opt.design.law.LawUnits` whose ``sums`` are built once per pattern."""
+    """A :class:`~dma_opt.design.law.LawUnits` whose ``sums`` and base lines are built once per
+    pattern (on CasADi symbols every arithmetic operation is a Python call of ~15 us).
 
-    def __init__(self, law: lw.LawUnits) -> None:
+    With ``unit_k`` (one design expression per unit, every lobe ``j`` of unit ``i`` being
+    ``unit_k[i] * eps[i, j]``: shared or per-unit stiffness) the sums are ``unit_k[i]`` times the
+    numeric ``sum_j eps[i, j]``: one operation per unit instead of one per lobe.
+    """
+
+    def __init__(self, law: lw.LawUnits, unit_k: list | None = None,
+                 eps: np.ndarray | None = None) -> None:
         self._law = law
         self._sums: dict = {}
+        self._lines: dict = {}
+        self._unit_k, self._eps = unit_k, eps
+        self._kt = None
 
     def __getattr__(self, name):
         return getattr(self._law, name)
 
+    def _scaled(self, i: int, m: int):
+        f = float(np.sum(self._eps[i, :m]))
+        return self._unit_k[i] if f == 1.0 else self._unit_k[i] * f
+
     def sums(self, pattern):
         key = tuple(int(m) for m in pattern)
         if key not in self._sums:
-            self._sums[key] = self._law.sums(key)
+            if self._unit_k is None:
+                self._sums[key] = self._law.sums(key)
+            else:
+                if self._kt is None:
+                    self._kt = [self._scaled(i, self._law.n_lobes(i)) for i in range(self._law.n_units)]
+                ka = [self._scaled(i, m) if m > 0 else 0.0 for i, m in enumerate(key)]
+                self._sums[key] = (ka, list(self._kt))
         return self._sums[key]
+
+    def base_lines(self, pattern):
+        """Per unit ``(a, b, da, db)``: the line ``g = a + b F`` of a unit off the critical lines
+        (``da = db = None``), or a partially active unit's Class III line with the differences
+        ``(a_II - a_III, b_II - b_III)`` (so a mix with ``c`` is ``a + c da``)."""
+        key = tuple(int(m) for m in pattern)
+        got = self._lines.get(key)
+        if got is None:
+            got = self._lines[key] = _base_lines(self, key)
+        return got
+
+
+def _base_lines(law, pattern) -> list[tuple]:
+    ka, kt = law.sums(pattern)
+    out = []
+    for i, m in enumerate(pattern):
+        la, t = law.rest_active[i], law.stroke[i]
+        inv_kt = 1.0 / kt[i]
+        if m == 0:
+            out.append((la + t, inv_kt, None, None))
+        elif m >= law.n_lobes(i):
+            out.append((la, inv_kt, None, None))
+        else:
+            shift = ka[i] * t * inv_kt  # a_II - a_III = l^a - (l^o - K^a t / K) = K^a t / K - t
+            a3 = la + t - shift
+            out.append((a3, inv_kt, shift - t, 1.0 / ka[i] - inv_kt))
+    return out
 
 
 def _param_lines(law: lw.LawUnits, pattern, cvals):
     """``(a_i, b_i)`` per unit with a partially active unit's line mixed by ``c`` (1 II, 0 III)."""
-    ka, kt = law.sums(pattern)
-    out = []
+    base = law.base_lines(pattern) if isinstance(law, _SumsCache) else _base_lines(law, pattern)
     part = lw.partial_units(law, pattern)
-    for i, m in enumerate(pattern):
-        la, t = law.rest_active[i], law.stroke[i]
-        if m == 0:
-            out.append((la + t, 1.0 / kt[i]))
-        elif m >= law.n_lobes(i):
-            out.append((la, 1.0 / kt[i]))
+    out = []
+    for i, (a, b, da, db) in enumerate(base):
+        if da is None:
+            out.append((a, b))
         else:
             c = cvals[part.index(i)]
-            a2, b2 = la, 1.0 / ka[i]
-            a3, b3 = la + t - ka[i] * t / kt[i], 1.0 / kt[i]
-            out.append((c * a2 + (1 - c) * a3, c * b2 + (1 - c) * b3))
+            out.append((a + c * da, b + c * db))
     return out
 
 
@@ -525,6 +569,9 @@ def _build_param(spec: DesignSpec, laws: list[lw.LawUnits], arch: Architecture, 
     errors: list[list] = []
     cons: list[tuple[str, object]] = []
     branch_res: list[tuple[tuple, object]] = []
+    symbolic = not isinstance(p, (list, tuple, np.ndarray)) and bool(laws) and isinstance(laws[0], _SumsCache)
+    if symbolic:
+        import casadi as ca
 
     def length_eval(key, law, pattern, L):
         part = lw.partial_units(law, pattern)
@@ -550,6 +597,25 @@ def _build_param(spec: DesignSpec, laws: list[lw.LawUnits], arch: Architecture, 
             off = layout.add(("crit", s, ti), "crit", part)
             fcd = lw.critical_forces(law, tg.pattern)
             fc = [fcd[j] for j in part]
+            if symbolic and n:
+                # as the scalar form below, with matrix operations (a few CasADi calls per target
+                # instead of ~n P): Fr = R fc, lc = (a0 + C da) + (b0 + C db) .* Fr
+                base = law.base_lines(tg.pattern)
+                R = ca.reshape(p[off: off + n * n], n, n).T
+                Cm = ca.reshape(p[off + n * n: off + 2 * n * n], n, n).T
+                Frv = ca.mtimes(R, ca.vertcat(*fc))
+                a0 = lw._sum([v[0] for v in base])
+                b0 = lw._sum([v[1] for v in base])
+                da = ca.vertcat(*[base[j][2] for j in part])
+                db = ca.vertcat(*[base[j][3] for j in part])
+                lcv = a0 + ca.mtimes(Cm, da) + (b0 + ca.mtimes(Cm, db)) * Frv
+                ev = (lcv - ca.DM(list(tg.targets))) * (tg.weight / 1e-3)
+                es += [ev[r] for r in range(n)]
+                if n > 1:
+                    dv = Frv[0: n - 1] - Frv[1: n]
+                    for r in range(n - 1):
+                        branch_res.append((("crit", s, ti, r), dv[r]))
+                continue
             Fr = [lw._sum([p[off + r * n + a] * fc[a] for a in range(n)]) for r in range(n)]
             for r, tval in enumerate(tg.targets):
                 cv = [p[off + n * n + r * n + a] for a in range(n)]
@@ -656,7 +722,11 @@ class _NLP:
         n = self.layout.size
         z = ca.SX.sym("z", n)
         zl = [z[i] for i in range(n)]
-        laws = [_SumsCache(law) for law in self.laws(zl)]
+        if spec.stiffness == "per_lobe":
+            laws = [_SumsCache(law) for law in self.laws(zl)]
+        else:  # every lobe of unit i is k_i eps_ij: sums from the unit's expression
+            k_unit = [row[0] for row in self.layout.unpack(zl, spec)[0]]
+            laws = [_SumsCache(law, k_unit, self.eps[s]) for s, law in enumerate(self.laws(zl))]
         _, la, t = self.layout.unpack(zl, spec)
         la_sum = lw._sum([la[i] + t[i] for i in range(len(la))])
         # p: at most 2 P^2 entries per critical target and 1 + P per length evaluation and sample;
