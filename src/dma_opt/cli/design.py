@@ -172,6 +172,7 @@ def _range_figure(result, path: Path) -> Path:
 
 
 def _design_figures(result, out: Path) -> list[Path]:
+    from dma_opt.design.optimize import level_patterns
     from dma_opt.plots import _plt, save_figure
 
     plt = _plt()
@@ -179,16 +180,31 @@ def _design_figures(result, out: Path) -> list[Path]:
     C = d.arch.n_chains
     chain = d.chain()
     pats = spec.target_patterns() + [p for p in spec.pullout_patterns() if p not in spec.target_patterns()]
-    tab = chain.table(np.array(pats))
-    lo = float(np.min(tab.slack_length)) - 0.002
-    ult = tab.ultimate_length()
-    hi = float(np.max(np.where(np.isfinite(ult), ult, lo + 0.03))) + 0.003
+    envs = spec.envelopes()
+    lo, hi = np.inf, -np.inf
+    if pats:
+        tab = chain.table(np.array(pats))
+        lo = float(np.min(tab.slack_length)) - 0.002
+        ult = tab.ultimate_length()
+        hi = float(np.max(np.where(np.isfinite(ult), ult, lo + 0.03))) + 0.003
     for cv in spec.curves:
+        lo = min(lo, min(cv.lengths) - 0.002)
         hi = max(hi, max(cv.lengths) + 0.001)
     L = np.linspace(max(lo, 0.0), hi, 1500)
-    F = C * tab.force(L)
-    K = C * tab.stiffness(L)
-    crit = tab.critical_lengths()
+    if pats:
+        F = C * tab.force(L)
+        K = C * tab.stiffness(L)
+        crit = tab.critical_lengths()
+    else:
+        F = K = crit = ult = np.zeros((0, L.size))
+    env_curves = []  # (label, force envelope, stiffness envelope, band of the level) per envelope target
+    for cv in envs:
+        lev = level_patterns(d.arch, cv.level, identical=True)
+        ltab = chain.table(lev)
+        lf, lk = C * ltab.force(L), C * ltab.stiffness(L)
+        pick = np.max if cv.envelope == "max" else np.min
+        env_curves.append((cv.label, pick(lf, axis=0), pick(lk, axis=0),
+                           {"force": (lf.min(0), lf.max(0)), "stiffness": (lk.min(0), lk.max(0))}))
     paths = []
     for what, Y, ylabel, name in (("force", F, "bundle force (N)", "force_length.png"),
                                   ("stiffness", K, "bundle stiffness (N/m)", "stiffness_length.png")):
@@ -206,14 +222,20 @@ def _design_figures(result, out: Path) -> list[Path]:
                 ax.axvline(c * 1e3, color=col, ls=":", lw=1)
             if np.isfinite(ult[b]):
                 ax.axvline(ult[b] * 1e3, color=col, ls="--", lw=1)
+        for label, ef, ek, band in env_curves:
+            lo_b, hi_b = band[what]
+            ax.fill_between(L * 1e3, lo_b, hi_b, color="0.5", alpha=0.12, lw=0,
+                            label=f"{label.split(' (')[0]}: all its patterns")
+            (ax.step if what == "stiffness" else ax.plot)(L * 1e3, ef if what == "force" else ek, color="k",
+                                                          lw=2, label=f"envelope {label}")
         for t in spec.critical:
             col = colours[t.pattern]
             for tv in t.targets:
                 ax.plot([tv * 1e3], [0], marker="^", ms=9, color=col, clip_on=False, ls="none")
         for cv in spec.curves:
             if cv.quantity == what:
-                ax.plot(np.asarray(cv.lengths) * 1e3, cv.forces, "kx", ms=7,
-                        label=f"target curve {list(cv.pattern)}")
+                ax.plot(np.asarray(cv.lengths) * 1e3, cv.forces, "x", color="C3", ms=8, mew=2,
+                        label=f"target curve {cv.label}")
         if spec.constraints.operating_max is not None:
             lr = spec.constraints.operating_max + spec.constraints.pullout_margin
             ax.axvspan(spec.constraints.operating_max * 1e3, lr * 1e3, color="red", alpha=0.08,

@@ -103,6 +103,9 @@ def applicable(spec: DesignSpec) -> str:
     spec : DesignSpec
         The problem.
     """
+    if spec.envelopes():
+        return ("a level envelope is certified by convexity in the shared stiffness "
+                "(dma_opt.design.shared), not by this branch and bound")
     if spec.stiffness not in ("shared", "per_unit"):
         return "per-lobe stiffness is not monotone in the lobe shares (pull-out)"
     if spec.rest_active_bounds is not None or spec.stroke_bounds is not None:

@@ -45,6 +45,7 @@ from dma_opt.design import law as lw
 from dma_opt.design.spec import DesignSpec
 from dma_opt.errors import InfeasibleError, ParameterError
 from dma_opt.model.chain import Chain
+from dma_opt.model.patterns import enumerate_patterns
 from dma_opt.model.unit import UnitParams
 
 log = logging.getLogger(__name__)
@@ -980,8 +981,71 @@ def architectures(spec: DesignSpec) -> list[Architecture]:
             continue
         if any(sum(1 for m in t.pattern if 0 < m < N) != len(t.targets) for t in spec.critical):
             continue
+        if any(cv.level > P * N for cv in spec.envelopes()):
+            continue
         out.append(a)
     return out
+
+
+def level_patterns(arch: Architecture, level: int, identical: bool = False) -> np.ndarray:
+    """Every pattern of one chain with ``level`` motor units on (``(B, P)`` integer array).
+
+    Parameters
+    ----------
+    arch : Architecture
+        The integers.
+    level : int
+        Total active motor units per chain.
+    identical : bool
+        Units identical: one pattern per multiset of counts (its permutations have the same
+        curves); otherwise every arrangement over the units.
+    """
+    return enumerate_patterns(arch.n_motor_units, arch.n_units, ordered=not identical, level=level)
+
+
+def pullout_patterns_for(spec: DesignSpec, arch: Architecture, identical: bool = False) -> list[tuple[int, ...]]:
+    """The patterns that must hold to ``operating_max + pullout_margin`` on this architecture.
+
+    ``spec.pullout_patterns()``, and, when they default to the targets' patterns, every pattern
+    of each level-envelope target's level (all of them are commanded over the target's range).
+
+    Parameters
+    ----------
+    spec : DesignSpec
+        The problem.
+    arch : Architecture
+        The integers.
+    identical : bool
+        Units identical (one pattern per multiset), see :func:`level_patterns`.
+    """
+    out = list(spec.pullout_patterns())
+    if spec.constraints.operating_max is None or spec.constraints.pullout_patterns is not None:
+        return out
+    for cv in spec.envelopes():
+        for p in level_patterns(arch, cv.level, identical):
+            t = tuple(int(m) for m in p)
+            if t not in out:
+                out.append(t)
+    return out
+
+
+def level_envelope(chain: Chain, cv, pats: np.ndarray) -> np.ndarray:
+    r"""The envelope of a level target: ``max_p`` or ``min_p`` of the force (or stiffness) of the
+    patterns ``pats`` at the target's lengths, for one chain (exact model).
+
+    Parameters
+    ----------
+    chain : Chain
+        One chain.
+    cv : CurveTarget
+        A target with ``level`` and ``envelope`` set.
+    pats : ndarray of int, shape (B, P)
+        The level's patterns (:func:`level_patterns`).
+    """
+    tab = chain.table(pats)
+    L = np.asarray(cv.lengths, dtype=float)
+    vals = tab.stiffness(L) if cv.quantity == "stiffness" else tab.force(L)
+    return vals.max(axis=0) if cv.envelope == "max" else vals.min(axis=0)
 
 
 def evaluate_exact(spec: DesignSpec, design: Design) -> Evaluation:
@@ -998,6 +1062,13 @@ def evaluate_exact(spec: DesignSpec, design: Design) -> Evaluation:
     C = design.arch.n_chains
     lreq = _l_req(spec)
     errors, crit_all, curve_all, ult_all, bfs, viol = [], [], [], [], [], []
+    # identical units (one stiffness, rest length and stroke, no sampled variation): a pattern's
+    # curves do not depend on which units carry its counts, so a level's multisets suffice
+    identical = (eps.shape[0] == 1 and bool(np.all(eps == 1.0)) and bool(np.all(shift == 0.0))
+                 and bool(np.all(design.lobe_k == design.lobe_k.flat[0]))
+                 and bool(np.all(design.rest_active == design.rest_active[0]))
+                 and bool(np.all(design.stroke == design.stroke[0])))
+    pull_pats = pullout_patterns_for(spec, design.arch, identical) if lreq is not None else []
     for s in range(eps.shape[0]):
         chain = design.chain(eps[s], shift[s])
         es: list[float] = []
@@ -1008,13 +1079,18 @@ def evaluate_exact(spec: DesignSpec, design: Design) -> Evaluation:
             crit.append(cl)
             es += [tg.weight * (a - b) / 1e-3 for a, b in zip(cl, tg.targets, strict=True)]
         for cv in spec.curves:
+            if cv.level is not None:
+                fv = C * level_envelope(chain, cv, level_patterns(design.arch, cv.level, identical))
+                curves.append(fv)
+                es += [cv.weight * (a - b) for a, b in zip(fv, cv.forces, strict=True)]
+                continue
             law_of = chain.stiffness if cv.quantity == "stiffness" else chain.force
             fv = C * np.asarray(law_of(np.asarray(cv.lengths), list(cv.pattern)), dtype=float)
             curves.append(fv)
             es += [cv.weight * (a - b) for a, b in zip(fv, cv.forces, strict=True)]
         tag = f" (sample {s})" if eps.shape[0] > 1 else ""
         if lreq is not None:
-            for p in spec.pullout_patterns():
+            for p in pull_pats:
                 lu = float(chain.ultimate_length(list(p)))
                 ult[p] = lu
                 if lu < lreq - FEAS_TOL:
@@ -1053,6 +1129,9 @@ def optimize_design(spec: DesignSpec, starts: int | None = None, seed: int | Non
                     certify_time: float | None = None) -> DesignResult:
     """Solve a design problem: integers enumerated, multistart IPOPT with the order walk.
 
+    A spec with a level-envelope target is solved exactly in its one shared lobe stiffness by
+    :func:`dma_opt.design.shared.shared_stiffness_design` (certified global by convexity).
+
     With ``certify_time`` and a single architecture that :mod:`dma_opt.design.certify` covers,
     the starts run one at a time and the certificate is computed each time the best design
     improves: the starts stop as soon as it proves the design globally optimal (so ``starts`` is
@@ -1082,6 +1161,10 @@ def optimize_design(spec: DesignSpec, starts: int | None = None, seed: int | Non
         No architecture admits a design meeting every constraint; the message names the
         constraints that cannot hold together.
     """
+    if spec.envelopes():  # level envelopes: solved exactly in the one shared stiffness
+        from dma_opt.design.shared import shared_stiffness_design
+
+        return shared_stiffness_design(spec)
     t0 = time.perf_counter()
     n_starts = spec.starts if starts is None else starts
     seed = spec.seed if seed is None else seed

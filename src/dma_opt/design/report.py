@@ -21,6 +21,8 @@ def optimum_kind(result: DesignResult) -> tuple[str, str]:
     """
     c = result.certificate
     starts = f"best of {result.n_starts} IPOPT starts ({result.starts_at_best} reached it)"
+    if c is not None and getattr(c, "kind", "") == "global" and str(getattr(c, "method", "")).startswith("convexity"):
+        return "global", (f"global optimum by {c.method}; objective {c.upper_bound:.9g} ({c.reason})")
     if c is not None and getattr(c, "kind", "") == "global" and getattr(c, "better_design", None) is None:
         return "global", (f"global optimum certified by {c.method}: proven lower bound "
                           f"{c.lower_bound:.9g}, gap {c.gap:.2e}, {c.boxes} boxes in {c.time_s:.2f} s")
@@ -128,17 +130,19 @@ def design_report(result: DesignResult, spec_path: str = "") -> str:
         for c, cv in rows_c:
             for q, (L, ft) in enumerate(zip(cv.lengths, cv.forces, strict=True)):
                 fv = ev.curve_forces[0][c][q]
-                out.append(f"| {list(cv.pattern)} | {L * 1e3:.3f} | {ft:.5g} | {fv:.5g} | {fv - ft:+.4g} |")
+                out.append(f"| {cv.label} | {L * 1e3:.3f} | {ft:.5g} | {fv:.5g} | {fv - ft:+.4g} |")
         out.append("")
     out += [(f"Objective ({spec.norm} of weighted errors; mm for lengths, N for forces, N/m for stiffnesses): "
-             f"**{ev.objective:.9g}** from the exact model; the NLP reported {result.nlp_objective:.9g} "
+             f"**{ev.objective:.9g}** from the exact model; the "
+             f"{'affine model in k' if str(getattr(result.certificate, 'method', '')).startswith('convexity') else 'NLP'} "
+             f"reported {result.nlp_objective:.9g} "
              f"(difference {abs(ev.objective - result.nlp_objective):.1e})."), ""]
     out += ["## Constraints (exact model)", ""]
     lreq = _l_req(spec)
     cons = spec.constraints
     rows = []
     if lreq is not None:
-        for p in spec.pullout_patterns():
+        for p in ev.ultimate[0]:  # the spec's pull-out patterns (and a level envelope's)
             lu = min(ev.ultimate[s][p] for s in range(S))
             rows.append(((f"no pull-out of {list(p)} up to {lreq * 1e3:.4f} mm "
                           f"(operating_max {cons.operating_max * 1e3:.4f} + margin {cons.pullout_margin * 1e3:.4f})"),
@@ -164,6 +168,7 @@ def design_report(result: DesignResult, spec_path: str = "") -> str:
         out.append("")
     out.append("All constraints hold." if ev.feasible else "**Violated:** " + "; ".join(ev.violations))
     out += ["", f"Blocked force (all motor units on, at the all-off rest length): {bf[0]:.5g} N.", ""]
+    c_ = result.certificate
     out += ["## Integer choices", "", "| P | C | N | motor units | status | objective | starts at best |", "|---|---|---|---|---|---|---|"]
     for row in result.candidates:
         ar = row["architecture"]
@@ -171,9 +176,11 @@ def design_report(result: DesignResult, spec_path: str = "") -> str:
         hits = row.get("starts_at_best", "")
         out.append(f"| {ar.n_units} | {ar.n_chains} | {ar.n_motor_units} | {ar.motor_units} | "
                    f"{row['status']} | {obj} | {hits}/{row.get('starts', '')} |")
-    out += ["", (f"{result.n_solves} IPOPT solves in {result.solve_time_s:.2f} s (certificate included "
-                 "when it ran with the starts).")]
-    if result.certificate is not None and result.n_starts < spec.starts:
+    exact_k = c_ is not None and str(getattr(c_, "method", "")).startswith("convexity")
+    out += ["", (f"Solved exactly in the shared lobe stiffness in {result.solve_time_s:.2f} s (no NLP)."
+                 if exact_k else f"{result.n_solves} IPOPT solves in {result.solve_time_s:.2f} s "
+                 "(certificate included when it ran with the starts).")]
+    if result.certificate is not None and result.n_starts < spec.starts and not exact_k:
         out.append(f"The starts stopped after {result.n_starts} of {spec.starts}: the certificate had "
                    "proven the design globally optimal.")
     out.append("")

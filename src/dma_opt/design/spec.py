@@ -30,6 +30,14 @@ every key and value and names the key and the file in its errors.  The format::
     # stiffness = [[0.080, 40.0], [0.090, 130.0]]   or a stiffness-length target (N/m)
     weight = 1.0                  # errors measured in N
 
+    [[curve]]                     # the envelope over every pattern of an activation level
+    level = 8                     # instead of 'pattern': all patterns with 8 motor units on
+    envelope = "max"              # "max" (strongest pattern at each length) or "min" (weakest)
+    lengths = [0.080, 0.092]
+    exponential = [0.05, 300.0, 0.080]   # target, as above (force, exponential or stiffness)
+    # level envelopes need design.stiffness = "shared" and fixed rest lengths: every force is then
+    # proportional to the one lobe stiffness k and the problem is solved exactly in k
+
     [constraints]
     operating_max = 0.092         # m: the largest commanded length
     pullout_margin = 0.0005       # m: every pullout pattern's ultimate length >= max + margin
@@ -92,7 +100,7 @@ class CurveTarget:
     Parameters
     ----------
     pattern : tuple of int
-        The pattern whose force (or stiffness) is matched.
+        The pattern whose force (or stiffness) is matched; empty for a level envelope.
     lengths : tuple of float
         Sample chain lengths (m).
     forces : tuple of float
@@ -103,6 +111,11 @@ class CurveTarget:
     quantity : str
         ``"force"`` or ``"stiffness"`` (the right derivative ``dF/dL`` of the bundle, 0 while
         slack).
+    level : int or None
+        With ``envelope``: match ``max_p`` (or ``min_p``) over every pattern ``p`` with ``level``
+        motor units on (in any arrangement over the units) instead of one pattern.
+    envelope : {"max", "min"} or None
+        Which envelope of the level's curves is matched.
     """
 
     pattern: tuple[int, ...]
@@ -110,6 +123,15 @@ class CurveTarget:
     forces: tuple[float, ...]
     weight: float = 1.0
     quantity: str = "force"
+    level: int | None = None
+    envelope: str | None = None
+
+    @property
+    def label(self) -> str:
+        """``[4, 0, 1, 3]``, or ``level 8 (max)`` for an envelope."""
+        if self.level is not None:
+            return f"level {self.level} ({self.envelope})"
+        return str(list(self.pattern))
 
 
 @dataclass(frozen=True)
@@ -257,9 +279,15 @@ class DesignSpec:
         """Every pattern named by an objective term, in order, without repeats."""
         out: list[tuple[int, ...]] = []
         for t in (*self.critical, *self.curves):
+            if getattr(t, "level", None) is not None:
+                continue  # a level envelope names no single pattern
             if t.pattern not in out:
                 out.append(t.pattern)
         return out
+
+    def envelopes(self) -> list[CurveTarget]:
+        """The level-envelope curve targets."""
+        return [cv for cv in self.curves if cv.level is not None]
 
     def pullout_patterns(self) -> list[tuple[int, ...]]:
         """Patterns that must not pull out below ``operating_max + pullout_margin``."""
@@ -279,7 +307,8 @@ _DESIGN_KEYS = {
 }
 _RANGE_KEYS = {"length", "force_window", "pullout_margin", "min_ratio"}
 _CRITICAL_KEYS = {"pattern", "targets", "weight"}
-_CURVE_KEYS = {"pattern", "lengths", "n_points", "force", "exponential", "stiffness", "weight"}
+_CURVE_KEYS = {"pattern", "level", "envelope", "lengths", "n_points", "force", "exponential",
+               "stiffness", "weight"}
 _CONSTRAINT_KEYS = {
     "operating_max", "pullout_margin", "pullout_patterns", "blocked_force_min",
     "blocked_force_max", "length_min", "length_max", "motor_unit_budget",
@@ -356,10 +385,21 @@ def _choice(v: Any, key: str, src: str, options: tuple[str, ...]) -> str:
 def _curve(row: Any, i: int, src: str) -> CurveTarget:
     name = f"curve[{i}]"
     t = _table(row, name, _CURVE_KEYS, src)
-    for req in ("pattern", "lengths"):
-        if req not in t:
-            raise ConfigError(f"{src}: [[curve]] table {i} needs '{req}'")
-    pat = _pattern(t["pattern"], f"{name}.pattern", src)
+    if "lengths" not in t:
+        raise ConfigError(f"{src}: [[curve]] table {i} needs 'lengths'")
+    if ("pattern" in t) == ("level" in t):
+        raise ConfigError(f"{src}: [[curve]] table {i} needs exactly one of 'pattern' (one pattern's "
+                          "curve) or 'level' (the envelope over a level's patterns)")
+    level = envelope = None
+    if "level" in t:
+        level = _int(t["level"], f"{name}.level", src, minimum=0)
+        envelope = _choice(t.get("envelope", "max"), f"{name}.envelope", src, ("max", "min"))
+        pat: tuple[int, ...] = ()
+    else:
+        if "envelope" in t:
+            raise _err(src, f"{name}.envelope", "needs 'level' (an envelope is over a level's "
+                       "patterns; a single 'pattern' has no envelope)")
+        pat = _pattern(t["pattern"], f"{name}.pattern", src)
     lo, hi = _bounds(t["lengths"], f"{name}.lengths", src)
     n = _int(t.get("n_points", 9), f"{name}.n_points", src, minimum=1)
     lengths = [lo + (hi - lo) * s / max(1, n - 1) for s in range(n)] if n > 1 else [lo]
@@ -392,7 +432,7 @@ def _curve(row: Any, i: int, src: str) -> CurveTarget:
         l0 = _num(e[2], f"{name}.exponential[2]", src, positive=True)
         forces = [a * (math.exp(b * (x - l0)) - 1.0) if x > l0 else 0.0 for x in lengths]
     w = _num(t.get("weight", 1.0), f"{name}.weight", src, positive=True)
-    return CurveTarget(pat, tuple(lengths), tuple(forces), w, quantity)
+    return CurveTarget(pat, tuple(lengths), tuple(forces), w, quantity, level, envelope)
 
 
 def spec_from_dict(data: dict[str, Any], source: str = "<spec>") -> DesignSpec:
@@ -551,6 +591,19 @@ def _check_consistency(spec: DesignSpec) -> None:
             raise ConfigError(f"{src}: 'critical[{i}].pattern' has {len(t.pattern)} units but "
                               f"design.n_units allows {list(spec.n_units)}")
     for i, t in enumerate(spec.curves):
+        if t.level is not None:
+            top = max(spec.n_units) * max(spec.n_motor_units)
+            if t.level > top:
+                raise ConfigError(f"{src}: 'curve[{i}].level' = {t.level} but an actuator has at most "
+                                  f"{top} motor units per chain (design.n_units x design.n_motor_units)")
+            if spec.stiffness != "shared":
+                raise ConfigError(f"{src}: 'curve[{i}].level' (a level envelope) needs design.stiffness = "
+                                  f"\"shared\" but it is {spec.stiffness!r}: with one lobe stiffness every "
+                                  "pattern's force scales with it, which makes the envelope exactly solvable")
+            if spec.rest_active_bounds is not None or spec.stroke_bounds is not None:
+                raise ConfigError(f"{src}: 'curve[{i}].level' (a level envelope) needs fixed rest lengths "
+                                  "and stroke (remove design.rest_active_bounds / design.stroke_bounds)")
+            continue
         if len(t.pattern) not in spec.n_units:
             raise ConfigError(f"{src}: 'curve[{i}].pattern' has {len(t.pattern)} units but "
                               f"design.n_units allows {list(spec.n_units)}")
@@ -560,7 +613,7 @@ def _check_consistency(spec: DesignSpec) -> None:
                               f"design.n_units allows {list(spec.n_units)}")
     nmax = max(spec.n_motor_units)
     for name, pats in (("critical", [t.pattern for t in spec.critical]),
-                       ("curve", [t.pattern for t in spec.curves])):
+                       ("curve", [t.pattern for t in spec.curves])):  # () for an envelope
         for i, p in enumerate(pats):
             for j, m in enumerate(p):
                 if m > nmax:
