@@ -85,3 +85,34 @@ def test_bad_stiffness_curves_name_the_key(curve: dict, needle: str) -> None:
     with pytest.raises(ConfigError, match=None) as exc:
         spec_from_dict({"design": {"n_units": 1, "stiffness": "shared"}, "curve": [curve]}, "s.toml")
     assert needle in str(exc.value) and "s.toml" in str(exc.value)
+
+
+def test_shared_stiffness_curves_are_certified_global_by_convexity() -> None:
+    # one shared k: the bundle stiffness at every length is k times its value at k = 1, so the
+    # sum of squares is a convex quadratic in k; the answer beats a dense exact scan
+    from dma_opt.design import Design
+
+    data = {"design": {"n_units": 3, "stiffness": "shared", "norm": "sum_squares"},
+            "curve": [{"pattern": [4, 1, 3], "lengths": [0.0560, 0.0720], "n_points": 7,
+                       "stiffness": [[0.0560, 0.0], [0.0720, 300.0]]}]}
+    spec = spec_from_dict(data)
+    res = optimize_design(spec)
+    assert res.certificate.kind == "global" and res.certificate.method.startswith("convexity")
+    a = res.design.arch
+
+    def obj(k: float) -> float:
+        d = Design(a, np.full((3, 6), k), np.full(3, spec.rest_active), np.full(3, spec.stroke), 0.5)
+        return evaluate_exact(spec, d).objective
+
+    scan = min(obj(float(k)) for k in np.geomspace(60.0, 200.0, 2000))
+    assert res.evaluation.objective <= scan + 1e-12
+    assert res.evaluation.objective == pytest.approx(scan, rel=1e-4)
+
+
+def test_per_unit_stiffness_curves_are_reported_local_with_the_reason() -> None:
+    from dma_opt.design.certify import certify_design
+    from dma_opt.design.report import optimum_kind
+
+    res = certify_design(optimize_design(spec_from_dict(STIFF), starts=2))
+    kind, text = optimum_kind(res)
+    assert kind == "local" and "not monotone" in text and "IPOPT starts" in text

@@ -112,7 +112,9 @@ def applicable(spec: DesignSpec) -> str:
         return "free rest lengths or strokes are not covered by the monotone bounds"
     if any(cv.quantity == "stiffness" for cv in spec.curves):
         return ("the stiffness at a length is not monotone in a unit's stiffness (a stiffer unit "
-                "can return from Class III to Class II, which is more compliant)")
+                "can return from Class III to Class II, which is more compliant); with one shared "
+                "stiffness and fixed rest lengths the exact method of dma_opt.design.shared "
+                "certifies it instead")
     if len(spec.n_units) * len(spec.n_chains) * len(spec.n_motor_units) > 1:
         return ""  # each architecture is certified separately by the caller
     return ""

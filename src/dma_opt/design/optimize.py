@@ -1129,7 +1129,8 @@ def optimize_design(spec: DesignSpec, starts: int | None = None, seed: int | Non
                     certify_time: float | None = None) -> DesignResult:
     """Solve a design problem: integers enumerated, multistart IPOPT with the order walk.
 
-    A spec with a level-envelope target is solved exactly in its one shared lobe stiffness by
+    A spec with a level-envelope target, or a stiffness-curve target with one shared lobe
+    stiffness and fixed rest lengths, is solved exactly in that stiffness by
     :func:`dma_opt.design.shared.shared_stiffness_design` (certified global by convexity).
 
     With ``certify_time`` and a single architecture that :mod:`dma_opt.design.certify` covers,
@@ -1161,7 +1162,12 @@ def optimize_design(spec: DesignSpec, starts: int | None = None, seed: int | Non
         No architecture admits a design meeting every constraint; the message names the
         constraints that cannot hold together.
     """
-    if spec.envelopes():  # level envelopes: solved exactly in the one shared stiffness
+    from dma_opt.design.shared import applicable as shared_applicable
+
+    if spec.envelopes() or (not shared_applicable(spec)
+                            and any(cv.quantity == "stiffness" for cv in spec.curves)):
+        # level envelopes, and stiffness curves with one shared stiffness (the branch and bound
+        # cannot certify those): solved exactly in k, global by convexity
         from dma_opt.design.shared import shared_stiffness_design
 
         return shared_stiffness_design(spec)
