@@ -554,18 +554,21 @@ def _split(lo: np.ndarray, hi: np.ndarray, q: int) -> tuple[np.ndarray, np.ndarr
     rows = np.arange(lo.shape[0])[:, None]
     wide = w[rows, dims] > 0  # (B, q): halving a dimension of zero width would only duplicate
     wide[:, 0] = True
-    mid = np.sqrt(lo[rows, dims] * hi[rows, dims])  # (B, q)
-    Ls, Hs, Ps = [], [], []
-    for code in range(2 ** q):
-        bits = np.array([(code >> b) & 1 for b in range(q)], dtype=bool)  # (q,)
-        keep = ~np.any(bits[None] & ~wide, axis=1)
-        lo_c, hi_c = lo.copy(), hi.copy()
-        lo_c[rows, dims] = np.where(bits[None], mid, lo[rows, dims])
-        hi_c[rows, dims] = np.where(bits[None], hi[rows, dims], mid)
-        Ls.append(lo_c[keep])
-        Hs.append(hi_c[keep])
-        Ps.append(np.flatnonzero(keep))
-    return np.concatenate(Ls), np.concatenate(Hs), np.concatenate(Ps)
+    lo_d, hi_d = lo[rows, dims], hi[rows, dims]
+    mid = np.sqrt(lo_d * hi_d)  # (B, q)
+    # every child at once, code-major (child c of box b takes the upper half of dimension
+    # dims[b, j] when bit j of c is set): (2^q, B, n)
+    n_codes = 2 ** q
+    bits = ((np.arange(n_codes)[:, None] >> np.arange(q)[None, :]) & 1).astype(bool)[:, None, :]
+    B, n = lo.shape
+    d3 = np.broadcast_to(dims[None], (n_codes, B, q))
+    lo_c = np.broadcast_to(lo[None], (n_codes, B, n)).copy()
+    hi_c = np.broadcast_to(hi[None], (n_codes, B, n)).copy()
+    np.put_along_axis(lo_c, d3, np.where(bits, mid[None], lo_d[None]), axis=2)
+    np.put_along_axis(hi_c, d3, np.where(bits, hi_d[None], mid[None]), axis=2)
+    keep = ~np.any(bits & ~wide[None], axis=2)  # (2^q, B)
+    parent = np.broadcast_to(np.arange(B)[None], (n_codes, B))
+    return lo_c[keep], hi_c[keep], parent[keep]
 
 
 def _design_at(design: Design, z: np.ndarray, spec: DesignSpec) -> Design:
