@@ -197,13 +197,13 @@ def _design_figures(result, out: Path) -> list[Path]:
         crit = tab.critical_lengths()
     else:
         F = K = crit = ult = np.zeros((0, L.size))
-    env_curves = []  # (label, force envelope, stiffness envelope, band of the level) per envelope target
+    env_curves = []  # (target, force envelope, stiffness envelope, band of the level) per envelope target
     for cv in envs:
         lev = level_patterns(d.arch, cv.level, identical=True)
         ltab = chain.table(lev)
         lf, lk = C * ltab.force(L), C * ltab.stiffness(L)
         pick = np.max if cv.envelope == "max" else np.min
-        env_curves.append((cv.label, pick(lf, axis=0), pick(lk, axis=0),
+        env_curves.append((cv, pick(lf, axis=0), pick(lk, axis=0),
                            {"force": (lf.min(0), lf.max(0)), "stiffness": (lk.min(0), lk.max(0))}))
     paths = []
     for what, Y, ylabel, name in (("force", F, "bundle force (N)", "force_length.png"),
@@ -222,12 +222,12 @@ def _design_figures(result, out: Path) -> list[Path]:
                 ax.axvline(c * 1e3, color=col, ls=":", lw=1)
             if np.isfinite(ult[b]):
                 ax.axvline(ult[b] * 1e3, color=col, ls="--", lw=1)
-        for label, ef, ek, band in env_curves:
+        for cv, ef, ek, band in env_curves:
             lo_b, hi_b = band[what]
             ax.fill_between(L * 1e3, lo_b, hi_b, color="0.5", alpha=0.12, lw=0,
-                            label=f"{label.split(' (')[0]}: all its patterns")
+                            label=f"level {cv.level}: range over its patterns")
             (ax.step if what == "stiffness" else ax.plot)(L * 1e3, ef if what == "force" else ek, color="k",
-                                                          lw=2, label=f"envelope {label}")
+                                                          lw=2, label=f"level {cv.level}: {cv.envelope} {what}")
         for t in spec.critical:
             col = colours[t.pattern]
             for tv in t.targets:
