@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as hst
 
 from dma_opt.config import config_from_dict, default_config, load_config, write_text_atomic
 from dma_opt.errors import ConfigError
@@ -100,3 +102,47 @@ def test_prediction_model_from_config_uses_the_plant() -> None:
     x1, v1 = m.step(x0, 0.0, np.zeros(4, int), cfg.plant.disturbance)
     assert v1 == pytest.approx(0.005 / 0.5 * (0.3 - F), rel=1e-14)
     assert x1 == pytest.approx(x0 + 0.005 * v1, rel=1e-14)
+
+
+# --- the TOML writer against the standard library's parser ------------------------------------
+
+_keys = hst.text(min_size=1, max_size=12)  # any text: bare keys stay bare, the rest is quoted
+_scalars = (hst.booleans() | hst.integers(-2**63, 2**63 - 1)
+            | hst.floats(allow_nan=False) | hst.text(max_size=20))
+_values = _scalars | hst.lists(_scalars, max_size=5) | hst.dictionaries(_keys, _scalars,
+                                                                        max_size=3)
+
+
+@settings(max_examples=200, deadline=None)
+@given(hst.dictionaries(_keys, hst.dictionaries(_keys, _values, max_size=5), max_size=4),
+       hst.lists(hst.dictionaries(_keys, _scalars, min_size=1, max_size=3), min_size=1,
+                 max_size=3))
+def test_dumps_toml_round_trips_through_tomllib(tables, rows) -> None:
+    """Every table, key (quoted where not bare: dots, spaces, quotes, control characters,
+    non-ASCII) and value (inf included) reads back equal with the standard library's parser;
+    a list of dicts becomes an array of tables."""
+    from dma_opt.config import dumps_toml
+
+    tables = {k: dict(v) for k, v in tables.items()}
+    first = next(iter(tables), None)
+    if first is not None and "rows" not in tables[first]:
+        tables[first]["rows"] = rows
+    back = tomllib.loads(dumps_toml(tables))
+    assert back == tables
+
+
+def test_dumps_toml_writes_nan_inf_none_and_numpy_scalars() -> None:
+    import math
+
+    import numpy as np
+
+    from dma_opt.config import dumps_toml
+
+    text = dumps_toml({"t": {"a": math.inf, "b": -math.inf, "c": math.nan, "d": None,
+                             "e": np.float64(0.5), "f": np.int64(3), "g": np.array([1, 2]),
+                             "h": np.bool_(True)}})
+    assert "# d is unset" in text
+    back = tomllib.loads(text)["t"]
+    assert back["a"] == math.inf and back["b"] == -math.inf and math.isnan(back["c"])
+    assert back["e"] == 0.5 and back["f"] == 3 and back["g"] == [1, 2] and back["h"] is True
+    assert "d" not in back

@@ -55,6 +55,8 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from dma_opt.budget import Budget
 from dma_opt.control.mpc.problem import MPCSettings
 from dma_opt.errors import ConfigError, DmaOptError
@@ -305,42 +307,85 @@ class Config:
 
 
 # --- TOML output ----------------------------------------------------------------------------
+# Written here rather than with tomli-w: tomli-w puts every array element on its own line, and a
+# configuration is mostly short per-unit and per-lobe lists that a reader wants on one line.  The
+# writer is checked against the standard library's parser (tests/test_config.py, a hypothesis
+# round trip over keys and values of every kind it accepts).
+_BARE_KEY = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_-")
+
+
+def _toml_string(v: str) -> str:
+    out = []
+    for ch in v:
+        if ch in ('"', "\\"):
+            out.append("\\" + ch)
+        elif ch == "\n":
+            out.append("\\n")
+        elif ch == "\t":
+            out.append("\\t")
+        elif ord(ch) < 0x20 or ord(ch) == 0x7F:
+            out.append(f"\\u{ord(ch):04x}")
+        else:
+            out.append(ch)
+    return '"' + "".join(out) + '"'
+
+
+def _toml_key(k: str) -> str:
+    if not isinstance(k, str):
+        raise ConfigError(f"cannot write a key of type {type(k).__name__} to TOML: {k!r}")
+    return k if k and _BARE_KEY.issuperset(k) else _toml_string(k)
+
+
 def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
+    if isinstance(v, (bool, np.bool_)):
         return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        v = float(v)
         if math.isinf(v):
             return "inf" if v > 0 else "-inf"
         if math.isnan(v):
             return "nan"
         return repr(v)
     if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, (list, tuple)):
+        return _toml_string(v)
+    if isinstance(v, (list, tuple, np.ndarray)):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()
+                               if x is not None) + "}"
     raise ConfigError(f"cannot write a value of type {type(v).__name__} to TOML")
 
 
 def dumps_toml(tables: dict[str, dict[str, Any]]) -> str:
-    """Write tables of scalars and lists (and arrays of tables one level down) as TOML."""
+    """Write tables of scalars and lists (and arrays of tables one level down) as TOML.
+
+    Parameters
+    ----------
+    tables : dict
+        ``{table name: {key: value}}``.  Values are booleans, integers, floats (``inf`` and
+        ``nan`` included), strings, lists of these, inline tables (dicts), or lists of dicts
+        (written as ``[[name.key]]`` arrays of tables).  ``None`` is written as a comment
+        (``# key is unset``).  Keys that are not bare TOML keys are quoted.
+    """
     out: list[str] = []
     for name, table in tables.items():
-        out.append(f"[{name}]")
+        out.append(f"[{_toml_key(name)}]")
         subtables = []
         for k, v in table.items():
             if v is None:
                 out.append(f"# {k} is unset")
-            elif isinstance(v, list) and v and isinstance(v[0], dict):
+            elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
                 subtables.append((k, v))
             else:
-                out.append(f"{k} = {_toml_value(v)}")
+                out.append(f"{_toml_key(k)} = {_toml_value(v)}")
         for k, rows in subtables:
             for row in rows:
                 out.append("")
-                out.append(f"[[{name}.{k}]]")
-                out.extend(f"{kk} = {_toml_value(vv)}" for kk, vv in row.items() if vv is not None)
+                out.append(f"[[{_toml_key(name)}.{_toml_key(k)}]]")
+                out.extend(f"{_toml_key(kk)} = {_toml_value(vv)}" for kk, vv in row.items()
+                           if vv is not None)
         out.append("")
     return "\n".join(out)
 
