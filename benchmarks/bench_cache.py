@@ -88,8 +88,7 @@ def main() -> None:
         from dma_opt.model.prediction import PredictionModel
 
         cfg = default_config()
-        model = PredictionModel(cfg.chains(), cfg.load(), cfg.plant.control_period,
-                                cfg.plant.disturbance)
+        model = PredictionModel(cfg.chains(), cfg.load(), cfg.plant.control_period)
         solver = SearchSolver(model, cfg.mpc)
         key = cut_table_key(model, cfg.mpc, solver._pats, solver._grid,
                             (cfg.mpc.reference, cfg.mpc.reference))
