@@ -78,11 +78,13 @@ class _Tracker:
 
 
 def _target_problem(spec, arch: Architecture):
-    """Objective/feasibility of per-unit stiffness vectors for a target (critical) spec."""
+    """Objective/feasibility of stiffness vectors (one per unit, or one shared) for a target spec."""
     P, N = arch.n_units, arch.n_motor_units
+    n = 1 if spec.stiffness == "shared" else P
 
     def design(x):
-        return Design(arch, np.repeat(np.asarray(x, float)[:, None], N, axis=1),
+        per_unit = np.broadcast_to(np.asarray(x, float), (P,))
+        return Design(arch, np.repeat(per_unit[:, None], N, axis=1),
                       np.full(P, spec.rest_active), np.full(P, spec.stroke), spec.holding_force)
 
     def fn(x):
@@ -96,10 +98,10 @@ def _target_problem(spec, arch: Architecture):
     def pull(x):
         ev = evaluate_exact(spec, design(x))
         lreq = _l_req(spec)
-        return np.array([ev.ultimate[s][p] - lreq for s in range(len(ev.ultimate))
-                         for p in spec.pullout_patterns()]) * 1e3
+        return np.array([lu - lreq for s in range(len(ev.ultimate))  # every checked pattern
+                         for lu in ev.ultimate[s].values()]) * 1e3
 
-    return fn, errors, pull, P
+    return fn, errors, pull, n
 
 
 def _de_runs(fn_track, bounds, n_runs: int, budget: float, constraints=()):
@@ -207,6 +209,81 @@ def bench_target(name: str, spec, budget: float, de_runs: int, slsqp_starts: int
                  "note": (f"each seed's starts until the first reach (at most {slsqp_starts}, {budget:.0f} s); "
                           f"time = median over seeds; fastest seed {min(ok) if ok else float('nan'):.3g} s, "
                           f"slowest {max(ok) if ok else float('nan'):.3g} s")})
+    return rows
+
+
+def bench_shared(name: str, spec, budget: float, de_runs: int, slsqp_starts: int,
+                 slsqp_seeds: int) -> list[dict]:
+    """A spec solved exactly in one shared stiffness (a level envelope): the peers search k for
+    every integer choice in turn (DE: one run per choice; SLSQP: starts cycling over the choices)."""
+    from dma_opt.design.optimize import architectures
+
+    rows, times = [], []
+    for _ in range(OURS_RUNS):
+        t0 = time.perf_counter()
+        res = optimize_design(spec)
+        times.append(time.perf_counter() - t0)
+    target = res.evaluation.objective
+    rows.append({"design": name, "method": "ours: exact in the shared stiffness (LP per integer choice)",
+                 "objective": target, "time_s": statistics.median(times),
+                 "reach": f"certified {res.certificate.kind} (convexity)",
+                 "note": f"{len(res.candidates)} integer choices, no NLP"})
+    archs = architectures(spec)
+    probs = [_target_problem(spec, a) for a in archs]
+    lo, hi = spec.stiffness_bounds
+    pulls = bool(spec.pullout_patterns()) or (spec.envelopes() and spec.constraints.operating_max is not None)
+    des = []
+    for seed in range(de_runs):
+        tr = _Tracker(probs[0][0], target, time.perf_counter())
+        for pr in probs:  # the budget shared evenly by the integer choices
+            tr.fn = pr[0]
+            deadline = time.perf_counter() + budget / len(probs)
+
+            def f(x, tr=tr):
+                obj, feas = tr(x)
+                return obj if feas else obj + 1e3
+
+            def stop(*_a, deadline=deadline, **_k):
+                return time.perf_counter() > deadline
+
+            optimize.differential_evolution(f, [(lo, hi)], seed=seed, maxiter=100000, tol=1e-12,
+                                            atol=0.0, polish=True, callback=stop, updating="deferred")
+        des.append(tr)
+    tt = [d.t_tight for d in des]
+    rows.append({"design": name, "method": "scipy differential_evolution (exact model)",
+                 "objective": min(d.best for d in des), "time_s": _median_reach(tt),
+                 "reach": f"{sum(t is not None for t in tt)}/{len(des)} runs to 1e-6",
+                 "note": f"one run per integer choice in turn; median {statistics.median(d.evals for d in des):.0f} evaluations"})
+    firsts, n_hit, n_run, best = [], 0, 0, np.inf
+    for seed in range(slsqp_seeds):
+        rng = np.random.default_rng(seed)
+        t1 = time.perf_counter()
+        first = None
+        for i in range(slsqp_starts):
+            if first is not None or time.perf_counter() - t1 > budget:
+                break
+            fn, errors, pull, _ = probs[i % len(probs)]
+            x0 = np.array([np.exp(rng.uniform(np.log(lo), np.log(hi)))])
+            z0 = np.concatenate([x0, [np.max(np.abs(errors(x0)))]])
+            cons = [{"type": "ineq", "fun": lambda z, errors=errors: np.concatenate([z[1] - errors(z[:1]), z[1] + errors(z[:1])])}]
+            if pulls:
+                cons.append({"type": "ineq", "fun": lambda z, pull=pull: pull(z[:1])})
+            r = optimize.minimize(lambda z: z[1], z0, method="SLSQP", constraints=cons,
+                                  bounds=[(lo, hi), (0, None)], options={"maxiter": 200, "ftol": 1e-12})
+            obj, feas = fn(r.x[:1])
+            n_run += 1
+            if feas:
+                best = min(best, obj)
+            if feas and obj <= target + 1e-6 * max(1.0, abs(target)):
+                n_hit += 1
+                first = time.perf_counter() - t1
+        firsts.append(first)
+    ok = [t for t in firsts if t is not None]
+    rows.append({"design": name, "method": "multistart SLSQP (exact model, FD gradients)",
+                 "objective": best, "time_s": _median_reach(firsts),
+                 "reach": f"{len(ok)}/{slsqp_seeds} seeds; {n_hit}/{n_run} starts to 1e-6",
+                 "note": (f"starts cycle over the integer choices, each seed until its first reach (at most "
+                          f"{slsqp_starts}); fastest seed {min(ok) if ok else float('nan'):.3g} s")})
     return rows
 
 
@@ -351,8 +428,8 @@ def bench_fit(n_points: int = 1000, repeats: int = 3) -> dict:
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer peer runs (a smoke test)")
-    ap.add_argument("--budget", type=float, default=60.0, help="time budget per peer run in s")
-    ap.add_argument("--de-runs", type=int, default=5, help="differential_evolution seeds per design")
+    ap.add_argument("--budget", type=float, default=30.0, help="time budget per peer run in s")
+    ap.add_argument("--de-runs", type=int, default=3, help="differential_evolution seeds per design")
     ap.add_argument("--starts", type=int, default=20, help="most SLSQP starts per seed")
     ap.add_argument("--slsqp-seeds", type=int, default=5, help="SLSQP multistart seeds per design")
     args = ap.parse_args(argv)
@@ -361,12 +438,14 @@ def main(argv: list[str]) -> int:
     load0 = os.getloadavg()
     _warm_up()
     rows: list[dict] = []
-    for name in ("critical_level8", "stiffness_range", "robust_level8"):
+    for name in ("critical_level8", "stiffness_range", "robust_level8", "level_envelope"):
         data = tomllib.loads((SPECS / f"{name}.toml").read_text())
         spec = spec_from_dict(data, f"results/design/specs/{name}.toml")
         print(f"running {name} ...", file=sys.stderr, flush=True)
         if spec.stiffness_range is not None:
             rows += bench_range(name, spec, args.budget, de_runs, starts, seeds)
+        elif spec.envelopes():
+            rows += bench_shared(name, spec, args.budget, de_runs, starts, seeds)
         else:
             rows += bench_target(name, spec, args.budget, de_runs, starts, seeds)
     fit = bench_fit()
@@ -402,7 +481,7 @@ def main(argv: list[str]) -> int:
             + (f"best peer {best:.3g} s, {speed:.1f}x ({'met' if speed >= 10 else 'NOT met'} >= 10x)"
                if peers else "no peer reached the certified objective within its budget (10x met)"))
     lines += ["", ("Objectives: critical and robust designs, the largest critical-length error in mm "
-                   "(lower is better); stiffness range, the ratio max K / min K (higher is better), "
+                   "(lower is better); level envelope, the largest force error in N; stiffness range, the ratio max K / min K (higher is better), "
                    "then the largest ln-gap between neighbouring stiffness values (lower is better): "
                    "a peer reaches it when it matches both."), ""]
     lines += [(f"Fit of {fit['points']} synthetic points (four units, nine parameters, 3 mN noise): "
