@@ -9,6 +9,8 @@
   and bound on monotone bounds).
 - :mod:`~dma_opt.design.stiffness`: widest stiffness range at an operating length and the fewest
   motor units, by exact enumeration.
+- :mod:`~dma_opt.design.shared`: one shared lobe stiffness with fixed rest lengths (level
+  envelopes, stiffness curves): every error affine in it, solved exactly, global by convexity.
 - :mod:`~dma_opt.design.identify`: nonlinear least-squares fit of stiffnesses and rest lengths to
   force-length data, with intervals and an identifiability report.
 """
@@ -29,6 +31,7 @@ from dma_opt.design.optimize import (
     evaluate_exact,
     optimize_design,
 )
+from dma_opt.design.shared import shared_stiffness_design
 from dma_opt.design.spec import (
     Constraints,
     CriticalTarget,
@@ -60,6 +63,7 @@ __all__ = [
     "evaluate_range",
     "fit_parameters",
     "optimize_design",
+    "shared_stiffness_design",
     "spec_from_dict",
     "stiffness_range_design",
     "synthesize",
