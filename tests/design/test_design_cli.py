@@ -227,3 +227,60 @@ pullout_margin = 0.0005
     cfg = load_config(tmp_path / "o" / "design.toml")
     assert cfg.chain().identical and cfg.units[0].stiffness == pytest.approx(summary["stiffness"], rel=1e-15)
     assert (tmp_path / "o" / "stiffness_range.png").is_file() and (tmp_path / "o" / "report.md").is_file()
+
+
+SHORT_SPEC = """
+[design]
+stiffness = "shared"
+n_units = [2]
+n_chains = [1]
+n_motor_units = [6]
+stiffness_bounds = [40.0, 200.0]
+
+[stiffness_range]
+length = 0.045
+force_window = [0.3, 1.5]
+pullout_margin = 0.0005
+"""
+
+
+def test_a_design_shorter_than_the_default_window_gets_scaled_tables(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Two units of 23 mm rest length cannot reach the default window (76-100 mm): the default
+    [plant]/[mpc] lengths are scaled by the rest-length ratio 46/92 = 0.5 (the return stiffness
+    by 2, so the load force at the reference is the default's 1 N), the header says so, and
+    the file loads and drives `mpc step`."""
+    spec = tmp_path / "short.toml"
+    spec.write_text(SHORT_SPEC)
+    out = tmp_path / "out"
+    assert main(["design", str(spec), "--out", str(out), "--no-plots"]) == 0
+    capsys.readouterr()
+    text = (out / "design.toml").read_text()
+    assert "scaled by 0.5" in text
+    cfg = load_config(out / "design.toml")
+    assert cfg.n_units == 2
+    assert cfg.mpc.x_min == pytest.approx(0.038) and cfg.mpc.x_max == pytest.approx(0.050)
+    assert cfg.mpc.reference == pytest.approx(0.045)
+    assert cfg.plant.return_length == pytest.approx(0.050)
+    assert cfg.plant.return_stiffness == pytest.approx(200.0)
+    # the load force at the scaled reference equals the default's at 90 mm: 100 N/m x 10 mm
+    assert cfg.plant.return_stiffness * (cfg.plant.return_length - cfg.mpc.reference) == \
+        pytest.approx(100.0 * (0.100 - 0.090))
+    assert main(["mpc", "step", "--config", str(out / "design.toml"), "--x0", "0.046",
+                 "--json", "-q"]) == 0
+    assert json.loads(capsys.readouterr().out)["status"] == "optimal"
+
+
+def test_a_design_that_does_not_fit_the_users_config_writes_nothing(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """With the user's --config the tables are the user's: a window the designed actuator cannot
+    reach is an error naming --config and the value, and no design.toml is left behind."""
+    spec = tmp_path / "short.toml"
+    spec.write_text(SHORT_SPEC)
+    cfg = tmp_path / "mine.toml"
+    cfg.write_text("[mpc]\nx_min = 0.080\nx_max = 0.098\nreference = 0.090\n")
+    out = tmp_path / "out"
+    assert main(["design", str(spec), "--out", str(out), "--config", str(cfg), "--no-plots"]) != 0
+    err = capsys.readouterr().err
+    assert "--config" in err and str(cfg) in err and "mpc.x_max" in err
+    assert not (out / "design.toml").exists()

@@ -71,11 +71,76 @@ def design_config(result, base):
 
     units = tuple(result.design.equivalent_units())
     return Config(unit=units[0], n_units=len(units), units=units, plant=base.plant, mpc=base.mpc,
-                  mpc_solver=base.mpc_solver, source="design")
+                  mpc_solver=base.mpc_solver, source="design", budget=base.budget)
+
+
+def _scaled_tables(cfg, base):
+    """``cfg`` with the base's [plant] and [mpc] lengths scaled to the design's chain.
+
+    Every length of the load and of the MPC window (return length, fixture distance, reference,
+    bounds) is multiplied by ``s = L_o(design) / L_o(base)``, the ratio of the chains' all-off
+    rest lengths, and the return stiffness divided by it, so the load force at the scaled
+    reference is the base's (the co-design study's rule).
+    """
+    import dataclasses
+
+    s = cfg.chains()[0].length_scales[1] / base.chains()[0].length_scales[1]
+    pl = base.plant
+    plant = dataclasses.replace(pl, return_length=pl.return_length * s,
+                                fixture_distance=pl.fixture_distance * s,
+                                return_stiffness=pl.return_stiffness / s)
+    m = base.mpc
+    mpc = dataclasses.replace(m, reference=m.reference * s, x_min=m.x_min * s, x_max=m.x_max * s)
+    return dataclasses.replace(cfg, plant=plant, mpc=mpc), s
+
+
+def design_toml(result, base, header: str, explicit: str | None) -> str:
+    """The text of ``design.toml``, checked to load as every other command will read it.
+
+    The plant and MPC tables are the base configuration's.  When they do not fit the designed
+    actuator (a window or reference past the positions its chain can have) and the base is the
+    built-in default, their lengths are scaled to the design (:func:`_scaled_tables`) and the
+    header says so; when the base is the user's ``--config``, the error says which value does
+    not fit and nothing is written.
+
+    Parameters
+    ----------
+    result : DesignResult or RangeResult
+        The design.
+    base : Config
+        The configuration whose plant and MPC tables are kept.
+    header : str
+        Comment lines put first.
+    explicit : str or None
+        The ``--config`` file the base came from (None: the built-in default).
+    """
+    from dma_opt.config import config_from_dict
+
+    cfg = design_config(result, base)
+    text = header + cfg.to_toml()
+    try:
+        config_from_dict(tomllib.loads(text), "design.toml")
+        return text
+    except ConfigError as first:
+        if explicit is not None:
+            raise ConfigError(
+                f"the designed actuator does not fit the [plant]/[mpc] tables of --config "
+                f"{explicit}: {first}; give a configuration whose tables fit it") from None
+        scaled, sc = _scaled_tables(cfg, base)
+        text = (header + f"# [plant] and [mpc] lengths: the default actuator's scaled by {sc:.4g} "
+                "(the ratio of the chains' rest lengths; the default window does not fit this "
+                "actuator); check them against the task\n" + scaled.to_toml())
+        try:
+            config_from_dict(tomllib.loads(text), "design.toml")
+        except ConfigError as second:
+            raise ConfigError(
+                f"the designed actuator does not fit the default [plant]/[mpc] tables ({first}), "
+                f"nor the same scaled by {sc:.4g} ({second}); give --config with tables that "
+                "fit it") from None
+        return text
 
 
 def _cmd_design(args: argparse.Namespace) -> int:
-    from dma_opt.config import load_config
     from dma_opt.design import optimize_design
     from dma_opt.design.certify import certify_design
     from dma_opt.design.report import design_report, design_summary
@@ -92,14 +157,13 @@ def _cmd_design(args: argparse.Namespace) -> int:
                              certify_time=None if args.no_certify else args.certify_time)
     if not args.no_certify:
         result = certify_design(result, time_limit=args.certify_time)
-    cfg = design_config(result, base)
     header = (f"# dma_opt design from {spec.source}: {result.design.arch.n_chains} chain(s) of "
               f"{result.design.arch.n_units} units x {result.design.arch.n_motor_units} motor units\n")
     if result.design.arch.n_chains > 1:
         header += (f"# equivalent single chain of the {result.design.arch.n_chains} parallel chains "
                    "driven alike (stiffness and holding force scaled by the number of chains)\n")
-    toml_path = write_text_atomic(out / "design.toml", header + cfg.to_toml())
-    load_config(toml_path)  # what every other command will read: it must load
+    text = design_toml(result, base, header, args.config)  # checked to load, before writing
+    toml_path = write_text_atomic(out / "design.toml", text)
     write_text_atomic(out / "report.md", design_report(result, args.spec))
     summary = design_summary(result)
     summary["design_toml"] = str(toml_path)
@@ -111,18 +175,16 @@ def _cmd_design(args: argparse.Namespace) -> int:
 
 
 def _cmd_design_range(args: argparse.Namespace, spec, base, out: Path) -> int:
-    from dma_opt.config import load_config
     from dma_opt.design.report import range_report, range_summary
     from dma_opt.design.stiffness import stiffness_range_design
     from dma_opt.io import write_json_atomic, write_text_atomic
 
     result = stiffness_range_design(spec)
-    cfg = design_config(result, base)
     a = result.design.arch
     header = (f"# dma_opt design from {spec.source}: {a.n_chains} chain(s) of {a.n_units} units x "
               f"{a.n_motor_units} motor units (widest stiffness range at {spec.stiffness_range.length} m)\n")
-    toml_path = write_text_atomic(out / "design.toml", header + cfg.to_toml())
-    load_config(toml_path)
+    text = design_toml(result, base, header, args.config)  # checked to load, before writing
+    toml_path = write_text_atomic(out / "design.toml", text)
     write_text_atomic(out / "report.md", range_report(result, args.spec))
     summary = range_summary(result)
     summary["design_toml"] = str(toml_path)
