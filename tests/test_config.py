@@ -36,11 +36,12 @@ def test_toml_round_trip(tmp_path: Path) -> None:
         "unit": {"stiffness": [100.0, 101, 102, 103, 104, 105], "failed": [False] * 5 + [True]},
         "chain": {"n_units": 3},
         "plant": {"load": "antagonistic", "fixture_distance": 0.15, "disturbance": 0.2},
-        "mpc": {"horizon": 5, "cost": "quadratic", "max_level": 12},
+        "mpc": {"horizon": 5, "cost": "quadratic", "max_level": 12, "window": "soft"},
     }, "mem")
     path = write_text_atomic(tmp_path / "c.toml", cfg.to_toml())
     back = load_config(path)
     assert back.unit == cfg.unit and back.plant == cfg.plant and back.mpc == cfg.mpc
+    assert back.mpc.window == "soft"
     assert back.n_units == 3 and isinstance(back.load(), AntagonisticLoad)
     assert len(back.chains()) == 2
     assert back.unit.n_healthy == 5
@@ -73,6 +74,8 @@ def test_per_unit_overrides_inherit_the_unit_table() -> None:
         ({"mpc": {"horizon": 0}}, ["horizon", "f.toml"]),
         ({"mpc": {"x_min": 0.1, "x_max": 0.09}}, ["x_min", "contradictory"]),
         ({"mpc": {"pullout": 1}}, ["mpc.pullout", "bool"]),
+        ({"mpc": {"window": "elastic"}}, ["window must be 'hard' or 'soft'", "f.toml"]),
+        ({"mpc": {"window": 1}}, ["mpc.window", "str"]),
         ({"chain": {"n_units": 3, "units": [{}, {}]}}, ["n_units", "3", "2"]),
     ],
 )

@@ -485,7 +485,7 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> Config:
     for f in fields(MPCSettings):
         mpc_allowed[f.name] = {
             "horizon": (int,), "min_dwell": (int,), "max_level": (int,), "pullout": (bool,),
-            "cost": (str,),
+            "cost": (str,), "window": (str,),
         }.get(f.name, (float, int))
     mpc_t = _check_table(data.get("mpc", {}), "mpc", mpc_allowed, source)
     solver = mpc_t.pop("solver", "search")

@@ -491,6 +491,10 @@ def _mpc_args(p: argparse.ArgumentParser) -> None:
                    help="least steps a pattern is held before it changes")
     g.add_argument("--time-limit", default=None, metavar="S",
                    help="solver deadline per step in s (best plan so far, with its gap)")
+    g.add_argument("--window", default=None, choices=("hard", "soft"),
+                   help="position window [x_min, x_max]: 'hard' (a constraint: a state that "
+                   "cannot keep it is infeasible) or 'soft' (the least-violating plan, then the "
+                   "cheapest; the same plan as 'hard' wherever that is feasible)")
     g.add_argument("--solver", default=None,
                    help="'search' (exact, milliseconds; the configuration's default) or a MIP "
                    "backend such as highs-hull (a cross-check: tens of seconds per step at T = 10)")
@@ -516,6 +520,8 @@ def _mpc_settings(cfg, args: argparse.Namespace):
         changes["min_dwell"] = _int_arg(args.min_dwell, "--min-dwell")
     if getattr(args, "time_limit", None) is not None:
         changes["time_limit"] = _float_arg(args.time_limit, "--time-limit")
+    if getattr(args, "window", None) is not None:
+        changes["window"] = args.window
     return replace(cfg.mpc, **changes) if changes else cfg.mpc
 
 

@@ -142,9 +142,13 @@ def _cmd_mpc_step(args: argparse.Namespace) -> int:
             x_t, v_t = res.states[t + 1]
             print(f"  step {t}: {format_pattern(p)}  ->  x = {x_t:.6f} m, "
                   f"v = {v_t:+.5f} m/s")
+    import sys
+
     if res.status in ("optimal", "time_limit", "node_limit") and len(res.plan):
         return 0
-    import sys
+    if res.status == "window_violated" and len(res.plan):  # the soft window's answer: a plan
+        print(f"dma-opt mpc step: {res.reason}", file=sys.stderr)
+        return 0
 
     print(f"dma-opt mpc step: {res.reason}", file=sys.stderr)
     return 1

@@ -59,7 +59,8 @@ class MPCStepRecord(_Record):
     reference : float
         Reference for the first predicted step, in m.
     status : str
-        The solve's status (``optimal``, ``time_limit``, ``node_limit``, ``infeasible``, ``error``).
+        The solve's status (``optimal``, ``window_violated``, ``time_limit``, ``node_limit``,
+        ``infeasible``, ``error``).
     objective, bound, gap : float
         The solve's objective, proven lower bound and relative gap (``inf`` without a plan).
     nodes : int

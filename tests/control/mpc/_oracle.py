@@ -6,6 +6,10 @@ model's own ``Chain.force`` / ``Chain.ultimate_length`` (nothing from ``control.
 ``l1`` or squared state terms for t = 1..T, levels and sorted-L1 toggles for t = 0..T-1, position
 bounds and pull-out with the reference evaluator's 1e-12 tolerance, minimum dwell from ``held``.
 Feasible only up to a few hundred thousand sequences (two units: T <= 4; four units: T <= 2).
+
+:func:`enumerate_soft` is the same enumeration for the soft window: the position bounds drop no
+sequence; each carries its violation ``V = sum_t max(0, (x_min - 1e-12) - x_t, x_t - (x_max +
+1e-12))`` and the answer is the least ``(V, J)`` in lexicographic order.
 """
 
 from __future__ import annotations
@@ -25,13 +29,30 @@ def _toggles(identical: bool, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def enumerate_problem(problem: MPCProblem, max_sequences: int = 2_000_000):
-    """Optimum of ``problem`` by brute force.
+    """Optimum of ``problem`` by brute force (the window hard, whatever the settings say).
 
     Returns
     -------
     (objective, plan) : (float, list of tuple of ndarray)
         ``(inf, None)`` when no sequence is feasible.
     """
+    cost, _, plan = _enumerate(problem, max_sequences, soft=False)
+    return cost, plan
+
+
+def enumerate_soft(problem: MPCProblem, max_sequences: int = 2_000_000):
+    """The soft-window optimum by brute force: the least ``(V, J)`` (module docstring).
+
+    Returns
+    -------
+    (objective, violation, plan) : (float, float, list of tuple of ndarray)
+        ``(inf, inf, None)`` when pull-out and the dwell leave no sequence.
+    """
+    cost, vio, plan = _enumerate(problem, max_sequences, soft=True)
+    return cost, vio, plan
+
+
+def _enumerate(problem: MPCProblem, max_sequences: int, soft: bool):
     s = problem.settings
     model = problem.model
     chains = model.chains
@@ -61,6 +82,7 @@ def enumerate_problem(problem: MPCProblem, max_sequences: int = 2_000_000):
     x = np.array([problem.x0], dtype=float)
     v = np.array([problem.v0], dtype=float)
     cost = np.zeros(1)
+    vio = np.zeros(1)
     last = np.full(1, -1, dtype=np.int64)  # -1: the previous (applied now) pattern
     run = np.array([problem.held], dtype=np.int64)
     ok = np.ones(1, dtype=bool)
@@ -71,6 +93,7 @@ def enumerate_problem(problem: MPCProblem, max_sequences: int = 2_000_000):
         X = np.repeat(x, J)
         V = np.repeat(v, J)
         C = np.repeat(cost, J)
+        W = np.repeat(vio, J)
         Lst = np.repeat(last, J)
         R = np.repeat(run, J)
         OK = np.repeat(ok, J)
@@ -97,7 +120,10 @@ def enumerate_problem(problem: MPCProblem, max_sequences: int = 2_000_000):
         if s.min_dwell > 1:  # min_dwell = 1 is no constraint, even with held = 0
             OK &= same | (R >= s.min_dwell)
         R = np.where(same, R + 1, 1)
-        OK &= (X1 >= s.x_min - 1e-12) & (X1 <= s.x_max + 1e-12)
+        if soft:
+            W = W + np.maximum(0.0, np.maximum((s.x_min - 1e-12) - X1, X1 - (s.x_max + 1e-12)))
+        else:
+            OK &= (X1 >= s.x_min - 1e-12) & (X1 <= s.x_max + 1e-12)
         if s.pullout:
             lens1 = load.chain_lengths(X1)
             for c in range(len(chains)):
@@ -106,12 +132,17 @@ def enumerate_problem(problem: MPCProblem, max_sequences: int = 2_000_000):
         # keep only feasible children (an infeasible prefix stays infeasible)
         keep = OK
         x, v, cost, last, run, ok = X1[keep], V1[keep], C[keep], jj[keep], R[keep], OK[keep]
+        vio = W[keep]
         hist = np.column_stack([H[keep], jj[keep]])
         if x.size == 0:
-            return np.inf, None
-    b = int(np.argmin(cost))
+            return np.inf, np.inf, None
+    if soft:  # least violation first, then least cost among the plans that reach it
+        least = vio == vio.min()
+        b = int(np.flatnonzero(least)[np.argmin(cost[least])])
+    else:
+        b = int(np.argmin(cost))
     plan = []
     for t in range(T):
         j = hist[b, t]
         plan.append(tuple(pats[c][jidx[j, c]] for c in range(len(chains))))
-    return float(cost[b]), plan
+    return float(cost[b]), float(vio[b]), plan

@@ -41,6 +41,22 @@ def test_mpc_step_infeasible_names_the_cause(capsys) -> None:
     assert out["patterns"] == []
 
 
+def test_mpc_step_soft_window_returns_the_least_violating_plan(capsys) -> None:
+    # the same state with --window soft: a plan (exit 0), its violation, the reason on stderr
+    assert main(["mpc", "step", "--x0", "0.095", "--v0", "0.3", "--window", "soft",
+                 "--json"]) == 0
+    cap = capsys.readouterr()
+    assert cap.err.startswith("dma-opt mpc step: window_violated: window violated")
+    out = json.loads(cap.out)
+    assert out["status"] == "window_violated" and out["window_violation"] > 0
+    model = PredictionModel(default_chain(), ReturnSpringLoad(), 0.01)
+    st = MPCSettings(min_dwell=3, window="soft")
+    pr = MPCProblem(model, st, 0.095, 0.3, (np.zeros(4, dtype=int),))
+    ev = evaluate_plan(pr, [tuple(np.array(p) for p in step) for step in out["patterns"]])
+    assert ev.feasible and ev.objective == pytest.approx(out["objective"], rel=1e-12)
+    assert ev.window_violation == pytest.approx(out["window_violation"], rel=1e-12)
+
+
 @pytest.mark.parametrize(
     "argv, msg",
     [(["mpc", "step", "--x0", "abc"], "--x0 must be a number"),

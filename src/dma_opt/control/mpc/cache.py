@@ -53,7 +53,7 @@ __all__ = ["CACHE_VERSION", "cache_dir", "cached_cut_table", "cut_table_key", "l
 CACHE_VERSION = 1
 """Format version of the cache files; bump it when :class:`CutTable` or the file layout changes."""
 
-_IGNORED_SETTINGS = ("time_limit", "mip_gap")
+_IGNORED_SETTINGS = ("time_limit", "mip_gap", "window")  # window: not in the relaxation
 
 
 def cache_dir() -> Path | None:
@@ -106,7 +106,7 @@ def cut_table_key(model: Any, settings: Any, patterns: Sequence[np.ndarray],
     model : PredictionModel
         Prediction model (chains, load, ``dt``).
     settings : MPCSettings
-        MPC settings; every field but ``time_limit`` and ``mip_gap`` enters the key.
+        MPC settings; every field but ``time_limit``, ``mip_gap`` and ``window`` enters the key.
     patterns : sequence of ndarray
         Candidate patterns of each chain (they carry ``max_level`` and failed motor units).
     grid : tuple of int

@@ -16,6 +16,20 @@ ult(q_t)``); counts within the healthy motor units; optionally ``level(p_t) <= m
 minimum dwell: a pattern, once applied, stays for at least ``min_dwell`` steps before it changes
 (``held`` says how many steps ``p_{-1}`` has been applied already).
 
+Soft window (``MPCSettings.window = "soft"``): the position bounds become an exact penalty, ordered
+lexicographically before the cost.  The *window violation* of a plan is
+
+.. math::
+    V = \sum_{t=1}^{T} \max\big(0,\ (x_{min} - \epsilon) - x_t,\ x_t - (x_{max} + \epsilon)\big),
+    \qquad \epsilon = 10^{-12}\ \mathrm{m}
+
+(metres summed over the steps; ``epsilon`` is the feasibility tolerance of the hard bounds, so
+``V = 0`` exactly when the plan keeps the hard window), and the soft problem minimises ``(V, J)``
+lexicographically: the least violation first, then the least cost among the plans that reach it.
+Where the hard problem is feasible its optimum has ``V = 0`` and is the soft optimum; where it is
+not, the soft optimum is the least-violating plan.  Pull-out, the dwell, the level cap and failed
+motor units stay hard.
+
 Every formulation and solver in :mod:`dma_opt.control.mpc` solves exactly this problem, and
 :func:`evaluate_plan` is the reference every one of them is checked against.
 """
@@ -43,7 +57,34 @@ MAX_WEIGHT = 1e9
 MAX_TIME_LIMIT = 1e6
 """Longest solve time limit accepted (s)."""
 
-Status = Literal["optimal", "time_limit", "node_limit", "infeasible", "error"]
+Status = Literal["optimal", "window_violated", "time_limit", "node_limit", "infeasible", "error"]
+
+WINDOW_TOL = 1e-12
+"""Feasibility tolerance of the position bounds, in m (also the dead zone of the violation)."""
+WINDOWS = ("hard", "soft")
+"""Values of :attr:`MPCSettings.window`."""
+
+
+def window_violation(positions: np.ndarray | Sequence[float], x_min: float, x_max: float) -> float:
+    r"""Window violation ``V = sum_t max(0, (x_min - eps) - x_t, x_t - (x_max + eps))`` in m.
+
+    ``eps`` is :data:`WINDOW_TOL`; the sum runs over the given positions in order (pass
+    ``x_1..x_T``, not ``x_0``), with the same floating-point operations as the search kernel, so
+    both give the same number for the same states.
+
+    Parameters
+    ----------
+    positions : array_like
+        Predicted positions ``x_1 .. x_T`` in m.
+    x_min, x_max : float
+        The position window in m.
+    """
+    lo = float(x_min) - WINDOW_TOL
+    hi = float(x_max) + WINDOW_TOL
+    total = 0.0
+    for xt in np.asarray(positions, dtype=float):
+        total += max(0.0, max(lo - float(xt), float(xt) - hi))
+    return total
 
 
 @dataclass(frozen=True)
@@ -75,6 +116,11 @@ class MPCSettings:
         Wall-clock limit per solve in s (None: none).
     mip_gap : float
         Relative optimality gap at which a solve stops and counts as optimal.
+    window : {"hard", "soft"}
+        ``"hard"``: ``x_min <= x_t <= x_max`` is a constraint (a state the window cannot hold
+        is ``infeasible``).  ``"soft"``: the window is an exact penalty ordered before the cost
+        (module docstring): the least-violating plan, then the cheapest; the same optimum as
+        ``"hard"`` wherever that is feasible.  Only the search solver supports ``"soft"``.
     """
 
     horizon: int = 10
@@ -91,8 +137,11 @@ class MPCSettings:
     max_level: int | None = None
     time_limit: float | None = None
     mip_gap: float = 1e-4
+    window: Literal["hard", "soft"] = "hard"
 
     def __post_init__(self) -> None:
+        if self.window not in WINDOWS:
+            raise ParameterError(f"window must be 'hard' or 'soft' but is {self.window!r}")
         if not isinstance(self.pullout, (bool, np.bool_)):
             raise ParameterError(f"pullout must be True or False but is {self.pullout!r}")
         for name in ("q_x", "q_v", "r_level", "r_toggle", "reference", "x_min", "x_max",
@@ -245,12 +294,28 @@ class MPCProblem:
 
 @dataclass(frozen=True)
 class PlanEvaluation:
-    """The cost and feasibility of one plan, by direct simulation of the prediction model."""
+    """The cost and feasibility of one plan, by direct simulation of the prediction model.
+
+    Attributes
+    ----------
+    objective : float
+        The cost ``J`` (module docstring).
+    states : ndarray, shape (T+1, 2)
+        Predicted ``(x, v)`` from ``x_0``.
+    feasible : bool
+        Every hard constraint holds (with a soft window the position bounds are not one).
+    violation : str
+        ``""`` when feasible, else the first hard constraint violated.
+    window_violation : float
+        ``V`` of the module docstring (m, summed over t = 1..T), whatever the window setting;
+        with a soft window plans are ordered by ``(window_violation, objective)``.
+    """
 
     objective: float
     states: np.ndarray  # (T+1, 2)
     feasible: bool
     violation: str  # "" when feasible, else the first constraint violated
+    window_violation: float = 0.0
 
 
 def _toggles(chain_identical: bool, a: np.ndarray, b: np.ndarray) -> int:
@@ -293,7 +358,9 @@ def evaluate_plan(problem: MPCProblem, plan: Sequence[np.ndarray | Sequence[np.n
     violation = ""
     x = states[:, 0]
     for t in range(1, T + 1):
-        if x[t] < s.x_min - 1e-12 or x[t] > s.x_max + 1e-12:
+        if s.window == "soft":
+            break  # a penalty, not a constraint: priced by window_violation below
+        if x[t] < s.x_min - WINDOW_TOL or x[t] > s.x_max + WINDOW_TOL:
             violation = f"position bound at step {t}: x = {x[t]:.6g} outside [{s.x_min}, {s.x_max}]"
             break
     if not violation and s.pullout:
@@ -325,7 +392,8 @@ def evaluate_plan(problem: MPCProblem, plan: Sequence[np.ndarray | Sequence[np.n
                     violation = f"dwell at step {t}: pattern changed after {run} < {s.min_dwell} steps"
                     break
                 run = 1
-    return PlanEvaluation(float(J), states, violation == "", violation)
+    return PlanEvaluation(float(J), states, violation == "", violation,
+                          window_violation(x[1:], s.x_min, s.x_max))
 
 
 @dataclass(frozen=True)
@@ -344,8 +412,11 @@ class MPCResult:
         Best proven lower bound on the optimum.
     gap : float
         ``(objective - bound) / max(|objective|, 1e-9)``.
-    status : {"optimal", "time_limit", "node_limit", "infeasible", "error"}
-        Outcome: ``optimal`` (gap <= ``mip_gap``); ``time_limit`` / ``node_limit`` (the solve was
+    status : {"optimal", "window_violated", "time_limit", "node_limit", "infeasible", "error"}
+        Outcome: ``optimal`` (gap <= ``mip_gap``); ``window_violated`` (soft window only: no
+        plan keeps the position window, proven, and ``plan`` is the least-violating one, the
+        cheapest among those to ``mip_gap``; ``window_violation`` says by how much);
+        ``time_limit`` / ``node_limit`` (the solve was
         stopped by the wall-clock or node limit: the best plan found and its gap, or an empty
         plan with ``objective = inf`` if none was found); ``infeasible`` (proven, ``message``
         names the constraints); ``error`` (the solver failed).
@@ -357,6 +428,9 @@ class MPCResult:
         Why infeasible (the constraint that cannot be met), or solver remarks.
     solver : str
         Which formulation/backend produced it.
+    window_violation : float
+        The plan's window violation ``V`` in m (module docstring; 0 when it keeps the window,
+        and for an empty plan).  Only a soft window returns plans with ``V > 0``.
     """
 
     plan: np.ndarray
@@ -369,6 +443,7 @@ class MPCResult:
     nodes: int = 0
     message: str = ""
     solver: str = ""
+    window_violation: float = 0.0
 
     @property
     def reason(self) -> str:
@@ -401,6 +476,7 @@ class MPCResult:
             "nodes": self.nodes,
             "message": self.message,
             "solver": self.solver,
+            "window_violation": self.window_violation,
         }
 
     def plot(self, problem: MPCProblem, *, title: str = "") -> Any:

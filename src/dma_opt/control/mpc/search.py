@@ -41,6 +41,20 @@ limit (node limit) the search stops and reports ``time_limit`` (``node_limit``) 
 plan found and its gap; a
 completed search without any feasible plan reports ``infeasible`` with the constraints that cut
 every branch.
+
+Soft window
+-----------
+With ``settings.window = "soft"`` the problem is the lexicographic one of
+:mod:`dma_opt.control.mpc.problem` (least window violation ``V``, then least cost).  The solve
+first runs the hard search above, unchanged: a plan it finds keeps the window (``V = 0``, the
+least possible), so where the hard problem is feasible the soft solve returns exactly the hard
+result.  Only when the hard search ends without a plan (infeasibility proven, or a limit) does a
+second search, :func:`~._kernels_soft.search_soft`, order plans by ``(V, J)``: prefix violation
+plus a reachability lower bound on the violation still to come (interval propagation of the
+dynamics with force envelopes, :mod:`~dma_opt.control.mpc._kernels_soft`), and the relaxation
+cuts for the completions that keep the window.  A completed second search whose best plan has
+``V > 0`` reports ``window_violated`` (the hard problem is infeasible, proven, and the plan is the
+least-violating one, the cheapest among those to ``mip_gap``).
 """
 
 from __future__ import annotations
@@ -223,6 +237,10 @@ class SearchSolver:
         self._kcost = K.KCost(float(s.q_x), float(s.q_v), float(s.r_level), float(s.r_toggle),
                               s.cost == "quadratic", float(s.x_min), float(s.x_max),
                               bool(s.pullout), int(s.min_dwell))
+        from . import _kernels_soft as KS
+
+        self._kreach = KS.build_reach(model, self._pats, self._BF, self._BL, self._SL, self._NQ,
+                                      s.horizon)
         self._grid = tuple(int(v) for v in grid)
         #: Where the last cut table came from: "memory" (this process), "disk" (the cache),
         #: "built" (built and stored), "built-uncached" (built, disk cache off or read-only),
@@ -260,7 +278,8 @@ class SearchSolver:
         m = self.model
         # the cuts do not depend on the time limit or the gap: solvers that differ only in
         # those share their tables
-        s_key = dataclasses.replace(s, time_limit=None, mip_gap=0.0)
+        # (nor on the window setting: the relaxation prices a hard window's tails)
+        s_key = dataclasses.replace(s, time_limit=None, mip_gap=0.0, window="hard")
         key = (repr(m.chains), repr(m.load), m.dt, s_key, self._grid, interval)
         tab = _CUT_CACHE.get(key)
         self.cut_origin = "memory"
@@ -517,6 +536,13 @@ class SearchSolver:
                            self.dominance, time.perf_counter(), 1, np.inf)
         K.search(self._kmodel, self._ktab, self._kcost, state, cuts, limits)
         K.cheap_incumbent(self._kmodel, self._ktab, self._kcost, state, _PD_GAINS, 1)
+        if s.window == "soft":
+            from . import _kernels_soft as KS
+
+            KS.search_soft(self._kmodel, self._ktab, self._kcost, state, cuts, limits,
+                           self._kreach, np.inf)
+            KS.evaluate_soft(np.zeros(T, dtype=np.int64), self._kmodel, self._ktab,
+                             self._kcost, state)
         if self._hulls is not None:  # hulls at hand (tables built here): the root LP is cheap
             self.prepare_root()
         self._warm = True
@@ -583,15 +609,24 @@ class SearchSolver:
         Stopped before any incumbent (no feasible warm start and the first dive unfinished), it
         returns an empty plan.
         """
-        from . import _kernels as K
-
         self._check(problem)
         self._warmup()
         t0 = time.perf_counter()
+        state = self._state(problem)
+        result = self._solve_hard(problem, warm_start, state, t0)
+        if self.settings.window == "soft" and result.plan.shape[0] == 0 \
+                and result.status in ("infeasible", "time_limit", "node_limit"):
+            return self._solve_soft(problem, warm_start, state, t0, result)
+        return result
+
+    def _solve_hard(self, problem: MPCProblem, warm_start: np.ndarray | None, state,
+                    t0: float) -> MPCResult:
+        """The search of the hard window (module docstring, Method); ``t0``: the solve's start."""
+        from . import _kernels as K
+
         s = self.settings
         T = s.horizon
         nc = len(self.model.chains)
-        state = self._state(problem)
         inc_seq = np.full(T, -1, dtype=np.int64)
         inc_val = np.inf
         if warm_start is not None:
@@ -673,6 +708,86 @@ class SearchSolver:
                          gap=np.inf, status=f"{which}_limit", solve_time_s=elapsed,
                          nodes=int(nodes),
                          message=f"no feasible plan found within the {which} limit ({nodes} nodes)",
+                         solver=self.name)
+
+    def _solve_soft(self, problem: MPCProblem, warm_start: np.ndarray | None, state, t0: float,
+                    hard: MPCResult) -> MPCResult:
+        """The lexicographic search of the soft window, after a hard search ``hard`` without a
+        plan (module docstring, Soft window)."""
+        from . import _kernels as K
+        from . import _kernels_soft as KS
+
+        s = self.settings
+        T = s.horizon
+        nc = len(self.model.chains)
+        P = max(p.shape[1] for p in self._pats)
+        inc_seq = np.full(T, -1, dtype=np.int64)
+        inc_val, inc_v = np.inf, np.inf
+        if warm_start is not None:
+            ws = self.plan_to_joint(np.asarray(warm_start))
+            if len(ws) == T and np.all(ws >= 0):
+                with interrupt.deferred():
+                    J, V, _, code, _ = KS.evaluate_soft(ws, self._kmodel, self._ktab,
+                                                        self._kcost, state)
+                if code == 0:
+                    inc_seq, inc_val, inc_v = ws, float(J), float(V)
+        GR, CE = self._depth_tables(problem)
+        tl = float(s.time_limit) if s.time_limit is not None else 0.0
+        cuts = K.KCuts(self._xg, self._vg, self._lg, GR, CE, self.use_cuts)
+        limits = K.KLimits(inc_seq, float(inc_val), float(0.999 * s.mip_gap), tl,
+                           int(self.node_limit or 0), self.dominance, t0,
+                           max(1, 8192 // self.n_joint), np.inf)
+        with interrupt.deferred():
+            best, val, vio, bound, nodes, status, _rej, deepest = KS.search_soft(
+                self._kmodel, self._ktab, self._kcost, state, cuts, limits, self._kreach,
+                float(inc_v))
+        nodes = int(nodes) + int(hard.nodes)
+        elapsed = time.perf_counter() - t0
+        if np.isfinite(val):
+            plan = self.joint_to_plan(best)
+            with interrupt.deferred():
+                _, _, states, _, _ = KS.evaluate_soft(best, self._kmodel, self._ktab,
+                                                      self._kcost, state)
+            bound = float(min(bound, val))
+            gap = (val - bound) / max(abs(val), 1e-9)
+            x = states[1:, 0]
+            if status == K.STATUS_DONE:
+                st = "window_violated" if vio > 0 else "optimal"
+                msg = ""
+                if vio > 0:
+                    out = np.maximum(0.0, np.maximum(s.x_min - x, x - s.x_max))
+                    msg = (f"window violated: no plan keeps the position bounds [{s.x_min}, "
+                           f"{s.x_max}] for {T} steps from x0 = {problem.x0:.6g}, v0 = "
+                           f"{problem.v0:.6g} (proven); the least violation is "
+                           f"{vio * 1e3:.4g} mm summed over the steps (at most "
+                           f"{out.max() * 1e3:.4g} mm, at step {int(np.argmax(out)) + 1}), this "
+                           "plan the cheapest of those")
+            else:
+                which = "time" if status == K.STATUS_TIME else "node"
+                st = f"{which}_limit"
+                msg = (f"stopped after {nodes} nodes ({which} limit), soft window: the best plan "
+                       f"found leaves the window by {vio * 1e3:.4g} mm summed over the steps "
+                       "(not proven least)")
+            return MPCResult(plan=plan, states=states, objective=float(val), bound=bound,
+                             gap=float(gap), status=st, solve_time_s=elapsed, nodes=nodes,
+                             message=msg, solver=self.name, window_violation=float(vio))
+        empty = np.zeros((0, nc, P), dtype=np.int64)
+        states0 = np.array([[problem.x0, problem.v0]])
+        if status == K.STATUS_DONE:
+            if s.min_dwell > 1 and state.prev_j < 0 and state.held < s.min_dwell:
+                why = (f"dwell: the current pattern must be held {s.min_dwell - state.held} more "
+                       "step(s) but it is not an allowed pattern (level cap or failed motor "
+                       "units)")
+            else:
+                why = (f"pull-out and the minimum dwell of {s.min_dwell} steps cut every plan "
+                       f"(the window is soft); the deepest prefix reaches step {max(deepest, 0)}")
+            return MPCResult(plan=empty, states=states0, objective=np.inf, bound=np.inf,
+                             gap=np.inf, status="infeasible", solve_time_s=elapsed, nodes=nodes,
+                             message=f"infeasible: {why}", solver=self.name)
+        which = "time" if status == K.STATUS_TIME else "node"
+        return MPCResult(plan=empty, states=states0, objective=np.inf, bound=float(bound),
+                         gap=np.inf, status=f"{which}_limit", solve_time_s=elapsed, nodes=nodes,
+                         message=f"no plan found within the {which} limit ({nodes} nodes)",
                          solver=self.name)
 
     def _infeasible_message(self, problem: MPCProblem, rej: np.ndarray, deepest: int,

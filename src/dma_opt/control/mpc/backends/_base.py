@@ -58,6 +58,10 @@ class MIPSolverBase:
         if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int)
                                     or threads < 1):
             raise ParameterError(f"threads must be None or an integer >= 1 but is {threads!r}")
+        if settings.window != "hard":
+            raise ParameterError(
+                f"window = {settings.window!r}: the MIP backends solve the hard window only; the "
+                "soft window is solved by the 'search' solver")
         self.settings = settings
         self.model = model
         self.formulation = formulation
