@@ -41,6 +41,7 @@ import numpy as np
 from ._kernels import (
     STATUS_DONE,
     STATUS_NODES,
+    STATUS_TIME,
     _cut_bound,
     _poll,
     chain_forces,
@@ -54,6 +55,9 @@ RESOLUTION = 1e-10
 :func:`search_soft`): without it, children that reach exactly the incumbent's state would never be
 pruned, since their reachability bound sits ``REACH_MARGIN`` below the violation they tie with."""
 WINDOW_TOL = 1e-12  # the same as problem.WINDOW_TOL (the hard window's tolerance)
+REACH_STEPS = 12
+"""The reachability bound looks at most this many steps ahead (a sum of fewer nonnegative terms
+is still a lower bound; its cost grows with the square of the steps)."""
 ORDER_WEIGHT = 1e7
 """Children are visited in increasing ``ORDER_WEIGHT * V_bound + J_bound`` (a heuristic only)."""
 
@@ -160,7 +164,7 @@ def _dist(lo, hi, r):
 
 
 @nb.njit(cache=True)
-def tail_bounds(x, v, k, t1, model, reach, cost, dist, ref):
+def tail_bounds(x, v, k, t1, model, reach, cost, dist, ref, ulo, uhi):
     """Lower bounds ``(V, J)`` on the window violation and the state cost of the next ``k`` steps.
 
     From ``(x, v)`` at step ``t1`` (the next steps are ``t1 + 1 .. t1 + k``, references
@@ -169,7 +173,8 @@ def tail_bounds(x, v, k, t1, model, reach, cost, dist, ref):
     least state cost over the position and velocity intervals (``q_x dist(r, [x]) + q_v dist(0,
     [v])``, squared terms for the quadratic cost; summed: ``J``).  Both are valid for every
     completion; margins of ``1e-11`` m and ``1e-12 (1 + J)`` are taken off for round-off.
-    ``(0, 0)`` when disabled or ``k = 0``.
+    ``(0, 0)`` when disabled or ``k = 0``.  At most :data:`REACH_STEPS` steps are looked at;
+    ``ulo``, ``uhi`` are scratch arrays of that length.
     """
     if k <= 0 or not reach.enabled:
         return 0.0, 0.0
@@ -177,8 +182,7 @@ def tail_bounds(x, v, k, t1, model, reach, cost, dist, ref):
     nc = alpha.shape[0]
     A, b, H, Hv = reach.A, reach.b, reach.H, reach.Hv
     c0 = reach.s0 + dist
-    ulo = np.empty(k)
-    uhi = np.empty(k)
+    k = min(k, REACH_STEPS)
     xf = x
     vf = v
     xl = x
@@ -373,6 +377,8 @@ def search_soft(model, tab, cost, state, cuts, limits, reach, inc_v):
     gs = np.zeros(Jn)
     gxs = np.zeros(Jn)
     idx = np.zeros(Jn, dtype=np.int64)
+    su = np.zeros(REACH_STEPS)
+    sv = np.zeros(REACH_STEPS)
     nx_[0] = x0
     nv_[0] = v0
     npj[0] = prev_j
@@ -431,7 +437,7 @@ def search_soft(model, tab, cost, state, cuts, limits, reach, inc_v):
                 g1 = gx
                 vio = max(0.0, max(lo_w - x1, x1 - hi_w))
                 w1 = w + vio
-                h, hj = tail_bounds(x1, v1, k, t + 1, model, reach, cost, dist, ref)
+                h, hj = tail_bounds(x1, v1, k, t + 1, model, reach, cost, dist, ref, su, sv)
                 jA = g1 + hj
                 if h == 0.0 and vio == 0.0 and k > 0 and use_cuts:
                     jA = max(jA, g1 + _cut_bound(t, x1, v1, j, JI, LVC, xg, vg, lg, GR, CE, k))
@@ -469,14 +475,14 @@ def search_soft(model, tab, cost, state, cuts, limits, reach, inc_v):
             cnt[t] = n
             ptr[t] = 0
             expand = False
-            if inc == np.inf and nodes < 64 * T:
-                continue  # the first dive (a plan to return) is not stopped by a limit
+            # until a first plan is found (at most 64 T expansions) only a signal stops the search
+            early = inc == np.inf and nodes < 64 * T
             if nodes % check_every == 0:
                 code = _poll(t_start, time_limit)
-                if code != 0:
+                if code != 0 and not (early and code == STATUS_TIME):
                     status = code
                     break
-            if node_limit > 0 and nodes >= node_limit:
+            if node_limit > 0 and nodes >= node_limit and not early:
                 status = STATUS_NODES
                 break
         if ptr[t] >= cnt[t]:
