@@ -24,6 +24,8 @@ gap 1e-4, a per-solve time limit (1 s, ``--quick`` 0.3 s), no warm start:
 * ``infeasible`` / ``infeasible_deep``: states from which the hard constraints cannot be met
   (moving fast towards a position bound; or, deep, the -1.5 N closed loop's situation where
   every plan leaves the window only after several steps); the time to prove infeasibility.
+  ``infeasible_soft`` / ``infeasible_deep_soft``: the same states with the soft window
+  (``MPCSettings.window = "soft"``): the time to the least-violating plan (``window_violated``).
 
 Per cell: solve time median / p95 / max (ms), nodes, the largest proven gap, the statuses, how
 many plans re-price exactly with :func:`~dma_opt.control.mpc.problem.evaluate_plan` (objective
@@ -39,8 +41,10 @@ Anytime: the same cold instances solved with 2, 5 and 10 ms deadlines; the distr
 proven gap (and how many solves end with no plan at all).
 
 Closed loop: :class:`HybridMPC` on the exact plant (the study's controller: dwell 3, delay
-compensation, disturbance estimate) at T = 10 and 20 from 95 mm, and the antagonistic pair with
-a -1 N disturbance at T = 10: per-step solve time.
+compensation, disturbance estimate) at T = 10 and 20 from 95 mm, the antagonistic pair with
+a -1 N disturbance at T = 10, and the unreachable reference of Fig. 12 (-1.5 N, 3 s) with the
+hard and the soft window (the hard one falls back on the steps it proves infeasible): per-step
+solve time, statuses, fallbacks.
 
 The issue's targets are printed beside the measurements; a cell that misses one says by how much.
 """
@@ -331,7 +335,9 @@ def reprice_ok(problem: MPCProblem, res: MPCResult) -> bool:
     plan = [tuple(row) for row in res.plan] if len(problem.model.chains) > 1 else \
         [row[0] for row in res.plan]
     ev = evaluate_plan(problem, plan)
-    return ev.feasible and abs(ev.objective - res.objective) <= 1e-9 * max(1.0, abs(ev.objective))
+    same_violation = abs(ev.window_violation - res.window_violation) <= 1e-12
+    return (ev.feasible and same_violation
+            and abs(ev.objective - res.objective) <= 1e-9 * max(1.0, abs(ev.objective)))
 
 
 def _pct(a, q):
@@ -381,6 +387,16 @@ def run_cell(name: str, insts: list[Instance], solvers: Solvers, enum=None) -> C
                       np.array(nodes), max(gaps) if gaps else math.nan, stat,
                       f"{ok}/{len(insts)}", f"{enum_ok}/{enum_n}" if enum is not None else "",
                       peak_rss_mib(), objs)
+
+
+def soft_copies(insts: list[Instance]) -> list[Instance]:
+    """The same instances with the soft window (``MPCSettings.window = "soft"``)."""
+    out = []
+    for inst in insts:
+        st = dataclasses.replace(inst.problem.settings, window="soft")
+        out.append(Instance((*inst.key[:-1], st), dataclasses.replace(inst.problem, settings=st),
+                            inst.prepare))
+    return out
 
 
 def peer_rows(insts: list[Instance], objs: list[float], names: list[str], tl: float) -> list[str]:
@@ -446,16 +462,21 @@ def closed_loop_rows(steps: int, quick: bool) -> list[str]:
 
     rows = []
     chain = default_chain()
-    cases = [("return 95->90 mm", ReturnSpringLoad(), (chain,), 0.095, 0.090, 0.0, 10),
-             ("return 95->90 mm", ReturnSpringLoad(), (chain,), 0.095, 0.090, 0.0, 20),
+    cases = [("return 95->90 mm", ReturnSpringLoad(), (chain,), 0.095, 0.090, 0.0, 10, "hard"),
+             ("return 95->90 mm", ReturnSpringLoad(), (chain,), 0.095, 0.090, 0.0, 20, "hard"),
              ("pair 90->95 mm, d = -1 N", AntagonisticLoad(), (chain, chain), 0.090, 0.095,
-              -1.0, 5 if quick else 10)]
-    for name, load, chains, x0, ref, d, T in cases:
+              -1.0, 5 if quick else 10, "hard"),
+             ("Fig. 12 95->90 mm, d = -1.5 N, hard window", ReturnSpringLoad(), (chain,), 0.095,
+              0.090, -1.5, 10, "hard"),
+             ("Fig. 12 95->90 mm, d = -1.5 N, soft window", ReturnSpringLoad(), (chain,), 0.095,
+              0.090, -1.5, 10, "soft")]
+    for name, load, chains, x0, ref, d, T, window in cases:
         t0 = time.perf_counter()
-        ctl = make_mpc(chains, load, default_settings(ref, T, 1.0))
+        ctl = make_mpc(chains, load, default_settings(ref, T, 1.0, window=window))
         build = time.perf_counter() - t0
+        n_steps = 300 if name.startswith("Fig. 12") else steps  # the study's 3 s
         run_closed_loop(chains if len(chains) > 1 else chains[0], load, ctl, x0, 0.0,
-                        steps * DT - DT / 2, disturbance=d)
+                        n_steps * DT - DT / 2, disturbance=d)
         s = solve_stats(ctl.records)
         rows.append(f"| {name} | {T} | {s['steps']} | {s['solve_ms_median']:.2f} | "
                     f"{s['solve_ms_p95']:.2f} | {s['solve_ms_max']:.1f} | {s['nodes_median']:.0f} | "
@@ -595,8 +616,12 @@ def main() -> None:
     for d, name in ((0.0, "pair"), (-1.0, "pair_dist")):
         cell(name, make_pair(rng, max(2, n // 2), pair_T, 3, tl, d))
     for dw in (1, 3):
-        cell("infeasible", make_infeasible(rng, n, 10, dw, tl))
-        cell("infeasible_deep", make_infeasible(rng, n, 10, dw, tl, deep=True))
+        shallow = make_infeasible(rng, n, 10, dw, tl)
+        deep = make_infeasible(rng, n, 10, dw, tl, deep=True)
+        cell("infeasible", shallow)
+        cell("infeasible_deep", deep)
+        cell("infeasible_soft", soft_copies(shallow))
+        cell("infeasible_deep_soft", soft_copies(deep))
 
     write(False)
     peers = ["highs-hull", "scip-hull"]

@@ -85,16 +85,23 @@ def _doomed(T: int, dwell: int = 3) -> MPCProblem:
 
 
 def test_deep_infeasibility_is_proven_in_few_nodes() -> None:
-    """The relaxation and the cutoff prove at once what took 273,000 nodes (2 s) before."""
+    """The relaxation and the cutoff prove at once what took 273,000 nodes (2 s) before; the
+    reachable intervals prove it before any node."""
     pr = _doomed(10)
-    fast = SearchSolver(pr.model, pr.settings).solve(pr)
+    fast = SearchSolver(pr.model, pr.settings, reachability=False).solve(pr)
     assert fast.status == "infeasible" and fast.nodes <= 50
     assert "position bounds" in fast.message and "relaxation" in fast.message
-    # the same verdict by the search without cuts, cutoff or cheap incumbent (a plain
-    # enumeration with pruning by the exact prefix cost only; the oracle is too slow at T = 10)
-    plain = SearchSolver(pr.model, pr.settings, cuts=False, first_incumbent=False)
+    reach = SearchSolver(pr.model, pr.settings)
+    first = reach.solve(pr)
+    assert first.status == "infeasible" and first.nodes == 0
+    assert "reachable intervals" in first.message and reach.reachability(pr) > 0
+    # the same verdict by the search without cuts, cutoff, cheap incumbent or reachability (a
+    # plain enumeration with pruning by the exact prefix cost only; the oracle is too slow at
+    # T = 10)
+    plain = SearchSolver(pr.model, pr.settings, cuts=False, first_incumbent=False,
+                         reachability=False)
     slow = plain.solve(pr)
-    assert slow.status == "infeasible" and slow.nodes > 100 * fast.nodes
+    assert slow.status == "infeasible" and slow.nodes > 100 * max(fast.nodes, 1)
 
 
 @pytest.mark.parametrize("T, dwell", [(2, 1), (2, 3), (3, 3)])

@@ -131,6 +131,8 @@ def test_soft_equals_hard_where_the_hard_problem_is_feasible(load: str, cost: st
 def _check_soft_against_oracle(solver, problem) -> str:
     opt, vio, _ = enumerate_soft(problem)
     res = solver.solve(problem)
+    # the reachable intervals bound the violation of every plan from below
+    assert solver.reachability(problem) <= (vio if np.isfinite(vio) else np.inf)
     if not np.isfinite(opt):
         assert res.status == "infeasible", (res.status, res.message)
         assert res.plan.shape[0] == 0

@@ -163,6 +163,11 @@ class SearchSolver:
         them is feasible (and the infeasibility LP is skipped); priced only without a feasible
         warm start (which already is such a plan).  False: only the warm start (for
         comparison).
+    reachability : bool
+        Before the search, bound the window violation of every plan by reachable intervals
+        (:meth:`reachability`, microseconds) and report ``infeasible`` at once when it is
+        positive (True); False: leave the proof to the search (for comparison).  The soft
+        window's search always uses these intervals.
 
     Notes
     -----
@@ -185,6 +190,7 @@ class SearchSolver:
         dominance: bool = True,
         node_limit: int | None = None,
         first_incumbent: bool = True,
+        reachability: bool = True,
     ) -> None:
         if not isinstance(model, PredictionModel):
             raise ParameterError(f"model must be a PredictionModel but is {type(model).__name__}")
@@ -199,6 +205,7 @@ class SearchSolver:
         self.node_limit = node_limit
         self.use_cuts = bool(cuts)
         self.first_incumbent = bool(first_incumbent)
+        self.use_reachability = bool(reachability)
         s = settings
         self._pats = [chain_patterns(c, s.max_level) for c in model.chains]
         check_search([len(p) for p in self._pats], s.horizon)  # before any table is built
@@ -473,6 +480,28 @@ class SearchSolver:
         self._root_value = float(val - (1e-8 + 1e-7 * abs(val))) if np.isfinite(val) else val
         return self._root_value
 
+    def reachability(self, problem: MPCProblem) -> float:
+        """A lower bound on the window violation of every plan of ``problem`` (m; cheap).
+
+        The interval bound of :func:`~._kernels_soft.tail_bounds` over the first
+        :data:`~._kernels_soft.REACH_STEPS` steps from ``(x0, v0)``: positive means that no plan
+        keeps the position window, whatever its patterns (pull-out and the dwell only remove
+        plans), which proves the hard problem infeasible before any search.
+
+        Parameters
+        ----------
+        problem : MPCProblem
+            The instance (state, reference, disturbance).
+        """
+        from . import _kernels_soft as KS
+
+        scratch = np.zeros(KS.REACH_STEPS)
+        h, _ = KS.tail_bounds(float(problem.x0), float(problem.v0), problem.horizon, 0,
+                              self._kmodel, self._kreach, self._kcost,
+                              float(problem.disturbance), np.asarray(problem.reference, float),
+                              scratch, scratch.copy())
+        return float(h)
+
     def cutoff(self, problem: MPCProblem) -> float:
         """Upper bound on the cost of every feasible plan of ``problem``.
 
@@ -536,6 +565,9 @@ class SearchSolver:
                            self.dominance, time.perf_counter(), 1, np.inf)
         K.search(self._kmodel, self._ktab, self._kcost, state, cuts, limits)
         K.cheap_incumbent(self._kmodel, self._ktab, self._kcost, state, _PD_GAINS, 1)
+        self.reachability(MPCProblem(self.model, s, float(s.x_min), 0.0,
+                                     tuple(np.zeros(ch.n_units, dtype=np.int64)
+                                           for ch in self.model.chains)))
         if s.window == "soft":
             from . import _kernels_soft as KS
 
@@ -627,6 +659,20 @@ class SearchSolver:
         s = self.settings
         T = s.horizon
         nc = len(self.model.chains)
+        reach = self.reachability(problem) if self.use_reachability else 0.0
+        if reach > 0.0:
+            # every plan leaves the window (whatever its patterns): infeasible, proven up front
+            P = max(p.shape[1] for p in self._pats)
+            self.last_expansions = np.zeros(T, dtype=np.int64)
+            return MPCResult(
+                plan=np.zeros((0, nc, P), dtype=np.int64),
+                states=np.array([[problem.x0, problem.v0]]), objective=np.inf, bound=np.inf,
+                gap=np.inf, status="infeasible", solve_time_s=time.perf_counter() - t0, nodes=0,
+                message=(f"infeasible: no plan keeps the position bounds [{s.x_min}, {s.x_max}] "
+                         f"for {T} steps from x0 = {problem.x0:.6g}, v0 = {problem.v0:.6g}: "
+                         f"whatever the patterns, the positions leave it by at least "
+                         f"{reach * 1e3:.4g} mm summed over the steps (reachable intervals)"),
+                solver=self.name)
         inc_seq = np.full(T, -1, dtype=np.int64)
         inc_val = np.inf
         if warm_start is not None:
