@@ -173,6 +173,11 @@ def invocations(draw, tmp: Path) -> list[str]:
         if opt == "--config":
             argv += ["--config", draw(config_files(tmp))]  # always: it carries the tight budget
             continue
+        if opt == "--duration" and path == ("emulator",):
+            # the emulator serves until it is stopped (its default, no --duration): an example
+            # without one would never return, so the fuzz always bounds it
+            argv += [opt, draw(st.sampled_from(["0", "0.05", "-1", "x"]))]
+            continue
         if not (a.required or draw(st.integers(0, 2)) == 0):
             continue
         if a.nargs == 0:
