@@ -113,3 +113,27 @@ def test_heatmap_panels_share_one_y_label_and_cell_means() -> None:
     # mean of (1, 3) mm and (2, 4) mm in panel a; (5, 7) and (6, 8) in panel b, in mm
     texts = [[t.get_text() for t in ax.texts] for ax in panels]
     assert texts == [["2", "3"], ["6", "7"]]
+
+
+def test_quiet_study_run_prints_no_progress(tmp_path: Path) -> None:
+    """Progress lines go to stderr (also when it is a file: a batch job's log); -q silences
+    them.  Real processes: under pytest the logging goes to its capture, not to stderr."""
+    import os
+    import subprocess
+    import sys
+
+    spec = tmp_path / "s.toml"
+    spec.write_text(SPEC)
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2] / "src")}
+    errs = {}
+    for quiet in (False, True):
+        cmd = [sys.executable, "-m", "dma_opt", "study", "run", str(spec), "--out",
+               str(tmp_path / f"q{quiet}"), "--engine", "serial", "--max-runs", "2"]
+        p = subprocess.run(cmd + (["-q"] if quiet else []), check=False, capture_output=True,
+                           text=True,
+                           env=env, timeout=300)
+        assert p.returncode == 0, p.stderr
+        assert "2 runs done now, 0 already finished, 6 left for later (--max-runs)" in p.stdout
+        errs[quiet] = p.stderr
+    assert "ETA" in errs[False] and "6 left for later by max_runs" in errs[False]
+    assert "ETA" not in errs[True] and "runs done (" not in errs[True]

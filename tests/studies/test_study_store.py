@@ -30,11 +30,14 @@ def test_resume_skips_finished_runs(spec_dict, tmp_path, caplog):
     spec = spec_from_dict(spec_dict)  # 4 runs
     with caplog.at_level(logging.INFO, logger="dma_opt.studies"):
         first = run_study(spec, tmp_path / "s", engine="serial", max_runs=3)
-    assert (first.n_run, first.n_skipped) == (3, 1)
+    # none had finished: 0 skipped as finished, 1 left for later by max_runs
+    assert (first.n_run, first.n_skipped, first.n_left) == (3, 0, 1)
+    assert any("1 left for later" in r.message for r in caplog.records)
+    assert not any("1 skipped as finished" in r.message for r in caplog.records)
     assert any("runs/s" in r.message and "ETA" in r.message for r in caplog.records)
     assert len(load_runs(tmp_path / "s")) == 3
     second = run_study(spec, tmp_path / "s", engine="serial", progress=False)
-    assert (second.n_run, second.n_skipped, second.n_failed) == (1, 3, 0)
+    assert (second.n_run, second.n_skipped, second.n_failed, second.n_left) == (1, 3, 0, 0)
     third = run_study(spec, tmp_path / "s", engine="serial", progress=False)
     assert third.n_run == 0
     df = load_runs(tmp_path / "s")

@@ -69,11 +69,11 @@ def _controller(name: str, cfg: Any, solver: str | None = None):
     """Build the controller (the CLI builds optimizers; dma_opt.hardware never does)."""
     chains, load, pl = cfg.chains(), cfg.load(), cfg.plant
     if name == "mpc":
-        from dma_opt.control.mpc.controller import make_mpc
+        from dma_opt.control.mpc.controller import HybridMPCOptions, make_mpc
 
-        ctl = make_mpc(chains, load, cfg.mpc, control_period=pl.control_period,
-                       switch_on_time=pl.switch_on_time, switch_off_time=pl.switch_off_time,
-                       solver=solver or cfg.mpc_solver)
+        opts = HybridMPCOptions(solver=solver or cfg.mpc_solver, control_period=pl.control_period)
+        ctl = make_mpc(chains, load, cfg.mpc, opts, switch_on_time=pl.switch_on_time,
+                       switch_off_time=pl.switch_off_time)
         settings = {"solver": solver or cfg.mpc_solver, **dataclasses.asdict(cfg.mpc)}
         return ctl, settings
     if name == "baseline":
@@ -207,10 +207,11 @@ def _cmd_schedule_export(args: argparse.Namespace) -> int:
         from dma_opt.control.mpc.problem import MPCProblem
         from dma_opt.model.prediction import PredictionModel
 
-        model = PredictionModel(chains, load, pl.control_period, pl.disturbance)
+        model = PredictionModel(chains, load, pl.control_period)
         prev = tuple(np.zeros(c.n_units, dtype=np.int64) for c in chains)
         solver = make_solver(args.solver or cfg.mpc_solver, model, cfg.mpc)
-        res = solver.solve(MPCProblem(model, cfg.mpc, _x0(args, cfg), _v0(args), prev))
+        res = solver.solve(MPCProblem(model, cfg.mpc, _x0(args, cfg), _v0(args), prev,
+                                      disturbance=pl.disturbance))
         sched = schedule_from_plan(chains, load, res, pl.control_period,
                                    switch_on_time=pl.switch_on_time,
                                    switch_off_time=pl.switch_off_time,
@@ -244,9 +245,11 @@ def _cmd_schedule_export(args: argparse.Namespace) -> int:
     else:
         print(f"wrote {path}: {sched.n_steps} steps, checksum {sched.checksum()}, "
               f"{'valid' if rep.ok else f'breaks {len(rep.issues)} rule(s)'}")
-    if not rep.ok:
-        print(f"dma-opt schedule export: warning: the schedule breaks {len(rep.issues)} rule(s); "
-              f"first: {rep.issues[0]}", file=sys.stderr)
+    if not rep.ok:  # written for inspection, but no device will run it: say so in the exit code
+        print(f"dma-opt schedule export: the schedule breaks {len(rep.issues)} rule(s), so "
+              f"`execute` will refuse it (`dma-opt schedule validate {path}` lists them); first: "
+              f"{rep.issues[0]}", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -73,15 +73,20 @@ def _cmd_study_run(args: argparse.Namespace) -> int:
                   f"{len(spec.scenarios)} scenarios x {len(spec.controllers)} controllers x "
                   f"{spec.repeats} repeats); spec OK")
         return 0
-    logging.basicConfig(level=logging.INFO, format="%(message)s")  # progress on stderr
+    # progress lines on stderr (log lines, also when stderr is a file: a batch job's log), off
+    # with -q; a failed run's warning is printed either way
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
     o = run_study(spec, args.out, engine=engine, workers=args.workers, scheduler=args.scheduler,
-                  retry_failed=args.retry_failed, max_runs=args.max_runs)
+                  retry_failed=args.retry_failed, max_runs=args.max_runs,
+                  progress=not getattr(args, "quiet", False))
     out = {"study": spec.name, "out": str(o.out), "runs": o.n_runs, "run_now": o.n_run,
-           "skipped": o.n_skipped, "failed": o.n_failed, "elapsed_s": round(o.elapsed_s, 3)}
+           "skipped": o.n_skipped, "left": o.n_left, "failed": o.n_failed,
+           "elapsed_s": round(o.elapsed_s, 3)}
     if args.json:
         print_json(out)
     else:
-        print(f"{spec.name}: {o.n_run} runs done now, {o.n_skipped} already finished, "
+        left = f", {o.n_left} left for later (--max-runs)" if o.n_left else ""
+        print(f"{spec.name}: {o.n_run} runs done now, {o.n_skipped} already finished{left}, "
               f"{o.n_failed} failed, in {o.elapsed_s:.1f} s -> {o.out}")
     return 1 if o.n_failed else 0
 

@@ -563,6 +563,8 @@ class StudyOutcome:
         Runs of the spec whose status is ``error`` (now or before).
     elapsed_s : float
         Wall time of this call.
+    n_left : int
+        Runs neither finished before nor run now (left for a later call by ``max_runs``).
     """
 
     out: Path
@@ -571,6 +573,7 @@ class StudyOutcome:
     n_skipped: int
     n_failed: int
     elapsed_s: float
+    n_left: int = 0
 
 
 def run_study(
@@ -647,15 +650,18 @@ def run_study(
             status = store.statuses()
             todo = [r for r in runs if r.run_id not in status
                     or (retry_failed and status[r.run_id] != "ok")]
+            skipped = len(runs) - len(todo)  # finished before (and not to be retried)
+            n_left = 0
             if max_runs is not None:
+                n_left = max(0, len(todo) - max_runs)
                 todo = todo[:max_runs]
-            skipped = len(runs) - len(todo)
             prog = _Progress(spec.name, len(todo), skipped)
             if progress:
                 logger.info("study %s: %d runs (%d points x %d scenarios x %d controllers x %d "
-                            "repeats), %d to run, engine %s with %s worker(s)", spec.name,
+                            "repeats), %d to run%s, engine %s with %s worker(s)", spec.name,
                             len(runs), spec.n_points, len(spec.scenarios), len(spec.controllers),
-                            spec.repeats, len(todo), engine,
+                            spec.repeats, len(todo),
+                            f" ({n_left} left for later by max_runs)" if n_left else "", engine,
                             "the scheduler's" if scheduler else (1 if engine == "serial" else workers))
             chunks = plan_chunks(todo, workers if engine != "serial" else 1)
             n_run = 0
@@ -673,7 +679,7 @@ def run_study(
         if handler is not None:
             logger.removeHandler(handler)
     return StudyOutcome(Path(out), len(runs), n_run, skipped, n_failed,
-                        time.perf_counter() - t0)
+                        time.perf_counter() - t0, n_left)
 
 
 def plain_loop(runs: Iterable[RunSpec]) -> list[RunResult]:

@@ -1,0 +1,57 @@
+"""Schedules made by the controllers, as the README's hardware steps make them.
+
+`schedule export --controller mpc` (the default), `--source plan` and `run --controller mpc` once
+crashed with a TypeError (an out-of-date call of make_mpc and of PredictionModel) while every
+test used hand-written tables; these run each path end to end.  A schedule that breaks a rule is
+written for inspection but the command exits 1, since `execute` would refuse it.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from dma_opt.cli import main
+
+pytest.importorskip("serial", reason="the hardware commands need the 'hardware' extra")
+pytest.importorskip("cobs", reason="the hardware commands need the 'hardware' extra")
+
+
+def _export(args: list[str], capsys) -> tuple[int, dict]:
+    rc = main(["schedule", "export", *args, "--json", "-q"])
+    return rc, json.loads(capsys.readouterr().out)
+
+
+@pytest.mark.slow
+def test_mpc_closed_loop_export_is_valid_and_validates(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "plan.json"
+    rc, res = _export(["--controller", "mpc", "--t-final", "0.5", "--out", str(out)], capsys)
+    assert rc == 0 and res["valid"] and res["steps"] == 50
+    assert main(["schedule", "validate", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["controller"] == "mpc" and doc["control_period"] == 0.01
+
+
+@pytest.mark.slow
+def test_open_loop_plan_export_has_one_step_per_horizon_step(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "p.json"
+    rc, res = _export(["--source", "plan", "--x0", "0.095", "--out", str(out)], capsys)
+    assert rc == 0 and res["valid"]
+    assert res["steps"] == 10  # the default horizon
+    assert main(["schedule", "validate", str(out)]) == 0
+
+
+@pytest.mark.slow
+def test_a_rule_breaking_export_is_written_but_exits_1(tmp_path: Path, capsys) -> None:
+    """The paper's baseline switches faster than the 30 ms switch-on allows: the file is
+    written (to inspect it), the exit code is 1 and the message says execute will refuse it."""
+    out = tmp_path / "b.json"
+    rc = main(["schedule", "export", "--controller", "baseline", "--t-final", "3", "--out",
+               str(out), "-q"])
+    err = capsys.readouterr().err
+    assert rc == 1
+    assert out.is_file()
+    assert "execute` will refuse it" in err and "switching" in err
+    assert main(["schedule", "validate", str(out)]) == 1
