@@ -33,11 +33,13 @@ def _compare(chains, load, make_controller, x0, t_final):
     sim = run_loop(PositionOnlyPlant(Plant(ch, load, x0, 0.0)),
                    AssignedController(make_controller(), chains, DT), t_final, control_period=DT,
                    measure_velocity=False)
-    # no deadline here: a slow step (busy CI machine) must not trip the watchdog
+    # no deadline here: a slow step (busy CI machine) must not trip the watchdog, nor skip an
+    # instant (the comparison needs every one: "run-late")
     emu = DeviceEmulator(ch, load, x0, lockstep=True, watchdog_timeout=30.0)
     dev = run_on_device(EmulatorBackend(emu, chains, ack_timeout=0.5), chains,
                         AssignedController(make_controller(), chains, DT), t_final,
-                        control_period=DT)
+                        control_period=DT, overrun="run-late")
+    assert dev.skipped == []
     assert len(dev.steps) == len(sim.steps) == round(t_final / DT)
     xs = np.array([s.x for s in sim.steps])
     # the same loop: positions agree to rounding (t_us is whole microseconds on the wire)
@@ -117,7 +119,7 @@ def test_deadline_falls_back_and_records_the_steps():
     emu = DeviceEmulator(CHAIN, ReturnSpringLoad(), 0.095, lockstep=True, watchdog_timeout=5.0)
     try:
         run = run_on_device(EmulatorBackend(emu, (CHAIN,), ack_timeout=0.5), (CHAIN,), dc, 0.08,
-                            control_period=DT)
+                            control_period=DT, overrun="run-late")  # every instant, however late
     finally:
         dc.close()
     assert dc.fell_back == [2, 3]
@@ -134,7 +136,8 @@ def test_fallback_marked_in_device_log(tmp_path):
     emu = DeviceEmulator(CHAIN, ReturnSpringLoad(), 0.095, lockstep=True, watchdog_timeout=5.0)
     log = tmp_path / "loop.csv"
     run = run_on_device(EmulatorBackend(emu, (CHAIN,), ack_timeout=0.5), (CHAIN,), primary, 0.05,
-                        control_period=DT, fallback=fallback, deadline=0.3, log=log)
+                        control_period=DT, fallback=fallback, deadline=0.3, log=log,
+                        overrun="run-late")
     assert 1 in run.fell_back and 2 in run.fell_back and 0 not in run.fell_back
     import pandas as pd
 

@@ -423,6 +423,12 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
                    help="used when the controller misses its deadline (default baseline)")
     p.add_argument("--deadline", type=float, default=None,
                    help="seconds the controller may take per step (default half the period)")
+    p.add_argument("--overrun", choices=["skip", "run-late"], default="skip",
+                   help="after a step that ends late: skip the instants it overran and go on "
+                        "on the period grid (default), or run every instant late")
+    p.add_argument("--late-tolerance", type=float, default=None,
+                   help="seconds an instant may start late before it is skipped (default a "
+                        "tenth of the control period)")
     _t_final_arg(p, "2.0")
     _state_args(p, "emulator: initial position in m (default: the reference + 5 mm)")
     _json_arg(p)
@@ -462,12 +468,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
     try:
         run = run_on_device(be, cfg.chains(), ctl, (steps - 0.5) * pl.control_period,
                             control_period=pl.control_period, assignment=_assignment(args, cfg),
-                            fallback=fb, deadline=args.deadline, log=args.log)
+                            fallback=fb, deadline=args.deadline, log=args.log,
+                            overrun=args.overrun, late_tolerance=args.late_tolerance)
     except KeyboardInterrupt as exc:
         return _interrupted("run", exc)
     if args.json:
         print_json({"backend": be.name, "steps": len(run.steps), "x_final": float(run.x[-1]),
-                    "fell_back": run.fell_back,
+                    "fell_back": run.fell_back, "skipped_instants": run.skipped,
                     "timing_ms": {k: (v * 1e3 if isinstance(v, float) else v)
                                   for k, v in run.timing.to_dict().items()}})
     else:

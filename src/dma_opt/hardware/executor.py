@@ -203,6 +203,9 @@ class TimingSummary:
         Steps acknowledged after their deadline.
     deadline : float
         The deadline after the planned time, in s.
+    skipped : int
+        Closed loop: control instants skipped by the overrun policy (nothing was written for
+        them; they are not among ``steps`` nor ``missed``).
     """
 
     steps: int
@@ -214,10 +217,12 @@ class TimingSummary:
     ack_max: float
     missed: int
     deadline: float
+    skipped: int = 0
 
     @classmethod
     def from_rows(cls, planned: np.ndarray, sent: np.ndarray, acked: np.ndarray,
-                  deadline: float, started: np.ndarray | None = None) -> TimingSummary:
+                  deadline: float, started: np.ndarray | None = None,
+                  skipped: int = 0) -> TimingSummary:
         """From per-step planned, write-send and acknowledgement times (s, same clock).
 
         ``started`` (closed loop): when the step began (its measurement was sent); the lateness
@@ -231,6 +236,8 @@ class TimingSummary:
             A step acknowledged later than ``planned + deadline`` is missed.
         started : ndarray, optional
             Per step: when the step began (closed loop).
+        skipped : int
+            Control instants skipped (closed loop).
         """
         late = np.asarray(sent if started is None else started) - np.asarray(planned)
         ack = np.asarray(acked) - np.asarray(sent)
@@ -243,7 +250,7 @@ class TimingSummary:
                    ack_median=q(ack, 50), ack_p99=q(ack, 99),
                    ack_max=float(ack.max()) if ack.size else math.nan,
                    missed=int(np.sum(np.asarray(acked) - np.asarray(planned) > deadline)),
-                   deadline=float(deadline))
+                   deadline=float(deadline), skipped=int(skipped))
 
     def to_dict(self) -> dict[str, Any]:
         """As plain data (seconds)."""
@@ -254,7 +261,8 @@ class TimingSummary:
         return (f"{self.steps} steps; lateness median {self.lateness_median * 1e3:.3f} ms, p99 "
                 f"{self.lateness_p99 * 1e3:.3f} ms, max {self.lateness_max * 1e3:.3f} ms; ack "
                 f"median {self.ack_median * 1e3:.3f} ms, p99 {self.ack_p99 * 1e3:.3f} ms; "
-                f"missed deadlines {self.missed}")
+                f"missed deadlines {self.missed}"
+                + (f"; skipped instants {self.skipped}" if self.skipped else ""))
 
 
 class Clock:
@@ -542,6 +550,9 @@ class DeviceRun:
         Measurement times (s).
     x : ndarray
         Measured positions (m).
+    skipped : list of int
+        Control instants (grid indices ``k`` of ``t_k = k * control_period``) skipped by the
+        overrun policy (:class:`DevicePlant`).
     """
 
     steps: list[Any] = field(repr=False)
@@ -550,14 +561,38 @@ class DeviceRun:
     fell_back: list[int]
     t: np.ndarray = field(repr=False)
     x: np.ndarray = field(repr=False)
+    skipped: list[int] = field(default_factory=list)
 
 
-_CLOSED_COLUMNS = ("step", "planned_s", "started_s", "sent_s", "acked_s", "device_s", "lateness_s", "ack_s",
-                   "position_m", "counts", "fallback")
+_CLOSED_COLUMNS = ("step", "instant", "skipped", "planned_s", "started_s", "sent_s", "acked_s",
+                   "device_s", "lateness_s", "ack_s", "position_m", "counts", "fallback")
+
+
+OVERRUN_POLICIES = ("skip", "run-late")
 
 
 class DevicePlant:
     """A device as a :class:`~dma_opt.sim.protocol.PlantInterface` for :func:`dma_opt.sim.run_loop`.
+
+    Control instants lie on the grid ``t_k = k * control_period`` after the run's start (host
+    monotonic clock).  Overrun policy (``overrun``), applied when the loop asks for the next
+    instant (:meth:`advance`):
+
+    * ``"skip"`` (default; what real-time control loops do): a step that ends late does not
+      shift the grid.  If the clock is already more than ``late_tolerance`` past the next
+      instant, that instant is skipped -- and every later one the clock has passed by more than
+      ``late_tolerance`` -- and the loop goes on at the first instant it can still start within
+      ``late_tolerance``, waiting for it if it lies ahead.  Nothing is written for a skipped
+      instant (the device holds the last state and is kept fed by heartbeats).  So a started
+      step is never more than ``late_tolerance`` late (plus the time to send its MEASURE) and a
+      slow step costs exactly the instants it overran, never a lasting delay.  Skipped instants
+      are listed in :attr:`skipped` (grid indices), counted in the log row of the step after
+      them (columns ``instant`` and ``skipped``) with a comment line, and in
+      :class:`TimingSummary` (``skipped``).
+    * ``"run-late"``: every instant runs, as soon as the previous step is done; one slow step
+      delays the following ones until the loop has caught up (a loop slower than its period
+      never does).  For comparisons that need every instant (the emulator in lockstep against
+      the simulator) on a machine that may be slow.
 
     Parameters
     ----------
@@ -577,23 +612,47 @@ class DevicePlant:
         Heartbeat while waiting longer than this (s).
     deadline : float, optional
         Missed-deadline threshold after the planned time (default the control period).
+    overrun : {"skip", "run-late"}
+        The overrun policy (above).
+    late_tolerance : float, optional
+        Seconds an instant may be late and still run under ``"skip"`` (default a tenth of the
+        control period; in [0, control_period)).
+    t_final : float, optional
+        The run's end (s): instants at or after it are never counted as skipped, and waiting
+        for it is not a control instant.
     """
 
     def __init__(self, backend: Backend, chains: Chain | Sequence[Chain], control_period: float,
                  *, assignment: AssignmentSettings | None = None, log: StepLog | None = None,
                  clock: Clock | None = None, heartbeat_interval: float = 0.025,
-                 deadline: float | None = None) -> None:
+                 deadline: float | None = None, overrun: str = "skip",
+                 late_tolerance: float | None = None, t_final: float = math.inf) -> None:
+        if overrun not in OVERRUN_POLICIES:
+            raise ParameterError(f"overrun must be one of {', '.join(OVERRUN_POLICIES)} but is "
+                                 f"{overrun!r}")
+        if not (math.isfinite(control_period) and control_period > 0):
+            raise ParameterError(f"control_period must be > 0 (s) but is {control_period!r}")
+        tol = 0.1 * control_period if late_tolerance is None else late_tolerance
+        if not (math.isfinite(tol) and 0 <= tol < control_period):
+            raise ParameterError(f"late_tolerance must be in [0, control_period = "
+                                 f"{control_period}) s but is {late_tolerance!r}")
         self.backend = backend
         self.chains = (chains,) if isinstance(chains, Chain) else tuple(chains)
         self.shape = actuator_shape(self.chains)
         self.assigner = Assigner(self.chains, control_period, assignment)
         self.control_period = float(control_period)
+        self.overrun = overrun
+        self.late_tolerance = float(tol)
+        self.t_final = float(t_final)
         self.log = log or StepLog(None, _CLOSED_COLUMNS)
         self.clock = clock or Clock()
         self.heartbeat_interval = float(heartbeat_interval)
         self.deadline = self.control_period if deadline is None else float(deadline)
         self._t = 0.0
-        self._t0 = self.clock.now() + 0.05
+        self._instant = 0
+        self._skipped_now = 0
+        self.skipped: list[int] = []
+        self._t0_value: float | None = None  # the run starts at the first measurement
         self._k = 0
         self._commanded = tuple(np.zeros(c.n_units, dtype=np.int64) for c in self.chains)
         self._pending: dict[str, Any] = {}
@@ -604,12 +663,24 @@ class DevicePlant:
         self.fallback_flags: list[bool] = []
 
     @property
+    def _t0(self) -> float:
+        """Clock time of instant 0: settle time after the first call that needs it (so that the
+        run's set-up -- a controller's reset, the loop's garbage collection -- is not lateness)."""
+        if self._t0_value is None:
+            self._t0_value = self.clock.now() + self.SETTLE
+        return self._t0_value
+
+    SETTLE = 0.01  # s between the first call and instant 0
+
+    @property
     def t(self) -> float:
         """The current control instant (s since the run start)."""
         return self._t
 
     def advance(self, t: float) -> None:
-        """Wait on the clock until ``t`` (heartbeats while waiting).
+        """Go to the control instant ``t``: under ``"skip"`` a later instant on the grid if
+        ``t`` has passed by more than ``late_tolerance`` (class docstring); then wait on the
+        clock for it (heartbeats while waiting).  :attr:`t` is the instant reached.
 
         Parameters
         ----------
@@ -618,6 +689,23 @@ class DevicePlant:
         """
         if t < self._t:
             raise ParameterError(f"t = {t} s is before the current time {self._t} s")
+        cp = self.control_period
+        k = round(t / cp)
+        on_grid = abs(k * cp - t) <= 1e-9 * cp and t < self.t_final
+        if on_grid and self.overrun == "skip":
+            late = self.clock.now() - self._t0 - k * cp
+            if late > self.late_tolerance:
+                # the first instant k + m that can still start within the tolerance
+                m = math.ceil((late - self.late_tolerance) / cp - 1e-12)
+                lost = [i for i in range(k, k + m) if i * cp < self.t_final]
+                self.skipped.extend(lost)
+                self._skipped_now += len(lost)
+                self.log.note(f"overrun: instant(s) {k}..{k + m - 1} skipped (the clock was "
+                              f"{late * 1e3:.3f} ms past instant {k}); next instant {k + m}")
+                k += m
+            t = k * cp
+        if on_grid:
+            self._instant = k
         self._t = float(t)
         self.clock.wait_until(self._t0 + self._t, self.backend.heartbeat, self.heartbeat_interval)
 
@@ -672,12 +760,15 @@ class DevicePlant:
         self._started.append(started)
         fb = bool(self._pending.pop("fallback", False))
         self.fallback_flags.append(fb)
-        self.log.append({"step": self._k, "planned_s": planned - self._t0, "started_s": started,
+        self.log.append({"step": self._k, "instant": self._instant,
+                         "skipped": self._skipped_now, "planned_s": planned - self._t0,
+                         "started_s": started,
                          "sent_s": sent, "acked_s": rec, "device_s": ack.device_time,
                          "lateness_s": started - self._t, "ack_s": rec - sent,
                          "position_m": self._pending.get("position_m"),
                          "counts": _counts_text(full), "fallback": int(fb)})
         self._k += 1
+        self._skipped_now = 0
         self._commanded = tuple(full[c, : ch.n_units].sum(axis=-1)
                                 for c, ch in enumerate(self.chains))
         return tuple(full[c, : ch.n_units, : ch.max_motor_units]
@@ -698,12 +789,13 @@ class DevicePlant:
         self.backend.all_off()
         timing = TimingSummary.from_rows(np.array(self._planned), np.array(self._sent),
                                          np.array(self._acked), self.deadline,
-                                         started=np.array(self._started))
+                                         started=np.array(self._started),
+                                         skipped=len(self.skipped))
         self.log.note("done: " + timing.describe())
         fell = [k for k, f in enumerate(self.fallback_flags) if f]
         return DeviceRun(steps=list(steps), rows=list(self.log.rows), timing=timing,
                          fell_back=fell, t=np.array([s.t for s in steps]),
-                         x=np.array([s.x for s in steps]))
+                         x=np.array([s.x for s in steps]), skipped=list(self.skipped))
 
 
 class PositionOnlyPlant:
@@ -912,8 +1004,15 @@ def run_on_device(
     log: str | os.PathLike[str] | None = None,
     clock: Clock | None = None,
     fsync: bool = False,
+    overrun: str = "skip",
+    late_tolerance: float | None = None,
 ) -> DeviceRun:
     """Closed loop on a device: :func:`dma_opt.sim.run_loop` over a :class:`DevicePlant`.
+
+    The loop runs inside :func:`realtime_section`; a step that overruns costs the instants it
+    overran (``overrun="skip"``, :class:`DevicePlant`), and with ``fallback`` the controller's
+    share of a step is bounded by ``deadline`` (:class:`DeadlineController`), so the loop
+    normally keeps to its grid.
 
     Parameters
     ----------
@@ -940,6 +1039,10 @@ def run_on_device(
         The clock.
     fsync : bool
         ``os.fsync`` the log after every row.
+    overrun : {"skip", "run-late"}
+        What a late step does to the following instants (:class:`DevicePlant`).
+    late_tolerance : float, optional
+        How late an instant may start under ``"skip"`` (default a tenth of the period).
 
     Returns
     -------
@@ -953,7 +1056,8 @@ def run_on_device(
     try:
         hb = info.watchdog_timeout / 4 if info.watchdog_timeout else 0.025
         plant = DevicePlant(backend, chains, control_period, assignment=assignment, log=slog,
-                            clock=clock, heartbeat_interval=hb)
+                            clock=clock, heartbeat_interval=hb, overrun=overrun,
+                            late_tolerance=late_tolerance, t_final=t_final)
         ctl = controller
         if fallback is not None:
             dl = deadline if deadline is not None else 0.5 * control_period
@@ -964,7 +1068,7 @@ def run_on_device(
                     "the watchdog before the fallback acts")
             dc = DeadlineController(controller, fallback, dl, on_fallback=plant.mark_fallback)
             ctl = dc
-        with safe_session(backend, slog):
+        with safe_session(backend, slog), realtime_section():
             run = run_loop(plant, ctl, t_final, control_period=control_period,
                            measure_velocity=False)
     finally:

@@ -147,6 +147,11 @@ def run_loop(
     ``controller.step(measurement)``, ``plant.command(pattern)``; then ``plant.advance(t_final)``
     and ``plant.finish(steps)``.  ``controller.reset()`` is called once first.
 
+    A real-time plant may skip instants it can no longer meet (a device's overrun policy,
+    :class:`dma_opt.hardware.executor.DevicePlant`): when ``plant.t`` after ``advance(t_k)`` is a
+    later instant ``t_j`` of the grid, the loop goes on from ``j`` (and ends if ``t_j`` is at or
+    past ``t_final``).  A simulator never does, and its loop is unchanged.
+
     Parameters
     ----------
     plant : PlantInterface
@@ -193,6 +198,11 @@ def run_loop(
             break
         if k > 0:
             plant.advance(tk)
+            t_now = float(plant.t)
+            if t_now > tk:  # a real-time plant skipped instants it could no longer meet
+                k = round((t_now - t0) / cp)
+                if k * cp >= tf:
+                    break
         true = plant.measure()
         meas = true if measure_velocity or true.velocity is None else \
             dataclasses.replace(true, velocity=None)
@@ -209,7 +219,8 @@ def run_loop(
         k += 1
         if tf == 0:
             break
-    plant.advance(t0 + tf)
+    if plant.t <= t0 + tf:
+        plant.advance(t0 + tf)
     return plant.finish(steps)
 
 

@@ -41,7 +41,7 @@ def _loops(make_controller, x0: float, t_final: float):
     emu = DeviceEmulator(chain, load, x0, lockstep=True, watchdog_timeout=30.0)  # no deadline
     dev = run_on_device(EmulatorBackend(emu, (chain,), ack_timeout=0.5), (chain,),
                         AssignedController(make_controller(), chain, DT), t_final,
-                        control_period=DT)
+                        control_period=DT, overrun="run-late")  # every instant, as simulated
     xs = np.array([s.x for s in sim.steps])
     differ = sum(not np.array_equal(a.commanded[0], b.commanded[0])
                  for a, b in zip(sim.steps, dev.steps, strict=True))
