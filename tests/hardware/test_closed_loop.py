@@ -177,3 +177,54 @@ def test_no_sensor_is_refused_before_energising():
         run_on_device(EmulatorBackend(emu, (CHAIN,), ack_timeout=0.5), (CHAIN,), _Counts([3, 0, 0, 0]), 0.1,
                       control_period=DT)
     assert not any(h.masks.any() for h in emu.history)
+
+
+class _HookedWrites(EmulatorBackend):
+    def __init__(self, emu, hook):
+        super().__init__(emu, (CHAIN,), ack_timeout=0.5)
+        self.hook = hook
+
+    def send_prepared(self, fields):
+        ack = super().send_prepared(fields)
+        self.hook(fields["step"])
+        return ack
+
+
+@pytest.mark.parametrize("when", ["during the controller", "after the write"])
+def test_closed_loop_goes_on_after_a_motor_unit_fails(tmp_path, when):
+    """The controller keeps its count; the failed motor unit is never energised again; a count
+    above the unit's healthy motor units is clipped to them and recorded.
+
+    "during the controller": the fault arrives between the measurement and the write, so the
+    device refuses the write and the host re-assigns it; "after the write": it arrives with the
+    next measurement and the next assignment already avoids it."""
+    emu = DeviceEmulator(CHAIN, ReturnSpringLoad(), 0.095, lockstep=True, watchdog_timeout=5.0)
+
+    def fail(k):
+        if k == 5:
+            emu.fail_motor_unit(0, 0, 0)
+            t_end = time.monotonic() + 5.0
+            while not emu.failed[0, 0, 0] and time.monotonic() < t_end:
+                time.sleep(0.001)
+
+    ctl = _Counts([6, 2, 0, 0], fail if when == "during the controller" else None)
+    be = EmulatorBackend(emu, (CHAIN,), ack_timeout=0.5) if when == "during the controller" \
+        else _HookedWrites(emu, fail)
+    log = tmp_path / "loop.csv"
+    run = run_on_device(be, (CHAIN,), ctl, 0.12, control_period=DT, overrun="run-late", log=log)
+    first = 5 if when == "during the controller" else 6  # the first step without it
+    assert [(f.chain, f.unit, f.motor_unit) for f in run.failures] == [(0, 0, 0)]
+    got = [tuple(int(n) for n in s.commanded[0]) for s in run.steps]
+    assert got == [(6, 2, 0, 0)] * first + [(5, 2, 0, 0)] * (12 - first)
+    assert run.clipped == list(range(first, 12))
+    hist = emu.snapshot()[2]
+    k = next(n for n, h in enumerate(hist) if h.cause == "fault")
+    assert not any(h.masks[0, 0, 0] for h in hist[k:])
+    assert hist[-1].cause == "all_off" and not hist[-1].masks.any()
+    import pandas as pd
+
+    df = pd.read_csv(log, comment="#")
+    assert list(df["clipped"]) == [0] * first + [1] * (12 - first)
+    text = log.read_text()
+    assert "motor unit failed: chain A unit 0 motor unit 0" in text
+    assert f"step {first}: counts [6,2,0,0] clipped to [5,2,0,0]" in text

@@ -225,18 +225,78 @@ def test_dropped_and_corrupted_frames_are_retransmitted_once_applied():
     assert len([h for h in hist if h.cause == "set_pattern"]) == len(changes)
 
 
-def test_failed_motor_unit_stops_the_run():
+def _fail_at(emu, step, units):
+    """A hook: after step ``step`` was acknowledged, these motor units fail on the device (and
+    the hook returns once the device has acted on it, so its FAULT precedes the next reply)."""
+    from dma_opt.hardware.protocol import Flag
+
+    def hook(k):
+        if k == step:
+            for u in units:
+                emu.fail_motor_unit(*u)
+            t_end = time.monotonic() + 5.0
+            while (not emu.snapshot()[1] & Flag.FAULT or not all(emu.failed[u] for u in units)) \
+                    and time.monotonic() < t_end:
+                time.sleep(0.001)
+
+    return hook
+
+
+def _set_patterns_after_fault(emu):
+    hist = emu.snapshot()[2]
+    first = next(n for n, h in enumerate(hist) if h.cause == "fault")
+    return hist[first], [h for h in hist[first + 1:] if h.cause == "set_pattern"]
+
+
+def test_failed_motor_unit_is_assigned_around_and_the_run_goes_on(tmp_path):
+    s = _schedule()
     emu = _emu()
+    log = tmp_path / "run.csv"
+    # after step 9 motor unit 0 of unit 0 fails; step 10 was prepared with it on (the schedule
+    # has [3, 3, 1, 0] from step 8): the device refuses it, the host re-assigns and goes on
+    rep = execute_schedule(s, _Hooked(emu, _fail_at(emu, 9, [(0, 0, 0)])), log=log)
+    assert [(f.chain, f.unit, f.motor_unit) for f in rep.failures] == [(0, 0, 0)]
+    assert rep.timing.steps == s.n_steps and rep.clipped == []
+    fault, later = _set_patterns_after_fault(emu)
+    assert not fault.masks[0, 0, 0] and later  # held off by the device
+    for h in later:
+        assert not h.masks[0, 0, 0]  # never energised again
+    # every step kept the schedule's counts: the device's outputs have them
+    assert [r["counts"] for r in rep.rows] == [
+        " ".join(",".join(str(int(n)) for n in ch) for ch in m.sum(axis=-1)) for m in s.masks]
+    final = [h.masks for h in later][-1]
+    assert np.array_equal(final.sum(axis=-1), s.masks[-1].sum(axis=-1))
+    assert "motor unit failed: chain A unit 0 motor unit 0" in log.read_text()
+    _assert_all_off(emu)
+
+
+def test_counts_above_the_healthy_motor_units_are_clipped_and_recorded():
+    s = _schedule()  # unit 1 asks for 3 motor units in steps 8..15
+    emu = _emu()
+    dead = [(0, 1, j) for j in range(4)]  # unit 1 keeps 2 healthy motor units
+    rep = execute_schedule(s, _Hooked(emu, _fail_at(emu, 9, dead)))
+    assert sorted((f.unit, f.motor_unit) for f in rep.failures) == [(1, j) for j in range(4)]
+    assert rep.clipped == list(range(10, 16))
+    _, later = _set_patterns_after_fault(emu)
+    for h in later:
+        assert not h.masks[0, 1, :4].any()
+    counts = [r["counts"] for r in rep.rows]
+    assert counts[10:16] == ["3,2,1,0"] * 6 and counts[16:] == ["1,0,0,0"] * (s.n_steps - 16)
+    _assert_all_off(emu)
+
+
+def test_safety_faults_still_stop_the_run():
+    """A watchdog trip reported mid-run is a safety fault: all off, then the error."""
+    emu = _emu(watchdog_timeout=0.05)
 
     def hook(step):
         if step == 9:
-            emu.fail_motor_unit(0, 0, 0)
-            time.sleep(0.02)
+            time.sleep(0.3)  # the host goes silent past the watchdog
 
-    with pytest.raises(DeviceFault, match="unit 0 motor unit 0 failed"):
-        execute_schedule(_schedule(), _Hooked(emu, hook))
+    with pytest.raises(DeviceFault, match="WATCHDOG"):
+        execute_schedule(_schedule(), _Hooked(emu, hook, ack_timeout=ACK))
     _assert_all_off(emu)
-    assert emu.failed[0, 0, 0]
+    assert emu.watchdog_trips == 1
 
 
 def test_acknowledges_while_the_plant_integration_is_slow():

@@ -181,6 +181,29 @@ class Assigner:
             Which motor unit (chain index, unit index, motor-unit index).
         """
         self.failed[chain, unit, motor_unit] = True
+        self._allowed_cache.clear()  # its sets were drawn from the healthy motor units
+
+    def healthy_counts(self) -> list[np.ndarray]:
+        """Healthy motor units per unit, one array (P_c,) per chain."""
+        ok = self.valid & ~self.failed
+        return [ok[c, : ch.n_units].sum(axis=-1) for c, ch in enumerate(self.chains)]
+
+    def state(self) -> dict[str, object]:
+        """A copy of the step-to-step state (for :meth:`restore`: redo a step)."""
+        return {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in vars(self).items()
+                if k in ("mask", "on_steps", "last_toggle", "last_dur", "_hist", "k",
+                         "extra_toggles")}
+
+    def restore(self, state: dict[str, object]) -> None:
+        """Back to a :meth:`state` (the failed motor units stay failed).
+
+        Parameters
+        ----------
+        state : dict
+            From :meth:`state`.
+        """
+        for k, v in state.items():
+            setattr(self, k, v.copy() if isinstance(v, np.ndarray) else v)
 
     def _allowed_sets(self, c: int, i: int, n: int) -> list[tuple[int, ...]] | None:
         """Sets of size n within the force tolerance (None: no tolerance, greedy)."""

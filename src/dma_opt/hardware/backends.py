@@ -29,7 +29,12 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from dma_opt.errors import ParameterError, require
-from dma_opt.hardware.errors import DeviceFault, EmergencyStopLatched, LinkError
+from dma_opt.hardware.errors import (
+    DeviceFault,
+    EmergencyStopLatched,
+    LinkError,
+    MotorUnitFailed,
+)
 from dma_opt.hardware.protocol import (
     PROTOCOL_VERSION,
     FaultCode,
@@ -50,6 +55,7 @@ __all__ = [
     "DeviceInfo",
     "DryRunBackend",
     "EmulatorBackend",
+    "MotorUnitFailure",
     "SerialBackend",
     "actuator_shape",
 ]
@@ -101,6 +107,29 @@ class Ack:
     sent: float = 0.0
     received: float = 0.0
     retries: int = 0
+
+
+@dataclass(frozen=True)
+class MotorUnitFailure:
+    """A motor unit the device reported failed during the run (a FAULT MOTOR_UNIT_FAILED).
+
+    Attributes
+    ----------
+    chain, unit, motor_unit : int
+        Which motor unit.
+    device_time : float
+        The device clock when it failed, in s.
+    """
+
+    chain: int
+    unit: int
+    motor_unit: int
+    device_time: float
+
+    def describe(self) -> str:
+        """``chain A unit 0 motor unit 2 at device time 1.234567 s``."""
+        return (f"chain {'AB'[self.chain]} unit {self.unit} motor unit {self.motor_unit} at "
+                f"device time {self.device_time:.6f} s")
 
 
 @dataclass(frozen=True)
@@ -209,7 +238,9 @@ class SerialBackend:
         self._reader = FrameReader(None)
         self._seq = 0
         self.estop_latched = False
-        self.faults: list[Message] = []
+        self.faults: list[Message] = []  # safety faults: raised by the next request
+        self.motor_unit_failures: list[MotorUnitFailure] = []  # all, in order
+        self._new_failures: list[MotorUnitFailure] = []  # not yet taken (take_failures)
         self.retransmissions = 0
         self.watchdog_timeout: float | None = None
 
@@ -332,7 +363,7 @@ class SerialBackend:
                 msgs = self._read_messages(deadline)
                 for m in msgs:
                     if m.type is MsgType.FAULT:
-                        self.faults.append(m)
+                        self._on_fault(m)
                         continue
                     if want is MsgType.STATUS and m.type is MsgType.STATUS and m.seq == seq:
                         return m
@@ -341,6 +372,8 @@ class SerialBackend:
                             self._raise_faults()  # a fault explains the refusal best
                             reason = NackReason(m["reason"]) if m["reason"] in \
                                 NackReason._value2member_map_ else m["reason"]
+                            if reason is NackReason.BAD_MASK and mtype is MsgType.SET_PATTERN:
+                                self._raise_if_failed(fields["mask"], seq)
                             raise DeviceFault(f"{self.name}: device refused {mtype.name} "
                                               f"(seq {seq}): {getattr(reason, 'name', reason)}")
                         self._last_sent, self._last_attempts = sent, attempt
@@ -360,14 +393,41 @@ class SerialBackend:
                    flags=int(m["flags"]), sent=self._last_sent, received=time.perf_counter(),
                    retries=self._last_attempts)
 
+    def _on_fault(self, f: Message) -> None:
+        """A FAULT frame: a failed motor unit is recorded (and never energised again by this
+        host); any other fault is a safety fault, raised by the request that received it."""
+        if f["code"] == FaultCode.MOTOR_UNIT_FAILED:
+            c, i, j = int(f["chain"]), int(f["unit"]), int(f["motor_unit"])
+            if c < self.shape[0] and i < self.shape[1] and j < self.shape[2]:
+                fail = MotorUnitFailure(c, i, j, f["device_time_us"] * 1e-6)
+                if not any((g.chain, g.unit, g.motor_unit) == (c, i, j)
+                           for g in self.motor_unit_failures):
+                    self.motor_unit_failures.append(fail)
+                    self._new_failures.append(fail)
+                self._healthy[c, i, j] = False
+                return
+        self.faults.append(f)
+
+    def take_failures(self) -> list[MotorUnitFailure]:
+        """The motor units reported failed since the last call (the executor re-assigns)."""
+        out, self._new_failures = self._new_failures, []
+        return out
+
+    def _raise_if_failed(self, packed: bytes, seq: int) -> None:
+        """A refused SET_PATTERN that names a motor unit failed during the run."""
+        m = unpack_masks(packed, self.shape)
+        named = [(g.chain, g.unit, g.motor_unit) for g in self.motor_unit_failures
+                 if m[g.chain, g.unit, g.motor_unit]]
+        if named:
+            c, i, j = named[0]
+            raise MotorUnitFailed(f"{self.name}: device refused SET_PATTERN (seq {seq}): chain "
+                                  f"{'AB'[c]} unit {i} motor unit {j} failed during the run",
+                                  tuple(named))
+
     def _raise_faults(self) -> None:
         if self.faults:
             f = self.faults[0]
             code = FaultCode(f["code"]) if f["code"] in FaultCode._value2member_map_ else f["code"]
-            if code is FaultCode.MOTOR_UNIT_FAILED:
-                raise DeviceFault(f"{self.name}: device reports chain {'AB'[f['chain']]} unit "
-                                  f"{f['unit']} motor unit {f['motor_unit']} failed at device "
-                                  f"time {f['device_time_us'] * 1e-6:.6f} s")
             raise DeviceFault(f"{self.name}: device fault {getattr(code, 'name', code)} at device "
                               f"time {f['device_time_us'] * 1e-6:.6f} s (every solenoid is off)")
 
@@ -413,6 +473,12 @@ class SerialBackend:
             raise ParameterError(f"masks must have shape {self.shape} but have {m.shape}")
         bad = m & ~self._healthy
         if bad.any():
+            named = tuple((g.chain, g.unit, g.motor_unit) for g in self.motor_unit_failures
+                          if bad[g.chain, g.unit, g.motor_unit])
+            if named:
+                c, i, j = named[0]
+                raise MotorUnitFailed(f"step {step}: chain {'AB'[c]} unit {i} motor unit {j} "
+                                      "failed during the run; refusing to energise it", named)
             c, i, j = (int(v) for v in np.argwhere(bad)[0])
             raise DeviceFault(f"step {step}: chain {'AB'[c]} unit {i} motor unit {j} is failed or "
                               "missing; refusing to energise it")

@@ -9,6 +9,7 @@ __all__ = [
     "EmergencyStopLatched",
     "FrameError",
     "LinkError",
+    "MotorUnitFailed",
     "ScheduleError",
     "ScheduleFileError",
     "WiringError",
@@ -41,3 +42,20 @@ class DeviceFault(DmaOptError, RuntimeError):
 
 class EmergencyStopLatched(DmaOptError, RuntimeError):
     """An emergency stop is latched; nothing is energised until it is explicitly reset."""
+
+
+class MotorUnitFailed(DeviceFault):
+    """The device refused a state because it names a motor unit that failed during the run.
+
+    Not a safety fault: the executor moves the counts onto the healthy motor units and writes
+    again (the device already holds the failed one off).
+
+    Attributes
+    ----------
+    units : tuple of (int, int, int)
+        The failed motor units named by the refused state (chain, unit, motor unit).
+    """
+
+    def __init__(self, message: str, units: tuple[tuple[int, int, int], ...]) -> None:
+        super().__init__(message)
+        self.units = tuple(units)

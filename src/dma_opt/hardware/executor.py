@@ -41,7 +41,7 @@ import numpy as np
 from dma_opt.errors import DmaOptError, ParameterError
 from dma_opt.hardware.assign import Assigner, AssignmentSettings
 from dma_opt.hardware.backends import Backend, actuator_shape
-from dma_opt.hardware.errors import LinkError
+from dma_opt.hardware.errors import DeviceFault, LinkError, MotorUnitFailed
 from dma_opt.hardware.schedule import Schedule, check_schedule
 from dma_opt.model.chain import Chain
 from dma_opt.sim.protocol import Measurement
@@ -375,6 +375,11 @@ def _all_off(backend: Backend) -> str | None:
 
 
 # --- open loop ----------------------------------------------------------------------------------
+def _counts_list(counts: Sequence[np.ndarray]) -> str:
+    """``[2,1,0,0]`` (chains space-separated)."""
+    return " ".join("[" + ",".join(str(int(n)) for n in ch) + "]" for ch in counts)
+
+
 def _counts_text(masks: np.ndarray) -> str:
     """Counts per unit of a (C, P, N) mask, for the log: ``"2,1,0,0"`` (chains space-separated)."""
     return " ".join(",".join(str(int(n)) for n in ch) for ch in np.asarray(masks).sum(axis=-1))
@@ -394,12 +399,19 @@ class ExecutionReport:
         Lateness and deadlines.
     rows : list of dict
         The per-step log rows.
+    failures : list of MotorUnitFailure
+        Motor units the device reported failed during the run; from the step after each
+        report the schedule's counts were assigned to the healthy motor units.
+    clipped : list of int
+        Steps whose counts exceeded a unit's healthy motor units and were clipped to them.
     """
 
     backend: str
     schedule_checksum: str
     timing: TimingSummary
     rows: list[dict[str, Any]] = field(repr=False)
+    failures: list[Any] = field(default_factory=list)
+    clipped: list[int] = field(default_factory=list)
 
 
 _OPEN_COLUMNS = ("step", "planned_s", "sent_s", "acked_s", "device_s", "lateness_s", "ack_s",
@@ -503,17 +515,30 @@ def execute_schedule(
         send = getattr(backend, "send_prepared", None)
         if send is None:
             prepare = None
+        remap = _Remap(schedule, chs, backend, slog)
         with safe_session(backend, slog), realtime_section():
             t0 = clock.now() + 0.05  # time to settle before step 0
+            last = np.zeros(schedule.shape, dtype=bool)
             for k in range(schedule.n_steps):
                 tk = t0 + rel[k]
-                if prepare is not None:  # checked and packed before its time, sent at it
-                    ready = prepare(k, times[k], masks[k])
-                    clock.wait_until(tk, backend.heartbeat, hb)
-                    ack = send(ready)
-                else:
-                    clock.wait_until(tk, backend.heartbeat, hb)
+                remap.take(k, last)  # a motor unit failed: its counts move to healthy ones
+                if remap.assigner is not None:
+                    masks[k] = remap.mask(k)
+                    counts[k] = _counts_text(masks[k])
+                try:
+                    if prepare is not None:  # checked and packed before its time, sent at it
+                        ready = prepare(k, times[k], masks[k])
+                        clock.wait_until(tk, backend.heartbeat, hb)
+                        ack = send(ready)
+                    else:
+                        clock.wait_until(tk, backend.heartbeat, hb)
+                        ack = backend.write(k, times[k], masks[k])
+                except MotorUnitFailed as exc:  # failed since the last step: remap, send late
+                    remap.take(k, last, exc.units)
+                    masks[k] = remap.mask(k)
+                    counts[k] = _counts_text(masks[k])
                     ack = backend.write(k, times[k], masks[k])
+                last = masks[k]
                 ps, ss, rs = rel[k], ack.sent - t0, ack.received - t0
                 planned.append(ps)
                 sent.append(ss)
@@ -528,7 +553,62 @@ def execute_schedule(
     finally:
         slog.close()
         backend.close()
-    return ExecutionReport(backend.name, schedule.checksum(), timing, slog.rows)
+    return ExecutionReport(backend.name, schedule.checksum(), timing, slog.rows,
+                           failures=list(remap.failures), clipped=list(remap.clipped))
+
+
+class _Remap:
+    """Open loop after a motor unit failed: from the step about to be written on, the
+    schedule's counts are assigned again (:class:`Assigner`, starting from the state last
+    written) onto the healthy motor units, one step at a time, clipped to them where a count
+    exceeds them."""
+
+    def __init__(self, schedule: Schedule, chains: Sequence[Chain], backend: Backend,
+                 log: StepLog) -> None:
+        self.schedule, self.chains, self.backend, self.log = schedule, chains, backend, log
+        self.assigner: Assigner | None = None
+        self.failed = np.zeros(schedule.shape, dtype=bool)
+        self.failures: list[Any] = []
+        self.clipped: list[int] = []
+        self._noted = False
+
+    def take(self, k: int, last: np.ndarray, named: Sequence[tuple[int, int, int]] = ()) -> bool:
+        """Take the failures reported (or ``named`` by a refusal) before step ``k``; if there
+        are any, start assigning afresh from ``last``, the state last written.  True if so."""
+        take = getattr(self.backend, "take_failures", None)
+        new = list(take()) if take is not None else []
+        units = [(f.chain, f.unit, f.motor_unit) for f in new] + list(named)
+        if not units:
+            return False
+        for f in new:
+            self.failures.append(f)
+            self.log.note(f"motor unit failed: {f.describe()}, reported before step {k}; the "
+                          "schedule's counts from this step on are assigned to the healthy "
+                          "motor units")
+        for c, i, j in units:
+            self.failed[c, i, j] = True
+        self.assigner = Assigner(self.chains, self.schedule.control_period,
+                                 initial=[last[c] for c in range(len(self.chains))])
+        self.assigner.failed |= self.failed
+        self._noted = False
+        return True
+
+    def mask(self, k: int) -> np.ndarray:
+        """Step ``k``'s state, re-assigned (call for every step in order once active)."""
+        if self.assigner is None:
+            raise RuntimeError("no motor unit has failed")
+        mk = self.schedule.masks[k]
+        want = [mk[c, : ch.n_units].sum(axis=-1) for c, ch in enumerate(self.chains)]
+        healthy = self.assigner.healthy_counts()
+        cut = [np.minimum(n, h) for n, h in zip(want, healthy, strict=True)]
+        if any((n != m).any() for n, m in zip(want, cut, strict=True)):
+            self.clipped.append(k)
+            if not self._noted:
+                self.log.note(f"step {k}: counts {_counts_list(want)} clipped to "
+                              f"{_counts_list(cut)} (more than the healthy motor units); so is "
+                              "every later step that asks for more (ExecutionReport.clipped)")
+                self._noted = True
+        return self.assigner.step(cut, float(self.schedule.times[k]))
 
 
 # --- closed loop --------------------------------------------------------------------------------
@@ -553,6 +633,10 @@ class DeviceRun:
     skipped : list of int
         Control instants (grid indices ``k`` of ``t_k = k * control_period``) skipped by the
         overrun policy (:class:`DevicePlant`).
+    failures : list of MotorUnitFailure
+        Motor units the device reported failed during the run (the run went on without them).
+    clipped : list of int
+        Steps whose counts exceeded the healthy motor units of a unit and were clipped.
     """
 
     steps: list[Any] = field(repr=False)
@@ -562,10 +646,12 @@ class DeviceRun:
     t: np.ndarray = field(repr=False)
     x: np.ndarray = field(repr=False)
     skipped: list[int] = field(default_factory=list)
+    failures: list[Any] = field(default_factory=list)
+    clipped: list[int] = field(default_factory=list)
 
 
 _CLOSED_COLUMNS = ("step", "instant", "skipped", "planned_s", "started_s", "sent_s", "acked_s",
-                   "device_s", "lateness_s", "ack_s", "position_m", "counts", "fallback")
+                   "device_s", "lateness_s", "ack_s", "position_m", "counts", "fallback", "clipped")
 
 
 OVERRUN_POLICIES = ("skip", "run-late")
@@ -661,6 +747,10 @@ class DevicePlant:
         self._acked: list[float] = []
         self._started: list[float] = []
         self.fallback_flags: list[bool] = []
+        self.failures: list[Any] = []  # MotorUnitFailure, in the order reported
+        self.clipped: list[int] = []  # steps whose counts exceeded the healthy motor units
+        self._assigner_state = self.assigner.state()
+        self._last_clip: tuple[str, str] | None = None
 
     @property
     def _t0(self) -> float:
@@ -743,15 +833,29 @@ class DevicePlant:
         raw = patterns if isinstance(patterns, (tuple, list)) and len(self.chains) > 1 \
             else (patterns,)
         is_mask = all(np.asarray(p).dtype == bool for p in raw)
-        if is_mask:
-            full = np.zeros(self.shape, dtype=bool)
-            for c, m in enumerate(given):
-                full[c, : m.shape[0], : m.shape[1]] = m
+        self._take_failures()
+        full = np.zeros(self.shape, dtype=bool)
+        for c, m in enumerate(given):
+            full[c, : m.shape[0], : m.shape[1]] = m
+        counts = [m.sum(axis=-1) for m in given]
+        if is_mask and not (full & self.assigner.failed).any():
             self.assigner.mask = full.copy()
-        else:
-            full = self.assigner.step([m.sum(axis=-1) for m in given], self._t)
+            clipped = 0
+        else:  # counts, or masks naming a motor unit that failed: assigned here
+            full, clipped = self._assign(counts)
         planned = self._t0 + self._t
-        ack = self.backend.write(self._k, self._t, full)
+        for _ in range(int(self.assigner.valid.sum()) + 1):  # each retry has one more failure
+            try:
+                ack = self.backend.write(self._k, self._t, full)
+                break
+            except MotorUnitFailed as exc:  # failed since the measurement: re-assign, again
+                self._take_failures(exc.units)
+                self.assigner.restore(self._assigner_state)
+                full, clipped = self._assign(counts)
+        else:  # pragma: no cover - bounded by the number of motor units
+            raise DeviceFault(f"{self.backend.name}: step {self._k} refused again and again")
+        if clipped:
+            self.clipped.append(self._k)
         sent, rec = ack.sent - self._t0, ack.received - self._t0
         started = float(self._pending.get("started", sent))
         self._planned.append(self._t)
@@ -766,13 +870,44 @@ class DevicePlant:
                          "sent_s": sent, "acked_s": rec, "device_s": ack.device_time,
                          "lateness_s": started - self._t, "ack_s": rec - sent,
                          "position_m": self._pending.get("position_m"),
-                         "counts": _counts_text(full), "fallback": int(fb)})
+                         "counts": _counts_text(full), "fallback": int(fb),
+                         "clipped": clipped})
         self._k += 1
         self._skipped_now = 0
         self._commanded = tuple(full[c, : ch.n_units].sum(axis=-1)
                                 for c, ch in enumerate(self.chains))
         return tuple(full[c, : ch.n_units, : ch.max_motor_units]
                      for c, ch in enumerate(self.chains))
+
+    def _take_failures(self, named: Sequence[tuple[int, int, int]] = ()) -> None:
+        """Motor units the device reported failed: never assigned again, logged."""
+        take = getattr(self.backend, "take_failures", None)
+        new = list(take()) if take is not None else []
+        for f in new:
+            self.assigner.mark_failed(f.chain, f.unit, f.motor_unit)
+            self.failures.append(f)
+            self.log.note(f"motor unit failed: {f.describe()}, reported before step {self._k}; "
+                          "its count moves onto the unit's healthy motor units")
+        for c, i, j in named:  # named by a refusal but not (yet) reported: failed all the same
+            if not self.assigner.failed[c, i, j]:
+                self.assigner.mark_failed(c, i, j)
+                self.log.note(f"motor unit failed: chain {'AB'[c]} unit {i} motor unit {j}, "
+                              f"refused at step {self._k}")
+
+    def _assign(self, counts: list[np.ndarray]) -> tuple[np.ndarray, int]:
+        """Counts clipped to the healthy motor units, assigned; and how many were clipped."""
+        healthy = self.assigner.healthy_counts()
+        cut = [np.minimum(np.asarray(n, dtype=np.int64), h) for n, h in zip(counts, healthy,
+                                                                            strict=True)]
+        clipped = int(sum(int(np.sum(np.asarray(n) - m)) for n, m in zip(counts, cut,
+                                                                         strict=True)))
+        key = (_counts_list(counts), _counts_list(cut)) if clipped else None
+        if key is not None and key != self._last_clip:  # noted when it starts or changes
+            self.log.note(f"step {self._k}: counts {key[0]} clipped to {key[1]} (more than "
+                          "the healthy motor units; the log's column 'clipped' counts them)")
+        self._last_clip = key
+        self._assigner_state = self.assigner.state()
+        return self.assigner.step(cut, self._t), clipped
 
     def mark_fallback(self) -> None:
         """The pattern about to be commanded came from the fallback controller."""
@@ -795,7 +930,8 @@ class DevicePlant:
         fell = [k for k, f in enumerate(self.fallback_flags) if f]
         return DeviceRun(steps=list(steps), rows=list(self.log.rows), timing=timing,
                          fell_back=fell, t=np.array([s.t for s in steps]),
-                         x=np.array([s.x for s in steps]), skipped=list(self.skipped))
+                         x=np.array([s.x for s in steps]), skipped=list(self.skipped),
+                         failures=list(self.failures), clipped=list(self.clipped))
 
 
 class PositionOnlyPlant:
