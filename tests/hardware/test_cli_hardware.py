@@ -121,3 +121,47 @@ def test_emulator_command_serves_a_port(table_schedule, tmp_path):
         _, err = proc.communicate(timeout=20)
     assert proc.returncode == 0
     assert "stopped after" in err and "0 watchdog trip(s)" in err
+
+
+def test_emulator_process_answers_while_its_plant_is_slow_and_a_motor_unit_fails(
+        table_schedule):
+    """``dma-opt emulator`` in its own process, its plant integration slowed by 0.2 s per pass
+    and motor unit 0 of unit 1 failing 15 ms after the first command: every request is
+    acknowledged at the first attempt within 0.15 s, and the run goes on without the motor
+    unit."""
+    from dma_opt.hardware import load_schedule
+    from dma_opt.hardware.backends import SerialBackend
+    from dma_opt.hardware.executor import execute_schedule
+    from dma_opt.model import default_chain
+
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(Path(__file__).resolve().parents[2] / "src") + os.pathsep + \
+        env.get("PYTHONPATH", "")
+    proc = subprocess.Popen([sys.executable, "-m", "dma_opt", "emulator", "--duration", "60",
+                             "--plant-work", "0.2", "--fail-motor-unit", "0.015:1:0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        port = proc.stdout.readline().strip()
+        assert port.startswith("/dev/")
+        be = SerialBackend(port, default_chain(), ack_timeout=0.15, retries=0)
+        rep = execute_schedule(load_schedule(table_schedule), be)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=20)
+    assert proc.returncode == 0, err
+    assert be.retransmissions == 0
+    assert [(f.chain, f.unit, f.motor_unit) for f in rep.failures] == [(0, 1, 0)]
+    assert "chain A unit 1 motor unit 0 failed" in err
+    # it failed mid-run; every later step was accepted by the device, which refuses (NACK) a
+    # state naming a failed motor unit: so none named it, and every step kept its counts
+    k = next(n for n, r in enumerate(rep.rows) if r["device_s"] >= rep.failures[0].device_time)
+    assert 0 < k < len(rep.rows) - 1
+    assert [r["counts"] for r in rep.rows] == [ln.replace(" ", ",")
+                                               for ln in TABLE.splitlines()[2:]]
+
+
+def test_emulator_refuses_a_bad_failure_spec(capsys):
+    assert main(["emulator", "--fail-motor-unit", "soon:1:0", "--duration", "0"]) == 2
+    assert "expected T:UNIT:MU or T:CHAIN:UNIT:MU" in capsys.readouterr().err
+    assert main(["emulator", "--fail-motor-unit", "1:0:9", "--duration", "0"]) == 2
+    assert "chain A has no unit 0 motor unit 9" in capsys.readouterr().err

@@ -405,11 +405,23 @@ def _cmd_execute(args: argparse.Namespace) -> int:
         return _interrupted("execute", exc)
     if args.json:
         print_json({"backend": rep.backend, "schedule": sched.checksum(),
+                    "motor_unit_failures": [vars(f) for f in rep.failures],
+                    "clipped_steps": rep.clipped,
                     "timing_ms": {k: (v * 1e3 if isinstance(v, float) else v)
                                   for k, v in rep.timing.to_dict().items()}})
     else:
         print(f"{rep.backend}: {sched.checksum()}: {rep.timing.describe()}")
+        _print_failures(rep.failures, rep.clipped)
     return 0 if rep.timing.missed == 0 else 1
+
+
+def _print_failures(failures: list, clipped: list[int]) -> None:
+    """The motor units that failed during a run, and the steps clipped because of them."""
+    for f in failures:
+        print(f"motor unit failed: {f.describe()}; the run went on without it")
+    if clipped:
+        print(f"{len(clipped)} step(s) asked for more motor units than were healthy and were "
+              f"clipped (first: step {clipped[0]})")
 
 
 @subcommand
@@ -475,11 +487,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.json:
         print_json({"backend": be.name, "steps": len(run.steps), "x_final": float(run.x[-1]),
                     "fell_back": run.fell_back, "skipped_instants": run.skipped,
+                    "motor_unit_failures": [vars(f) for f in run.failures],
+                    "clipped_steps": run.clipped,
                     "timing_ms": {k: (v * 1e3 if isinstance(v, float) else v)
                                   for k, v in run.timing.to_dict().items()}})
     else:
         print(f"{be.name}: {len(run.steps)} steps, final position {run.x[-1] * 1e3:.3f} mm, "
               f"{len(run.fell_back)} fell back; {run.timing.describe()}")
+        _print_failures(run.failures, run.clipped)
     return 0
 
 
@@ -497,9 +512,41 @@ def _add_emulator(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--delay", type=float, default=0.0, help="delay every reply by s")
     p.add_argument("--mute-after", type=int, default=None,
                    help="stop answering after n frames")
+    p.add_argument("--fail-motor-unit", action="append", default=[], metavar="T:UNIT:MU",
+                   help="T:UNIT:MU (chain A) or T:B:UNIT:MU: that motor unit fails T seconds "
+                        "after the first command, e.g. 2.0:0:3; repeatable")
+    p.add_argument("--plant-work", type=float, default=0.0,
+                   help="extra seconds of computation in every integration of the plant (a "
+                        "slow simulation; the answers must not wait for it)")
     p.add_argument("--duration", type=float, default=None,
                    help="exit after this many seconds (default: until Ctrl-C or SIGTERM)")
     p.set_defaults(func=_cmd_emulator)
+
+
+def _parse_failures(specs: list[str], chains: list) -> list[tuple[float, int, int, int]]:
+    """``T:UNIT:MU`` (chain A) or ``T:B:UNIT:MU`` into (t, chain, unit, motor unit)."""
+    out = []
+    for spec in specs:
+        parts = spec.split(":")
+        try:
+            if len(parts) == 3:
+                t, c, i, j = float(parts[0]), 0, int(parts[1]), int(parts[2])
+            elif len(parts) == 4 and parts[1].upper() in ("A", "B"):
+                t, c, i, j = float(parts[0]), "AB".index(parts[1].upper()), int(parts[2]), \
+                    int(parts[3])
+            else:
+                raise ValueError
+        except ValueError:
+            raise CliError(f"--fail-motor-unit {spec!r}: expected T:UNIT:MU or T:CHAIN:UNIT:MU "
+                           "(seconds, then indices), e.g. 2.0:0:3") from None
+        if not (math.isfinite(t) and t >= 0):
+            raise CliError(f"--fail-motor-unit {spec!r}: the time must be >= 0 s")
+        if c >= len(chains) or not (0 <= i < chains[c].n_units) or \
+                not (0 <= j < chains[c].units[i].n_motor_units):
+            raise CliError(f"--fail-motor-unit {spec!r}: chain {'AB'[c]} has no unit {i} motor "
+                           f"unit {j}")
+        out.append((t, c, i, j))
+    return sorted(out)
 
 
 def _cmd_emulator(args: argparse.Namespace) -> int:
@@ -509,7 +556,9 @@ def _cmd_emulator(args: argparse.Namespace) -> int:
     pl = cfg.plant
     chains = cfg.chains()
     faults = EmulatorFaults(drop_rx_every=args.drop_every, corrupt_tx_every=args.corrupt_every,
-                            delay_tx=args.delay, mute_after=args.mute_after)
+                            delay_tx=args.delay, mute_after=args.mute_after,
+                            plant_work=args.plant_work)
+    failures = _parse_failures(args.fail_motor_unit, chains)
     emu = DeviceEmulator(chains if len(chains) > 1 else chains[0], cfg.load(), _x0(args, cfg),
                          _v0(args), disturbance=pl.disturbance, switch_on_time=pl.switch_on_time,
                          switch_off_time=pl.switch_off_time, watchdog_timeout=args.watchdog,
@@ -531,9 +580,14 @@ def _cmd_emulator(args: argparse.Namespace) -> int:
     t_end = math.inf if args.duration is None else time.monotonic() + args.duration
     try:
         while not stop["flag"] and time.monotonic() < t_end:
-            time.sleep(0.05)
+            time.sleep(0.01 if failures else 0.05)
             if emu.error is not None:
                 raise CliError(f"emulator failed: {emu.error}")
+            while failures and emu.run_time() is not None and emu.run_time() >= failures[0][0]:
+                _, c, i, j = failures.pop(0)
+                emu.fail_motor_unit(c, i, j)
+                print(f"dma-opt emulator: chain {'AB'[c]} unit {i} motor unit {j} failed",
+                      file=sys.stderr, flush=True)
     except KeyboardInterrupt:
         pass
     finally:

@@ -299,6 +299,11 @@ class DeviceEmulator:
         """Seconds since :meth:`start`."""
         return time.monotonic() - self._t0
 
+    def run_time(self) -> float | None:
+        """Seconds since the first SET_PATTERN or MEASURE (None before it)."""
+        origin = self._origin
+        return None if origin is None else self._now() - origin
+
     def snapshot(self) -> tuple[np.ndarray, int, list[OutputChange]]:
         """The outputs, the flags and a copy of the history, consistently."""
         with self._lock:
