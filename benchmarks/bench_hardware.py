@@ -54,13 +54,13 @@ def _schedule(seconds: float):
     return schedule_from_counts(CHAIN, LOAD, counts, DT)
 
 
-def _row(name: str, rows: list[dict], missed: int) -> str:
+def _row(name: str, rows: list[dict], missed: int, skipped: int | None = None) -> str:
     late = np.array([r["lateness_s"] for r in rows]) * 1e3
     ack = np.array([r["ack_s"] for r in rows]) * 1e3
     q = np.percentile(late, [50, 90, 99, 99.9])
     return (f"| {name} | {len(rows)} | {q[0]:.3f} | {q[1]:.3f} | {q[2]:.3f} | {q[3]:.3f} | "
             f"{late.max():.3f} | {np.median(ack):.3f} | {np.percentile(ack, 99):.3f} | "
-            f"{missed} |")
+            f"{missed} | {'-' if skipped is None else skipped} |")
 
 
 class EmulatorProcess:
@@ -91,6 +91,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="5 s and 3 s (smoke run)")
     ap.add_argument("--ack-timeout", type=float, default=0.02,
                     help="serial acknowledgement timeout in s (default 0.02, the CLI's)")
+    ap.add_argument("--realtime-priority", type=int, default=10,
+                    help="SCHED_FIFO priority of the extra rows (default 10)")
     ap.add_argument("--out", default="results/hardware/bench_hardware.md")
     args = ap.parse_args(argv)
     if args.quick:
@@ -103,15 +105,20 @@ def main(argv: list[str] | None = None) -> int:
          f"{platform.python_version()}; load average at start {load0[0]:.2f} / {load0[1]:.2f} / "
          f"{load0[2]:.2f} (1 / 5 / 15 min)."),
         (f"Regenerate: `.venv/bin/python benchmarks/bench_hardware.py --seconds {args.seconds:g} "
-         f"--closed-seconds {args.closed_seconds:g} --ack-timeout {args.ack_timeout:g}`."),
+         f"--closed-seconds {args.closed_seconds:g} --ack-timeout {args.ack_timeout:g}` "
+         f"(about {3.2 * args.seconds + 3 * args.closed_seconds + 20:.0f} s)."),
         "",
         ("Lateness = send time - planned time (ms; closed loop: the step's start, its MEASURE "
          "request); ack = write sent to acknowledged (ms); missed = steps whose write was "
-         "acknowledged more than one control period (10 ms) after their planned time."),
+         "acknowledged more than one control period (10 ms) after their planned time; skipped "
+         "(closed loop) = control instants the overrun policy skipped because the previous "
+         "step ended more than 1 ms past them (nothing written for them; not in 'steps')."
+         " SCHED_FIFO rows: host loop and emulator process under the real-time policy "
+         f"(--realtime-priority {args.realtime_priority})."),
         "",
         ("| run | steps | lateness median | p90 | p99 | p99.9 | max | ack median | ack p99 | "
-         "missed |"),
-        "|---|---|---|---|---|---|---|---|---|---|",
+         "missed | skipped |"),
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     sched = _schedule(args.seconds)
     print("\n".join(lines), flush=True)
@@ -123,23 +130,26 @@ def main(argv: list[str] | None = None) -> int:
     def attempt(name: str, fn) -> None:
         """One row; a run that fails (e.g. the link is lost on a saturated machine) says so."""
         try:
-            rows, missed = fn()
-            emit(_row(name, rows, missed))
+            emit(_row(name, *fn()))
         except DmaOptError as exc:
-            emit(f"| {name} | failed: {str(exc).splitlines()[0]} | | | | | | | | |")
+            emit(f"| {name} | failed: {str(exc).splitlines()[0]} | | | | | | | | | |")
 
-    def open_loop(backend):
-        rep = execute_schedule(sched, backend)
+    def open_loop(backend, prio=None):
+        rep = execute_schedule(sched, backend, realtime_priority=prio)
         return rep.rows, rep.timing.missed
 
+    rt = args.realtime_priority
     attempt("open loop, dry-run (baseline: host clock only)",
             lambda: open_loop(DryRunBackend(CHAIN)))
-    emu = EmulatorProcess()
-    try:
-        attempt("open loop, serial -> emulator process",
-                lambda: open_loop(SerialBackend(emu.port, CHAIN, ack_timeout=args.ack_timeout)))
-    finally:
-        emu.close()
+    for prio in (None, rt):
+        emu = EmulatorProcess(*(() if prio is None else ("--realtime-priority", str(prio))))
+        try:
+            attempt("open loop, serial -> emulator process" + ("" if prio is None else
+                                                               ", SCHED_FIFO"),
+                    lambda: open_loop(SerialBackend(emu.port, CHAIN,
+                                                    ack_timeout=args.ack_timeout), prio))
+        finally:
+            emu.close()
     attempt("open loop, serial -> emulator thread (same process)",
             lambda: open_loop(EmulatorBackend(DeviceEmulator(CHAIN, LOAD, 0.095), CHAIN,
                                               ack_timeout=args.ack_timeout)))
@@ -156,23 +166,29 @@ def main(argv: list[str] | None = None) -> int:
     mpc = make_mpc((CHAIN,), LOAD, mpc_settings)  # built (and its kernels warmed) before the run
     runs: dict = {}
 
-    def closed(key, controller, fallback=None, deadline=None):
-        emu = EmulatorProcess("--x0", "0.095")
+    def closed(key, controller, fallback=None, deadline=None, prio=None):
+        emu = EmulatorProcess("--x0", "0.095",
+                              *(() if prio is None else ("--realtime-priority", str(prio))))
         try:
             run = run_on_device(SerialBackend(emu.port, CHAIN, ack_timeout=args.ack_timeout),
                                 (CHAIN,), controller, args.closed_seconds, control_period=DT,
-                                fallback=fallback, deadline=deadline)
+                                fallback=fallback, deadline=deadline, realtime_priority=prio)
         finally:
             emu.close()
         runs[key] = run
-        return run.rows, run.timing.missed
+        return run.rows, run.timing.missed, run.timing.skipped
 
-    attempt("closed loop, MPC (T = 10, deadline 5 ms, fallback baseline) -> emulator process",
-            lambda: closed("mpc", mpc, baseline(), 0.005))
-    if "mpc" in runs:
-        emit(f"| (MPC steps that fell back to the baseline: {len(runs['mpc'].fell_back)} of "
-             f"{len(runs['mpc'].steps)}) | | | | | | | | | |")
-    solve = mpc.records.column("solve_time_s") * 1e3 if len(mpc.records) else np.array([np.nan])
+    solve = np.array([np.nan])
+    for prio in (None, rt):
+        key = "mpc" if prio is None else "mpc-fifo"
+        attempt("closed loop, MPC (T = 10, deadline 5 ms, fallback baseline) -> emulator "
+                "process" + ("" if prio is None else ", SCHED_FIFO"),
+                lambda: closed(key, mpc, baseline(), 0.005, prio))
+        if key in runs:
+            emit(f"| (MPC steps that fell back to the baseline: {len(runs[key].fell_back)} of "
+                 f"{len(runs[key].steps)}) | | | | | | | | | | |")
+        if prio is None and len(mpc.records):
+            solve = mpc.records.column("solve_time_s") * 1e3
     attempt("closed loop, baseline controller -> emulator process",
             lambda: closed("baseline", baseline()))
     load1 = os.getloadavg()

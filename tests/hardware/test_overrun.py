@@ -161,3 +161,34 @@ def test_bad_policy_settings_are_refused():
         DevicePlant(SensorBackend(clock), CHAIN, DT, clock=clock, overrun="catch-up")
     with pytest.raises(ParameterError, match=r"late_tolerance must be in \[0, control_period"):
         DevicePlant(SensorBackend(clock), CHAIN, DT, clock=clock, late_tolerance=DT)
+
+
+def test_realtime_section_restores_the_process_settings():
+    import gc
+    import os
+    import sys
+
+    from dma_opt.hardware.executor import realtime_section
+
+    switch = sys.getswitchinterval()
+    assert gc.isenabled()
+    with realtime_section(switch_interval=0.0007):
+        assert not gc.isenabled() and sys.getswitchinterval() == pytest.approx(0.0007)
+        assert gc.get_freeze_count() > 0
+    assert gc.isenabled() and sys.getswitchinterval() == switch
+    assert gc.get_freeze_count() == 0
+    with pytest.raises(ParameterError, match=r"realtime priority must be an integer in \[1, 99\]"), \
+            realtime_section(priority=0):
+        pass
+    assert gc.isenabled()
+    if not hasattr(os, "sched_setscheduler"):
+        pytest.skip("no real-time scheduling policies on this system")
+    before = os.sched_getscheduler(0)
+    try:
+        with realtime_section(priority=3):
+            assert os.sched_getscheduler(0) == os.SCHED_FIFO
+            assert os.sched_getparam(0).sched_priority == 3
+    except ParameterError as exc:
+        assert "does not permit" in str(exc)
+        pytest.skip("SCHED_FIFO is not permitted to this process")
+    assert os.sched_getscheduler(0) == before

@@ -355,6 +355,14 @@ def _backend_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--retries", type=int, default=2,
                    help="retransmissions before the link is lost (serial; default 2)")
     p.add_argument("--log", default=None, help="per-step CSV log (appended, flushed every step)")
+    _realtime_arg(p, "the timed loop")
+
+
+def _realtime_arg(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--realtime-priority", type=int, default=None, metavar="N",
+                   help=f"run {what} under the SCHED_FIFO real-time policy at priority N "
+                        "(1-99; Linux, needs root or CAP_SYS_NICE): on time even when other "
+                        "programs keep the CPUs busy")
 
 
 def _interrupted(name: str, exc: BaseException) -> int:
@@ -400,7 +408,8 @@ def _cmd_execute(args: argparse.Namespace) -> int:
         rep = execute_schedule(sched, be, chains=cfg.chains(), load=cfg.load(), log=args.log,
                                deadline=args.deadline, buffered=args.buffered,
                                switch_on_time=cfg.plant.switch_on_time,
-                               switch_off_time=cfg.plant.switch_off_time)
+                               switch_off_time=cfg.plant.switch_off_time,
+                               realtime_priority=args.realtime_priority)
     except KeyboardInterrupt as exc:
         return _interrupted("execute", exc)
     if args.json:
@@ -481,7 +490,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         run = run_on_device(be, cfg.chains(), ctl, (steps - 0.5) * pl.control_period,
                             control_period=pl.control_period, assignment=_assignment(args, cfg),
                             fallback=fb, deadline=args.deadline, log=args.log,
-                            overrun=args.overrun, late_tolerance=args.late_tolerance)
+                            overrun=args.overrun, late_tolerance=args.late_tolerance,
+                            realtime_priority=args.realtime_priority)
     except KeyboardInterrupt as exc:
         return _interrupted("run", exc)
     if args.json:
@@ -520,6 +530,7 @@ def _add_emulator(sub: argparse._SubParsersAction) -> None:
                         "slow simulation; the answers must not wait for it)")
     p.add_argument("--duration", type=float, default=None,
                    help="exit after this many seconds (default: until Ctrl-C or SIGTERM)")
+    _realtime_arg(p, "the emulator's threads")
     p.set_defaults(func=_cmd_emulator)
 
 
@@ -563,6 +574,10 @@ def _cmd_emulator(args: argparse.Namespace) -> int:
                          _v0(args), disturbance=pl.disturbance, switch_on_time=pl.switch_on_time,
                          switch_off_time=pl.switch_off_time, watchdog_timeout=args.watchdog,
                          lockstep=args.lockstep, faults=faults, sensor=not args.no_sensor)
+    if args.realtime_priority is not None:  # the threads started below inherit the policy
+        from dma_opt.hardware.executor import set_realtime_priority
+
+        set_realtime_priority(args.realtime_priority)
     stop = {"flag": False}
 
     def _term(signum: int, frame: Any) -> None:

@@ -1,23 +1,36 @@
 r"""The executor: play a schedule open loop, or run a controller closed loop, on a backend; fail safe.
 
-Open loop (:func:`execute_schedule`): step ``k`` is written at ``t_0 + times[k]`` on the host's
-monotonic clock (sleep, then spin the last ``spin`` seconds).  For every step the log records the
-planned time, the actual send time, the acknowledgement time and the device time; the
-:class:`TimingSummary` gives the lateness ``send - planned`` (median, p99, max) and the missed
-deadlines (steps acknowledged later than ``planned + deadline``, default one control period).
-One control period after the last step every solenoid is switched off.
+Open loop (:func:`execute_schedule`): step ``k`` is checked and packed ahead of its time and
+written at ``t_0 + times[k]`` on the host's monotonic clock (sleep, then spin the last ``spin``
+seconds).  For every step the log records the planned time, the actual send time, the
+acknowledgement time and the device time; the :class:`TimingSummary` gives the lateness
+``send - planned`` (median, p99, max) and the missed deadlines (steps acknowledged later than
+``planned + deadline``, default one control period).  One control period after the last step
+every solenoid is switched off.
 
 Closed loop (:class:`DevicePlant`, :func:`run_on_device`): the device is a
 :class:`~dma_opt.sim.protocol.PlantInterface` for :func:`dma_opt.sim.run_loop`: ``advance(t)``
-waits on the clock (heartbeats while waiting), ``measure()`` reads the position, ``command``
-assigns motor units and writes.  :class:`DeadlineController` gives the controller a deadline per
+goes to the next control instant and waits for it (heartbeats while waiting), ``measure()``
+reads the position, ``command`` assigns motor units and writes.  Overrun policy (class
+:class:`DevicePlant`): a step that ends late does not shift the period grid; the instants it
+overran by more than ``late_tolerance`` are skipped, counted and logged, and the loop goes on at
+the next instant on the grid.  :class:`DeadlineController` gives the controller a deadline per
 step and uses a fallback controller's pattern when it passes, recording which steps fell back.
 
+The timed loops run inside :func:`realtime_section`: the garbage collector frozen and off
+(young generations collected while waiting with time to spare), a 0.5 ms thread switch
+interval, and optionally the ``SCHED_FIFO`` real-time policy.
+
+A motor unit the device reports failed during a run (FAULT MOTOR_UNIT_FAILED) does not stop it:
+the counts are assigned to the unit's healthy motor units from then on (a write the device
+refused because it named the unit is re-assigned and sent again), counts above the healthy
+motor units are clipped, and both are recorded (``failures``, ``clipped``).
+
 Safety (:func:`safe_session`): on any exception, Ctrl-C (``KeyboardInterrupt``), SIGTERM (turned
-into :class:`Terminated`), a lost link or a missed acknowledgement, every solenoid is switched off
-(ALL_OFF, retried; if the link is gone the device's watchdog does it) and then the error is
-raised.  Logs (:class:`StepLog`) are appended and flushed after every step, so a crash loses at
-most the step in flight.
+into :class:`Terminated`), a lost link, a missed acknowledgement or a safety fault (watchdog,
+emergency stop), every solenoid is switched off (ALL_OFF, retried; if the link is gone the
+device's watchdog does it) and then the error is raised.  Logs (:class:`StepLog`) are written
+through after every step, so a crash loses at most the step in flight.
 """
 
 from __future__ import annotations
@@ -60,6 +73,7 @@ __all__ = [
     "realtime_section",
     "run_on_device",
     "safe_session",
+    "set_realtime_priority",
 ]
 
 
@@ -152,7 +166,8 @@ def _csv_field(v: Any) -> str:
 
 
 @contextlib.contextmanager
-def realtime_section(switch_interval: float = 0.0005) -> Iterator[None]:
+def realtime_section(switch_interval: float = 0.0005,
+                     priority: int | None = None) -> Iterator[None]:
     """The timed loop's process settings, restored on exit.
 
     * The garbage collector: one full collection, then the surviving objects frozen
@@ -165,11 +180,25 @@ def realtime_section(switch_interval: float = 0.0005) -> Iterator[None]:
       still busy with a late answer, an in-process emulator) gives it up to the loop within
       ``switch_interval`` s.
 
+    * With ``priority``, the calling thread runs under the real-time policy ``SCHED_FIFO`` at
+      that priority (Linux; needs root, ``CAP_SYS_NICE`` or an ``rtprio`` limit): the kernel
+      then wakes the loop at its time even when other programs keep every CPU busy, instead of
+      sharing the CPU with them (a sleep then wakes up milliseconds late).  The loop sleeps
+      most of every period, so it does not starve the machine.
+
     Parameters
     ----------
     switch_interval : float
         Seconds (> 0).
+    priority : int, optional
+        ``SCHED_FIFO`` priority (1-99); None keeps the normal policy.
+
+    Raises
+    ------
+    ParameterError
+        ``priority`` is out of range, or the system does not permit it.
     """
+    old_sched = set_realtime_priority(priority) if priority is not None else None
     was_enabled = gc.isenabled()
     old_switch = sys.getswitchinterval()
     gc.collect()
@@ -183,6 +212,45 @@ def realtime_section(switch_interval: float = 0.0005) -> Iterator[None]:
         gc.unfreeze()
         if was_enabled:
             gc.enable()
+        if old_sched is not None:
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(0, *old_sched)
+
+
+def set_realtime_priority(priority: int) -> tuple[int, Any]:
+    """Switch the calling thread to the real-time policy ``SCHED_FIFO`` at ``priority``
+    (threads it starts afterwards inherit it).
+
+    Parameters
+    ----------
+    priority : int
+        1-99 on Linux.
+
+    Returns
+    -------
+    tuple
+        The previous ``(policy, param)``, for ``os.sched_setscheduler(0, *old)``.
+
+    Raises
+    ------
+    ParameterError
+        Out of range, not Linux, or not permitted.
+    """
+    if not hasattr(os, "sched_setscheduler"):
+        raise ParameterError("a real-time priority needs Linux (os.sched_setscheduler); leave "
+                             "it unset on this system")
+    lo, hi = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
+    if isinstance(priority, bool) or int(priority) != priority or not lo <= priority <= hi:
+        raise ParameterError(f"realtime priority must be an integer in [{lo}, {hi}] but is "
+                             f"{priority!r}")
+    old = (os.sched_getscheduler(0), os.sched_getparam(0))
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+    except PermissionError:
+        raise ParameterError(f"realtime priority {priority}: the system does not permit "
+                             "SCHED_FIFO to this process (needs root, CAP_SYS_NICE, or an "
+                             "rtprio limit: see `ulimit -r`)") from None
+    return old
 
 
 # --- timing -------------------------------------------------------------------------------------
@@ -432,6 +500,7 @@ def execute_schedule(
     buffered: bool = False,
     switch_on_time: float | None = None,
     switch_off_time: float | None = None,
+    realtime_priority: int | None = None,
 ) -> ExecutionReport:
     """Validate, then play ``schedule`` open loop on ``backend`` (module docstring).
 
@@ -461,6 +530,8 @@ def execute_schedule(
         Hardware-timed buffered output (backends with ``play_buffered``, e.g. nidaq): the whole
         schedule is handed to the device's sample clock; the log then holds the planned times
         and the wall time of the whole playback.
+    realtime_priority : int, optional
+        Run the timed loop under ``SCHED_FIFO`` at this priority (:func:`realtime_section`).
 
     Returns
     -------
@@ -516,7 +587,7 @@ def execute_schedule(
         if send is None:
             prepare = None
         remap = _Remap(schedule, chs, backend, slog)
-        with safe_session(backend, slog), realtime_section():
+        with safe_session(backend, slog), realtime_section(priority=realtime_priority):
             t0 = clock.now() + 0.05  # time to settle before step 0
             last = np.zeros(schedule.shape, dtype=bool)
             for k in range(schedule.n_steps):
@@ -1142,6 +1213,7 @@ def run_on_device(
     fsync: bool = False,
     overrun: str = "skip",
     late_tolerance: float | None = None,
+    realtime_priority: int | None = None,
 ) -> DeviceRun:
     """Closed loop on a device: :func:`dma_opt.sim.run_loop` over a :class:`DevicePlant`.
 
@@ -1179,6 +1251,8 @@ def run_on_device(
         What a late step does to the following instants (:class:`DevicePlant`).
     late_tolerance : float, optional
         How late an instant may start under ``"skip"`` (default a tenth of the period).
+    realtime_priority : int, optional
+        Run the loop's thread under ``SCHED_FIFO`` at this priority (:func:`realtime_section`).
 
     Returns
     -------
@@ -1204,7 +1278,7 @@ def run_on_device(
                     "the watchdog before the fallback acts")
             dc = DeadlineController(controller, fallback, dl, on_fallback=plant.mark_fallback)
             ctl = dc
-        with safe_session(backend, slog), realtime_section():
+        with safe_session(backend, slog), realtime_section(priority=realtime_priority):
             run = run_loop(plant, ctl, t_final, control_period=control_period,
                            measure_velocity=False)
     finally:
