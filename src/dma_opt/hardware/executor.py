@@ -910,6 +910,7 @@ class DevicePlant:
             full[c, : m.shape[0], : m.shape[1]] = m
         counts = [m.sum(axis=-1) for m in given]
         if is_mask and not (full & self.assigner.failed).any():
+            self._assigner_state = self.assigner.state()
             self.assigner.mask = full.copy()
             clipped = 0
         else:  # counts, or masks naming a motor unit that failed: assigned here
