@@ -530,7 +530,7 @@ def _add_emulator(sub: argparse._SubParsersAction) -> None:
                         "slow simulation; the answers must not wait for it)")
     p.add_argument("--duration", type=float, default=None,
                    help="exit after this many seconds (default: until Ctrl-C or SIGTERM)")
-    _realtime_arg(p, "the emulator's serving thread (its plant thread keeps the normal policy)")
+    _realtime_arg(p, "the emulator's threads")
     p.set_defaults(func=_cmd_emulator)
 
 

@@ -371,10 +371,6 @@ class DeviceEmulator:
 
     def _integrate(self) -> None:
         """Real time: the plant thread (module docstring)."""
-        if hasattr(os, "sched_getscheduler") and os.sched_getscheduler(0) != os.SCHED_OTHER:
-            # started under a real-time policy (dma-opt emulator --realtime-priority): the plant
-            # must never keep the serving thread, at the same priority, off a CPU
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         try:
             while not self._stop.is_set():
                 self._plant_wake.wait(self.plant_tick)
