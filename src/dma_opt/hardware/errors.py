@@ -50,8 +50,10 @@ class MotorUnitFailed(DeviceFault):
     Not a safety fault: the executor moves the counts onto the healthy motor units and writes
     again (the device already holds the failed one off).
 
-    Attributes
+    Parameters
     ----------
+    message : str
+        What was refused, naming the motor unit.
     units : tuple of (int, int, int)
         The failed motor units named by the refused state (chain, unit, motor unit).
     """
