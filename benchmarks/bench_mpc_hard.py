@@ -189,8 +189,8 @@ def make_cold(rng, n: int, T: int, dwell: int, tl: float, kind: str = "cold",
             t0 = float(rng.uniform(0.0, 0.2))
             ref = 0.090 + 0.004 * np.sin(2 * np.pi * 5.0 * (t0 + DT * np.arange(1, T + 1)))
             prep = [None]
-        model = PredictionModel(chain, ReturnSpringLoad(), DT, d)
-        pr = MPCProblem(model, st, x0, v0, (prev,), held=held, reference=ref)
+        model = PredictionModel(chain, ReturnSpringLoad(), DT)
+        pr = MPCProblem(model, st, x0, v0, (prev,), held=held, reference=ref, disturbance=d)
         out.append(Instance(("spring", repr(chain), st), pr, prep))
     return out
 
@@ -249,14 +249,15 @@ def make_pair(rng, n: int, T: int, dwell: int, tl: float, d: float) -> list[Inst
     pats = chain_patterns(chain, None)
     st = MPCSettings(horizon=T, min_dwell=dwell, time_limit=tl, reference=0.095,
                      x_min=0.084, x_max=0.106)
-    model = PredictionModel((chain, chain), load, DT, d)
+    model = PredictionModel((chain, chain), load, DT)
     out = []
     for _ in range(n):
         x0 = float(rng.uniform(0.089, 0.099))
         v0 = float(rng.uniform(-0.05, 0.05))
         pa = _possible_previous(rng, chain, pats, x0)
         pb = _possible_previous(rng, chain, pats, load.fixture_distance - x0)
-        pr = MPCProblem(model, st, x0, v0, (pa, pb), held=int(rng.integers(1, 4)))
+        pr = MPCProblem(model, st, x0, v0, (pa, pb), held=int(rng.integers(1, 4)),
+                         disturbance=d)
         out.append(Instance(("pair", st), pr))
     return out
 
@@ -283,9 +284,9 @@ def make_infeasible(rng, n: int, T: int, dwell: int, tl: float, deep: bool = Fal
             x0, v0 = float(rng.uniform(0.097, 0.0995)), float(rng.uniform(0.2, 0.4))
         else:
             x0, v0 = float(rng.uniform(0.0765, 0.079)), float(rng.uniform(-0.4, -0.2))
-        model = PredictionModel(chain, ReturnSpringLoad(), DT, d)
+        model = PredictionModel(chain, ReturnSpringLoad(), DT)
         prev = _possible_previous(rng, chain, pats, x0)
-        pr = MPCProblem(model, st, x0, v0, (prev,), held=int(rng.integers(1, 4)))
+        pr = MPCProblem(model, st, x0, v0, (prev,), held=int(rng.integers(1, 4)), disturbance=d)
         out.append(Instance(("spring", repr(chain), st), pr))
     return out
 
@@ -397,6 +398,35 @@ def soft_copies(insts: list[Instance]) -> list[Instance]:
         out.append(Instance((*inst.key[:-1], st), dataclasses.replace(inst.problem, settings=st),
                             inst.prepare))
     return out
+
+
+def infeasibility_rows(cells: list[tuple[str, list[Instance]]]) -> list[str]:
+    """Time to prove infeasibility with and without the up-front reachability check.
+
+    The same solver's cut tables serve both (``reachability=False`` leaves the proof to the
+    whole-horizon relaxation LP, the cutoff and the search, as before the check existed).
+    """
+    rows = []
+    for name, insts in cells:
+        base = insts[0].problem
+        on = SearchSolver(base.model, base.settings)
+        off = SearchSolver(base.model, base.settings, reachability=False)
+        for s in (on, off):
+            s.warmup()
+            s.prepare_root()
+        t_on, t_off, agree = [], [], 0
+        for inst in insts:
+            a = on.solve(inst.problem)
+            b = off.solve(inst.problem)
+            t_on.append(a.solve_time_s * 1e3)
+            t_off.append(b.solve_time_s * 1e3)
+            agree += a.status == b.status
+        ton, toff = np.array(t_on), np.array(t_off)
+        rows.append(f"| {name} | {len(insts)} | {np.median(toff):.3f} | {toff.max():.2f} | "
+                    f"{np.median(ton):.3f} | {ton.max():.2f} | {agree}/{len(insts)} | "
+                    f"{'met' if ton.max() <= 10 else f'missed by {ton.max() - 10:.1f} ms'} |")
+        print(rows[-1], flush=True)
+    return rows
 
 
 def peer_rows(insts: list[Instance], objs: list[float], names: list[str], tl: float) -> list[str]:
@@ -537,6 +567,8 @@ def main() -> None:
     anytime: list[str] = []
     peer_lines: list[str] = []
     loop_lines: list[str] = []
+    proof_lines: list[str] = []
+    proof_cells: list = []
 
     def write(done: bool) -> list[str]:
         """The tables so far (rewritten after every part, so a stopped run keeps its results)."""
@@ -567,6 +599,14 @@ def main() -> None:
                   ("| cell | deadline ms | n | gap median | gap p95 | gap max | proven (gap <= "
                    "1e-4) | no plan | max ms |"), "|---|---|---|---|---|---|---|---|---|"]
         lines += anytime
+        lines += ["", "## Infeasibility proofs: with and without the reachability check", "",
+                  ("The infeasible states above, each solved by the same solver with the "
+                   "up-front reachability check (default) and without it (reachability=False: "
+                   "the relaxation LP, the cutoff and the search prove it, as before)."), "",
+                  ("| states | n | without: median ms | without: max ms | with: median ms | "
+                   "with: max ms | same status | target max 10 ms |"),
+                  "|---|---|---|---|---|---|---|---|"]
+        lines += proof_lines
         lines += ["", (f"## Peers: MIP solvers on the per-unit hull, time limit {peer_tl:g} s "
                        "(same instances, same process)"), "",
                   "| solver | instance | s | objective | vs search |", "|---|---|---|---|---|"]
@@ -622,6 +662,8 @@ def main() -> None:
         cell("infeasible_deep", deep)
         cell("infeasible_soft", soft_copies(shallow))
         cell("infeasible_deep_soft", soft_copies(deep))
+        proof_cells += [(f"shallow, dwell {dw}", shallow), (f"deep, dwell {dw}", deep)]
+    proof_lines.extend(infeasibility_rows(proof_cells))
 
     write(False)
     peers = ["highs-hull", "scip-hull"]

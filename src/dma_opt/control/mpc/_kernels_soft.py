@@ -110,9 +110,11 @@ def build_reach(model, patterns, BF, BL, SL, NQ, horizon: int, margin: float = 0
         lo = max(0.0, float(bl.min()) - margin) if bl.size else 0.0
         hi = (float(bl.max()) if bl.size else 1.0) + margin
         grid = np.linspace(lo, hi, n)
-        F = ch.table(p).force(grid)  # (B, n)
-        FMIN[c] = F.min(axis=0)
-        FMAX[c] = F.max(axis=0)
+        tab = ch.table(p)
+        for i0 in range(0, n, 128):  # in chunks: (patterns x lengths) stays small
+            F = tab.force(grid[i0:i0 + 128])  # (B, chunk)
+            FMIN[c, i0:i0 + 128] = F.min(axis=0)
+            FMAX[c, i0:i0 + 128] = F.max(axis=0)
         g0[c] = lo
         h[c] = grid[1] - grid[0]
         SMAX[c] = float(SL[c][np.isfinite(BL[c])].max()) if bl.size else 0.0

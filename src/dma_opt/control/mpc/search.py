@@ -33,7 +33,9 @@ state ``(x_t, v_t)``.  Expanding it evaluates every child pattern at once (compi
    incumbent the search prunes at the *cutoff*, an upper bound on the cost of every feasible
    plan (:func:`~dma_opt.control.mpc.bounds.plan_cost_bound`): a node whose bound reaches it
    has no feasible completion, which proves infeasibility in a few nodes where the relaxation
-   sees that the window cannot be kept.
+   sees that the window cannot be kept.  Before all of this, :meth:`SearchSolver.reachability`
+   (interval bounds on the positions of every plan, :func:`~._kernels_soft.tail_bounds`)
+   proves infeasibility in microseconds when even those intervals leave the window.
 
 The result's ``bound`` is ``min(incumbent, every pruned lb, every unexplored lb)``, a proven lower
 bound on the optimum, and ``gap = (objective - bound) / max(|objective|, 1e-9)``.  With a time
