@@ -17,7 +17,7 @@ deadline is a step acknowledged later than its planned time plus one control per
   search, deadline 5 ms with the baseline as fallback), assign, write (SET_PATTERN), on the
   emulator process in real time; and the baseline controller alone the same way.
 
-Target of the issue: p99 lateness <= 1 ms and no missed deadline.  The table header prints the
+Target: p99 lateness <= 1 ms and no missed deadline.  The table header prints the
 load average: on a shared machine the scheduler, not the code, sets the tail.
 """
 

@@ -1,4 +1,4 @@
-"""Per-step solve time of the MIP formulations and backends, against the issue's baseline.
+"""Per-step solve time of the MIP formulations and backends, against the straightforward baseline.
 
 Baseline (run in the same process): the convex hull over *every pattern's* force segments (one
 binary per pattern and chain-table segment, disaggregated lengths and forces), built in cvxpy and
@@ -9,7 +9,7 @@ plan shifted by one step.
 Each configuration runs a short nominal closed loop (the plant is the prediction model itself) on
 the default actuator (four units of six, ``docs/actuator.md``) from ``x0 = 0.095 m``, ``v0 = 0``,
 previous all off (the reference instance of docs/mpc.md; its first objective is checked against the
-notes' optima), with a wall-clock limit per solve.  Prints a Markdown table and writes it to
+known optima of docs/mpc.md), with a wall-clock limit per solve.  Prints a Markdown table and writes it to
 ``results/mpc/bench_mip.md``.
 
     python benchmarks/bench_mip.py [--quick] [--limit 60]
@@ -46,7 +46,7 @@ def baseline_solve(problem: MPCProblem, time_limit: float) -> tuple[str, float, 
     L_{t,p,q} in [a_q z, b_q z] (b_q cut at the ultimate length: no pull-out at x_t),
     F_{t,p,q} = Phi_q z + S_q (L_{t,p,q} - L_q z); sum_{p,q} L = x_t, F_t = sum F;
     x_{t+1} <= sum_p ult(p) w_{t,p}; counts = sum_p p w_{t,p} (canonical, sorted), toggles
-    d >= |counts_t - counts_{t-1}|.  Return spring, l1 cost (the notes' problem).
+    d >= |counts_t - counts_{t-1}|.  Return spring, l1 cost (the reference problem of docs/mpc.md).
     """
     import cvxpy as cp
 
@@ -163,7 +163,7 @@ def fmt(res: dict) -> str:
     known = table.get(res["T"]) if res["cost"] == "l1" else None
     first = res["first"]
     chk = "" if known is None or not np.isfinite(first) else (
-        " (= notes)" if abs(first - known) < 1e-6 else f" (notes {known})")
+        " (= known)" if abs(first - known) < 1e-6 else f" (known {known})")
     gap = np.nanmax(res["gaps"]) if np.any(np.isfinite(res["gaps"])) else float("nan")
     cost = res["cost"] + (f", dwell {res['dwell']}" if res["dwell"] > 1 else "")
     return (f"| {res['name']} | {cost} | {res['T']} | {len(t)} | {med:.3f} | {p95:.3f} | "

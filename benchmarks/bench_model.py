@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/bench_model.py [--lengths 10000] [--repeat 5] [--out FILE]
 
-Workload (issue 2): the default actuator (docs/actuator.md), all 210 distinct patterns of
+Workload: the default actuator (docs/actuator.md), all 210 distinct patterns of
 P = 4 units with N = 6 motor units, 10^4 chain lengths spanning slack to beyond every critical
 length (0.07 m .. 0.11 m).  Rows:
 
@@ -119,7 +119,7 @@ def run(n_lengths: int, repeat: int, n_brentq: int, n_bisect: int, seed: int) ->
     res["lines_s"], f_lines = _best(lambda: max_of_lines(tab, L), max(1, repeat // 2))
     res["lines_err"] = float(np.abs(f_lines - f_exact).max())
 
-    # the other batched queries on the same workload (informational; no target in issue 2)
+    # the other batched queries on the same workload (informational; no target)
     res["queries"] = {}
     for q in ("stiffness", "unit_lengths", "unit_classes", "lobe_forces"):
         res["queries"][q], _ = _best(lambda q=q: getattr(tab, q)(L), max(1, repeat // 2))
@@ -239,7 +239,7 @@ def table_md(r: dict) -> str:
     out += [
         "",
         (
-            f"Targets (issue 2): >= 1e7 evaluations/s: {'met' if tgt1 else 'NOT met'} "
+            f"Targets: >= 1e7 evaluations/s: {'met' if tgt1 else 'NOT met'} "
             f"({rate_exact:.3g}/s); >= 100x root finding: {'met' if tgt2 else 'NOT met'} "
             f"({rate_exact * r['brentq_per_eval_s']:.3g}x the brentq oracle, "
             f"{rate_exact * r['bisect_per_eval_s']:.3g}x vectorised bisection)."

@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/bench_mpc.py [--steps 150] [--horizons 5,10,20] [--out FILE]
 
-Part 1, closed loop (the target of issue 5): :class:`~dma_opt.control.mpc.controller.HybridMPC`
+Part 1, closed loop (its target): :class:`~dma_opt.control.mpc.controller.HybridMPC`
 with the exact search (``l1`` cost, canonical weights, minimum dwell 3 = 30 ms switch-on at
 10 ms, proven relative gap 1e-4) on the exact plant (solenoid delays 30/15 ms, pull-out
 modelled), from rest 5 mm from the reference; per-step solve time median, p95 and max over the
@@ -12,16 +12,16 @@ actuator, 210 patterns) and two units of six (28 patterns; return spring unloade
 [38, 54] mm, reference 44 mm).  A time limit of 1 s per step keeps the run finite; any step that
 hits it is counted as ``time_limit``.
 
-Part 2, same problems, same process: the straightforward baseline of the issue, the convex hull
+Part 2, same problems, same process: the straightforward baseline, the convex hull
 over every pattern's force segments (one binary per pattern and force-law segment, disaggregated
 positions), built in cvxpy and solved by HiGHS afresh each step, against the search on the same
 instances (the default actuator from x0 = 0.095 m at rest, previous all off, no dwell), objectives
 compared.  It is slow (seconds per solve), so it runs only at horizons 1 to 3 and a few steps.
 
-Part 3: the notes' instances with their known optima (T = 5 and 10 without dwell, T = 10 with
+Part 3: the reference instances of docs/mpc.md with their known optima (T = 5 and 10 without dwell, T = 10 with
 dwell 3), search objective, proven gap, nodes and time.
 
-Target (issue 5): default actuator, horizon 10, proven gap <= 1e-4, median <= 20 ms and p95 <= 50
+Target: default actuator, horizon 10, proven gap <= 1e-4, median <= 20 ms and p95 <= 50
 ms per step, memory < 1 GiB.  Other jobs may share the two cores.
 """
 
@@ -197,7 +197,7 @@ def main() -> None:
         lines.append(f"| {T} | {bval:.6f} | {bt:.2f} | {res.objective:.6f} | "
                      f"{res.solve_time_s * 1e3:.2f} | {res.nodes} | {bt / res.solve_time_s:.0f}x |")
         print(lines[-1], flush=True)
-    lines += ["", "## The notes' instances (default actuator, x0 = 0.095 m, previous all off)", "",
+    lines += ["", "## The reference instances of docs/mpc.md (default actuator, x0 = 0.095 m, previous all off)", "",
               ("| T | dwell | search objective | known optimum (docs/mpc.md reference instance) | proven gap | nodes | "
                "ms |"), "|---|---|---|---|---|---|---|"]
     known = {(5, 1): 2.507363, (10, 1): 2.936849, (10, 3): 2.969669}

@@ -46,7 +46,7 @@ a -1 N disturbance at T = 10, and the unreachable reference of Fig. 12 (-1.5 N, 
 hard and the soft window (the hard one falls back on the steps it proves infeasible): per-step
 solve time, statuses, fallbacks.
 
-The issue's targets are printed beside the measurements; a cell that misses one says by how much.
+The targets are printed beside the measurements; a cell that misses one says by how much.
 """
 
 from __future__ import annotations

@@ -15,7 +15,7 @@ ties).  Rows, each against a baseline measured in the same run:
 * Method I per step (``LinearQuantizer.quantize``).
 * Antagonistic pair search (Method II, 210 x 210 pairs) per step.
 
-Target (issue 4): Method II <= 20 us per step; table build for 1000 points < 1 s.  Best of
+Target: Method II <= 20 us per step; table build for 1000 points < 1 s.  Best of
 ``--repeat``; other jobs may share the two cores.
 """
 

@@ -6,7 +6,7 @@ The study: the default actuator (4 units of 6) on the return spring, the hybrid 
 studies (horizon 10, exact search, no time limit so every engine computes the same plans), 40
 start positions from 0.093 m to 0.097 m x 5 repeats with 10 um of position noise (each repeat
 its own seed): 200 runs of 2.5 s of closed loop (250 control steps), about one second of
-computation each on an idle core, the run length the issue's overhead target is stated for.
+computation each on an idle core, the run length the overhead target is stated for.
 The MPC's cut tables are built (or read from the disk cache) once in this process before the
 clock starts; the workers load them on their first run, which is counted as engine overhead.
 

@@ -21,7 +21,7 @@ from dma_opt.cli import (
 )
 
 
-# --- baseline controller (issue 4) ------------------------------------------------------------
+# --- baseline controller ---------------------------------------------------------------------
 @subcommand
 def _add_baseline(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("baseline", help="the paper's SEA-observer controller with quantization")

@@ -21,7 +21,7 @@ from dma_opt.cli import (
 from dma_opt.io import format_pattern
 
 
-# --- model (issue 2) --------------------------------------------------------------------------
+# --- model -----------------------------------------------------------------------------------
 @subcommand
 def _add_config(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("config", help="show or check a configuration")

@@ -22,7 +22,7 @@ from dma_opt.cli import (
 from dma_opt.io import format_pattern
 
 
-# --- simulate (issue 3) -----------------------------------------------------------------------
+# --- simulate --------------------------------------------------------------------------------
 def _sim_patterns(text: str, n_chains: int, name: str) -> object:
     """``"4,0,1,3"`` (one chain) or ``"4,0,1,3+0,0,2,2"`` (chains A and B)."""
     return _joint_pattern_arg(text, n_chains, name)
