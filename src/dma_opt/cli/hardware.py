@@ -42,9 +42,10 @@ def _assignment(args: argparse.Namespace, cfg: Any):
 def _assignment_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duty-limit", type=float, default=1.0,
                    help="largest on-fraction of any motor unit over the duty window (default 1)")
-    p.add_argument("--duty-window", type=int, default=100, help="duty window in steps (100)")
+    p.add_argument("--duty-window", type=int, default=100, help="duty window in steps")
     p.add_argument("--force-tolerance", type=float, default=None,
-                   help="per-lobe units: largest force deviation (N) from the planned pattern")
+                   help="per-lobe units: largest force deviation (N) from the planned pattern "
+                        "(default: no limit)")
 
 
 def _x0(args: argparse.Namespace, cfg: Any) -> float:
@@ -180,7 +181,7 @@ def _add_schedule(sub: argparse._SubParsersAction) -> None:
     cv.set_defaults(func=_cmd_schedule_convert)
     sh = ssub.add_parser("show", help="summary of a schedule file and its first steps")
     sh.add_argument("schedule", help="schedule file")
-    sh.add_argument("--rows", type=int, default=10, help="steps to list (10)")
+    sh.add_argument("--rows", type=int, default=10, help="steps to list")
     sh.add_argument("--json", action="store_true", help="print one JSON object")
     sh.set_defaults(func=_cmd_schedule_show)
 
@@ -513,7 +514,7 @@ def _add_emulator(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("emulator", help="a device emulator on a pseudo-terminal (prints its port)")
     _config_arg(p)
     _state_args(p, "initial position in m (default: the reference + 5 mm)")
-    p.add_argument("--watchdog", type=float, default=0.1, help="watchdog timeout in s (0.1)")
+    p.add_argument("--watchdog", type=float, default=0.1, help="watchdog timeout in s")
     p.add_argument("--lockstep", action="store_true",
                    help="plant time from the frames' t_us instead of the clock")
     p.add_argument("--no-sensor", action="store_true", help="report no position")
@@ -521,7 +522,7 @@ def _add_emulator(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--corrupt-every", type=int, default=0, help="corrupt every n-th reply")
     p.add_argument("--delay", type=float, default=0.0, help="delay every reply by s")
     p.add_argument("--mute-after", type=int, default=None,
-                   help="stop answering after n frames")
+                   help="stop answering after n frames (default: never)")
     p.add_argument("--fail-motor-unit", action="append", default=[], metavar="T:UNIT:MU",
                    help="T:UNIT:MU (chain A) or T:B:UNIT:MU: that motor unit fails T seconds "
                         "after the first command, e.g. 2.0:0:3; repeatable")
