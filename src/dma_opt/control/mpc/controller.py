@@ -47,8 +47,8 @@ kept commanding motor units the plant did not have (the co-design study's 2.3 mm
 new command has been held past the delay: a failed motor unit the controller was not told of)
 starts a back-off: that unit is not commanded off again for :data:`REARM_BACKOFF_S` (0.25 s),
 doubling after every further failed re-fire up to :data:`REARM_BACKOFF_MAX_S` (4 s), and reset
-when the unit reaches a command at least as high as the one it failed at.  Without the back-off each failed motor unit was switched off
-and on every few steps (the robustness study: 158 toggles/s with two failed of 24, against 49
+when the unit reaches a command at least as high as the one it failed at.  Without the back-off
+each failed motor unit was switched off and on every few steps (the robustness study: 158 toggles/s with two failed of 24, against 49
 with none).  A device without sensing gives no effective pattern, and then nothing is detected.
 
 Failed motor units: :meth:`HybridMPC.set_chains` rebuilds the model and the solver with what is
@@ -84,7 +84,8 @@ from .problem import HELD_LONG, MPCProblem, MPCResult, MPCSettings
 
 #: After a re-fire of a dropped unit fails (it is short again), the unit is not commanded off
 #: again for this long (s); the wait doubles after each further failure up to
-#: :data:`REARM_BACKOFF_MAX_S` and resets when the unit reaches its command.
+#: :data:`REARM_BACKOFF_MAX_S` and resets when the unit reaches a count as high as the one it
+#: failed at.
 REARM_BACKOFF_S = 0.25
 #: The longest wait between two re-fires of a unit that does not respond (s).
 REARM_BACKOFF_MAX_S = 4.0
@@ -520,8 +521,9 @@ class HybridMPC:
         command has been held past the switch-on delay.  Only measured effective counts tell (the
         simulator gives them; a device without sensing does not, and then nothing is detected).
         A short unit whose last re-fire is still pending failed to respond: it waits (the
-        back-off of the module docstring) and is not re-fired now; a unit at its command clears
-        its history.
+        back-off of the module docstring) and is not re-fired now; a unit at its command has no
+        pending re-fire, and clears its back-off if that command is at least the count it
+        failed at.
         """
         if acting is None or self._previous is None or acting is self._previous:
             return None
