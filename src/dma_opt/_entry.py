@@ -7,6 +7,10 @@ heavy, a handler that writes one line and ends the process at once (exit ``128 +
 output file exists yet at that stage.  The command line's own handlers
 (:class:`dma_opt.cli._SignalGuard`) replace it while a command runs, and this module stays free
 of every import but the standard library's ``os``, ``signal`` and ``sys``.
+
+A command the resident server runs (``dma-opt mpc step --server``, see :mod:`dma_opt._client`)
+is sent there from here, before the heavy imports, so a call through a running server never pays
+them.
 """
 
 from __future__ import annotations
@@ -29,6 +33,24 @@ def _interrupted_early(signum: int, frame: object) -> None:
     os._exit(128 + signum)
 
 
+_SERVER_ON = ("1", "on", "yes", "true")
+
+
+def _served(args: list[str]) -> list[str] | None:
+    """The arguments to send to the resident server (``--server`` removed), or None to run here.
+
+    A command of :data:`dma_opt._client.SERVED_COMMANDS` goes to the server with ``--server``, or
+    with ``DMA_OPT_SERVER=1`` unless ``--no-server`` is given; help requests never do.
+    """
+    if args[:2] != ["mpc", "step"] or "--no-server" in args:
+        return None
+    if any(a in ("-h", "--help") for a in args):
+        return None
+    if "--server" in args or os.environ.get("DMA_OPT_SERVER", "").strip().lower() in _SERVER_ON:
+        return [a for a in args if a != "--server"]
+    return None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``dma-opt`` console script and of ``python -m dma_opt``.
 
@@ -47,6 +69,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             signal.signal(s, _interrupted_early)
         except (ValueError, OSError):  # not the main thread: nothing to protect
             pass
+    args = list(sys.argv[1:] if argv is None else argv)
+    served = _served(args)
+    if served is not None:
+        from dma_opt import _client  # standard library only
+
+        rc = _client.run_via_server(served)
+        if rc is not None:
+            return rc
+        argv = served  # no server: run here
     from dma_opt.cli import main as cli_main  # the heavy imports, now interruptible
 
     try:

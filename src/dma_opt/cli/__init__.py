@@ -127,7 +127,8 @@ def _load_config(args: argparse.Namespace):
     return cfg
 
 
-_COMMAND_MODULES = ("model", "baseline", "simulate", "mpc", "study", "hardware", "design")
+_COMMAND_MODULES = ("model", "baseline", "simulate", "mpc", "study", "hardware", "design",
+                    "serve")
 
 
 class _HelpFormatter(argparse.HelpFormatter):

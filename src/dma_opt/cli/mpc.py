@@ -94,6 +94,13 @@ def _add_mpc(sub: argparse._SubParsersAction) -> None:
                     help="assumed disturbance in N (default: the configuration's)")
     _mpc_args(st)
     _json_arg(st)
+    srv = st.add_mutually_exclusive_group()
+    srv.add_argument("--server", action="store_true",
+                     help="run in the resident `dma-opt serve` process, started in the background "
+                     "if none is running (same output and exit code; later calls skip the "
+                     "~1.5 s start-up of a fresh process); also DMA_OPT_SERVER=1")
+    srv.add_argument("--no-server", action="store_true",
+                     help="run in this process even if DMA_OPT_SERVER=1")
     st.set_defaults(func=_cmd_mpc_step)
     run = msub.add_parser(
         "run", help="closed loop on the exact plant; trajectory, records, metrics, plots",
