@@ -58,6 +58,8 @@ __all__ = [
     "MotorUnitFailure",
     "SerialBackend",
     "actuator_shape",
+    "check_masks",
+    "healthy_mask",
 ]
 
 
@@ -73,12 +75,74 @@ def actuator_shape(chains: Chain | Sequence[Chain]) -> tuple[int, int, int]:
     return (len(chs), max(c.n_units for c in chs), max(c.max_motor_units for c in chs))
 
 
-def _healthy(chains: Sequence[Chain], shape: tuple[int, int, int]) -> np.ndarray:
+def healthy_mask(chains: Sequence[Chain], shape: tuple[int, int, int]) -> np.ndarray:
+    """The motor units that may be energised: ``True`` where a unit has a motor unit that its
+    configuration does not list as failed.
+
+    Parameters
+    ----------
+    chains : sequence of Chain
+        The actuator.
+    shape : tuple of int
+        ``(C, P, N)`` (:func:`actuator_shape`).
+
+    Returns
+    -------
+    ndarray of bool, shape ``shape``
+    """
     ok = np.zeros(shape, dtype=bool)
     for c, ch in enumerate(chains):
         for i, u in enumerate(ch.units):
             ok[c, i, : u.n_motor_units] = ~u.failed_mask
     return ok
+
+
+def check_masks(step: int, masks: np.ndarray, healthy: np.ndarray,
+                failures: Sequence[MotorUnitFailure] = ()) -> np.ndarray:
+    """One step's (C, P, N) solenoid state, checked before it is sent: the actuator's shape,
+    and no motor unit energised that is failed or missing (``~healthy``).
+
+    Parameters
+    ----------
+    step : int
+        Step index (named in the error).
+    masks : array_like of bool, shape (C, P, N)
+        The solenoid state.
+    healthy : ndarray of bool, shape (C, P, N)
+        The motor units that may be energised.
+    failures : sequence of MotorUnitFailure
+        Motor units reported failed during the run: energising one of them raises
+        :class:`MotorUnitFailed` (the executor re-assigns) instead of :class:`DeviceFault`.
+
+    Returns
+    -------
+    ndarray of bool
+        ``masks`` as a boolean array (not copied when it is one).
+
+    Raises
+    ------
+    ParameterError
+        The shape is not ``healthy``'s.
+    MotorUnitFailed
+        It energises a motor unit in ``failures``.
+    DeviceFault
+        It energises another failed or missing motor unit.
+    """
+    m = np.asarray(masks, dtype=bool)
+    if m.shape != healthy.shape:
+        raise ParameterError(f"masks must have shape {healthy.shape} but have {m.shape}")
+    bad = m & ~healthy
+    if bad.any():
+        named = tuple((g.chain, g.unit, g.motor_unit) for g in failures
+                      if bad[g.chain, g.unit, g.motor_unit])
+        if named:
+            c, i, j = named[0]
+            raise MotorUnitFailed(f"step {step}: chain {'AB'[c]} unit {i} motor unit {j} "
+                                  "failed during the run; refusing to energise it", named)
+        c, i, j = (int(v) for v in np.argwhere(bad)[0])
+        raise DeviceFault(f"step {step}: chain {'AB'[c]} unit {i} motor unit {j} is failed or "
+                          "missing; refusing to energise it")
+    return m
 
 
 @dataclass(frozen=True)
@@ -229,7 +293,7 @@ class SerialBackend:
         self.chains = (chains,) if isinstance(chains, Chain) else tuple(chains)
         self.shape = actuator_shape(self.chains)
         self.n_mask_bytes = mask_bytes(*self.shape)
-        self._healthy = _healthy(self.chains, self.shape)
+        self._healthy = healthy_mask(self.chains, self.shape)
         self.baudrate = int(baudrate)
         self.ack_timeout = float(ack_timeout)
         self.retries = int(retries)
@@ -468,20 +532,7 @@ class SerialBackend:
         DeviceFault
             The state energises a motor unit that is failed or missing.
         """
-        m = np.asarray(masks, dtype=bool)
-        if m.shape != self.shape:
-            raise ParameterError(f"masks must have shape {self.shape} but have {m.shape}")
-        bad = m & ~self._healthy
-        if bad.any():
-            named = tuple((g.chain, g.unit, g.motor_unit) for g in self.motor_unit_failures
-                          if bad[g.chain, g.unit, g.motor_unit])
-            if named:
-                c, i, j = named[0]
-                raise MotorUnitFailed(f"step {step}: chain {'AB'[c]} unit {i} motor unit {j} "
-                                      "failed during the run; refusing to energise it", named)
-            c, i, j = (int(v) for v in np.argwhere(bad)[0])
-            raise DeviceFault(f"step {step}: chain {'AB'[c]} unit {i} motor unit {j} is failed or "
-                              "missing; refusing to energise it")
+        m = check_masks(step, masks, self._healthy, self.motor_unit_failures)
         return {"step": int(step) & 0xFFFFFFFF, "t_us": max(0, round(t * 1e6)),
                 "mask": pack_masks(m)}
 
@@ -592,7 +643,7 @@ class DryRunBackend:
         self.name = "dry-run"
         self.chains = (chains,) if isinstance(chains, Chain) else tuple(chains)
         self.shape = actuator_shape(self.chains)
-        self._healthy = _healthy(self.chains, self.shape)
+        self._healthy = healthy_mask(self.chains, self.shape)
         self.outputs = np.zeros(self.shape, dtype=bool)
         self.writes: list[tuple[int, float, np.ndarray]] = []
         self.estop_latched = False
@@ -635,14 +686,7 @@ class DryRunBackend:
         masks : ndarray of bool, shape (C, P, N)
             The solenoid state.
         """
-        m = np.array(masks, dtype=bool)
-        if m.shape != self.shape:
-            raise ParameterError(f"masks must have shape {self.shape} but have {m.shape}")
-        if (m & ~self._healthy).any():
-            c, i, j = (int(v) for v in np.argwhere(m & ~self._healthy)[0])
-            raise DeviceFault(f"step {step}: chain {'AB'[c]} unit {i} motor unit {j} is failed "
-                              "or missing; refusing to energise it")
-        return int(step), float(t), m
+        return int(step), float(t), check_masks(step, masks, self._healthy).copy()
 
     def send_prepared(self, prepared: tuple[int, float, np.ndarray]) -> Ack:
         """Record a state checked by :meth:`prepare_write` (the send time is now).

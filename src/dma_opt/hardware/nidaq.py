@@ -39,9 +39,9 @@ from typing import Any
 
 import numpy as np
 
-from dma_opt.errors import ParameterError, require
-from dma_opt.hardware.backends import Ack, DeviceInfo, actuator_shape
-from dma_opt.hardware.errors import DeviceFault, EmergencyStopLatched, LinkError, WiringError
+from dma_opt.errors import require
+from dma_opt.hardware.backends import Ack, DeviceInfo, actuator_shape, check_masks, healthy_mask
+from dma_opt.hardware.errors import EmergencyStopLatched, LinkError, WiringError
 from dma_opt.model.chain import Chain
 
 __all__ = ["NidaqBackend", "PositionChannel", "Wiring", "parse_wiring"]
@@ -215,10 +215,7 @@ class NidaqBackend:
         self.shape = actuator_shape(self.chains)
         self.name = f"nidaq:{wiring.source}"
         self._bits = [(c * self.shape[1] + i) * self.shape[2] + j for c, i, j, _ in wiring.lines]
-        self._healthy = np.zeros(self.shape, dtype=bool)
-        for c, ch in enumerate(self.chains):
-            for i, u in enumerate(ch.units):
-                self._healthy[c, i, : u.n_motor_units] = ~u.failed_mask
+        self._healthy = healthy_mask(self.chains, self.shape)
         self._do: Any = None
         self._ai: Any = None
         self._wd: Any = None
@@ -270,14 +267,7 @@ class NidaqBackend:
     def _check(self, step: int, masks: np.ndarray) -> np.ndarray:
         if self.estop_latched:
             raise EmergencyStopLatched(f"{self.name}: emergency stop latched; call reset() first")
-        m = np.asarray(masks, dtype=bool)
-        if m.shape != self.shape:
-            raise ParameterError(f"masks must have shape {self.shape} but have {m.shape}")
-        if (m & ~self._healthy).any():
-            c, i, j = (int(v) for v in np.argwhere(m & ~self._healthy)[0])
-            raise DeviceFault(f"step {step}: chain {'AB'[c]} unit {i} motor unit {j} is failed "
-                              "or missing; refusing to energise it")
-        return m
+        return check_masks(step, masks, self._healthy)
 
     def write(self, step: int, t: float, masks: np.ndarray) -> Ack:
         """On-demand write of every line.
