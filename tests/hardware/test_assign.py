@@ -156,3 +156,24 @@ def test_force_tolerance_restricts_and_chain_bound_holds():
     dev = max(np.max(np.abs(ch.force(L, free[k, 0]) - ch.force(L, counts[k])))
               for k in range(len(counts)))
     assert dev > tol
+
+
+@settings(max_examples=30, deadline=None, derandomize=True)
+@given(seed=st.integers(0, 10_000), split=st.integers(1, 15))
+def test_record_continues_exactly_as_if_the_assigner_had_chosen(seed, split):
+    """An assigner that records another's first ``split`` states (``record``) then assigns the
+    rest chooses exactly what the other chooses: the duty window, on-time and toggle history
+    carry over."""
+    rng = np.random.default_rng(seed)
+    chain = Chain(UnitParams(n_motor_units=5), n_units=2)
+    s = AssignmentSettings(duty_limit=0.6, duty_window=5)
+    counts = rng.integers(0, 3, size=(20, 2))
+    a = Assigner((chain,), 0.01, s)
+    want = [a.step([c]) for c in counts]
+    b = Assigner((chain,), 0.01, s)
+    for m in want[:split]:
+        b.record(m)
+    got = want[:split] + [b.step([c]) for c in counts[split:]]
+    for k, (x, y) in enumerate(zip(want, got, strict=True)):
+        assert np.array_equal(x, y), f"step {k}"
+    assert b.extra_toggles == a.extra_toggles

@@ -290,6 +290,29 @@ class Assigner:
                             f"step {self.k}: chain {'AB'[c]} unit {i}: no set of {n} motor units "
                             f"is within force tolerance {s.force_tolerance} N and the duty limit")
                 new[c, i, :Ni] = sel
+        self._commit(new, tk)
+        return new.copy()
+
+    def record(self, mask: np.ndarray, t: float | None = None) -> None:
+        """Take ``mask`` as the next step's state without choosing it, updating the history
+        (toggle times, on-time, the duty window) exactly as :meth:`step` does: to continue
+        from states assigned elsewhere (the schedule being played when a motor unit fails).
+
+        Parameters
+        ----------
+        mask : ndarray of bool, shape (C, P, N)
+            The state.
+        t : float, optional
+            The step's time in s (default ``k * control_period``).
+        """
+        m = np.asarray(mask, dtype=bool)
+        if m.shape != self.mask.shape:
+            raise PatternError(f"mask must have shape {self.mask.shape} but has {m.shape}")
+        self._commit(m.copy(), self.k * self.control_period if t is None else float(t))
+
+    def _commit(self, new: np.ndarray, tk: float) -> None:
+        """``new`` becomes the state of step ``k`` at time ``tk``."""
+        s = self.settings
         ch_mask = new != self.mask
         lower = int(np.sum(np.abs(new.sum(-1) - self.mask.sum(-1))))
         self.extra_toggles += int(ch_mask.sum()) - lower
@@ -297,10 +320,9 @@ class Assigner:
         self.last_dur = np.where(ch_mask, np.where(new, s.switch_on_time, s.switch_off_time),
                                  self.last_dur)
         self.on_steps += new
-        self._hist[self.k % W] = new
+        self._hist[self.k % s.duty_window] = new
         self.mask = new
         self.k += 1
-        return new.copy()
 
     @staticmethod
     def _greedy(prev: np.ndarray, allowed: np.ndarray, n: int, settled: np.ndarray,

@@ -73,6 +73,7 @@ __all__ = [
     "realtime_section",
     "run_on_device",
     "safe_session",
+    "schedule_assignment",
     "set_realtime_priority",
 ]
 
@@ -550,6 +551,7 @@ def execute_schedule(
     if actuator_shape(chs) != schedule.shape:
         raise ParameterError(f"schedule shape {schedule.shape} is not the actuator's "
                              f"{actuator_shape(chs)}")
+    asg = schedule_assignment(schedule)  # a bad provenance is refused before anything runs
     clock = clock or Clock()
     dl = schedule.control_period if deadline is None else float(deadline)
     slog = StepLog(log, _OPEN_COLUMNS, fsync=fsync)
@@ -586,13 +588,12 @@ def execute_schedule(
         send = getattr(backend, "send_prepared", None)
         if send is None:
             prepare = None
-        remap = _Remap(schedule, chs, backend, slog)
+        remap = _Remap(schedule, chs, backend, slog, asg)
         with safe_session(backend, slog), realtime_section(priority=realtime_priority):
             t0 = clock.now() + 0.05  # time to settle before step 0
-            last = np.zeros(schedule.shape, dtype=bool)
             for k in range(schedule.n_steps):
                 tk = t0 + rel[k]
-                remap.take(k, last)  # a motor unit failed: its counts move to healthy ones
+                remap.take(k, masks)  # a motor unit failed: its counts move to healthy ones
                 if remap.assigner is not None:
                     masks[k] = remap.mask(k)
                     counts[k] = _counts_text(masks[k])
@@ -605,11 +606,10 @@ def execute_schedule(
                         clock.wait_until(tk, backend.heartbeat, hb)
                         ack = backend.write(k, times[k], masks[k])
                 except MotorUnitFailed as exc:  # failed since the last step: remap, send late
-                    remap.take(k, last, exc.units)
+                    remap.take(k, masks, exc.units)
                     masks[k] = remap.mask(k)
                     counts[k] = _counts_text(masks[k])
                     ack = backend.write(k, times[k], masks[k])
-                last = masks[k]
                 ps, ss, rs = rel[k], ack.sent - t0, ack.received - t0
                 planned.append(ps)
                 sent.append(ss)
@@ -628,24 +628,69 @@ def execute_schedule(
                            failures=list(remap.failures), clipped=list(remap.clipped))
 
 
+def schedule_assignment(schedule: Schedule) -> AssignmentSettings:
+    """The assignment settings a schedule was made with, from its provenance
+    (``notes["assignment"]``: duty limit, duty window, force tolerance) and its actuator's
+    switching times; the defaults for what a file does not say (files made before the
+    provenance carried them).  The executor re-assigns with them after a motor unit fails.
+
+    Parameters
+    ----------
+    schedule : Schedule
+        The schedule.
+
+    Returns
+    -------
+    AssignmentSettings
+
+    Raises
+    ------
+    ScheduleError
+        ``notes["assignment"]`` is not a table, has an unknown key, or a value out of range.
+    """
+    from dma_opt.hardware.errors import ScheduleError
+
+    act = schedule.actuator
+    kw: dict[str, Any] = {"switch_on_time": float(act["switch_on_time"]),
+                          "switch_off_time": float(act["switch_off_time"])}
+    got = schedule.notes.get("assignment")
+    if got is not None:
+        if not isinstance(got, dict):
+            raise ScheduleError(f"schedule notes['assignment'] must be a table of assignment "
+                                f"settings but is {got!r}")
+        known = ("duty_limit", "duty_window", "force_tolerance")
+        for key, v in got.items():
+            if key not in known:
+                raise ScheduleError(f"schedule notes['assignment'] has unknown key {key!r} "
+                                    f"(known: {', '.join(known)})")
+            kw[key] = float(v) if key == "duty_limit" and isinstance(v, str) else v
+    try:
+        return AssignmentSettings(**kw)
+    except (ParameterError, TypeError, ValueError) as exc:
+        raise ScheduleError(f"schedule notes['assignment']: {exc}") from None
+
+
 class _Remap:
     """Open loop after a motor unit failed: from the step about to be written on, the
-    schedule's counts are assigned again (:class:`Assigner`, starting from the state last
-    written) onto the healthy motor units, one step at a time, clipped to them where a count
-    exceeds them."""
+    schedule's counts are assigned again (:class:`Assigner` with the schedule's own assignment
+    settings, continuing the duty and toggle history of the states written so far) onto the
+    healthy motor units, one step at a time, clipped to them where a count exceeds them."""
 
     def __init__(self, schedule: Schedule, chains: Sequence[Chain], backend: Backend,
-                 log: StepLog) -> None:
+                 log: StepLog, settings: AssignmentSettings) -> None:
         self.schedule, self.chains, self.backend, self.log = schedule, chains, backend, log
+        self.settings = settings
         self.assigner: Assigner | None = None
         self.failed = np.zeros(schedule.shape, dtype=bool)
         self.failures: list[Any] = []
         self.clipped: list[int] = []
         self._noted = False
 
-    def take(self, k: int, last: np.ndarray, named: Sequence[tuple[int, int, int]] = ()) -> bool:
+    def take(self, k: int, written: Sequence[np.ndarray],
+             named: Sequence[tuple[int, int, int]] = ()) -> bool:
         """Take the failures reported (or ``named`` by a refusal) before step ``k``; if there
-        are any, start assigning afresh from ``last``, the state last written.  True if so."""
+        are any, start assigning afresh, continuing from ``written[:k]``, the states written
+        (the last duty window of them is replayed into the new assigner).  True if so."""
         take = getattr(self.backend, "take_failures", None)
         new = list(take()) if take is not None else []
         units = [(f.chain, f.unit, f.motor_unit) for f in new] + list(named)
@@ -658,9 +703,15 @@ class _Remap:
                           "motor units")
         for c, i, j in units:
             self.failed[c, i, j] = True
-        self.assigner = Assigner(self.chains, self.schedule.control_period,
-                                 initial=[last[c] for c in range(len(self.chains))])
-        self.assigner.failed |= self.failed
+        start = max(0, k - self.settings.duty_window)
+        initial = None if start == 0 else [written[start - 1][c] for c in range(len(self.chains))]
+        asg = Assigner(self.chains, self.schedule.control_period, self.settings, initial=initial)
+        asg.k = start  # the duty window's ring is indexed by step
+        times = self.schedule.times
+        for j in range(start, k):
+            asg.record(written[j], float(times[j]))
+        asg.failed |= self.failed
+        self.assigner = asg
         self._noted = False
         return True
 
