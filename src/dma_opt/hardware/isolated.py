@@ -1,0 +1,177 @@
+"""A controller in its own process, so that its computation never holds the loop's interpreter.
+
+A controller stepped in a thread of the timed loop's process shares the interpreter lock with
+it: a solver that runs late keeps the lock for most of its time (compiled search code gives it up
+only where it polls its clock), and the loop's waits, heartbeats and serial reads queue behind
+it.  :class:`IsolatedController` moves the controller into a child process (``fork``: the child
+starts with the controller exactly as built, its compiled kernels warm).  ``step`` sends the
+measurement down a pipe and waits for the pattern; while it waits the parent's interpreter is
+free, so :class:`~dma_opt.hardware.executor.DeadlineController` can run it in its worker thread,
+give up on it at the deadline and use the fallback, while the late answer finishes on the other
+CPU without slowing the loop.  A late answer is taken by that worker thread and dropped (the
+controller's state in the child has already moved on with it, exactly as with a thread).
+
+What crosses the pipe is pickled: the :class:`~dma_opt.sim.protocol.Measurement`, the pattern
+and the controller's ``last_info``, collected in :attr:`IsolatedController.infos`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing
+import os
+from typing import Any, Self
+
+from dma_opt.errors import DmaOptError, ParameterError
+
+__all__ = ["ControllerProcessError", "IsolatedController"]
+
+
+class ControllerProcessError(DmaOptError, RuntimeError):
+    """The controller's process failed: it died, or its controller raised an error that could
+    not be sent back as it was (the message names it)."""
+
+
+def _serve(controller: Any, conn: Any) -> None:
+    """The child: answer ``("step", m)``, ``("reset",)``, ``("close",)`` until closed."""
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            return
+        op = msg[0]
+        try:
+            if op == "step":
+                out = controller.step(msg[1])
+                conn.send(("ok", out, getattr(controller, "last_info", None)))
+            elif op == "reset":
+                controller.reset()
+                conn.send(("ok", None, None))
+            elif op == "close":
+                conn.send(("ok", None, None))
+                return
+            else:  # pragma: no cover - the parent sends nothing else
+                conn.send(("error", ParameterError(f"unknown request {op!r}"), None))
+        except BaseException as exc:  # noqa: BLE001 - every failure goes back to the parent
+            try:
+                conn.send(("error", exc, None))
+            except Exception:  # noqa: BLE001 - an exception that does not pickle
+                conn.send(("error", ControllerProcessError(
+                    f"the controller raised {type(exc).__name__}: {exc}"), None))
+            if isinstance(exc, KeyboardInterrupt | SystemExit):
+                return
+
+
+class IsolatedController:
+    """Run ``controller`` in a child process (module docstring); the controller protocol.
+
+    Parameters
+    ----------
+    controller : Controller
+        ``reset()`` / ``step(measurement)``; built (and warmed up) by the caller.  The child
+        gets a copy of it at construction (``fork``); the parent's object is not stepped.
+    start_method : {"fork"}
+        How the child is made.  Only ``fork`` is offered: it copies the built controller
+        without pickling it (a solver's compiled kernels and caches do not pickle) and needs a
+        POSIX system.
+
+    Attributes
+    ----------
+    infos : list
+        The controller's ``last_info`` after every answered step, in order.
+    last_info : Any
+        The latest of them (None before the first).
+
+    Raises
+    ------
+    ParameterError
+        ``start_method`` is not available on this system.
+    """
+
+    def __init__(self, controller: Any, *, start_method: str = "fork") -> None:
+        if start_method != "fork" or "fork" not in multiprocessing.get_all_start_methods():
+            raise ParameterError(f"start_method must be 'fork' on a POSIX system but is "
+                                 f"{start_method!r} (available here: "
+                                 f"{', '.join(multiprocessing.get_all_start_methods())})")
+        ctx = multiprocessing.get_context("fork")
+        self._conn, child = ctx.Pipe(duplex=True)
+        self._proc = ctx.Process(target=_serve, args=(controller, child), daemon=True,
+                                 name="dma-controller")
+        self._proc.start()
+        child.close()
+        self.infos: list[Any] = []
+        self.last_info: Any = None
+        self._closed = False
+
+    @property
+    def pid(self) -> int | None:
+        """The child's process id."""
+        return self._proc.pid
+
+    def _call(self, *msg: Any) -> tuple[Any, Any]:
+        if self._closed:
+            raise ControllerProcessError("the controller's process is closed")
+        try:
+            self._conn.send(msg)
+            status, out, info = self._conn.recv()
+        except (EOFError, OSError, BrokenPipeError):
+            code = self._proc.exitcode
+            raise ControllerProcessError(
+                f"the controller's process (pid {self._proc.pid}) is gone"
+                + ("" if code is None else f" (exit code {code})")) from None
+        if status == "error":
+            raise out
+        return out, info
+
+    def reset(self) -> None:
+        """Reset the controller in the child."""
+        self._call("reset")
+        self.infos = []
+        self.last_info = None
+
+    def step(self, measurement: Any) -> Any:
+        """The child controller's pattern for ``measurement`` (waits for it).
+
+        Parameters
+        ----------
+        measurement : Measurement
+            Sent to the child.
+        """
+        out, info = self._call("step", measurement)
+        self.last_info = info
+        self.infos.append(info)
+        return out
+
+    def close(self, timeout: float = 5.0) -> None:
+        """Stop the child (waits for a step it is busy with, then for it to exit; killed after
+        ``timeout`` s).
+
+        Parameters
+        ----------
+        timeout : float
+            Seconds to wait for the child.
+        """
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._conn.send(("close",))
+        except (OSError, BrokenPipeError):
+            pass
+        self._proc.join(timeout)
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join(timeout)
+        self._conn.close()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __del__(self) -> None:  # pragma: no cover - best effort at interpreter exit
+        if not getattr(self, "_closed", True) and getattr(self, "_proc", None) is not None \
+                and self._proc.pid != os.getpid():
+            with contextlib.suppress(Exception):
+                self.close(timeout=1.0)
