@@ -79,3 +79,46 @@ def test_one_unit_critical_length_is_its_stop_by_hand() -> None:
     law = lw.numeric_law(np.full((1, 6), 137.0), np.array([0.019]), np.array([0.0042]), 0.5)
     br = lw.detect_critical_branch(law, [2], 0)
     assert lw.critical_length(law, [2], br) == pytest.approx(0.0232, abs=1e-15)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10_000), P=st.integers(2, 4), N=st.integers(2, 6))
+def test_certificate_critical_length_bounds_are_the_exact_range(seed: int, P: int, N: int) -> None:
+    # on a box of unit scales the critical length of unit i rises with its own scale and falls
+    # with every other one, so its range over the box is attained at two corners; the bound
+    # (unit i's own term at its stop, the other units' lines at the opposite corner) must equal
+    # the exact model's critical length at those corners, and hold every point inside
+    from dma_opt.design.certify import _eps_tables, _Pair
+
+    rng = np.random.default_rng(seed)
+    eps = rng.uniform(0.9, 1.1, (1, P, N))  # one sample's lobe multipliers
+    la = rng.uniform(0.017, 0.021, P)
+    t = rng.uniform(0.003, 0.005, P)
+    pattern = [int(v) for v in rng.integers(1, N, P)]  # every unit partially active
+    lo = rng.uniform(60.0, 150.0, (1, P))
+    hi = lo * rng.uniform(1.0, 1.4, (1, P))
+    pair = _Pair(lo, hi, np.zeros(1, dtype=int), _eps_tables(eps), la, t, 0.5)
+    fc, part = pair.law.critical(pattern)
+    b_lo, b_hi = pair.split(pair.law.length_at_force(pattern, fc, swap=True, own_stop=True))
+
+    def chain_at(scale: np.ndarray) -> Chain:
+        k = scale[:, None] * eps[0]
+        return Chain([UnitParams(n_motor_units=N, stiffness=tuple(k[i]), rest_active=float(la[i]),
+                                 rest_inactive=float(la[i] + t[i]), holding_force=0.5)
+                      for i in range(P)])
+
+    def crit(scale: np.ndarray) -> np.ndarray:  # unsorted: the critical length of every unit
+        tab = chain_at(scale).table(pattern)
+        return tab.length_at_force(tab.critical_forces[0])[0]
+
+    for a, i in enumerate(part):
+        low_corner = hi[0].copy()
+        low_corner[i] = lo[0, i]
+        high_corner = lo[0].copy()
+        high_corner[i] = hi[0, i]
+        assert b_lo[0, a] == pytest.approx(crit(low_corner)[i], abs=1e-13)
+        assert b_hi[0, a] == pytest.approx(crit(high_corner)[i], abs=1e-13)
+    for _ in range(5):
+        z = np.exp(rng.uniform(np.log(lo[0]), np.log(hi[0])))
+        c = crit(z)[part]
+        assert np.all(c >= b_lo[0] - 1e-13) and np.all(c <= b_hi[0] + 1e-13)

@@ -9,7 +9,11 @@ written with the right arguments separated:
   (stiffer lobes stretch less);
 - a critical force ``F^c_i = K^a_i t_i`` is increasing in unit ``i``'s scale, so a critical
   length ``L(F^c_i(k_i); k)`` lies in ``[L(F^c_i(k^lo_i); k^hi), L(F^c_i(k^hi_i); k^lo)]`` on a
-  box ``[k^lo, k^hi]``, and so does each sorted critical length (order statistics are monotone);
+  box ``[k^lo, k^hi]``, and so does each sorted critical length (order statistics are monotone).
+  At its own critical force unit ``i`` is exactly at its stop (``g_i(F^c_i) = l^o_i`` for any
+  ``k_i``), so that term is the constant ``l^o_i``: the critical length is then
+  ``l^o_i + sum_{j != i} g_j(F^c_i(k_i); k_j)``, every term rising with ``k_i`` and falling with
+  its own ``k_j``, and the two corners give its exact range on the box;
 - the force at a chain length, ``F(L; k)``, and the blocked force are increasing in ``k``;
 - the ultimate (pull-out) length is non-increasing in ``k``: the force ``F^u`` at which the most
   loaded active lobe reaches its holding force does not grow with the unit's scale (a Class II
@@ -122,43 +126,58 @@ def applicable(spec: DesignSpec) -> str:
 
 # --- vectorised closed-form chain law over a batch of stiffness matrices -------------------
 class _Law:
-    """Chain law for a batch of lobe-stiffness matrices ``k`` (B, P, N), fixed rest lengths."""
+    """Chain law for a batch of lobe-stiffness matrices ``k`` (B, P, N), fixed rest lengths.
 
-    def __init__(self, k: np.ndarray, la: np.ndarray, t: np.ndarray, fh: float) -> None:
-        self.k, self.la, self.t, self.fh = k, la, t, fh
+    Row ``b`` holds ``k[b, i, j] = scale[b, i] * eps[samp[b], i, j]``: a scale per unit (the
+    design variables) times the lobe multipliers of one of ``S`` samples.  Only the per-sample
+    prefix sums ``sum_{j < m} eps_ij`` and prefix maxima over the lobes are tabulated (once per
+    sample), so a pattern's sums over a batch are one gather and one product of (B, P) arrays.
+    Built from lobe stiffnesses ``k`` directly, every row is its own sample with scale 1.
+    """
+
+    def __init__(self, k: np.ndarray | None, la: np.ndarray, t: np.ndarray, fh: float, *,
+                 scale: np.ndarray | None = None, samp: np.ndarray | None = None,
+                 tables: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        self.la, self.t, self.fh = la, t, fh
         self.lo = la + t
-        self._kt = k.sum(axis=2)
-        self._cum: np.ndarray | None = None
+        if k is not None:
+            B, P, _ = k.shape
+            scale, samp, tables = np.ones((B, P)), np.arange(B), _eps_tables(k)
+        self.scale, self.samp, self.tables = scale, samp, tables
+        self.N = tables[0].shape[2] - 1
+        self.n_rows = scale.shape[0]
+        self._kt = scale * tables[0][:, :, self.N][samp]
         self._sums: dict = {}
 
     def subset(self, rows: np.ndarray) -> _Law:
         """The law of the batch rows ``rows`` only."""
-        return _Law(self.k[rows], self.la, self.t, self.fh)
+        return _Law(None, self.la, self.t, self.fh, scale=self.scale[rows], samp=self.samp[rows],
+                    tables=self.tables)
 
     def sums(self, pattern):
+        """``(M, ka, kt)``: counts, active and total stiffness per row and unit (B, P)."""
         key = tuple(int(m) for m in pattern)
         got = self._sums.get(key)
         if got is None:
             M = np.asarray(key)
-            N = self.k.shape[2]
-            act = np.arange(N)[None, :] < M[:, None]  # (P, N)
-            if self._cum is None:  # K^a for every count at once: cumulative sums over the lobes
-                self._cum = np.concatenate([np.zeros(self.k.shape[:2] + (1,)),
-                                            np.cumsum(self.k, axis=2)], axis=2)
-            ka = self._cum[:, np.arange(len(key)), M]  # (B, P)
-            got = self._sums[key] = (M, act, ka, self._kt)
+            ka = self.scale * self.tables[0][:, np.arange(len(key)), M][self.samp]  # (B, P)
+            got = self._sums[key] = (M, ka, self._kt)
         return got
 
     def length_at_force(self, pattern, F: np.ndarray, k_other: _Law | None = None,
-                        swap: bool = False) -> np.ndarray:
+                        swap: bool = False, own_stop: bool = False) -> np.ndarray:
         """``L(F; k)`` for forces ``F`` of shape (B, J); ``k_other`` supplies the stiffness.
 
         With ``swap`` (a batch of two stacked halves, see :class:`_Pair`) row ``b`` of ``F`` is
-        evaluated with the stiffness of the other half's row ``b``.
+        evaluated with the stiffness of the other half's row ``b``.  With ``own_stop`` column
+        ``a`` of ``F`` is the critical force of the ``a``-th partially active unit (as
+        :meth:`critical` returns them), and that unit's own length is its stop ``l^o``: at its
+        own critical force a unit is exactly at its stop whatever its stiffness (both of its lines
+        give ``l^a + t``), so its stiffness leaves this term and the bound on a box stays exact.
         """
         law = self if k_other is None else k_other
-        M, _, ka, kt = law.sums(pattern)
-        N = law.k.shape[2]
+        M, ka, kt = law.sums(pattern)
+        N = law.N
         part = (M > 0) & (M < N)
         # units off the critical lines contribute a_i + F / K_i (a_i = l^o_i inactive, l^a_i
         # fully active); a partially active unit the lower of its Class II and III lines
@@ -176,26 +195,30 @@ class _Law:
             la, lo, t = law.la[part], law.lo[part], law.t[part]
             line2 = la + F3 / ka_p[:, None, :]
             line3 = (lo - t * ka_p / kt_p)[:, None, :] + F3 / kt_p[:, None, :]
-            out = out + np.minimum(line2, line3).sum(axis=2)
+            g = np.minimum(line2, line3)
+            if own_stop:
+                d = np.arange(g.shape[2])
+                g[:, d, d] = lo
+            out = out + g.sum(axis=2)
         return out
 
     def critical(self, pattern) -> tuple[np.ndarray, np.ndarray]:
         """Critical forces of the partially active units (B, n) and their unit indices."""
-        M, _, ka, _ = self.sums(pattern)
-        N = self.k.shape[2]
+        M, ka, _ = self.sums(pattern)
+        N = self.N
         part = np.flatnonzero((M > 0) & (M < N))
         return ka[:, part] * self.t[part][None, :], part
 
     def force_at_length(self, pattern, L: np.ndarray) -> np.ndarray:
         """``F(L)`` for lengths ``L`` (J,): the max of the segment lines (convex), >= 0."""
         fc, _ = self.critical(pattern)
-        B = self.k.shape[0]
+        B = self.n_rows
         fb = np.concatenate([np.zeros((B, 1)), np.sort(fc, axis=1)], axis=1)  # (B, Q)
         lb = self.length_at_force(pattern, fb)
         # slope right of each breakpoint: 1 / sum_i b_i with unit i on its Class III line once
         # the breakpoint force reaches its critical force
-        M, _, ka, kt = self.sums(pattern)
-        N = self.k.shape[2]
+        M, ka, kt = self.sums(pattern)
+        N = self.N
         partial = (M > 0) & (M < N)
         fcu = np.where(partial[None], ka * self.t[None], np.inf)  # (B, P)
         with np.errstate(divide="ignore"):
@@ -207,10 +230,11 @@ class _Law:
 
     def ultimate_force(self, pattern) -> np.ndarray:
         """Chain force at which the first active lobe reaches the holding force (B,)."""
-        M, act, ka, kt = self.sums(pattern)
-        N = self.k.shape[2]
-        kmax = np.where(act[None], self.k, 0.0).max(axis=2)  # (B, P)
-        out = np.full(self.k.shape[0], np.inf)
+        M, ka, kt = self.sums(pattern)
+        N = self.N
+        # the largest active lobe stiffness per unit (0 where none is active)
+        kmax = self.scale * self.tables[1][:, np.arange(len(M)), M][self.samp]  # (B, P)
+        out = np.full(self.n_rows, np.inf)
         for i in range(len(M)):
             if M[i] == 0:
                 continue
@@ -231,18 +255,31 @@ class _Law:
         return np.where(fin, lu, np.inf)
 
     def blocked_force(self) -> np.ndarray:
-        kt = self.k.sum(axis=2)
-        return self.t.sum() / (1.0 / kt).sum(axis=1)
+        return self.t.sum() / (1.0 / self._kt).sum(axis=1)
+
+
+def _eps_tables(eps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Prefix sums and prefix maxima over the lobes of multipliers ``eps`` (S, P, N): entry
+    ``[s, i, m]`` is ``sum_{j < m} eps[s, i, j]`` resp. ``max_{j < m} eps[s, i, j]`` (0 for m = 0)."""
+    z = np.zeros(eps.shape[:2] + (1,))
+    return (np.concatenate([z, np.cumsum(eps, axis=2)], axis=2),
+            np.concatenate([z, np.maximum.accumulate(eps, axis=2)], axis=2))
 
 
 class _Pair:
     """The two extreme corners of a batch of boxes as one stacked law: rows ``[0, n)`` hold the
-    lower corners, rows ``[n, 2 n)`` the upper ones (one vectorised evaluation for both)."""
+    lower corners, rows ``[n, 2 n)`` the upper ones (one vectorised evaluation for both).
 
-    def __init__(self, k_lo: np.ndarray, k_hi: np.ndarray, la: np.ndarray, t: np.ndarray,
+    ``s_lo``, ``s_hi`` are the unit scales (n, P) of the corners, ``samp`` (n,) the sample of each
+    row and ``tables`` the samples' lobe tables (:func:`_eps_tables`).
+    """
+
+    def __init__(self, s_lo: np.ndarray, s_hi: np.ndarray, samp: np.ndarray,
+                 tables: tuple[np.ndarray, np.ndarray], la: np.ndarray, t: np.ndarray,
                  fh: float) -> None:
-        self.n = k_lo.shape[0]
-        self.law = _Law(np.concatenate([k_lo, k_hi]), la, t, fh)
+        self.n = s_lo.shape[0]
+        self.law = _Law(None, la, t, fh, scale=np.concatenate([s_lo, s_hi]),
+                        samp=np.concatenate([samp, samp]), tables=tables)
 
     def split(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(lower-corner rows, upper-corner rows)`` of a stacked result."""
@@ -267,18 +304,28 @@ class _Bounder:
         self.la = np.full(arch.n_units, spec.rest_active)
         self.t = np.full(arch.n_units, spec.stroke)
         self.lreq = _l_req(spec)
+        self.tables = _eps_tables(self.eps)
 
-    def kmat(self, z: np.ndarray, eps: np.ndarray | None = None) -> np.ndarray:
-        """Lobe stiffness (S B, P, N) of every sample for design variables z (B, n) in N/m.
+    def rows(self, z: np.ndarray, group: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Unit scales (S B, P) and sample index (S B,) of every sample (``group``, default all)
+        for design variables z (B, n) in N/m: lobe ``j`` of unit ``i`` in row ``s B + b`` is
+        ``z[b, i] * eps[group[s], i, j]``.
 
-        The samples (``eps``, default all) are stacked along the batch axis (sample-major) so
-        that one vectorised evaluation of the chain law covers every box and every sample.
+        The samples are stacked along the batch axis (sample-major) so that one vectorised
+        evaluation of the chain law covers every box and every sample.
         """
         P = self.arch.n_units
-        eps = self.eps if eps is None else eps
+        group = np.arange(self.eps.shape[0]) if group is None else group
         per_unit = np.repeat(z, P, axis=1) if z.shape[1] == 1 else z  # (B, P)
-        k = per_unit[None, :, :, None] * eps[:, None]  # (S, B, P, N)
-        return k.reshape(-1, *k.shape[2:])
+        S, B = group.size, z.shape[0]
+        scale = np.broadcast_to(per_unit[None], (S, B, P)).reshape(S * B, P)
+        return scale, np.repeat(group, B)
+
+    def pair(self, zlo: np.ndarray, zhi: np.ndarray, group: np.ndarray | None = None) -> _Pair:
+        """The stacked corner law of boxes ``[zlo, zhi]`` for the samples ``group`` (default all)."""
+        s_lo, samp = self.rows(zlo, group)
+        s_hi, _ = self.rows(zhi, group)
+        return _Pair(s_lo, s_hi, samp, self.tables, self.la, self.t, self.spec.holding_force)
 
     def objective_bounds(self, zlo: np.ndarray, zhi: np.ndarray, prune_at: float,
                          first: np.ndarray) -> np.ndarray:
@@ -295,9 +342,7 @@ class _Bounder:
         for group in (first, rest):
             if not group.size or not alive.size:
                 continue
-            eps = self.eps[group]
-            fh = self.spec.holding_force
-            pair = _Pair(self.kmat(zlo[alive], eps), self.kmat(zhi[alive], eps), self.la, self.t, fh)
+            pair = self.pair(zlo[alive], zhi[alive], group)
             part = self._objective(pair, alive.size, group.size).max(axis=0)
             lb[alive] = np.maximum(lb[alive], part)
             alive = alive[lb[alive] < prune_at]
@@ -311,13 +356,13 @@ class _Bounder:
         """
         B = zlo.shape[0]
         S = self.eps.shape[0]
-        pair = _Pair(self.kmat(zlo), self.kmat(zhi), self.la, self.t, self.spec.holding_force)
+        pair = self.pair(zlo, zhi)
         check = None if known_feasible is None else ~known_feasible
         return self._bounds(pair, B, S, check)
 
     def objective_lb(self, z: np.ndarray) -> np.ndarray:
         """The objective's lower bound on degenerate boxes ``[z, z]``: its value at the points."""
-        pair = _Pair(self.kmat(z), self.kmat(z), self.la, self.t, self.spec.holding_force)
+        pair = self.pair(z, z)
         lbs = self._objective(pair, z.shape[0], self.eps.shape[0])
         r = self.spec.robust
         return lbs.max(axis=0) if (r is None or r.mode == "worst") else lbs.mean(axis=0)
@@ -345,7 +390,7 @@ class _Bounder:
             # L(F^c(k_lo); k_hi) and L(F^c(k_hi); k_lo): the critical forces of one corner with
             # the compliances of the other (the swap of the stacked halves)
             fc, _ = law.critical(tg.pattern)
-            l_lo, l_hi = pair.split(np.sort(law.length_at_force(tg.pattern, fc, swap=True), axis=1))
+            l_lo, l_hi = pair.split(np.sort(law.length_at_force(tg.pattern, fc, swap=True, own_stop=True), axis=1))
             T = np.asarray(tg.targets)[None]
             e_lo, e_hi = tg.weight * (l_lo - T) / 1e-3, tg.weight * (l_hi - T) / 1e-3
             dists.append(np.maximum(0.0, np.maximum(e_lo, -e_hi)))

@@ -37,7 +37,7 @@ import os
 import sys
 import time
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -888,27 +888,37 @@ def _flip(state: dict, key: tuple) -> dict:
     return new
 
 
-def _free_iteration(nlp: _NLP, z0: np.ndarray, max_iter: int = 8) -> np.ndarray:
+def _free_iteration(nlp: _NLP, z0: np.ndarray, max_iter: int = 8) -> tuple[np.ndarray, _Solve | None]:
     """Fixed-point iteration over orders: solve with the order inequalities dropped, re-detect the
-    true order at the result, repeat; return the point of the lowest true objective seen.
+    true order at the result, repeat; return the point of the lowest true objective seen, and the
+    last solve when it ended at a fixed point that is that point (else ``None``).
 
     A fixed point is a KKT point of its own order with every order inequality inactive.  Far from
     the optimum this crosses many orders per solve, where the walk of :func:`_local` crosses one;
-    near a kink of the piecewise law it may cycle, which the walk that follows resolves.
+    near a kink of the piecewise law it may cycle, which the walk that follows resolves.  A local
+    minimum of the problem without the order inequalities that satisfies them is a local minimum
+    of the problem with them (a smaller feasible set holding the point), so the walk takes such a
+    fixed point as its first solve instead of solving the same problem again from it.
     """
     z = np.asarray(z0, dtype=float)
     state = _detect_state(nlp.spec, nlp.laws([float(v) for v in z]))
     best_z, best_obj = z, nlp.objective_of(nlp.errors_at(z, state))
+    fixed = None
     for _ in range(max_iter):
         sol = nlp.solve(z, state, free=True)
         true_state = _detect_state(nlp.spec, nlp.laws([float(v) for v in sol.z]), state)
         obj = nlp.objective_of(nlp.errors_at(sol.z, true_state))
-        if _feasible_at(nlp, sol.z, true_state) and obj < best_obj:
+        feasible = _feasible_at(nlp, sol.z, true_state)
+        if feasible and obj < best_obj:
             best_z, best_obj = sol.z, obj
-        if true_state == state or np.allclose(sol.z, z, rtol=1e-12, atol=0.0):
+        if true_state == state:
+            if feasible and sol.success and obj <= best_obj:  # a fixed point as good as the best
+                best_z, best_obj, fixed = sol.z, obj, sol
+            break
+        if np.allclose(sol.z, z, rtol=1e-12, atol=0.0):
             break
         z, state = sol.z, true_state
-    return best_z
+    return best_z, fixed
 
 
 def _feasible_at(nlp: _NLP, z: np.ndarray, state: dict) -> bool:
@@ -921,12 +931,18 @@ def _local(nlp: _NLP, z0: np.ndarray, max_walk: int = 100) -> _Solve | None:
 
     The walk starts from the result of :func:`_free_iteration` from ``z0``.
     """
-    z0 = _free_iteration(nlp, z0)
+    z0, fixed = _free_iteration(nlp, z0)
     state = _detect_state(nlp.spec, nlp.laws([float(v) for v in z0]))
     best: _Solve | None = None
     warm: _Solve | None = None
     for _ in range(max_walk):
-        sol = nlp.solve(z0, state, warm)
+        if fixed is not None and fixed.state == state:
+            # the free iteration's fixed point solves this order's problem already (its order
+            # inequalities hold there with zero multipliers: no active one to walk across)
+            sol, fixed = replace(fixed, active=[]), None
+        else:
+            fixed = None
+            sol = nlp.solve(z0, state, warm)
         if not sol.success and warm is not None:  # the warm start failed: cold start
             sol = nlp.solve(z0, state)
         if not sol.success:  # IPOPT stopped early (often a spurious local infeasibility): warm restart
