@@ -105,3 +105,33 @@ def test_closed_form_profile_equals_the_exact_model(P: int, N: int) -> None:
     np.testing.assert_allclose(kap, 2 * tab.stiffness(L), rtol=1e-11, atol=1e-13)
     lf = np.where(tab.active, tab.lobe_forces(Lp), 0.0).reshape(len(pats), -1).max(axis=1)
     np.testing.assert_allclose(lam, lf, rtol=1e-11, atol=1e-13)
+
+
+@pytest.mark.parametrize("P, N", [(1, 1), (2, 3), (3, 6), (4, 6), (4, 5)])
+def test_exact_recheck_equals_the_tables_own_methods(P: int, N: int) -> None:
+    # the re-check evaluates every pattern's exact table at once; it must give what the table's
+    # own pattern-by-pattern methods give (force, right-derivative stiffness, ultimate length),
+    # at lengths 1 nm either side of every breakpoint and at random lengths
+    from dma_opt.design.stiffness import _table_at, _table_length_at
+
+    rng = np.random.default_rng(7 * P + N)
+    la, t = float(rng.uniform(0.015, 0.022)), float(rng.uniform(0.002, 0.006))
+    spec = spec_from_dict({"design": {"stiffness": "shared", "n_units": [P], "n_motor_units": [N],
+                                      "rest_active": la, "stroke": t},
+                           "stiffness_range": {"length": P * (la + 0.5 * t), "force_window": [0.1, 1.0]}})
+    tab = _chain(Architecture(P, 1, N), spec, float(rng.uniform(60, 200))).table(enumerate_patterns(N, P))
+    bl = tab.breaks_length[np.isfinite(tab.breaks_length)]
+    lengths = np.concatenate([bl - 1e-9, bl + 1e-9, rng.uniform(P * la * 0.98, P * (la + t) * 1.05, 20)])
+    for x in lengths:
+        f, s = _table_at(tab, float(x))
+        np.testing.assert_allclose(f, tab.force(x), rtol=1e-12, atol=1e-14)
+        np.testing.assert_array_equal(s, tab.stiffness(x))
+    fu = tab.ultimate_force
+    fin = np.isfinite(fu)
+    lu = np.where(fin, _table_length_at(tab, np.where(fin, fu, 0.0)), np.inf)
+    np.testing.assert_allclose(lu, tab.ultimate_length(), rtol=1e-13, atol=0)
+    # forces inside segments too: the inverse of the force law
+    F = rng.uniform(0.0, 3.0, tab.n_patterns)
+    L = _table_length_at(tab, F)
+    for b in rng.choice(tab.n_patterns, min(10, tab.n_patterns), replace=False):
+        assert L[b] == pytest.approx(float(tab.length_at_force(F[b])[b]), abs=1e-14)

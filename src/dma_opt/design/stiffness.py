@@ -130,8 +130,43 @@ def _gap(K: np.ndarray) -> tuple[float, float, int]:
     return float(K.max() / K.min()), gap, int(lk.size)
 
 
+def _table_at(tab, x: float) -> tuple[np.ndarray, np.ndarray]:
+    """Force and stiffness (right derivative, 0 while slack) of every pattern of an exact table
+    at one chain length, all patterns at once.
+
+    The table's force law is piecewise linear with breakpoints ``(L_q, Phi_q)`` and slope
+    ``S_q`` right of each (:class:`dma_opt.model.chain.ChainTable`; padded entries have
+    ``L_q = inf``), so with ``q`` the last breakpoint at or below ``x`` the force is
+    ``Phi_q + S_q (x - L_q)`` (0 left of the first): what ``ChainTable.force`` and
+    ``ChainTable.stiffness`` compute pattern by pattern.
+    """
+    bl, bf, sl = tab.breaks_length, tab.breaks_force, tab.slopes
+    q = (bl <= x).sum(axis=1) - 1  # (B,); -1 while slack (padded entries are inf)
+    qq = np.maximum(q, 0)[:, None]
+    f = np.take_along_axis(bf, qq, 1)[:, 0] + np.take_along_axis(sl, qq, 1)[:, 0] * (
+        x - np.take_along_axis(bl, qq, 1)[:, 0])
+    return np.where(q < 0, 0.0, f), np.where(q < 0, 0.0, np.take_along_axis(sl, qq, 1)[:, 0])
+
+
+def _table_length_at(tab, force: np.ndarray) -> np.ndarray:
+    """Chain length of every pattern at its own force ``force[b] >= 0`` (finite), all at once:
+    the inverse of the table's piecewise-linear law, ``L_q + (F - Phi_q) / S_q`` with ``q`` the
+    last valid breakpoint at or below ``F`` (what ``ChainTable.ultimate_length`` computes unit by
+    unit)."""
+    bl, bf, sl = tab.breaks_length, tab.breaks_force, tab.slopes
+    valid = np.isfinite(bl)  # padded entries carry force 0 and must not count
+    q = np.maximum(((bf <= force[:, None]) & valid).sum(axis=1) - 1, 0)[:, None]
+    return (np.take_along_axis(bl, q, 1)[:, 0]
+            + (force - np.take_along_axis(bf, q, 1)[:, 0]) / np.take_along_axis(sl, q, 1)[:, 0])
+
+
 def evaluate_range(spec: DesignSpec, arch: Architecture, k: float) -> RangeEvaluation:
     """The available patterns and their stiffness range for lobe stiffness ``k`` (exact model).
+
+    Every pattern's exact table is built by :class:`dma_opt.model.Chain` (one batched build) and
+    evaluated at the operating length for all patterns at once (:func:`_table_at`); the ultimate
+    length is the table's length at the ultimate force (:func:`_table_length_at`).  None of it
+    uses the closed form the enumeration searches with, so this is an independent check of it.
 
     Parameters
     ----------
@@ -143,14 +178,17 @@ def evaluate_range(spec: DesignSpec, arch: Architecture, k: float) -> RangeEvalu
         Lobe stiffness (N/m).
     """
     sr = spec.stiffness_range
-    assert sr is not None
+    if sr is None:
+        raise InfeasibleError(f"{spec.source}: no [stiffness_range] table")
     chain = _chain(arch, spec, k)
     pats = enumerate_patterns(arch.n_motor_units, arch.n_units)
     tab = chain.table(pats)
     C = arch.n_chains
-    F = C * tab.force(sr.length)
-    K = C * tab.stiffness(sr.length)
-    ult = tab.ultimate_length()
+    f, s = _table_at(tab, sr.length)
+    F, K = C * f, C * s
+    fu = tab.ultimate_force
+    fin = np.isfinite(fu)
+    ult = np.where(fin, _table_length_at(tab, np.where(fin, fu, 0.0)), np.inf)
     avail = (F >= sr.force_window[0] - 1e-12) & (F <= sr.force_window[1] + 1e-12) & (
         ult >= sr.length + sr.pullout_margin - 1e-12) & (K > 0)
     ratio, gap, n = _gap(K[avail])
@@ -284,25 +322,30 @@ def _best_k(spec: DesignSpec, arch: Architecture) -> tuple[tuple | None, int]:
     first = np.argmax(avail, axis=1)
     last = n - 1 - np.argmax(avail[:, ::-1], axis=1)
     ratio = np.where(any_av, kp[last] / kp[first], 0.0)
-    # largest ln-gap between neighbouring distinct available values: the step from each available
-    # pattern back to the previous available one (equal values, a step below 1e-12, are one level)
-    idx = np.where(avail, np.arange(n)[None, :], -1)
-    prev = np.concatenate([np.full((k.size, 1), -1), np.maximum.accumulate(idx, axis=1)[:, :-1]], axis=1)
-    step = np.where(avail & (prev >= 0), lk[None, :] - lk[np.maximum(prev, 0)], 0.0)
-    distinct = step > 1e-12
-    levels = any_av.astype(int) + distinct.sum(axis=1)
-    gap = np.where(levels > 1, np.where(distinct, step, 0.0).max(axis=1, initial=0.0), np.inf)
     ok &= any_av
     if sr.min_ratio is not None:
         ok &= ratio >= sr.min_ratio
     if not ok.any():
         return None, n_int
     cand = np.flatnonzero(ok)
+    # the ratio ranks first: only the intervals of the best (rounded) ratio need their gaps
+    rr = np.round(ratio[cand], 9)
+    cand = cand[rr == rr.max()]
+    av = avail[cand]
+    # largest ln-gap between neighbouring distinct available values: the step from each available
+    # pattern back to the previous available one (equal values, a step below 1e-12, are one level)
+    idx = np.where(av, np.arange(n)[None, :], -1)
+    prev = np.concatenate([np.full((cand.size, 1), -1), np.maximum.accumulate(idx, axis=1)[:, :-1]], axis=1)
+    step = np.where(av & (prev >= 0), lk[None, :] - lk[np.maximum(prev, 0)], 0.0)
+    distinct = step > 1e-12
+    levels = 1 + distinct.sum(axis=1)
+    gap = np.where(levels > 1, np.where(distinct, step, 0.0).max(axis=1, initial=0.0), np.inf)
     width = np.log(b[cand] / a[cand])
     # ratios and gaps equal to rounding (the same pattern ratios met in several intervals) tie,
     # and the widest interval wins (the most margin in k)
-    j = cand[np.lexsort((-width, np.round(gap[cand], 9), -np.round(ratio[cand], 9)))[0]]
-    return (_score(float(ratio[j]), float(gap[j])), (float(a[j]), float(b[j]))), n_int
+    jj = np.lexsort((-width, np.round(gap, 9)))[0]
+    j = cand[jj]
+    return (_score(float(ratio[j]), float(gap[jj])), (float(a[j]), float(b[j]))), n_int
 
 
 def stiffness_range_design(spec: DesignSpec) -> RangeResult:
