@@ -137,7 +137,8 @@ class _Law:
 
     def __init__(self, k: np.ndarray | None, la: np.ndarray, t: np.ndarray, fh: float, *,
                  scale: np.ndarray | None = None, samp: np.ndarray | None = None,
-                 tables: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+                 tables: tuple[np.ndarray, np.ndarray] | None = None,
+                 static: dict | None = None) -> None:
         self.la, self.t, self.fh = la, t, fh
         self.lo = la + t
         if k is not None:
@@ -148,20 +149,52 @@ class _Law:
         self.n_rows = scale.shape[0]
         self._kt = scale * tables[0][:, :, self.N][samp]
         self._sums: dict = {}
+        self._parts: dict = {}
+        self._static = static if static is not None else {}
 
     def subset(self, rows: np.ndarray) -> _Law:
         """The law of the batch rows ``rows`` only."""
         return _Law(None, self.la, self.t, self.fh, scale=self.scale[rows], samp=self.samp[rows],
-                    tables=self.tables)
+                    tables=self.tables, static=self._static)
+
+    def _pattern(self, key: tuple[int, ...]):
+        """What a pattern fixes whatever the stiffness (shared by the laws of one search):
+        counts, the partially active units, the constant ``sum a_i`` of the other units and the
+        partial units' rest lengths and strokes."""
+        got = self._static.get(key)
+        if got is None:
+            M = np.asarray(key)
+            part = (M > 0) & (M < self.N)
+            const = float(np.where(M == 0, self.lo, self.la)[~part].sum())
+            got = self._static[key] = (M, part, np.flatnonzero(part), np.flatnonzero(~part), const,
+                                       self.la[part], self.lo[part], self.t[part])
+        return got
 
     def sums(self, pattern):
         """``(M, ka, kt)``: counts, active and total stiffness per row and unit (B, P)."""
         key = tuple(int(m) for m in pattern)
         got = self._sums.get(key)
         if got is None:
-            M = np.asarray(key)
+            M = self._pattern(key)[0]
             ka = self.scale * self.tables[0][:, np.arange(len(key)), M][self.samp]  # (B, P)
             got = self._sums[key] = (M, ka, self._kt)
+        return got
+
+    def _partial(self, key: tuple[int, ...], swap: bool):
+        """``(1 / K summed over the other units (B,), K^a and K of the partial units (B, n))``,
+        with the stacked halves exchanged when ``swap``."""
+        got = self._parts.get((key, swap))
+        if got is None:
+            _, ka, kt = self.sums(key)
+            _, _, ip, inp, _, _, _, _ = self._pattern(key)
+            inv = (1.0 / kt[:, inp]).sum(axis=1)
+            ka_p, kt_p = ka[:, ip], kt[:, ip]
+            if swap:
+                h = ka.shape[0] // 2
+                inv = np.concatenate([inv[h:], inv[:h]])
+                ka_p = np.concatenate([ka_p[h:], ka_p[:h]])
+                kt_p = np.concatenate([kt_p[h:], kt_p[:h]])
+            got = self._parts[(key, swap)] = (inv, ka_p, kt_p, _lo_shift(ka_p, kt_p, self._pattern(key)))
         return got
 
     def length_at_force(self, pattern, F: np.ndarray, k_other: _Law | None = None,
@@ -176,25 +209,16 @@ class _Law:
         give ``l^a + t``), so its stiffness leaves this term and the bound on a box stays exact.
         """
         law = self if k_other is None else k_other
-        M, ka, kt = law.sums(pattern)
-        N = law.N
-        part = (M > 0) & (M < N)
+        key = tuple(int(m) for m in pattern)
         # units off the critical lines contribute a_i + F / K_i (a_i = l^o_i inactive, l^a_i
         # fully active); a partially active unit the lower of its Class II and III lines
-        const = float(np.where(M == 0, law.lo, law.la)[~part].sum())
-        inv = (1.0 / kt[:, ~part]).sum(axis=1)  # (B,)
-        ka_p, kt_p = ka[:, part], kt[:, part]
-        if swap:
-            h = ka.shape[0] // 2
-            inv = np.concatenate([inv[h:], inv[:h]])
-            ka_p = np.concatenate([ka_p[h:], ka_p[:h]])
-            kt_p = np.concatenate([kt_p[h:], kt_p[:h]])
+        _, _, ip, _, const, la, lo, _ = law._pattern(key)
+        inv, ka_p, kt_p, a3 = law._partial(key, swap)
         out = const + F * inv[:, None]
-        if ka_p.shape[1]:
+        if ip.size:
             F3 = F[:, :, None]
-            la, lo, t = law.la[part], law.lo[part], law.t[part]
             line2 = la + F3 / ka_p[:, None, :]
-            line3 = (lo - t * ka_p / kt_p)[:, None, :] + F3 / kt_p[:, None, :]
+            line3 = a3[:, None, :] + F3 / kt_p[:, None, :]
             g = np.minimum(line2, line3)
             if own_stop:
                 d = np.arange(g.shape[2])
@@ -204,10 +228,10 @@ class _Law:
 
     def critical(self, pattern) -> tuple[np.ndarray, np.ndarray]:
         """Critical forces of the partially active units (B, n) and their unit indices."""
-        M, ka, _ = self.sums(pattern)
-        N = self.N
-        part = np.flatnonzero((M > 0) & (M < N))
-        return ka[:, part] * self.t[part][None, :], part
+        key = tuple(int(m) for m in pattern)
+        _, ka, _ = self.sums(key)
+        pat = self._pattern(key)
+        return ka[:, pat[2]] * pat[7][None, :], pat[2]
 
     def force_at_length(self, pattern, L: np.ndarray) -> np.ndarray:
         """``F(L)`` for lengths ``L`` (J,): the max of the segment lines (convex), >= 0."""
@@ -258,6 +282,11 @@ class _Law:
         return self.t.sum() / (1.0 / self._kt).sum(axis=1)
 
 
+def _lo_shift(ka_p: np.ndarray, kt_p: np.ndarray, pat) -> np.ndarray:
+    """Intercepts ``l^o - t K^a / K`` of the partial units' Class III lines (B, n)."""
+    return pat[6] - pat[7] * ka_p / kt_p
+
+
 def _eps_tables(eps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Prefix sums and prefix maxima over the lobes of multipliers ``eps`` (S, P, N): entry
     ``[s, i, m]`` is ``sum_{j < m} eps[s, i, j]`` resp. ``max_{j < m} eps[s, i, j]`` (0 for m = 0)."""
@@ -276,10 +305,10 @@ class _Pair:
 
     def __init__(self, s_lo: np.ndarray, s_hi: np.ndarray, samp: np.ndarray,
                  tables: tuple[np.ndarray, np.ndarray], la: np.ndarray, t: np.ndarray,
-                 fh: float) -> None:
+                 fh: float, static: dict | None = None) -> None:
         self.n = s_lo.shape[0]
         self.law = _Law(None, la, t, fh, scale=np.concatenate([s_lo, s_hi]),
-                        samp=np.concatenate([samp, samp]), tables=tables)
+                        samp=np.concatenate([samp, samp]), tables=tables, static=static)
 
     def split(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(lower-corner rows, upper-corner rows)`` of a stacked result."""
@@ -305,6 +334,7 @@ class _Bounder:
         self.t = np.full(arch.n_units, spec.stroke)
         self.lreq = _l_req(spec)
         self.tables = _eps_tables(self.eps)
+        self._static: dict = {}  # per pattern, what does not depend on the stiffness
 
     def rows(self, z: np.ndarray, group: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Unit scales (S B, P) and sample index (S B,) of every sample (``group``, default all)
@@ -325,7 +355,8 @@ class _Bounder:
         """The stacked corner law of boxes ``[zlo, zhi]`` for the samples ``group`` (default all)."""
         s_lo, samp = self.rows(zlo, group)
         s_hi, _ = self.rows(zhi, group)
-        return _Pair(s_lo, s_hi, samp, self.tables, self.la, self.t, self.spec.holding_force)
+        return _Pair(s_lo, s_hi, samp, self.tables, self.la, self.t, self.spec.holding_force,
+                     self._static)
 
     def objective_bounds(self, zlo: np.ndarray, zhi: np.ndarray, prune_at: float,
                          first: np.ndarray) -> np.ndarray:
@@ -376,7 +407,8 @@ class _Bounder:
         cols = np.arange(B) if check is None else np.flatnonzero(check)
         if cols.size:
             rows = (np.arange(S)[:, None] * B + cols[None, :]).ravel()  # sample-major rows
-            inf_c, feas_c = self._constraints(pair.subset(rows), S, cols.size)
+            sub = pair if cols.size == B else pair.subset(rows)
+            inf_c, feas_c = self._constraints(sub, S, cols.size)
             infeasible[cols] = inf_c
             feasible[cols] = feas_c
         return lb, infeasible, feasible
@@ -536,14 +568,25 @@ def certify(result: DesignResult, tol: float = 1e-6, max_boxes: int = 200_000,
                 L, H, parent = L[~out], H[~out], parent[~out]
                 if not L.shape[0]:
                     continue
-        lb, infeas, feas = bd.bounds(L, H, known_feasible=pfeas[parent])
+        nb = L.shape[0]
+        if nb * bd.eps.shape[0] <= 512:
+            # few boxes: their centres (degenerate boxes, where the bound is the value) are
+            # bounded in the same batch, known feasible so no constraint is evaluated for them
+            C0 = np.sqrt(L * H)
+            lb2, infeas, feas = bd.bounds(np.concatenate([L, C0]), np.concatenate([H, C0]),
+                                          known_feasible=np.concatenate([pfeas[parent],
+                                                                         np.ones(nb, dtype=bool)]))
+            lb, infeas, feas, c_all = lb2[:nb], infeas[:nb], feas[:nb], lb2[nb:]
+        else:
+            lb, infeas, feas = bd.bounds(L, H, known_feasible=pfeas[parent])
+            c_all = None
         # upper bounds: exact check of the centres of boxes that are certainly feasible
         cand = np.flatnonzero(feas & ~infeas & (lb < ub - thr))
-        if cand.size > 8:  # the most promising ones (smallest lower bounds)
+        if c_all is None and cand.size > 8:  # the most promising ones (smallest lower bounds)
             cand = cand[np.argpartition(lb[cand], 8)[:8]]
         if cand.size:
             centres = np.sqrt(L[cand] * H[cand])
-            clb = bd.objective_lb(centres)
+            clb = bd.objective_lb(centres) if c_all is None else c_all[cand]
             j = int(np.argmin(clb))
             if clb[j] < ub - thr:
                 dsn = _design_at(result.design, centres[j], spec)
