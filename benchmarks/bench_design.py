@@ -301,11 +301,18 @@ def bench_range(name: str, spec, budget: float, de_runs: int, slsqp_starts: int,
         res = stiffness_range_design(spec)
         times.append(time.perf_counter() - t0)
     t_ours = statistics.median(times)
+    t_check = []  # the exact re-check alone: one evaluation of the exact model, as a peer's
+    for _ in range(OURS_RUNS):
+        t0 = time.perf_counter()
+        evaluate_range(spec, res.design.arch, float(res.design.lobe_k[0, 0]))
+        t_check.append(time.perf_counter() - t0)
+    t_eval = statistics.median(t_check)
     rows.append({"design": name, "method": "ours: exact breakpoint enumeration",
                  "objective": res.evaluation.ratio, "time_s": t_ours,
                  "reach": "global (complete enumeration)",
                  "note": (f"{res.breakpoints} intervals over {len(res.candidates)} integer choices; "
-                          f"ratio {res.evaluation.ratio:.6g}, then largest ln-gap {res.evaluation.max_gap:.4f}")})
+                          f"ratio {res.evaluation.ratio:.6g}, then largest ln-gap {res.evaluation.max_gap:.4f}; "
+                          f"of it the exact re-check (one exact-model evaluation) {t_eval * 1e3:.1f} ms")})
     archs = [c["architecture"] for c in res.candidates]
     lo, hi = spec.stiffness_bounds
     R, G = res.evaluation.ratio, res.evaluation.max_gap
@@ -363,15 +370,22 @@ def bench_range(name: str, spec, budget: float, de_runs: int, slsqp_starts: int,
     # SLSQP: each seed a multistart of random (architecture, k) starts, run in full to count how
     # often a start reaches the optimum
     firsts, n_hit, n_run, best = [], 0, 0, (0.0, np.inf)
+    evals_first = []  # exact evaluations each seed made up to its first reach
     for seed in range(slsqp_seeds):
         rng = np.random.default_rng(seed)
         t1 = time.perf_counter()
         first = None
+        count = [0]
+
+        def counted(a, x, count=count):
+            count[0] += 1
+            return value(a, x)
+
         for _ in range(slsqp_starts):
             a = archs[int(rng.integers(len(archs)))]
             x0 = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
-            r = optimize.minimize(lambda x, a=a: value(a, x[0])[0], [x0], method="SLSQP", bounds=[(lo, hi)])
-            _, ratio, gap = value(a, r.x[0])
+            r = optimize.minimize(lambda x, a=a: counted(a, x[0])[0], [x0], method="SLSQP", bounds=[(lo, hi)])
+            _, ratio, gap = counted(a, r.x[0])
             n_run += 1
             if _lex(ratio, gap) < _lex(*best):
                 best = (ratio, gap)
@@ -379,6 +393,7 @@ def bench_range(name: str, spec, budget: float, de_runs: int, slsqp_starts: int,
                 n_hit += 1
                 if first is None:
                     first = time.perf_counter() - t1
+                    evals_first.append(count[0])
         firsts.append(first)
     ok = [t for t in firsts if t is not None]
     rows.append({"design": name, "method": "multistart SLSQP (exact model, FD gradients)",
@@ -387,7 +402,8 @@ def bench_range(name: str, spec, budget: float, de_runs: int, slsqp_starts: int,
                  "note": (f"{slsqp_starts} starts per seed, time = median over seeds of the first reach; "
                           f"piecewise-constant objective: zero gradient, SLSQP stays at its start (a random "
                           f"search); fastest seed {min(ok) if ok else float('nan'):.3g} s; best largest "
-                          f"ln-gap {best[1]:.4f}")})
+                          f"ln-gap {best[1]:.4f}; exact evaluations to the first reach per seed "
+                          f"{sorted(evals_first)} (median {statistics.median(evals_first) if evals_first else float('nan'):g})")})
     return rows
 
 
