@@ -14,11 +14,15 @@ import json
 import pytest
 
 import dma_opt
-from dma_opt.cli import build_parser, main
+from dma_opt.cli import _DeprecatedAlias, build_parser, main
 
 # commands that print a result (not only "wrote FILE") must offer --json
 PRINTS_RESULT = {"config check", "force", "patterns", "baseline run", "baseline design",
-                 "simulate", "mpc step", "mpc run", "demo"}
+                 "baseline table", "simulate", "mpc step", "mpc run", "demo", "study run",
+                 "study report", "schedule export", "schedule validate", "schedule convert",
+                 "schedule show", "execute", "run", "design", "fit"}
+# commands with no result to print: a figure file, a TOML text, a serving port
+NO_RESULT = {"config show", "plot force-length", "emulator"}
 # names that must not appear: the old or alternative spellings of the shared options
 FORBIDDEN = {"--position", "--velocity", "--steps", "--x-0", "--tfinal", "--t_final"}
 
@@ -39,6 +43,8 @@ LEAVES = dict(_leaves(build_parser()))
 def test_every_leaf_is_known() -> None:
     assert PRINTS_RESULT <= set(LEAVES), sorted(set(LEAVES))
     assert "config check" in LEAVES  # the help offers it, so it exists
+    # a new subcommand must be put in one of the two sets (and get --json if it prints a result)
+    assert set(LEAVES) == PRINTS_RESULT | NO_RESULT, sorted(set(LEAVES) ^ (PRINTS_RESULT | NO_RESULT))
 
 
 @pytest.mark.parametrize("name", sorted(LEAVES))
@@ -54,6 +60,15 @@ def test_subcommand_follows_the_grammar(name: str) -> None:
         assert {"--x0", "--v0"} <= opts, f"{name} has one of --x0/--v0 but not both"
     if name.startswith("mpc "):
         assert {"--horizon", "--reference", "--min-dwell", "--time-limit", "--solver"} <= opts
+    # errors name the whole command, "dma-opt study report: error", not "dma-opt study: error"
+    assert p.get_default("_command") == name
+    if "--t-final" in opts:  # one run length for every closed-loop command, said in its help
+        t_final = next(a for a in p._actions if "--t-final" in a.option_strings)
+        if not t_final.required:
+            assert t_final.default == "3.0", f"{name} --t-final defaults to {t_final.default}"
+            assert "paper's Fig. 10, 12 and 15" in t_final.help
+    assert not any("--deadline" in a.option_strings and not isinstance(a, _DeprecatedAlias)
+                   for a in p._actions), f"{name}: --deadline is ambiguous (a deprecated alias only)"
     help_text = p.format_help()
     for a in p._actions:  # a default worth stating is stated
         if (a.option_strings and a.default not in (None, False, argparse.SUPPRESS)
@@ -158,3 +173,170 @@ def test_simulate_writes_the_uniform_grid_separately(tmp_path) -> None:
     grid = pd.read_csv(tmp_path / "trajectory_grid.csv")
     assert len(full) > len(grid) and full["t_s"].duplicated().any()  # switch rows repeat t
     np.testing.assert_allclose(np.diff(grid["t_s"]), 1e-3, rtol=0, atol=1e-12)
+
+
+# --- errors name the flag, what it must be and what it is ----------------------------------------
+NOWHERE = "/nonexistent/dma-opt-test"
+BAD_VALUES = [
+    (["force", "--pattern", "4,0,1,3,2", "--length", "0.09"],
+     "--pattern 4,0,1,3,2: pattern has 5 entries but the chain has 4 units"),
+    (["patterns", "--level", "-1"], "--level must be >= 0 but is -1"),
+    (["plot", "force-length", "--pattern", "7,0,1,3", "--out", "x.png"],
+     "--pattern 7,0,1,3: pattern[0] = 7 but unit 0 has only 6"),
+    (["simulate", "--pattern", "4,0,1,3,2", "--x0", "0.085", "--t-final", "1", "--out", "o"],
+     "--pattern 4,0,1,3,2: pattern has 5 entries but the chain has 4 units"),
+    (["simulate", "--x0", "0.085", "--t-final", "1", "--out", "o",
+      "--switch", "velocity:1,1,1,1,1/2,2,2,2"],
+     "--switch velocity:1,1,1,1,1/2,2,2,2: pattern has 5 entries"),
+    (["simulate", "--x0", "0.085", "--t-final", "1", "--out", "o",
+      "--switch", "time:-1:1,1,1,1/2,2,2,2"], ("--switch time:T:FIRST/SECOND needs a switching "
+     "time T >= 0 s but T is -1")),
+    (["baseline", "run", "--t-final", "0"], "--t-final must be > 0 (seconds) but is 0"),
+    (["baseline", "table", "--points", "1", "--out", "t.npz"], "--points must be >= 2 but is 1"),
+    (["mpc", "step", "--x0", "0.095", "--horizon", "0"], "--horizon must be >= 1 but is 0"),
+    (["mpc", "step", "--x0", "0.095", "--min-dwell", "0"],
+     "--min-dwell must be an integer >= 1 but is 0"),
+    (["mpc", "step", "--x0", "0.095", "--time-limit", "0"], "--time-limit must be > 0 (s) but is 0"),
+    (["mpc", "step", "--x0", "0.095", "--reference", "0.07"],
+     "--reference = 0.07 m must lie within the position bounds"),
+    (["mpc", "step", "--x0", "0.095", "--previous", "7,0,0,0"],
+     "--previous 7,0,0,0: pattern[0] = 7 but unit 0 has only 6"),
+    (["mpc", "step", "--x0", "0.095", "--solver", "nope"], "--solver must be one of search,"),
+    (["mpc", "run", "--horizon", "0", "--out", "o"], "--horizon must be >= 1 but is 0"),
+    (["study", "run", NOWHERE, "--workers", "0", "--out", "o"], "--workers must be >= 1 but is 0"),
+    (["study", "run", NOWHERE, "--max-runs", "-1", "--out", "o"],
+     "--max-runs must be a number of runs >= 0 but is -1"),
+    (["schedule", "export", "--out", "s.json", "--duty-limit", "2"],
+     "--duty-limit must be in (0, 1] but is 2.0"),
+    (["schedule", "export", "--out", "s.json", "--duty-window", "0"],
+     "--duty-window must be an integer >= 1 but is 0"),
+    (["schedule", "export", "--out", "s.json", "--force-tolerance", "-1"],
+     "--force-tolerance must be a force >= 0 in N but is -1"),
+    (["schedule", "export", "--out", "s.json", "--x0", "95"], "--x0 = 95 m is beyond any length"),
+    (["schedule", "show", NOWHERE, "--rows", "-1"], "--rows must be a number of steps >= 0"),
+    (["execute", "--backend", "dry-run", "--ack-deadline", "-1", NOWHERE],
+     "--ack-deadline must be > 0 (s) but is -1"),
+    (["execute", "--backend", "dry-run", "--ack-timeout", "0", NOWHERE],
+     "--ack-timeout must be > 0 (s) but is 0"),
+    (["execute", "--backend", "dry-run", "--retries", "-1", NOWHERE],
+     "--retries must be an integer >= 0 but is -1"),
+    (["run", "--backend", "dry-run", "--compute-deadline", "0"],
+     "--compute-deadline must be > 0 (s) but is 0"),
+    (["run", "--backend", "dry-run", "--late-tolerance", "0.5"],
+     "--late-tolerance must be in [0, 0.01) s (below the control period) but is 0.5"),
+    (["run", "--backend", "dry-run", "--t-final", "0"], "--t-final must be > 0 (seconds) but is 0"),
+    (["emulator", "--watchdog", "-1", "--duration", "0"], "--watchdog must be > 0 (s) but is -1"),
+    (["emulator", "--drop-every", "-1", "--duration", "0"],
+     "--drop-every must be an integer >= 0 but is -1"),
+    (["emulator", "--duration", "-1"], "--duration must be >= 0 (s) but is -1"),
+    (["design", NOWHERE, "--out", "o", "--certify-time", "0"],
+     "--certify-time must be > 0 (s) but is 0"),
+    (["design", NOWHERE, "--out", "o", "--starts", "0"], "--starts must be >= 1 but is 0"),
+    (["fit", NOWHERE, "--out", "p.toml", "--f-scale", "0"],
+     "--f-scale must be a force > 0 in N but is 0"),
+    (["fit", NOWHERE, "--out", "p.toml", "--max-nfev", "0"],
+     "--max-nfev must be an integer >= 1 but is 0"),
+    (["fit", NOWHERE, "--out", "p.toml", "--loss", "nope"], "argument --loss: invalid choice"),
+]
+
+
+def test_bad_values_cover_every_command_with_options() -> None:
+    covered = {" ".join(a[:2]) if " ".join(a[:2]) in LEAVES else a[0] for a, _ in BAD_VALUES}
+    missing = set(LEAVES) - covered - {"config show", "config check", "baseline design", "demo",
+                                       "study report", "schedule validate", "schedule convert"}
+    assert not missing, f"no bad-value case for {sorted(missing)}"
+
+
+@pytest.mark.parametrize(("argv", "message"), BAD_VALUES, ids=[" ".join(a[:3]) for a, _ in BAD_VALUES])
+def test_a_bad_value_names_its_flag(argv: list[str], message: str, tmp_path, monkeypatch,
+                                    capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.chdir(tmp_path)  # nothing is written, and if it were, not in the repository
+    assert main(argv) == 2
+    out, err = capsys.readouterr()
+    command = next(n for n in sorted(LEAVES, key=len, reverse=True)
+                   if argv[:len(n.split())] == n.split())
+    assert err.startswith(f"dma-opt {command}: error: "), err
+    assert message in err and len(err.splitlines()) == 1 and out == ""
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("argv", [["study", "report", NOWHERE], ["study", "run", NOWHERE, "--check"],
+                                  ["schedule", "show", NOWHERE],
+                                  ["schedule", "convert", NOWHERE, "x.json"],
+                                  ["schedule", "validate", NOWHERE], ["config", "check", "--config",
+                                                                      NOWHERE]])
+def test_runtime_errors_name_the_whole_command(argv: list[str],
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"dma-opt {argv[0]} {argv[1]}: error: ") and NOWHERE in err, err
+
+
+def test_deadline_is_two_names_and_the_old_spelling_warns(
+        tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert {"--ack-deadline", "--deadline"} <= {o for a in LEAVES["execute"]._actions
+                                                for o in a.option_strings}
+    assert {"--compute-deadline", "--deadline"} <= {o for a in LEAVES["run"]._actions
+                                                    for o in a.option_strings}
+    p = build_parser()
+    ns = p.parse_args(["execute", "--backend", "dry-run", "--deadline", "0.5", "s.json"])
+    assert ns.ack_deadline == 0.5
+    ns = p.parse_args(["run", "--backend", "dry-run", "--deadline", "0.004"])
+    assert ns.compute_deadline == 0.004
+    # a refused value: still one line, which carries the deprecation
+    assert main(["run", "--backend", "dry-run", "--deadline", "-1"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1
+    assert "--compute-deadline must be > 0" in err and "--deadline is deprecated" in err
+    # a result: the warning after it on stderr, and in the JSON
+    pytest.importorskip("serial")
+    sched = tmp_path / "s.json"
+    assert main(["schedule", "export", "--source", "table", "--table", str(_table(tmp_path)),
+                 "--out", str(sched), "-q"]) == 0
+    capsys.readouterr()
+    assert main(["execute", "--backend", "dry-run", "--deadline", "0.5", str(sched),
+                 "--json"]) == 0
+    out, err = capsys.readouterr()
+    obj = json.loads(out)
+    assert obj["warnings"] == [("--deadline is deprecated (it meant different things in "
+                               "different commands); use --ack-deadline")]
+    assert err == "dma-opt execute: warning: " + obj["warnings"][0] + "\n"
+
+
+def _table(d) -> object:
+    t = d / "table.csv"
+    # held long enough for the 30 ms switch-on and 15 ms switch-off: a valid schedule
+    t.write_text("A\n" + "0 0 0 0\n" + "4 0 1 3\n" * 5 + "0 0 0 0\n" * 3)
+    return t
+
+
+def test_units_in_keys(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["baseline", "run", "--t-final", "0.2", "--out", str(tmp_path / "b"), "-q",
+                 "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert {"reference_m", "x0_m", "disturbance_N"} <= set(out)
+    m = out["metrics"]
+    for key in ("radius_m", "offset_m", "settling_time_s", "coil_on_time_s", "switch_work_J",
+                "toggles", "toggles_per_second", "pullouts"):
+        assert key in m, key
+    assert out["design"]["nominal_stiffness_N_m"] > 0
+    on_disk = json.loads((tmp_path / "b" / "metrics.json").read_text())
+    assert on_disk["metrics"] == m
+    assert m["duration_s"] == pytest.approx(0.2, abs=0.011)
+
+
+def test_new_json_outputs(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["baseline", "table", "--points", "20", "--out", str(tmp_path / "t.npz"),
+                 "--json"]) == 0
+    obj = json.loads(capsys.readouterr().out)
+    assert obj["patterns"] == 210 and obj["lengths"] == 20
+    assert obj["interpolation_error_bound_N"] >= 0
+    pytest.importorskip("serial")
+    sched = tmp_path / "s.json"
+    assert main(["schedule", "export", "--source", "table", "--table", str(_table(tmp_path)),
+                 "--out", str(sched), "-q"]) == 0
+    capsys.readouterr()
+    assert main(["schedule", "convert", str(sched), str(tmp_path / "s.csv"), "--json"]) == 0
+    obj = json.loads(capsys.readouterr().out)
+    assert obj["steps"] == 9 and obj["file"] == str(tmp_path / "s.csv")
+    assert obj["checksum"].startswith("sha256:")

@@ -22,15 +22,15 @@ def test_force_json_has_exactly_the_keys_and_hand_values(capsys: pytest.CaptureF
     code, out, err = run(capsys, "force", "--pattern", "4,0,1,3", "--length", "0.0835", "--json")
     assert code == 0 and err == ""
     obj = json.loads(out)
-    assert set(obj) == {"force", "unit_lengths", "classes", "stiffness", "critical_lengths",
-                        "ultimate_length"}
+    assert set(obj) == {"force_N", "unit_lengths_m", "classes", "stiffness_N_m", "critical_lengths_m",
+                        "ultimate_length_m"}
     # hand: slack 0.080 m, stiffness 60 N/m before the first critical length 0.087 m
-    assert obj["force"] == pytest.approx(60 * 0.0035, rel=1e-12)
-    assert obj["stiffness"] == pytest.approx(60.0, rel=1e-12)
+    assert obj["force_N"] == pytest.approx(60 * 0.0035, rel=1e-12)
+    assert obj["stiffness_N_m"] == pytest.approx(60.0, rel=1e-12)
     assert obj["classes"] == ["II", "I", "II", "II"]
-    assert obj["critical_lengths"][0] == pytest.approx(0.087, rel=1e-12)
-    assert obj["ultimate_length"] == pytest.approx(0.0911904761904762, rel=1e-12)
-    assert sum(obj["unit_lengths"]) == pytest.approx(0.0835, rel=1e-12)
+    assert obj["critical_lengths_m"][0] == pytest.approx(0.087, rel=1e-12)
+    assert obj["ultimate_length_m"] == pytest.approx(0.0911904761904762, rel=1e-12)
+    assert sum(obj["unit_lengths_m"]) == pytest.approx(0.0835, rel=1e-12)
 
 
 def test_force_past_ultimate_warns_on_stderr(capsys: pytest.CaptureFixture[str]) -> None:
@@ -85,7 +85,7 @@ def test_config_file_is_used(tmp_path: Path, capsys: pytest.CaptureFixture[str])
                        "--length", "0.045", "--json")
     obj = json.loads(out)
     # units 6 active (k_II = 1200) and 0 active (Class I, 1200): 600 N/m from slack 0.042 m
-    assert code == 0 and obj["force"] == pytest.approx(600 * 0.003, rel=1e-12)
+    assert code == 0 and obj["force_N"] == pytest.approx(600 * 0.003, rel=1e-12)
     code, out, _ = run(capsys, "config", "show", "--config", str(cfg))
     assert "n_units = 2" in out and "stiffness = 200.0" in out
 

@@ -87,7 +87,7 @@ def test_save_round_trips_strictly_with_umask_modes(tmp_path: Path) -> None:
     for d in ev["detail"]:
         assert isinstance(_strict(d), dict)
     summary = _strict((tmp_path / "run" / "metrics.json").read_text())
-    assert summary["metrics"]["reference"] == 0.09
+    assert summary["metrics"]["reference_m"] == 0.09
     for f in files:
         if f.suffix == ".png":
             assert f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -340,6 +340,46 @@ def column_units(df: Any) -> Any:
     return df.rename(columns=ren)
 
 
+# units of the scalar results the command line prints and writes to JSON (metrics, designs)
+_KEY_UNITS = {"reference": "m", "duration": "s", "window": "s", "radius": "m",
+              "position_radius": "m", "offset": "m", "limit_cycle_amplitude": "m",
+              "settling_time": "s", "band": "m", "final_centre": "m",
+              "settling_time_neighbourhood": "s", "coil_on_time": "s",
+              "energy_electrical": "J", "switch_work": "J", "x0": "m", "v0": "m_s",
+              "disturbance": "N", "nominal_stiffness": "N_m", "stiffness": "N_m",
+              "force": "N", "x_final": "m", "unit_lengths": "m", "critical_lengths": "m",
+              "ultimate_length": "m"}
+
+
+def keys_with_units(d: dict[str, Any]) -> dict[str, Any]:
+    """``d`` with the unit appended to every key that has one: ``radius`` -> ``radius_m``.
+
+    The JSON counterpart of :func:`column_units`, for the scalar results the command line
+    prints and writes (``metrics.json``): lengths ``_m``, times ``_s``, forces ``_N``,
+    stiffnesses ``_N_m``, energies ``_J``; counts (``toggles``, ``pullouts``), rates whose name
+    says the unit (``toggles_per_second``) and fractions keep their names, and a key that
+    already ends in its unit is left alone.  Nested dicts are renamed the same way.
+
+    Parameters
+    ----------
+    d : dict
+        A result, e.g. :meth:`dma_opt.control.metrics.TrajectoryMetrics.to_dict`.
+
+    Returns
+    -------
+    dict
+        A renamed copy (the values are the same objects).
+    """
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        unit = _KEY_UNITS.get(k) or _UNIT_EXACT.get(k)
+        if unit is None:
+            unit = next((u for pre, u in _UNIT_PREFIX if str(k).startswith(pre)), None)
+        key = f"{k}_{unit}" if unit and not str(k).endswith(f"_{unit}") else k
+        out[key] = keys_with_units(v) if isinstance(v, dict) else v
+    return out
+
+
 # --- whole output folders -----------------------------------------------------------------------
 MANIFEST = "manifest.json"
 """Name of the file an :class:`OutputFolder` writes last: the list of the folder's files."""

@@ -307,7 +307,13 @@ class ClosedLoopResult:
             The files written, at their final place in ``folder`` (the manifest not listed).
         """
         from dma_opt.errors import require
-        from dma_opt.io import OutputFolder, column_units, write_frame_atomic, write_json_atomic
+        from dma_opt.io import (
+            OutputFolder,
+            column_units,
+            keys_with_units,
+            write_frame_atomic,
+            write_json_atomic,
+        )
 
         if fmt not in ("csv", "parquet"):
             raise ParameterError(f"fmt must be 'csv' or 'parquet' but is {fmt!r}")
@@ -316,7 +322,8 @@ class ClosedLoopResult:
         out = OutputFolder(folder, "folder")  # checked before any work
         tables = ["trajectory", "grid"] + (["steps"] if self.trajectory.steps else []) + (
             ["events"] if self.trajectory.events else []) + (["records"] if self.records else [])
-        summary = {"metrics": None if self.metrics is None else self.metrics.to_dict(),
+        summary = {"metrics": None if self.metrics is None else keys_with_units(
+                       self.metrics.to_dict()),
                    "solver": self.solve_stats() or None, "reference_m": self.reference,
                    "bounds_m": self.bounds, "settings": self.settings}
         with out as od:

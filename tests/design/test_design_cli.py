@@ -1,4 +1,4 @@
-"""``dma-opt design`` and ``dma-opt fit`` end to end: one JSON object on stdout, the files they
+"""``dma-opt design`` and ``dma-opt fit`` end to end: one JSON object on stdout with --json (readable text without), the files they
 write, every other command accepting design.toml / params.toml with --config, and bad input."""
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ def _run_design(d: Path, spec: str) -> tuple[Path, dict]:
     (d / "spec.toml").write_text(spec)
     env = {**os.environ, "PYTHONPATH": str(SRC), "MPLBACKEND": "Agg"}
     proc = subprocess.run([sys.executable, "-m", "dma_opt", "design", str(d / "spec.toml"),
-                           "--out", str(d / "out")], check=False, capture_output=True, text=True, env=env,
+                           "--out", str(d / "out"), "--json"], check=False, capture_output=True, text=True, env=env,
                           timeout=600)
     assert proc.returncode == 0, proc.stderr
     summary = json.loads(proc.stdout)  # one JSON object and nothing else (IPOPT is silent)
@@ -143,7 +143,7 @@ def _synthetic_rows(mask_column: bool = False) -> list[dict]:
 
 def test_fit_recovers_writes_params_and_params_work_everywhere(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     data = _write_csv(tmp_path / "data.csv", _synthetic_rows(mask_column=True), ["length_m", "force_N", "pattern", "mask"])
-    assert main(["fit", str(data), "--out", str(tmp_path / "params.toml")]) == 0
+    assert main(["fit", str(data), "--out", str(tmp_path / "params.toml"), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["parameters"]["stiffness[1]"] == pytest.approx(110.0, rel=1e-9)
     assert summary["parameters"]["stroke[3]"] == pytest.approx(0.0042, rel=1e-9)
@@ -221,7 +221,7 @@ length = 0.090
 force_window = [0.3, 1.5]
 pullout_margin = 0.0005
 """)
-    assert main(["design", str(spec), "--out", str(tmp_path / "o")]) == 0
+    assert main(["design", str(spec), "--out", str(tmp_path / "o"), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["optimum"] == "global" and summary["stiffness_ratio"] > 1
     cfg = load_config(tmp_path / "o" / "design.toml")

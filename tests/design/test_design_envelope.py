@@ -164,7 +164,7 @@ force = [[0.086, 0.2], [0.092, 1.0]]
 operating_max = 0.092
 """)
     out = tmp_path / "out"
-    assert main(["design", str(spec), "--out", str(out)]) == 0
+    assert main(["design", str(spec), "--out", str(out), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["optimum"] == "global" and summary["status"] == "feasible"
     report = (out / "report.md").read_text()

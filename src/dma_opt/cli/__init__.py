@@ -41,6 +41,7 @@ def _json_default(o: object) -> object:
 
 
 _WARNINGS: list[str] = []  # this command's configuration warnings (also in its JSON output)
+_DEPRECATED: list[str] = []  # deprecated flags used: a warning after the result, or in the error
 
 
 def print_json(obj: object) -> None:
@@ -159,6 +160,8 @@ def _finish_parsers(parser: argparse.ArgumentParser, top: bool = True) -> None:
     """Give every subcommand its one-line help as description and a ``--quiet`` flag."""
     subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
     if not subs:
+        # the whole command ("study report", not "study"), for error lines of the command
+        parser.set_defaults(_command=parser.prog.removeprefix("dma-opt").strip())
         if not any("--quiet" in a.option_strings for a in parser._actions):
             parser.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS,
                                 help="no progress bars on stderr")
@@ -356,6 +359,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     quiet_before: object = _UNSET
     command = ""
     _WARNINGS.clear()
+    _DEPRECATED.clear()
     token = budget._CURRENT.set(budget.current())
     old_show = warnings.showwarning
     warnings.showwarning = _warning_line
@@ -369,17 +373,19 @@ def main(argv: Sequence[str] | None = None) -> int:
                     if not exc.code:
                         raise
                     return int(exc.code) if isinstance(exc.code, int) else 2
-                command = " ".join(
-                    str(v) for v in (args.command, *(getattr(args, k, None) for k in (
-                        "config_command", "baseline_command", "mpc_command",
-                        "plot_command"))) if v)
+                command = str(getattr(args, "_command", args.command))
                 guard.command = command
                 if getattr(args, "quiet", False):
                     from dma_opt import progress
 
                     quiet_before = progress._OVERRIDE
                     progress.set_enabled(False)
-                return int(args.func(args) or 0)
+                if _DEPRECATED:  # in the JSON result too
+                    _WARNINGS.extend(w for w in _DEPRECATED if w not in _WARNINGS)
+                code = int(args.func(args) or 0)
+                for note in _DEPRECATED:  # after the result: stderr keeps one line on errors
+                    print(f"{_who(command)}: warning: {note}", file=sys.stderr)
+                return code
             except Interrupted as exc:
                 signum = exc.signum
             except KeyboardInterrupt:
@@ -403,7 +409,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             pass
         return 0
     except (DmaOptError, ValueError, OSError, KeyError) as exc:
-        print(f"{_who(command)}: error: {_one_line(exc)}", file=sys.stderr)
+        note = f" ({'; '.join(_DEPRECATED)})" if _DEPRECATED else ""
+        print(f"{_who(command)}: error: {_one_line(exc)}{note}", file=sys.stderr)
         return 2
     except ImportError as exc:
         print(f"{_who(command)}: error: {_one_line(exc)}", file=sys.stderr)
@@ -467,6 +474,107 @@ def _joint_pattern_arg(text: str, n_chains: int, name: str) -> object:
     return pats[0] if n_chains == 1 else tuple(pats)
 
 
+@contextlib.contextmanager
+def flag_names(names: dict[str, str]) -> Iterator[None]:
+    """Name the command-line flag in an error raised for a setting inside the block.
+
+    The library names its own arguments (``horizon must be >= 1 but is 0``); a user typed
+    ``--horizon``.  An error whose message starts with one of ``names`` (a field name followed
+    by a space, ``=``, ``:`` or ``[``) has that name replaced by its flag; with one name only,
+    any other message is prefixed with the flag.
+
+    Parameters
+    ----------
+    names : dict of str to str
+        Field name -> flag, e.g. ``{"horizon": "--horizon"}``.
+
+    Raises
+    ------
+    CliError
+        The error of the block with the flag named (exit 2 like any bad input).
+    """
+    import re
+
+    try:
+        yield
+    except (DmaOptError, ValueError) as exc:
+        if isinstance(exc, CliError) and any(f in str(exc) for f in names.values()):
+            raise
+        text = _one_line(exc)
+        for field, flag in names.items():
+            m = re.match(rf"{re.escape(field)}(?=[\s=:\[])", text)
+            if m:
+                raise CliError(flag + text[m.end():]) from exc
+        if len(names) == 1:
+            raise CliError(f"{next(iter(names.values()))}: {text}") from exc
+        raise
+
+
+def check_patterns(chains: Sequence, pattern: object, flag: str, text: str) -> None:
+    """Check a parsed pattern (one per chain) against the actuator, naming the flag.
+
+    Parameters
+    ----------
+    chains : sequence of Chain
+        The actuator's chains.
+    pattern : ndarray or tuple of ndarray
+        One pattern, or one per chain (from :func:`_joint_pattern_arg`).
+    flag : str
+        The flag the pattern came from, e.g. ``--pattern``.
+    text : str
+        What the user typed.
+
+    Raises
+    ------
+    CliError
+        ``--pattern 4,0,1,3,2: pattern has 5 entries but the chain has 4 units``.
+    """
+    from dma_opt.errors import PatternError
+
+    pats = pattern if isinstance(pattern, tuple) else (pattern,)
+    for c, (ch, p) in enumerate(zip(chains, pats, strict=False)):
+        try:
+            ch.active_masks(np.asarray(p))
+        except PatternError as exc:
+            which = f" (chain {'AB'[c]})" if len(chains) > 1 else ""
+            raise CliError(f"{flag} {text}{which}: {_one_line(exc)}") from None
+
+
+class _DeprecatedAlias(argparse.Action):
+    """An old spelling of a flag: stores into the new flag's destination and warns once."""
+
+    def __init__(self, option_strings: list[str], dest: str, new: str = "", **kwargs: object):
+        self.new = new
+        super().__init__(option_strings, dest, **kwargs)  # type: ignore[arg-type]
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        note = (f"{option_string} is deprecated (it meant different things in different "
+                f"commands); use {self.new}")
+        if note not in _DEPRECATED:
+            _DEPRECATED.append(note)
+        setattr(namespace, self.dest, values)
+
+
+def deprecated_alias(p: argparse.ArgumentParser, old: str, new: str, dest: str,
+                     type: Callable[[str], object] | None = None) -> None:
+    """Accept ``old`` as a deprecated spelling of ``new`` (a warning on stderr when used).
+
+    Parameters
+    ----------
+    p : argparse.ArgumentParser
+        The command's parser.
+    old, new : str
+        The old and the current flag.
+    dest : str
+        The destination of ``new``.
+    type : callable, optional
+        The converter of ``new``.
+    """
+    p.add_argument(old, dest=dest, action=_DeprecatedAlias, new=new, type=type,
+                   default=argparse.SUPPRESS, metavar="S",
+                   help=f"deprecated spelling of {new} (still accepted, with a warning)")
+
+
 def _json_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true",
                    help="print the result as one JSON object (default: readable text)")
@@ -478,9 +586,19 @@ def _state_args(p: argparse.ArgumentParser, x0_help: str, required: bool = False
     p.add_argument("--v0", default="0", metavar="M/S", help="velocity in m/s")
 
 
-def _t_final_arg(p: argparse.ArgumentParser, default: str | None) -> None:
-    p.add_argument("--t-final", required=default is None, default=default, metavar="S",
-                   help="simulated time in s")
+T_FINAL_DEFAULT = "3.0"
+"""Default run length (s) of every closed-loop command: the length of the paper's Fig. 10, 12
+and 15 runs, so a command run without ``--t-final`` reproduces a figure's time span."""
+
+
+def _t_final_arg(p: argparse.ArgumentParser, default: str | None = T_FINAL_DEFAULT,
+                 what: str = "simulated time in s") -> None:
+    if default is None:
+        p.add_argument("--t-final", required=True, metavar="S", help=what)
+        return
+    p.add_argument("--t-final", default=default, metavar="S",
+                   help=f"{what} (default: {default} s, the length of the paper's Fig. 10, 12 "
+                   "and 15 runs, in every closed-loop command)")
 
 
 def _mpc_args(p: argparse.ArgumentParser) -> None:
@@ -501,6 +619,14 @@ def _mpc_args(p: argparse.ArgumentParser) -> None:
                    "backend such as highs-hull (a cross-check: tens of seconds per step at T = 10)")
 
 
+def _positive_arg(text: str, name: str, unit: str) -> float:
+    """A finite number > 0 given on the command line (a time, a tolerance)."""
+    v = _float_arg(text, name)
+    if not v > 0:
+        raise CliError(f"{name} must be > 0 ({unit}) but is {text}")
+    return v
+
+
 def _int_arg(text: str, name: str) -> int:
     try:
         return int(text)
@@ -509,21 +635,25 @@ def _int_arg(text: str, name: str) -> int:
 
 
 def _mpc_settings(cfg, args: argparse.Namespace):
-    """The configuration's MPC settings with the command line's overrides applied (validated)."""
+    """The configuration's MPC settings with the command line's overrides applied (validated).
+
+    Each override is applied on its own, so an error names the flag that caused it
+    (``--horizon must be >= 1 but is 0``)."""
     from dataclasses import replace
 
-    changes: dict[str, object] = {}
-    if getattr(args, "horizon", None) is not None:
-        changes["horizon"] = _int_arg(args.horizon, "--horizon")
-    if getattr(args, "reference", None) is not None:
-        changes["reference"] = _length_arg(args.reference, "--reference", cfg)
-    if getattr(args, "min_dwell", None) is not None:
-        changes["min_dwell"] = _int_arg(args.min_dwell, "--min-dwell")
-    if getattr(args, "time_limit", None) is not None:
-        changes["time_limit"] = _float_arg(args.time_limit, "--time-limit")
-    if getattr(args, "window", None) is not None:
-        changes["window"] = args.window
-    return replace(cfg.mpc, **changes) if changes else cfg.mpc
+    s = cfg.mpc
+    for flag, field, parse in (
+            ("--horizon", "horizon", lambda t: _int_arg(t, "--horizon")),
+            ("--reference", "reference", lambda t: _length_arg(t, "--reference", cfg)),
+            ("--min-dwell", "min_dwell", lambda t: _int_arg(t, "--min-dwell")),
+            ("--time-limit", "time_limit", lambda t: _positive_arg(t, "--time-limit", "s")),
+            ("--window", "window", str)):
+        text = getattr(args, field, None)
+        if text is None:
+            continue
+        with flag_names({field: flag}):
+            s = replace(s, **{field: parse(text)})
+    return s
 
 
 def _length_arg(text: str, name: str, cfg) -> float:

@@ -17,6 +17,7 @@ from dma_opt.cli import (
     _state_args,
     _t_final_arg,
     emit,
+    print_json,
     subcommand,
 )
 
@@ -33,7 +34,7 @@ def _add_baseline(sub: argparse._SubParsersAction) -> None:
     _state_args(run, "initial position in m (default: 0.095 return spring, 0.090 antagonistic)")
     run.add_argument("--reference", default=None, metavar="M",
                      help="position reference in m (default: [mpc] reference; antagonistic 0.095)")
-    _t_final_arg(run, "3.0")
+    _t_final_arg(run)
     run.add_argument("--disturbance", default=None, metavar="N",
                      help="constant disturbance in N (default: the configuration's)")
     run.add_argument("--estimate-disturbance", action="store_true",
@@ -46,6 +47,7 @@ def _add_baseline(sub: argparse._SubParsersAction) -> None:
     _config_arg(tab)
     tab.add_argument("--points", type=int, default=1000, help="length grid points")
     tab.add_argument("--out", required=True, help="output .npz file")
+    _json_arg(tab)
     tab.set_defaults(func=_cmd_baseline_table)
     des = bsub.add_parser("design", help="the SEA model, gains, poles and ranks")
     _config_arg(des)
@@ -94,8 +96,11 @@ def _cmd_baseline_run(args: argparse.Namespace) -> int:
                                switch_on_time=plant.switch_on_time,
                                switch_off_time=plant.switch_off_time, sample_dt=1e-3)
     m = trajectory_metrics(traj, ref)
-    out = {"method": args.method, "reference": ref, "x0": x0, "disturbance": d,
-           "metrics": m.to_dict(), "design": ctl.design.to_dict()}
+    from dma_opt.io import keys_with_units
+
+    out = {"method": args.method, "reference_m": ref, "x0_m": x0, "disturbance_N": d,
+           "metrics": keys_with_units(m.to_dict()),
+           "design": keys_with_units(ctl.design.to_dict())}
     if out_folder is not None:
         from dma_opt.io import column_units, write_frame_atomic, write_json_atomic
         from dma_opt.plots import closed_loop_figure, phase_portrait, save_figure
@@ -131,6 +136,11 @@ def _cmd_baseline_table(args: argparse.Namespace) -> int:
     cfg = _load_config(args)
     tab = LookupTable.build(cfg.chain(), n_points=args.points)
     path = save_lookup_table(tab, args.out)
+    if args.json:
+        print_json({"file": str(path), "patterns": int(tab.patterns.shape[0]),
+                    "lengths": int(tab.grid.size),
+                    "interpolation_error_bound_N": float(tab.interpolation_error_bound())})
+        return 0
     print(f"wrote {path} ({tab.patterns.shape[0]} patterns x {tab.grid.size} lengths, "
           f"interpolation error <= {tab.interpolation_error_bound():.3g} N)")
     return 0
@@ -142,5 +152,8 @@ def _cmd_baseline_design(args: argparse.Namespace) -> int:
     cfg = _load_config(args)
     s = BaselineSettings(control_period=cfg.plant.control_period, reference=cfg.mpc.reference)
     d = design_baseline(cfg.chains(), cfg.load(), s)
-    emit(args, d.to_dict() | {"sea_ranks": list(d.sea.ranks())}, title="baseline design")
+    from dma_opt.io import keys_with_units
+
+    emit(args, keys_with_units(d.to_dict()) | {"sea_ranks": list(d.sea.ranks())},
+         title="baseline design")
     return 0

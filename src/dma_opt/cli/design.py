@@ -16,7 +16,15 @@ from pathlib import Path
 
 import numpy as np
 
-from dma_opt.cli import CliError, _config_arg, _json_default, _load_config, print_json, subcommand
+from dma_opt.cli import (
+    CliError,
+    _config_arg,
+    _json_arg,
+    _json_default,
+    _load_config,
+    emit,
+    subcommand,
+)
 from dma_opt.errors import ConfigError, ParameterError, PatternError
 
 log = logging.getLogger(__name__)
@@ -34,6 +42,7 @@ def _add_design(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--certify-time", type=float, default=60.0,
                    help="time budget of the certificate in s (default 60)")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
+    _json_arg(p)
     p.set_defaults(func=_cmd_design)
 
 
@@ -148,6 +157,8 @@ def _cmd_design(args: argparse.Namespace) -> int:
 
     if args.starts is not None and args.starts < 1:
         raise CliError(f"--starts must be >= 1 but is {args.starts}")
+    if not (math.isfinite(args.certify_time) and args.certify_time > 0):
+        raise CliError(f"--certify-time must be > 0 (s) but is {args.certify_time:g}")
     spec = read_spec(args.spec)
     base = _load_config(args)
     out = Path(args.out)
@@ -170,7 +181,7 @@ def _cmd_design(args: argparse.Namespace) -> int:
     if not args.no_plots:
         summary["figures"] = [str(p) for p in _design_figures(result, out)]
     write_json_atomic(summary, out / "summary.json", default=_json_default)
-    print_json(summary)
+    emit(args, summary, title=f"dma-opt design: {spec.source} -> {toml_path}")
     return 0
 
 
@@ -191,7 +202,7 @@ def _cmd_design_range(args: argparse.Namespace, spec, base, out: Path) -> int:
     if not args.no_plots:
         summary["figures"] = [str(_range_figure(result, out / "stiffness_range.png"))]
     write_json_atomic(summary, out / "summary.json", default=_json_default)
-    print_json(summary)
+    emit(args, summary, title=f"dma-opt design: {spec.source} -> {toml_path}")
     return 0
 
 
@@ -325,12 +336,14 @@ def _add_fit(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rest-per-unit", action="store_true",
                    help="fit one active rest length per unit (the data determine only their sum)")
     p.add_argument("--loss", default="linear",
-                   help="least-squares loss: linear, soft_l1, huber, cauchy, arctan (default linear)")
+                   choices=("linear", "soft_l1", "huber", "cauchy", "arctan"),
+                   help="least-squares loss (default linear)")
     p.add_argument("--f-scale", type=float, default=0.01, help="residual scale of a robust loss in N")
     p.add_argument("--keep-pullout", action="store_true",
                    help="do not exclude points beyond the fitted pull-out length")
     p.add_argument("--max-nfev", type=int, default=200, help="largest number of model evaluations")
     p.add_argument("--no-plots", action="store_true", help="skip the residual plot")
+    _json_arg(p)
     p.set_defaults(func=_cmd_fit)
 
 
@@ -442,6 +455,10 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     from dma_opt.design.report import fit_report, fit_summary
     from dma_opt.io import write_text_atomic
 
+    if not (math.isfinite(args.f_scale) and args.f_scale > 0):
+        raise CliError(f"--f-scale must be a force > 0 in N but is {args.f_scale:g}")
+    if args.max_nfev < 1:
+        raise CliError(f"--max-nfev must be an integer >= 1 but is {args.max_nfev}")
     base = _load_config(args)
     chain = base.chain()
     data = read_measurements(args.data, chain)
@@ -460,7 +477,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     summary["params_toml"] = str(path)
     if not args.no_plots:
         summary["figures"] = [str(_fit_figure(fit, data, out.with_name(out.stem + "_residuals.png")))]
-    print_json(summary)
+    emit(args, summary, title=f"dma-opt fit: {args.data} -> {path}")
     return 0
 
 

@@ -19,12 +19,18 @@ from dma_opt.cli import (
     _config_arg,
     _float_arg,
     _json_arg,
+    _length_arg,
     _load_config,
     _state_args,
     _t_final_arg,
+    deprecated_alias,
+    flag_names,
     print_json,
     subcommand,
 )
+
+_ASSIGNMENT_FLAGS = {"duty_limit": "--duty-limit", "duty_window": "--duty-window",
+                     "force_tolerance": "--force-tolerance"}
 
 _BACKENDS = "serial:PORT, nidaq:WIRING.toml, emulator or dry-run"
 
@@ -33,10 +39,14 @@ _BACKENDS = "serial:PORT, nidaq:WIRING.toml, emulator or dry-run"
 def _assignment(args: argparse.Namespace, cfg: Any):
     from dma_opt.hardware import AssignmentSettings
 
-    return AssignmentSettings(duty_limit=args.duty_limit, duty_window=args.duty_window,
-                              force_tolerance=args.force_tolerance,
-                              switch_on_time=cfg.plant.switch_on_time,
-                              switch_off_time=cfg.plant.switch_off_time)
+    ft = args.force_tolerance
+    if ft is not None and not (math.isfinite(ft) and ft >= 0):
+        raise CliError(f"--force-tolerance must be a force >= 0 in N but is {ft:g}")
+    with flag_names(_ASSIGNMENT_FLAGS):
+        return AssignmentSettings(duty_limit=args.duty_limit, duty_window=args.duty_window,
+                                  force_tolerance=args.force_tolerance,
+                                  switch_on_time=cfg.plant.switch_on_time,
+                                  switch_off_time=cfg.plant.switch_off_time)
 
 
 def _assignment_args(p: argparse.ArgumentParser) -> None:
@@ -50,13 +60,33 @@ def _assignment_args(p: argparse.ArgumentParser) -> None:
 
 def _x0(args: argparse.Namespace, cfg: Any) -> float:
     if getattr(args, "x0", None) is not None:
-        return _float_arg(args.x0, "--x0")
+        from dma_opt.model.ranges import check_position
+
+        return check_position(cfg.chains(), cfg.load(), _length_arg(args.x0, "--x0", cfg),
+                              "--x0")
     s = cfg.mpc
     return min(s.x_max, s.reference + 0.005)
 
 
 def _v0(args: argparse.Namespace) -> float:
     return _float_arg(getattr(args, "v0", "0"), "--v0")
+
+
+def _check_link_args(args: argparse.Namespace, cfg: Any) -> None:
+    """The link and timing flags of ``execute`` and ``run``, checked before any device opens."""
+    if not (math.isfinite(args.ack_timeout) and args.ack_timeout > 0):
+        raise CliError(f"--ack-timeout must be > 0 (s) but is {args.ack_timeout:g}")
+    if args.retries < 0:
+        raise CliError(f"--retries must be an integer >= 0 but is {args.retries}")
+    for name in ("ack_deadline", "compute_deadline"):
+        v = getattr(args, name, None)
+        if v is not None and not (math.isfinite(v) and v > 0):
+            raise CliError(f"--{name.replace('_', '-')} must be > 0 (s) but is {v:g}")
+    lt = getattr(args, "late_tolerance", None)
+    cp = cfg.plant.control_period
+    if lt is not None and not (math.isfinite(lt) and 0 <= lt < cp):
+        raise CliError(f"--late-tolerance must be in [0, {cp:g}) s (below the control period) "
+                       f"but is {lt:g}")
 
 
 def _n_steps(args: argparse.Namespace, cfg: Any) -> int:
@@ -160,7 +190,7 @@ def _add_schedule(sub: argparse._SubParsersAction) -> None:
                          "or --table")
     ex.add_argument("--controller", choices=["mpc", "baseline"], default="mpc",
                     help="controller of the closed-loop run (default mpc)")
-    _t_final_arg(ex, "2.0")
+    _t_final_arg(ex, what="simulated time of the closed-loop run in s")
     _state_args(ex, "initial position in m (default: the reference + 5 mm)")
     ex.add_argument("--table", default=None, help="CSV with columns A[,B][,t] of counts per unit")
     ex.add_argument("--solver", default=None, help="MPC solver (default [mpc] solver)")
@@ -178,6 +208,7 @@ def _add_schedule(sub: argparse._SubParsersAction) -> None:
     cv = ssub.add_parser("convert", help="convert a schedule between formats (exactly)")
     cv.add_argument("input", help="schedule file")
     cv.add_argument("output", help="output file (.json .csv .parquet .h)")
+    _json_arg(cv)
     cv.set_defaults(func=_cmd_schedule_convert)
     sh = ssub.add_parser("show", help="summary of a schedule file and its first steps")
     sh.add_argument("schedule", help="schedule file")
@@ -280,6 +311,10 @@ def _cmd_schedule_convert(args: argparse.Namespace) -> int:
 
     sched = load_schedule(args.input)
     path = save_schedule(sched, args.output)
+    if args.json:
+        print_json({"file": str(path), "input": args.input, "steps": sched.n_steps,
+                    "checksum": sched.checksum()})
+        return 0
     print(f"wrote {path} ({sched.n_steps} steps, checksum {sched.checksum()})")
     return 0
 
@@ -287,6 +322,8 @@ def _cmd_schedule_convert(args: argparse.Namespace) -> int:
 def _cmd_schedule_show(args: argparse.Namespace) -> int:
     from dma_opt.hardware import load_schedule
 
+    if args.rows < 0:
+        raise CliError(f"--rows must be a number of steps >= 0 but is {args.rows}")
     s = load_schedule(args.schedule)
     C, P, N = s.shape
     summary = {"file": args.schedule, "checksum": s.checksum(), "steps": s.n_steps,
@@ -381,9 +418,10 @@ def _add_execute(sub: argparse._SubParsersAction) -> None:
     _state_args(p, "emulator: initial position in m (default: the schedule's first predicted "
                 "position, else the reference + 5 mm)")
     _json_arg(p)
-    p.add_argument("--deadline", type=float, default=None,
-                   help="a step acknowledged later than this after its time is a missed "
-                        "deadline (default one control period)")
+    p.add_argument("--ack-deadline", type=float, default=None, metavar="S",
+                   help="a step acknowledged later than this many seconds after its planned "
+                        "time is a missed deadline (default one control period)")
+    deprecated_alias(p, "--deadline", "--ack-deadline", "ack_deadline", float)
     p.add_argument("--reset", action="store_true",
                    help="serial: clear a latched emergency stop on the device first")
     p.add_argument("--buffered", action="store_true",
@@ -396,6 +434,7 @@ def _cmd_execute(args: argparse.Namespace) -> int:
     from dma_opt.hardware.executor import execute_schedule
 
     cfg = _load_config(args)
+    _check_link_args(args, cfg)
     sched = load_schedule(args.schedule)
     x0 = float(sched.predicted_x[0]) if sched.has_predicted and args.x0 is None else None
     be = _backend(args.backend, cfg, args, x0)
@@ -407,7 +446,7 @@ def _cmd_execute(args: argparse.Namespace) -> int:
         be.reset_device()
     try:
         rep = execute_schedule(sched, be, chains=cfg.chains(), load=cfg.load(), log=args.log,
-                               deadline=args.deadline, buffered=args.buffered,
+                               deadline=args.ack_deadline, buffered=args.buffered,
                                switch_on_time=cfg.plant.switch_on_time,
                                switch_off_time=cfg.plant.switch_off_time,
                                realtime_priority=args.realtime_priority)
@@ -443,15 +482,17 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
                    help="controller (default mpc)")
     p.add_argument("--fallback", choices=["baseline", "all-off", "none"], default="baseline",
                    help="used when the controller misses its deadline (default baseline)")
-    p.add_argument("--deadline", type=float, default=None,
-                   help="seconds the controller may take per step (default half the period)")
+    p.add_argument("--compute-deadline", type=float, default=None, metavar="S",
+                   help="seconds the controller may take per step before the fallback answers "
+                        "(default half the control period)")
+    deprecated_alias(p, "--deadline", "--compute-deadline", "compute_deadline", float)
     p.add_argument("--overrun", choices=["skip", "run-late"], default="skip",
                    help="after a step that ends late: skip the instants it overran and go on "
                         "on the period grid (default), or run every instant late")
     p.add_argument("--late-tolerance", type=float, default=None,
                    help="seconds an instant may start late before it is skipped (default a "
                         "tenth of the control period)")
-    _t_final_arg(p, "2.0")
+    _t_final_arg(p, what="time to run on the device in s")
     _state_args(p, "emulator: initial position in m (default: the reference + 5 mm)")
     _json_arg(p)
     p.add_argument("--solver", default=None, help="MPC solver (default [mpc] solver)")
@@ -478,6 +519,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from dma_opt.hardware.executor import run_on_device
 
     cfg = _load_config(args)
+    _check_link_args(args, cfg)
     steps = _n_steps(args, cfg)
     pl = cfg.plant
     ctl, _ = _controller(args.controller, cfg, args.solver)
@@ -490,13 +532,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
     try:
         run = run_on_device(be, cfg.chains(), ctl, (steps - 0.5) * pl.control_period,
                             control_period=pl.control_period, assignment=_assignment(args, cfg),
-                            fallback=fb, deadline=args.deadline, log=args.log,
+                            fallback=fb, deadline=args.compute_deadline, log=args.log,
                             overrun=args.overrun, late_tolerance=args.late_tolerance,
                             realtime_priority=args.realtime_priority)
     except KeyboardInterrupt as exc:
         return _interrupted("run", exc)
     if args.json:
-        print_json({"backend": be.name, "steps": len(run.steps), "x_final": float(run.x[-1]),
+        print_json({"backend": be.name, "steps": len(run.steps), "x_final_m": float(run.x[-1]),
                     "fell_back": run.fell_back, "skipped_instants": run.skipped,
                     "motor_unit_failures": [vars(f) for f in run.failures],
                     "clipped_steps": run.clipped,
@@ -567,14 +609,20 @@ def _cmd_emulator(args: argparse.Namespace) -> int:
     cfg = _load_config(args)
     pl = cfg.plant
     chains = cfg.chains()
-    faults = EmulatorFaults(drop_rx_every=args.drop_every, corrupt_tx_every=args.corrupt_every,
-                            delay_tx=args.delay, mute_after=args.mute_after,
-                            plant_work=args.plant_work)
-    failures = _parse_failures(args.fail_motor_unit, chains)
-    emu = DeviceEmulator(chains if len(chains) > 1 else chains[0], cfg.load(), _x0(args, cfg),
-                         _v0(args), disturbance=pl.disturbance, switch_on_time=pl.switch_on_time,
-                         switch_off_time=pl.switch_off_time, watchdog_timeout=args.watchdog,
-                         lockstep=args.lockstep, faults=faults, sensor=not args.no_sensor)
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration >= 0):
+        raise CliError(f"--duration must be >= 0 (s) but is {args.duration:g}")
+    with flag_names({"drop_rx_every": "--drop-every", "corrupt_tx_every": "--corrupt-every",
+                     "delay_tx": "--delay", "mute_after": "--mute-after",
+                     "plant_work": "--plant-work", "watchdog_timeout": "--watchdog"}):
+        faults = EmulatorFaults(drop_rx_every=args.drop_every,
+                                corrupt_tx_every=args.corrupt_every, delay_tx=args.delay,
+                                mute_after=args.mute_after, plant_work=args.plant_work)
+        failures = _parse_failures(args.fail_motor_unit, chains)
+        emu = DeviceEmulator(chains if len(chains) > 1 else chains[0], cfg.load(),
+                             _x0(args, cfg), _v0(args), disturbance=pl.disturbance,
+                             switch_on_time=pl.switch_on_time,
+                             switch_off_time=pl.switch_off_time, watchdog_timeout=args.watchdog,
+                             lockstep=args.lockstep, faults=faults, sensor=not args.no_sensor)
     if args.realtime_priority is not None:  # the threads started below inherit the policy
         from dma_opt.hardware.executor import set_realtime_priority
 

@@ -14,6 +14,7 @@ from dma_opt.cli import (
     _length_arg,
     _load_config,
     _pattern_arg,
+    check_patterns,
     emit,
     print_json,
     subcommand,
@@ -75,20 +76,21 @@ def _cmd_force(args: argparse.Namespace) -> int:
     from dma_opt.model.ranges import check_length
 
     pattern = _pattern_arg(args.pattern)
+    check_patterns([chain], pattern, "--pattern", args.pattern)
     length = check_length(chain, _length_arg(args.length, "--length", cfg), "--length")
     tab = chain.table(pattern)
     out = {
-        "force": float(tab.force(length)[0]),
-        "unit_lengths": tab.unit_lengths(length)[0].tolist(),
+        "force_N": float(tab.force(length)[0]),
+        "unit_lengths_m": tab.unit_lengths(length)[0].tolist(),
         "classes": [UnitClass(int(c)).name for c in tab.unit_classes(length)[0]],
-        "stiffness": float(tab.stiffness(length)[0]),
-        "critical_lengths": [float(v) for v in chain.critical_lengths(pattern)],
-        "ultimate_length": float(tab.ultimate_length()[0]),
+        "stiffness_N_m": float(tab.stiffness(length)[0]),
+        "critical_lengths_m": [float(v) for v in chain.critical_lengths(pattern)],
+        "ultimate_length_m": float(tab.ultimate_length()[0]),
     }
-    beyond = length > out["ultimate_length"]
+    beyond = length > out["ultimate_length_m"]
     warning = (
         f"warning: {length:.6g} m is beyond this pattern's ultimate length "
-        f"{out['ultimate_length']:.6g} m: active motor units would pull out (docs/actuator.md)"
+        f"{out['ultimate_length_m']:.6g} m: active motor units would pull out (docs/actuator.md)"
     )
     if beyond:  # on stderr in both modes, so stdout stays the result alone
         print(warning, file=sys.stderr)
@@ -96,13 +98,13 @@ def _cmd_force(args: argparse.Namespace) -> int:
         print_json(out)
         return 0
     print(f"pattern {format_pattern(pattern)} at chain length {length:.6g} m")
-    print(f"  force            {out['force']:.6g} N")
-    print(f"  stiffness        {out['stiffness']:.6g} N/m")
-    print("  unit lengths     " + ", ".join(f"{v:.6g}" for v in out["unit_lengths"]) + " m")
+    print(f"  force            {out['force_N']:.6g} N")
+    print(f"  stiffness        {out['stiffness_N_m']:.6g} N/m")
+    print("  unit lengths     " + ", ".join(f"{v:.6g}" for v in out["unit_lengths_m"]) + " m")
     print("  classes          " + ", ".join(out["classes"]))
-    crit = ", ".join(f"{v:.6g}" for v in out["critical_lengths"]) or "none"
+    crit = ", ".join(f"{v:.6g}" for v in out["critical_lengths_m"]) or "none"
     print(f"  critical lengths {crit} m")
-    print(f"  ultimate length  {out['ultimate_length']:.6g} m")
+    print(f"  ultimate length  {out['ultimate_length_m']:.6g} m")
     return 0
 
 
@@ -180,11 +182,8 @@ def _cmd_plot_force_length(args: argparse.Namespace) -> int:
     cfg = _load_config(args)
     chain = cfg.chain()
     pats = [_pattern_arg(t) for t in args.pattern]
-    lens = {len(p) for p in pats}
-    if lens != {chain.n_units}:
-        raise CliError(f"--pattern must have {chain.n_units} entries each but has {sorted(lens)}")
-    for p in pats:
-        chain.active_masks(p)  # validate before drawing
+    for t, p in zip(args.pattern, pats, strict=True):
+        check_patterns([chain], p, "--pattern", t)  # validate before drawing
     if Path(args.out).suffix.lower() not in (".png", ".pdf", ".svg"):
         raise CliError(f"--out must end in .png, .pdf or .svg but is {args.out!r}")
     if Path(args.out).is_dir():

@@ -18,6 +18,7 @@ from dma_opt.cli import (
     _mpc_settings,
     _state_args,
     _t_final_arg,
+    check_patterns,
     emit,
     print_json,
     stdout_to_stderr,
@@ -40,6 +41,11 @@ def _solver_name(args: argparse.Namespace, cfg) -> str:
         from dma_opt.control.mpc import solver_names
 
         raise CliError(f"--solver must name a solver ({', '.join(solver_names())}) but is empty")
+    from dma_opt.control.mpc import solver_names
+
+    if args.solver not in solver_names():
+        raise CliError(f"--solver must be one of {', '.join(solver_names())} but is "
+                       f"{args.solver!r}")
     return args.solver
 
 
@@ -71,6 +77,7 @@ def _mpc_previous(text: str | None, chains: tuple) -> tuple:
     if text is None:
         return tuple(np.zeros(c.n_units, dtype=np.int64) for c in chains)
     pats = _joint_pattern_arg(text, len(chains), "--previous")
+    check_patterns(chains, pats, "--previous", text)
     return pats if isinstance(pats, tuple) else (pats,)
 
 
@@ -109,7 +116,7 @@ def _add_mpc(sub: argparse._SubParsersAction) -> None:
         "closed_loop.png to --out.")
     _config_arg(run)
     _state_args(run, "initial position in m (default: the reference + 5 mm)")
-    _t_final_arg(run, "1.0")
+    _t_final_arg(run)
     run.add_argument("--disturbance", default=None, metavar="N",
                      help="disturbance force in N (default: the configuration's)")
     _mpc_args(run)

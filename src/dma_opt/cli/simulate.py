@@ -16,6 +16,7 @@ from dma_opt.cli import (
     _load_config,
     _state_args,
     _t_final_arg,
+    check_patterns,
     emit,
     subcommand,
 )
@@ -39,12 +40,16 @@ def _sim_switch(text: str, chains: list, load) -> object:
     kind, _, rest = text.partition(":")
     usage = ("--switch must be velocity:EXTENDING/RETRACTING, position:X:LEFT/RIGHT or "
              f"time:T:FIRST/SECOND (patterns such as 3,3,3,3/5,1,0,0) but is {text!r}")
+    def checked(t: str) -> object:
+        pat = _sim_patterns(t, n_chains, "--switch")
+        check_patterns(chains, pat, "--switch", text)
+        return pat
+
     if kind == "velocity":
         pair = rest.split("/")
         if len(pair) != 2:
             raise CliError(usage)
-        return VelocitySwitch(_sim_patterns(pair[0], n_chains, "--switch"),
-                              _sim_patterns(pair[1], n_chains, "--switch"))
+        return VelocitySwitch(checked(pair[0]), checked(pair[1]))
     if kind in ("position", "time"):
         at, _, pats = rest.partition(":")
         pair = pats.split("/")
@@ -53,8 +58,10 @@ def _sim_switch(text: str, chains: list, load) -> object:
         value = _float_arg(at, f"--switch {kind}")
         if kind == "position":
             value = check_position(chains, load, value, "--switch position threshold")
-        a = _sim_patterns(pair[0], n_chains, "--switch")
-        b = _sim_patterns(pair[1], n_chains, "--switch")
+        elif value < 0:
+            raise CliError(f"--switch time:T:FIRST/SECOND needs a switching time T >= 0 s but "
+                           f"T is {at} in {text!r}")
+        a, b = checked(pair[0]), checked(pair[1])
         return PositionSwitch(value, a, b) if kind == "position" else TimeSwitch([value], [a, b])
     raise CliError(usage)
 
@@ -134,6 +141,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     if args.format == "parquet":
         require("pyarrow", "parquet", "writing Parquet files")
     pattern = None if args.pattern is None else _sim_patterns(args.pattern, n, "--pattern")
+    if pattern is not None:
+        check_patterns(chains, pattern, "--pattern", args.pattern)
     if args.switch is None and pattern is None:
         raise CliError("give --pattern (held from t = 0) or --switch (a switching law)")
     if pattern is not None:

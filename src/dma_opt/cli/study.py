@@ -42,6 +42,8 @@ def _add_study(sub: argparse._SubParsersAction) -> None:
                                       "maps over two axes, Pareto fronts.")
     rep.add_argument("dir", help="the study's results folder (from 'study run --out')")
     rep.add_argument("--out", default=None, help="report folder (default DIR/report)")
+    rep.add_argument("--json", action="store_true",
+                     help="print the files written as one JSON object (default: one per line)")
     rep.set_defaults(func=_cmd_study_report)
 
 
@@ -61,6 +63,8 @@ def _cmd_study_run(args: argparse.Namespace) -> int:
         raise CliError("study run needs --out DIR (the results folder)")
     if args.workers is not None and args.workers < 1:
         raise CliError(f"--workers must be >= 1 but is {args.workers}")
+    if args.max_runs is not None and args.max_runs < 0:
+        raise CliError(f"--max-runs must be a number of runs >= 0 but is {args.max_runs}")
     spec = load_spec(args.spec)
     if args.check:
         out = {"study": spec.name, "runs": spec.n_runs, "points": spec.n_points,
@@ -95,6 +99,9 @@ def _cmd_study_report(args: argparse.Namespace) -> int:
     from dma_opt.studies.report import write_report
 
     files = write_report(args.dir, args.out)
+    if args.json:
+        print_json({"store": str(args.dir), "files": [str(f) for f in files]})
+        return 0
     for f in files:
         print(f)
     return 0

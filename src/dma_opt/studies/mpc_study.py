@@ -162,7 +162,9 @@ def write_run(out_dir: Path, traj, ctl: HybridMPC, reference: float, title: str,
     files.append(write_frame_atomic(column_units(ctl.records.to_frame()),
                                     out_dir / "solve_records.csv"))
     m = trajectory_metrics(traj, reference, window=min(WINDOW, 0.25 * float(traj.t[-1]) or 0.01))
-    summary = {"metrics": m.to_dict(), "solver": solve_stats(ctl.records),
+    from dma_opt.io import keys_with_units
+
+    summary = {"metrics": keys_with_units(m.to_dict()), "solver": solve_stats(ctl.records),
                "settings": {k: getattr(ctl.settings, k) for k in ctl.settings.__dataclass_fields__}}
     files.append(write_json_atomic(summary, out_dir / "metrics.json", default=str))
     if plots:
