@@ -77,7 +77,7 @@ def test_bad_spec_is_one_line_before_any_run(tmp_path: Path, capsys, text: str,
     out = tmp_path / "out"
     assert main(["study", "run", str(spec), "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.startswith("dma-opt study: error:") and needle in err and "\n" not in err
+    assert err.startswith("dma-opt study run: error:") and needle in err and "\n" not in err
     assert not out.exists()  # nothing ran, nothing written
 
 
