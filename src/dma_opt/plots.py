@@ -14,6 +14,9 @@ chosen.  Lengths are drawn in mm, velocities in mm/s, times in s.
   time of every step when the controller recorded one.
 * :func:`horizon_figure`: one MPC solve: the predicted positions and velocities over the horizon
   against the bounds and the reference, and the planned pattern of every step.
+
+Legends never cover data: :func:`legend_outside` (beside one panel), :func:`figure_legend_below`
+(one legend for several panels) and :func:`place_labels` (point labels that do not overlap).
 """
 
 from __future__ import annotations
@@ -68,6 +71,147 @@ def save_figure(fig: Any, path: str | os.PathLike[str], dpi: int = 120) -> Path:
                                                          format=fmt))
     finally:
         _plt().close(fig)
+
+
+def legend_outside(ax: Any, *, fontsize: float = 7, **kwargs: Any) -> Any:
+    """The legend of ``ax`` to the right of the axes, where it cannot cover data.
+
+    :func:`save_figure` saves with a tight bounding box, so the legend is in the file.
+
+    Parameters
+    ----------
+    ax : matplotlib.axes.Axes
+        The axes whose labelled artists are listed.
+    fontsize : float
+        Font size of the entries.
+    **kwargs
+        Passed on to :meth:`matplotlib.axes.Axes.legend` (``title``, ``ncol``, ...).
+
+    Returns
+    -------
+    matplotlib.legend.Legend
+    """
+    return ax.legend(fontsize=fontsize, loc="upper left", bbox_to_anchor=(1.02, 1.0),
+                     borderaxespad=0.0, **kwargs)
+
+
+def figure_legend_below(fig: Any, axes: Sequence[Any], *, fontsize: float = 8,
+                        ncol: int | None = None) -> Any:
+    """One legend for several panels, below them: each label once, none over the data.
+
+    Parameters
+    ----------
+    fig : matplotlib.figure.Figure
+        The figure.
+    axes : sequence of matplotlib.axes.Axes
+        The panels whose labelled artists are collected (the first occurrence of a label wins).
+    fontsize : float
+        Font size of the entries.
+    ncol : int, optional
+        Columns (default: all entries in one row when there are at most three, else two rows).
+
+    Returns
+    -------
+    matplotlib.legend.Legend
+    """
+    handles: dict[str, Any] = {}
+    for ax in axes:
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            handles.setdefault(lab, h)
+    n = len(handles)
+    cols = ncol if ncol is not None else (n if n <= 3 else int(np.ceil(n / 2)))
+    return fig.legend(list(handles.values()), list(handles), loc="upper center",
+                      bbox_to_anchor=(0.5, 0.0), ncol=max(1, cols), fontsize=fontsize,
+                      frameon=False)
+
+
+def _overlaps(a: Any, boxes: Sequence[Any]) -> bool:
+    return any(a.overlaps(b) for b in boxes)
+
+
+def place_labels(ax: Any, x: Sequence[float], y: Sequence[float], texts: Sequence[str], *,
+                 avoid: tuple[Sequence[float], Sequence[float]] | None = None,
+                 fontsize: float = 6, marker_pt: float = 4.0) -> list[Any]:
+    """Write ``texts`` beside the points ``(x, y)`` so that no two labels overlap.
+
+    A small greedy de-overlap in the spirit of adjustText: each label in turn takes the first
+    of 8 positions around its point (right, left, above, below and the diagonals), at 1, 2.5
+    and 4.5 times the base offset, whose box overlaps no label placed before, no marker of
+    ``avoid`` (and of the labelled points) and stays inside the axes; a label moved away from
+    its point gets a thin leader line.  When no position is free, the least crowded one is
+    used.  Call it after the layout is final (``tight_layout``, colour bars): the boxes are
+    measured in display coordinates.
+
+    Parameters
+    ----------
+    ax : matplotlib.axes.Axes
+        The axes (with its final limits and position).
+    x, y : sequence of float
+        The labelled points, in data coordinates.
+    texts : sequence of str
+        One label per point.
+    avoid : (sequence of float, sequence of float), optional
+        Further points (data coordinates) no label may cover, e.g. every marker of the plot.
+    fontsize : float
+        Font size of the labels.
+    marker_pt : float
+        Half the width of a marker in points (the box kept free around each point).
+
+    Returns
+    -------
+    list of matplotlib.text.Annotation
+        The labels drawn.
+    """
+    from matplotlib.transforms import Bbox
+
+    fig = ax.figure
+    fig.canvas.draw()  # a renderer, and the final transforms
+    renderer = fig.canvas.get_renderer()
+    px = fig.dpi / 72.0  # points -> display pixels
+    r = marker_pt * px
+    ox, oy = (list(avoid[0]), list(avoid[1])) if avoid is not None else ([], [])
+    pts = ax.transData.transform(np.column_stack([list(x) + ox, list(y) + oy])) \
+        if (len(x) + len(ox)) else np.zeros((0, 2))
+    markers = [Bbox.from_extents(u - r, v - r, u + r, v + r) for u, v in pts]
+    frame = ax.get_window_extent(renderer)
+    placed: list[Any] = []
+    out: list[Any] = []
+    base = 3.0
+    dirs = [(1, 1, "left", "bottom"), (1, -1, "left", "top"), (-1, 1, "right", "bottom"),
+            (-1, -1, "right", "top"), (1, 0, "left", "center"), (-1, 0, "right", "center"),
+            (0, 1, "center", "bottom"), (0, -1, "center", "top")]
+    for k, (xk, yk, txt) in enumerate(zip(x, y, texts, strict=True)):
+        best = None
+        for scale in (1.0, 2.5, 4.5):
+            for dx, dy, ha, va in dirs:
+                off = (dx * (base + marker_pt) * scale, dy * (base + marker_pt) * scale)
+                t = ax.annotate(txt, (xk, yk), xytext=off, textcoords="offset points",
+                                fontsize=fontsize, ha=ha, va=va, zorder=4)
+                bb = t.get_window_extent(renderer)
+                others = [m for i, m in enumerate(markers) if i != k]
+                clash = (sum(bb.overlaps(b) for b in placed) + sum(bb.overlaps(m) for m in others)
+                         + (0 if frame.contains(bb.x0, bb.y0) and frame.contains(bb.x1, bb.y1)
+                            else 1))
+                if best is None or clash < best[0]:
+                    if best is not None:
+                        best[1].remove()
+                    best = (clash, t, bb, scale)
+                else:
+                    t.remove()
+                if clash == 0:
+                    break
+            if best is not None and best[0] == 0:
+                break
+        _, t, bb, scale = best  # type: ignore[misc]
+        if scale > 1.0:
+            t.remove()
+            t = ax.annotate(txt, (xk, yk), xytext=t.xyann, textcoords="offset points",
+                            fontsize=fontsize, ha=t.get_ha(), va=t.get_va(), zorder=4,
+                            arrowprops={"arrowstyle": "-", "lw": 0.5, "color": "0.4",
+                                        "shrinkA": 0, "shrinkB": 2})
+        placed.append(bb)
+        out.append(t)
+    return out
 
 
 def _label(pattern: Sequence[int] | np.ndarray) -> str:
@@ -672,6 +816,8 @@ def study_pareto_figure(df: Any, x: str = "radius", y: str = "toggles_per_second
     cvals = df[color].astype(float) * fc
     norm = plt.Normalize(float(np.nanmin(cvals)), float(np.nanmax(cvals))) if len(df) else None
     sc = None
+    labels: list[tuple[float, float, str]] = []  # (x, y, text) of the 2-D front's points
+    every: tuple[list[float], list[float]] = ([], [])  # every marker, kept free of labels
     for i, (name, g) in enumerate(df.groupby(by, sort=False)):
         X = g[x].astype(float).to_numpy() * fx
         Y = g[y].astype(float).to_numpy() * fy
@@ -685,14 +831,25 @@ def study_pareto_figure(df: Any, x: str = "radius", y: str = "toggles_per_second
         ax.plot(X[m2][order], Y[m2][order], "-", color=f"C{i}", lw=1.0, zorder=2)
         if annotate:
             for k in np.flatnonzero(m2):
-                txt = ", ".join(f"{g[a].iloc[k]}" for a in annotate)
-                ax.annotate(txt, (X[k], Y[k]), fontsize=6, xytext=(3, 3),
-                            textcoords="offset points")
+                labels.append((X[k], Y[k], ", ".join(f"{g[a].iloc[k]}" for a in annotate)))
+        every[0].extend(X)
+        every[1].extend(Y)
     ax.set_xlabel(lx + " (minimise)")
     ax.set_ylabel(ly + " (minimise)")
     ax.grid(alpha=0.3)
     if sc is not None:
         fig.colorbar(sc, ax=ax, label=lc)
-        ax.legend(fontsize=7, title="black edge: 3-D front; line: 2-D front", title_fontsize=7)
+        title = "black edge: 3-D front; line: 2-D front"
+        if annotate:
+            title += "\nlabels on the 2-D front: " + ", ".join(annotate)
+        leg = ax.legend(fontsize=7, title=title, title_fontsize=7, loc="upper center",
+                        bbox_to_anchor=(0.5, -0.14), ncol=min(4, df[by].nunique()),
+                        frameon=False)
+        for h in leg.legend_handles:  # the key shows the shape, not one point's colour
+            h.set_facecolor("0.6")
+            h.set_edgecolor("k")
     fig.tight_layout()
+    if labels:
+        lx_, ly_, lt_ = zip(*labels, strict=True)
+        place_labels(ax, lx_, ly_, lt_, avoid=(every[0], every[1]))
     return fig

@@ -225,7 +225,7 @@ def main(out_dir: Path) -> list[Path]:
     """Every scenario, MPC and baseline rows, figures and the solve records."""
     import pandas as pd
 
-    from dma_opt.plots import _plt, save_figure
+    from dma_opt.plots import _plt, figure_legend_below, save_figure
 
     plt = _plt()
 
@@ -304,8 +304,8 @@ def main(out_dir: Path) -> list[Path]:
             where = "return spring" if sc.load == "return_spring" else "antagonistic pair"
             ax.set_title(f"Fig. {sc.figure[3:]}: {where}, disturbance {sc.disturbance:+.1f} N",
                          fontsize=10)
-            ax.legend(fontsize=7)
         fig.tight_layout()
+        figure_legend_below(fig, axs[0])  # one legend under the panels, never over the data
         files.append(save_figure(fig, out_dir / f"{fig_name}_mpc.png", dpi=130))
     fig, ax = plt.subplots(figsize=(6, 4))
     described = {sc.name: sc.describe() for sc in SCENARIOS}

@@ -163,7 +163,7 @@ def _title(sc: Scenario) -> str:
 def main(out_dir: Path) -> list[Path]:
     """Run every scenario, write figures and tables; returns the files written."""
     from dma_opt.io import write_frame_atomic, write_json_atomic
-    from dma_opt.plots import _plt, save_figure
+    from dma_opt.plots import _plt, legend_outside, save_figure
 
     plt = _plt()
 
@@ -188,10 +188,10 @@ def main(out_dir: Path) -> list[Path]:
                "disturbance_N": sc.disturbance, "tuned": sc.tuned, "x0": sc.x0, **m.to_dict()}
         rows.append(row)
         if sc.figure and sc.n_units == 4:
-            fig, ax = plt.subplots(figsize=(6, 4.5))
+            fig, ax = plt.subplots(figsize=(8.4, 4.5))  # axes 6 in wide, legend beside
             _phase_plot(ax, traj, ctl, sc, m)
             ax.set_title(_title(sc), fontsize=10)
-            ax.legend(fontsize=7, loc="best")
+            legend_outside(ax)  # beside the axes: inside, it covered the trajectory or R
             fig.tight_layout()
             files.append(save_figure(fig, out_dir / f"{sc.figure}_{sc.name}.png", dpi=130))
     # Figure 9: the observer's estimate against the true state (Method II, return spring)
