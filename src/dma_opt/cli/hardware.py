@@ -89,6 +89,24 @@ def _check_link_args(args: argparse.Namespace, cfg: Any) -> None:
                        f"but is {lt:g}")
 
 
+def _check_common(args: argparse.Namespace) -> None:
+    """``--solver``, ``--realtime-priority`` and ``--mute-after``, where a command has them,
+    before any work."""
+    solver = getattr(args, "solver", None)
+    if solver is not None:
+        from dma_opt.control.mpc import solver_names
+
+        if solver not in solver_names():
+            raise CliError(f"--solver must be one of {', '.join(solver_names())} but is "
+                           f"{solver!r}")
+    prio = getattr(args, "realtime_priority", None)
+    if prio is not None and not 1 <= prio <= 99:
+        raise CliError(f"--realtime-priority must be an integer in [1, 99] but is {prio}")
+    mute = getattr(args, "mute_after", None)
+    if mute is not None and mute < 0:
+        raise CliError(f"--mute-after must be a number of frames >= 0 but is {mute}")
+
+
 def _n_steps(args: argparse.Namespace, cfg: Any) -> int:
     tf = _float_arg(args.t_final, "--t-final")
     if not tf > 0:
@@ -220,6 +238,7 @@ def _add_schedule(sub: argparse._SubParsersAction) -> None:
 def _cmd_schedule_export(args: argparse.Namespace) -> int:
     from dma_opt.hardware import schedule_from_counts, schedule_from_plan, schedule_from_trajectory
 
+    _check_common(args)
     cfg = _load_config(args)
     chains, load, pl = cfg.chains(), cfg.load(), cfg.plant
     asg = _assignment(args, cfg)
@@ -433,6 +452,7 @@ def _cmd_execute(args: argparse.Namespace) -> int:
     from dma_opt.hardware import load_schedule
     from dma_opt.hardware.executor import execute_schedule
 
+    _check_common(args)
     cfg = _load_config(args)
     _check_link_args(args, cfg)
     sched = load_schedule(args.schedule)
@@ -518,6 +538,7 @@ class _AllOff:
 def _cmd_run(args: argparse.Namespace) -> int:
     from dma_opt.hardware.executor import run_on_device
 
+    _check_common(args)
     cfg = _load_config(args)
     _check_link_args(args, cfg)
     steps = _n_steps(args, cfg)
@@ -606,6 +627,7 @@ def _parse_failures(specs: list[str], chains: list) -> list[tuple[float, int, in
 def _cmd_emulator(args: argparse.Namespace) -> int:
     from dma_opt.hardware.emulator import DeviceEmulator, EmulatorFaults
 
+    _check_common(args)
     cfg = _load_config(args)
     pl = cfg.plant
     chains = cfg.chains()
