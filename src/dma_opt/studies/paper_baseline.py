@@ -122,7 +122,8 @@ def run_scenario(sc: Scenario, chain: Chain | None = None, table: LookupTable | 
     return traj, ctl
 
 
-def _phase_plot(ax, traj, ctl, sc: Scenario, metrics, show_estimate: bool = False) -> None:
+def _phase_plot(ax, traj, ctl, sc: Scenario, metrics, show_estimate: bool = False,
+                radius_in_label: bool = True) -> None:
     x_mm = traj.x * 1e3
     v_mm = traj.v * 1e3
     ax.plot(x_mm, v_mm, lw=0.8, color="C0", label="true state")
@@ -147,7 +148,8 @@ def _phase_plot(ax, traj, ctl, sc: Scenario, metrics, show_estimate: bool = Fals
                           / traj.load.mass)
         th = np.linspace(0, 2 * np.pi, 200)
         ax.plot((sc.reference + R * np.cos(th)) * 1e3, R * omega * np.sin(th) * 1e3, "r--",
-                lw=0.7, label=f"final neighbourhood R = {R * 1e3:.2f} mm")
+                lw=0.7, label=f"final neighbourhood R = {R * 1e3:.2f} mm" if radius_in_label
+                else "final neighbourhood (R in the title)")
     ax.set_xlabel("position x (mm)")
     ax.set_ylabel("velocity (mm/s)")
     ax.grid(alpha=0.3)
@@ -163,7 +165,7 @@ def _title(sc: Scenario) -> str:
 def main(out_dir: Path) -> list[Path]:
     """Run every scenario, write figures and tables; returns the files written."""
     from dma_opt.io import write_frame_atomic, write_json_atomic
-    from dma_opt.plots import _plt, legend_outside, save_figure
+    from dma_opt.plots import _plt, figure_legend_below, legend_outside, save_figure
 
     plt = _plt()
 
@@ -219,11 +221,11 @@ def main(out_dir: Path) -> list[Path]:
     fig, axes = plt.subplots(2, 3, figsize=(15, 8))
     for ax, sc in zip(axes.T.ravel(), p2, strict=True):
         traj, ctl, m = runs[sc.name]
-        _phase_plot(ax, traj, ctl, sc, m)
-        ax.set_title(_title(sc).replace(": ", " (two units): ", 1),
-                     fontsize=9)
-        ax.legend(fontsize=6)
+        _phase_plot(ax, traj, ctl, sc, m, radius_in_label=False)
+        ax.set_title(_title(sc).replace(": ", " (two units): ", 1)
+                     + f"\nR = {m.radius * 1e3:.2f} mm", fontsize=9)
     fig.tight_layout()
+    figure_legend_below(fig, axes.ravel(), ncol=6)  # one legend under the panels, off the data
     files.append(save_figure(fig, out_dir / "fig_two_units.png", dpi=110))
     # paper rule against the tuned baseline (Method II, return spring and antagonistic)
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
