@@ -20,7 +20,7 @@ from dma_opt.cli import _DeprecatedAlias, build_parser, main
 PRINTS_RESULT = {"config check", "force", "patterns", "baseline run", "baseline design",
                  "baseline table", "simulate", "mpc step", "mpc run", "demo", "study run",
                  "study report", "schedule export", "schedule validate", "schedule convert",
-                 "schedule show", "execute", "run", "design", "fit"}
+                 "schedule show", "execute", "run", "design", "fit", "serve"}
 # commands with no result to print: a figure file, a TOML text, a serving port
 NO_RESULT = {"config show", "plot force-length", "emulator"}
 # names that must not appear: the old or alternative spellings of the shared options
@@ -238,6 +238,8 @@ BAD_VALUES = [
     (["schedule", "export", "--out", "s.json", "--source", "plan", "--solver", "nope"],
      "--solver must be one of search,"),
     (["run", "--backend", "dry-run", "--solver", "nope"], "--solver must be one of search,"),
+    (["serve", "--idle-timeout", "-1", "--socket", NOWHERE],
+     "--idle-timeout must be > 0 seconds (or inf) but is -1"),
     (["design", NOWHERE, "--out", "o", "--certify-time", "0"],
      "--certify-time must be > 0 (s) but is 0"),
     (["design", NOWHERE, "--out", "o", "--starts", "0"], "--starts must be >= 1 but is 0"),
