@@ -50,10 +50,11 @@ def _assignment(args: argparse.Namespace, cfg: Any):
 
 
 def _assignment_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--duty-limit", type=float, default=1.0,
+    p.add_argument("--duty-limit", type=float, default=1.0, metavar="FRACTION",
                    help="largest on-fraction of any motor unit over the duty window (default 1)")
-    p.add_argument("--duty-window", type=int, default=100, help="duty window in steps")
-    p.add_argument("--force-tolerance", type=float, default=None,
+    p.add_argument("--duty-window", type=int, default=100, metavar="STEPS",
+                   help="duty window in steps")
+    p.add_argument("--force-tolerance", type=float, default=None, metavar="N",
                    help="per-lobe units: largest force deviation (N) from the planned pattern "
                         "(default: no limit)")
 
@@ -407,9 +408,9 @@ def _backend(spec: str, cfg: Any, args: argparse.Namespace, x0: float | None = N
 
 def _backend_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", required=True, help=f"where to play it: {_BACKENDS}")
-    p.add_argument("--ack-timeout", type=float, default=0.02,
+    p.add_argument("--ack-timeout", type=float, default=0.02, metavar="S",
                    help="seconds to wait for each acknowledgement (serial; default 0.02)")
-    p.add_argument("--retries", type=int, default=2,
+    p.add_argument("--retries", type=int, default=2, metavar="N",
                    help="retransmissions before the link is lost (serial; default 2)")
     p.add_argument("--log", default=None, help="per-step CSV log (appended, flushed every step)")
     _realtime_arg(p, "the timed loop")
@@ -509,7 +510,7 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--overrun", choices=["skip", "run-late"], default="skip",
                    help="after a step that ends late: skip the instants it overran and go on "
                         "on the period grid (default), or run every instant late")
-    p.add_argument("--late-tolerance", type=float, default=None,
+    p.add_argument("--late-tolerance", type=float, default=None, metavar="S",
                    help="seconds an instant may start late before it is skipped (default a "
                         "tenth of the control period)")
     _t_final_arg(p, what="time to run on the device in s")
