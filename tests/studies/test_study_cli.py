@@ -137,3 +137,44 @@ def test_quiet_study_run_prints_no_progress(tmp_path: Path) -> None:
         errs[quiet] = p.stderr
     assert "ETA" in errs[False] and "6 left for later by max_runs" in errs[False]
     assert "ETA" not in errs[True] and "runs done (" not in errs[True]
+
+
+def test_dask_study_is_quiet_and_a_finished_one_starts_no_cluster(tmp_path: Path) -> None:
+    """Dask's scheduler, nanny and worker log at INFO; only dma_opt's own lines may reach the
+    user's stderr.  Resuming a finished study starts no cluster at all."""
+    import os
+    import subprocess
+    import sys
+
+    pytest.importorskip("distributed", reason="the dask engine needs the [cluster] extra")
+    spec = tmp_path / "s.toml"
+    spec.write_text(SPEC)
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2] / "src")}
+    cmd = [sys.executable, "-m", "dma_opt", "study", "run", str(spec), "--out",
+           str(tmp_path / "d"), "--engine", "dask", "--workers", "1", "--max-runs", "1"]
+    first = subprocess.run(cmd, check=False, capture_output=True, text=True, env=env,
+                           timeout=300)
+    assert first.returncode == 0, first.stderr
+    assert "1 runs done now" in first.stdout
+    lines = first.stderr.strip().splitlines()
+    assert lines and all(ln.startswith("study cli:") for ln in lines), lines
+    quiet = subprocess.run(cmd + ["-q"], check=False, capture_output=True, text=True, env=env,
+                           timeout=300)
+    assert quiet.returncode == 0 and quiet.stderr == "", quiet.stderr
+
+
+def test_nothing_to_run_starts_no_engine(tmp_path: Path, monkeypatch) -> None:
+    from dma_opt.studies import engine
+    from dma_opt.studies.spec import load_spec
+
+    spec = tmp_path / "s.toml"
+    spec.write_text(SPEC)
+    first = engine.run_study(load_spec(spec), tmp_path / "o", engine="serial", progress=False)
+    assert first.n_run == 8
+
+    def no_engine(*args):
+        raise AssertionError("an engine was started with nothing to run")
+
+    monkeypatch.setitem(engine._ENGINE_FUNCS, "dask", no_engine)
+    again = engine.run_study(load_spec(spec), tmp_path / "o", engine="dask", progress=False)
+    assert again.n_run == 0 and again.n_skipped == 8

@@ -102,6 +102,11 @@ def test_run_id_changes_with_what_determines_the_result(spec_dict):
                                                     "motor_unit": 0}]), "failures[0].chain"),
     (lambda d: d["scenarios"][0].update(failed_count=25), "failed_count' = 25"),
     (lambda d: d["scenarios"][0].update(reference=0.2), "reference' = 0.2"),
+    (lambda d: d["scenarios"][0].update(x0=95.0),
+     ("x0' = 95 m is not a possible position: every chain length must lie between 0 and 2 x "
+      "its rest length, so x in [0, 0.184] m; did you give millimetres? 95 mm = 0.095 m")),
+    (lambda d: d["scenarios"][0].update(reference=90.0), "did you give millimetres? 90 mm"),
+    (lambda d: d["scenarios"][0].update(v0=80.0), "v0' = 80"),
     (lambda d: d["scenarios"][0].update(speed=1.0), "unknown key 'scenarios[0].speed'"),
     (lambda d: d["scenarios"][0].update(stiffness_spread=-0.1), "stiffness_spread"),
     (lambda d: d["controllers"].append({"name": "x", "type": "pid"}), "type = 'pid'"),

@@ -100,6 +100,57 @@ def test_sigkill_loses_only_runs_in_flight(tmp_path):
                                   _comparable(load_runs(tmp_path / "fresh")))
 
 
+def _children(pid: int) -> list[int]:
+    """Live processes whose parent is ``pid`` (Linux /proc)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid and fields[0] != "Z":
+                out.append(int(d.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
+def test_sigkill_leaves_no_pool_workers_behind(tmp_path):
+    spec = _write_spec(tmp_path / "kill.toml", 12)
+    out = tmp_path / "s"
+    env = {**os.environ, "PYTHONPATH": str(SRC)}
+    proc = subprocess.Popen([sys.executable, "-m", "dma_opt", "study", "run", str(spec), "--out",
+                             str(out), "--engine", "local", "--workers", "2"], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:  # both workers up and at work
+            if (out / "runs").is_dir() and list((out / "runs").glob("*.parquet")):
+                break
+            time.sleep(0.02)
+        kids = _children(proc.pid)
+        assert len(kids) >= 2, "the pool's workers were not found"
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.wait()
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline and any(_alive(k) for k in kids):
+        time.sleep(0.1)
+    left = [k for k in kids if _alive(k)]
+    for k in left:  # do not leak them from the test either
+        os.kill(k, signal.SIGKILL)
+    # the workers (and the resource tracker, which ends when its pipe closes) are gone
+    assert not left, f"processes {left} outlived the killed study"
+
+
 @pytest.mark.slow
 def test_same_results_bit_for_bit_on_every_engine(spec_dict, tmp_path):
     pytest.importorskip("distributed", reason="the dask engine needs the [cluster] extra")
@@ -131,6 +182,7 @@ def test_unreachable_scheduler_is_a_clear_error(spec_dict, tmp_path):
     with pytest.raises(EngineError, match="no Dask scheduler answered"):
         run_study(spec_from_dict(spec_dict), tmp_path / "s", engine="dask",
                   scheduler="tcp://127.0.0.1:9", progress=False)
+    assert not (tmp_path / "s").exists()  # refused before the store was made
 
 
 def _child_env() -> tuple:

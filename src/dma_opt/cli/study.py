@@ -78,8 +78,16 @@ def _cmd_study_run(args: argparse.Namespace) -> int:
                   f"{spec.repeats} repeats); spec OK")
         return 0
     # progress lines on stderr (log lines, also when stderr is a file: a batch job's log), off
-    # with -q; a failed run's warning is printed either way
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    # with -q; a failed run's warning is printed either way.  Only dma_opt's own logger: the
+    # root stays at WARNING, so Dask's scheduler and nannies do not chatter at INFO
+    import sys
+
+    own = logging.getLogger("dma_opt")
+    if not own.handlers:
+        h = logging.StreamHandler(sys.stderr)
+        h.setFormatter(logging.Formatter("%(message)s"))
+        own.addHandler(h)
+    own.setLevel(logging.INFO)
     o = run_study(spec, args.out, engine=engine, workers=args.workers, scheduler=args.scheduler,
                   retry_failed=args.retry_failed, max_runs=args.max_runs,
                   progress=not getattr(args, "quiet", False))

@@ -491,13 +491,35 @@ def _serial(chunks: list[list[RunSpec]], workers: int, scheduler: str | None) ->
         yield from execute_runs(ch)
 
 
+PARENT_POLL_S = 0.5
+"""How often a local-pool worker checks that the study's process is still alive."""
+
+
+def _parent_watch(parent: int) -> None:
+    """Initializer of a local-pool worker: exit as soon as the study's process is gone.
+
+    A worker blocked on the pool's task queue never sees its parent die (every worker holds both
+    ends of the queue's pipe), so a study killed with SIGKILL would leave its idle workers, each
+    holding its solver tables, running for ever.  A daemon thread polls the parent's pid instead.
+    """
+    import threading
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(PARENT_POLL_S)
+        os._exit(3)
+
+    threading.Thread(target=watch, name="dma-opt-parent-watch", daemon=True).start()
+
+
 def _local(chunks: list[list[RunSpec]], workers: int, scheduler: str | None) -> Iterator[RunResult]:
     import multiprocessing as mp
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     from concurrent.futures.process import BrokenProcessPool
 
     ctx = mp.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_parent_watch,
+                             initargs=(os.getpid(),)) as pool:
         with _ChildEnv():  # the workers start on the first submissions
             pending = {pool.submit(execute_runs, ch) for ch in chunks}
         try:
@@ -516,17 +538,29 @@ def _local(chunks: list[list[RunSpec]], workers: int, scheduler: str | None) -> 
                 fut.cancel()
 
 
+def _connect(scheduler: str) -> Any:
+    from dma_opt.errors import require
+
+    distributed = require("distributed", "cluster", "the dask study engine")
+    try:
+        return distributed.Client(scheduler, timeout="5s")
+    except (OSError, TimeoutError) as exc:
+        raise EngineError(f"--scheduler {scheduler!r}: no Dask scheduler answered within 5 s "
+                          f"({type(exc).__name__}: {exc})") from None
+
+
+def _check_scheduler(scheduler: str) -> None:
+    """Raise EngineError within about 5 s if no Dask scheduler answers at ``scheduler``."""
+    _connect(scheduler).close()
+
+
 def _dask(chunks: list[list[RunSpec]], workers: int, scheduler: str | None) -> Iterator[RunResult]:
     from dma_opt.errors import require
 
     distributed = require("distributed", "cluster", "the dask study engine")
     cluster = None
     if scheduler:
-        try:
-            client = distributed.Client(scheduler, timeout="5s")
-        except (OSError, TimeoutError) as exc:
-            raise EngineError(f"--scheduler {scheduler!r}: no Dask scheduler answered within 5 s "
-                              f"({type(exc).__name__}: {exc})") from None
+        client = _connect(scheduler)
     else:
         cluster = distributed.LocalCluster(n_workers=workers, threads_per_worker=1,
                                            processes=True, dashboard_address=None)
@@ -639,8 +673,10 @@ def run_study(
     if not isinstance(spec, StudySpec):
         spec = load_spec(spec)
     runs = spec.runs()
+    if scheduler:
+        _check_scheduler(scheduler)  # before the store exists: an unreachable one leaves nothing
     handler = None
-    if progress and not logging.getLogger().handlers and not logger.handlers:
+    if progress and not logger.hasHandlers():
         handler = logging.StreamHandler(sys.stderr)
         handler.setFormatter(logging.Formatter("%(message)s"))
         logger.addHandler(handler)
@@ -665,7 +701,8 @@ def run_study(
                             "the scheduler's" if scheduler else (1 if engine == "serial" else workers))
             chunks = plan_chunks(todo, workers if engine != "serial" else 1)
             n_run = 0
-            for res in _ENGINE_FUNCS[engine](chunks, workers, scheduler):
+            results = _ENGINE_FUNCS[engine](chunks, workers, scheduler) if chunks else iter(())
+            for res in results:  # nothing to run: no pool or cluster is started
                 store.write(res)
                 n_run += 1
                 if progress:

@@ -288,7 +288,7 @@ def check_scenario_against(sc: Scenario, cfg: Config, where: str, src: str) -> N
     Parameters
     ----------
     sc : Scenario
-        The scenario (failures, reference).
+        The scenario (its start state, failures and reference).
     cfg : Config
         The run's configuration.
     where, src : str
@@ -312,6 +312,19 @@ def check_scenario_against(sc: Scenario, cfg: Config, where: str, src: str) -> N
         raise ConfigError(f"{src}: '{where}.failed_count' = {sc.failed_count} (+ "
                           f"{len(sc.failures)} listed failures) but the actuator has only "
                           f"{healthy} healthy motor units")
+    from dma_opt.errors import ParameterError
+    from dma_opt.model.ranges import check_position, check_velocity
+
+    load = cfg.load()
+    for name in ("x0", "reference"):  # a possible position at all (with the mm hint), first
+        try:
+            check_position(chains, load, getattr(sc, name), f"'{where}.{name}'")
+        except ParameterError as exc:
+            raise ConfigError(f"{src}: {exc}") from None
+    try:
+        check_velocity(chains, load, sc.v0, f"'{where}.v0'")
+    except ParameterError as exc:
+        raise ConfigError(f"{src}: {exc}") from None
     m = cfg.mpc
     if not (m.x_min <= sc.reference <= m.x_max):
         raise ConfigError(f"{src}: '{where}.reference' = {sc.reference} m lies outside the "
