@@ -23,10 +23,37 @@ from collections.abc import Sequence
 _NAMES = {int(signal.SIGINT): "SIGINT", int(signal.SIGTERM): "SIGTERM"}
 
 
+_GROUPS = frozenset({"config", "baseline", "mpc", "plot", "study", "schedule"})
+"""Commands whose first argument is an action (``mpc run``): named with it in messages."""
+
+_command = "dma-opt"  # what the early handler names: the command as the command line names it
+
+
+def command_name(args: Sequence[str]) -> str:
+    """``"dma-opt mpc run"`` for ``["mpc", "run", "--out", "x"]``: the command and, for the
+    commands of :data:`_GROUPS`, its action, as :func:`dma_opt.cli.main` names them in errors.
+
+    Parameters
+    ----------
+    args : sequence of str
+        The command line's arguments.
+
+    Returns
+    -------
+    str
+    """
+    words = ["dma-opt"]
+    if args and not args[0].startswith("-"):
+        words.append(args[0])
+        if args[0] in _GROUPS and len(args) > 1 and not args[1].startswith("-"):
+            words.append(args[1])
+    return " ".join(words)
+
+
 def _interrupted_early(signum: int, frame: object) -> None:
     """One line on stderr and an immediate exit: nothing has been written yet."""
     try:
-        os.write(2, f"dma-opt: interrupted by {_NAMES.get(signum, signum)}; no output was "
+        os.write(2, f"{_command}: interrupted by {_NAMES.get(signum, signum)}; no output was "
                     "written\n".encode())
     except OSError:
         pass
@@ -64,12 +91,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     int
         The exit code of :func:`dma_opt.cli.main`.
     """
+    global _command
+    args = list(sys.argv[1:] if argv is None else argv)
+    _command = command_name(args)
     for s in (signal.SIGINT, signal.SIGTERM):
         try:
             signal.signal(s, _interrupted_early)
         except (ValueError, OSError):  # not the main thread: nothing to protect
             pass
-    args = list(sys.argv[1:] if argv is None else argv)
     served = _served(args)
     if served is not None:
         from dma_opt import _client  # standard library only

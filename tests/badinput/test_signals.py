@@ -246,3 +246,31 @@ def test_an_unrelated_system_error_is_still_an_internal_error(monkeypatch, capsy
     monkeypatch.setattr(model_cli, "_cmd_force", boom)
     rc = main(["force", "--pattern", "4,0,1,3", "--length", "0.09"])
     assert rc == 70 and "internal error: SystemError" in capsys.readouterr().err
+
+
+def test_early_handler_names_the_command_as_the_command_line_does() -> None:
+    """A signal during the imports is answered by ``dma_opt._entry``, which cannot parse the
+    arguments yet: its names for commands must be those :func:`dma_opt.cli.main` uses."""
+    import argparse
+
+    from dma_opt._entry import _GROUPS, command_name
+    from dma_opt.cli import build_parser
+
+    def sub_choices(p: argparse.ArgumentParser) -> dict:
+        acts = [a for a in p._actions if isinstance(a, argparse._SubParsersAction)]
+        return dict(acts[0].choices) if acts else {}
+
+    commands = sub_choices(build_parser())
+    groups = {name for name, p in commands.items() if sub_choices(p)}
+    assert groups == set(_GROUPS)
+    assert command_name(["mpc", "run", "--out", "x"]) == "dma-opt mpc run"
+    assert command_name(["simulate", "--pattern", "3,3,3,3"]) == "dma-opt simulate"
+    assert command_name(["design", "spec.toml"]) == "dma-opt design"
+    assert command_name(["--version"]) == "dma-opt"
+    # the line and the exit code of a signal in that window
+    code = ("import sys; from dma_opt import _entry as e; "
+            "e._command = e.command_name(sys.argv[1:]); e._interrupted_early(15, None)")
+    p = subprocess.run([sys.executable, "-c", code, "mpc", "run", "--out", "x"],
+                       capture_output=True, text=True, timeout=60, check=False)
+    assert p.returncode == 128 + 15
+    assert p.stderr == "dma-opt mpc run: interrupted by SIGTERM; no output was written\n"
