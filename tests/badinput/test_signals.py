@@ -274,3 +274,35 @@ def test_early_handler_names_the_command_as_the_command_line_does() -> None:
                        capture_output=True, text=True, timeout=60, check=False)
     assert p.returncode == 128 + 15
     assert p.stderr == "dma-opt mpc run: interrupted by SIGTERM; no output was written\n"
+
+
+def test_an_interrupt_raised_in_a_finaliser_prints_no_traceback() -> None:
+    """The handler's raise can land in a ``__del__`` or weakref callback: Python then prints
+    "Exception ignored in ..." with a traceback and goes on.  Under the guard that print is
+    suppressed (the watchdog reports the interrupt); any other unraisable error still shows."""
+    code = """
+import gc, sys
+from dma_opt.cli import _SignalGuard
+from dma_opt.interrupt import Interrupted
+
+class Dies:
+    def __init__(self, exc):
+        self.exc = exc
+    def __del__(self):
+        raise self.exc
+
+with _SignalGuard("x"):
+    Dies(Interrupted(2))
+    gc.collect()
+    Dies(RuntimeError("a real bug"))
+    gc.collect()
+Dies(Interrupted(2))  # outside the guard: Python's own report
+gc.collect()
+print("went on")
+"""
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       timeout=120, check=False)
+    assert p.returncode == 0 and p.stdout == "went on\n", p.stderr
+    assert p.stderr.count("Exception ignored in") == 2, p.stderr
+    assert "RuntimeError: a real bug" in p.stderr
+    assert p.stderr.count("Interrupted") == 1, p.stderr

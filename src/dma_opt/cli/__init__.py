@@ -283,15 +283,29 @@ class _SignalGuard:
                 signal.signal(s, self._handler)
         except (ValueError, OSError):  # pragma: no cover - no signals here
             return self
+        # the handler's raise can land in a finaliser or a weakref callback (an import's
+        # clean-up, a closing file), where Python prints "Exception ignored in ..." with a
+        # traceback and goes on; the interrupt is already recorded and the watchdog ends the
+        # command after its grace period with the one line, so that print is only noise
+        self._old_unraisable = sys.unraisablehook
+        sys.unraisablehook = self._unraisable
         self.active = True
         self._thread = threading.Thread(target=self._watch, name="dma-opt-signals", daemon=True)
         self._thread.start()
         return self
 
+    def _unraisable(self, unraisable: object) -> None:
+        from dma_opt.interrupt import Interrupted
+
+        if isinstance(getattr(unraisable, "exc_value", None), Interrupted):
+            return  # our own interrupt, recorded: the watchdog reports it
+        self._old_unraisable(unraisable)
+
     def __exit__(self, *exc: object) -> None:
         self.finished.set()
         if not self.active:
             return
+        sys.unraisablehook = self._old_unraisable
         for s, h in self._old.items():
             signal.signal(s, h)
         signal.set_wakeup_fd(self._old_fd)
