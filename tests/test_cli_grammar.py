@@ -90,17 +90,27 @@ def test_two_chain_patterns_use_plus_everywhere(capsys: pytest.CaptureFixture[st
     assert "joins the patterns of two chains with '+'" in err and len(err.splitlines()) == 1
 
 
-@pytest.mark.parametrize(("argv", "mm"), [
-    (["force", "--pattern", "4,0,1,3", "--length", "95"], "0.095 m (95 mm)"),
-    (["mpc", "step", "--x0", "95"], "0.095 m (95 mm)"),
-    (["mpc", "step", "--x0", "0.095", "--reference", "90"], "0.09 m (90 mm)"),
-    (["baseline", "run", "--x0", "95"], "0.095 m (95 mm)"),
+_RANGE = "is beyond any length of this actuator (0 to 0.184 m: 2 x the longest rest length 0.092 m)"
+
+
+@pytest.mark.parametrize(("argv", "hint"), [
+    (["force", "--pattern", "4,0,1,3", "--length", "95"],
+     f"--length = 95 m {_RANGE}; did you give millimetres? 95 mm = 0.095 m"),
+    (["mpc", "step", "--x0", "95"], f"--x0 = 95 m {_RANGE}; did you give millimetres? 95 mm = 0.095 m"),
+    (["mpc", "step", "--x0", "0.095", "--reference", "90"],
+     f"--reference = 90 m {_RANGE}; did you give millimetres? 90 mm = 0.09 m"),
+    (["baseline", "run", "--x0", "95"], "did you give millimetres? 95 mm = 0.095 m"),
+    # read in mm, 8.35 is shorter than the fully contracted chain (53 mm); in cm it is possible
+    (["force", "--pattern", "4,0,1,3", "--length", "8.35"],
+     f"--length = 8.35 m {_RANGE}; did you give centimetres? 8.35 cm = 0.0835 m"),
+    # no prefix makes 5 a possible length: the range, no guess
+    (["baseline", "run", "--reference", "5"], f"--reference = 5 m {_RANGE}\n"),
 ])
-def test_a_length_in_mm_gets_a_unit_hint(argv: list[str], mm: str,
+def test_a_length_in_mm_gets_a_unit_hint(argv: list[str], hint: str,
                                          capsys: pytest.CaptureFixture[str]) -> None:
     assert main(argv) == 2
     err = capsys.readouterr().err
-    assert f"did you mean {mm}?" in err and "metres" in err and len(err.splitlines()) == 1
+    assert hint in err and len(err.splitlines()) == 1
 
 
 def test_mpc_overrides_reach_the_solver(capsys: pytest.CaptureFixture[str]) -> None:
@@ -180,7 +190,7 @@ NOWHERE = "/nonexistent/dma-opt-test"
 BAD_VALUES = [
     (["force", "--pattern", "4,0,1,3,2", "--length", "0.09"],
      "--pattern 4,0,1,3,2: pattern has 5 entries but the chain has 4 units"),
-    (["patterns", "--level", "-1"], "--level must be >= 0 but is -1"),
+    (["patterns", "--level", "-1"], "--level must be an activation level from 0 to 24 (the motor units this chain can activate) but is -1"),
     (["plot", "force-length", "--pattern", "7,0,1,3", "--out", "x.png"],
      "--pattern 7,0,1,3: pattern[0] = 7 but unit 0 has only 6"),
     (["simulate", "--pattern", "4,0,1,3,2", "--x0", "0.085", "--t-final", "1", "--out", "o"],
@@ -351,3 +361,11 @@ def test_new_json_outputs(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
     obj = json.loads(capsys.readouterr().out)
     assert obj["steps"] == 9 and obj["file"] == str(tmp_path / "s.csv")
     assert obj["checksum"].startswith("sha256:")
+
+
+def test_a_pair_pattern_where_one_chain_is_meant_says_so(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["force", "--pattern", "3,3,3,3+1,1,1,1", "--length", "0.09"]) == 2
+    err = capsys.readouterr().err
+    assert err == ("dma-opt force: error: --pattern must be the counts of one chain, such as "
+                   "4,0,1,3, but is '3,3,3,3+1,1,1,1' ('A+B' joins the patterns of an "
+                   "antagonistic pair's two chains; this takes one chain's)\n")

@@ -63,7 +63,7 @@ def test_patterns_level_8_lists_13(capsys: pytest.CaptureFixture[str]) -> None:
         (["force", "--pattern", "4,0,1,3", "--length", "-0.1"], ["length", "-0.1"]),
         (["force", "--pattern", "x", "--length", "0.09"], ["--pattern", "'x'"]),
         (["force", "--pattern", "4,0,1,3", "--length", "abc"], ["--length", "abc"]),
-        (["patterns", "--level", "99"], ["level 99"]),
+        (["patterns", "--level", "99"], ["--level must be an activation level from 0 to 24", "99"]),
         (["force", "--config", "/no/such.toml", "--pattern", "1,1,1,1", "--length", "0.09"],
          ["/no/such.toml"]),
     ],

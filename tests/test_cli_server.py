@@ -73,7 +73,7 @@ def test_server_keeps_errors_exit_codes_and_the_clients_folder(srv_env, tmp_path
     bad = ["mpc", "step", "--x0", "95", "-q"]
     direct, served = _run(bad, srv_env), _run([*bad, "--server"], srv_env)
     assert direct.returncode == served.returncode == 2
-    assert served.stderr == direct.stderr and "did you mean 0.095 m" in served.stderr
+    assert served.stderr == direct.stderr and "did you give millimetres? 95 mm = 0.095 m" in served.stderr
     assert served.stdout == ""
     # a relative --config is the client's file, read again on every call
     cfg = tmp_path / "c.toml"

@@ -123,7 +123,7 @@ def test_mpc_run_huge_disturbance(cli) -> None:
 
 def test_force_length_in_millimetres(cli) -> None:
     line = cli.error("force", "--pattern", "4,0,1,3", "--length", "95")
-    assert "did you mean 0.095 m (95 mm)?" in line
+    assert "did you give millimetres? 95 mm = 0.095 m" in line
     assert "beyond any length" in cli.error("force", "--pattern", "4,0,1,3", "--length", "1e308")
     # within ten times the scale but not a possible length: twice the rest length at most
     line = cli.error("force", "--pattern", "4,0,1,3", "--length", "0.5")
@@ -132,7 +132,8 @@ def test_force_length_in_millimetres(cli) -> None:
 
 def test_baseline_reference_outside_window(cli) -> None:
     line = cli.error("baseline", "run", "--reference", "5")
-    assert "--reference = 5 m is beyond any length" in line and "5 mm" in line
+    assert "--reference = 5 m is beyond any length" in line and "(0 to 0.184 m" in line
+    assert "did you" not in line  # neither 5 mm nor 5 cm is a length the chain can have
     line = cli.error("baseline", "run", "--reference", "0.5")
     assert "--reference = 0.5 m is outside the position window [0.076, 0.1]" in line
 

@@ -46,7 +46,7 @@ def test_simulate_velocity_switch_with_plots(tmp_path, capsys):
         (["--switch", "velocity:3,3,0,0"], "--switch must be"),
         (["--pattern", "9,0,0,0"], "only 6 healthy"),
         (["--pattern", "3,3,3,3", "--x0", "nan"], "--x0 must be a finite length"),
-        (["--pattern", "3,3,3,3", "--x0", "85"], "did you mean 0.085 m (85 mm)?"),
+        (["--pattern", "3,3,3,3", "--x0", "85"], "did you give millimetres? 85 mm = 0.085 m"),
         (["--pattern", "1,1+1,1"], "must give 1 pattern"),
         ([], "give --pattern"),
     ],

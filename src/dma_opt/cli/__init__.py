@@ -673,24 +673,30 @@ def _mpc_settings(cfg, args: argparse.Namespace):
 def _length_arg(text: str, name: str, cfg) -> float:
     """A length or position in m; a value no actuator of ``cfg`` can reach suggests mm for m.
 
-    The plausible range is ``0 < value <= 10 * L_max``, ``L_max`` the largest fixture distance
-    or fully stretched chain length of the configuration (``P * l_o`` per chain plus the stroke,
-    and the antagonistic fixture distance).  A value beyond it that is plausible once divided by
-    1000 gets the hint ``did you mean 0.095 m (95 mm)?``.
+    A value more than ten times the largest rest length (or antagonistic fixture distance) of
+    the configuration is refused here, naming the actuator's range ``0`` to ``2 x`` the longest
+    rest length; when the value read in mm (or cm) lies between the shortest fully contracted
+    chain and that bound, the error says so (``did you give millimetres? 95 mm = 0.095 m``).
+    Values closer to the range are left to the model's own checks (:mod:`dma_opt.model.ranges`),
+    which know whether a length or a position is meant.
     """
+    from dma_opt.model.ranges import STRETCH, chain_scales, unit_hint
+
     v = _float_arg(text, name, finite=False)
     if not np.isfinite(v):
         raise CliError(f"{name} must be a finite length in m but is {text!r}")
-    scale = max(sum(float(np.max(np.atleast_1d(u.rest_inactive))) for u in ch.units)
-                for ch in cfg.chains())
-    scale = max(scale, float(getattr(cfg.load(), "fixture_distance", 0.0) or 0.0))
-    hi = 10.0 * scale
-    if v > hi:
-        hint = ""
-        if 0.0 < v / 1000.0 <= hi:
-            hint = f"; did you mean {v / 1000.0:g} m ({text} mm)? lengths are in metres"
-        raise CliError(f"{name} = {text} m is beyond any length of this actuator (at most "
-                       f"{hi:.3g} m){hint}")
+    chains = cfg.chains()
+    rest = max(sum(float(np.max(np.atleast_1d(u.rest_inactive))) for u in ch.units)
+               for ch in chains)
+    fixture = float(getattr(cfg.load(), "fixture_distance", 0.0) or 0.0)
+    longest = max(STRETCH * rest, fixture)  # no chain is longer, no position farther
+    if v > 10.0 * max(rest, fixture):
+        # the hint only where the value, read in mm or cm, is a length a chain can have
+        shortest = min(chain_scales(ch)[0] for ch in chains)
+        where = (f"the fixture distance {fixture:.4g} m" if fixture > STRETCH * rest
+                 else f"{STRETCH:g} x the longest rest length {rest:.4g} m")
+        raise CliError(f"{name} = {text} m is beyond any length of this actuator (0 to "
+                       f"{longest:.4g} m: {where}){unit_hint(v, shortest, longest, 'metre')}")
     if v < 0.0:
         raise CliError(f"{name} must be a length >= 0 in m but is {text}")
     return v

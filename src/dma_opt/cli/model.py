@@ -125,8 +125,10 @@ def _cmd_patterns(args: argparse.Namespace) -> int:
     chain = cfg.chain()
     pats = chain_patterns(chain)
     if args.level is not None:
-        if args.level < 0:
-            raise CliError(f"--level must be >= 0 but is {args.level}")
+        top = int(pats.sum(axis=1).max()) if len(pats) else 0
+        if not 0 <= args.level <= top:
+            raise CliError(f"--level must be an activation level from 0 to {top} (the motor "
+                           f"units this chain can activate) but is {args.level}")
         pats = pats[pats.sum(axis=1) == args.level]
     if len(pats) == 0:
         raise CliError(f"no pattern has activation level {args.level} on this actuator")

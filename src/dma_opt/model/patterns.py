@@ -155,6 +155,10 @@ def parse_pattern(text: str, name: str = "pattern") -> np.ndarray:
     cleaned = text.strip().strip("[]()").replace(",", " ").split()
     if not cleaned:
         raise PatternError(f"{name} must list counts such as 4,0,1,3 but is {text!r}")
+    if "+" in text:  # the two chains of an antagonistic pair, where one chain is expected
+        raise PatternError(
+            f"{name} must be the counts of one chain, such as 4,0,1,3, but is {text!r} ('A+B' "
+            "joins the patterns of an antagonistic pair's two chains; this takes one chain's)")
     try:
         vals = [int(v) for v in cleaned]
     except ValueError:

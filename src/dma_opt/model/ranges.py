@@ -68,9 +68,25 @@ def chain_scales(chain) -> tuple[float, float]:
     return chain.length_scales
 
 
-def _unit_hint(value: float, lo: float, hi: float, unit: str) -> str:
+def unit_hint(value: float, lo: float, hi: float, unit: str) -> str:
     """A hint when ``value`` is orders of magnitude beyond ``[lo, hi]`` but would be in it had it
-    been given in milli- (or centi-) ``unit``."""
+    been given in milli- (or centi-) ``unit``.
+
+    Parameters
+    ----------
+    value : float
+        The value as given (in ``unit``).
+    lo, hi : float
+        The plausible range in ``unit``.
+    unit : str
+        ``"metre"`` or ``"newton"``.
+
+    Returns
+    -------
+    str
+        ``"; did you give millimetres? 95 mm = 0.095 m"``, or ``""`` when no prefix makes the
+        value plausible (or it is not far outside the range).
+    """
     if abs(value) <= 10.0 * max(abs(lo), abs(hi)):
         return ""
     for factor, prefix in ((1e-3, "milli"), (1e-2, "centi")):
@@ -78,6 +94,9 @@ def _unit_hint(value: float, lo: float, hi: float, unit: str) -> str:
             return (f"; did you give {prefix}{unit}s? {value:g} {prefix[0]}{unit[0]} = "
                     f"{value * factor:g} {unit[0]}")
     return ""
+
+
+_unit_hint = unit_hint  # the former private name
 
 
 def check_length(chain, length: object, name: str = "length") -> float:
@@ -104,7 +123,7 @@ def check_length(chain, length: object, name: str = "length") -> float:
     if v > hi:
         raise ParameterError(
             f"{name} = {v:g} m is not a possible length of this chain (0 to {hi:.4g} m: "
-            f"{STRETCH:g} x its rest length {lo:.4g} m){_unit_hint(v, 0.0, hi, 'metre')}")
+            f"{STRETCH:g} x its rest length {lo:.4g} m){unit_hint(v, 0.0, hi, 'metre')}")
     return v
 
 
@@ -151,7 +170,7 @@ def check_position(chains: Sequence, load, x: object, name: str = "x0") -> float
         raise ParameterError(
             f"{name} = {v:g} m is not a possible position: every chain length must lie between "
             f"0 and {STRETCH:g} x its rest length, so x in [{lo:.4g}, {hi:.4g}] m"
-            f"{_unit_hint(v, lo, hi, 'metre')}")
+            f"{unit_hint(v, lo, hi, 'metre')}")
     return v
 
 
@@ -203,7 +222,7 @@ def check_force(chains: Sequence, load, force: object, name: str = "disturbance"
         raise ParameterError(
             f"{name} = {v:g} N is {abs(v) / fs:.3g} times the largest force this actuator can "
             f"exert ({fs:.3g} N); a force beyond {FORCE_FACTOR:g} x that is not physical here"
-            f"{_unit_hint(v, -FORCE_FACTOR * fs, FORCE_FACTOR * fs, 'newton')}")
+            f"{unit_hint(v, -FORCE_FACTOR * fs, FORCE_FACTOR * fs, 'newton')}")
     return v
 
 
@@ -246,7 +265,7 @@ def check_velocity(chains: Sequence, load, v: object, name: str = "v0") -> float
         raise ParameterError(
             f"{name} = {val:g} m/s is beyond any speed this actuator and load can reach "
             f"(|v| <= {vs:.3g} m/s: kinetic energy {FORCE_FACTOR:g} x the actuator's work over "
-            f"its range){_unit_hint(val, -vs, vs, 'metre')}")
+            f"its range){unit_hint(val, -vs, vs, 'metre')}")
     return val
 
 
@@ -295,5 +314,5 @@ def check_in_window(value: object, lo: float, hi: float, name: str,
     if not lo <= v <= hi:
         raise ParameterError(
             f"{name} = {v:g} m is outside the position window [{lo:g}, {hi:g}] m ({keys})"
-            f"{_unit_hint(v, lo, hi, 'metre')}")
+            f"{unit_hint(v, lo, hi, 'metre')}")
     return v
