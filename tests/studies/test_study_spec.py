@@ -12,7 +12,8 @@ from dma_opt.studies.spec import derive_seed, load_spec, spec_from_dict
 
 
 def test_product_of_axes_scenarios_controllers_repeats(spec_dict):
-    spec_dict["axes"].append({"key": "chain.n_units", "range": [2, 4, 1]})
+    # (2 units could not start at x0 = 0.095 m: beyond twice their rest length, refused up front)
+    spec_dict["axes"].append({"key": "chain.n_units", "range": [3, 5, 1]})
     spec_dict["scenarios"].append({"name": "other", "x0": 0.094, "reference": 0.091})
     spec_dict["controllers"].append({"name": "mpc", "type": "mpc"})
     spec_dict["study"]["repeats"] = 3
@@ -20,11 +21,11 @@ def test_product_of_axes_scenarios_controllers_repeats(spec_dict):
     runs = spec.runs()
     # 2 stiffnesses x 3 unit counts (range stop included) x 2 scenarios x 2 controllers x 3
     assert spec.n_points == 6 and len(runs) == spec.n_runs == 6 * 2 * 2 * 3
-    assert [p["chain.n_units"] for p in spec.points()] == [2, 3, 4, 2, 3, 4]
+    assert [p["chain.n_units"] for p in spec.points()] == [3, 4, 5, 3, 4, 5]
     assert [p["unit.stiffness"] for p in spec.points()] == [95.0] * 3 + [105.0] * 3
     # the resolved configuration carries the point's values
-    r = next(r for r in runs if r.point == {"unit.stiffness": 105.0, "chain.n_units": 3})
-    assert r.config["unit"]["stiffness"] == 105.0 and r.config["chain"]["n_units"] == 3
+    r = next(r for r in runs if r.point == {"unit.stiffness": 105.0, "chain.n_units": 4})
+    assert r.config["unit"]["stiffness"] == 105.0 and r.config["chain"]["n_units"] == 4
     assert len({r.run_id for r in runs}) == len(runs)
 
 
