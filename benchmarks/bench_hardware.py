@@ -1,29 +1,41 @@
 """Benchmark: timing of open-loop playback and of the closed-loop MPC through the serial path.
 
 Run:  .venv/bin/python benchmarks/bench_hardware.py [--seconds 60] [--closed-seconds 20]
-      [--quick] [--out results/hardware/bench_hardware.md]
+      [--rounds 3] [--quick] [--out results/hardware/bench_hardware.md]
 
 What is timed (lateness = send time minus planned time, on the host's monotonic clock; a missed
 deadline is a step acknowledged later than its planned time plus one control period):
 
 * open loop, 100 Hz: a schedule of ``--seconds`` s (a 3-step dwell pattern cycle on the default
   actuator) played by :func:`dma_opt.hardware.executor.execute_schedule`
-  - ``dry-run``: no device, the host loop and its clock alone (the baseline: what the serial path
-    adds is the difference);
+  - ``dry-run``: no device, the host loop and its clock alone (what the serial path adds is the
+    difference);
   - ``serial -> emulator process``: pyserial over a pseudo-terminal to ``dma-opt emulator`` in a
     separate process (COBS + CRC-32 frames, one acknowledged SET_PATTERN per step);
   - ``serial -> emulator thread``: the same with the emulator in this process (shares the GIL);
+  each with the executor's wait as it is (a 0.1 ms fair-scheduler slice requested; sleep, then
+  spin the last 0.3 ms, 0.5 ms under SCHED_FIFO) and, as the baseline, the previous wait (no
+  slice request; spin the last 2 ms whatever the policy);
 * closed loop, 100 Hz, ``--closed-seconds`` s: measure (MEASURE), hybrid MPC (horizon 10, exact
-  search, deadline 5 ms with the baseline as fallback), assign, write (SET_PATTERN), on the
-  emulator process in real time; and the baseline controller alone the same way.
+  search with a solver time limit, deadline 5 ms with the baseline as fallback), assign, write
+  (SET_PATTERN), on the emulator process in real time: the MPC in a worker thread of the loop's
+  process with a 4 ms limit (with the previous wait: the baseline, what was run before; and
+  with the wait as it is), and in its own process
+  (:class:`dma_opt.hardware.isolated.IsolatedController`) with a 3 ms limit; and the baseline
+  controller alone.
 
-Target: p99 lateness <= 1 ms and no missed deadline.  The table header prints the
-load average: on a shared machine the scheduler, not the code, sets the tail.
+Every variant of a comparison runs in this process, interleaved: each row is ``--rounds`` runs
+of a ``1/rounds`` share of its length, in rotation with the other rows of its group, pooled, so
+that a change in the machine's load during the run falls on every row alike.
+
+Target: p99 lateness <= 1 ms and no missed deadline.  The table header prints the load average:
+on a shared machine the scheduler, not the code, sets the tail.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import platform
 import signal
@@ -34,13 +46,15 @@ from pathlib import Path
 import numpy as np
 
 from dma_opt.errors import DmaOptError
-from dma_opt.hardware import schedule_from_counts
+from dma_opt.hardware import executor, schedule_from_counts
 from dma_opt.hardware.backends import DryRunBackend, EmulatorBackend, SerialBackend
 from dma_opt.hardware.emulator import DeviceEmulator
-from dma_opt.hardware.executor import execute_schedule, run_on_device
+from dma_opt.hardware.executor import Clock, execute_schedule, run_on_device
+from dma_opt.hardware.isolated import IsolatedController
 from dma_opt.model import default_chain
 from dma_opt.model.loads import ReturnSpringLoad
 
+_section = executor.realtime_section
 CHAIN = default_chain()
 LOAD = ReturnSpringLoad()
 DT = 0.01
@@ -57,6 +71,8 @@ def _schedule(seconds: float):
 def _row(name: str, rows: list[dict], missed: int, skipped: int | None = None) -> str:
     late = np.array([r["lateness_s"] for r in rows]) * 1e3
     ack = np.array([r["ack_s"] for r in rows]) * 1e3
+    if not late.size:
+        return f"| {name} | 0 | | | | | | | | {missed} | {'-' if skipped is None else skipped} |"
     q = np.percentile(late, [50, 90, 99, 99.9])
     return (f"| {name} | {len(rows)} | {q[0]:.3f} | {q[1]:.3f} | {q[2]:.3f} | {q[3]:.3f} | "
             f"{late.max():.3f} | {np.median(ack):.3f} | {np.percentile(ack, 99):.3f} | "
@@ -85,18 +101,24 @@ class EmulatorProcess:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=60.0, help="open-loop schedule length (60)")
+    ap.add_argument("--seconds", type=float, default=60.0,
+                    help="open-loop length of each row in s (default 60)")
     ap.add_argument("--closed-seconds", type=float, default=20.0,
-                    help="closed-loop run length (20)")
-    ap.add_argument("--quick", action="store_true", help="5 s and 3 s (smoke run)")
+                    help="closed-loop length of each row in s (default 20)")
+    ap.add_argument("--rounds", type=int, default=3,
+                    help="interleaved runs per row (default 3)")
+    ap.add_argument("--quick", action="store_true", help="6 s and 3 s (smoke run)")
     ap.add_argument("--ack-timeout", type=float, default=0.02,
                     help="serial acknowledgement timeout in s (default 0.02, the CLI's)")
     ap.add_argument("--realtime-priority", type=int, default=10,
-                    help="SCHED_FIFO priority of the extra rows (default 10)")
+                    help="SCHED_FIFO priority of the host loop in the SCHED_FIFO rows (default "
+                         "10; the emulator process then gets 5 less)")
     ap.add_argument("--out", default="results/hardware/bench_hardware.md")
     args = ap.parse_args(argv)
     if args.quick:
-        args.seconds, args.closed_seconds = 5.0, 3.0
+        args.seconds, args.closed_seconds = 6.0, 3.0
+    R = max(1, int(args.rounds))
+    rt = args.realtime_priority
     load0 = os.getloadavg()
     lines = [
         "# Hardware timing: open-loop playback and closed-loop MPC at 100 Hz",
@@ -105,97 +127,168 @@ def main(argv: list[str] | None = None) -> int:
          f"{platform.python_version()}; load average at start {load0[0]:.2f} / {load0[1]:.2f} / "
          f"{load0[2]:.2f} (1 / 5 / 15 min)."),
         (f"Regenerate: `.venv/bin/python benchmarks/bench_hardware.py --seconds {args.seconds:g} "
-         f"--closed-seconds {args.closed_seconds:g} --ack-timeout {args.ack_timeout:g}` "
-         f"(about {3.2 * args.seconds + 3 * args.closed_seconds + 20:.0f} s)."),
+         f"--closed-seconds {args.closed_seconds:g} --rounds {R} --ack-timeout "
+         f"{args.ack_timeout:g}` (about {8.5 * args.seconds + 4.5 * args.closed_seconds + 30 * R:.0f} s)."),
         "",
         ("Lateness = send time - planned time (ms; closed loop: the step's start, its MEASURE "
          "request); ack = write sent to acknowledged (ms); missed = steps whose write was "
          "acknowledged more than one control period (10 ms) after their planned time; skipped "
          "(closed loop) = control instants the overrun policy skipped because the previous "
-         "step ended more than 1 ms past them (nothing written for them; not in 'steps')."
-         " SCHED_FIFO rows: host loop and emulator process under the real-time policy "
-         f"(--realtime-priority {args.realtime_priority})."),
+         "step ended more than 1 ms past them (nothing written for them; not in 'steps'). "
+         "'previous wait' rows: the executor's wait before this change (no slice request, "
+         "spin the last 2 ms whatever the policy), the baseline of the row below it; the "
+         "others use the wait as it is (a 0.1 ms fair-scheduler slice requested, spin the last "
+         "0.3 ms; 0.5 ms under SCHED_FIFO). SCHED_FIFO rows: the host loop "
+         f"under the real-time policy at priority {rt}, the MPC's process at {max(1, rt - 1)}, "
+         f"the emulator process at {max(1, rt - 5)}. "
+         f"Each row pools {R} interleaved runs of 1/{R} of its length (see the script)."),
         "",
         ("| run | steps | lateness median | p90 | p99 | p99.9 | max | ack median | ack p99 | "
          "missed | skipped |"),
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    sched = _schedule(args.seconds)
     print("\n".join(lines), flush=True)
 
     def emit(line: str) -> None:
         lines.append(line)
         print(line, flush=True)
 
-    def attempt(name: str, fn) -> None:
-        """One row; a run that fails (e.g. the link is lost on a saturated machine) says so."""
-        try:
-            emit(_row(name, *fn()))
-        except DmaOptError as exc:
-            emit(f"| {name} | failed: {str(exc).splitlines()[0]} | | | | | | | | | |")
+    sched = _schedule(args.seconds / R)
 
-    def open_loop(backend, prio=None):
-        rep = execute_schedule(sched, backend, realtime_priority=prio)
-        return rep.rows, rep.timing.missed
+    def previous(fn):
+        """The executor as it was before: no fair-scheduler slice request in the timed loop
+        (``realtime_section(latency_slice=None)``), and the 2 ms spin (``Clock(spin=0.002)``,
+        given by the rows)."""
+        def run():
+            executor.realtime_section = functools.partial(_section, latency_slice=None)
+            try:
+                return fn()
+            finally:
+                executor.realtime_section = _section
+        return run
 
-    rt = args.realtime_priority
-    attempt("open loop, dry-run (baseline: host clock only)",
-            lambda: open_loop(DryRunBackend(CHAIN)))
-    for prio in (None, rt):
-        emu = EmulatorProcess(*(() if prio is None else ("--realtime-priority", str(prio))))
-        try:
-            attempt("open loop, serial -> emulator process" + ("" if prio is None else
-                                                               ", SCHED_FIFO"),
-                    lambda: open_loop(SerialBackend(emu.port, CHAIN,
-                                                    ack_timeout=args.ack_timeout), prio))
-        finally:
-            emu.close()
-    attempt("open loop, serial -> emulator thread (same process)",
-            lambda: open_loop(EmulatorBackend(DeviceEmulator(CHAIN, LOAD, 0.095), CHAIN,
-                                              ack_timeout=args.ack_timeout)))
+    emu_prio = ("--realtime-priority", str(max(1, rt - 5)))
+    old_wait = 0.002  # the previous Clock: spin the last 2 ms under any policy
+
+    def open_emu(spin, prio=None):
+        def run():
+            emu = EmulatorProcess(*(() if prio is None else emu_prio))
+            try:
+                return execute_schedule(sched, SerialBackend(emu.port, CHAIN,
+                                                             ack_timeout=args.ack_timeout),
+                                        clock=Clock(spin=spin), realtime_priority=prio)
+            finally:
+                emu.close()
+        return run
+
+    def open_dry(spin, prio=None):
+        return lambda: execute_schedule(sched, DryRunBackend(CHAIN), clock=Clock(spin=spin),
+                                        realtime_priority=prio)
+
+    def open_thread(spin):
+        return lambda: execute_schedule(
+            sched, EmulatorBackend(DeviceEmulator(CHAIN, LOAD, 0.095), CHAIN,
+                                   ack_timeout=args.ack_timeout), clock=Clock(spin=spin))
+
+    open_rows = [
+        ("open loop, dry-run, previous wait (baseline)", previous(open_dry(old_wait))),
+        ("open loop, dry-run (host clock only)", open_dry(None)),
+        ("open loop, dry-run, SCHED_FIFO", open_dry(None, rt)),
+        ("open loop, serial -> emulator process, previous wait (baseline)",
+         previous(open_emu(old_wait))),
+        ("open loop, serial -> emulator process", open_emu(None)),
+        ("open loop, serial -> emulator process, SCHED_FIFO", open_emu(None, rt)),
+        ("open loop, serial -> emulator thread (same process)", open_thread(None)),
+    ]
 
     from dma_opt.control.baseline import BaselineController, BaselineSettings
     from dma_opt.studies.mpc_study import default_settings, make_mpc
-
-    mpc_settings = default_settings(0.09, horizon=10, time_limit=0.004)
 
     def baseline():
         return BaselineController((CHAIN,), LOAD, BaselineSettings(reference=0.09,
                                                                    control_period=DT))
 
-    mpc = make_mpc((CHAIN,), LOAD, mpc_settings)  # built (and its kernels warmed) before the run
-    runs: dict = {}
+    # built (and their kernels warmed) before the runs
+    mpc_thread = make_mpc((CHAIN,), LOAD, default_settings(0.09, horizon=10, time_limit=0.004))
+    mpc_proc = make_mpc((CHAIN,), LOAD, default_settings(0.09, horizon=10, time_limit=0.003))
+    mpc_fifo = make_mpc((CHAIN,), LOAD, default_settings(0.09, horizon=10, time_limit=0.003))
+    solve: dict[str, list[float]] = {}
+    fell: dict[str, list[int]] = {}
 
-    def closed(key, controller, fallback=None, deadline=None, prio=None):
-        emu = EmulatorProcess("--x0", "0.095",
-                              *(() if prio is None else ("--realtime-priority", str(prio))))
-        try:
-            run = run_on_device(SerialBackend(emu.port, CHAIN, ack_timeout=args.ack_timeout),
-                                (CHAIN,), controller, args.closed_seconds, control_period=DT,
-                                fallback=fallback, deadline=deadline, realtime_priority=prio)
-        finally:
-            emu.close()
-        runs[key] = run
-        return run.rows, run.timing.missed, run.timing.skipped
+    def closed(key, mpc=None, isolate=False, prio=None, clock=None):
+        def run():
+            emu = EmulatorProcess("--x0", "0.095", *(() if prio is None else emu_prio))
+            ctl = mpc
+            if isolate:  # under SCHED_FIFO the controller's process is too, just below the loop
+                ctl = IsolatedController(mpc, realtime_priority=None if prio is None
+                                         else max(1, prio - 1))
+            try:
+                run = run_on_device(
+                    SerialBackend(emu.port, CHAIN, ack_timeout=args.ack_timeout), (CHAIN,),
+                    baseline() if ctl is None else ctl, args.closed_seconds / R,
+                    control_period=DT, fallback=None if ctl is None else baseline(),
+                    deadline=None if ctl is None else 0.005, realtime_priority=prio,
+                    clock=clock)
+            finally:
+                emu.close()
+                if isolate:
+                    ctl.close()
+            if mpc is not None:
+                recs = ctl.infos if isolate else list(mpc.records)  # reset at the run's start
+                solve.setdefault(key, []).extend(r.solve_time_s * 1e3 for r in recs)
+                f = fell.setdefault(key, [0, 0])
+                f[0] += len(run.fell_back)
+                f[1] += len(run.steps)
+            return run
+        return run
 
-    solve = np.array([np.nan])
-    for prio in (None, rt):
-        key = "mpc" if prio is None else "mpc-fifo"
-        attempt("closed loop, MPC (T = 10, deadline 5 ms, fallback baseline) -> emulator "
-                "process" + ("" if prio is None else ", SCHED_FIFO"),
-                lambda: closed(key, mpc, baseline(), 0.005, prio))
-        if key in runs:
-            emit(f"| (MPC steps that fell back to the baseline: {len(runs[key].fell_back)} of "
-                 f"{len(runs[key].steps)}) | | | | | | | | | | |")
-        if prio is None and len(mpc.records):
-            solve = mpc.records.column("solve_time_s") * 1e3
-    attempt("closed loop, baseline controller -> emulator process",
-            lambda: closed("baseline", baseline()))
+    closed_rows = [
+        (("closed loop, MPC in a thread (time limit 4 ms, deadline 5 ms, fallback baseline) "
+          "-> emulator process, previous wait (baseline)"),
+         previous(closed("thread-previous", mpc_thread, clock=Clock(spin=old_wait)))),
+        ("closed loop, MPC in a thread (as above)", closed("thread", mpc_thread)),
+        (("closed loop, MPC in its own process (time limit 3 ms, deadline 5 ms, fallback "
+         "baseline) -> emulator process"), closed("process", mpc_proc, isolate=True)),
+        ("closed loop, MPC in its own process (as above), SCHED_FIFO",
+         closed("process-fifo", mpc_fifo, isolate=True, prio=rt)),
+        ("closed loop, baseline controller -> emulator process", closed("baseline")),
+    ]
+
+    def group(rows) -> None:
+        """Run the rows interleaved, R rounds; emit each pooled."""
+        got: dict[str, list] = {name: [] for name, _ in rows}
+        failed: dict[str, str] = {}
+        for _ in range(R):
+            for name, fn in rows:
+                if name in failed:
+                    continue
+                try:
+                    got[name].append(fn())
+                except DmaOptError as exc:  # e.g. the link is lost on a saturated machine
+                    failed[name] = str(exc).splitlines()[0]
+        for name, _ in rows:
+            if name in failed:
+                emit(f"| {name} | failed: {failed[name]} | | | | | | | | | |")
+                continue
+            reps = got[name]
+            pooled = [r for rep in reps for r in rep.rows]
+            skipped = sum(rep.timing.skipped for rep in reps) if name.startswith("closed") \
+                else None
+            emit(_row(name, pooled, sum(rep.timing.missed for rep in reps), skipped))
+
+    group(open_rows)
+    group(closed_rows)
     load1 = os.getloadavg()
     emit("")
-    emit(f"MPC solve time per step: median {np.median(solve):.2f} ms, p99 "
-         f"{np.percentile(solve, 99):.2f} ms, max {np.max(solve):.2f} ms over {solve.size} "
-         "steps (time limit 4 ms).")
+    for key, label in (("thread-previous", "MPC in a thread, time limit 4 ms, previous wait"),
+                       ("thread", "MPC in a thread, time limit 4 ms"),
+                       ("process", "MPC in its own process, time limit 3 ms"),
+                       ("process-fifo", "the same, SCHED_FIFO")):
+        if solve.get(key):
+            a = np.array(solve[key])
+            emit(f"{label}: solve time median {np.median(a):.2f} ms, p99 "
+                 f"{np.percentile(a, 99):.2f} ms, max {a.max():.2f} ms over {a.size} answered "
+                 f"steps; {fell[key][0]} of {fell[key][1]} steps fell back to the baseline.")
     emit(f"Load average at the end: {load1[0]:.2f} / {load1[1]:.2f} / {load1[2]:.2f}.")
     out = Path(args.out)
     from dma_opt.io import write_text_atomic

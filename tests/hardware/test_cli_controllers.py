@@ -55,3 +55,32 @@ def test_a_rule_breaking_export_is_written_but_exits_1(tmp_path: Path, capsys) -
     assert out.is_file()
     assert "execute` will refuse it" in err and "switching" in err
     assert main(["schedule", "validate", str(out)]) == 1
+
+
+@pytest.mark.slow
+def test_run_mpc_solves_within_its_deadline_in_its_own_process(monkeypatch, capsys) -> None:
+    """`run --controller mpc` with a fallback: the MPC's solver gets a time limit of
+    RUN_TIME_SHARE of the deadline (the configuration sets none) and the MPC runs in its own
+    process; the run ends with every step accounted for."""
+    from dma_opt.cli import hardware as cli_hw
+    from dma_opt.hardware import isolated
+
+    made = []
+
+    class Spy(isolated.IsolatedController):
+        def __init__(self, controller, **kw):
+            made.append((controller, kw))
+            super().__init__(controller, **kw)
+
+    monkeypatch.setattr(isolated, "IsolatedController", Spy)
+    rc = main(["run", "--backend", "emulator", "--controller", "mpc", "--t-final", "0.3",
+               "--deadline", "0.004", "--json"])
+    res = json.loads(capsys.readouterr().out)
+    assert rc == 0 and res["steps"] + len(res["skipped_instants"]) == 30
+    assert len(made) == 1 and made[0][1] == {"realtime_priority": None}
+    assert made[0][0].settings.time_limit == pytest.approx(cli_hw.RUN_TIME_SHARE * 0.004)
+    # without a fallback nothing is bounded: the configuration's settings as they are
+    made.clear()
+    rc = main(["run", "--backend", "emulator", "--controller", "mpc", "--t-final", "0.05",
+               "--fallback", "none", "--json"])
+    assert rc == 0 and made == []

@@ -6,7 +6,6 @@ from __future__ import annotations
 import multiprocessing
 import os
 import signal
-import time
 
 import numpy as np
 import pytest
@@ -143,23 +142,43 @@ class _Fallback:
 def test_deadline_falls_back_when_the_isolated_primary_is_late():
     release = multiprocessing.get_context("fork").Event()
     iso = IsolatedController(_Hangs(release))
-    holder = {}
 
     def hook(k):
-        if k == 4:  # let the hung step finish in the child, and wait until its answer is in
+        if k == 3:  # let the hung step finish in the child, and wait until its answer is in
             release.set()
-            t_end = time.monotonic() + 10.0
-            while not holder["dc"]._busy.done() and time.monotonic() < t_end:
-                time.sleep(0.001)
+            assert iso._conn.poll(10.0)
 
     dc = DeadlineController(iso, _Fallback(hook), deadline=0.3)
-    holder["dc"] = dc
     try:
         got = [tuple(int(n) for n in np.asarray(dc.step(m))) for m in _measurements(7)]
     finally:
         dc.close()
         iso.close()
     # steps 2 and 3 fell back (2 hung, 3 found the child still busy); the late answer of step 2
-    # was dropped; from step 4 the primary answers again
+    # was taken at step 4 and dropped; from step 4 the primary answers again
     assert dc.fell_back == [2, 3]
     assert got == [(2, 0, 0, 0)] * 2 + [(0, 1, 0, 0)] * 2 + [(2, 0, 0, 0)] * 3
+    assert len(iso.infos) == 6  # every answer, the dropped one too
+    assert not iso.busy
+
+
+def test_begin_and_poll_step():
+    release = multiprocessing.get_context("fork").Event()
+    with IsolatedController(_Hangs(release)) as iso:
+        ms = _measurements(4)
+        iso.step(ms[0])
+        iso.step(ms[1])
+        iso.begin_step(ms[2])  # hangs in the child
+        assert iso.poll_step(0.05) == (False, None) and iso.busy
+        with pytest.raises(ControllerProcessError, match="busy"):
+            iso.begin_step(ms[3])
+        release.set()
+        done, out = iso.poll_step(10.0)
+        assert done and tuple(out) == (2, 0, 0, 0) and not iso.busy
+        iso.reset()  # the child's controller starts over
+        assert iso.infos == [] and tuple(iso.step(ms[0])) == (2, 0, 0, 0)
+
+
+def test_a_refused_realtime_priority_is_an_error_at_construction():
+    with pytest.raises(ParameterError, match="realtime priority must be an integer"):
+        IsolatedController(_Pid(), realtime_priority=1000)

@@ -188,7 +188,30 @@ def test_realtime_section_restores_the_process_settings():
         with realtime_section(priority=3):
             assert os.sched_getscheduler(0) == os.SCHED_FIFO
             assert os.sched_getparam(0).sched_priority == 3
+            from dma_opt.hardware.executor import Clock
+
+            assert Clock().spin_for() == Clock.SPIN_REALTIME
     except ParameterError as exc:
         assert "does not permit" in str(exc)
         pytest.skip("SCHED_FIFO is not permitted to this process")
     assert os.sched_getscheduler(0) == before
+
+
+def test_realtime_section_asks_for_a_short_slice_and_gives_it_back():
+    from dma_opt.hardware.executor import Clock, _sched_attr, realtime_section
+
+    with pytest.raises(ParameterError, match=r"latency_slice must be in \[0.0001, 0.1\] s"), \
+            realtime_section(latency_slice=0.5):
+        pass
+    before = _sched_attr()
+    if before is None:
+        pytest.skip("sched_getattr is not available here (not Linux x86_64/aarch64)")
+    with realtime_section(latency_slice=0.0002):
+        assert _sched_attr() == 200_000
+        assert Clock().spin_for() == Clock.SPIN_FAIR  # the normal policy: the short spin
+    assert _sched_attr() == before
+    with realtime_section(latency_slice=None):
+        assert _sched_attr() == before
+    assert Clock(spin=0.001).spin_for() == 0.001  # given explicitly: under any policy
+    with pytest.raises(ParameterError, match="spin must be >= 0"):
+        Clock(spin=-1.0)

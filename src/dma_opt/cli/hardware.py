@@ -115,16 +115,21 @@ def _n_steps(args: argparse.Namespace, cfg: Any) -> int:
     return max(1, round(tf / cfg.plant.control_period))
 
 
-def _controller(name: str, cfg: Any, solver: str | None = None):
-    """Build the controller (the CLI builds optimizers; dma_opt.hardware never does)."""
+def _controller(name: str, cfg: Any, solver: str | None = None,
+                time_limit: float | None = None):
+    """Build the controller (the CLI builds optimizers; dma_opt.hardware never does); with
+    ``time_limit``, the MPC's solves stop there at the latest."""
     chains, load, pl = cfg.chains(), cfg.load(), cfg.plant
     if name == "mpc":
         from dma_opt.control.mpc.controller import HybridMPCOptions, make_mpc
 
+        ms = cfg.mpc
+        if time_limit is not None and (ms.time_limit is None or ms.time_limit > time_limit):
+            ms = dataclasses.replace(ms, time_limit=time_limit)
         opts = HybridMPCOptions(solver=solver or cfg.mpc_solver, control_period=pl.control_period)
-        ctl = make_mpc(chains, load, cfg.mpc, opts, switch_on_time=pl.switch_on_time,
+        ctl = make_mpc(chains, load, ms, opts, switch_on_time=pl.switch_on_time,
                        switch_off_time=pl.switch_off_time)
-        settings = {"solver": solver or cfg.mpc_solver, **dataclasses.asdict(cfg.mpc)}
+        settings = {"solver": solver or cfg.mpc_solver, **dataclasses.asdict(ms)}
         return ctl, settings
     if name == "baseline":
         from dma_opt.control.baseline import BaselineController, BaselineSettings
@@ -521,6 +526,9 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_cmd_run)
 
 
+RUN_TIME_SHARE = 0.6  # of the controller's deadline, the MPC solver's time limit in `run`
+
+
 class _AllOff:
     """The simplest fallback: every motor unit off."""
 
@@ -544,14 +552,27 @@ def _cmd_run(args: argparse.Namespace) -> int:
     _check_link_args(args, cfg)
     steps = _n_steps(args, cfg)
     pl = cfg.plant
-    ctl, _ = _controller(args.controller, cfg, args.solver)
+    # with a fallback, the MPC answers within its deadline: its solver stops at RUN_TIME_SHARE of
+    # it with the best plan found, and it runs in its own process, so that a solve that is late
+    # all the same finishes there without holding the loop's interpreter
+    deadline = args.deadline if args.deadline is not None else 0.5 * pl.control_period
+    bounded = args.controller == "mpc" and args.fallback != "none"
+    ctl, _ = _controller(args.controller, cfg, args.solver,
+                         time_limit=RUN_TIME_SHARE * deadline if bounded else None)
     fb = None
     if args.fallback == "baseline":
         fb, _ = _controller("baseline", cfg)
     elif args.fallback == "all-off":
         fb = _AllOff(cfg.chains())
     be = _backend(args.backend, cfg, args)
+    iso = None
     try:
+        if bounded:
+            from dma_opt.hardware.isolated import IsolatedController
+
+            rp = args.realtime_priority
+            ctl = iso = IsolatedController(ctl, realtime_priority=None if rp is None
+                                           else max(1, rp - 1))
         run = run_on_device(be, cfg.chains(), ctl, (steps - 0.5) * pl.control_period,
                             control_period=pl.control_period, assignment=_assignment(args, cfg),
                             fallback=fb, deadline=args.compute_deadline, log=args.log,
@@ -559,6 +580,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
                             realtime_priority=args.realtime_priority)
     except KeyboardInterrupt as exc:
         return _interrupted("run", exc)
+    finally:
+        if iso is not None:
+            iso.close()
     if args.json:
         print_json({"backend": be.name, "steps": len(run.steps), "x_final_m": float(run.x[-1]),
                     "fell_back": run.fell_back, "skipped_instants": run.skipped,

@@ -19,7 +19,8 @@ step and uses a fallback controller's pattern when it passes, recording which st
 
 The timed loops run inside :func:`realtime_section`: the garbage collector frozen and off
 (young generations collected while waiting with time to spare), a 0.5 ms thread switch
-interval, and optionally the ``SCHED_FIFO`` real-time policy.
+interval, a short fair-scheduler slice (0.1 ms), and optionally the ``SCHED_FIFO`` real-time
+policy.
 
 A motor unit the device reports failed during a run (FAULT MOTOR_UNIT_FAILED) does not stop it:
 the counts are assigned to the unit's healthy motor units from then on (a write the device
@@ -166,9 +167,44 @@ def _csv_field(v: Any) -> str:
     return t
 
 
+# sched_setattr / sched_getattr system call numbers (Linux), by machine
+_SCHED_ATTR_SYSCALLS = {"x86_64": (314, 315), "aarch64": (274, 275)}
+_SCHED_ATTR_FORMAT = "IIQiIQQQII"  # struct sched_attr (SCHED_ATTR_SIZE_VER1, 56 bytes)
+
+
+def _sched_attr(new_slice_ns: int | None = None) -> int | None:
+    """The calling thread's fair-scheduler slice request in ns (``sched_attr.sched_runtime``);
+    with ``new_slice_ns``, set it first (0: the kernel's default) and return the previous.
+    None where it cannot be read or set (not Linux x86_64/aarch64, or refused)."""
+    import ctypes
+    import struct
+
+    nums = _SCHED_ATTR_SYSCALLS.get(os.uname().machine) if hasattr(os, "uname") else None
+    if nums is None or not hasattr(os, "sched_getscheduler"):
+        return None
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        size = struct.calcsize(_SCHED_ATTR_FORMAT)
+        buf = ctypes.create_string_buffer(size)
+        if libc.syscall(nums[1], 0, buf, size, 0) != 0:
+            return None
+        f = list(struct.unpack(_SCHED_ATTR_FORMAT, buf.raw))
+        if f[1] != getattr(os, "SCHED_OTHER", 0):  # only a time-sharing thread has a slice
+            return None
+        old = int(f[5])
+        if new_slice_ns is not None:
+            f[0], f[2], f[5] = size, 0, int(new_slice_ns)
+            if libc.syscall(nums[0], 0, ctypes.c_char_p(struct.pack(_SCHED_ATTR_FORMAT, *f)),
+                            0) != 0:
+                return None
+        return old
+    except (OSError, AttributeError, ValueError):  # pragma: no cover - no libc, odd system
+        return None
+
+
 @contextlib.contextmanager
-def realtime_section(switch_interval: float = 0.0005,
-                     priority: int | None = None) -> Iterator[None]:
+def realtime_section(switch_interval: float = 0.0005, priority: int | None = None,
+                     latency_slice: float | None = 0.0001) -> Iterator[None]:
     """The timed loop's process settings, restored on exit.
 
     * The garbage collector: one full collection, then the surviving objects frozen
@@ -181,6 +217,16 @@ def realtime_section(switch_interval: float = 0.0005,
       still busy with a late answer, an in-process emulator) gives it up to the loop within
       ``switch_interval`` s.
 
+    * Under the normal policy, the calling thread asks the fair scheduler for a short slice,
+      ``latency_slice`` s (``sched_setattr``'s ``sched_runtime``; Linux 6.12 and later honour
+      it for the normal policy, earlier kernels ignore it; threads started inside inherit it).
+      The scheduler (EEVDF) gives a task a virtual deadline one slice after it becomes
+      eligible and runs the earliest deadline first, so a loop that wakes with a short slice
+      preempts a program that is busy computing instead of waiting for that program's slice to
+      end (the default slice is 1.4 ms here): measured on a busy 2-CPU machine, the open
+      loop's p99 lateness fell from 4 ms to 0.5 ms (``docs/hardware.md``).  It costs nothing
+      while the loop sleeps; it makes the loop easier to preempt when it computes, which a
+      timed loop seldom does for long.
     * With ``priority``, the calling thread runs under the real-time policy ``SCHED_FIFO`` at
       that priority (Linux; needs root, ``CAP_SYS_NICE`` or an ``rtprio`` limit): the kernel
       then wakes the loop at its time even when other programs keep every CPU busy, instead of
@@ -193,13 +239,23 @@ def realtime_section(switch_interval: float = 0.0005,
         Seconds (> 0).
     priority : int, optional
         ``SCHED_FIFO`` priority (1-99); None keeps the normal policy.
+    latency_slice : float, optional
+        The slice asked for under the normal policy, in s (0.1 ms; the kernel accepts 0.1 to
+        100 ms); None leaves the slice as it is.
 
     Raises
     ------
     ParameterError
-        ``priority`` is out of range, or the system does not permit it.
+        ``priority`` is out of range, or the system does not permit it; ``latency_slice`` is
+        outside [0.1 ms, 100 ms].
     """
+    if latency_slice is not None and not (1e-4 <= latency_slice <= 0.1):
+        raise ParameterError(f"latency_slice must be in [0.0001, 0.1] s but is "
+                             f"{latency_slice!r}")
     old_sched = set_realtime_priority(priority) if priority is not None else None
+    old_slice = None
+    if priority is None and latency_slice is not None:
+        old_slice = _sched_attr(round(latency_slice * 1e9))
     was_enabled = gc.isenabled()
     old_switch = sys.getswitchinterval()
     gc.collect()
@@ -213,6 +269,8 @@ def realtime_section(switch_interval: float = 0.0005,
         gc.unfreeze()
         if was_enabled:
             gc.enable()
+        if old_slice is not None:
+            _sched_attr(old_slice)
         if old_sched is not None:
             with contextlib.suppress(OSError):
                 os.sched_setscheduler(0, *old_sched)
@@ -334,31 +392,65 @@ class TimingSummary:
                 + (f"; skipped instants {self.skipped}" if self.skipped else ""))
 
 
+def _realtime_policy() -> bool:
+    """Whether the calling thread runs under a real-time policy (``SCHED_FIFO``/``SCHED_RR``)."""
+    get = getattr(os, "sched_getscheduler", None)
+    if get is None:  # pragma: no cover - not Linux
+        return False
+    try:
+        return get(0) in (os.SCHED_FIFO, os.SCHED_RR)
+    except OSError:  # pragma: no cover
+        return False
+
+
 class Clock:
     """The host's monotonic clock with a precise wait: sleep until ``spin`` s before the target,
-    then spin on ``time.perf_counter()`` (an operating-system sleep wakes up late by tens of
-    microseconds on a quiet machine and by milliseconds on a busy one; a spin does not).
+    then spin on ``time.perf_counter()``.
+
+    How long to spin depends on the scheduling policy, because the spin is CPU time the
+    scheduler accounts for (measured in one process with the benchmark's dry run on a busy
+    2-CPU machine; ``docs/hardware.md``):
+
+    * under the normal (time-sharing) policy it spins the last :attr:`SPIN_FAIR` (0.3 ms).
+      A spin longer than the task's slice uses the slice up, and when other programs keep the
+      CPUs busy the kernel preempts the loop in the middle of its spin, just before the
+      deadline: with the short slice :func:`realtime_section` asks for, a 2 ms spin left one
+      step in ten more than 2.7 ms late, a 0.3 ms spin one in a hundred more than 0.5 ms;
+    * under ``SCHED_FIFO`` nothing of lower priority preempts the spin, which then only has to
+      cover the wake-up of a sleeping (virtual) CPU: :attr:`SPIN_REALTIME` (0.5 ms; p99 0.1 ms,
+      against 0.2 ms with 2 ms, which also keeps a CPU from the other real-time threads, and
+      1.4 ms with 0.1 ms).
 
     Parameters
     ----------
-    spin : float
-        Seconds before the target during which the wait spins instead of sleeping (>= 0).
+    spin : float, optional
+        Seconds before the target during which the wait spins instead of sleeping (>= 0);
+        None (default): chosen per wait from the calling thread's policy (above).
     collect_slack : float
         While waiting with more than this many seconds to spare, collect the garbage collector's
         young generations once per wait (inside :func:`realtime_section` automatic collection is
         off); ``math.inf``: never.
     """
 
-    def __init__(self, spin: float = 0.002, collect_slack: float = 0.004) -> None:
-        if not (math.isfinite(spin) and spin >= 0):
-            raise ParameterError(f"spin must be >= 0 (s) but is {spin!r}")
-        self.spin = float(spin)
+    SPIN_FAIR = 0.0003
+    SPIN_REALTIME = 0.0005
+
+    def __init__(self, spin: float | None = None, collect_slack: float = 0.004) -> None:
+        if spin is not None and not (math.isfinite(spin) and spin >= 0):
+            raise ParameterError(f"spin must be >= 0 (s) or None but is {spin!r}")
+        self.spin = None if spin is None else float(spin)
         self.collect_slack = float(collect_slack)
 
     @staticmethod
     def now() -> float:
         """Monotonic seconds."""
         return time.perf_counter()
+
+    def spin_for(self) -> float:
+        """The spin of the next wait in s (:attr:`spin`, or chosen from the policy)."""
+        if self.spin is not None:
+            return self.spin
+        return self.SPIN_REALTIME if _realtime_policy() else self.SPIN_FAIR
 
     def wait_until(self, t: float, idle: Any = None, idle_every: float = math.inf) -> None:
         """Return at ``t`` (perf-counter seconds); call ``idle()`` at most every ``idle_every``
@@ -375,6 +467,9 @@ class Clock:
         """
         pc = time.perf_counter
         last_idle = pc()
+        if t - last_idle <= 0:
+            return
+        spin = self.spin_for()
         if t - last_idle > self.collect_slack and not gc.isenabled():
             gc.collect(1)
         while True:
@@ -386,8 +481,8 @@ class Clock:
                 idle()
                 last_idle = pc()
                 continue
-            if rem > self.spin:
-                time.sleep(min(rem - self.spin, idle_every, 0.05))
+            if rem > spin:
+                time.sleep(min(rem - spin, idle_every, 0.05))
 
 
 # --- safety -------------------------------------------------------------------------------------
@@ -519,7 +614,8 @@ def execute_schedule(
         A step is missed when acknowledged later than ``planned + deadline`` (default one control
         period).
     clock : Clock, optional
-        The clock (default: sleep then spin the last 2 ms).
+        The clock (default :class:`Clock`: sleep, then spin the last 0.3 ms, 0.5 ms under
+        ``SCHED_FIFO``).
     heartbeat_interval : float, optional
         Heartbeat while waiting longer than this (default a quarter of the device's watchdog).
     fsync : bool
@@ -1171,7 +1267,9 @@ class AssignedController:
 class DeadlineController:
     """Run ``primary`` with a deadline per step; when it passes, use ``fallback``'s pattern.
 
-    The primary runs in one worker thread; at each step this waits at most ``deadline`` s for its
+    The primary runs in one worker thread (or, when it has ``begin_step``/``poll_step``, as
+    :class:`~dma_opt.hardware.isolated.IsolatedController` has, in its own process, begun
+    before the fallback's step); at each step this waits at most ``deadline`` s for its
     answer.  The fallback is stepped at every step (so its observer sees every measurement) and
     its pattern is used when the primary is late, or still busy with an earlier step (a late
     answer is discarded).  :attr:`fell_back` lists those steps.  Call :meth:`close` (or use it as
@@ -1218,6 +1316,8 @@ class DeadlineController:
             Given to both controllers.
         """
         t_start = time.perf_counter()
+        if hasattr(self.primary, "begin_step"):  # in its own process: no worker thread
+            return self._step_split(measurement, t_start)
         fb = self.fallback.step(measurement)
         pattern = None
         if self._busy is None or self._busy.done():
@@ -1228,6 +1328,26 @@ class DeadlineController:
                 self._busy = None
             except TimeoutError:
                 pattern = None
+        return self._finish(pattern, fb)
+
+    def _step_split(self, measurement: Measurement, t_start: float) -> Any:
+        """A primary with ``begin_step``/``poll_step`` (:class:`IsolatedController`): begin it,
+        step the fallback meanwhile, wait for what is left of the deadline."""
+        prim = self.primary
+        if prim.busy:  # still on a late answer: taken (and dropped) if it is in by now
+            prim.poll_step(0.0)
+        began = not prim.busy
+        if began:
+            prim.begin_step(measurement)
+        fb = self.fallback.step(measurement)
+        pattern = None
+        if began:
+            done, out = prim.poll_step(self.deadline - (time.perf_counter() - t_start))
+            if done:
+                pattern = out
+        return self._finish(pattern, fb)
+
+    def _finish(self, pattern: Any, fb: Any) -> Any:
         info = getattr(self.primary, "last_info", None)
         if pattern is None:
             self.fell_back.append(self._k)

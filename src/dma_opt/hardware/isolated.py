@@ -6,10 +6,13 @@ only where it polls its clock), and the loop's waits, heartbeats and serial read
 it.  :class:`IsolatedController` moves the controller into a child process (``fork``: the child
 starts with the controller exactly as built, its compiled kernels warm).  ``step`` sends the
 measurement down a pipe and waits for the pattern; while it waits the parent's interpreter is
-free, so :class:`~dma_opt.hardware.executor.DeadlineController` can run it in its worker thread,
-give up on it at the deadline and use the fallback, while the late answer finishes on the other
-CPU without slowing the loop.  A late answer is taken by that worker thread and dropped (the
-controller's state in the child has already moved on with it, exactly as with a thread).
+free.  :class:`~dma_opt.hardware.executor.DeadlineController` drives it without a worker
+thread: it sends the measurement (:meth:`IsolatedController.begin_step`), steps the fallback
+meanwhile, waits on the pipe for what is left of the deadline (:meth:`~IsolatedController.poll_step`)
+and otherwise uses the fallback's pattern, while the late answer finishes on the other CPU
+without slowing the loop.  A late answer is taken at a later step and dropped (the controller's
+state in the child has already moved on with it, exactly as with a thread); until it is in, the
+fallback answers at once.
 
 What crosses the pipe is pickled: the :class:`~dma_opt.sim.protocol.Measurement`, the pattern
 and the controller's ``last_info``, collected in :attr:`IsolatedController.infos`.
@@ -32,8 +35,17 @@ class ControllerProcessError(DmaOptError, RuntimeError):
     not be sent back as it was (the message names it)."""
 
 
-def _serve(controller: Any, conn: Any) -> None:
+def _serve(controller: Any, conn: Any, priority: int | None) -> None:
     """The child: answer ``("step", m)``, ``("reset",)``, ``("close",)`` until closed."""
+    if priority is not None:
+        from dma_opt.hardware.executor import set_realtime_priority
+
+        try:
+            set_realtime_priority(priority)
+        except ParameterError as exc:
+            conn.send(("error", exc, None))
+            return
+    conn.send(("ok", None, None))  # started
     while True:
         try:
             msg = conn.recv()
@@ -74,6 +86,11 @@ class IsolatedController:
         How the child is made.  Only ``fork`` is offered: it copies the built controller
         without pickling it (a solver's compiled kernels and caches do not pickle) and needs a
         POSIX system.
+    realtime_priority : int, optional
+        Run the child under ``SCHED_FIFO`` at this priority
+        (:func:`~dma_opt.hardware.executor.set_realtime_priority`): when the loop runs under
+        it, a controller under the normal policy waits behind every real-time thread of the
+        machine.  Keep it below the loop's, so the loop preempts a late solve.
 
     Attributes
     ----------
@@ -85,49 +102,108 @@ class IsolatedController:
     Raises
     ------
     ParameterError
-        ``start_method`` is not available on this system.
+        ``start_method`` is not available on this system, or the priority is not permitted.
     """
 
-    def __init__(self, controller: Any, *, start_method: str = "fork") -> None:
+    def __init__(self, controller: Any, *, start_method: str = "fork",
+                 realtime_priority: int | None = None) -> None:
         if start_method != "fork" or "fork" not in multiprocessing.get_all_start_methods():
             raise ParameterError(f"start_method must be 'fork' on a POSIX system but is "
                                  f"{start_method!r} (available here: "
                                  f"{', '.join(multiprocessing.get_all_start_methods())})")
         ctx = multiprocessing.get_context("fork")
         self._conn, child = ctx.Pipe(duplex=True)
-        self._proc = ctx.Process(target=_serve, args=(controller, child), daemon=True,
-                                 name="dma-controller")
+        self._proc = ctx.Process(target=_serve, args=(controller, child, realtime_priority),
+                                 daemon=True, name="dma-controller")
         self._proc.start()
         child.close()
         self.infos: list[Any] = []
         self.last_info: Any = None
         self._closed = False
+        self._pending = False
+        try:
+            status, out, _ = self._conn.recv()  # started, or why not
+        except EOFError:
+            self.close()
+            raise ControllerProcessError("the controller's process died at its start") from None
+        if status == "error":
+            self.close()
+            raise out
 
     @property
     def pid(self) -> int | None:
         """The child's process id."""
         return self._proc.pid
 
-    def _call(self, *msg: Any) -> tuple[Any, Any]:
+    def _gone(self) -> ControllerProcessError:
+        code = self._proc.exitcode
+        return ControllerProcessError(f"the controller's process (pid {self._proc.pid}) is gone"
+                                      + ("" if code is None else f" (exit code {code})"))
+
+    def _send(self, *msg: Any) -> None:
         if self._closed:
             raise ControllerProcessError("the controller's process is closed")
+        if self._pending:
+            raise ControllerProcessError("the controller's process is busy with a step whose "
+                                         "answer was not taken (poll_step first)")
         try:
             self._conn.send(msg)
+        except (OSError, BrokenPipeError):
+            raise self._gone() from None
+        self._pending = True
+
+    def _receive(self, timeout: float | None) -> tuple[bool, Any, Any]:
+        try:
+            if timeout is not None and not self._conn.poll(max(0.0, timeout)):
+                return False, None, None
             status, out, info = self._conn.recv()
         except (EOFError, OSError, BrokenPipeError):
-            code = self._proc.exitcode
-            raise ControllerProcessError(
-                f"the controller's process (pid {self._proc.pid}) is gone"
-                + ("" if code is None else f" (exit code {code})")) from None
+            self._pending = False
+            raise self._gone() from None
+        self._pending = False
         if status == "error":
             raise out
-        return out, info
+        return True, out, info
 
     def reset(self) -> None:
-        """Reset the controller in the child."""
-        self._call("reset")
+        """Reset the controller in the child (after the answer of a step it is busy with)."""
+        if self._pending:
+            self._receive(None)
+        self._send("reset")
+        self._receive(None)
         self.infos = []
         self.last_info = None
+
+    def begin_step(self, measurement: Any) -> None:
+        """Send ``measurement`` to the child and return at once (:meth:`poll_step` takes the
+        answer): the deadline controller does its fallback's step meanwhile.
+
+        Parameters
+        ----------
+        measurement : Measurement
+            Sent to the child.
+        """
+        self._send("step", measurement)
+
+    def poll_step(self, timeout: float | None = 0.0) -> tuple[bool, Any]:
+        """``(True, pattern)`` once the answer of :meth:`begin_step` is in (waiting at most
+        ``timeout`` s for it; None: until it is), else ``(False, None)``.
+
+        Parameters
+        ----------
+        timeout : float or None
+            Seconds to wait.
+        """
+        done, out, info = self._receive(timeout)
+        if done:
+            self.last_info = info
+            self.infos.append(info)
+        return done, out
+
+    @property
+    def busy(self) -> bool:
+        """A step was begun and its answer not yet taken."""
+        return self._pending
 
     def step(self, measurement: Any) -> Any:
         """The child controller's pattern for ``measurement`` (waits for it).
@@ -137,10 +213,8 @@ class IsolatedController:
         measurement : Measurement
             Sent to the child.
         """
-        out, info = self._call("step", measurement)
-        self.last_info = info
-        self.infos.append(info)
-        return out
+        self.begin_step(measurement)
+        return self.poll_step(None)[1]
 
     def close(self, timeout: float = 5.0) -> None:
         """Stop the child (waits for a step it is busy with, then for it to exit; killed after
