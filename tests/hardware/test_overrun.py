@@ -213,5 +213,14 @@ def test_realtime_section_asks_for_a_short_slice_and_gives_it_back():
     with realtime_section(latency_slice=None):
         assert _sched_attr() == before
     assert Clock(spin=0.001).spin_for() == 0.001  # given explicitly: under any policy
+    from dma_opt.hardware.executor import set_latency_slice
+
+    with pytest.raises(ParameterError, match="latency slice must be in"):
+        set_latency_slice(1.0)
+    try:
+        assert set_latency_slice(0.0003) == pytest.approx(before * 1e-9)
+        assert _sched_attr() == 300_000
+    finally:
+        _sched_attr(before)
     with pytest.raises(ParameterError, match="spin must be >= 0"):
         Clock(spin=-1.0)

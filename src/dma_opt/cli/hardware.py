@@ -674,6 +674,10 @@ def _cmd_emulator(args: argparse.Namespace) -> int:
         from dma_opt.hardware.executor import set_realtime_priority
 
         set_realtime_priority(args.realtime_priority)
+    else:  # a short fair-scheduler slice, inherited too: the device answers a busy machine fast
+        from dma_opt.hardware.executor import set_latency_slice
+
+        set_latency_slice(1e-4)
     stop = {"flag": False}
 
     def _term(signum: int, frame: Any) -> None:

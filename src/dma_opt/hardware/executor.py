@@ -75,6 +75,7 @@ __all__ = [
     "run_on_device",
     "safe_session",
     "schedule_assignment",
+    "set_latency_slice",
     "set_realtime_priority",
 ]
 
@@ -200,6 +201,32 @@ def _sched_attr(new_slice_ns: int | None = None) -> int | None:
         return old
     except (OSError, AttributeError, ValueError):  # pragma: no cover - no libc, odd system
         return None
+
+
+def set_latency_slice(seconds: float) -> float | None:
+    """Ask the fair scheduler for a slice of ``seconds`` for the calling thread (threads it
+    starts afterwards inherit it); see :func:`realtime_section`.
+
+    Parameters
+    ----------
+    seconds : float
+        In [0.1 ms, 100 ms].
+
+    Returns
+    -------
+    float or None
+        The previous slice in s; None where the system does not support the request (not
+        Linux x86_64/aarch64, a real-time policy, or refused), and then nothing changed.
+
+    Raises
+    ------
+    ParameterError
+        ``seconds`` is out of range.
+    """
+    if not (1e-4 <= seconds <= 0.1):
+        raise ParameterError(f"latency slice must be in [0.0001, 0.1] s but is {seconds!r}")
+    old = _sched_attr(round(seconds * 1e9))
+    return None if old is None else old * 1e-9
 
 
 @contextlib.contextmanager
