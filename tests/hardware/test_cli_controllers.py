@@ -74,7 +74,7 @@ def test_run_mpc_solves_within_its_deadline_in_its_own_process(monkeypatch, caps
 
     monkeypatch.setattr(isolated, "IsolatedController", Spy)
     rc = main(["run", "--backend", "emulator", "--controller", "mpc", "--t-final", "0.3",
-               "--deadline", "0.004", "--json"])
+               "--compute-deadline", "0.004", "--json"])
     res = json.loads(capsys.readouterr().out)
     assert rc == 0 and res["steps"] + len(res["skipped_instants"]) == 30
     assert len(made) == 1 and made[0][1] == {"realtime_priority": None}

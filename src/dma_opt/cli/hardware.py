@@ -555,7 +555,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     # with a fallback, the MPC answers within its deadline: its solver stops at RUN_TIME_SHARE of
     # it with the best plan found, and it runs in its own process, so that a solve that is late
     # all the same finishes there without holding the loop's interpreter
-    deadline = args.deadline if args.deadline is not None else 0.5 * pl.control_period
+    deadline = args.compute_deadline if args.compute_deadline is not None \
+        else 0.5 * pl.control_period
     bounded = args.controller == "mpc" and args.fallback != "none"
     ctl, _ = _controller(args.controller, cfg, args.solver,
                          time_limit=RUN_TIME_SHARE * deadline if bounded else None)
