@@ -16,6 +16,7 @@ import pytest
 from dma_opt.cli import main
 from dma_opt.config import load_config
 from dma_opt.design import synthesize
+from dma_opt.errors import ParameterError
 from dma_opt.model import Chain, UnitParams
 
 SRC = Path(__file__).resolve().parents[2] / "src"
@@ -284,3 +285,34 @@ def test_a_design_that_does_not_fit_the_users_config_writes_nothing(
     err = capsys.readouterr().err
     assert "--config" in err and str(cfg) in err and "mpc.x_max" in err
     assert not (out / "design.toml").exists()
+
+
+def test_fit_with_lengths_in_mm_names_the_row_hints_mm_and_writes_nothing(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Trial finding 1: length_m given in mm (x1000) is refused at the first row, with the
+    range's mm hint (79.0 mm = 0.079 m), and no params.toml / report / figure is left."""
+    rows = [{**r, "length_m": repr(float(r["length_m"]) * 1000)} for r in _synthetic_rows()]
+    data = _write_csv(tmp_path / "mm.csv", rows, ["length_m", "force_N", "pattern"])
+    out = tmp_path / "fit" / "params.toml"
+    assert main(["fit", str(data), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    first = float(rows[0]["length_m"])
+    assert f"{data}: row 2, column length_m = {first:g} m is not a possible length" in err
+    assert f"did you give millimetres? {first:g} mm = {first / 1000:g} m" in err
+    assert not out.exists() and not (tmp_path / "fit" / "params_report.md").exists()
+
+
+def test_fit_that_fails_while_writing_leaves_no_parameters_file(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
+    """The parameters file is written last: a failure while writing the report or the figure
+    leaves neither the parameters nor the files written before it."""
+    import dma_opt.cli.design as cli_design
+
+    def broken(*a, **k):
+        raise ParameterError("figure failed")
+
+    monkeypatch.setattr(cli_design, "_fit_figure", broken)
+    data = _write_csv(tmp_path / "data.csv", _synthetic_rows(), ["length_m", "force_N", "pattern"])
+    assert main(["fit", str(data), "--out", str(tmp_path / "p.toml")]) == 2
+    assert "figure failed" in capsys.readouterr().err
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["data.csv"]

@@ -361,6 +361,7 @@ def read_measurements(path: str, chain):
         The actuator the rows are checked against (units, motor units, failures).
     """
     from dma_opt.design.identify import Measurements
+    from dma_opt.model.ranges import check_length
 
     p = Path(path)
     if not p.is_file():
@@ -393,6 +394,7 @@ def read_measurements(path: str, chain):
             L = num("length_m")
             if L < 0:
                 raise ParameterError(f"{p}: row {r}, column length_m: {L} is negative (a length in m)")
+            check_length(chain, L, f"{p}: row {r}, column length_m")  # mm data get the unit hint
             F = num("force_N")
             ptxt = (row.get("pattern") or "").strip()
             try:
@@ -450,7 +452,7 @@ def read_measurements(path: str, chain):
 def _cmd_fit(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from dma_opt.config import load_config
+    from dma_opt.config import config_from_dict
     from dma_opt.design.identify import FitSettings, fit_parameters
     from dma_opt.design.report import fit_report, fit_summary
     from dma_opt.io import write_text_atomic
@@ -470,14 +472,22 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     cfg = replace(base, unit=units[0], n_units=len(units), units=units, source="fit")
     out = Path(args.out)
     header = f"# dma_opt parameters fitted to {args.data} (report: {out.stem}_report.md)\n"
-    path = write_text_atomic(out, header + cfg.to_toml())
-    load_config(path)
-    write_text_atomic(out.with_name(out.stem + "_report.md"), fit_report(fit, args.data))
+    text = header + cfg.to_toml()
+    config_from_dict(tomllib.loads(text), str(out))  # checked to load, before anything is written
     summary = fit_summary(fit)
-    summary["params_toml"] = str(path)
-    if not args.no_plots:
-        summary["figures"] = [str(_fit_figure(fit, data, out.with_name(out.stem + "_residuals.png")))]
-    emit(args, summary, title=f"dma-opt fit: {args.data} -> {path}")
+    summary["params_toml"] = str(out)
+    written: list[Path] = []
+    try:  # the report and figure first, the parameters file last; on failure none is left
+        written.append(write_text_atomic(out.with_name(out.stem + "_report.md"), fit_report(fit, args.data)))
+        if not args.no_plots:
+            written.append(_fit_figure(fit, data, out.with_name(out.stem + "_residuals.png")))
+            summary["figures"] = [str(written[-1])]
+        write_text_atomic(out, text)
+    except BaseException:
+        for w in written:
+            w.unlink(missing_ok=True)
+        raise
+    emit(args, summary, title=f"dma-opt fit: {args.data} -> {out}")
     return 0
 
 
