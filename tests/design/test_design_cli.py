@@ -316,3 +316,36 @@ def test_fit_that_fails_while_writing_leaves_no_parameters_file(
     assert main(["fit", str(data), "--out", str(tmp_path / "p.toml")]) == 2
     assert "figure failed" in capsys.readouterr().err
     assert sorted(x.name for x in tmp_path.iterdir()) == ["data.csv"]
+
+
+@pytest.mark.parametrize("old, new, needle", [
+    ("targets = [0.0865, 0.0935, 0.0975]", "targets = [86.5, 93.5, 97.5]",
+     "'critical[0].targets[0]' = 86.5 m is not a possible length of the chains this spec can design "
+     "(0 to 0.184 m: 2 x the longest rest length, 4 units x 0.023 m); did you give millimetres? "
+     "86.5 mm = 0.0865 m"),
+    ("operating_max = 0.090", "operating_max = 90",
+     "'constraints.operating_max' = 90 m is not a possible length of the chains this spec can "
+     "design (0 to 0.184 m"),
+    ("stiffness = \"per_unit\"", "stiffness = \"per_unit\"\nrest_active = 19",
+     "'design.rest_active' = 19 m is not a possible lobe rest length (at most 1 m); did you give "
+     "millimetres? 19 mm = 0.019 m"),
+])
+def test_design_spec_lengths_in_mm_are_refused_before_any_optimisation(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch,
+        old: str, new: str, needle: str) -> None:
+    """Trial finding 3: a spec length given in mm names the key and the file with the mm hint
+    (4 units of l_a + stroke = 19 + 4 mm: chain lengths 0 to 2 x 92 mm), and the optimizer is
+    never called."""
+    import dma_opt.design as design_pkg
+
+    def never(*a, **k):
+        raise AssertionError("optimize_design was called")
+
+    monkeypatch.setattr(design_pkg, "optimize_design", never)
+    spec = tmp_path / "mm.toml"
+    assert old in SPEC
+    spec.write_text(SPEC.replace(old, new))
+    assert main(["design", str(spec), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert f"{spec}: {needle}" in err and "Traceback" not in err
+    assert not (tmp_path / "o").exists()

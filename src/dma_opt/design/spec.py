@@ -584,8 +584,53 @@ def spec_from_dict(data: dict[str, Any], source: str = "<spec>") -> DesignSpec:
     return spec
 
 
+def _check_lengths(spec: DesignSpec) -> None:
+    """Every length of the spec within the physical range of the chains it can design.
+
+    A unit's rest length is at most ``l_a + stroke`` (their upper bounds when free) and each is
+    at most 1 m (a configuration's limit for lobe rest lengths); a chain of ``P`` units then has
+    possible lengths ``0 <= L <= 2 P (l_a + stroke)`` (:mod:`dma_opt.model.ranges`).  A length
+    orders of magnitude beyond that but within it once divided by 1000 gets the mm hint.
+    """
+    from dma_opt.model.ranges import STRETCH, _unit_hint
+
+    src = spec.source
+    unit_lengths = [("design.rest_active", spec.rest_active), ("design.stroke", spec.stroke)]
+    for key in ("rest_active_bounds", "stroke_bounds"):
+        b = getattr(spec, key)
+        if b is not None:
+            unit_lengths += [(f"design.{key}[0]", b[0]), (f"design.{key}[1]", b[1])]
+    for key, v in unit_lengths:
+        if v > 1.0:
+            raise _err(src, key, f"= {v:g} m is not a possible lobe rest length (at most 1 m)"
+                       f"{_unit_hint(v, 0.0, 1.0, 'metre')}")
+    la = spec.rest_active if spec.rest_active_bounds is None else spec.rest_active_bounds[1]
+    st = spec.stroke if spec.stroke_bounds is None else spec.stroke_bounds[1]
+    P = max(spec.n_units)
+    hi = STRETCH * P * (la + st)
+    lengths: list[tuple[str, float]] = []
+    for i, t in enumerate(spec.critical):
+        lengths += [(f"critical[{i}].targets[{j}]", v) for j, v in enumerate(t.targets)]
+    for i, t in enumerate(spec.curves):
+        lengths += [(f"curve[{i}].lengths", t.lengths[-1])]
+    c = spec.constraints
+    for key in ("operating_max", "length_min", "length_max"):
+        if getattr(c, key) is not None:
+            lengths.append((f"constraints.{key}", getattr(c, key)))
+    lengths.append(("constraints.pullout_margin", c.pullout_margin))
+    if spec.stiffness_range is not None:
+        lengths += [("stiffness_range.length", spec.stiffness_range.length),
+                    ("stiffness_range.pullout_margin", spec.stiffness_range.pullout_margin)]
+    for key, v in lengths:
+        if v > hi:
+            raise _err(src, key, f"= {v:g} m is not a possible length of the chains this spec can "
+                       f"design (0 to {hi:.4g} m: {STRETCH:g} x the longest rest length, {P} units "
+                       f"x {la + st:.4g} m){_unit_hint(v, 0.0, hi, 'metre')}")
+
+
 def _check_consistency(spec: DesignSpec) -> None:
     src = spec.source
+    _check_lengths(spec)
     for i, t in enumerate(spec.critical):
         if len(t.pattern) not in spec.n_units:
             raise ConfigError(f"{src}: 'critical[{i}].pattern' has {len(t.pattern)} units but "
