@@ -92,6 +92,24 @@ def test_bad_table_names_the_row(tmp_path, capsys):
     assert "6 healthy" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("text, needle", [
+    ("A\n3,3,1,0\n9 9 9 9\n", "row 2 has 4 field(s) but the header (A) has 1"),
+    ("A\n# a comment\n3 3 1 0\n3,3,1,0\n", "row 4 has 4 field(s) but the header (A) has 1"),
+    ("A,t\n3 3 1 0,0\n3 3 1 0\n", "row 3 has 1 field(s) but the header (A,t) has 2"),
+])
+def test_table_row_with_the_wrong_number_of_fields_names_the_row(tmp_path, capsys, text, needle):
+    """Trial finding 2: an unquoted ``3,3,1,0`` is four CSV fields; it was an internal error
+    (exit 70, TypeError); now exit 2 naming the file, the row (its line in the file, comments
+    counted) and what the format expects."""
+    t = tmp_path / "t.csv"
+    t.write_text(text)
+    assert main(["schedule", "export", "--source", "table", "--table", str(t), "--out",
+                 str(tmp_path / "s.json")]) == 2
+    err = capsys.readouterr().err
+    assert f"{t}: {needle}" in err and 'quoted ("3,3,1,0")' in err and "internal" not in err
+    assert not (tmp_path / "s.json").exists()
+
+
 def test_execute_dry_run_and_emulator(table_schedule, tmp_path, capsys):
     capsys.readouterr()
     rc = main(["execute", "--backend", "dry-run", "--json", str(table_schedule)])

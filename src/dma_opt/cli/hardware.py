@@ -170,9 +170,21 @@ def _read_table(path: str, cfg: Any) -> tuple[np.ndarray | None, np.ndarray]:
     p = Path(path)
     if not p.is_file():
         raise CliError(f"--table file {path!r} does not exist")
-    lines = [ln for ln in p.read_text(encoding="utf-8").splitlines()
-             if ln.strip() and not ln.lstrip().startswith("#")]
-    rows = list(csv.DictReader(lines))
+    numbered = [(n, ln) for n, ln in enumerate(p.read_text(encoding="utf-8").splitlines(), start=1)
+                if ln.strip() and not ln.lstrip().startswith("#")]
+    reader = csv.DictReader([ln for _, ln in numbered])
+    rows, row_no = [], []  # row_no: the file's line number of each row, for messages
+    for r in reader:
+        ln = numbered[reader.line_num - 1][0]
+        header = reader.fieldnames or []
+        if None in r or None in r.values():
+            got = len(header) + len(r.get(None) or []) - sum(v is None for k, v in r.items() if k is not None)
+            raise CliError(
+                f"{path}: row {ln} has {got} field(s) but the header ({','.join(header)}) has "
+                f"{len(header)}: a row gives one field per column, the counts of a chain in one field "
+                f"separated by spaces (3 3 1 0) or quoted (\"3,3,1,0\")")
+        rows.append(r)
+        row_no.append(ln)
     if not rows:
         raise CliError(f"{path}: no rows")
     C = len(cfg.chains())
@@ -185,11 +197,12 @@ def _read_table(path: str, cfg: Any) -> tuple[np.ndarray | None, np.ndarray]:
     if unknown:
         raise CliError(f"{path}: unknown column(s) {', '.join(sorted(unknown))}; known: t, "
                        + ", ".join(need))
-    counts = np.array([[_counts_cell(r[c], f"{path}: row {n + 2} column {c}") for c in need]
-                       for n, r in enumerate(rows)])
+    counts = np.array([[_counts_cell(r[c], f"{path}: row {ln} column {c}") for c in need]
+                       for ln, r in zip(row_no, rows, strict=True)])
     times = None
     if "t" in cols:
-        times = np.array([_float_arg(r["t"], f"{path}: column t") for r in rows])
+        times = np.array([_float_arg(r["t"], f"{path}: row {ln} column t")
+                          for ln, r in zip(row_no, rows, strict=True)])
     return times, counts
 
 
