@@ -349,3 +349,52 @@ def test_design_spec_lengths_in_mm_are_refused_before_any_optimisation(
     err = capsys.readouterr().err
     assert f"{spec}: {needle}" in err and "Traceback" not in err
     assert not (tmp_path / "o").exists()
+
+
+def test_design_out_is_a_whole_output_folder_with_a_manifest(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
+    """Trial finding 5: ``design --out`` refuses a folder holding the user's own files (before
+    any optimisation: the optimizer is not called), writes a manifest.json that verifies, and a
+    re-run into its own earlier output replaces it whole; a failure while writing leaves the
+    earlier output untouched."""
+    import dma_opt.cli.design as cli_design
+    import dma_opt.design.stiffness as stiffness_mod
+    from dma_opt.io import MANIFEST, verify_output_folder
+
+    spec = tmp_path / "short.toml"
+    spec.write_text(SHORT_SPEC)
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("mine")
+    real = stiffness_mod.stiffness_range_design
+
+    def never(*a, **k):
+        raise AssertionError("the design was optimised")
+
+    monkeypatch.setattr(stiffness_mod, "stiffness_range_design", never)
+    assert main(["design", str(spec), "--out", str(mine)]) == 2
+    err = capsys.readouterr().err
+    assert f"--out '{mine}' already holds 1 file(s) that are not a dma_opt output" in err
+    assert sorted(p.name for p in mine.iterdir()) == ["notes.txt"]
+    monkeypatch.setattr(stiffness_mod, "stiffness_range_design", real)
+
+    out = tmp_path / "out"
+    assert main(["design", str(spec), "--out", str(out)]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["design_toml"] == str(out / "design.toml")
+    assert summary["figures"] == [str(out / "stiffness_range.png")]
+    assert sorted(p.name for p in out.iterdir()) == sorted(
+        [MANIFEST, "design.toml", "report.md", "stiffness_range.png", "summary.json"])
+    assert verify_output_folder(out) == []
+    listed = {f["path"] for f in json.loads((out / MANIFEST).read_text())["files"]}
+    assert listed == {"design.toml", "report.md", "stiffness_range.png", "summary.json"}
+    before = (out / "design.toml").read_text()
+
+    def broken(*a, **k):
+        raise ParameterError("report failed")
+
+    monkeypatch.setattr(cli_design, "_range_figure", broken)  # fails after design.toml is written
+    assert main(["design", str(spec), "--out", str(out)]) == 2
+    assert "report failed" in capsys.readouterr().err
+    assert (out / "design.toml").read_text() == before and verify_output_folder(out) == []
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine", "out", "short.toml"]

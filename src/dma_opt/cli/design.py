@@ -153,17 +153,17 @@ def _cmd_design(args: argparse.Namespace) -> int:
     from dma_opt.design import optimize_design
     from dma_opt.design.certify import certify_design
     from dma_opt.design.report import design_report, design_summary
-    from dma_opt.io import write_json_atomic, write_text_atomic
+    from dma_opt.io import OutputFolder, write_json_atomic, write_text_atomic
 
     if args.starts is not None and args.starts < 1:
         raise CliError(f"--starts must be >= 1 but is {args.starts}")
     if not (math.isfinite(args.certify_time) and args.certify_time > 0):
         raise CliError(f"--certify-time must be > 0 (s) but is {args.certify_time:g}")
+    out_folder = OutputFolder(args.out)  # checked before any work: new, empty or an earlier output
     spec = read_spec(args.spec)
     base = _load_config(args)
-    out = Path(args.out)
     if spec.stiffness_range is not None:
-        return _cmd_design_range(args, spec, base, out)
+        return _cmd_design_range(args, spec, base, out_folder)
     result = optimize_design(spec, starts=args.starts,
                              certify_time=None if args.no_certify else args.certify_time)
     if not args.no_certify:
@@ -174,18 +174,19 @@ def _cmd_design(args: argparse.Namespace) -> int:
         header += (f"# equivalent single chain of the {result.design.arch.n_chains} parallel chains "
                    "driven alike (stiffness and holding force scaled by the number of chains)\n")
     text = design_toml(result, base, header, args.config)  # checked to load, before writing
-    toml_path = write_text_atomic(out / "design.toml", text)
-    write_text_atomic(out / "report.md", design_report(result, args.spec))
-    summary = design_summary(result)
-    summary["design_toml"] = str(toml_path)
-    if not args.no_plots:
-        summary["figures"] = [str(p) for p in _design_figures(result, out)]
-    write_json_atomic(summary, out / "summary.json", default=_json_default)
+    with out_folder as out:  # the whole folder (with manifest.json) appears at once, or nothing
+        toml_path = out.final(write_text_atomic(out / "design.toml", text))
+        write_text_atomic(out / "report.md", design_report(result, args.spec))
+        summary = design_summary(result)
+        summary["design_toml"] = str(toml_path)
+        if not args.no_plots:
+            summary["figures"] = [str(out.final(p)) for p in _design_figures(result, out)]
+        write_json_atomic(summary, out / "summary.json", default=_json_default)
     emit(args, summary, title=f"dma-opt design: {spec.source} -> {toml_path}")
     return 0
 
 
-def _cmd_design_range(args: argparse.Namespace, spec, base, out: Path) -> int:
+def _cmd_design_range(args: argparse.Namespace, spec, base, out_folder) -> int:
     from dma_opt.design.report import range_report, range_summary
     from dma_opt.design.stiffness import stiffness_range_design
     from dma_opt.io import write_json_atomic, write_text_atomic
@@ -195,13 +196,14 @@ def _cmd_design_range(args: argparse.Namespace, spec, base, out: Path) -> int:
     header = (f"# dma_opt design from {spec.source}: {a.n_chains} chain(s) of {a.n_units} units x "
               f"{a.n_motor_units} motor units (widest stiffness range at {spec.stiffness_range.length} m)\n")
     text = design_toml(result, base, header, args.config)  # checked to load, before writing
-    toml_path = write_text_atomic(out / "design.toml", text)
-    write_text_atomic(out / "report.md", range_report(result, args.spec))
-    summary = range_summary(result)
-    summary["design_toml"] = str(toml_path)
-    if not args.no_plots:
-        summary["figures"] = [str(_range_figure(result, out / "stiffness_range.png"))]
-    write_json_atomic(summary, out / "summary.json", default=_json_default)
+    with out_folder as out:  # the whole folder (with manifest.json) appears at once, or nothing
+        toml_path = out.final(write_text_atomic(out / "design.toml", text))
+        write_text_atomic(out / "report.md", range_report(result, args.spec))
+        summary = range_summary(result)
+        summary["design_toml"] = str(toml_path)
+        if not args.no_plots:
+            summary["figures"] = [str(out.final(_range_figure(result, out / "stiffness_range.png")))]
+        write_json_atomic(summary, out / "summary.json", default=_json_default)
     emit(args, summary, title=f"dma-opt design: {spec.source} -> {toml_path}")
     return 0
 
