@@ -320,15 +320,15 @@ def test_fit_that_fails_while_writing_leaves_no_parameters_file(
 
 @pytest.mark.parametrize("old, new, needle", [
     ("targets = [0.0865, 0.0935, 0.0975]", "targets = [86.5, 93.5, 97.5]",
-     "'critical[0].targets[0]' = 86.5 m is not a possible length of the chains this spec can design "
+     ("'critical[0].targets[0]' = 86.5 m is not a possible length of the chains this spec can design "
      "(0 to 0.184 m: 2 x the longest rest length, 4 units x 0.023 m); did you give millimetres? "
-     "86.5 mm = 0.0865 m"),
+     "86.5 mm = 0.0865 m")),
     ("operating_max = 0.090", "operating_max = 90",
-     "'constraints.operating_max' = 90 m is not a possible length of the chains this spec can "
-     "design (0 to 0.184 m"),
+     ("'constraints.operating_max' = 90 m is not a possible length of the chains this spec can "
+     "design (0 to 0.184 m")),
     ("stiffness = \"per_unit\"", "stiffness = \"per_unit\"\nrest_active = 19",
-     "'design.rest_active' = 19 m is not a possible lobe rest length (at most 1 m); did you give "
-     "millimetres? 19 mm = 0.019 m"),
+     ("'design.rest_active' = 19 m is not a possible lobe rest length (at most 1 m); did you give "
+     "millimetres? 19 mm = 0.019 m")),
 ])
 def test_design_spec_lengths_in_mm_are_refused_before_any_optimisation(
         tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch,
