@@ -398,3 +398,78 @@ def test_design_out_is_a_whole_output_folder_with_a_manifest(
     assert "report failed" in capsys.readouterr().err
     assert (out / "design.toml").read_text() == before and verify_output_folder(out) == []
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mine", "out", "short.toml"]
+
+
+SPEC_3U = """
+[design]
+n_units = [3]
+stiffness = "shared"
+stiffness_bounds = [60.0, 200.0]
+starts = 2
+
+[[critical]]
+pattern = [4, 1, 3]
+targets = [0.062, 0.066, 0.070]
+
+[constraints]
+operating_max = 0.068
+pullout_margin = 0.0005
+"""
+
+
+def test_a_three_unit_design_gets_a_window_it_can_reach_and_mpc_step_is_feasible(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Trial finding 8: three units (rest length 3 x 23 = 69 mm) load with the default window
+    (76-100 mm, within 2 x 69 mm) but every pattern pulls out by 83 mm, so the reference 90 mm
+    cannot be held; the tables are scaled by 69/92 = 0.75 (window 57-75 mm, reference 67.5 mm),
+    the header says so, and ``mpc step`` from the reference is optimal."""
+    spec = tmp_path / "spec3u.toml"
+    spec.write_text(SPEC_3U)
+    out = tmp_path / "out"
+    assert main(["design", str(spec), "--out", str(out), "--no-plots"]) == 0
+    capsys.readouterr()
+    text = (out / "design.toml").read_text()
+    assert "scaled by 0.75" in text
+    cfg = load_config(out / "design.toml")
+    assert cfg.n_units == 3
+    assert (cfg.mpc.x_min, cfg.mpc.x_max, cfg.mpc.reference) == pytest.approx((0.057, 0.075, 0.0675))
+    from dma_opt.cli.design import window_unreachable
+
+    assert window_unreachable(cfg) is None
+    assert main(["mpc", "step", "--config", str(out / "design.toml"), "--x0", "0.0675",
+                 "--json", "-q"]) == 0
+    assert json.loads(capsys.readouterr().out)["status"] == "optimal"
+
+
+def test_window_reach_agrees_with_the_static_equilibria_of_every_pattern(tmp_path: Path) -> None:
+    """The vectorised reach test against an independent second method: the exact static
+    equilibrium of each pattern (dma_opt.sim.statics) and its ultimate length, for the 3-unit
+    actuator under the default (unreachable) and the scaled (reachable) tables."""
+    import dataclasses
+
+    from dma_opt.cli.design import window_unreachable
+    from dma_opt.config import default_config
+    from dma_opt.model.pattern_sets import chain_patterns
+    from dma_opt.sim.statics import static_equilibrium
+
+    unit = dataclasses.replace(default_config().unit, stiffness=83.79)
+    base = default_config()
+    for s in (1.0, 0.75):
+        cfg = dataclasses.replace(base, unit=unit, n_units=3, units=(unit,) * 3)
+        if s != 1.0:
+            cfg = dataclasses.replace(
+                cfg, plant=dataclasses.replace(base.plant, return_length=0.1 * s,
+                                               return_stiffness=100.0 / s,
+                                               fixture_distance=base.plant.fixture_distance * s),
+                mpc=dataclasses.replace(base.mpc, x_min=0.076 * s, x_max=0.1 * s, reference=0.09 * s))
+        chains, load, m = cfg.chains(), cfg.load(), cfg.mpc
+        rests = []
+        for p in chain_patterns(chains[0], m.max_level):
+            x = static_equilibrium(chains, load, p, allow_pullout=True)
+            if m.x_min <= x <= m.x_max and x <= chains[0].ultimate_length(p):
+                rests.append(x)
+        reachable = bool(rests) and min(rests) <= m.reference <= max(rests)
+        assert reachable == (s != 1.0)  # the default window: every holding pattern rests below 90 mm
+        assert (window_unreachable(cfg) is None) == reachable
+    assert "rests below it (the longest pull-out length is 0.08" in window_unreachable(
+        dataclasses.replace(base, unit=unit, n_units=3, units=(unit,) * 3))

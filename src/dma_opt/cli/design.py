@@ -103,11 +103,65 @@ def _scaled_tables(cfg, base):
     return dataclasses.replace(cfg, plant=plant, mpc=mpc), s
 
 
+def window_unreachable(cfg) -> str | None:
+    """Why the MPC window of ``cfg`` is out of the actuator's reach, or None when it is not.
+
+    For one chain the net force on the resting mass with pattern ``p``,
+    ``f_p(x) = s(x) + d + sigma F_p(alpha + beta x)``, is non-increasing in ``x``, so ``p`` rests at
+    one position ``x*_p`` and ``x*_p <= x`` exactly when ``f_p(x) <= 0``.  A pattern *holds* the
+    load in the window when ``x_min <= x*_p <= x_max`` and ``x*_p`` is not beyond its ultimate
+    (pull-out) length, ``f_p(x_ult,p) <= 0`` where the chain force is the pattern's ultimate
+    force.  The window is reachable when the reference lies between the resting positions of two
+    holding patterns among those of at most ``mpc.max_level`` motor units: some holding pattern
+    rests at or below it and some at or above it (checked at the three lengths ``x_min``,
+    ``x_ref``, ``x_max`` and each pattern's ultimate length, for every pattern at once).  A load
+    on two chains is not checked (None).
+
+    Parameters
+    ----------
+    cfg : Config
+        The configuration (plant, MPC window and actuator).
+    """
+    from dma_opt.model.pattern_sets import chain_patterns
+
+    chains, load = cfg.chains(), cfg.load()
+    if len(chains) != 1:
+        return None
+    form, m, d = load.form, cfg.mpc, cfg.plant.disturbance
+    a, b, sg = form.alpha[0], form.beta[0], form.sigma[0]
+    tab = chains[0].table(chain_patterns(chains[0], m.max_level))
+
+    def f(x: float) -> np.ndarray:  # net force on the mass at rest at x, every pattern
+        return form.spring_force(x) + d + sg * tab.force(np.array([max(a + b * x, 0.0)]))[:, 0]
+
+    fu = tab.ultimate_force
+    with np.errstate(invalid="ignore"):
+        x_ult = (tab.ultimate_length() - a) / b
+        f_ult = np.where(np.isfinite(fu), form.spring_force(x_ult) + d + sg * fu, -np.inf)
+    if b < 0:  # the chain's pull-out lies towards smaller x: x* >= x_ult is the condition
+        f_ult = np.where(np.isfinite(fu), -f_ult, -np.inf)
+    holds = (f(m.x_min) >= 0) & (f(m.x_max) <= 0) & (f_ult <= 0)
+    f_ref = f(m.reference)
+    below, above = holds & (f_ref <= 0), holds & (f_ref >= 0)
+    if below.any() and above.any():
+        return None
+    ult = tab.ultimate_length()
+    top = float(np.max(ult[np.isfinite(ult)])) if np.isfinite(ult).any() else math.inf
+    if not holds.any():
+        return (f"no pattern holds the load inside the MPC window [{m.x_min:.4g}, {m.x_max:.4g}] m "
+                f"without pulling out (the longest pull-out length is {top:.4g} m)")
+    side = "below" if not above.any() else "above"
+    return (f"the reference {m.reference:.4g} m cannot be held: every pattern that holds the load "
+            f"inside the MPC window [{m.x_min:.4g}, {m.x_max:.4g}] m without pulling out rests "
+            f"{side} it (the longest pull-out length is {top:.4g} m)")
+
+
 def design_toml(result, base, header: str, explicit: str | None) -> str:
     """The text of ``design.toml``, checked to load as every other command will read it.
 
     The plant and MPC tables are the base configuration's.  When they do not fit the designed
-    actuator (a window or reference past the positions its chain can have) and the base is the
+    actuator (a window or reference past the positions its chain can have, or out of its reach:
+    :func:`window_unreachable`) and the base is the
     built-in default, their lengths are scaled to the design (:func:`_scaled_tables`) and the
     header says so; when the base is the user's ``--config``, the error says which value does
     not fit and nothing is written.
@@ -125,28 +179,32 @@ def design_toml(result, base, header: str, explicit: str | None) -> str:
     """
     from dma_opt.config import config_from_dict
 
+    def check(text: str) -> str | None:  # why the file does not fit (None: it does)
+        try:
+            return window_unreachable(config_from_dict(tomllib.loads(text), "design.toml"))
+        except ConfigError as exc:
+            return str(exc)
+
     cfg = design_config(result, base)
     text = header + cfg.to_toml()
-    try:
-        config_from_dict(tomllib.loads(text), "design.toml")
+    first = check(text)
+    if first is None:
         return text
-    except ConfigError as first:
-        if explicit is not None:
-            raise ConfigError(
-                f"the designed actuator does not fit the [plant]/[mpc] tables of --config "
-                f"{explicit}: {first}; give a configuration whose tables fit it") from None
-        scaled, sc = _scaled_tables(cfg, base)
-        text = (header + f"# [plant] and [mpc] lengths: the default actuator's scaled by {sc:.4g} "
-                "(the ratio of the chains' rest lengths; the default window does not fit this "
-                "actuator); check them against the task\n" + scaled.to_toml())
-        try:
-            config_from_dict(tomllib.loads(text), "design.toml")
-        except ConfigError as second:
-            raise ConfigError(
-                f"the designed actuator does not fit the default [plant]/[mpc] tables ({first}), "
-                f"nor the same scaled by {sc:.4g} ({second}); give --config with tables that "
-                "fit it") from None
-        return text
+    if explicit is not None:
+        raise ConfigError(
+            f"the designed actuator does not fit the [plant]/[mpc] tables of --config "
+            f"{explicit}: {first}; give a configuration whose tables fit it")
+    scaled, sc = _scaled_tables(cfg, base)
+    text = (header + f"# [plant] and [mpc] lengths: the default actuator's scaled by {sc:.4g} "
+            "(the ratio of the chains' rest lengths; the default window does not fit this "
+            "actuator); check them against the task\n" + scaled.to_toml())
+    second = check(text)
+    if second is not None:
+        raise ConfigError(
+            f"the designed actuator does not fit the default [plant]/[mpc] tables ({first}), "
+            f"nor the same scaled by {sc:.4g} ({second}); give --config with tables that "
+            "fit it")
+    return text
 
 
 def _cmd_design(args: argparse.Namespace) -> int:
