@@ -183,3 +183,23 @@ def test_emulator_refuses_a_bad_failure_spec(capsys):
     assert "expected T:UNIT:MU or T:CHAIN:UNIT:MU" in capsys.readouterr().err
     assert main(["emulator", "--fail-motor-unit", "1:0:9", "--duration", "0"]) == 2
     assert "chain A has no unit 0 motor unit 9" in capsys.readouterr().err
+
+
+def test_a_backend_that_cannot_be_opened_leaves_no_log(table_schedule, tmp_path, capsys):
+    """Trial finding 11: execute and run against a serial port that does not exist fail with
+    exit 2 and leave no --log file (the backend is opened before the log is created); an
+    existing log is left byte for byte as it was."""
+    capsys.readouterr()
+    log = tmp_path / "bad.csv"
+    assert main(["execute", "--backend", "serial:/dev/dma-opt-none", "--log", str(log),
+                 str(table_schedule)]) == 2
+    assert "cannot be opened" in capsys.readouterr().err
+    assert not log.exists()
+    assert main(["run", "--backend", "serial:/dev/dma-opt-none", "--controller", "baseline",
+                 "--t-final", "0.05", "--log", str(log), "-q"]) == 2
+    assert "cannot be opened" in capsys.readouterr().err
+    assert not log.exists()
+    log.write_text("earlier,log\n")
+    assert main(["execute", "--backend", "serial:/dev/dma-opt-none", "--log", str(log),
+                 str(table_schedule)]) == 2
+    assert log.read_text() == "earlier,log\n"

@@ -677,13 +677,13 @@ def execute_schedule(
     asg = schedule_assignment(schedule)  # a bad provenance is refused before anything runs
     clock = clock or Clock()
     dl = schedule.control_period if deadline is None else float(deadline)
-    slog = StepLog(log, _OPEN_COLUMNS, fsync=fsync)
-    slog.note(f"execute {schedule.checksum()} on {backend.name}: {schedule.n_steps} steps at "
-              f"{schedule.control_period * 1e3:g} ms")
     if buffered and not hasattr(backend, "play_buffered"):
         raise ParameterError(f"buffered output needs a backend with hardware timing (nidaq), "
                              f"not {backend.name}")
-    info = backend.open()
+    info = backend.open()  # before the log: a backend that cannot be opened leaves no log file
+    slog = _open_log(backend, log, _OPEN_COLUMNS, fsync)
+    slog.note(f"execute {schedule.checksum()} on {backend.name}: {schedule.n_steps} steps at "
+              f"{schedule.control_period * 1e3:g} ms")
     if buffered:
         try:
             with safe_session(backend, slog):
@@ -749,6 +749,16 @@ def execute_schedule(
         backend.close()
     return ExecutionReport(backend.name, schedule.checksum(), timing, slog.rows,
                            failures=list(remap.failures), clipped=list(remap.clipped))
+
+
+def _open_log(backend: Any, log: str | os.PathLike[str] | None, columns: Sequence[str],
+              fsync: bool) -> StepLog:
+    """The step log, created once the backend is open; the backend is closed if it fails."""
+    try:
+        return StepLog(log, columns, fsync=fsync)
+    except BaseException:
+        backend.close()
+        raise
 
 
 def schedule_assignment(schedule: Schedule) -> AssignmentSettings:
@@ -1459,8 +1469,8 @@ def run_on_device(
     """
     from dma_opt.sim.closed_loop import run_loop
 
-    slog = StepLog(log, _CLOSED_COLUMNS, fsync=fsync)
-    info = backend.open()
+    info = backend.open()  # before the log: a backend that cannot be opened leaves no log file
+    slog = _open_log(backend, log, _CLOSED_COLUMNS, fsync)
     dc = None
     try:
         hb = info.watchdog_timeout / 4 if info.watchdog_timeout else 0.025
