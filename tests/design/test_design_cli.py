@@ -473,3 +473,20 @@ def test_window_reach_agrees_with_the_static_equilibria_of_every_pattern(tmp_pat
         assert (window_unreachable(cfg) is None) == reachable
     assert "rests below it (the longest pull-out length is 0.08" in window_unreachable(
         dataclasses.replace(base, unit=unit, n_units=3, units=(unit,) * 3))
+
+
+@pytest.mark.parametrize("n_motor_units, needle", [
+    ("[6]", ("'critical[0].targets' lists 1 lengths but pattern [4, 1, 3] has 3 partially active "
+             "units (one critical length each)")),
+    ("[4, 6]", ("'critical[0].targets' lists 1 lengths but pattern [4, 1, 3] has 2 or 3 partially "
+                "active units (with design.n_motor_units = [4, 6]) (one critical length each)")),
+])
+def test_a_wrong_number_of_critical_targets_says_how_many_are_needed(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], n_motor_units: str, needle: str) -> None:
+    """Trial finding 20a: the count of partially active units is a number (4, 1, 3 of 6 motor
+    units: all three partial; of 4: the 4 is full, two partial), not a list."""
+    spec = tmp_path / "s.toml"
+    spec.write_text(SPEC_3U.replace("targets = [0.062, 0.066, 0.070]", "targets = [0.062]")
+                    .replace("n_units = [3]", f"n_units = [3]\nn_motor_units = {n_motor_units}"))
+    assert main(["design", str(spec), "--out", str(tmp_path / "o")]) == 2
+    assert f"{spec}: {needle}" in capsys.readouterr().err

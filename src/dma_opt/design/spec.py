@@ -667,7 +667,11 @@ def _check_consistency(spec: DesignSpec) -> None:
     for i, t in enumerate(spec.critical):
         n_partial = {sum(1 for m in t.pattern if 0 < m < n) for n in spec.n_motor_units if max(t.pattern) <= n}
         if len(t.targets) not in n_partial:
+            counts = sorted(n_partial)
+            has = " or ".join(str(n) for n in counts) if counts else "no"
+            per = (f" (with design.n_motor_units = {list(spec.n_motor_units)})"
+                   if len(counts) > 1 else "")
             raise ConfigError(
                 f"{src}: 'critical[{i}].targets' lists {len(t.targets)} lengths but pattern "
-                f"{list(t.pattern)} has {sorted(n_partial)} partially active units (one critical "
+                f"{list(t.pattern)} has {has} partially active units{per} (one critical "
                 "length each)")
