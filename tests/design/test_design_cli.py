@@ -490,3 +490,60 @@ def test_a_wrong_number_of_critical_targets_says_how_many_are_needed(
                     .replace("n_units = [3]", f"n_units = [3]\nn_motor_units = {n_motor_units}"))
     assert main(["design", str(spec), "--out", str(tmp_path / "o")]) == 2
     assert f"{spec}: {needle}" in capsys.readouterr().err
+
+
+_INTERRUPTED_SOLVE = """
+import os, signal, sys, threading
+import casadi as ca
+from dma_opt.cli.design import quiet_casadi_interrupt
+n = 2000
+x = ca.MX.sym("x", n)
+f = ca.sumsqr(ca.sin(x * ca.DM(range(n))) - 0.3) + ca.sum1(ca.cos(x) ** 4)
+s = ca.nlpsol("s", "ipopt", {"x": x, "f": f}, {"ipopt.print_level": 0, "print_time": False,
+              "ipopt.sb": "yes", "ipopt.max_iter": 10**6, "ipopt.tol": 1e-30,
+              "ipopt.hessian_approximation": "limited-memory"})
+threading.Timer(0.5, lambda: os.kill(os.getpid(), signal.SIGINT)).start()
+sys.stderr.write("before\\n")
+if sys.argv[1] == "filtered":
+    with quiet_casadi_interrupt():
+        s(x0=1)
+        sys.stderr.write("CasADi - other line\\nprogress\\r")
+else:
+    s(x0=1)
+sys.stderr.write("after\\n")
+"""
+
+
+def test_an_interrupted_ipopt_solve_prints_no_casadi_line(tmp_path: Path) -> None:
+    """Trial finding 18: CasADi writes its own ``WARNING("KeyboardInterruptException")`` line to
+    stderr when a solve is interrupted; within quiet_casadi_interrupt (around design's solves)
+    that one line is dropped and everything else passes.  The unfiltered run is the control: it
+    shows the line, so the interrupt did reach the solve."""
+    script = tmp_path / "solve.py"
+    script.write_text(_INTERRUPTED_SOLVE)
+    env = {**os.environ, "PYTHONPATH": str(SRC)}
+    runs = {}
+    for mode in ("plain", "filtered"):
+        proc = subprocess.run([sys.executable, str(script), mode], capture_output=True,
+                              env=env, timeout=120, check=False)
+        runs[mode] = proc.stderr.decode()  # bytes: keep the \r as written
+    assert 'WARNING("KeyboardInterruptException")' in runs["plain"]
+    assert runs["filtered"] == "before\nCasADi - other line\nprogress\rafter\n"
+
+
+def test_casadi_interrupt_filter_passes_everything_else_at_once() -> None:
+    import io
+
+    from dma_opt.cli.design import CasadiInterruptFilter
+
+    out = io.StringIO()
+    filt = CasadiInterruptFilter(out)
+    filt.write("50%\r")
+    assert out.getvalue() == "50%\r"  # progress without a newline is not held back
+    for piece in ("CasADi - ", "2026", "-12-15 ", ' WARNING("', "KeyboardInterruptException",
+                  '") [', ".../ipopt_nlp.cpp:95", "]\n"):
+        filt.write(piece)
+    assert out.getvalue() == "50%\r"
+    filt.write("CasADi - a warning\nrest")
+    filt.flush()
+    assert out.getvalue() == "50%\rCasADi - a warning\nrest"

@@ -8,9 +8,11 @@ file, the row and the column), figures are drawn here; the optimisation and the 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import logging
 import math
+import sys
 import tomllib
 from pathlib import Path
 
@@ -31,6 +33,60 @@ log = logging.getLogger(__name__)
 
 
 # --- design ---------------------------------------------------------------------------------
+class CasadiInterruptFilter:
+    """A stderr that drops CasADi's own line about an interrupted IPOPT solve.
+
+    On Ctrl-C or SIGTERM during a solve, CasADi writes
+    ``CasADi - <time> WARNING("KeyboardInterruptException") [...ipopt_nlp.cpp:95]`` to Python's
+    ``sys.stderr`` (in pieces) before the command prints its own one line; this filter holds back a
+    line that starts with ``CasADi - `` until its newline and drops it when it is that warning.
+    Everything else, including other CasADi lines and progress output without a newline, passes
+    through at once.
+
+    Parameters
+    ----------
+    target : text stream
+        The stream written to (the real ``sys.stderr``).
+    """
+
+    def __init__(self, target) -> None:
+        self.target = target
+        self._pending: str | None = None
+
+    def write(self, s: str) -> int:
+        if self._pending is None and not s.startswith("CasADi - "):
+            return self.target.write(s)
+        self._pending = (self._pending or "") + s
+        if "\n" in self._pending:
+            line, _, rest = self._pending.partition("\n")
+            self._pending = None
+            if "KeyboardInterruptException" not in line:
+                self.target.write(line + "\n")
+            if rest:
+                self.write(rest)
+        return len(s)
+
+    def flush(self) -> None:
+        if self._pending:
+            self.target.write(self._pending)
+            self._pending = None
+        self.target.flush()
+
+    def __getattr__(self, name: str):
+        return getattr(self.target, name)
+
+
+@contextlib.contextmanager
+def quiet_casadi_interrupt():
+    """Within the block, ``sys.stderr`` is a :class:`CasadiInterruptFilter` of itself."""
+    filt = CasadiInterruptFilter(sys.stderr)
+    try:
+        with contextlib.redirect_stderr(filt):
+            yield
+    finally:
+        filt.flush()
+
+
 @subcommand
 def _add_design(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("design", help="optimise an actuator to a spec; writes design.toml, report, plots")
@@ -222,10 +278,11 @@ def _cmd_design(args: argparse.Namespace) -> int:
     base = _load_config(args)
     if spec.stiffness_range is not None:
         return _cmd_design_range(args, spec, base, out_folder)
-    result = optimize_design(spec, starts=args.starts,
-                             certify_time=None if args.no_certify else args.certify_time)
-    if not args.no_certify:
-        result = certify_design(result, time_limit=args.certify_time)
+    with quiet_casadi_interrupt():  # Ctrl-C: only the command's own line, not CasADi's
+        result = optimize_design(spec, starts=args.starts,
+                                 certify_time=None if args.no_certify else args.certify_time)
+        if not args.no_certify:
+            result = certify_design(result, time_limit=args.certify_time)
     header = (f"# dma_opt design from {spec.source}: {result.design.arch.n_chains} chain(s) of "
               f"{result.design.arch.n_units} units x {result.design.arch.n_motor_units} motor units\n")
     if result.design.arch.n_chains > 1:
@@ -249,7 +306,8 @@ def _cmd_design_range(args: argparse.Namespace, spec, base, out_folder) -> int:
     from dma_opt.design.stiffness import stiffness_range_design
     from dma_opt.io import write_json_atomic, write_text_atomic
 
-    result = stiffness_range_design(spec)
+    with quiet_casadi_interrupt():
+        result = stiffness_range_design(spec)
     a = result.design.arch
     header = (f"# dma_opt design from {spec.source}: {a.n_chains} chain(s) of {a.n_units} units x "
               f"{a.n_motor_units} motor units (widest stiffness range at {spec.stiffness_range.length} m)\n")
