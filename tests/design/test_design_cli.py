@@ -547,3 +547,28 @@ def test_casadi_interrupt_filter_passes_everything_else_at_once() -> None:
     filt.write("CasADi - a warning\nrest")
     filt.flush()
     assert out.getvalue() == "50%\rCasADi - a warning\nrest"
+
+
+def test_the_spec_format_in_docs_design_md_parses_and_lists_every_key() -> None:
+    """Trial finding 19a: docs/design.md shows the spec format.  Its two example specs are valid
+    specs, and its key table names exactly the keys the parser knows (so the page cannot drift
+    from dma_opt.design.spec)."""
+    import re
+    import tomllib
+
+    from dma_opt.design import spec as spec_mod
+
+    text = (SRC.parent / "docs" / "design.md").read_text()
+    section = text[text.index("## 5. The spec file"):]
+    blocks = re.findall(r"```toml\n(.*?)```", section, flags=re.DOTALL)
+    assert len(blocks) == 2
+    full = spec_mod.spec_from_dict(tomllib.loads(blocks[0]), "docs/design.md")
+    assert full.critical[0].targets == (0.0865, 0.0935, 0.0975) and len(full.curves) == 1
+    assert full.constraints.motor_unit_budget == 24
+    rng = spec_mod.spec_from_dict(tomllib.loads(blocks[1]), "docs/design.md")
+    assert rng.stiffness_range.force_window == (0.3, 1.5)
+    rows = dict(re.findall(r"^\| `\[+([a-z_]+)\]+` \| (.*) \|$", section, flags=re.MULTILINE))
+    documented = {t: set(re.findall(r"`([a-z_]+)`", keys)) for t, keys in rows.items()}
+    assert documented == {"design": spec_mod._DESIGN_KEYS, "critical": spec_mod._CRITICAL_KEYS,
+                          "curve": spec_mod._CURVE_KEYS, "constraints": spec_mod._CONSTRAINT_KEYS,
+                          "stiffness_range": spec_mod._RANGE_KEYS, "robust": spec_mod._ROBUST_KEYS}

@@ -90,7 +90,8 @@ def quiet_casadi_interrupt():
 @subcommand
 def _add_design(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("design", help="optimise an actuator to a spec; writes design.toml, report, plots")
-    p.add_argument("spec", metavar="SPEC", help="design spec (TOML)")
+    p.add_argument("spec", metavar="SPEC",
+                   help="design spec (TOML; its format: docs/design.md, section 5 \"The spec file\")")
     p.add_argument("--out", required=True, help="output folder")
     _config_arg(p)
     p.add_argument("--starts", type=int, default=None, help="NLP starts per integer choice (default: the spec's)")
