@@ -380,7 +380,7 @@ def test_design_out_is_a_whole_output_folder_with_a_manifest(
 
     out = tmp_path / "out"
     assert main(["design", str(spec), "--out", str(out)]) == 0
-    summary = json.loads(capsys.readouterr().out)
+    summary = json.loads((out / "summary.json").read_text())
     assert summary["design_toml"] == str(out / "design.toml")
     assert summary["figures"] == [str(out / "stiffness_range.png")]
     assert sorted(p.name for p in out.iterdir()) == sorted(
