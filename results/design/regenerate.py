@@ -103,9 +103,21 @@ def _choice_index(masks: list, m: np.ndarray) -> int:
     return 0
 
 
+def _clear_pre_manifest_output(folder: Path) -> None:
+    """Remove the files of an output written before ``design --out`` wrote a manifest.json, so
+    that the command (which replaces only an earlier dma_opt output, a folder with a manifest)
+    accepts the folder; anything else in it is left, and the command then refuses the folder."""
+    if not folder.is_dir() or (folder / "manifest.json").is_file():
+        return
+    for f in folder.iterdir():
+        if f.is_file() and (f.name in ("design.toml", "report.md", "summary.json") or f.suffix == ".png"):
+            f.unlink()
+
+
 def main() -> int:
     for name in SPECS:
         print(f"design {name}", flush=True)
+        _clear_pre_manifest_output(HERE / name)
         run("design", f"results/design/specs/{name}.toml", "--out", f"results/design/{name}")
     print("fit", flush=True)
     worked_fit()
