@@ -54,6 +54,13 @@ class CasadiInterruptFilter:
         self._pending: str | None = None
 
     def write(self, s: str) -> int:
+        """Pass ``s`` on, or hold it while it is part of a ``CasADi - `` line.
+
+        Parameters
+        ----------
+        s : str
+            Text written to stderr.
+        """
         if self._pending is None and not s.startswith("CasADi - "):
             return self.target.write(s)
         self._pending = (self._pending or "") + s
@@ -67,6 +74,7 @@ class CasadiInterruptFilter:
         return len(s)
 
     def flush(self) -> None:
+        """Write out a held partial line and flush the target."""
         if self._pending:
             self.target.write(self._pending)
             self._pending = None
