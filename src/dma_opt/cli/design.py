@@ -27,7 +27,7 @@ from dma_opt.cli import (
     emit,
     subcommand,
 )
-from dma_opt.errors import ConfigError, ParameterError, PatternError
+from dma_opt.errors import BudgetError, ConfigError, ParameterError, PatternError
 
 log = logging.getLogger(__name__)
 
@@ -180,7 +180,8 @@ def window_unreachable(cfg) -> str | None:
     holding patterns among those of at most ``mpc.max_level`` motor units: some holding pattern
     rests at or below it and some at or above it (checked at the three lengths ``x_min``,
     ``x_ref``, ``x_max`` and each pattern's ultimate length, for every pattern at once).  A load
-    on two chains is not checked (None).
+    on two chains, or an actuator with more candidate patterns than the budget allows (no MPC
+    can run on it either), is not checked (None).
 
     Parameters
     ----------
@@ -194,7 +195,10 @@ def window_unreachable(cfg) -> str | None:
         return None
     form, m, d = load.form, cfg.mpc, cfg.plant.disturbance
     a, b, sg = form.alpha[0], form.beta[0], form.sigma[0]
-    tab = chains[0].table(chain_patterns(chains[0], m.max_level))
+    try:
+        tab = chains[0].table(chain_patterns(chains[0], m.max_level))
+    except BudgetError:
+        return None
 
     def f(x: float) -> np.ndarray:  # net force on the mass at rest at x, every pattern
         return form.spring_force(x) + d + sg * tab.force(np.array([max(a + b * x, 0.0)]))[:, 0]
