@@ -592,7 +592,7 @@ def _check_lengths(spec: DesignSpec) -> None:
     possible lengths ``0 <= L <= 2 P (l_a + stroke)`` (:mod:`dma_opt.model.ranges`).  A length
     orders of magnitude beyond that but within it once divided by 1000 gets the mm hint.
     """
-    from dma_opt.model.ranges import STRETCH, _unit_hint
+    from dma_opt.model.ranges import STRETCH, unit_hint
 
     src = spec.source
     unit_lengths = [("design.rest_active", spec.rest_active), ("design.stroke", spec.stroke)]
@@ -603,7 +603,7 @@ def _check_lengths(spec: DesignSpec) -> None:
     for key, v in unit_lengths:
         if v > 1.0:
             raise _err(src, key, f"= {v:g} m is not a possible lobe rest length (at most 1 m)"
-                       f"{_unit_hint(v, 0.0, 1.0, 'metre')}")
+                       f"{unit_hint(v, 0.0, 1.0, 'metre')}")
     la = spec.rest_active if spec.rest_active_bounds is None else spec.rest_active_bounds[1]
     st = spec.stroke if spec.stroke_bounds is None else spec.stroke_bounds[1]
     P = max(spec.n_units)
@@ -625,7 +625,7 @@ def _check_lengths(spec: DesignSpec) -> None:
         if v > hi:
             raise _err(src, key, f"= {v:g} m is not a possible length of the chains this spec can "
                        f"design (0 to {hi:.4g} m: {STRETCH:g} x the longest rest length, {P} units "
-                       f"x {la + st:.4g} m){_unit_hint(v, 0.0, hi, 'metre')}")
+                       f"x {la + st:.4g} m){unit_hint(v, 0.0, hi, 'metre')}")
 
 
 def _check_consistency(spec: DesignSpec) -> None:
