@@ -60,4 +60,11 @@ def toggle_matrix(chain: Chain, patterns: np.ndarray) -> np.ndarray:
             f"budget of {current().memory_gib:g} GiB; raise [budget] memory_gib", key="memory_gib")
     if chain.identical:
         p = np.sort(p, axis=1)
-    return np.abs(p[:, None, :] - p[None, :, :]).sum(axis=-1)
+    n = p.shape[0]
+    out = np.empty((n, n), dtype=np.int64)
+    # in blocks of rows: the (rows, n, P) difference stays small (2,401 ordered patterns of a
+    # chain with failed units would otherwise take 2 x 184 MB at once)
+    step = max(1, (1 << 22) // max(1, n * max(1, p.shape[1])))
+    for i0 in range(0, n, step):
+        out[i0:i0 + step] = np.abs(p[i0:i0 + step, None, :] - p[None, :, :]).sum(axis=-1)
+    return out

@@ -124,6 +124,41 @@ def _error_pieces(cost: str, lo: float, hi: float, x_min: float, x_max: float):
     return kinks, psi
 
 
+def _envelope_points(tab, ult: np.ndarray, levels: np.ndarray, g: np.ndarray,
+                     lengths: np.ndarray, chunk: int = 256) -> np.ndarray:
+    """The points ``(x, f, level)`` whose convex hull is that of every feasible pattern's.
+
+    At a grid position ``x`` the points of all patterns of one level lie on a segment in ``f``
+    (same ``x``, same level), so the least and the largest force among the feasible patterns of
+    each level span the same hull as all of them.  Only these two per (position, level) are
+    kept, and the forces are evaluated in chunks of positions, so memory stays
+    ``O(patterns * chunk)`` instead of ``O(patterns * positions)`` (2,401 ordered patterns of a
+    chain with failed units have about 10^4 grid positions).
+    """
+    lv = np.asarray(levels, dtype=np.int64)
+    groups = [(float(v), np.flatnonzero(lv == v)) for v in np.unique(lv)]
+    out = []
+    for i0 in range(0, len(g), chunk):
+        gs, ls = g[i0:i0 + chunk], lengths[i0:i0 + chunk]
+        F = tab.force(ls)  # (B, chunk): the same arithmetic as the whole grid at once
+        feas = ult[:, None] >= ls[None, :]
+        for v, rows in groups:
+            fe = feas[rows]
+            any_ = fe.any(axis=0)
+            if not any_.any():
+                continue
+            Fr = F[rows]
+            lo = np.where(fe, Fr, np.inf).min(axis=0)[any_]
+            hi = np.where(fe, Fr, -np.inf).max(axis=0)[any_]
+            xs = gs[any_]
+            lvl = np.full(xs.shape, v)
+            out.append(np.column_stack([xs, lo, lvl]))
+            out.append(np.column_stack([xs, hi, lvl]))
+    if not out:
+        return np.zeros((0, 3))
+    return np.vstack(out)
+
+
 def chain_hull(
     chain: Chain,
     patterns: np.ndarray,
@@ -164,14 +199,9 @@ def chain_hull(
     g = np.unique(np.concatenate([cand_x, extra]))
     g = g[(g >= x_min) & (g <= x_max)]
     lengths = np.maximum(_chain_length_of_x(form, c, g), 0.0)
-    F = tab.force(lengths)  # (B, G)
-    feas = ult[:, None] >= lengths[None, :]
-    lv = patterns.sum(axis=1).astype(float)
-    X = np.broadcast_to(g, F.shape)[feas]
-    cols = [X, F[feas], np.broadcast_to(lv[:, None], F.shape)[feas]]
+    pts = _envelope_points(tab, ult, patterns.sum(axis=1), g, lengths)
     if psi is not None:
-        cols.append(psi(X))
-    pts = np.column_stack(cols)
+        pts = np.column_stack([pts, psi(pts[:, 0])])
     pts = np.unique(pts, axis=0)
     if psi is not None:
         return _upward_hull(pts)
