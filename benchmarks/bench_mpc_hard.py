@@ -29,13 +29,22 @@ gap 1e-4, a per-solve time limit (1 s, ``--quick`` 0.3 s), no warm start:
 
 Per cell: solve time median / p95 / max (ms), nodes, the largest proven gap, the statuses, how
 many plans re-price exactly with :func:`~dma_opt.control.mpc.problem.evaluate_plan` (objective
-within 1e-9 relative, feasible), and the process's peak RSS so far.  Cells at ``T <= 3`` are
+within 1e-9 relative, feasible), and the cell's peak RSS (the process's resident high-water mark,
+reset before each cell where Linux allows it, so solver builds count).  Cells at ``T <= 3`` are
 checked against exhaustive enumeration (the test suite's independent NumPy enumerator, looped over
 the first step at T = 3).
 
 Peers in the same run: HiGHS and SCIP on the per-unit convex-hull MILP (the best formulation of
 ``results/mpc``), with a time limit (10 s, ``--quick`` 3 s), on the first instances of some cells;
 their objectives are compared with the search's.
+
+Instances per cell: 12 (``--quick`` 4), and 20 for the cells with targets (cold, T = 10 with
+dwell 1 and 3, T = 20 with dwell 3).
+
+First incumbents: on those three cells, the same instances with no first incumbent, the cheap
+plans (default), a beam search of width 16 added, and the optimum as warm start (the ceiling).
+Memory: the chain hull of two failed_varied chains built from every pattern's points (the
+construction before) and from the per-level force envelope (now), peak traced allocation.
 
 Anytime: the same cold instances solved with 2, 5 and 10 ms deadlines; the distribution of the
 proven gap (and how many solves end with no plan at all).
@@ -82,6 +91,30 @@ DT = 0.01
 def peak_rss_mib() -> float:
     """Peak resident memory of this process so far (MiB)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def reset_peak_rss() -> bool:
+    """Reset the kernel's resident-memory high-water mark (Linux ``clear_refs``; False if not
+    possible), so :func:`cell_peak_rss_mib` reports the peak of what runs after it."""
+    try:
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def cell_peak_rss_mib() -> float:
+    """Resident-memory high-water mark since :func:`reset_peak_rss` (``VmHWM``, MiB); the
+    process's peak so far where ``/proc`` is not available."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return float(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return peak_rss_mib()
 
 
 def _load_enumerator():
@@ -387,7 +420,7 @@ def run_cell(name: str, insts: list[Instance], solvers: Solvers, enum=None) -> C
     return CellResult(name, st.horizon, st.min_dwell, len(insts), np.array(times),
                       np.array(nodes), max(gaps) if gaps else math.nan, stat,
                       f"{ok}/{len(insts)}", f"{enum_ok}/{enum_n}" if enum is not None else "",
-                      peak_rss_mib(), objs)
+                      cell_peak_rss_mib(), objs)
 
 
 def soft_copies(insts: list[Instance]) -> list[Instance]:
@@ -485,9 +518,9 @@ def anytime_rows(insts: list[Instance], solvers: Solvers, deadlines: list[float]
 
 
 def closed_loop_rows(steps: int, quick: bool) -> list[str]:
-    from dma_opt.sim.closed_loop import run_closed_loop
     from dma_opt.control.mpc import make_mpc
     from dma_opt.control.records import solve_stats
+    from dma_opt.sim.closed_loop import run_closed_loop
     from dma_opt.studies.mpc_study import default_settings
 
     rows = []
@@ -501,6 +534,7 @@ def closed_loop_rows(steps: int, quick: bool) -> list[str]:
              ("Fig. 12 95->90 mm, d = -1.5 N, soft window", ReturnSpringLoad(), (chain,), 0.095,
               0.090, -1.5, 10, "soft")]
     for name, load, chains, x0, ref, d, T, window in cases:
+        reset_peak_rss()
         t0 = time.perf_counter()
         ctl = make_mpc(chains, load, default_settings(ref, T, 1.0, window=window))
         build = time.perf_counter() - t0
@@ -511,7 +545,111 @@ def closed_loop_rows(steps: int, quick: bool) -> list[str]:
         rows.append(f"| {name} | {T} | {s['steps']} | {s['solve_ms_median']:.2f} | "
                     f"{s['solve_ms_p95']:.2f} | {s['solve_ms_max']:.1f} | {s['nodes_median']:.0f} | "
                     f"{s['gap_max']:.2g} | {s['statuses']} | {s['fallbacks']} | {build:.1f} | "
-                    f"{peak_rss_mib():.0f} |")
+                    f"{cell_peak_rss_mib():.0f} |")
+        print(rows[-1], flush=True)
+    return rows
+
+
+INCUMBENT_VARIANTS = ("dive only", "cheap plans (default)", "cheap + beam 16",
+                      "ceiling: the optimum as warm start")
+
+
+def incumbent_rows(insts: list[Instance], solvers: Solvers) -> list[str]:
+    """The first-incumbent lever on the same cold instances, interleaved per instance.
+
+    ``dive only``: no first incumbent (``first_incumbent=False``), the search's first dive
+    finds one; ``cheap plans``: the held, constant and PD-rollout plans (the default);
+    ``cheap + beam 16``: and a beam search of width 16 over the search's own bounds
+    (``beam_width=16``); ``ceiling``: the default solve's optimum given as the warm start, the
+    least any incumbent can leave to prove (only where that solve was proven optimal).  Every
+    variant shares the solver's cut tables.
+    """
+    base = solvers.get(insts[0], "cold")
+    dive = copy.copy(base)
+    dive.first_incumbent = False
+    beam = copy.copy(base)
+    beam.beam_width = 16
+    times = {v: [] for v in INCUMBENT_VARIANTS}
+    nodes = {v: [] for v in INCUMBENT_VARIANTS}
+    proven = {v: 0 for v in INCUMBENT_VARIANTS}
+    differ = 0
+    for inst in insts:
+        pr = inst.problem
+        ref = base.solve(pr)
+        got = {"cheap plans (default)": ref, "dive only": dive.solve(pr),
+               "cheap + beam 16": beam.solve(pr)}
+        if ref.status == "optimal":
+            got["ceiling: the optimum as warm start"] = base.solve(pr, warm_start=ref.plan)
+        for v, r in got.items():
+            times[v].append(r.solve_time_s * 1e3)
+            nodes[v].append(r.nodes)
+            proven[v] += r.status in ("optimal", "infeasible")
+        opts = [r.objective for r in got.values() if r.status == "optimal"]
+        if opts and max(opts) - min(opts) > 2e-4 * max(abs(min(opts)), 1e-9):
+            differ += 1
+    st = insts[0].problem.settings
+    rows = []
+    for v in INCUMBENT_VARIANTS:
+        t = np.array(times[v])
+        if not t.size:
+            continue
+        rows.append(f"| T={st.horizon} dwell={st.min_dwell} | {v} | {t.size} | "
+                    f"{np.median(t):.2f} | {_pct(t, 95):.2f} | {t.max():.1f} | "
+                    f"{int(np.sum(nodes[v]))} | {proven[v]} | "
+                    f"{'all equal' if differ == 0 else f'{differ} differ'} |")
+        print(rows[-1], flush=True)
+    return rows
+
+
+def hull_memory_rows(chains: list[Chain]) -> list[str]:
+    """Memory of the chain hull (the largest transient of a solver build) before and after.
+
+    ``all points``: every feasible pattern at every grid position (the construction before the
+    per-level force envelope, reproduced here for the comparison); ``envelope``: the least and
+    largest feasible force per (position, level), what :func:`chain_hull` does now.  Peak
+    traced allocation (``tracemalloc``) and time, the hull with the position error of the
+    default reference (the larger of the two a solver builds); and whether both give the same
+    facets.
+    """
+    import tracemalloc
+
+    from dma_opt.control.mpc import bounds
+
+    def all_points(tab, ult, levels, g, lengths):
+        F = tab.force(lengths)
+        feas = ult[:, None] >= lengths[None, :]
+        lv = np.asarray(levels, dtype=float)
+        X = np.broadcast_to(g, F.shape)[feas]
+        return np.column_stack([X, F[feas], np.broadcast_to(lv[:, None], F.shape)[feas]])
+
+    st = MPCSettings()
+    load = ReturnSpringLoad()
+    envelope = bounds._envelope_points
+    rows = []
+    for i, ch in enumerate(chains):
+        pats = chain_patterns(ch, None)
+        out = {}
+        for name, fn in (("all points", all_points), ("envelope", envelope)):
+            bounds._envelope_points = fn
+            try:
+                tracemalloc.start()
+                t0 = time.perf_counter()
+                h = bounds.chain_hull(ch, pats, load, 0, st.x_min, st.x_max, st.pullout,
+                                      error=(st.cost, st.reference, st.reference))
+                dt_s = time.perf_counter() - t0
+                peak = tracemalloc.get_traced_memory()[1] / 2**20
+            finally:
+                tracemalloc.stop()
+                bounds._envelope_points = envelope
+            out[name] = (h, dt_s, peak)
+        (ha, ta, pa), (hb, tb, pb) = out["all points"], out["envelope"]
+        fa = np.column_stack([ha.A, ha.b])
+        fb = np.column_stack([hb.A, hb.b])
+        same = fa.shape == fb.shape and np.allclose(
+            fa[np.lexsort(np.round(fa, 9).T[::-1])], fb[np.lexsort(np.round(fb, 9).T[::-1])],
+            rtol=1e-9, atol=1e-9)
+        rows.append(f"| failed_varied chain {i} | {len(pats)} | {pa:.0f} | {ta:.1f} | {pb:.0f} | "
+                    f"{tb:.1f} | {'same facets' if same else 'facets differ'} |")
         print(rows[-1], flush=True)
     return rows
 
@@ -552,6 +690,7 @@ def main() -> None:
     quick = args.quick
     rng = np.random.default_rng(args.seed)
     n = 4 if quick else 12
+    n_main = 4 if quick else 20  # cold T = 10 (dwell 1, 3) and T = 20 (dwell 3): the targets
     tl = 0.3 if quick else 1.0
     peer_tl = 3.0 if quick else 10.0
     horizons = [5, 10] if quick else [5, 10, 20, 30]
@@ -569,6 +708,9 @@ def main() -> None:
     loop_lines: list[str] = []
     proof_lines: list[str] = []
     proof_cells: list = []
+    incumbent_lines: list[str] = []
+    memory_lines: list[str] = []
+    varied_chains: list = []
 
     def write(done: bool) -> list[str]:
         """The tables so far (rewritten after every part, so a stopped run keeps its results)."""
@@ -582,7 +724,7 @@ def main() -> None:
              "solve, no warm start; times exclude the offline cut tables and JIT (build "
              "list)."), "",
             ("| cell | T | dwell | n | median ms | p95 ms | max ms | nodes median / max | largest "
-             "gap | statuses | re-priced | enumeration | peak RSS MiB | target |"),
+             "gap | statuses | re-priced | enumeration | cell peak RSS MiB | target |"),
             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for r in results:
@@ -599,6 +741,23 @@ def main() -> None:
                   ("| cell | deadline ms | n | gap median | gap p95 | gap max | proven (gap <= "
                    "1e-4) | no plan | max ms |"), "|---|---|---|---|---|---|---|---|---|"]
         lines += anytime
+        lines += ["", "## First incumbents on cold states (same instances, interleaved)", "",
+                  ("Each instance solved by the same solver with four first incumbents: none "
+                   "(the search's first dive finds one), the cheap plans (held, constant, "
+                   "PD rollouts; the default), those and a beam search of width 16 over the "
+                   "search's bounds, and the optimum itself as the warm start (the ceiling of "
+                   "any incumbent: what is left is the proof)."), "",
+                  ("| cell | first incumbent | n | median ms | p95 ms | max ms | nodes (sum) | "
+                   "proven | optima |"), "|---|---|---|---|---|---|---|---|---|"]
+        lines += incumbent_lines
+        lines += ["", "## Memory of the chain hull: before and after (same chains)", "",
+                  ("The chains with failed units and stiffness spread of the failed_varied "
+                   "cells; the hull with the position error to the reference, built from every "
+                   "feasible pattern's point (before) and from the per-level force envelope "
+                   "(now)."), "",
+                  ("| chain | patterns | all points: peak MiB | s | envelope: peak MiB | s | "
+                   "hull |"), "|---|---|---|---|---|---|---|"]
+        lines += memory_lines
         lines += ["", "## Infeasibility proofs: with and without the reachability check", "",
                   ("The infeasible states above, each solved by the same solver with the "
                    "up-front reachability check (default) and without it (reachability=False: "
@@ -627,11 +786,13 @@ def main() -> None:
 
 
     def cell(name, insts, enum_=None):
+        reset_peak_rss()  # the cell's own peak (solver builds included)
         r = run_cell(name, insts, solvers, enum_)
         results.append(r)
         key = (r.T, r.dwell)
         if name == "cold" and key in ((10, 3), (10, 1), (20, 3)):
             anytime.extend(anytime_rows(insts, solvers, [0.002, 0.005, 0.010]))
+            incumbent_lines.extend(incumbent_rows(insts, solvers))
         solvers.clear()
         write(False)
         print(f"{name} T={r.T} dwell={r.dwell}: median {np.median(r.times_ms):.1f} ms, "
@@ -642,7 +803,8 @@ def main() -> None:
         cell("cold", make_cold(rng, 3 if quick else 6, 3, dw, tl), enum)
     for T in horizons:
         for dw in (1, 3):
-            insts = make_cold(rng, n, T, dw, tl)
+            insts = make_cold(rng, n_main if (T, dw) in ((10, 1), (10, 3), (20, 3)) else n, T,
+                              dw, tl)
             cold_sets[(T, dw)] = insts
             cell("cold", insts)
     for T in ([10] if quick else [10, 20]):
@@ -650,8 +812,15 @@ def main() -> None:
             cell("transient", make_transient(n, T, dw, tl))
     for kind in ("ref_step", "ref_sine", "failed", "failed_varied"):
         for dw in (1, 3):
-            cell(kind, make_cold(rng, n, 10, dw, tl, kind,
-                                 n_chains=1 if kind.startswith("ref") else (2 if quick else 4)))
+            insts = make_cold(rng, n, 10, dw, tl, kind,
+                              n_chains=1 if kind.startswith("ref") else (2 if quick else 4))
+            if kind == "failed_varied":
+                seen = {repr(c) for c in varied_chains}
+                varied_chains.extend(i.problem.model.chains[0] for i in insts
+                                     if repr(i.problem.model.chains[0]) not in seen
+                                     and not seen.add(repr(i.problem.model.chains[0])))
+            cell(kind, insts)
+    memory_lines.extend(hull_memory_rows(varied_chains[:2]))
     pair_T = 5 if quick else 10
     for d, name in ((0.0, "pair"), (-1.0, "pair_dist")):
         cell(name, make_pair(rng, max(2, n // 2), pair_T, 3, tl, d))

@@ -180,3 +180,45 @@ def test_cutoff_and_first_incumbent_keep_the_optimum(dwell: int) -> None:
             assert res.status == "optimal"
             assert res.objective == pytest.approx(opt, rel=1e-6)
             assert res.bound <= opt + 1e-9
+
+
+@pytest.mark.parametrize("dwell", [1, 3])
+def test_beam_incumbent_keeps_the_optimum_and_is_feasible(dwell: int) -> None:
+    """The beam-search first incumbent (``beam_width``): same optimum as enumeration at T = 3;
+    a solve stopped at once returns the beam's plan, feasible and priced exactly, never below
+    the optimum (failed motor units too: ordered patterns)."""
+    from test_search import failed_units
+
+    rng = np.random.default_rng(zlib.crc32(b"beam") + dwell)
+    for model in (_model(), failed_units()):
+        st = _settings(horizon=3, min_dwell=dwell)
+        solver = SearchSolver(model, st, grid=GRID, beam_width=4)
+        stopped = SearchSolver(model, st, grid=GRID, beam_width=4, node_limit=1,
+                               first_incumbent=False)
+        pats = chain_patterns(model.chains[0], None)
+        n_plans = 0
+        for d in (0.0, 0.4, -0.4):
+            for _ in range(3):
+                pr = MPCProblem(model, st, float(rng.uniform(0.039, 0.051)),
+                                float(rng.uniform(-0.2, 0.2)), (pats[rng.integers(len(pats))],),
+                                held=int(rng.integers(0, 4)), disturbance=d)
+                opt, _ = enumerate_problem(pr)
+                res = solver.solve(pr)
+                if not np.isfinite(opt):
+                    assert res.status == "infeasible"
+                    continue
+                assert res.status == "optimal"
+                assert res.objective == pytest.approx(opt, rel=1e-6)
+                first = stopped.solve(pr)
+                if first.plan.shape[0] == 0:
+                    continue
+                n_plans += 1
+                ev = evaluate_plan(pr, [p[0] for p in first.plan])
+                assert ev.feasible and ev.objective == pytest.approx(first.objective, rel=1e-12)
+                assert first.objective >= opt - 1e-12
+        assert n_plans >= 3
+
+
+def test_beam_width_is_validated() -> None:
+    with pytest.raises(ValueError, match="beam_width"):
+        SearchSolver(_model(), _settings(horizon=2), grid=GRID, beam_width=-1)

@@ -624,3 +624,137 @@ def cheap_incumbent(model, tab, cost, state, gains, max_constant):
             best_val = val
             best[:] = seq
     return best, best_val
+
+
+@nb.njit(cache=True)
+def beam_incumbent(model, tab, cost, state, cuts, width):
+    """A plan by beam search over the search's own bounds (a first incumbent for cold states).
+
+    Keeps the ``width`` best prefixes per step, scored like the search orders children:
+    ``g + stage(p) + V_k(x_{t+1}, v_{t+1}, level(p))`` with the relaxation cuts of ``cuts``
+    (:class:`KCuts`), expanding every child that keeps the window, does not pull out and
+    respects the minimum dwell.  ``width = 1`` is the search's own first dive without pruning.
+    Returns ``(sequence, cost)`` priced by :func:`evaluate_sequence`; cost ``inf`` (sequence of
+    -1) if every prefix dies.  A heuristic: it never changes the optimum the search proves, only
+    how early the search holds a good plan.
+    """
+    alpha, beta, signs = model.alpha, model.beta, model.sigma
+    mass, damping, f0, kr, xr, dt = (model.mass, model.damping, model.force, model.stiffness,
+                                     model.rest, model.dt)
+    BF, BL, SL, NQ, NP, ULT = tab.BF, tab.BL, tab.SL, tab.NQ, tab.NP, tab.ULT
+    LVC, JI, JL, TOG = tab.LVC, tab.JI, tab.JL, tab.TOG
+    qx, qv, rl, rt, quad = cost.qx, cost.qv, cost.rl, cost.rt, cost.quad
+    xmin, xmax, pullout, min_dwell = cost.xmin, cost.xmax, cost.pullout, cost.min_dwell
+    prev_tog, prev_j, held, dist, ref = (state.prev_tog, state.prev_j, state.held, state.dist,
+                                         state.ref)
+    xg, vg, lg, GR, CE, use_cuts = cuts.xg, cuts.vg, cuts.lg, cuts.GR, cuts.CE, cuts.use_cuts
+    T = ref.shape[0]
+    Jn = JI.shape[0]
+    nc = JI.shape[1]
+    W = max(1, width)
+    bx = np.zeros(W)
+    bv = np.zeros(W)
+    bj = np.zeros(W, dtype=np.int64)
+    brun = np.zeros(W, dtype=np.int64)
+    bg = np.zeros(W)
+    bseq = np.full((W, T), -1, dtype=np.int64)
+    nb_ = 1
+    bx[0] = state.x0
+    bv[0] = state.v0
+    bj[0] = prev_j
+    brun[0] = held
+    M = W * Jn
+    cs = np.full(M, np.inf)  # candidate scores
+    cpar = np.zeros(M, dtype=np.int64)
+    cj = np.zeros(M, dtype=np.int64)
+    cx = np.zeros(M)
+    cv = np.zeros(M)
+    cg = np.zeros(M)
+    nx = np.zeros(W)
+    nv = np.zeros(W)
+    nj = np.zeros(W, dtype=np.int64)
+    nrun = np.zeros(W, dtype=np.int64)
+    ngv = np.zeros(W)
+    nseq = np.full((W, T), -1, dtype=np.int64)
+    for t in range(T):
+        k = T - t - 1
+        m = 0
+        for b in range(nb_):
+            x = bx[b]
+            v = bv[b]
+            pj = bj[b]
+            run = brun[b]
+            F = chain_forces(x, alpha, beta, BF, BL, SL, NQ, NP)
+            base = (f0 + kr * (xr - x)) + dist - damping * v
+            j_lo, j_hi = 0, Jn
+            if min_dwell > 1 and run < min_dwell:
+                j_lo, j_hi = (pj, pj + 1) if pj >= 0 else (0, 0)
+            for j in range(j_lo, j_hi):
+                total = base
+                for c in range(nc):
+                    total = total + signs[c] * F[c, JI[j, c]]
+                v1 = v + dt * total / mass
+                x1 = x + dt * v1
+                if x1 < xmin - 1e-12 or x1 > xmax + 1e-12:
+                    continue
+                if pullout:
+                    bad = False
+                    for c in range(nc):
+                        Lm = max(alpha[c] + beta[c] * x1, alpha[c] + beta[c] * x)
+                        if Lm > ULT[c, JI[j, c]] + 1e-12:
+                            bad = True
+                    if bad:
+                        continue
+                if t == 0:
+                    tg = prev_tog[j]
+                else:
+                    tg = 0
+                    for c in range(nc):
+                        tg += TOG[c, JI[pj, c], JI[j, c]]
+                ex = x1 - ref[t]
+                if quad:
+                    sc = qx * ex * ex + qv * v1 * v1
+                else:
+                    sc = qx * abs(ex) + qv * abs(v1)
+                g1 = bg[b] + sc + rl * JL[j] + rt * tg
+                lb = g1
+                if k > 0 and use_cuts:
+                    lb += _cut_bound(t, x1, v1, j, JI, LVC, xg, vg, lg, GR, CE, k)
+                cs[m] = lb
+                cpar[m] = b
+                cj[m] = j
+                cx[m] = x1
+                cv[m] = v1
+                cg[m] = g1
+                m += 1
+        if m == 0:
+            return np.full(T, -1, dtype=np.int64), np.inf
+        order = np.argsort(cs[:m])
+        n_new = min(W, m)
+        for i in range(n_new):
+            q = order[i]
+            b = cpar[q]
+            j = cj[q]
+            nx[i] = cx[q]
+            nv[i] = cv[q]
+            nj[i] = j
+            nrun[i] = brun[b] + 1 if (bj[b] >= 0 and j == bj[b]) else 1
+            ngv[i] = cg[q]
+            nseq[i, :] = bseq[b, :]
+            nseq[i, t] = j
+        for i in range(n_new):
+            bx[i] = nx[i]
+            bv[i] = nv[i]
+            bj[i] = nj[i]
+            brun[i] = nrun[i]
+            bg[i] = ngv[i]
+            bseq[i, :] = nseq[i, :]
+        nb_ = n_new
+    best = np.full(T, -1, dtype=np.int64)
+    best_val = np.inf
+    for b in range(nb_):
+        val, _, code, _ = evaluate_sequence(bseq[b], model, tab, cost, state)
+        if code == 0 and val < best_val:
+            best_val = val
+            best[:] = bseq[b]
+    return best, best_val

@@ -193,6 +193,7 @@ class SearchSolver:
         node_limit: int | None = None,
         first_incumbent: bool = True,
         reachability: bool = True,
+        beam_width: int = 0,
     ) -> None:
         if not isinstance(model, PredictionModel):
             raise ParameterError(f"model must be a PredictionModel but is {type(model).__name__}")
@@ -208,6 +209,10 @@ class SearchSolver:
         self.use_cuts = bool(cuts)
         self.first_incumbent = bool(first_incumbent)
         self.use_reachability = bool(reachability)
+        if isinstance(beam_width, bool) or not isinstance(beam_width, (int, np.integer)) \
+                or beam_width < 0:
+            raise ParameterError(f"beam_width must be an integer >= 0 but is {beam_width!r}")
+        self.beam_width = int(beam_width)
         s = settings
         self._pats = [chain_patterns(c, s.max_level) for c in model.chains]
         check_search([len(p) for p in self._pats], s.horizon)  # before any table is built
@@ -567,6 +572,7 @@ class SearchSolver:
                            self.dominance, time.perf_counter(), 1, np.inf)
         K.search(self._kmodel, self._ktab, self._kcost, state, cuts, limits)
         K.cheap_incumbent(self._kmodel, self._ktab, self._kcost, state, _PD_GAINS, 1)
+        K.beam_incumbent(self._kmodel, self._ktab, self._kcost, state, cuts, 1)
         self.reachability(MPCProblem(self.model, s, float(s.x_min), 0.0,
                                      tuple(np.zeros(ch.n_units, dtype=np.int64)
                                            for ch in self.model.chains)))
@@ -685,6 +691,7 @@ class SearchSolver:
                                                         self._kcost, state)
                 if code == 0:
                     inc_seq, inc_val = ws, float(J)
+        warm_ok = bool(np.isfinite(inc_val))
         # a cheap feasible plan first (held, constant and PD-rollout plans), so that a solve
         # stopped by its limit still has a plan whenever one of them is feasible, and so that
         # the whole-horizon relaxation below (an LP, about 2.5 ms) is needed only when none is.
@@ -696,6 +703,14 @@ class SearchSolver:
             if c_val < inc_val:
                 inc_seq, inc_val = c_seq, float(c_val)
         # without an incumbent, nodes are pruned above the cost of every feasible plan
+        GR, CE = self._depth_tables(problem)
+        cuts = K.KCuts(self._xg, self._vg, self._lg, GR, CE, self.use_cuts)
+        if self.beam_width > 0 and not warm_ok and self._cuts_on:
+            with interrupt.deferred():  # compiled: a signal is raised once it returns
+                b_seq, b_val = K.beam_incumbent(self._kmodel, self._ktab, self._kcost, state,
+                                                cuts, self.beam_width)
+            if b_val < inc_val:
+                inc_seq, inc_val = b_seq, float(b_val)
         cutoff = self.cutoff(problem)
         if not np.isfinite(inc_val) and self.root_relaxation(problem) >= cutoff:
             # the exact relaxation of the whole horizon already costs more than any feasible
@@ -712,11 +727,9 @@ class SearchSolver:
                          f"(the relaxation of the whole horizon, {self._root_value:.4g}, exceeds "
                          f"the cost of any feasible plan, {cutoff:.4g})"),
                 solver=self.name)
-        GR, CE = self._depth_tables(problem)
         tl = float(s.time_limit) if s.time_limit is not None else 0.0
         # keep a hair below mip_gap so round-off never reports a gap above it
         gap_eff = 0.999 * s.mip_gap
-        cuts = K.KCuts(self._xg, self._vg, self._lg, GR, CE, self.use_cuts)
         limits = K.KLimits(
             inc_seq, float(inc_val), float(gap_eff), tl, int(self.node_limit or 0),
             self.dominance, t0,
