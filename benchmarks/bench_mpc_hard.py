@@ -517,7 +517,7 @@ def anytime_rows(insts: list[Instance], solvers: Solvers, deadlines: list[float]
     return rows
 
 
-def closed_loop_rows(steps: int, quick: bool) -> list[str]:
+def closed_loop_rows(steps: int, quick: bool, only_return: bool = False) -> list[str]:
     from dma_opt.control.mpc import make_mpc
     from dma_opt.control.records import solve_stats
     from dma_opt.sim.closed_loop import run_closed_loop
@@ -533,6 +533,8 @@ def closed_loop_rows(steps: int, quick: bool) -> list[str]:
               0.090, -1.5, 10, "hard"),
              ("Fig. 12 95->90 mm, d = -1.5 N, soft window", ReturnSpringLoad(), (chain,), 0.095,
               0.090, -1.5, 10, "soft")]
+    if only_return:
+        cases = cases[:2]
     for name, load, chains, x0, ref, d, T, window in cases:
         reset_peak_rss()
         t0 = time.perf_counter()
@@ -596,6 +598,35 @@ def incumbent_rows(insts: list[Instance], solvers: Solvers) -> list[str]:
         rows.append(f"| T={st.horizon} dwell={st.min_dwell} | {v} | {t.size} | "
                     f"{np.median(t):.2f} | {_pct(t, 95):.2f} | {t.max():.1f} | "
                     f"{int(np.sum(nodes[v]))} | {proven[v]} | "
+                    f"{'all equal' if differ == 0 else f'{differ} differ'} |")
+        print(rows[-1], flush=True)
+    return rows
+
+
+def hold_rows(insts: list[Instance], solvers: Solvers) -> list[str]:
+    """The same instances without and with the hold lookahead (``hold_lookahead``), interleaved
+    per instance, sharing the solver's cut tables."""
+    on = solvers.get(insts[0], "cold")
+    off = copy.copy(on)
+    off.hold_lookahead = False
+    res: dict[str, list] = {"without": [], "with": []}
+    differ = 0
+    for inst in insts:
+        b = off.solve(inst.problem)
+        a = on.solve(inst.problem)
+        res["without"].append(b)
+        res["with"].append(a)
+        if a.status == b.status == "optimal" and \
+                abs(a.objective - b.objective) > 2e-4 * max(abs(b.objective), 1e-9):
+            differ += 1
+    st = insts[0].problem.settings
+    rows = []
+    for name, rs in res.items():
+        t = np.array([r.solve_time_s * 1e3 for r in rs])
+        rows.append(f"| T={st.horizon} dwell={st.min_dwell} | {name} | {len(rs)} | "
+                    f"{np.median(t):.2f} | {_pct(t, 95):.2f} | {t.max():.1f} | "
+                    f"{sum(r.nodes for r in rs)} | "
+                    f"{sum(r.status in ('optimal', 'infeasible') for r in rs)} | "
                     f"{'all equal' if differ == 0 else f'{differ} differ'} |")
         print(rows[-1], flush=True)
     return rows
@@ -686,6 +717,11 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="few instances, short limits (development)")
     ap.add_argument("--seed", type=int, default=12)
     ap.add_argument("--out", default=None, help="markdown table (default results/mpc/...)")
+    ap.add_argument("--main", action="store_true",
+                    help=("only the cells with targets (cold T = 10 dwell 1 and 3, T = 20 dwell "
+                          "3, 20 instances each), the failed-unit cells with stiffness spread "
+                          "(memory) and the closed loops of the return spring; default output "
+                          "results/mpc/bench_mpc_hard_main.md"))
     args = ap.parse_args()
     quick = args.quick
     rng = np.random.default_rng(args.seed)
@@ -695,7 +731,8 @@ def main() -> None:
     peer_tl = 3.0 if quick else 10.0
     horizons = [5, 10] if quick else [5, 10, 20, 30]
     out = Path(args.out) if args.out else ROOT / "results" / "mpc" / (
-        "bench_mpc_hard_quick.md" if quick else "bench_mpc_hard.md")
+        "bench_mpc_hard_quick.md" if quick else
+        "bench_mpc_hard_main.md" if args.main else "bench_mpc_hard.md")
     load0 = os.getloadavg()
     t_start = time.perf_counter()
     enum = _load_enumerator()
@@ -709,6 +746,7 @@ def main() -> None:
     proof_lines: list[str] = []
     proof_cells: list = []
     incumbent_lines: list[str] = []
+    hold_lines: list[str] = []
     memory_lines: list[str] = []
     varied_chains: list = []
 
@@ -716,7 +754,8 @@ def main() -> None:
         """The tables so far (rewritten after every part, so a stopped run keeps its results)."""
         lines = [
             "# Benchmark: the exact MPC search on hard instances", "",
-            (f"`benchmarks/bench_mpc_hard.py{' --quick' if quick else ''} --seed {args.seed}`; "
+            (f"`benchmarks/bench_mpc_hard.py{' --quick' if quick else ''}"
+             f"{' --main' if args.main else ''} --seed {args.seed}`; "
              f"{platform.processor() or platform.machine()}, Python {platform.python_version()}, "
              f"load average at start {load0[0]:.2f} / {load0[1]:.2f} / {load0[2]:.2f} (2 cores "
              "shared with other jobs)."), "",
@@ -750,6 +789,14 @@ def main() -> None:
                   ("| cell | first incumbent | n | median ms | p95 ms | max ms | nodes (sum) | "
                    "proven | optima |"), "|---|---|---|---|---|---|---|---|---|"]
         lines += incumbent_lines
+        lines += ["", "## The hold lookahead: without and with (same instances, interleaved)", "",
+                  ("With a minimum dwell, the search prices the holds the dwell forces after "
+                   "each child into its bound (and drops a child whose hold leaves the window "
+                   "or pulls out); `hold_lookahead=False` is the search before it, the same "
+                   "solver and cut tables otherwise."), "",
+                  ("| cell | hold lookahead | n | median ms | p95 ms | max ms | nodes (sum) | "
+                   "proven | optima |"), "|---|---|---|---|---|---|---|---|---|"]
+        lines += hold_lines
         lines += ["", "## Memory of the chain hull: before and after (same chains)", "",
                   ("The chains with failed units and stiffness spread of the failed_varied "
                    "cells; the hull with the position error to the reference, built from every "
@@ -793,12 +840,32 @@ def main() -> None:
         if name == "cold" and key in ((10, 3), (10, 1), (20, 3)):
             anytime.extend(anytime_rows(insts, solvers, [0.002, 0.005, 0.010]))
             incumbent_lines.extend(incumbent_rows(insts, solvers))
+            if r.dwell > 1:
+                hold_lines.extend(hold_rows(insts, solvers))
         solvers.clear()
         write(False)
         print(f"{name} T={r.T} dwell={r.dwell}: median {np.median(r.times_ms):.1f} ms, "
               f"max {r.times_ms.max():.1f} ms, {r.statuses}", file=sys.stderr, flush=True)
         return r
 
+    if args.main:
+        for dw in (1, 3):
+            cell("cold", make_cold(rng, 3 if quick else 6, 3, dw, tl), enum)
+        for T, dw in ((10, 1), (10, 3), (20, 3)):
+            cell("cold", make_cold(rng, n_main, T, dw, tl))
+        for dw in (1, 3):
+            insts = make_cold(rng, n, 10, dw, tl, "failed_varied", n_chains=2)
+            seen = {repr(c) for c in varied_chains}
+            for i in insts:
+                if repr(i.problem.model.chains[0]) not in seen:
+                    seen.add(repr(i.problem.model.chains[0]))
+                    varied_chains.append(i.problem.model.chains[0])
+            cell("failed_varied", insts)
+        memory_lines.extend(hull_memory_rows(varied_chains[:2]))
+        write(False)
+        loop_lines.extend(closed_loop_rows(40 if quick else 150, quick, only_return=True))
+        print("\n".join(write(True)))
+        return
     for dw in (1, 3):
         cell("cold", make_cold(rng, 3 if quick else 6, 3, dw, tl), enum)
     for T in horizons:

@@ -222,3 +222,33 @@ def test_beam_incumbent_keeps_the_optimum_and_is_feasible(dwell: int) -> None:
 def test_beam_width_is_validated() -> None:
     with pytest.raises(ValueError, match="beam_width"):
         SearchSolver(_model(), _settings(horizon=2), grid=GRID, beam_width=-1)
+
+
+@pytest.mark.parametrize(("T", "dwell"), [(3, 2), (3, 3), (4, 3)])
+def test_hold_lookahead_keeps_the_optimum(T: int, dwell: int) -> None:
+    """The bound that prices the holds the dwell forces after a child: same optimum as
+    enumeration and as the search without it, never more nodes, a true lower bound."""
+    model = _model()
+    st = _settings(horizon=T, min_dwell=dwell)
+    on = SearchSolver(model, st, grid=GRID)
+    off = SearchSolver(model, st, grid=GRID, hold_lookahead=False)
+    pats = chain_patterns(model.chains[0], None)
+    rng = np.random.default_rng(zlib.crc32(b"hold") + 10 * T + dwell)
+    n_opt = 0
+    for d in (0.0, 0.4, -0.4):
+        for _ in range(3):
+            pr = MPCProblem(model, st, float(rng.uniform(0.040, 0.050)),
+                            float(rng.uniform(-0.15, 0.15)), (pats[rng.integers(len(pats))],),
+                            held=int(rng.integers(0, 4)), disturbance=d)
+            opt, _ = enumerate_problem(pr)
+            a, b = on.solve(pr), off.solve(pr)
+            if not np.isfinite(opt):
+                assert a.status == b.status == "infeasible"
+                continue
+            n_opt += 1
+            assert a.status == b.status == "optimal"
+            assert a.objective == pytest.approx(opt, rel=1e-7)
+            assert b.objective == pytest.approx(opt, rel=1e-7)
+            assert a.bound <= opt + 1e-9
+            assert a.nodes <= b.nodes
+    assert n_opt >= 3

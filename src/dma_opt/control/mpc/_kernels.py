@@ -107,6 +107,7 @@ class KLimits(NamedTuple):
     t_start: float
     check_every: int
     cutoff: float  # no incumbent yet: prune lb >= cutoff (an upper bound on any feasible plan)
+    hold_lookahead: bool  # price the steps the dwell forces after a child into its bound
 
 STATUS_DONE = 0
 STATUS_TIME = 1
@@ -312,8 +313,10 @@ def search(model, tab, cost, state, cuts, limits):
     time_limit, node_limit, dominance = limits.time_limit, limits.node_limit, limits.dominance
     t_start, check_every = limits.t_start, limits.check_every
     cutoff = limits.cutoff
+    lookahead = limits.hold_lookahead and min_dwell > 1
     Jn = JI.shape[0]
     nc = JI.shape[1]
+    F = np.zeros((nc, BF.shape[1]))
     CH = np.zeros((T, Jn), dtype=np.int64)
     LB = np.zeros((T, Jn))
     X1 = np.zeros((T, Jn))
@@ -363,7 +366,6 @@ def search(model, tab, cost, state, cuts, limits):
             run = nrun[t]
             g = ng[t]
             k = T - t - 1
-            F = chain_forces(x, alpha, beta, BF, BL, SL, NQ, NP)
             base = (f0 + kr * (xr - x)) + dist - damping * v
             # prune at the incumbent less the gap; without one, at the cutoff (an upper bound
             # on the cost of every feasible plan: a node above it has no feasible completion)
@@ -376,6 +378,15 @@ def search(model, tab, cost, state, cuts, limits):
             if min_dwell > 1 and run < min_dwell:
                 j_lo, j_hi = (pj, pj + 1) if pj >= 0 else (0, 0)
                 rej[t, 2] += Jn - (j_hi - j_lo)
+            # the chain forces at this length: of every pattern, or only the held one
+            for c in range(nc):
+                L = max(alpha[c] + beta[c] * x, 0.0)
+                if j_hi - j_lo == 1:
+                    i = JI[j_lo, c]
+                    F[c, i] = _chain_force(L, BF[c, i], BL[c, i], SL[c, i], NQ[c, i])
+                else:
+                    for i in range(NP[c]):
+                        F[c, i] = _chain_force(L, BF[c, i], BL[c, i], SL[c, i], NQ[c, i])
             for j in range(j_lo, j_hi):
                 ok[j] = False
                 total = base
@@ -455,6 +466,53 @@ def search(model, tab, cost, state, cuts, limits):
                 lb = gs[j]
                 if k > 0 and use_cuts:
                     lb += _cut_bound(t, xs[j], vs[j], j, JI, LVC, xg, vg, lg, GR, CE, k)
+                if lookahead and k > 0 and lb < thr:
+                    # the steps the dwell forces after this child (the same pattern): their
+                    # states and costs are exact, so they enter a second bound (the larger
+                    # one counts), and a hold that leaves the window or pulls out removes the
+                    # child now
+                    run1 = run + 1 if (pj >= 0 and j == pj) else 1
+                    h = min(min_dwell - run1, k)
+                    if h > 0:
+                        xa = xs[j]
+                        va = vs[j]
+                        acc = 0.0
+                        dead = 0
+                        for s_ in range(1, h + 1):
+                            tot2 = (f0 + kr * (xr - xa)) + dist - damping * va
+                            for c in range(nc):
+                                i = JI[j, c]
+                                L = max(alpha[c] + beta[c] * xa, 0.0)
+                                tot2 = tot2 + signs[c] * _chain_force(L, BF[c, i], BL[c, i],
+                                                                      SL[c, i], NQ[c, i])
+                            vb = va + dt * (tot2 / mass)
+                            xb = xa + dt * vb
+                            if xb < xmin - 1e-12 or xb > xmax + 1e-12:
+                                dead = 1
+                                break
+                            if pullout:
+                                for c in range(nc):
+                                    Lm = max(alpha[c] + beta[c] * xb, alpha[c] + beta[c] * xa)
+                                    if Lm > ULT[c, JI[j, c]] + 1e-12:
+                                        dead = 2
+                                if dead:
+                                    break
+                            e2 = xb - ref[t + s_]
+                            if quad:
+                                acc += qx * e2 * e2 + qv * vb * vb
+                            else:
+                                acc += qx * abs(e2) + qv * abs(vb)
+                            acc += rl * JL[j]
+                            xa = xb
+                            va = vb
+                        if dead:
+                            rej[t, dead - 1] += 1
+                            continue
+                        lbh = gs[j] + acc
+                        if k - h > 0 and use_cuts:
+                            lbh += _cut_bound(t + h, xa, va, j, JI, LVC, xg, vg, lg, GR, CE,
+                                              k - h)
+                        lb = max(lb, lbh)
                 if lb >= thr:
                     pruned = min(pruned, lb)
                     if inc == np.inf:

@@ -22,6 +22,12 @@ state ``(x_t, v_t)``.  Expanding it evaluates every child pattern at once (compi
    cuts of the convex relaxation of the remaining ``k`` steps
    (:mod:`dma_opt.control.mpc.bounds`): hull of (length, force, level) per chain, which prices
    force in level and toggle terms; affine cuts computed once per solver on a sample grid.
+   With a minimum dwell, a child that starts (or continues) a run must be held ``h`` more
+   steps: those steps are deterministic, so a second bound ``g + stage(p) + (their exact
+   cost) + V_{T-t-1-h}(state after them)`` is valid too and the larger one counts; a child
+   whose forced hold leaves the window or pulls out is removed at once (*hold lookahead*, only
+   for children the first bound keeps).  A node whose only child is the held pattern
+   evaluates that pattern's force alone.
    The relaxation's position window is elastic (priced ``rho`` per metre, see
    :class:`~dma_opt.control.mpc.bounds.TailRelaxation`), so a state the window cannot hold
    gets a large bound instead of no cut.
@@ -165,6 +171,14 @@ class SearchSolver:
         them is feasible (and the infeasibility LP is skipped); priced only without a feasible
         warm start (which already is such a plan).  False: only the warm start (for
         comparison).
+    beam_width : int
+        Also price a beam search of this width over the search's own bounds
+        (:func:`~._kernels.beam_incumbent`) as a first incumbent when there is no feasible warm
+        start (0: off, the default; on cold states it saves few nodes, see the hard-instance
+        benchmark).
+    hold_lookahead : bool
+        Price the holds the minimum dwell forces after each child into its bound (module
+        docstring, step 3; True); False for comparison.
     reachability : bool
         Before the search, bound the window violation of every plan by reachable intervals
         (:meth:`reachability`, microseconds) and report ``infeasible`` at once when it is
@@ -194,6 +208,7 @@ class SearchSolver:
         first_incumbent: bool = True,
         reachability: bool = True,
         beam_width: int = 0,
+        hold_lookahead: bool = True,
     ) -> None:
         if not isinstance(model, PredictionModel):
             raise ParameterError(f"model must be a PredictionModel but is {type(model).__name__}")
@@ -213,6 +228,7 @@ class SearchSolver:
                 or beam_width < 0:
             raise ParameterError(f"beam_width must be an integer >= 0 but is {beam_width!r}")
         self.beam_width = int(beam_width)
+        self.hold_lookahead = bool(hold_lookahead)
         s = settings
         self._pats = [chain_patterns(c, s.max_level) for c in model.chains]
         check_search([len(p) for p in self._pats], s.horizon)  # before any table is built
@@ -569,7 +585,8 @@ class SearchSolver:
                        np.full((T, self._n_samples), -np.inf), self.use_cuts)
         # a tiny time limit runs the clock read (objmode) once
         limits = K.KLimits(np.full(T, -1, dtype=np.int64), np.inf, float(s.mip_gap), 1e-300, 1,
-                           self.dominance, time.perf_counter(), 1, np.inf)
+                           self.dominance, time.perf_counter(), 1, np.inf,
+                           self.hold_lookahead)
         K.search(self._kmodel, self._ktab, self._kcost, state, cuts, limits)
         K.cheap_incumbent(self._kmodel, self._ktab, self._kcost, state, _PD_GAINS, 1)
         K.beam_incumbent(self._kmodel, self._ktab, self._kcost, state, cuts, 1)
@@ -734,7 +751,7 @@ class SearchSolver:
             inc_seq, float(inc_val), float(gap_eff), tl, int(self.node_limit or 0),
             self.dominance, t0,
             max(1, 8192 // self.n_joint),  # read the clock every few thousand children
-            cutoff,
+            cutoff, self.hold_lookahead,
         )
         with interrupt.deferred():  # Ctrl-C/SIGTERM: the kernel polls, stops, and this raises
             best, val, bound, nodes, status, rej, deepest = K.search(
@@ -797,7 +814,7 @@ class SearchSolver:
         cuts = K.KCuts(self._xg, self._vg, self._lg, GR, CE, self.use_cuts)
         limits = K.KLimits(inc_seq, float(inc_val), float(0.999 * s.mip_gap), tl,
                            int(self.node_limit or 0), self.dominance, t0,
-                           max(1, 8192 // self.n_joint), np.inf)
+                           max(1, 8192 // self.n_joint), np.inf, False)
         with interrupt.deferred():
             best, val, vio, bound, nodes, status, _rej, deepest = KS.search_soft(
                 self._kmodel, self._ktab, self._kcost, state, cuts, limits, self._kreach,
