@@ -517,7 +517,8 @@ def anytime_rows(insts: list[Instance], solvers: Solvers, deadlines: list[float]
     return rows
 
 
-def closed_loop_rows(steps: int, quick: bool, only_return: bool = False) -> list[str]:
+def closed_loop_rows(steps: int, quick: bool, only_return: bool = False,
+                     peaks: list | None = None) -> list[str]:
     from dma_opt.control.mpc import make_mpc
     from dma_opt.control.records import solve_stats
     from dma_opt.sim.closed_loop import run_closed_loop
@@ -548,6 +549,8 @@ def closed_loop_rows(steps: int, quick: bool, only_return: bool = False) -> list
                     f"{s['solve_ms_p95']:.2f} | {s['solve_ms_max']:.1f} | {s['nodes_median']:.0f} | "
                     f"{s['gap_max']:.2g} | {s['statuses']} | {s['fallbacks']} | {build:.1f} | "
                     f"{cell_peak_rss_mib():.0f} |")
+        if peaks is not None:
+            peaks.append(cell_peak_rss_mib())
         print(rows[-1], flush=True)
     return rows
 
@@ -747,6 +750,7 @@ def main() -> None:
     proof_cells: list = []
     incumbent_lines: list[str] = []
     hold_lines: list[str] = []
+    peaks: list[float] = []  # every cell's and closed loop's own peak RSS
     memory_lines: list[str] = []
     varied_chains: list = []
 
@@ -823,7 +827,9 @@ def main() -> None:
                   "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         lines += loop_lines
         lines += ["", (f"{'Whole run' if done else 'Partial run (still going)'}: "
-                       f"{time.perf_counter() - t_start:.0f} s, peak RSS {peak_rss_mib():.0f} MiB, "
+                       f"{time.perf_counter() - t_start:.0f} s, largest cell peak RSS "
+                       f"{max(peaks, default=math.nan):.0f} MiB (the memory comparison's "
+                       "deliberate build of the old hull excluded), "
                        f"load average now {os.getloadavg()[0]:.2f}.")]
         from dma_opt.io import write_text_atomic
 
@@ -836,6 +842,7 @@ def main() -> None:
         reset_peak_rss()  # the cell's own peak (solver builds included)
         r = run_cell(name, insts, solvers, enum_)
         results.append(r)
+        peaks.append(r.rss)
         key = (r.T, r.dwell)
         if name == "cold" and key in ((10, 3), (10, 1), (20, 3)):
             anytime.extend(anytime_rows(insts, solvers, [0.002, 0.005, 0.010]))
@@ -863,7 +870,8 @@ def main() -> None:
             cell("failed_varied", insts)
         memory_lines.extend(hull_memory_rows(varied_chains[:2]))
         write(False)
-        loop_lines.extend(closed_loop_rows(40 if quick else 150, quick, only_return=True))
+        loop_lines.extend(closed_loop_rows(40 if quick else 150, quick, only_return=True,
+                                            peaks=peaks))
         print("\n".join(write(True)))
         return
     for dw in (1, 3):
@@ -910,7 +918,7 @@ def main() -> None:
                     if r.name == "cold" and (r.T, r.dwell) == key)[:n_peer]
         peer_lines.extend(peer_rows(insts, objs, peers, peer_tl))
         write(False)
-    loop_lines.extend(closed_loop_rows(40 if quick else 150, quick))
+    loop_lines.extend(closed_loop_rows(40 if quick else 150, quick, peaks=peaks))
     print("\n".join(write(True)))
 
 
