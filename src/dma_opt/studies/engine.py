@@ -562,8 +562,13 @@ def _dask(chunks: list[list[RunSpec]], workers: int, scheduler: str | None) -> I
     if scheduler:
         client = _connect(scheduler)
     else:
-        cluster = distributed.LocalCluster(n_workers=workers, threads_per_worker=1,
-                                           processes=True, dashboard_address=None)
+        import dask
+
+        # the workers' statistical profiler walks the task's stack every 10 ms: 10-15 % of a
+        # run's time here (results/studies/bench_dask_worker.md); nobody reads its profiles
+        with dask.config.set({"distributed.worker.profile.enabled": False}):
+            cluster = distributed.LocalCluster(n_workers=workers, threads_per_worker=1,
+                                               processes=True, dashboard_address=None)
         client = distributed.Client(cluster)
     try:
         futs = [client.submit(execute_runs, ch, pure=False) for ch in chunks]
