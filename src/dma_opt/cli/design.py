@@ -39,7 +39,7 @@ class CasadiInterruptFilter:
     On Ctrl-C or SIGTERM during a solve, CasADi writes
     ``CasADi - <time> WARNING("KeyboardInterruptException") [...ipopt_nlp.cpp:95]`` to Python's
     ``sys.stderr`` (in pieces) before the command prints its own one line; this filter holds back a
-    line that starts with ``CasADi - `` until its newline and drops it when it is that warning.
+    line that starts with ``CasADi -`` until its newline and drops it when it is that warning.
     Everything else, including other CasADi lines and progress output without a newline, passes
     through at once.
 
@@ -54,7 +54,7 @@ class CasadiInterruptFilter:
         self._pending: str | None = None
 
     def write(self, s: str) -> int:
-        """Pass ``s`` on, or hold it while it is part of a ``CasADi - `` line.
+        """Pass ``s`` on, or hold it while it is part of a line that starts with ``CasADi -``.
 
         Parameters
         ----------
