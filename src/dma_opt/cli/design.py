@@ -280,7 +280,7 @@ def _cmd_design(args: argparse.Namespace) -> int:
     from dma_opt.design import optimize_design
     from dma_opt.design.certify import certify_design
     from dma_opt.design.report import design_report, design_summary
-    from dma_opt.io import OutputFolder, write_json_atomic, write_text_atomic
+    from dma_opt.io import OutputFolder
 
     if args.starts is not None and args.starts < 1:
         raise CliError(f"--starts must be >= 1 but is {args.starts}")
@@ -301,14 +301,25 @@ def _cmd_design(args: argparse.Namespace) -> int:
     if result.design.arch.n_chains > 1:
         header += (f"# equivalent single chain of the {result.design.arch.n_chains} parallel chains "
                    "driven alike (stiffness and holding force scaled by the number of chains)\n")
-    text = design_toml(result, base, header, args.config)  # checked to load, before writing
-    with out_folder as out:  # the whole folder (with manifest.json) appears at once, or nothing
+    return _write_design(args, spec, out_folder, design_toml(result, base, header, args.config),
+                         design_report(result, args.spec), design_summary(result),
+                         lambda out: _design_figures(result, out))
+
+
+def _write_design(args: argparse.Namespace, spec, out_folder, text: str, report: str,
+                  summary: dict, figures) -> int:
+    """Write a design's folder: ``design.toml`` (``text``, already checked to load),
+    ``report.md``, ``summary.json`` and, unless ``--no-plots``, the ``figures(folder)`` it
+    draws; the whole folder (with ``manifest.json``) appears at once, or nothing.  Then print
+    the summary."""
+    from dma_opt.io import write_json_atomic, write_text_atomic
+
+    with out_folder as out:
         toml_path = out.final(write_text_atomic(out / "design.toml", text))
-        write_text_atomic(out / "report.md", design_report(result, args.spec))
-        summary = design_summary(result)
+        write_text_atomic(out / "report.md", report)
         summary["design_toml"] = str(toml_path)
         if not args.no_plots:
-            summary["figures"] = [str(out.final(p)) for p in _design_figures(result, out)]
+            summary["figures"] = [str(out.final(p)) for p in figures(out)]
         write_json_atomic(summary, out / "summary.json", default=_json_default)
     emit(args, summary, title=f"dma-opt design: {spec.source} -> {toml_path}")
     return 0
@@ -317,24 +328,15 @@ def _cmd_design(args: argparse.Namespace) -> int:
 def _cmd_design_range(args: argparse.Namespace, spec, base, out_folder) -> int:
     from dma_opt.design.report import range_report, range_summary
     from dma_opt.design.stiffness import stiffness_range_design
-    from dma_opt.io import write_json_atomic, write_text_atomic
 
     with quiet_casadi_interrupt():
         result = stiffness_range_design(spec)
     a = result.design.arch
     header = (f"# dma_opt design from {spec.source}: {a.n_chains} chain(s) of {a.n_units} units x "
               f"{a.n_motor_units} motor units (widest stiffness range at {spec.stiffness_range.length} m)\n")
-    text = design_toml(result, base, header, args.config)  # checked to load, before writing
-    with out_folder as out:  # the whole folder (with manifest.json) appears at once, or nothing
-        toml_path = out.final(write_text_atomic(out / "design.toml", text))
-        write_text_atomic(out / "report.md", range_report(result, args.spec))
-        summary = range_summary(result)
-        summary["design_toml"] = str(toml_path)
-        if not args.no_plots:
-            summary["figures"] = [str(out.final(_range_figure(result, out / "stiffness_range.png")))]
-        write_json_atomic(summary, out / "summary.json", default=_json_default)
-    emit(args, summary, title=f"dma-opt design: {spec.source} -> {toml_path}")
-    return 0
+    return _write_design(args, spec, out_folder, design_toml(result, base, header, args.config),
+                         range_report(result, args.spec), range_summary(result),
+                         lambda out: [_range_figure(result, out / "stiffness_range.png")])
 
 
 def _range_figure(result, path: Path) -> Path:
