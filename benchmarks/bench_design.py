@@ -307,10 +307,12 @@ def bench_range(name: str, spec, budget: float, de_runs: int, slsqp_starts: int,
         evaluate_range(spec, res.design.arch, float(res.design.lobe_k[0, 0]))
         t_check.append(time.perf_counter() - t0)
     t_eval = statistics.median(t_check)
+    n_enum = sum(1 for c in res.candidates if not c["status"].startswith(("ruled out", "not needed")))
     rows.append({"design": name, "method": "ours: exact breakpoint enumeration",
                  "objective": res.evaluation.ratio, "time_s": t_ours,
                  "reach": "global (complete enumeration)",
-                 "note": (f"{res.breakpoints} intervals over {len(res.candidates)} integer choices; "
+                 "note": (f"{res.breakpoints} intervals over the {n_enum} of {len(res.candidates)} integer "
+                          "choices whose bound could beat the best (the others ruled out by it); "
                           f"ratio {res.evaluation.ratio:.6g}, then largest ln-gap {res.evaluation.max_gap:.4f}; "
                           f"of it the exact re-check (one exact-model evaluation) {t_eval * 1e3:.1f} ms")})
     archs = [c["architecture"] for c in res.candidates]
@@ -381,7 +383,11 @@ def bench_range(name: str, spec, budget: float, de_runs: int, slsqp_starts: int,
             count[0] += 1
             return value(a, x)
 
-        for _ in range(slsqp_starts):
+        i = 0
+        # at least slsqp_starts starts (to count how often a start reaches), then on until the
+        # first reach or the budget (a rare reach must still be timed)
+        while (i < slsqp_starts or first is None) and time.perf_counter() - t1 < budget:
+            i += 1
             a = archs[int(rng.integers(len(archs)))]
             x0 = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
             r = optimize.minimize(lambda x, a=a: counted(a, x[0])[0], [x0], method="SLSQP", bounds=[(lo, hi)])
@@ -399,7 +405,8 @@ def bench_range(name: str, spec, budget: float, de_runs: int, slsqp_starts: int,
     rows.append({"design": name, "method": "multistart SLSQP (exact model, FD gradients)",
                  "objective": best[0], "time_s": _median_reach(firsts),
                  "reach": f"{len(ok)}/{slsqp_seeds} seeds; {n_hit}/{n_run} starts",
-                 "note": (f"{slsqp_starts} starts per seed, time = median over seeds of the first reach; "
+                 "note": (f"{slsqp_starts} starts per seed (more until the first reach, within {budget:.0f} s), "
+                          f"time = median over seeds of the first reach; "
                           f"piecewise-constant objective: zero gradient, SLSQP stays at its start (a random "
                           f"search); fastest seed {min(ok) if ok else float('nan'):.3g} s; best largest "
                           f"ln-gap {best[1]:.4f}; exact evaluations to the first reach per seed "
@@ -454,7 +461,7 @@ def main(argv: list[str]) -> int:
     load0 = os.getloadavg()
     _warm_up()
     rows: list[dict] = []
-    for name in ("critical_level8", "stiffness_range", "robust_level8", "level_envelope"):
+    for name in ("critical_level8", "stiffness_range", "stiffness_range_full", "robust_level8", "level_envelope"):
         data = tomllib.loads((SPECS / f"{name}.toml").read_text())
         spec = spec_from_dict(data, f"results/design/specs/{name}.toml")
         print(f"running {name} ...", file=sys.stderr, flush=True)

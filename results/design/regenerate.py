@@ -29,7 +29,7 @@ from dma_opt.design import synthesize
 from dma_opt.io import write_text_atomic
 from dma_opt.model import Chain, UnitParams
 
-SPECS = ("critical_level8", "stiffness_range", "robust_level8", "fewest_motor_units", "stiffness_curve",
+SPECS = ("critical_level8", "stiffness_range", "stiffness_range_full", "robust_level8", "fewest_motor_units", "stiffness_curve",
          "level_envelope")
 
 

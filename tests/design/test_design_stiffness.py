@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from dma_opt.design.optimize import Architecture
 from dma_opt.design.spec import spec_from_dict
@@ -91,7 +93,7 @@ def test_closed_form_profile_equals_the_exact_model(P: int, N: int) -> None:
                                       "rest_active": la, "stroke": t},
                            "stiffness_range": {"length": P * (la + 0.6137 * t), "force_window": [0.1, 1.0],
                                                "pullout_margin": 0.0004}})
-    arch = Architecture(P, 2, N)
+    arch = Architecture(P, 1, N)
     pats = enumerate_patterns(N, P)
     tab = _chain(arch, spec, 1.0).table(pats)
     bl = tab.breaks_length[np.isfinite(tab.breaks_length)]
@@ -99,10 +101,10 @@ def test_closed_form_profile_equals_the_exact_model(P: int, N: int) -> None:
     f, s = _closed_form(pats, N, la, t, lengths)
     np.testing.assert_allclose(f, tab.force(lengths), rtol=1e-11, atol=1e-13)
     np.testing.assert_allclose(s, tab.stiffness(lengths), rtol=1e-11, atol=1e-13)
-    _, phi, kap, lam = _unit_profile(spec, arch)
+    _, phi, kap, lam = _unit_profile(spec, P, N)  # one chain at k = 1
     L, Lp = spec.stiffness_range.length, spec.stiffness_range.length + 0.0004
-    np.testing.assert_allclose(phi, 2 * tab.force(L), rtol=1e-11, atol=1e-13)
-    np.testing.assert_allclose(kap, 2 * tab.stiffness(L), rtol=1e-11, atol=1e-13)
+    np.testing.assert_allclose(phi, tab.force(L), rtol=1e-11, atol=1e-13)
+    np.testing.assert_allclose(kap, tab.stiffness(L), rtol=1e-11, atol=1e-13)
     lf = np.where(tab.active, tab.lobe_forces(Lp), 0.0).reshape(len(pats), -1).max(axis=1)
     np.testing.assert_allclose(lam, lf, rtol=1e-11, atol=1e-13)
 
@@ -135,3 +137,50 @@ def test_exact_recheck_equals_the_tables_own_methods(P: int, N: int) -> None:
     L = _table_length_at(tab, F)
     for b in rng.choice(tab.n_patterns, min(10, tab.n_patterns), replace=False):
         assert L[b] == pytest.approx(float(tab.length_at_force(F[b])[b]), abs=1e-14)
+
+
+@settings(max_examples=12, deadline=None, derandomize=True)
+@given(length_frac=st.floats(0.2, 0.9), f_lo=st.floats(0.05, 0.6), width=st.floats(1.5, 6.0),
+       margin=st.floats(0.0, 0.001), hold=st.floats(0.3, 0.8), n_list=st.sampled_from([[3, 4], [4, 5], [3, 5]]),
+       bf_max=st.one_of(st.none(), st.floats(1.5, 4.0)))
+def test_pruning_by_the_bound_returns_the_unpruned_optimum(length_frac, f_lo, width, margin, hold, n_list,
+                                                           bf_max) -> None:
+    # the bound (R_max, G_min) of every integer choice holds for its enumerated optimum, and
+    # skipping the choices it rules out returns the same design as enumerating every choice;
+    # both beat or tie a scan of the exact model over k
+    from dma_opt.design.stiffness import _profile, _score
+
+    la, t = 0.019, 0.004
+    data = {"design": {"stiffness": "shared", "n_units": [4], "n_chains": [1, 2], "n_motor_units": n_list,
+                       "stiffness_bounds": [50.0, 200.0], "holding_force": hold},
+            "stiffness_range": {"length": 4 * (la + length_frac * t), "force_window": [f_lo, f_lo * width],
+                                "pullout_margin": margin}}
+    if bf_max is not None:
+        data["constraints"] = {"blocked_force_max": bf_max}
+    spec = spec_from_dict(data)
+    try:
+        full = stiffness_range_design(spec, prune=False)
+    except InfeasibleError:
+        with pytest.raises(InfeasibleError):
+            stiffness_range_design(spec)
+        return
+    fast = stiffness_range_design(spec)
+    assert fast.design.arch == full.design.arch
+    assert fast.k_interval == full.k_interval
+    assert (fast.evaluation.ratio, fast.evaluation.max_gap) == (full.evaluation.ratio, full.evaluation.max_gap)
+    assert fast.breakpoints <= full.breakpoints
+    for row in full.candidates:
+        if row["status"] != "feasible":
+            continue
+        a = row["architecture"]
+        r_max, g_min = _profile(spec, a.n_units, a.n_motor_units).bound
+        assert row["ratio"] <= r_max * (1 + 1e-12)
+        if round(row["ratio"], 9) == round(r_max, 9):
+            assert row["max_gap"] >= g_min - 1e-12
+    best = _score(full.evaluation.ratio, full.evaluation.max_gap)
+    for a in {row["architecture"] for row in full.candidates}:
+        for k in np.geomspace(50.0, 200.0, 25):
+            ev = evaluate_range(spec, a, float(k))
+            if ev.ratio == 0.0 or (bf_max is not None and ev.blocked_force > bf_max):
+                continue
+            assert _score(ev.ratio, ev.max_gap) >= best

@@ -261,6 +261,11 @@ def fit_summary(fit: FitResult) -> dict:
     }
 
 
+def _n_enumerated(result: RangeResult) -> int:
+    """Integer choices whose stiffness intervals were enumerated (not ruled out or skipped)."""
+    return sum(1 for c in result.candidates if not c["status"].startswith(("ruled out", "not needed")))
+
+
 def range_summary(result: RangeResult) -> dict:
     """The JSON summary of a stiffness-range (or fewest-motor-units) design.
 
@@ -279,7 +284,8 @@ def range_summary(result: RangeResult) -> dict:
         "available_patterns": int(ev.available.sum()),
         "optimum": "global",
         "certificate": (f"exact enumeration of {result.breakpoints} stiffness intervals between "
-                        "breakpoints over every integer choice"),
+                        f"breakpoints over {_n_enumerated(result)} integer choices, the other "
+                        f"{len(result.candidates) - _n_enumerated(result)} ruled out by a bound"),
         "n_units": a.n_units, "n_chains": a.n_chains, "n_motor_units": a.n_motor_units,
         "motor_units": a.motor_units,
         "stiffness": float(d.lobe_k[0, 0]),
@@ -312,10 +318,15 @@ def range_report(result: RangeResult, spec_path: str = "") -> str:
     out += [(f"**Optimum: global.** Exact enumeration: with identical units of one lobe stiffness "
              "the forces, stiffnesses and lobe loads at a fixed length are proportional to it, so "
              "the set of counted patterns changes only at finitely many stiffness values; one "
-             f"stiffness inside each of the {result.breakpoints} intervals between them, over every "
-             "integer choice, was evaluated (with the chain law in closed form, vectorised over the "
-             "patterns and tested against the exact model), and the chosen design again with the "
-             "exact model, whose numbers are reported below."), ""]
+             f"stiffness inside each of the {result.breakpoints} intervals between them was evaluated "
+             "(with the chain law in closed form, vectorised over the patterns and tested against "
+             f"the exact model) for {_n_enumerated(result)} of the {len(result.candidates)} integer "
+             "choices; no design of the others can beat the chosen one (its ratio is at most the "
+             "ratio of its stiffest to its most compliant taut pattern, and at that ratio its "
+             "largest ln-gap is at least theirs; a tie goes to the fewer motor units: status \"ruled "
+             "out by its bound\" below). The "
+             "chosen design was evaluated again with the exact model, whose numbers are reported "
+             "below."), ""]
     out += ["## Design", "",
             (f"- units per chain P = {a.n_units}, chains in parallel C = {a.n_chains}, motor units "
              f"per unit N = {a.n_motor_units}: {a.motor_units} motor units"),
@@ -342,6 +353,9 @@ def range_report(result: RangeResult, spec_path: str = "") -> str:
         ar = row["architecture"]
         ratio = "" if row.get("ratio") is None else f"{row['ratio']:.6g}"
         gap = "" if row.get("max_gap") is None else f"{row['max_gap']:.4g}"
+        if row.get("bound") is not None:  # ruled out: what the bound allows at most
+            ratio = f"at most {row['bound'][0]:.6g}"
+            gap = f"at least {row['bound'][1]:.4g} at that ratio"
         out.append(f"| {ar.n_units} | {ar.n_chains} | {ar.n_motor_units} | {ar.motor_units} | "
                    f"{row['status']} | {ratio} | {gap} |")
     out += ["", f"Solved in {result.solve_time_s:.2f} s.", ""]

@@ -192,8 +192,10 @@ def evaluate_range(spec: DesignSpec, arch: Architecture, k: float) -> RangeEvalu
     avail = (F >= sr.force_window[0] - 1e-12) & (F <= sr.force_window[1] + 1e-12) & (
         ult >= sr.length + sr.pullout_margin - 1e-12) & (K > 0)
     ratio, gap, n = _gap(K[avail])
+    # blocked force: the all-on pattern (one of the rows) held at the all-off rest length
     lo_sum = arch.n_units * (spec.rest_active + spec.stroke)
-    bf = C * float(chain.force(lo_sum, [arch.n_motor_units] * arch.n_units))
+    on = int(np.flatnonzero((pats == arch.n_motor_units).all(axis=1))[0])
+    bf = C * float(_table_at(tab, lo_sum)[0][on])
     return RangeEvaluation(pats, F, K, ult, avail, ratio, gap, n, bf)
 
 
@@ -251,49 +253,104 @@ def _closed_form(pats: np.ndarray, N: int, la: float, t: float, lengths: np.ndar
     return force, stiff
 
 
-def _unit_profile(spec: DesignSpec, arch: Architecture):
-    """Force, stiffness and largest active-lobe load of every pattern at k = 1 N/m.
+def _unit_profile(spec: DesignSpec, P: int, N: int):
+    """Force, stiffness and largest active-lobe load of every pattern of one chain at k = 1 N/m.
 
     Closed form (:func:`_closed_form`); the lobe load of an active unit at chain force ``F`` is
     ``g_i(F) - l^a`` (lobe stiffness 1): ``F / N`` when fully active, ``min(F / M_i,
-    t + (F - M_i t) / N)`` when partially active.
+    t + (F - M_i t) / N)`` when partially active.  One chain: ``C`` chains in parallel multiply
+    the force and the stiffness by ``C`` and leave the lobe loads unchanged, so one profile serves
+    every ``C``.
     """
     sr = spec.stiffness_range
-    pats = enumerate_patterns(arch.n_motor_units, arch.n_units)
-    N, t = arch.n_motor_units, spec.stroke
+    pats = enumerate_patterns(N, P)
+    t = spec.stroke
     lp = sr.length + sr.pullout_margin
     f, s = _closed_form(pats, N, spec.rest_active, t, np.array([sr.length, lp]))
-    phi = arch.n_chains * f[:, 0]
-    kap = arch.n_chains * s[:, 0]
     fp = f[:, 1:2]  # (B, 1) chain force at length + margin
     M = pats.astype(float)
     with np.errstate(divide="ignore", invalid="ignore"):
         load = np.where(M >= N, fp / N, np.minimum(fp / M, t + (fp - M * t) / N))
     lam = np.where(M > 0, load, 0.0).max(axis=1)
-    return pats, phi, kap, lam
+    return pats, f[:, 0], s[:, 0], lam
+
+
+@dataclass(frozen=True)
+class _Profile:
+    """The taut patterns of one ``(P, N)`` at ``k = 1`` and one chain, sorted by stiffness."""
+
+    phi: np.ndarray  # force at the operating length
+    kap: np.ndarray  # stiffness there, increasing
+    lam: np.ndarray  # largest active-lobe load at length + margin
+    lk: np.ndarray  # ln kap
+    bound: tuple[float, float]  # (largest possible ratio, smallest possible ln-gap at that ratio)
+
+
+def _profile(spec: DesignSpec, P: int, N: int) -> _Profile:
+    r"""The sorted profile of :func:`_unit_profile` and the bound every design of ``(P, N)``
+    obeys, whatever ``C`` and ``k``.
+
+    The counted patterns are a subset of the taut ones (``kappa_p > 0``; tautness at a fixed
+    length does not depend on ``k``), so the ratio is at most ``R_max = max kappa / min kappa``
+    over the taut patterns; a set that reaches ``R_max`` holds both extreme patterns, and
+    removing values between them can only widen gaps, so its largest ln-gap is at least that of
+    all the taut patterns, ``G_min``.
+    """
+    _, phi, kap, lam = _unit_profile(spec, P, N)
+    pos = kap > 0
+    order = np.argsort(kap[pos], kind="stable")
+    kp = kap[pos][order]
+    lk = np.log(kp)
+    if kp.size == 0:
+        bound = (0.0, np.inf)
+    else:
+        d = np.diff(lk)
+        g = float(d.max()) if d.size and d.max() > 1e-12 else np.inf
+        bound = (float(kp[-1] / kp[0]), g)
+    return _Profile(phi[pos][order], kp, lam[pos][order], lk, bound)
 
 
 def _score(ratio: float, gap: float) -> tuple[float, float]:
-    return (-ratio, gap)
+    """Ranking key of a (ratio, largest ln-gap) pair: the ratio first (larger is better), then the
+    gap (smaller is better), both rounded to 9 decimals so that values equal to rounding tie."""
+    return (-round(ratio, 9), round(gap, 9))
 
 
-def _best_k(spec: DesignSpec, arch: Architecture) -> tuple[tuple | None, int]:
+def _best_k(spec: DesignSpec, arch: Architecture, prof: _Profile | None = None
+            ) -> tuple[tuple | None, int]:
     """Best (score, k interval) over the lobe stiffness box, by enumerating the breakpoints.
 
     Every interval between consecutive breakpoints is scanned at once: its set of available
     patterns is fixed, the ratio ``max K / min K`` and the ln-gaps do not depend on ``k`` (they
     are ratios of the ``kappa_p``), and the best interval is the lexicographic minimum of
     ``(-ratio, largest ln-gap)`` (both rounded to 9 decimals), the widest interval among ties.
+
+    Parameters
+    ----------
+    spec : DesignSpec
+        The problem.
+    arch : Architecture
+        The integers.
+    prof : _Profile, optional
+        The profile of ``(arch.n_units, arch.n_motor_units)`` (computed when not given).
+
+    Returns
+    -------
+    tuple
+        ``((score, (k_lo, k_hi)) or None, number of intervals)``; ``score`` holds the unrounded
+        ``(-ratio, gap)``.
     """
     sr = spec.stiffness_range
-    _, phi, kap, lam = _unit_profile(spec, arch)
+    if prof is None:
+        prof = _profile(spec, arch.n_units, arch.n_motor_units)
+    C, N = arch.n_chains, arch.n_motor_units
+    phi, kp, lam, lk = C * prof.phi, prof.kap, prof.lam, prof.lk  # ratios of kp need no C
     k_lo, k_hi = spec.stiffness_bounds
+    f_lo, f_hi = sr.force_window
     with np.errstate(divide="ignore"):
-        arr = np.concatenate([sr.force_window[0] / phi, sr.force_window[1] / phi,
-                              spec.holding_force / lam])
+        arr = np.concatenate([f_lo / phi, f_hi / phi, spec.holding_force / lam])
     bps = [k_lo, k_hi, *arr[np.isfinite(arr) & (arr > k_lo) & (arr < k_hi)].tolist()]
     c = spec.constraints
-    N, C = arch.n_motor_units, arch.n_chains
     bf_unit = C * N * spec.stroke  # blocked force of the bundle per unit of k (identical units)
     if c.blocked_force_min is not None:
         bps.append(min(max(c.blocked_force_min / bf_unit, k_lo), k_hi))
@@ -301,6 +358,9 @@ def _best_k(spec: DesignSpec, arch: Architecture) -> tuple[tuple | None, int]:
         bps.append(min(max(c.blocked_force_max / bf_unit, k_lo), k_hi))
     bps = np.unique(bps)
     n_int = len(bps) - 1
+    n = kp.size
+    if n == 0:  # no pattern is taut at the operating length
+        return None, n_int
     a, b = bps[:-1], bps[1:]
     k = np.sqrt(a * b)  # (I,) one stiffness inside each interval
     ok = np.ones(k.size, dtype=bool)
@@ -308,54 +368,65 @@ def _best_k(spec: DesignSpec, arch: Architecture) -> tuple[tuple | None, int]:
         ok &= bf_unit * k >= c.blocked_force_min
     if c.blocked_force_max is not None:
         ok &= bf_unit * k <= c.blocked_force_max
-    pos = kap > 0
-    order = np.argsort(kap[pos])
-    kp = kap[pos][order]
-    lk = np.log(kp)  # sorted ln kappa of the patterns with a stiffness
-    kk = k[:, None]
-    avail = ((phi[pos][order] * kk >= sr.force_window[0]) & (phi[pos][order] * kk <= sr.force_window[1])
-             & (lam[pos][order] * kk <= spec.holding_force))  # (I, n)
-    n = kp.size
-    if n == 0:  # no pattern is taut at the operating length
-        return None, n_int
+    # pattern p counts for k in [f_lo / phi_p, min(f_hi / phi_p, F_hold / lam_p)]
+    with np.errstate(divide="ignore"):
+        k_from = f_lo / phi
+        k_to = np.minimum(f_hi / phi, spec.holding_force / lam)
+    kk = k[ok][:, None]
+    avail = (kk >= k_from) & (kk <= k_to)  # (I_ok, n), patterns in increasing stiffness
+    rows = np.flatnonzero(ok)
     any_av = avail.any(axis=1)
+    if not any_av.any():
+        return None, n_int
+    avail, rows = avail[any_av], rows[any_av]
     first = np.argmax(avail, axis=1)
     last = n - 1 - np.argmax(avail[:, ::-1], axis=1)
-    ratio = np.where(any_av, kp[last] / kp[first], 0.0)
-    ok &= any_av
+    ratio = kp[last] / kp[first]
+    keep = np.ones(rows.size, dtype=bool)
     if sr.min_ratio is not None:
-        ok &= ratio >= sr.min_ratio
-    if not ok.any():
+        keep &= ratio >= sr.min_ratio
+    if not keep.any():
         return None, n_int
-    cand = np.flatnonzero(ok)
     # the ratio ranks first: only the intervals of the best (rounded) ratio need their gaps
-    rr = np.round(ratio[cand], 9)
-    cand = cand[rr == rr.max()]
-    av = avail[cand]
-    # largest ln-gap between neighbouring distinct available values: the step from each available
-    # pattern back to the previous available one (equal values, a step below 1e-12, are one level)
-    idx = np.where(av, np.arange(n)[None, :], -1)
-    prev = np.concatenate([np.full((cand.size, 1), -1), np.maximum.accumulate(idx, axis=1)[:, :-1]], axis=1)
-    step = np.where(av & (prev >= 0), lk[None, :] - lk[np.maximum(prev, 0)], 0.0)
-    distinct = step > 1e-12
-    levels = 1 + distinct.sum(axis=1)
-    gap = np.where(levels > 1, np.where(distinct, step, 0.0).max(axis=1, initial=0.0), np.inf)
+    rr = np.round(ratio, 9)
+    keep &= rr == rr[keep].max()
+    av, cand = avail[keep], rows[keep]
+    # largest ln-gap between neighbouring available values, from the available cells in row-major
+    # order (within a row in increasing stiffness): the steps between consecutive cells of a row;
+    # equal values (a step below 1e-12) are one level, and a single level has an infinite gap
+    r, col = np.nonzero(av)
+    step = np.diff(lk[col])
+    same = r[1:] == r[:-1]
+    gmax = np.zeros(cand.size)
+    np.maximum.at(gmax, r[1:][same], step[same])
+    gap = np.where(gmax > 1e-12, gmax, np.inf)
     width = np.log(b[cand] / a[cand])
     # ratios and gaps equal to rounding (the same pattern ratios met in several intervals) tie,
     # and the widest interval wins (the most margin in k)
     jj = np.lexsort((-width, np.round(gap, 9)))[0]
     j = cand[jj]
-    return (_score(float(ratio[j]), float(gap[jj])), (float(a[j]), float(b[j]))), n_int
+    r_j = float(kp[last[keep][jj]] / kp[first[keep][jj]])
+    return ((-r_j, float(gap[jj])), (float(a[j]), float(b[j]))), n_int
 
 
-def stiffness_range_design(spec: DesignSpec) -> RangeResult:
+def stiffness_range_design(spec: DesignSpec, prune: bool = True) -> RangeResult:
     """Widest (then most evenly spread) stiffness set at the operating length, or the fewest motor
     units that reach ``min_ratio``; exact enumeration (see the module docstring).
+
+    The integer choices are visited best bound first (:func:`_profile`: no design of ``(P, N)``
+    has a ratio above ``R_max``, nor at ``R_max`` a largest ln-gap below ``G_min``); a choice
+    whose bound ``(-R_max, G_min, C P N)`` cannot beat the best design found so far (ranked
+    ``(-ratio, gap, C P N)``, ratio and gap rounded to 9 decimals) is not enumerated, which keeps
+    the search complete.  For the fewest motor units, a choice whose ``R_max`` is below
+    ``min_ratio`` is infeasible without enumeration.
 
     Parameters
     ----------
     spec : DesignSpec
         A spec with a ``[stiffness_range]`` table and ``stiffness = "shared"``.
+    prune : bool
+        Skip the integer choices the bound rules out (default).  ``False`` enumerates every
+        choice: the same design, slower (the tests compare the two).
 
     Raises
     ------
@@ -372,24 +443,46 @@ def stiffness_range_design(spec: DesignSpec) -> RangeResult:
     if not archs:
         raise InfeasibleError(f"{spec.source}: every integer choice exceeds motor_unit_budget = {budget}")
     fewest = spec.minimize == "motor_units"
-    if fewest:
-        archs.sort(key=lambda a: (a.motor_units, a.n_chains, a.n_units))
-    cands, total = [], 0
+    profiles: dict[tuple[int, int], _Profile] = {}
+
+    def prof(a: Architecture) -> _Profile:
+        key = (a.n_units, a.n_motor_units)
+        if key not in profiles:  # one profile serves every C (see _unit_profile)
+            profiles[key] = _profile(spec, *key)
+        return profiles[key]
+
+    def bound(a: Architecture) -> tuple:
+        r, g = prof(a).bound
+        return (a.motor_units,) if fewest else _score(r, g) + (a.motor_units,)
+
+    order = sorted(archs, key=lambda a: (a.motor_units, a.n_chains, a.n_units) if fewest
+                   else bound(a) + (a.n_chains, a.n_units))
+    rows: dict[Architecture, dict] = {}
+    total = 0
     best = None
-    for a in archs:
+    for a in order:
+        r_max, g_min = prof(a).bound
         if fewest and best is not None and a.motor_units > best[2].motor_units:
-            cands.append({"architecture": a, "status": "not needed", "ratio": None})
+            rows[a] = {"architecture": a, "status": "not needed", "ratio": None}
             continue
-        b, nb = _best_k(spec, a)
+        if prune and fewest and sr.min_ratio is not None and round(r_max, 9) < round(sr.min_ratio, 9):
+            rows[a] = {"architecture": a, "status": f"infeasible (bound: ratio <= {r_max:.6g})", "ratio": None}
+            continue
+        if prune and not fewest and best is not None and bound(a) >= best[0]:
+            rows[a] = {"architecture": a, "status": "ruled out by its bound", "ratio": None,
+                       "bound": (r_max, g_min)}
+            continue
+        b, nb = _best_k(spec, a, prof(a))
         total += nb
         if b is None:
-            cands.append({"architecture": a, "status": "infeasible", "ratio": None})
+            rows[a] = {"architecture": a, "status": "infeasible", "ratio": None}
             continue
-        cands.append({"architecture": a, "status": "feasible", "ratio": -b[0][0], "max_gap": b[0][1],
-                      "k_interval": b[1]})
-        key = (a.motor_units,) + b[0] if fewest else b[0] + (a.motor_units,)
+        rows[a] = {"architecture": a, "status": "feasible", "ratio": -b[0][0], "max_gap": b[0][1],
+                   "k_interval": b[1]}
+        key = (a.motor_units,) + _score(-b[0][0], b[0][1]) if fewest else _score(-b[0][0], b[0][1]) + (a.motor_units,)
         if best is None or key < best[0]:
             best = (key, b, a)
+    cands = [rows[a] for a in archs]  # in the spec's order
     if best is None:
         need = f" a ratio of at least {sr.min_ratio}" if sr.min_ratio is not None else " an available pattern"
         raise InfeasibleError(
