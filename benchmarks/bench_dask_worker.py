@@ -16,8 +16,13 @@ default actuator), after one warm-up run, and reports per run
   statistical profiler every 10 ms and the like) or for a CPU.
 
 Rows, one after the other in one process, ``--repeats`` rounds: a local-pool worker (one spawned
-process, the study engine's default), a Dask ``LocalCluster`` worker with Dask's defaults, and
-the same with the worker's statistical profiler off (``distributed.worker.profile.enabled``).
+process, the study engine's default), the same with the environment variable that Dask's nanny
+sets for its workers (``MALLOC_TRIM_THRESHOLD_=65536``), a Dask ``LocalCluster`` worker with
+Dask's defaults, the same with the worker's statistical profiler off
+(``distributed.worker.profile.enabled``), and the worker the study engine starts
+(:func:`dma_opt.studies.engine.local_cluster`: profiler off and the nanny's
+``MALLOC_TRIM_THRESHOLD_`` removed).  Each row also counts the minor page faults of the worker
+process per run (``getrusage``).
 """
 
 from __future__ import annotations
@@ -34,7 +39,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 _CHILD = r'''
-import json, sys, time
+import json, os, resource, sys, time
 sys.path.insert(0, {bench!r})
 
 
@@ -45,14 +50,16 @@ def job(n):
 
     runs = spec_from_dict(spec_dict(n, 1, 1.0)).runs()
     execute_runs(runs[:1])  # warm: imports, tables
+    f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     t0, c0 = time.perf_counter(), time.thread_time()
     execute_runs(runs)
-    return (time.perf_counter() - t0) / n, (time.thread_time() - c0) / n
+    return ((time.perf_counter() - t0) / n, (time.thread_time() - c0) / n,
+            (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0) / n)
 
 
 if __name__ == "__main__":
     kind, n = sys.argv[1], int(sys.argv[2])
-    if kind == "pool":
+    if kind.startswith("pool"):
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
 
@@ -62,15 +69,25 @@ if __name__ == "__main__":
         import dask
         import distributed
 
+        from dma_opt.studies.engine import local_cluster
+
         dask.config.set({{"distributed.worker.profile.enabled": kind == "dask"}})
-        with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
-                                      dashboard_address=None) as cl, distributed.Client(cl) as c:
+        if kind == "engine":  # what engine="dask" starts: profiler off, no MALLOC_TRIM_THRESHOLD_
+            cl = local_cluster(1)
+        else:
+            cl = distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                                          dashboard_address=None,
+                                          scheduler_kwargs={{"dashboard_address": ":0"}})
+        with cl, distributed.Client(cl) as c:
             res = c.submit(job, n, pure=False).result()
     print(json.dumps(res))
 '''
 
-KINDS = (("pool", "local-pool worker"), ("dask", "Dask worker (defaults)"),
-         ("dask-noprofile", "Dask worker, profiler off"))
+KINDS = (("pool", "local-pool worker"),
+         ("pool-trim", "local-pool worker, MALLOC_TRIM_THRESHOLD_=65536 (the nanny's setting)"),
+         ("dask", "Dask worker (defaults)"),
+         ("dask-noprofile", "Dask worker, profiler off"),
+         ("engine", "the study engine's Dask worker: profiler off, MALLOC_TRIM_THRESHOLD_ removed"))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -89,15 +106,17 @@ def main(argv: list[str] | None = None) -> int:
     import tempfile
 
     load0 = os.getloadavg()
-    res: dict[str, list[tuple[float, float]]] = {k: [] for k, _ in KINDS}
+    res: dict[str, list[tuple[float, float, float]]] = {k: [] for k, _ in KINDS}
     with tempfile.TemporaryDirectory() as tmp:
         child = Path(tmp) / "child.py"
         child.write_text(_CHILD.format(bench=str(ROOT / "benchmarks")))
         env = dict(os.environ, PYTHONPATH=str(ROOT / "src") + os.pathsep
                    + os.environ.get("PYTHONPATH", ""))
+        env.pop("MALLOC_TRIM_THRESHOLD_", None)
         for _ in range(args.repeats):
             for kind, _name in KINDS:
-                p = subprocess.run([sys.executable, str(child), kind, str(args.runs)], env=env,
+                kenv = dict(env, MALLOC_TRIM_THRESHOLD_="65536") if kind == "pool-trim" else env
+                p = subprocess.run([sys.executable, str(child), kind, str(args.runs)], env=kenv,
                                    capture_output=True, text=True, timeout=1800, check=True)
                 res[kind].append(tuple(json.loads(p.stdout.strip().splitlines()[-1])))
                 print(kind, res[kind][-1], file=sys.stderr, flush=True)
@@ -113,15 +132,16 @@ def main(argv: list[str] | None = None) -> int:
          "a warm-up run; medians over the rounds.  *Not running* = wall - the run thread's CPU "
          "time: waiting for the GIL or a CPU."), "",
         ("| worker | wall per run (ms) | run thread CPU per run (ms) | not running per run (ms) |"
-         " wall vs local pool |"),
-        "|---|---|---|---|---|",
+         " minor page faults per run | wall vs local pool |"),
+        "|---|---|---|---|---|---|",
     ]
-    base = statistics.median(w for w, _ in res["pool"])
+    base = statistics.median(r[0] for r in res["pool"])
     for kind, name in KINDS:
-        w = statistics.median(x for x, _ in res[kind])
-        c = statistics.median(y for _, y in res[kind])
+        w = statistics.median(r[0] for r in res[kind])
+        c = statistics.median(r[1] for r in res[kind])
+        f = statistics.median(r[2] for r in res[kind])
         lines.append(f"| {name} | {w * 1e3:.0f} | {c * 1e3:.0f} | {(w - c) * 1e3:.0f} | "
-                     f"{w / base:.2f}x |")
+                     f"{f:.0f} | {w / base:.2f}x |")
     text = "\n".join(lines) + "\n"
     print(text)
     from dma_opt.io import write_text_atomic

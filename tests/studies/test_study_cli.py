@@ -141,12 +141,19 @@ def test_quiet_study_run_prints_no_progress(tmp_path: Path) -> None:
 
 def test_dask_study_is_quiet_and_a_finished_one_starts_no_cluster(tmp_path: Path) -> None:
     """Dask's scheduler, nanny and worker log at INFO; only dma_opt's own lines may reach the
-    user's stderr.  Resuming a finished study starts no cluster at all."""
+    user's stderr, even when another Dask cluster (a notebook's, say) holds the scheduler's
+    default HTTP port 8787.  Resuming a finished study starts no cluster at all."""
+    import contextlib
     import os
+    import socket
     import subprocess
     import sys
 
     pytest.importorskip("distributed", reason="the dask engine needs the [cluster] extra")
+    busy = socket.socket()
+    with contextlib.suppress(OSError):  # already taken by someone else: just as good
+        busy.bind(("", 8787))
+        busy.listen()
     spec = tmp_path / "s.toml"
     spec.write_text(SPEC)
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2] / "src")}
@@ -161,6 +168,7 @@ def test_dask_study_is_quiet_and_a_finished_one_starts_no_cluster(tmp_path: Path
     quiet = subprocess.run(cmd + ["-q"], check=False, capture_output=True, text=True, env=env,
                            timeout=300)
     assert quiet.returncode == 0 and quiet.stderr == "", quiet.stderr
+    busy.close()
 
 
 def test_nothing_to_run_starts_no_engine(tmp_path: Path, monkeypatch) -> None:

@@ -13,6 +13,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
+from dma_opt.errors import ParameterError
 from dma_opt.studies.engine import TIMING_COLUMNS, EngineError, run_study
 from dma_opt.studies.spec import spec_from_dict
 from dma_opt.studies.store import StoreError, StudyStore, load_runs, load_steps
@@ -60,6 +61,42 @@ def test_second_writer_is_refused(spec_dict, tmp_path):
           pytest.raises(StoreError, match="in use")):
         run_study(spec, tmp_path / "s", engine="serial", progress=False)
     run_study(spec, tmp_path / "s", engine="serial", progress=False)  # released
+
+
+def test_a_folder_of_other_files_is_refused_and_left_as_it_was(spec_dict, tmp_path):
+    spec = spec_from_dict(spec_dict)
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep me")
+    with pytest.raises(StoreError, match=r"already holds 1 file\(s\) and is not a study store"):
+        run_study(spec, mine, engine="serial", progress=False)
+    assert sorted(p.name for p in mine.iterdir()) == ["notes.txt"]
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert run_study(spec, empty, engine="serial", progress=False).n_run == 2  # empty is fine
+    assert run_study(spec, empty, engine="serial", progress=False).n_skipped == 2  # resumed
+
+
+def test_report_is_a_whole_folder_with_a_manifest(spec_dict, tmp_path):
+    from dma_opt.io import verify_output_folder
+    from dma_opt.studies.report import write_report
+
+    spec = spec_from_dict(spec_dict)
+    store = tmp_path / "s"
+    run_study(spec, store, engine="serial", progress=False)
+    files = write_report(store)
+    rep = store / "report"
+    assert {f.parent for f in files} == {rep} and all(f.is_file() for f in files)
+    assert verify_output_folder(rep) == []
+    (rep / "stale.png").write_bytes(b"x")  # a file an earlier report had: replaced, not mixed in
+    write_report(store)
+    assert not (rep / "stale.png").exists() and verify_output_folder(rep) == []
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "mine.txt").write_text("keep")
+    with pytest.raises(ParameterError, match="not a dma_opt output"):
+        write_report(store, other)
+    assert sorted(p.name for p in other.iterdir()) == ["mine.txt"]
 
 
 def _write_spec(path: Path, n: int) -> Path:
@@ -204,3 +241,26 @@ def test_local_pool_workers_get_one_math_thread_and_the_caller_env_is_restored(m
             fut = pool.submit(_child_env)
         assert fut.result(timeout=60) == ("3", "1", "1")
     assert _child_env() == ("3", None, None)
+
+
+def _worker_env() -> dict:
+    return {k: os.environ.get(k) for k in ("MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS")}
+
+
+def test_the_engines_dask_workers_keep_glibcs_adaptive_malloc_and_one_math_thread():
+    """The nanny's MALLOC_TRIM_THRESHOLD_ is removed (it costs every run thousands of page
+    faults), its math-library thread limits stay, and the caller's Dask config is restored."""
+    distributed = pytest.importorskip("distributed",
+                                      reason="the dask engine needs the [cluster] extra")
+    import dask
+
+    from dma_opt.studies.engine import local_cluster
+
+    before = dask.config.get("distributed.nanny.pre-spawn-environ")
+    assert "MALLOC_TRIM_THRESHOLD_" in before  # Dask's default: what the engine takes out
+    with local_cluster(1) as cl, distributed.Client(cl) as client:
+        env = client.submit(_worker_env, pure=False).result()
+    assert env["MALLOC_TRIM_THRESHOLD_"] is None
+    assert str(env["OMP_NUM_THREADS"]) == "1"
+    assert dask.config.get("distributed.nanny.pre-spawn-environ") == before
+    assert dask.config.get("distributed.worker.profile.enabled") is True

@@ -56,7 +56,7 @@ from dma_opt.errors import DmaOptError, ParameterError
 from dma_opt.studies.spec import RunSpec, StudySpec, load_spec
 
 __all__ = ["ENGINES", "SOLVE_COLUMNS", "TIMING_COLUMNS", "EngineError", "RunResult",
-           "StudyOutcome", "execute_run", "execute_runs", "plain_loop", "plan_chunks",
+           "StudyOutcome", "execute_run", "execute_runs", "local_cluster", "plain_loop", "plan_chunks",
            "run_study"]
 
 logger = logging.getLogger("dma_opt.studies")
@@ -554,6 +554,44 @@ def _check_scheduler(scheduler: str) -> None:
     _connect(scheduler).close()
 
 
+def local_cluster(workers: int) -> Any:
+    """The Dask ``LocalCluster`` that ``engine="dask"`` starts when no scheduler is given.
+
+    One single-threaded worker process per ``workers``, set up for closed-loop runs:
+
+    * no dashboard, and the scheduler's HTTP server (health and metrics routes) on a free port:
+      its default 8787 is taken whenever another cluster runs (a notebook's), and Dask then
+      warns on the user's stderr;
+    * the workers' statistical profiler off: it walks the task's stack every 10 ms, 10-15 % of a
+      run's time (``results/studies/bench_dask_worker.md``), and nobody reads its profiles;
+    * the nanny's ``MALLOC_TRIM_THRESHOLD_=65536`` removed from the workers' environment (its
+      math-library thread limits stay): setting it also turns off glibc's adaptive mmap
+      threshold, so every array over 128 KiB is mapped and unmapped again, and a run takes
+      8,000-10,000 page faults instead of about 700 (same benchmark).
+
+    Parameters
+    ----------
+    workers : int
+        Worker processes.
+
+    Returns
+    -------
+    distributed.LocalCluster
+    """
+    from dma_opt.errors import require
+
+    distributed = require("distributed", "cluster", "the dask study engine")
+    import dask
+
+    environ = {k: v for k, v in dask.config.get("distributed.nanny.pre-spawn-environ",
+                                                {}).items() if k != "MALLOC_TRIM_THRESHOLD_"}
+    with dask.config.set({"distributed.worker.profile.enabled": False,
+                          "distributed.nanny.pre-spawn-environ": environ}):
+        return distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                        dashboard_address=None,
+                                        scheduler_kwargs={"dashboard_address": ":0"})
+
+
 def _dask(chunks: list[list[RunSpec]], workers: int, scheduler: str | None) -> Iterator[RunResult]:
     from dma_opt.errors import require
 
@@ -562,13 +600,7 @@ def _dask(chunks: list[list[RunSpec]], workers: int, scheduler: str | None) -> I
     if scheduler:
         client = _connect(scheduler)
     else:
-        import dask
-
-        # the workers' statistical profiler walks the task's stack every 10 ms: 10-15 % of a
-        # run's time here (results/studies/bench_dask_worker.md); nobody reads its profiles
-        with dask.config.set({"distributed.worker.profile.enabled": False}):
-            cluster = distributed.LocalCluster(n_workers=workers, threads_per_worker=1,
-                                               processes=True, dashboard_address=None)
+        cluster = local_cluster(workers)
         client = distributed.Client(cluster)
     try:
         futs = [client.submit(execute_runs, ch, pure=False) for ch in chunks]

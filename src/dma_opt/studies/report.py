@@ -124,13 +124,25 @@ def write_report(store: str | os.PathLike[str], out: str | os.PathLike[str] | No
     store : path-like
         The study's results folder.
     out : path-like, optional
-        The report folder (default ``store/report``).
+        The report folder (default ``store/report``), written whole or not at all with a
+        ``manifest.json`` (:class:`dma_opt.io.OutputFolder`); an earlier report there is replaced.
 
     Raises
     ------
     ConfigError
         ``store`` is not a study store or has no finished run.
     """
+    from dma_opt.io import OutputFolder
+
+    info = load_study(store)
+    df = load_runs(store)
+    folder = OutputFolder(Path(out) if out is not None else Path(store) / "report")
+    with folder:  # whole or not at all, with a manifest; an earlier report is replaced
+        files = [folder.final(f) for f in _write(info, df, Path(folder / "."))]
+    return files
+
+
+def _write(info: dict[str, Any], df: Any, out_dir: Path) -> list[Path]:
     from dma_opt.plots import (
         save_figure,
         study_heatmap_figure,
@@ -138,10 +150,6 @@ def write_report(store: str | os.PathLike[str], out: str | os.PathLike[str] | No
         study_pareto_figure,
     )
 
-    info = load_study(store)
-    df = load_runs(store)
-    out_dir = Path(out) if out is not None else Path(store) / "report"
-    out_dir.mkdir(parents=True, exist_ok=True)
     files: list[Path] = []
     axes = [a for a in info["axes"] if a["key"] in df.columns]
     keys = [a["key"] for a in axes]

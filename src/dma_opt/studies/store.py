@@ -16,6 +16,10 @@ finished runs intact, loses the runs in flight, and at worst a hidden ``.*.tmp``
 at the next open.  Only the process that runs the study writes (workers send results back), and
 an exclusive lock on ``DIR/.lock`` keeps a second ``study run`` on the same folder out.
 
+A store is resumable, so it is not an output folder that appears whole (it has no
+``manifest.json``, and no other command's ``--out`` replaces it); it is opened only when it is
+new, empty, or a study store already (it holds ``study.json``), never in a folder of other files.
+
 Running a spec again skips every run whose id is in ``runs/`` (the id is a content hash: an
 extended grid reuses the runs it shares with the old one); ``runs.parquet`` always holds the rows
 of the current spec's runs that are finished.
@@ -90,6 +94,13 @@ class StudyStore:
         p = Path(path)
         if p.exists() and not p.is_dir():
             raise StoreError(f"--out {str(p)!r} exists and is not a folder")
+        if p.is_dir() and not (p / "study.json").is_file():
+            foreign = [e.name for e in p.iterdir() if not e.name.startswith(".")]
+            if foreign:
+                raise StoreError(
+                    f"--out {str(p)!r} already holds {len(foreign)} file(s) and is not a study "
+                    f"store (no study.json; e.g. {min(foreign)!r}); give a new or empty "
+                    "folder, or an earlier study's folder to resume it")
         p.mkdir(parents=True, exist_ok=True)
         store = cls(p, [r.run_id for r in runs])
         store._lock()
