@@ -17,6 +17,9 @@ Rows, in one process, one after the other:
 * serial (with ``--serial``): :func:`dma_opt.studies.engine.run_study` with
   ``engine="serial"`` (spec expansion, chunking, the store's atomic Parquet writes, progress; no
   other process);
+* two plain loops at once: the runs split over two processes that each run their half as the
+  plain loop does, started together after their own warm-up (no engine): what two CPUs of this
+  machine give this workload, the ceiling of any engine at 2 workers;
 * local pool and Dask LocalCluster at 1 and 2 workers (start-up of the workers included).
 
 Columns: wall time, runs per second, speed-up over the same engine at 1 worker, the engine's
@@ -72,6 +75,50 @@ def _cpu_marks() -> tuple[float, float]:
     return own, busy
 
 
+_HALF = r"""
+import json, sys, time
+sys.path.insert(0, {bench!r})
+from bench_study import spec_dict
+from dma_opt.studies.engine import execute_run, plain_loop
+from dma_opt.studies.spec import spec_from_dict
+
+runs = spec_from_dict(spec_dict({n_x0}, {repeats}, {t_final})).runs()
+execute_run(runs[0])  # warm: imports and tables, as the plain loop's warm-up
+sys.stdout.write("ready\n")
+sys.stdout.flush()
+sys.stdin.readline()  # both start together
+t0 = time.perf_counter()
+res = plain_loop(runs[int(sys.argv[1])::2])
+print(json.dumps([time.perf_counter() - t0, sum(r.row["setup_s"] + r.row["run_s"] for r in res)]))
+"""
+
+
+def _two_plain_loops(n_x0: int, repeats: int, t_final: float) -> list[tuple[float, float]]:
+    """The runs split over two plain-loop processes started together: [(wall, own time)] each."""
+    import json
+    import subprocess
+
+    code = _HALF.format(bench=str(Path(__file__).resolve().parent), n_x0=n_x0, repeats=repeats,
+                        t_final=t_final)
+    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    procs = [subprocess.Popen([sys.executable, "-c", code, str(i)], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True, env=env) for i in (0, 1)]
+    for p in procs:
+        if p.stdout.readline().strip() != "ready":
+            raise RuntimeError("a plain-loop process did not start")
+    for p in procs:
+        p.stdin.write("go\n")
+        p.stdin.flush()
+    out = []
+    for p in procs:
+        text, _ = p.communicate(timeout=3600)
+        if p.returncode:
+            raise RuntimeError(f"a plain-loop process failed ({p.returncode})")
+        wall, own = json.loads(text.strip().splitlines()[-1])
+        out.append((float(wall), float(own)))
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="12 runs of 0.5 s (smoke run, not written)")
@@ -116,6 +163,9 @@ def main(argv: list[str] | None = None) -> int:
         own_plain = float((plain_df["setup_s"] + plain_df["run_s"]).sum())
         rows.append(("plain loop (baseline)", 1, t_plain, own_plain))
         print(f"plain loop: {t_plain:.1f} s", file=sys.stderr, flush=True)
+        ceiling = _two_plain_loops(n_x0, repeats, t_final)
+        print(f"two plain loops at once: {max(w for w, _ in ceiling):.1f} s", file=sys.stderr,
+              flush=True)
         cases = ([("serial", 1)] if args.serial else []) + [("local", 1), ("local", 2)]
         if have_dask:
             cases += [("dask", 1), ("dask", 2)]
@@ -174,6 +224,14 @@ def main(argv: list[str] | None = None) -> int:
         lines.append(f"| {e} | {w} | {wall:.1f} | {n / wall:.3f} | {sp} | {over * 1e3:+.0f} | "
                      f"{over * 100:+.1f} % | {eng * 1e3:+.0f} | {own / n * 1e3:.0f} | "
                      f"{others[e if e.startswith('plain') else (e, w)]:.2f} |")
+    c_wall = max(w for w, _ in ceiling)
+    lines += ["", (f"**The machine's ceiling.** The same {n} runs as two plain loops in two "
+                   "processes at once (runs 0, 2, 4, ... and 1, 3, 5, ..., each process after its "
+                   f"own warm-up run; no engine, no store): {c_wall:.1f} s for the slower half "
+                   f"({', '.join(f'{w:.1f} s' for w, _ in ceiling)}), a mean run of "
+                   f"{sum(o for _, o in ceiling) / n * 1e3:.0f} ms.  Speed-up over the plain loop "
+                   f"{t_plain / c_wall:.2f}x: what two CPUs of this machine give this workload, "
+                   "the most any engine at 2 workers can reach.")]
     ok = all(identical.values())
     lines += ["", ("Results identical to the plain loop's, bit for bit (every column but the "
                    "timings): " + ", ".join(f"{e} x{w} {'yes' if v else 'NO'}"

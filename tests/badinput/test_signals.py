@@ -117,7 +117,7 @@ def test_killed_mpc_run_leaves_nothing_and_keeps_the_old_output(tmp_path: Path, 
     except subprocess.TimeoutExpired:
         p.kill()
         pytest.fail("the run did not stop after the signal")
-    assert p.returncode == 128 + signum
+    assert p.returncode == 128 + signum, (out, err)
     assert err.splitlines() == [(f"dma-opt mpc run: interrupted by {signal.Signals(signum).name}; "
                                 "no output was written")]
     assert out == ""
