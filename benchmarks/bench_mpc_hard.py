@@ -49,8 +49,13 @@ construction before) and from the per-level force envelope (now), peak traced al
 Anytime: the same cold instances solved with 2, 5 and 10 ms deadlines; the distribution of the
 proven gap (and how many solves end with no plan at all).
 
+Both cores: on the three cells with targets, the same instances solved in one thread and split
+over two (``SearchSolver(threads=2)``), interleaved, with the process's CPU time over the wall time
+(whether the second core was free).
+
 Closed loop: :class:`HybridMPC` on the exact plant (the study's controller: dwell 3, delay
-compensation, disturbance estimate) at T = 10 and 20 from 95 mm, the antagonistic pair with
+compensation, disturbance estimate) at T = 10 and 20 from 95 mm (T = 20 also with the search in two
+threads), the antagonistic pair with
 a -1 N disturbance at T = 10, and the unreachable reference of Fig. 12 (-1.5 N, 3 s) with the
 hard and the soft window (the hard one falls back on the steps it proves infeasible): per-step
 solve time, statuses, fallbacks.
@@ -519,7 +524,7 @@ def anytime_rows(insts: list[Instance], solvers: Solvers, deadlines: list[float]
 
 def closed_loop_rows(steps: int, quick: bool, only_return: bool = False,
                      peaks: list | None = None) -> list[str]:
-    from dma_opt.control.mpc import make_mpc
+    from dma_opt.control.mpc import HybridMPCOptions, make_mpc
     from dma_opt.control.records import solve_stats
     from dma_opt.sim.closed_loop import run_closed_loop
     from dma_opt.studies.mpc_study import default_settings
@@ -528,6 +533,8 @@ def closed_loop_rows(steps: int, quick: bool, only_return: bool = False,
     chain = default_chain()
     cases = [("return 95->90 mm", ReturnSpringLoad(), (chain,), 0.095, 0.090, 0.0, 10, "hard"),
              ("return 95->90 mm", ReturnSpringLoad(), (chain,), 0.095, 0.090, 0.0, 20, "hard"),
+             ("return 95->90 mm, search in 2 threads", ReturnSpringLoad(), (chain,), 0.095,
+              0.090, 0.0, 20, "hard"),
              ("pair 90->95 mm, d = -1 N", AntagonisticLoad(), (chain, chain), 0.090, 0.095,
               -1.0, 5 if quick else 10, "hard"),
              ("Fig. 12 95->90 mm, d = -1.5 N, hard window", ReturnSpringLoad(), (chain,), 0.095,
@@ -535,11 +542,12 @@ def closed_loop_rows(steps: int, quick: bool, only_return: bool = False,
              ("Fig. 12 95->90 mm, d = -1.5 N, soft window", ReturnSpringLoad(), (chain,), 0.095,
               0.090, -1.5, 10, "soft")]
     if only_return:
-        cases = cases[:2]
+        cases = cases[:3]
     for name, load, chains, x0, ref, d, T, window in cases:
         reset_peak_rss()
         t0 = time.perf_counter()
-        ctl = make_mpc(chains, load, default_settings(ref, T, 1.0, window=window))
+        opts = HybridMPCOptions(solver_options={"threads": 2}) if "2 threads" in name else None
+        ctl = make_mpc(chains, load, default_settings(ref, T, 1.0, window=window), opts)
         build = time.perf_counter() - t0
         n_steps = 300 if name.startswith("Fig. 12") else steps  # the study's 3 s
         run_closed_loop(chains if len(chains) > 1 else chains[0], load, ctl, x0, 0.0,
@@ -630,6 +638,45 @@ def hold_rows(insts: list[Instance], solvers: Solvers) -> list[str]:
                     f"{np.median(t):.2f} | {_pct(t, 95):.2f} | {t.max():.1f} | "
                     f"{sum(r.nodes for r in rs)} | "
                     f"{sum(r.status in ('optimal', 'infeasible') for r in rs)} | "
+                    f"{'all equal' if differ == 0 else f'{differ} differ'} |")
+        print(rows[-1], flush=True)
+    return rows
+
+
+def thread_rows(insts: list[Instance], solvers: Solvers) -> list[str]:
+    """The same instances in one thread and split over two (``threads=2``), interleaved per
+    instance, sharing the solver's cut tables.  The CPU column is the process's CPU time over
+    the wall time of the solves: near 2 only when the second core was free for the search."""
+    one = solvers.get(insts[0], "cold")
+    two = copy.copy(one)
+    two.threads = 2
+    two._pool = None  # its own worker thread
+    res: dict[str, list] = {"1 thread": [], "2 threads": []}
+    cpu: dict[str, float] = {"1 thread": 0.0, "2 threads": 0.0}
+    differ = 0
+    for inst in insts:
+        for name, solver in (("1 thread", one), ("2 threads", two)):
+            c0 = time.process_time()
+            r = solver.solve(inst.problem)
+            cpu[name] += time.process_time() - c0
+            res[name].append(r)
+        a, b = res["1 thread"][-1], res["2 threads"][-1]
+        if a.status == b.status == "optimal" and \
+                abs(a.objective - b.objective) > 2e-4 * max(abs(a.objective), 1e-9):
+            differ += 1
+    st = insts[0].problem.settings
+    rows = []
+    base = None
+    for name, rs in res.items():
+        t = np.array([r.solve_time_s * 1e3 for r in rs])
+        base = t if base is None else base
+        gaps = [r.gap for r in rs if math.isfinite(r.gap)]
+        rows.append(f"| T={st.horizon} dwell={st.min_dwell} | {name} | {len(rs)} | "
+                    f"{np.median(t):.2f} | {_pct(t, 95):.2f} | {t.max():.1f} | "
+                    f"{t.sum() and base.sum() / t.sum():.2f} | "
+                    f"{sum(r.nodes for r in rs)} | {cpu[name] * 1e3 / max(t.sum(), 1e-9):.2f} | "
+                    f"{sum(r.status in ('optimal', 'infeasible') for r in rs)} | "
+                    f"{max(gaps, default=math.nan):.2g} | "
                     f"{'all equal' if differ == 0 else f'{differ} differ'} |")
         print(rows[-1], flush=True)
     return rows
@@ -750,6 +797,7 @@ def main() -> None:
     proof_cells: list = []
     incumbent_lines: list[str] = []
     hold_lines: list[str] = []
+    thread_lines: list[str] = []
     peaks: list[float] = []  # every cell's and closed loop's own peak RSS
     memory_lines: list[str] = []
     varied_chains: list = []
@@ -801,6 +849,18 @@ def main() -> None:
                   ("| cell | hold lookahead | n | median ms | p95 ms | max ms | nodes (sum) | "
                    "proven | optima |"), "|---|---|---|---|---|---|---|---|---|"]
         lines += hold_lines
+        lines += ["", ("## Both cores: the search in one thread and split over two (same "
+                       "instances, interleaved)"), "",
+                  ("`threads=2`: after 200 node expansions in one thread (most solves end "
+                   "there), the search restarts from its best plan in two parts that share "
+                   "their incumbents and claim the subtrees below the first two free choices. "
+                   "Speed-up: total time of 1 thread over that of this row. CPU: process CPU "
+                   "time over wall time (2 = both cores busy with the search; a busy machine "
+                   "gives the second thread little)."), "",
+                  ("| cell | search | n | median ms | p95 ms | max ms | speed-up (sum) | nodes "
+                   "(sum) | CPU / wall | proven | largest gap | optima |"),
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        lines += thread_lines
         lines += ["", "## Memory of the chain hull: before and after (same chains)", "",
                   ("The chains with failed units and stiffness spread of the failed_varied "
                    "cells; the hull with the position error to the reference, built from every "
@@ -849,6 +909,7 @@ def main() -> None:
             incumbent_lines.extend(incumbent_rows(insts, solvers))
             if r.dwell > 1:
                 hold_lines.extend(hold_rows(insts, solvers))
+            thread_lines.extend(thread_rows(insts, solvers))
         solvers.clear()
         write(False)
         print(f"{name} T={r.T} dwell={r.dwell}: median {np.median(r.times_ms):.1f} ms, "

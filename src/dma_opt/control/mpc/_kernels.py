@@ -25,6 +25,9 @@ from typing import NamedTuple
 
 import numba as nb
 import numpy as np
+from numba import types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 from dma_opt import interrupt as _interrupt
 
@@ -108,6 +111,47 @@ class KLimits(NamedTuple):
     check_every: int
     cutoff: float  # no incumbent yet: prune lb >= cutoff (an upper bound on any feasible plan)
     hold_lookahead: bool  # price the steps the dwell forces after a child into its bound
+
+
+
+class KShare(NamedTuple):
+    """What the parts of one search split over threads share (``nparts = 1``: a plain search).
+
+    The subtrees below the ``levels``-th free choice (a node where the dwell allows a change)
+    are the units of work: the first part to reach one claims it in ``claim`` (an atomic
+    exchange) and the others skip it.  Each part publishes its incumbent's cost in ``inc[part]``
+    and prunes against the least of all of them.
+    """
+
+    inc: np.ndarray  # (nparts,) incumbent cost of each part (inf: none yet)
+    claim: np.ndarray  # (width**levels,) int64, 0: free, 1: claimed
+    part: int
+    nparts: int
+    levels: int  # free choices that identify a unit of work (>= 1 when nparts > 1)
+    width: int  # radix of the claim key (the number of joint patterns)
+
+
+def serial_share() -> KShare:
+    """The :class:`KShare` of a search in one thread (nothing shared)."""
+    return KShare(np.full(1, np.inf), np.zeros(1, dtype=np.int64), 0, 1, 0, 1)
+
+
+@intrinsic
+def _atomic_xchg(typingctx, arr, idx, val):
+    """``old = arr[idx]; arr[idx] = val`` as one atomic operation (int64 array); returns old."""
+    if not (isinstance(arr, types.Array) and arr.dtype == types.int64):
+        return None
+    sig = types.int64(arr, types.intp, types.int64)
+
+    def codegen(context, builder, signature, args):
+        a, i, v = args
+        aty = signature.args[0]
+        ary = context.make_array(aty)(context, builder, a)
+        ptr = cgutils.get_item_pointer(context, builder, aty, ary, [i])
+        return builder.atomic_rmw("xchg", ptr, v, "seq_cst")
+
+    return sig, codegen
+
 
 STATUS_DONE = 0
 STATUS_TIME = 1
@@ -287,12 +331,13 @@ def evaluate_sequence(seq, model, tab, cost, state):
     return J, states, code, where
 
 
-@nb.njit(cache=True)
-def search(model, tab, cost, state, cuts, limits):
+@nb.njit(cache=True, nogil=True)
+def search(model, tab, cost, state, cuts, limits, share):
     """Depth-first branch and bound over joint patterns; see ``search.py`` for the method.
 
     Arguments are the bundles :class:`KModel`, :class:`KTables`, :class:`KCost`,
-    :class:`KState`, :class:`KCuts`, :class:`KLimits`; the horizon is ``len(state.ref)``.
+    :class:`KState`, :class:`KCuts`, :class:`KLimits`, :class:`KShare`; the horizon is
+    ``len(state.ref)``.  Releases the GIL: the parts of a split search run in threads.
     Returns ``(best_seq, best_val, bound, nodes, status, rej (T, 5), deepest)`` where ``rej[t]``
     counts children rejected at step ``t`` by position bound, pull-out and dwell, the
     expansions at depth ``t``, and (column 4) children cut off without an incumbent (their bound
@@ -314,6 +359,9 @@ def search(model, tab, cost, state, cuts, limits):
     t_start, check_every = limits.t_start, limits.check_every
     cutoff = limits.cutoff
     lookahead = limits.hold_lookahead and min_dwell > 1
+    sh_inc, claim, part, nparts = share.inc, share.claim, share.part, share.nparts
+    levels, width = share.levels, share.width
+    split = nparts > 1 and levels >= 1
     Jn = JI.shape[0]
     nc = JI.shape[1]
     F = np.zeros((nc, BF.shape[1]))
@@ -330,8 +378,13 @@ def search(model, tab, cost, state, cuts, limits):
     nrun = np.zeros(T + 1, dtype=np.int64)
     ng = np.zeros(T + 1)
     path = np.zeros(T, dtype=np.int64)
+    flev = np.zeros(T + 1, dtype=np.int64)  # free choices above each depth's node
+    free = np.zeros(T, dtype=np.bool_)  # the node at depth t may change pattern
+    pos = np.zeros(max(levels, 1), dtype=np.int64)  # child positions at the first free choices
     best = inc_seq.copy()
     inc = inc_val
+    if split:
+        sh_inc[part] = inc
     pruned = np.inf
     rej = np.zeros((T, 5), dtype=np.int64)  # bound, pull-out, dwell, expansions, cut off
     deepest = -1
@@ -369,15 +422,21 @@ def search(model, tab, cost, state, cuts, limits):
             base = (f0 + kr * (xr - x)) + dist - damping * v
             # prune at the incumbent less the gap; without one, at the cutoff (an upper bound
             # on the cost of every feasible plan: a node above it has no feasible completion)
-            thr = inc - gap * abs(inc) if inc < np.inf else cutoff
+            ig = inc
+            if split:
+                for p_ in range(nparts):
+                    ig = min(ig, sh_inc[p_])
+            thr = ig - gap * abs(ig) if ig < np.inf else cutoff
             n = 0
             # the dwell forbids any change until the pattern has been held min_dwell steps:
             # then the only child is the same pattern (every loop below uses this range)
             # (min_dwell = 1 is no constraint at all, even with held = 0: problem.evaluate_plan)
             j_lo, j_hi = 0, Jn
+            free[t] = True
             if min_dwell > 1 and run < min_dwell:
                 j_lo, j_hi = (pj, pj + 1) if pj >= 0 else (0, 0)
                 rej[t, 2] += Jn - (j_hi - j_lo)
+                free[t] = False
             # the chain forces at this length: of every pattern, or only the held one
             for c in range(nc):
                 L = max(alpha[c] + beta[c] * x, 0.0)
@@ -515,7 +574,7 @@ def search(model, tab, cost, state, cuts, limits):
                         lb = max(lb, lbh)
                 if lb >= thr:
                     pruned = min(pruned, lb)
-                    if inc == np.inf:
+                    if ig == np.inf:
                         rej[t, 4] += 1
                     continue
                 idx[n] = j
@@ -523,7 +582,8 @@ def search(model, tab, cost, state, cuts, limits):
                 n += 1
             if n > 0:
                 sel = idx[:n].copy()
-                order = np.argsort(lbs[sel])
+                # stable: the parts of a split search must agree on every child's position
+                order = np.argsort(lbs[sel], kind="mergesort")
                 for i in range(n):
                     jj = sel[order[i]]
                     CH[t, i] = jj
@@ -551,18 +611,35 @@ def search(model, tab, cost, state, cuts, limits):
         i = ptr[t]
         ptr[t] += 1
         lb = LB[t, i]
-        thr = inc - gap * abs(inc) if inc < np.inf else cutoff
+        ig = inc
+        if split:
+            for p_ in range(nparts):
+                ig = min(ig, sh_inc[p_])
+        thr = ig - gap * abs(ig) if ig < np.inf else cutoff
         if lb >= thr:
             pruned = min(pruned, lb)
             ptr[t] = cnt[t]
             continue
+        if split and free[t] and flev[t] < levels:
+            # the positions of the first free choices name a unit of work (the children's
+            # order is the same in every part); the first part to reach it takes it
+            pos[flev[t]] = i
+            if flev[t] == levels - 1:
+                key = 0
+                for l_ in range(levels):
+                    key = key * width + pos[l_]
+                if _atomic_xchg(claim, key, 1) != 0:
+                    continue  # another part searches this subtree
         j = CH[t, i]
         path[t] = j
         if t == T - 1:
             inc = lb
             for s in range(T):
                 best[s] = path[s]
+            if split:
+                sh_inc[part] = inc
             continue
+        flev[t + 1] = flev[t] + (1 if free[t] else 0)
         nx_[t + 1] = X1[t, i]
         nv_[t + 1] = V1[t, i]
         npj[t + 1] = j

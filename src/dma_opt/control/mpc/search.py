@@ -50,6 +50,22 @@ plan found and its gap; a
 completed search without any feasible plan reports ``infeasible`` with the constraints that cut
 every branch.
 
+Parallel search
+---------------
+With ``threads > 1`` a solve first runs ``serial_nodes`` expansions in the calling thread (most
+solves end there); if it has not finished, it restarts from its best plan in ``threads`` parts,
+each a call of the same kernel (it releases the GIL) in its own thread.  The parts expand the
+same tree in the same order: children are sorted stably by their bound and a part keeps those
+below its threshold, a prefix of the same sorted list whatever its incumbent, so a child's
+position names it in every part.  The subtrees below the first ``split_levels`` *free* choices
+(nodes where the dwell allows a change; the forced holds in between have one child) are the units
+of work, named by the child positions at those choices: the first part to descend into one claims
+it (an atomic exchange on a shared table) and the others skip it.  Each part publishes its
+incumbent's cost and prunes against the least of all of them, which is the cost of a plan that
+exists, so every subtree is either searched by exactly one part or pruned validly.  The result is
+the best plan of all parts and the least of their bounds; a time limit stops every part, a node
+limit is split between them.
+
 Soft window
 -----------
 With ``settings.window = "soft"`` the problem is the lexicographic one of
@@ -179,6 +195,16 @@ class SearchSolver:
     hold_lookahead : bool
         Price the holds the minimum dwell forces after each child into its bound (module
         docstring, step 3; True); False for comparison.
+    threads : int
+        Threads the search may use (module docstring, Parallel search); 1 (the default) runs
+        it in the calling thread only.
+    serial_nodes : int
+        With ``threads > 1``: node expansions run in one thread before the search is split
+        (0: split at once).
+    split_levels : int
+        With ``threads > 1``: the free choices (nodes where the dwell allows a change) whose
+        child positions name a unit of work; fewer when the claim table, ``n_joint **
+        split_levels`` entries, would exceed 4 M.
     reachability : bool
         Before the search, bound the window violation of every plan by reachable intervals
         (:meth:`reachability`, microseconds) and report ``infeasible`` at once when it is
@@ -209,6 +235,9 @@ class SearchSolver:
         reachability: bool = True,
         beam_width: int = 0,
         hold_lookahead: bool = True,
+        threads: int = 1,
+        serial_nodes: int = 200,
+        split_levels: int = 2,
     ) -> None:
         if not isinstance(model, PredictionModel):
             raise ParameterError(f"model must be a PredictionModel but is {type(model).__name__}")
@@ -229,6 +258,14 @@ class SearchSolver:
             raise ParameterError(f"beam_width must be an integer >= 0 but is {beam_width!r}")
         self.beam_width = int(beam_width)
         self.hold_lookahead = bool(hold_lookahead)
+        for name, val, lo in (("threads", threads, 1), ("serial_nodes", serial_nodes, 0),
+                              ("split_levels", split_levels, 1)):
+            if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < lo:
+                raise ParameterError(f"{name} must be an integer >= {lo} but is {val!r}")
+        self.threads = int(threads)
+        self.serial_nodes = int(serial_nodes)
+        self.split_levels = int(split_levels)
+        self._pool = None  # the worker threads of a split search, started on first need
         s = settings
         self._pats = [chain_patterns(c, s.max_level) for c in model.chains]
         check_search([len(p) for p in self._pats], s.horizon)  # before any table is built
@@ -301,6 +338,12 @@ class SearchSolver:
             build_time_s=time.perf_counter() - t0,
         )
         self._warm = False
+        # a unit of work of a split search is named by the child positions at its first free
+        # choices: at most split_levels of them, fewer if the claim table would be large
+        lv = self.split_levels
+        while lv > 1 and self.n_joint ** lv > 1 << 22:
+            lv -= 1
+        self._levels = lv
 
     # --- cut tables ------------------------------------------------------------------------
     def _build_table(self, interval: tuple[float, float] | None) -> CutTable:
@@ -587,7 +630,7 @@ class SearchSolver:
         limits = K.KLimits(np.full(T, -1, dtype=np.int64), np.inf, float(s.mip_gap), 1e-300, 1,
                            self.dominance, time.perf_counter(), 1, np.inf,
                            self.hold_lookahead)
-        K.search(self._kmodel, self._ktab, self._kcost, state, cuts, limits)
+        K.search(self._kmodel, self._ktab, self._kcost, state, cuts, limits, K.serial_share())
         K.cheap_incumbent(self._kmodel, self._ktab, self._kcost, state, _PD_GAINS, 1)
         K.beam_incumbent(self._kmodel, self._ktab, self._kcost, state, cuts, 1)
         self.reachability(MPCProblem(self.model, s, float(s.x_min), 0.0,
@@ -747,15 +790,9 @@ class SearchSolver:
         tl = float(s.time_limit) if s.time_limit is not None else 0.0
         # keep a hair below mip_gap so round-off never reports a gap above it
         gap_eff = 0.999 * s.mip_gap
-        limits = K.KLimits(
-            inc_seq, float(inc_val), float(gap_eff), tl, int(self.node_limit or 0),
-            self.dominance, t0,
-            max(1, 8192 // self.n_joint),  # read the clock every few thousand children
-            cutoff, self.hold_lookahead,
-        )
         with interrupt.deferred():  # Ctrl-C/SIGTERM: the kernel polls, stops, and this raises
-            best, val, bound, nodes, status, rej, deepest = K.search(
-                self._kmodel, self._ktab, self._kcost, state, cuts, limits)
+            best, val, bound, nodes, status, rej, deepest = self._search(
+                state, cuts, inc_seq, float(inc_val), float(gap_eff), tl, t0, cutoff)
         elapsed = time.perf_counter() - t0
         self.last_expansions = rej[:, 3].copy()
         P = max(p.shape[1] for p in self._pats)
@@ -787,6 +824,67 @@ class SearchSolver:
                          nodes=int(nodes),
                          message=f"no feasible plan found within the {which} limit ({nodes} nodes)",
                          solver=self.name)
+
+    def _search(self, state, cuts, inc_seq: np.ndarray, inc_val: float, gap: float, tl: float,
+                t0: float, cutoff: float):
+        """The branch and bound of :func:`~._kernels.search`, in ``self.threads`` threads.
+
+        In one thread: one kernel call.  With more, the search first runs ``serial_nodes``
+        expansions in this thread (most instances end there, and a split costs the threads'
+        start and the top of the tree in every part); if it has not finished, it starts again
+        from the best plan found, split into parts, one per thread, that share their incumbents
+        and claim the subtrees below the first free choices (module docstring, Parallel search).
+        Returns the kernel's tuple for the whole search.
+        """
+        from . import _kernels as K
+
+        node_limit = int(self.node_limit or 0)
+        check = max(1, 8192 // self.n_joint)  # read the clock every few thousand children
+        args = (self._kmodel, self._ktab, self._kcost, state, cuts)
+
+        def limits(seq: np.ndarray, val: float, nodes: int):
+            return K.KLimits(seq, val, gap, tl, nodes, self.dominance, t0, check, cutoff,
+                             self.hold_lookahead)
+
+        if self.threads == 1:
+            return K.search(*args, limits(inc_seq, inc_val, node_limit), K.serial_share())
+        n1 = self.serial_nodes if node_limit == 0 else min(self.serial_nodes, node_limit)
+        out = None
+        if n1 > 0:
+            out = K.search(*args, limits(inc_seq, inc_val, n1), K.serial_share())
+            best, val, _bound, nodes, status, rej, deepest = out
+            if status != K.STATUS_NODES or (node_limit and nodes >= node_limit):
+                return out  # finished (or stopped by time, a signal, the solver's node limit)
+            if np.isfinite(val):
+                inc_seq, inc_val = best, float(val)
+        done = 0 if out is None else int(out[3])
+        P = self.threads
+        width = self.n_joint
+        shared = np.full(P, np.inf)
+        claim = np.zeros(width ** self._levels, dtype=np.int64)
+        per = 0 if node_limit == 0 else max(1, (node_limit - done) // P)
+        lim = limits(inc_seq, inc_val, per)
+        if self._pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(max_workers=P - 1, thread_name_prefix="dma-search")
+        futs = [self._pool.submit(K.search, *args, lim,
+                                  K.KShare(shared, claim, p, P, self._levels, width))
+                for p in range(1, P)]
+        outs = [K.search(*args, lim, K.KShare(shared, claim, 0, P, self._levels, width))]
+        outs += [f.result() for f in futs]
+        k = int(np.argmin([o[1] for o in outs]))
+        best, val = outs[k][0], outs[k][1]
+        bound = min(min(float(o[2]) for o in outs), float(val))
+        nodes = done + sum(int(o[3]) for o in outs)
+        codes = {int(o[4]) for o in outs}
+        status = next((c for c in (K.STATUS_INTERRUPT, K.STATUS_TIME, K.STATUS_NODES)
+                       if c in codes), K.STATUS_DONE)
+        rej = sum(o[5] for o in outs) + (0 if out is None else out[5])
+        deepest = max(int(o[6]) for o in outs)
+        if out is not None:
+            deepest = max(deepest, int(out[6]))
+        return best, val, bound, nodes, status, rej, deepest
 
     def _solve_soft(self, problem: MPCProblem, warm_start: np.ndarray | None, state, t0: float,
                     hard: MPCResult) -> MPCResult:
