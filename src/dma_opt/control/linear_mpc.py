@@ -346,6 +346,7 @@ class LinearMPC:
         self._observer_pos.reset()
         self._previous: tuple[np.ndarray, ...] | None = None
         self._last_acting: tuple[np.ndarray, ...] | None = None
+        self._initial: tuple[np.ndarray, ...] | None = None
         self._last: LinearMPCSolution | None = None
         self._queue: deque = deque(maxlen=max(self.delay_steps, 1))
         self.records: StepRecords = StepRecords()
@@ -511,8 +512,16 @@ class LinearMPC:
                                        for p in measurement.commanded)
             else:
                 self._previous = tuple(np.zeros(ch.n_units, dtype=np.int64) for ch in self.chains)
-        acting = (tuple(np.asarray(p, dtype=np.int64) for p in measurement.effective)
-                  if measurement.effective else self._previous)
+            self._initial = self._previous
+        # what acts over the next step: measured, or (a device that does not sense its motor
+        # units) the command issued delay_steps instants ago, as the delay model has it; the
+        # last command has not acted yet (see HybridMPC.step)
+        if measurement.effective:
+            acting = tuple(np.asarray(p, dtype=np.int64) for p in measurement.effective)
+        elif self.delay_steps > 0:
+            acting = self._queue[0] if len(self._queue) == self.delay_steps else self._initial
+        else:
+            acting = self._previous
         last = self._last_acting if self._last_acting is not None else acting
         obs = self.observer if vmeas is not None else self._observer_pos
         switched = not all(np.array_equal(a, b) for a, b in zip(last, acting, strict=True))

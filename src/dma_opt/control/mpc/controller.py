@@ -468,6 +468,7 @@ class HybridMPC:
         self._observer_pos.reset()
         self._previous: tuple[np.ndarray, ...] | None = None
         self._last_acting: tuple[np.ndarray, ...] | None = None
+        self._initial: tuple[np.ndarray, ...] | None = None
         self._held = HELD_LONG
         self._plan = None
         self._queue: deque[tuple[np.ndarray, ...]] = deque(maxlen=max(self.delay_steps, 1))
@@ -570,16 +571,27 @@ class HybridMPC:
                 )
             else:
                 self._previous = tuple(np.zeros(ch.n_units, dtype=np.int64) for ch in self.chains)
-        acting = None  # the pattern the plant has now (acts over the next step)
-        if measurement.effective:
+            self._initial = self._previous
+        # the pattern the plant has now (it acts over the next step): measured where the plant
+        # senses its motor units (the simulator does); otherwise, as the delay model has it, the
+        # command issued delay_steps instants ago (the oldest in flight), or the pattern the
+        # plant started with while no command has arrived yet.  Taking the last command instead
+        # (the command that has not acted yet) biases the observer and the in-flight prediction
+        # by the switching delay, and a position-only loop limit-cycles by millimetres.
+        sensed = bool(measurement.effective)
+        if sensed:
             acting = tuple(np.asarray(p, dtype=np.int64) for p in measurement.effective)
-        elif self._previous is not None:
+        elif self.options.delay_steps > 0:
+            acting = (self._queue[0] if len(self._queue) == self.options.delay_steps
+                      else self._initial)
+        else:
             acting = self._previous
         # motor units the plant dropped (a latch failure or a pull-out) stay inactive while their
         # command stays on: once the pattern has been held past the switch-on time, a unit whose
         # effective count is below its command is taken at its effective count, and commanded
-        # off at this step so that a later command gives the new rising edge it needs
-        rearm = self._dropped_units(acting)
+        # off at this step so that a later command gives the new rising edge it needs (only
+        # measured effective counts tell)
+        rearm = self._dropped_units(acting) if sensed else None
         if rearm is not None:
             self._previous = tuple(np.where(r, np.minimum(p, e), p) for p, e, r in
                                    zip(self._previous, acting, rearm, strict=True))
