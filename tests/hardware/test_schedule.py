@@ -136,6 +136,24 @@ def test_tampered_header_refused():
         loads_schedule(("\n".join(lines) + "\n").encode(), "header")
 
 
+@pytest.mark.parametrize(("old", "new", "what"), [
+    ("#define DMA_CONTROL_PERIOD_US 10000u", "#define DMA_CONTROL_PERIOD_US 20000u", "PERIOD"),
+    ("#define DMA_FIRST_STEP_US 0u", "#define DMA_FIRST_STEP_US 500000u", "FIRST_STEP"),
+    ("  0u, 1u, 2u,", "  0u, 2u, 3u,", "0u, 2u, 3u"),  # ticks out of order
+    ("#include <stdint.h>", "#include <stdint.h>\n#define DMA_SPEED_UP 2", "DMA_SPEED_UP"),
+])
+def test_header_whose_played_code_was_edited_is_refused(old: str, new: str, what: str) -> None:
+    """The firmware plays the #defines and the tick array, which the checksums do not cover:
+    the reader writes the code again from the schedule it read and refuses any difference."""
+    s = _schedule()
+    text = dumps_schedule(s, "header").decode()
+    assert loads_schedule(text.encode(), "header").checksum() == s.checksum()
+    assert old in text
+    bad = text.replace(old, new, 1)
+    with pytest.raises(ScheduleFileError, match=rf"line \d+ reads .*{what}.*refusing it"):
+        loads_schedule(bad.encode(), "header", "tampered.h")
+
+
 @pytest.mark.skipif(__import__("importlib").util.find_spec("pyarrow") is None,
                     reason="Parquet needs the 'parquet' extra (pyarrow)")
 def test_tampered_parquet_refused():

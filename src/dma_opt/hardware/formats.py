@@ -393,7 +393,43 @@ def _loads_header(data: bytes, source: str) -> Schedule:
             st["masks"] = [["".join("1" if b else "0" for b in u) for u in ch] for ch in m]
     except Exception as exc:  # noqa: BLE001 - any malformed content is a file error
         raise ScheduleFileError(f"{source}: {exc}") from None
-    return _check(Schedule.from_document(doc, source), sha, source)
+    schedule = _check(Schedule.from_document(doc, source), sha, source)
+    _check_header_code(text, schedule, source)
+    return schedule
+
+
+def _code_lines(text: str) -> list[tuple[int, str]]:
+    """(line number, line) of the C code a firmware compiles: ``#ifndef`` .. ``#endif``."""
+    lines = text.splitlines()
+    try:
+        a = next(i for i, ln in enumerate(lines) if ln.startswith("#ifndef DMA_SCHEDULE_H"))
+        b = next(i for i in range(a, len(lines)) if lines[i].startswith("#endif"))
+    except StopIteration:
+        return []
+    return [(i + 1, lines[i]) for i in range(a, b + 1)]
+
+
+def _check_header_code(text: str, schedule: Schedule, source: str) -> None:
+    """Refuse a header whose C code is not what dma_opt writes for the schedule it carries.
+
+    The checksums cover the document comment (times, provenance) and the mask array; the
+    firmware, though, plays the ``#define``s and the tick array.  Writing the header again from
+    the schedule that was read and comparing the code line by line catches an edited period,
+    first step or tick (which the document would silently undo on a read back).
+    """
+    from itertools import zip_longest
+
+    got = _code_lines(text)
+    want = [ln for _, ln in _code_lines(_dumps_header(schedule).decode("ascii"))]
+    end = got[-1][0] + 1 if got else 1
+    for g, w in zip_longest(got, want, fillvalue=None):
+        n, g_text = g if g is not None else (end, "(the end of the code)")
+        if g_text != w:
+            w_text = w if w is not None else "(the end of the code)"
+            raise ScheduleFileError(
+                f"{source}: line {n} reads {g_text.strip()[:80]!r} but the schedule the file "
+                f"carries (checksum {schedule.checksum()[:15]}...) makes {w_text.strip()[:80]!r}"
+                " there: the code a firmware plays was edited; refusing it")
 
 
 # --- dispatch ---------------------------------------------------------------------------------
