@@ -116,3 +116,64 @@ def test_per_unit_stiffness_curves_are_reported_local_with_the_reason() -> None:
     res = certify_design(optimize_design(spec_from_dict(STIFF), starts=2))
     kind, text = optimum_kind(res)
     assert kind == "local" and "not monotone" in text and "IPOPT starts" in text
+
+
+def _two_unit_staircase_optimum(la: float, t: float, L: np.ndarray, y: np.ndarray, w: float,
+                                k_lo: float, k_hi: float) -> float:
+    # pattern [6, 3], k0 and k1 free: unit 1's critical force 3 k1 t puts unit 0 at la + k1 t /
+    # (2 k0), so its critical length is 2 la + t + t r / 2 (r = k1 / k0); the right-derivative
+    # stiffness is 6 k0 r / (r + 2) below it (Class II) and 6 k0 r / (1 + r) from it on (Class
+    # III).  For each r the errors are linear in k0: least squares in k0 in closed form, clipped
+    # to the bounds (a convex quadratic), on a dense grid of r plus every r that puts the
+    # critical length exactly at a sample length (where the optimum of a staircase sits)
+    r = np.geomspace(k_lo / k_hi, k_hi / k_lo, 200001)
+    r_at = 2 * (L - 2 * la - t) / t
+    r_at = r_at[(r_at >= r[0]) & (r_at <= r[-1])]
+    # at a critical length exactly on a sample length, the side the sample falls on is the last
+    # bit of a rounding: both sides are limits of designs, so both are candidates
+    r = np.concatenate([r, r_at, r_at])
+    shift = np.concatenate([np.zeros(r.size - 2 * r_at.size), np.full(r_at.size, -1e-12),
+                            np.full(r_at.size, 1e-12)])
+    III = L[None, :] >= (2 * la + t + t * r / 2 + shift)[:, None]
+    h = np.where(III, (6 * r / (1 + r))[:, None], (6 * r / (r + 2))[:, None])
+    c = np.clip((h @ y) / (h * h).sum(axis=1), np.maximum(k_lo, k_lo / r), np.minimum(k_hi, k_hi / r))
+    return float(((w * (c[:, None] * h - y)) ** 2).sum(axis=1).min())
+
+
+def test_order_search_reaches_the_staircase_optimum_of_a_two_unit_chain(monkeypatch) -> None:
+    # a ramp target 100 -> 250 N/m over 13 lengths for pattern [6, 3] with one stiffness per
+    # unit: the exact global optimum (by the closed form above) is a two-step staircase whose
+    # step sits exactly at a sample length (an infimum, reached where the exact model's rounding
+    # leaves that sample on the Class II side); the multistart and its walk stop in neighbouring
+    # orders (no order inequality active), and the search over neighbouring orders reaches it
+    la, t, w = 0.019, 0.004, 0.01
+    L, y = np.linspace(0.042, 0.054, 13), np.linspace(100.0, 250.0, 13)
+    best = _two_unit_staircase_optimum(la, t, L, y, w, 40.0, 250.0)
+
+    def spec(seed: int):
+        return spec_from_dict({
+            "design": {"n_units": 2, "stiffness": "per_unit", "norm": "sum_squares", "starts": 4,
+                       "seed": seed, "stiffness_bounds": [40.0, 250.0]},
+            "curve": [{"pattern": [6, 3], "lengths": [0.042, 0.054], "n_points": 13,
+                       "stiffness": [[0.042, 100.0], [0.054, 250.0]], "weight": w}]})
+
+    for seed in (0, 3):
+        res = optimize_design(spec(seed))
+        assert res.evaluation.objective == pytest.approx(best, rel=1e-9)
+        assert res.candidates[0]["order_moves"] >= 1
+    # without the search over neighbouring orders the multistart of seed 0 stops short of it
+    op._NLP_CACHE.clear()
+    monkeypatch.setattr(op, "_order_search", lambda nlp, top: (top, 0))
+    assert optimize_design(spec(0)).evaluation.objective > best * (1 + 1e-3)
+
+
+def test_stiffness_neighbours_move_one_transition_by_one_sample() -> None:
+    # by hand: three sample lengths, unit 1 Class II at the first two and Class III at the last
+    from dma_opt.design import law as lw
+
+    spec = spec_from_dict({"design": {"n_units": 2, "stiffness": "per_unit"},
+                           "curve": [{"pattern": [6, 3], "lengths": [0.042, 0.046], "n_points": 3,
+                                      "stiffness": [[0.042, 100.0], [0.046, 200.0]]}]})
+    state = {("curve", 0, 0, q): lw.Branch("length", ((1, c),)) for q, c in enumerate((lw.II, lw.II, lw.III))}
+    got = [tuple(n[("curve", 0, 0, q)].as_dict()[1] for q in range(3)) for n in op._stiffness_neighbours(spec, state)]
+    assert sorted(got) == sorted([(lw.II, lw.III, lw.III), (lw.II, lw.II, lw.II)])

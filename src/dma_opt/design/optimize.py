@@ -969,6 +969,91 @@ def _local(nlp: _NLP, z0: np.ndarray, max_walk: int = 100) -> _Solve | None:
     return best
 
 
+def _stiffness_neighbours(spec: DesignSpec, state: dict) -> list[dict]:
+    """Orders next to ``state`` in which one unit's Class II -> III transition along a stiffness
+    curve moves by one sample length, earlier or later.
+
+    Along a curve the force rises with the length, so each partially active unit is on its Class
+    II line at the first sample lengths and on its Class III line from some sample ``b`` on.  The
+    neighbours put sample ``b - 1`` on Class III too (the transition moves before it) or sample
+    ``b`` back on Class II (after it).  A stiffness target is discontinuous where a transition
+    crosses a sample length, so these orders are the ones a local optimum of a stiffness target
+    can be improved in although no order inequality is active (see :func:`_order_search`).
+    """
+    out = []
+    for key in [k for k in state if k[0] == "curve"]:
+        if key[3] != 0:
+            continue
+        _, s, ci, _ = key
+        cv = spec.curves[ci]
+        if cv.quantity != "stiffness":
+            continue
+        qs = [q for q in range(len(cv.lengths)) if state[("curve", s, ci, q)].kind == "length"]
+        if not qs:
+            continue
+        units = [u for u, _ in state[("curve", s, ci, qs[0])].lines]
+        for u in units:
+            cls = [state[("curve", s, ci, q)].as_dict()[u] for q in qs]
+            b = next((r for r, c in enumerate(cls) if c == lw.III), len(cls))
+            for r, c in ((b - 1, lw.III), (b, lw.II)):
+                if 0 <= r < len(cls):
+                    q = qs[r]
+                    d = state[("curve", s, ci, q)].as_dict()
+                    d[u] = c
+                    new = dict(state)
+                    new[("curve", s, ci, q)] = lw.Branch("length", tuple(sorted(d.items())))
+                    out.append(new)
+    return out
+
+
+def _order_search(nlp: _NLP, best: tuple, max_rounds: int = 20) -> tuple[tuple, int]:
+    """Improve the best design of a stiffness-curve problem over neighbouring orders.
+
+    The walk of :func:`_local` only crosses an order inequality that is active at the optimum.
+    A stiffness target jumps where a class transition crosses a sample length, so a design can be
+    a KKT point of its order while moving a transition across the next sample length (an
+    inequality that is not active) would lower the objective.  Each round solves IPOPT in every
+    order of :func:`_stiffness_neighbours` from the best point, walks on from each result with
+    :func:`_local`, and keeps the best design the exact model confirms; it stops when no
+    neighbour improves.  The result is then a local optimum over orders as well (no neighbouring
+    order improves it), still not a certified global one.
+
+    Parameters
+    ----------
+    nlp : _NLP
+        The architecture's NLP.
+    best : tuple
+        ``(objective, _Solve, Design, Evaluation)`` of the best design so far.
+    max_rounds : int
+        Most rounds.
+
+    Returns
+    -------
+    tuple
+        The best ``(objective, _Solve, Design, Evaluation)`` and the number of improvements.
+    """
+    spec = nlp.spec
+    improved = 0
+    for _ in range(max_rounds):
+        obj, sol, _, _ = best
+        found = None
+        for nstate in _stiffness_neighbours(spec, sol.state):
+            s1 = nlp.solve(sol.z, nstate)
+            if not s1.success:
+                continue
+            s2 = _local(nlp, s1.z) or s1
+            cand = min((s1, s2), key=lambda v: v.objective)
+            d = nlp.layout.design(cand.z, spec)
+            ev = evaluate_exact(spec, d)
+            if ev.feasible and ev.objective < (found[0] if found else obj) - 1e-9 * max(1.0, abs(obj)):
+                found = (ev.objective, replace(cand, state=_detect_state(spec, nlp.laws(list(cand.z)))), d, ev)
+        if found is None:
+            break
+        best = found
+        improved += 1
+    return best, improved
+
+
 def _starts(nlp: _NLP, n: int, seed: int) -> list[np.ndarray]:
     rng = np.random.default_rng(seed)
     lo, hi = nlp.lo, nlp.hi
@@ -1234,10 +1319,20 @@ def optimize_design(spec: DesignSpec, starts: int | None = None, seed: int | Non
             log.info("architecture %s: no feasible design from %d starts", arch, n_starts)
             continue
         results.sort(key=lambda r: r[0])
+        if any(cv.quantity == "stiffness" for cv in spec.curves):
+            # a discontinuous target: search the neighbouring orders of the best design too
+            s0 = nlp.n_solves
+            top, n_better = _order_search(nlp, results[0])
+            n_solves += nlp.n_solves - s0
+            if n_better:
+                results.insert(0, top)
+            order_moves = n_better
+        else:
+            order_moves = None
         obj = results[0][0]
         hits = sum(1 for r in results if r[0] <= obj + 1e-6 * max(abs(obj), 1e-9) + 1e-12)
         candidates.append({"architecture": arch, "objective": obj, "status": "feasible",
-                           "starts_at_best": hits, "starts": n_run})
+                           "starts_at_best": hits, "starts": n_run, "order_moves": order_moves})
         log.info("architecture %s: objective %.9g (%d/%d starts)", arch, obj, hits, n_run)
         if best is None or obj < best[0]:
             best = (obj, results[0][1], results[0][2], results[0][3], hits, n_run)

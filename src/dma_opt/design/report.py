@@ -30,6 +30,15 @@ def optimum_kind(result: DesignResult) -> tuple[str, str]:
         return "global_gap", (f"within {c.gap:.3g} of the global optimum (proven lower bound "
                               f"{c.lower_bound:.9g} by {c.method}; {c.reason}); {starts}")
     why = getattr(c, "reason", "no certificate was computed") if c is not None else "no certificate was computed"
+    moves = [c.get("order_moves") for c in result.candidates if c.get("order_moves") is not None]
+    if moves:  # a stiffness target: the neighbouring orders were searched too
+        if sum(moves):
+            starts = (f"{result.n_starts} IPOPT starts, then the search over neighbouring orders from "
+                      "the best of them")
+        return "local", (f"local optimum (KKT point of the NLP within its order of class transitions, "
+                         "and no neighbouring order, one class transition moved by one sample length, "
+                         f"improves it: {sum(moves)} such moves made after the starts); {starts}; "
+                         f"not certified globally: {why}")
     return "local", (f"local optimum (KKT point of the NLP within its order of class transitions); "
                      f"{starts}; not certified globally: {why}")
 
