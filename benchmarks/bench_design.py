@@ -307,7 +307,7 @@ def bench_range(name: str, spec, budget: float, de_runs: int, slsqp_starts: int,
         evaluate_range(spec, res.design.arch, float(res.design.lobe_k[0, 0]))
         t_check.append(time.perf_counter() - t0)
     t_eval = statistics.median(t_check)
-    n_enum = sum(1 for c in res.candidates if not c["status"].startswith(("ruled out", "not needed")))
+    n_enum = sum(1 for c in res.candidates if c["status"] in ("feasible", "infeasible"))
     rows.append({"design": name, "method": "ours: exact breakpoint enumeration",
                  "objective": res.evaluation.ratio, "time_s": t_ours,
                  "reach": "global (complete enumeration)",

@@ -37,7 +37,8 @@ def optimum_kind(result: DesignResult) -> tuple[str, str]:
                       "the best of them")
         return "local", (f"local optimum (KKT point of the NLP within its order of class transitions, "
                          "and no neighbouring order, one class transition moved by one sample length, "
-                         f"improves it: {sum(moves)} such moves made after the starts); {starts}; "
+                         f"improves it; {sum(moves)} such move{'s' if sum(moves) != 1 else ''} made after the starts); "
+                         f"{starts}; "
                          f"not certified globally: {why}")
     return "local", (f"local optimum (KKT point of the NLP within its order of class transitions); "
                      f"{starts}; not certified globally: {why}")
@@ -183,6 +184,11 @@ def design_report(result: DesignResult, spec_path: str = "") -> str:
         ar = row["architecture"]
         obj = "" if row["objective"] is None else f"{row['objective']:.9g}"
         hits = row.get("starts_at_best", "")
+        if row.get("order_moves"):  # the best came from the search over orders, not a start
+            out.append(f"| {ar.n_units} | {ar.n_chains} | {ar.n_motor_units} | {ar.motor_units} | "
+                       f"{row['status']} | {obj} | none: {row['order_moves']} order move"
+                       f"{'s' if row['order_moves'] > 1 else ''} from the best of {row.get('starts', '')} |")
+            continue
         out.append(f"| {ar.n_units} | {ar.n_chains} | {ar.n_motor_units} | {ar.motor_units} | "
                    f"{row['status']} | {obj} | {hits}/{row.get('starts', '')} |")
     exact_k = c_ is not None and str(getattr(c_, "method", "")).startswith("convexity")
@@ -272,7 +278,7 @@ def fit_summary(fit: FitResult) -> dict:
 
 def _n_enumerated(result: RangeResult) -> int:
     """Integer choices whose stiffness intervals were enumerated (not ruled out or skipped)."""
-    return sum(1 for c in result.candidates if not c["status"].startswith(("ruled out", "not needed")))
+    return sum(1 for c in result.candidates if c["status"] in ("feasible", "infeasible"))
 
 
 def range_summary(result: RangeResult) -> dict:
@@ -330,11 +336,16 @@ def range_report(result: RangeResult, spec_path: str = "") -> str:
              f"stiffness inside each of the {result.breakpoints} intervals between them was evaluated "
              "(with the chain law in closed form, vectorised over the patterns and tested against "
              f"the exact model) for {_n_enumerated(result)} of the {len(result.candidates)} integer "
-             "choices; no design of the others can beat the chosen one (its ratio is at most the "
-             "ratio of its stiffest to its most compliant taut pattern, and at that ratio its "
-             "largest ln-gap is at least theirs; a tie goes to the fewer motor units: status \"ruled "
-             "out by its bound\" below). The "
-             "chosen design was evaluated again with the exact model, whose numbers are reported "
+             + ("choices, in increasing number of motor units; each of the others has more motor "
+                "units than the chosen one (status \"not needed\" below) or cannot reach the ratio "
+                "(\"infeasible (bound ...)\": no design of it has a ratio above that of its "
+                "stiffest to its most compliant taut pattern). The "
+                if result.objective == "motor_units" else
+                "choices; no design of the others can beat the chosen one (its ratio is at most the "
+                "ratio of its stiffest to its most compliant taut pattern, and at that ratio its "
+                "largest ln-gap is at least theirs; a tie goes to the fewer motor units: status "
+                "\"ruled out by its bound\" below). The ")
+             + "chosen design was evaluated again with the exact model, whose numbers are reported "
              "below."), ""]
     out += ["## Design", "",
             (f"- units per chain P = {a.n_units}, chains in parallel C = {a.n_chains}, motor units "
