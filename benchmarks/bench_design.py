@@ -52,6 +52,7 @@ from dma_opt.model import Chain, UnitParams
 ROOT = Path(__file__).resolve().parents[1]
 SPECS = ROOT / "results" / "design" / "specs"
 OURS_RUNS = 3  # our method is deterministic: the median of 3 runs damps the machine's noise
+RANGE_RUNS = 21  # the stiffness-range enumeration takes milliseconds: a median of more runs
 
 
 class _Tracker:
@@ -296,13 +297,13 @@ def bench_range(name: str, spec, budget: float, de_runs: int, slsqp_starts: int,
                 slsqp_seeds: int) -> list[dict]:
     rows = []
     times = []
-    for _ in range(OURS_RUNS):
+    for _ in range(RANGE_RUNS):
         t0 = time.perf_counter()
         res = stiffness_range_design(spec)
         times.append(time.perf_counter() - t0)
     t_ours = statistics.median(times)
     t_check = []  # the exact re-check alone: one evaluation of the exact model, as a peer's
-    for _ in range(OURS_RUNS):
+    for _ in range(RANGE_RUNS):
         t0 = time.perf_counter()
         evaluate_range(spec, res.design.arch, float(res.design.lobe_k[0, 0]))
         t_check.append(time.perf_counter() - t0)
@@ -483,7 +484,7 @@ def main(argv: list[str]) -> int:
          "reach = best feasible exact objective within 1e-6 (relative to max(1, J*)) of the certified "
          "optimum. A peer's time is the median over its seeds of the time to the first reach (a seed "
          "that never reaches counts as slowest; nan when half or more never reach). Ours: the median "
-         f"of {OURS_RUNS} runs from scratch, after a warm-up on another problem that loads casadi and the IPOPT plugin once (~50 ms)."),
+         f"of {OURS_RUNS} runs from scratch ({RANGE_RUNS} for the millisecond stiffness-range enumeration), after a warm-up on another problem that loads casadi and the IPOPT plugin once (~50 ms)."),
         "",
         "| design | method | objective | time to certified objective (s) | reached | note |",
         "|---|---|---|---|---|---|",
