@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -203,3 +204,34 @@ def test_a_backend_that_cannot_be_opened_leaves_no_log(table_schedule, tmp_path,
     assert main(["execute", "--backend", "serial:/dev/dma-opt-none", "--log", str(log),
                  str(table_schedule)]) == 2
     assert log.read_text() == "earlier,log\n"
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_execute_stopped_by_a_signal_exits_as_a_stop_with_everything_off(tmp_path, signum):
+    """A batch system or service manager stops a run with SIGTERM: the exit status says it was
+    stopped (143; 130 for Ctrl-C), not bad input (2), and the fail-safe switched all off."""
+    t = tmp_path / "long.csv"
+    t.write_text("A\n" + "3 3 1 0\n" * 400)  # 4 s at 10 ms
+    sched = tmp_path / "long.json"
+    assert main(["schedule", "export", "--source", "table", "--table", str(t), "--out",
+                 str(sched)]) == 0
+    log = tmp_path / "log.csv"
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(Path(__file__).resolve().parents[2] / "src") + os.pathsep + \
+        env.get("PYTHONPATH", "")
+    proc = subprocess.Popen([sys.executable, "-m", "dma_opt", "execute", "--backend", "dry-run",
+                             "--log", str(log), str(sched)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env)
+    deadline = time.monotonic() + 120
+    while (not log.exists() or sum(1 for ln in log.read_text().splitlines()
+                                   if ln[:1].isdigit()) < 5):
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+        time.sleep(0.02)
+    proc.send_signal(signum)
+    _, err = proc.communicate(timeout=30)
+    name = signal.Signals(signum).name
+    assert proc.returncode == 128 + signum, err
+    want = f"dma-opt execute: interrupted by {name}; every solenoid was switched off"
+    assert err.splitlines() == [want]
+    assert "fail-safe: every solenoid off after" in log.read_text()

@@ -442,9 +442,15 @@ def _realtime_arg(p: argparse.ArgumentParser, what: str) -> None:
 
 
 def _interrupted(name: str, exc: BaseException) -> int:
-    print(f"dma-opt {name}: stopped ({type(exc).__name__}); every solenoid was switched off",
-          file=sys.stderr)
-    return 130
+    """One line and the exit status of a stop: 130 for Ctrl-C (SIGINT), 143 for SIGTERM."""
+    import signal
+
+    from dma_opt.interrupt import signal_name
+
+    signum = int(getattr(exc, "signum", signal.SIGINT))
+    print(f"dma-opt {name}: interrupted by {signal_name(signum)}; every solenoid was switched "
+          "off", file=sys.stderr)
+    return 128 + signum
 
 
 @subcommand

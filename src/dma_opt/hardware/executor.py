@@ -52,11 +52,12 @@ from typing import Any, Self
 
 import numpy as np
 
-from dma_opt.errors import DmaOptError, ParameterError
+from dma_opt.errors import ParameterError
 from dma_opt.hardware.assign import Assigner, AssignmentSettings
 from dma_opt.hardware.backends import Backend, actuator_shape
 from dma_opt.hardware.errors import DeviceFault, LinkError, MotorUnitFailed
 from dma_opt.hardware.schedule import Schedule, check_schedule
+from dma_opt.interrupt import Interrupted
 from dma_opt.model.chain import Chain
 from dma_opt.sim.protocol import Measurement
 
@@ -80,8 +81,16 @@ __all__ = [
 ]
 
 
-class Terminated(DmaOptError, RuntimeError):
-    """The process received SIGTERM during a run (every solenoid was switched off)."""
+class Terminated(Interrupted):
+    """The process received SIGTERM during a run (every solenoid was switched off).
+
+    An :class:`dma_opt.interrupt.Interrupted` with ``signum = SIGTERM`` (so a
+    ``KeyboardInterrupt``): a batch system or service manager that stops a run gets the exit
+    status of a stop (143), not of bad input.
+    """
+
+    def __init__(self) -> None:
+        super().__init__(signal.SIGTERM)
 
 
 # --- logs ---------------------------------------------------------------------------------------
@@ -532,7 +541,7 @@ def safe_session(backend: Backend, log: StepLog | None = None) -> Iterator[None]
     in_main = threading.current_thread() is threading.main_thread()
     if in_main:
         def _term(signum: int, frame: Any) -> None:
-            raise Terminated("SIGTERM received: every solenoid switched off")
+            raise Terminated()
 
         old = signal.signal(signal.SIGTERM, _term)
     try:
