@@ -159,3 +159,43 @@ def test_column_units() -> None:
     assert list(column_units(df).columns) == [
         "t_s", "x_m", "v_m_s", "d_N", "kind", "pattern_A", "force_B_N", "energy_total_J",
         "work_switch_J", "wall_time_s", "solve_time_s", "level_A", "u0_A"]
+
+
+def test_check_input_file_names_a_folder_a_missing_file_and_passes_a_file(tmp_path):
+    from dma_opt.errors import ConfigError
+    from dma_opt.io import check_input_file
+
+    f = tmp_path / "c.toml"
+    f.write_text("")
+    assert check_input_file(f, "config file", ConfigError) == f
+    with pytest.raises(ConfigError, match=r"config file '.*' is a folder; give the file itself"):
+        check_input_file(tmp_path, "config file", ConfigError)
+    with pytest.raises(ConfigError, match=r"'.*nope.toml' does not exist"):
+        check_input_file(tmp_path / "nope.toml", "config file", ConfigError)
+
+
+@pytest.mark.parametrize("args", [
+    ["config", "check", "--config", "{d}"],
+    ["schedule", "validate", "{d}"],
+    ["execute", "--backend", "dry-run", "{d}"],
+    ["study", "run", "{d}", "--check"],
+])
+def test_a_folder_where_a_file_is_expected_is_one_line_that_says_so(tmp_path, capsys, args):
+    from dma_opt.cli import main
+
+    assert main([a.format(d=tmp_path) for a in args]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.endswith("is a folder; give the file itself") and "\n" not in err
+
+
+def test_an_output_folder_where_nothing_can_be_written_names_the_flag_not_a_temporary():
+    import os
+
+    from dma_opt.errors import ParameterError
+    from dma_opt.io import OutputFolder
+
+    if not os.path.isdir("/proc/self"):
+        pytest.skip("needs Linux /proc (a folder that refuses new entries)")
+    with pytest.raises(ParameterError, match=r"^--out '/proc/dma_opt_x': nothing can be written in "
+                                             r"'/proc'"), OutputFolder("/proc/dma_opt_x"):
+        pass

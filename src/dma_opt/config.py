@@ -52,7 +52,6 @@ import math
 import os
 import tomllib
 from dataclasses import dataclass, field, fields
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -587,9 +586,9 @@ def load_config(path: str | os.PathLike[str] | None) -> Config:
     """Read a TOML configuration file, or return the default configuration for ``None``."""
     if path is None:
         return default_config()
-    p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"config file {str(p)!r} does not exist")
+    from dma_opt.io import check_input_file
+
+    p = check_input_file(path, "config file", ConfigError)
     try:
         data = tomllib.loads(p.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as exc:

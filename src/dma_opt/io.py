@@ -41,6 +41,7 @@ __all__ = [
     "MANIFEST",
     "TABLE_FORMAT",
     "OutputFolder",
+    "check_input_file",
     "check_output_folder",
     "column_units",
     "dumps_json",
@@ -57,6 +58,40 @@ __all__ = [
 ]
 
 _UMASK_LOCK = threading.Lock()
+
+
+def check_input_file(path: str | os.PathLike[str], what: str,
+                     error: type[Exception] = ParameterError) -> Path:
+    """``path`` as a :class:`~pathlib.Path` if it names a readable file, else one clear error.
+
+    Parameters
+    ----------
+    path : path-like
+        What the user gave.
+    what : str
+        How to name it in the message (``"config file"``, ``"--table file"``).
+    error : type
+        The exception to raise (a :class:`dma_opt.errors.DmaOptError` subclass).
+
+    Returns
+    -------
+    pathlib.Path
+
+    Raises
+    ------
+    error
+        It does not exist, is a folder, or cannot be read.
+    """
+    p = Path(path)
+    if p.is_dir():
+        raise error(f"{what} {str(p)!r} is a folder; give the file itself")
+    if not p.exists():
+        raise error(f"{what} {str(p)!r} does not exist")
+    if not p.is_file():
+        raise error(f"{what} {str(p)!r} is not a regular file")
+    if not os.access(p, os.R_OK):
+        raise error(f"{what} {str(p)!r} cannot be read (permission denied)")
+    return p
 
 
 def file_mode() -> int:
@@ -530,10 +565,14 @@ class OutputFolder:
 
     def __enter__(self) -> Self:
         parent = self.path.absolute().parent
-        parent.mkdir(parents=True, exist_ok=True)
-        self._clear_stale()
-        self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.tmp-{os.getpid()}-",
-                                         dir=parent))
+        try:
+            parent.mkdir(parents=True, exist_ok=True)
+            self._clear_stale()
+            self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.tmp-{os.getpid()}-",
+                                             dir=parent))
+        except OSError as exc:  # a folder that refuses new entries (/proc, a read-only mount)
+            raise ParameterError(f"{self.option} {str(self.path)!r}: nothing can be written in "
+                                 f"{str(parent)!r} ({exc.strerror or exc})") from None
         _LIVE.add(self.tmp)
         return self
 

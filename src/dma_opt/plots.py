@@ -425,7 +425,7 @@ def time_plot(traj: Trajectory, *, title: str = "") -> Any:
             ax.step(traj.t, eff[:, i], where="post", lw=1.0,
                     label=f"chain {CHAIN_NAMES[c]} unit {i}")
     ax.set_ylabel("active motor units")
-    ax.legend(fontsize=7)
+    legend_outside(ax)  # a fixed place: "best" searches every sample (slow on long runs)
     ax.grid(alpha=0.25)
     ax = axes[2]
     ax.plot(traj.t, 1e3 * traj.total_energy(), label="total stored + kinetic", lw=1.0)
@@ -439,7 +439,7 @@ def time_plot(traj: Trajectory, *, title: str = "") -> Any:
         ax.plot(traj.t, -1e3 * traj.work_damping, label="lost to damping", lw=1.0)
     ax.set_ylabel("energy [mJ]")
     ax.set_xlabel("t [s]")
-    ax.legend(fontsize=7)
+    legend_outside(ax)
     ax.grid(alpha=0.25)
     fig.tight_layout()
     return fig
@@ -602,7 +602,7 @@ def horizon_figure(result: Any, problem: Any, *, title: str = "") -> Any:
             ax.hlines(1e3 * ult[fin], np.arange(T)[fin], np.arange(T)[fin] + 1,
                       color="tab:orange", lw=1.5, label="ultimate length of the plan")
     ax.set_ylabel("x [mm]")
-    ax.legend(fontsize=7, loc="best")
+    legend_outside(ax)
     ax.grid(alpha=0.25)
     ax = axes[1]
     if result.states.size:

@@ -235,3 +235,13 @@ def test_execute_stopped_by_a_signal_exits_as_a_stop_with_everything_off(tmp_pat
     want = f"dma-opt execute: interrupted by {name}; every solenoid was switched off"
     assert err.splitlines() == [want]
     assert "fail-safe: every solenoid off after" in log.read_text()
+
+
+def test_log_that_is_a_folder_is_refused_before_the_run(table_schedule, tmp_path, capsys):
+    d = tmp_path / "logs"
+    d.mkdir()
+    assert main(["execute", "--backend", "dry-run", "--log", str(d), str(table_schedule)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == (f"dma-opt execute: error: --log {str(d)!r} is a folder; give a file name (the "
+                   "log is a CSV file, appended to when it exists)")
+    assert list(d.iterdir()) == []

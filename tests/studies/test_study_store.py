@@ -16,7 +16,7 @@ import pytest
 from dma_opt.errors import ParameterError
 from dma_opt.studies.engine import TIMING_COLUMNS, EngineError, run_study
 from dma_opt.studies.spec import spec_from_dict
-from dma_opt.studies.store import StoreError, StudyStore, load_runs, load_steps
+from dma_opt.studies.store import StoreError, StudyStore, load_runs, load_steps, load_study
 
 SRC = Path(__file__).resolve().parents[2] / "src"
 
@@ -75,6 +75,21 @@ def test_a_folder_of_other_files_is_refused_and_left_as_it_was(spec_dict, tmp_pa
     empty.mkdir()
     assert run_study(spec, empty, engine="serial", progress=False).n_run == 2  # empty is fine
     assert run_study(spec, empty, engine="serial", progress=False).n_skipped == 2  # resumed
+
+
+def test_another_study_is_refused_and_a_changed_spec_says_so(spec_dict, tmp_path, caplog):
+    store = tmp_path / "s"
+    run_study(spec_from_dict(spec_dict), store, engine="serial", progress=False)
+    other = dict(spec_dict, study=dict(spec_dict["study"], name="other"))
+    with pytest.raises(StoreError, match="holds the study 'tiny', not 'other'"):
+        run_study(spec_from_dict(other), store, engine="serial", progress=False)
+    assert load_study(store)["name"] == "tiny" and len(load_runs(store)) == 2  # untouched
+    spec_dict["axes"][0]["values"].append(115.0)  # the same study, extended: resumed, and said
+    with caplog.at_level(logging.INFO, logger="dma_opt.studies"):
+        o = run_study(spec_from_dict(spec_dict), store, engine="serial")
+    assert (o.n_run, o.n_skipped) == (1, 2)
+    assert any("held another spec of this study (2 runs, 2 shared" in r.message
+               for r in caplog.records)
 
 
 def test_report_is_a_whole_folder_with_a_manifest(spec_dict, tmp_path):

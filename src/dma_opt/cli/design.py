@@ -120,10 +120,9 @@ def read_spec(path: str):
         The TOML spec.
     """
     from dma_opt.design.spec import spec_from_dict
+    from dma_opt.io import check_input_file
 
-    p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"spec file {str(p)!r} does not exist")
+    p = check_input_file(path, "spec file", ConfigError)
     try:
         data = tomllib.loads(p.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as exc:
@@ -494,11 +493,10 @@ def read_measurements(path: str, chain):
         The actuator the rows are checked against (units, motor units, failures).
     """
     from dma_opt.design.identify import Measurements
+    from dma_opt.io import check_input_file
     from dma_opt.model.ranges import check_length
 
-    p = Path(path)
-    if not p.is_file():
-        raise ParameterError(f"data file {str(p)!r} does not exist")
+    p = check_input_file(path, "data file", ParameterError)
     with open(p, newline="", encoding="utf-8") as fh:
         reader = csv.DictReader(fh)
         cols = reader.fieldnames or []

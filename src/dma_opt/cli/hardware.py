@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import os
 import signal
 import sys
 import time
@@ -106,6 +107,19 @@ def _check_common(args: argparse.Namespace) -> None:
     mute = getattr(args, "mute_after", None)
     if mute is not None and mute < 0:
         raise CliError(f"--mute-after must be a number of frames >= 0 but is {mute}")
+    log = getattr(args, "log", None)
+    if log:
+        lp = Path(log)
+        if lp.is_dir():
+            raise CliError(f"--log {log!r} is a folder; give a file name (the log is a CSV file, "
+                           "appended to when it exists)")
+        if lp.exists() and not os.access(lp, os.W_OK):
+            raise CliError(f"--log {log!r} cannot be written (permission denied)")
+        par = lp.absolute().parent
+        while not par.exists():
+            par = par.parent
+        if not par.is_dir() or not os.access(par, os.W_OK | os.X_OK):
+            raise CliError(f"--log {log!r}: nothing can be written in {str(par)!r}")
 
 
 def _n_steps(args: argparse.Namespace, cfg: Any) -> int:
@@ -167,9 +181,9 @@ def _read_table(path: str, cfg: Any) -> tuple[np.ndarray | None, np.ndarray]:
     """A hand-written table: CSV with columns ``A`` (and ``B``), optional ``t``; ``#`` comments."""
     import csv
 
-    p = Path(path)
-    if not p.is_file():
-        raise CliError(f"--table file {path!r} does not exist")
+    from dma_opt.io import check_input_file
+
+    p = check_input_file(path, "--table file", CliError)
     numbered = [(n, ln) for n, ln in enumerate(p.read_text(encoding="utf-8").splitlines(), start=1)
                 if ln.strip() and not ln.lstrip().startswith("#")]
     reader = csv.DictReader([ln for _, ln in numbered])

@@ -513,9 +513,9 @@ def load_schedule(path: str | os.PathLike[str], fmt: str | None = None) -> Sched
     fmt : str, optional
         Format (default from the extension).
     """
-    p = Path(path)
-    if not p.is_file():
-        raise ScheduleFileError(f"schedule file {str(p)!r} does not exist")
+    from dma_opt.io import check_input_file
+
+    p = check_input_file(path, "schedule file", ScheduleFileError)
     return loads_schedule(p.read_bytes(), fmt or format_from_path(p), str(p))
 
 

@@ -720,6 +720,10 @@ def run_study(
         logger.setLevel(logging.INFO)
     try:
         with StudyStore.open(out, spec, runs) as store:
+            if store.replaced is not None and progress:
+                logger.info("study %s: %s held another spec of this study (%d runs, %d shared "
+                            "with this one); the store now follows this spec, and the other "
+                            "runs stay in runs/", spec.name, out, *store.replaced)
             status = store.statuses()
             todo = [r for r in runs if r.run_id not in status
                     or (retry_failed and status[r.run_id] != "ok")]

@@ -892,9 +892,9 @@ def load_spec(path: str | Path) -> StudySpec:
     ConfigError
         The file is missing or not TOML, or anything in it is invalid (naming the key).
     """
-    p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"study spec {str(p)!r} does not exist")
+    from dma_opt.io import check_input_file
+
+    p = check_input_file(path, "study spec", ConfigError)
     text = p.read_text(encoding="utf-8")
     try:
         data = tomllib.loads(text)

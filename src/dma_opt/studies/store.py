@@ -68,6 +68,8 @@ class StudyStore:
         self.path = Path(path)
         self.run_ids = run_ids
         self._lock_fh: Any = None
+        self.replaced: tuple[int, int] | None = None
+        """When the folder held another spec of the study: (its runs, runs shared with this one)."""
 
     # --- opening ------------------------------------------------------------------------------
     @classmethod
@@ -105,6 +107,21 @@ class StudyStore:
         store = cls(p, [r.run_id for r in runs])
         store._lock()
         try:
+            old = p / "study.json"
+            if old.is_file():
+                try:
+                    old_info = json.loads(old.read_text())
+                except (OSError, ValueError):
+                    old_info = {}
+                old_name = old_info.get("name")
+                old_ids = [r.get("run_id") for r in old_info.get("runs", [])]
+                if old_ids != store.run_ids:
+                    store.replaced = (len(old_ids), len(set(old_ids) & set(store.run_ids)))
+                if old_name is not None and old_name != spec.name:
+                    raise StoreError(
+                        f"--out {str(p)!r} holds the study {old_name!r}, not {spec.name!r}; a "
+                        "store holds one study (the same study with an extended grid resumes "
+                        "it): give another --out")
             for sub in ("runs", "steps", "configs"):
                 (p / sub).mkdir(exist_ok=True)
             store._clean_tmp()
