@@ -104,7 +104,7 @@ def _add_design(sub: argparse._SubParsersAction) -> None:
     _config_arg(p)
     p.add_argument("--starts", type=int, default=None, help="NLP starts per integer choice (default: the spec's)")
     p.add_argument("--no-certify", action="store_true", help="skip the global-optimality certificate")
-    p.add_argument("--certify-time", type=float, default=60.0,
+    p.add_argument("--certify-time", type=float, default=60.0, metavar="S",
                    help="time budget of the certificate in s (default 60)")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
     _json_arg(p)
@@ -470,7 +470,7 @@ def _add_fit(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--loss", default="linear",
                    choices=("linear", "soft_l1", "huber", "cauchy", "arctan"),
                    help="least-squares loss (default linear)")
-    p.add_argument("--f-scale", type=float, default=0.01, help="residual scale of a robust loss in N")
+    p.add_argument("--f-scale", type=float, default=0.01, metavar="N", help="residual scale of a robust loss in N")
     p.add_argument("--keep-pullout", action="store_true",
                    help="do not exclude points beyond the fitted pull-out length")
     p.add_argument("--max-nfev", type=int, default=200, help="largest number of model evaluations")
@@ -592,6 +592,12 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         raise CliError(f"--f-scale must be a force > 0 in N but is {args.f_scale:g}")
     if args.max_nfev < 1:
         raise CliError(f"--max-nfev must be an integer >= 1 but is {args.max_nfev}")
+    if Path(args.out).suffix.lower() != ".toml":
+        raise CliError(f"--out must be a file name ending in .toml (the fitted parameters, a "
+                       f"configuration file) but is {args.out!r}")
+    if Path(args.out).is_dir():
+        raise CliError(f"--out {args.out!r} is a folder; give the parameters file's name "
+                       "(e.g. params.toml)")
     base = _load_config(args)
     chain = base.chain()
     data = read_measurements(args.data, chain)

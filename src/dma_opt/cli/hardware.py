@@ -636,22 +636,22 @@ def _add_emulator(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("emulator", help="a device emulator on a pseudo-terminal (prints its port)")
     _config_arg(p)
     _state_args(p, "initial position in m (default: the reference + 5 mm)")
-    p.add_argument("--watchdog", type=float, default=0.1, help="watchdog timeout in s")
+    p.add_argument("--watchdog", type=float, default=0.1, metavar="S", help="watchdog timeout in s")
     p.add_argument("--lockstep", action="store_true",
                    help="plant time from the frames' t_us instead of the clock")
     p.add_argument("--no-sensor", action="store_true", help="report no position")
-    p.add_argument("--drop-every", type=int, default=0, help="drop every n-th received frame")
-    p.add_argument("--corrupt-every", type=int, default=0, help="corrupt every n-th reply")
-    p.add_argument("--delay", type=float, default=0.0, help="delay every reply by s")
-    p.add_argument("--mute-after", type=int, default=None,
+    p.add_argument("--drop-every", type=int, default=0, metavar="N", help="drop every n-th received frame")
+    p.add_argument("--corrupt-every", type=int, default=0, metavar="N", help="corrupt every n-th reply")
+    p.add_argument("--delay", type=float, default=0.0, metavar="S", help="delay every reply by s")
+    p.add_argument("--mute-after", type=int, default=None, metavar="N",
                    help="stop answering after n frames (default: never)")
     p.add_argument("--fail-motor-unit", action="append", default=[], metavar="T:UNIT:MU",
                    help="T:UNIT:MU (chain A) or T:B:UNIT:MU: that motor unit fails T seconds "
                         "after the first command, e.g. 2.0:0:3; repeatable")
-    p.add_argument("--plant-work", type=float, default=0.0,
+    p.add_argument("--plant-work", type=float, default=0.0, metavar="S",
                    help="extra seconds of computation in every integration of the plant (a "
                         "slow simulation; the answers must not wait for it)")
-    p.add_argument("--duration", type=float, default=None,
+    p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="exit after this many seconds (default: until Ctrl-C or SIGTERM)")
     _realtime_arg(p, "the emulator's threads")
     p.set_defaults(func=_cmd_emulator)

@@ -113,8 +113,9 @@ def _add_patterns(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("patterns", help="list patterns with levels, critical and ultimate lengths")
     _config_arg(p)
     p.add_argument("--level", type=int, default=None, help="only this activation level")
-    p.add_argument("--csv", action="store_true", help="CSV instead of a table")
-    _json_arg(p)
+    fmt = p.add_mutually_exclusive_group()
+    fmt.add_argument("--csv", action="store_true", help="CSV instead of a table")
+    _json_arg(fmt)
     p.set_defaults(func=_cmd_patterns)
 
 
