@@ -125,6 +125,14 @@ cells = [
         "phase_portrait([(f, 'antagonistic [3 3] / [2 2]')], origin=xe);"
     ),
     nbf.v4.new_markdown_cell(
+        "The cross is a pull-out of chain **B**, not A: B's length is `D - x`, so it stretches as "
+        "the load moves left, and with `[2 2]` it reaches its ultimate length "
+        "(`chain.ultimate_length([2, 2])` = 47.5 mm) at `x = D - 47.5 mm` = 40.5 mm, 2.3 mm left "
+        "of the equilibrium. The dashed limits drawn are chain A's (at `x`); B's lie mirrored "
+        "about `D / 2`. Its motor units drop out, A alone pulls the load back, and the pair then "
+        "oscillates about the equilibrium of `[3 3]` against B's passive lobes."
+    ),
+    nbf.v4.new_markdown_cell(
         '## What to try next\n- Another switching law: `PositionSwitch(0.090, A, B)` or `FunctionLaw(lambda m: ...)` from\n  `dma_opt.sim`; any object with `reset()` and `step(measurement)` is a controller.\n- The antagonistic pair: `dma_opt.model.loads.AntagonisticLoad` with `(chain_A, chain_B)` and\n  pattern pairs.\n- The same from the shell: `dma-opt simulate --pattern 3,3,3,3 --x0 0.095 --t-final 5\n  --switch velocity:3,3,3,3/5,1,0,0 --out out/vs` writes the tables and the figures.\n- Wrap a closed-loop run in `dma_opt.loop.closed_loop(controller, config, x0=..., t_final=...)`\n  to get one result with `.to_frame()`, `.plot()` and `.save()`; notebook 03 adds feedback.'
     ),
 ]

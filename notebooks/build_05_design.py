@@ -96,7 +96,11 @@ cells = [
     nbf.v4.new_markdown_cell(
         "A per-unit fit of lobes that differ within a unit is an approximation: the residual RMS is "
         "above the 5 mN noise. Because the sweeps switch different motor units on, the data also "
-        "identify every lobe (`per_lobe_stiffness=True`, the CLI's `dma-opt fit --per-lobe`):"
+        "constrain every lobe (`per_lobe_stiffness=True`, the CLI's `dma-opt fit --per-lobe`): "
+        "the true stiffnesses should fall inside their 95 % intervals about 23 times in 24, and "
+        "a lobe the sweeps seldom stretch alone has a wide interval (the largest error below is "
+        "such a lobe, with an interval six times the median width; the fit's report lists every "
+        "interval):"
     ),
     nbf.v4.new_code_cell(
         "fit_lobe = fit_parameters(data, list(designed.units), FitSettings(per_lobe_stiffness=True))\n"
@@ -111,7 +115,10 @@ cells = [
     nbf.v4.new_markdown_cell(
         "## Control the fitted actuator\n"
         "The fitted chain is a `Chain` like any other: the paper's baseline (SEA observer, state "
-        "feedback, Method II quantizer) regulates the load to 90 mm on it. From the shell the same "
+        "feedback, Method II quantizer) regulates the load on it. As the paper's rule has no "
+        "disturbance estimate, it ends about 1 mm above the 90 mm reference (the printed final "
+        "centre); notebooks 03 and 04 show the tuned baseline and the MPC, which hold the "
+        "reference closer on the default actuator. From the shell the same "
         "chain is `params.toml` written by `dma-opt fit`, and `--config params.toml` works with "
         "every command (`baseline run`, `simulate`, `mpc step`, ...)."
     ),
