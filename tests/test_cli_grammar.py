@@ -189,8 +189,8 @@ def test_simulate_writes_the_uniform_grid_separately(tmp_path) -> None:
 NOWHERE = "/nonexistent/dma-opt-test"
 BAD_VALUES = [
     (["fit", "data.csv", "--out", "fitdir"],
-     "--out must be a file name ending in .toml (the fitted parameters, a configuration file) "
-     "but is 'fitdir'"),
+     ("--out must be a file name ending in .toml (the fitted parameters, a configuration file) "
+      "but is 'fitdir'")),
     (["patterns", "--csv", "--json"], "argument --json: not allowed with argument --csv"),
     (["force", "--pattern", "4,0,1,3,2", "--length", "0.09"],
      "--pattern 4,0,1,3,2: pattern has 5 entries but the chain has 4 units"),
