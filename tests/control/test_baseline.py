@@ -132,6 +132,20 @@ def test_metrics_of_a_pure_oscillation():
     assert m.offset == pytest.approx(A * (np.sin(5 * w) - np.sin(4 * w)) / w, abs=1e-7)
 
 
+def test_settling_time_needs_a_stay_in_the_band_as_long_as_the_window():
+    """An oscillation that decays into the band only 0.2 s before the end of a 3 s run has not
+    settled by the metrics window (0.75 s); one that is in the band for the whole window has."""
+    t = np.linspace(0, 3, 30001)
+    tau = 2.8 / np.log(10.0)  # |x - x_ref| = 10 mm exp(-t / tau) enters the 1 mm band at 2.8 s
+    x = 0.09 + 0.01 * np.exp(-t / tau)
+    m = trajectory_metrics(_fake(t, x, np.gradient(x, t)), 0.09, band=1e-3)
+    assert m.window == 0.75 and m.settling_time == math.inf
+    tau = 2.0 / np.log(10.0)  # enters at 2.0 s: 1 s in the band, more than the window
+    x = 0.09 + 0.01 * np.exp(-t / tau)
+    m = trajectory_metrics(_fake(t, x, np.gradient(x, t)), 0.09, band=1e-3)
+    assert m.settling_time == pytest.approx(2.0, abs=1e-3)
+
+
 def test_metrics_settling_time_of_an_exponential():
     t = np.linspace(0, 5, 500001)
     x = 0.09 + 0.01 * np.exp(-t)

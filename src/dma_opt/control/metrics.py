@@ -9,8 +9,9 @@ MPC are measured the same way.  With ``x_ref`` the reference and the final windo
   (``omega`` the actuator's taut natural frequency unless given), in m;
 * ``position_radius``: ``max |x - x_ref|`` over the window, m; ``offset``: the window mean of
   ``x - x_ref``; ``limit_cycle_amplitude``: half the peak-to-peak ``x`` over the window, m;
-* ``settling_time``: the first time after which ``|x - x_ref| <= band`` for the rest of the run
-  (``inf`` if never); ``final_centre``: the window mean of ``x``, and
+* ``settling_time``: the first time after which ``|x - x_ref| <= band`` for the rest of the run,
+  if that rest lasts at least the window (``inf`` otherwise: a run that enters the band only in
+  its last moments, or never, has not shown that it stays); ``final_centre``: the window mean of ``x``, and
   ``settling_time_neighbourhood``: the first time after which ``|x - final_centre|`` stays within
   ``max(band, 1.05 max_window |x - final_centre|)`` (how long it takes to reach the neighbourhood
   or limit cycle it ends in, wherever that is: with an offset it is not the reference);
@@ -71,13 +72,14 @@ class TrajectoryMetrics:
         return asdict(self)
 
 
-def _settling(t: np.ndarray, err: np.ndarray, band: float) -> float:
+def _settling(t: np.ndarray, err: np.ndarray, band: float, stay: float) -> float:
+    """First time after which ``err <= band`` to the end, if it stays there ``stay`` s or more."""
     outside = np.flatnonzero(err > band)
     if outside.size == 0:
         return float(t[0])
     last = outside[-1]
-    if last == t.size - 1:
-        return math.inf
+    if last == t.size - 1 or t[-1] - t[last + 1] < stay:
+        return math.inf  # never in the band at the end, or only for the last moments
     return float(t[last + 1])
 
 
@@ -155,10 +157,10 @@ def trajectory_metrics(
         position_radius=pos_r,
         offset=float(np.mean(ex[w])),
         limit_cycle_amplitude=float(0.5 * (np.max(x[w]) - np.min(x[w]))),
-        settling_time=_settling(t, np.abs(ex), band),
+        settling_time=_settling(t, np.abs(ex), band, win),
         band=float(band),
         final_centre=centre,
-        settling_time_neighbourhood=_settling(t, dc, band_c),
+        settling_time_neighbourhood=_settling(t, dc, band_c, win),
         toggles=toggles,
         toggles_per_second=toggles / duration if duration > 0 else math.nan,
         coil_on_time=on,
