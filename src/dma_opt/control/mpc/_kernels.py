@@ -202,32 +202,34 @@ def chain_forces(x, alpha, beta, BF, BL, SL, NQ, NP):
 
 
 @nb.njit(cache=True, inline="always")
-def _nearest(grid, value):
-    i = np.searchsorted(grid, value)
-    if i <= 0:
+def _bracket(grid, value):
+    """Index ``i`` of the grid cell ``[grid[i], grid[i + 1]]`` holding ``value`` (clamped; 0 for
+    a one-point grid)."""
+    n = grid.shape[0]
+    if n < 2:
         return 0
-    if i >= grid.shape[0]:
-        return grid.shape[0] - 1
-    return i if grid[i] - value < value - grid[i - 1] else i - 1
+    i = np.searchsorted(grid, value) - 1
+    i = max(i, 0)
+    return min(i, n - 2)
 
 
 @nb.njit(cache=True, inline="always")
 def _cut_bound(t, x1, v1, j, JI, LVC, xg, vg, lg, GR, CE, k):
-    """max(0, max of the cuts of V_k at the corners of the sample cell holding the child)."""
-    nx = xg.shape[0]
+    """max(0, max of the cuts of V_k at the corners of the sample cell holding the child).
+
+    The cell's corners are the two sample positions and velocities around ``(x1, v1)`` and,
+    per chain, the two sample levels around the child's level (which include the nearest one);
+    every cut is a global minorant of the convex ``V_k``, so any of them may be taken.
+    """
     nv = vg.shape[0]
     nl = lg.shape[0]
     nc = JI.shape[1]
-    ix = np.searchsorted(xg, x1) - 1
-    ix = max(ix, 0)
-    ix = min(ix, nx - 2)
-    iv = np.searchsorted(vg, v1) - 1
-    iv = max(iv, 0)
-    iv = min(iv, nv - 2)
+    ix = _bracket(xg, x1)
+    iv = _bracket(vg, v1)
     best = 0.0
+    dl = min(nl, 2)
     l0 = float(LVC[0, JI[j, 0]])
-    il0 = _nearest(lg, l0)
-    dl = 1
+    il0 = _bracket(lg, l0)
     if nc == 1:
         for a in range(2):
             for b in range(2):
@@ -238,7 +240,7 @@ def _cut_bound(t, x1, v1, j, JI, LVC, xg, vg, lg, GR, CE, k):
                     best = max(best, val)
     else:
         l1 = float(LVC[1, JI[j, 1]])
-        il1 = _nearest(lg, l1)
+        il1 = _bracket(lg, l1)
         for a in range(2):
             for b in range(2):
                 for e in range(dl):
