@@ -556,7 +556,8 @@ def closed_loop_rows(steps: int, quick: bool, only_return: bool = False,
         rows.append(f"| {name} | {T} | {s['steps']} | {s['solve_ms_median']:.2f} | "
                     f"{s['solve_ms_p95']:.2f} | {s['solve_ms_max']:.1f} | {s['nodes_median']:.0f} | "
                     f"{s['gap_max']:.2g} | {s['statuses']} | {s['fallbacks']} | {build:.1f} | "
-                    f"{cell_peak_rss_mib():.0f} |")
+                    f"{cell_peak_rss_mib():.0f} | "
+                    f"{_loop_note(name, T, s['solve_ms_median'], s['solve_ms_p95'])} |")
         if peaks is not None:
             peaks.append(cell_peak_rss_mib())
         print(rows[-1], flush=True)
@@ -742,6 +743,21 @@ TARGETS = {
 }
 
 
+def _met(label: str, limit: float, value: float) -> str:
+    return f"{label} <= {limit:g}: " + ("met" if value <= limit else
+                                        f"missed by {value - limit:.0f} ms ({value / limit:.1f}x)")
+
+
+def _loop_note(name: str, T: int, median: float, p95: float) -> str:
+    """The closed-loop targets: T = 20 on the return spring (median 20 ms, p95 50 ms per step)
+    and the antagonistic pair with a disturbance (median 10 ms)."""
+    if name.startswith("return") and T == 20:
+        return f"{_met('median', 20.0, median)}; {_met('p95', 50.0, p95)}"
+    if name.startswith("pair") and "d =" in name:
+        return _met("median", 10.0, median)
+    return ""
+
+
 def _target_note(r: CellResult) -> str:
     tg = TARGETS.get((r.name, r.T, r.dwell))
     notes = []
@@ -883,8 +899,8 @@ def main() -> None:
         lines += peer_lines
         lines += ["", "## Closed loop on the exact plant (HybridMPC as in the MPC study)", "",
                   ("| scenario | T | steps | median ms | p95 ms | max ms | nodes median | largest "
-                   "gap | statuses | fallbacks | build s | peak RSS MiB |"),
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                   "gap | statuses | fallbacks | build s | peak RSS MiB | target |"),
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         lines += loop_lines
         lines += ["", (f"{'Whole run' if done else 'Partial run (still going)'}: "
                        f"{time.perf_counter() - t_start:.0f} s, largest cell peak RSS "
