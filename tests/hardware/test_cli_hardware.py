@@ -93,6 +93,32 @@ def test_bad_table_names_the_row(tmp_path, capsys):
     assert "6 healthy" in capsys.readouterr().err
 
 
+def test_table_row_with_too_few_counts_names_the_file_and_row(tmp_path, capsys):
+    """A row with 3 counts for a chain of 4 units: exit 2 naming the file, the row (its line)
+    and the counts as a plain list (it was ``counts[0] must be 4 integers but is
+    array([3, 3, 1])`` from the assignment, without file or row)."""
+    t = tmp_path / "t.csv"
+    t.write_text("A\n# dwell\n3 3 1 0\n3 3 1\n")
+    assert main(["schedule", "export", "--source", "table", "--table", str(t), "--out",
+                 str(tmp_path / "s.json")]) == 2
+    err = capsys.readouterr().err
+    assert f"{t}: row 4 column A gives 3 count(s) [3, 3, 1] but chain A has 4 units" in err
+    assert "array(" not in err and not (tmp_path / "s.json").exists()
+
+
+def test_assigner_names_a_wrong_count_vector_as_a_plain_list():
+    import numpy as np
+
+    from dma_opt.errors import PatternError
+    from dma_opt.hardware import assign_counts
+    from dma_opt.model import default_chain
+
+    with pytest.raises(PatternError) as e:
+        assign_counts((default_chain(),), np.array([[[3, 3, 1]]]), 0.01)
+    assert str(e.value) == ("step 0: counts[0] must be 4 integers (one per unit of chain A) "
+                            "but is [3, 3, 1]")
+
+
 @pytest.mark.parametrize("text, needle", [
     ("A\n3,3,1,0\n9 9 9 9\n", "row 2 has 4 field(s) but the header (A) has 1"),
     ("A\n# a comment\n3 3 1 0\n3,3,1,0\n", "row 4 has 4 field(s) but the header (A) has 1"),

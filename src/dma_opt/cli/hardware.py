@@ -211,8 +211,18 @@ def _read_table(path: str, cfg: Any) -> tuple[np.ndarray | None, np.ndarray]:
     if unknown:
         raise CliError(f"{path}: unknown column(s) {', '.join(sorted(unknown))}; known: t, "
                        + ", ".join(need))
-    counts = np.array([[_counts_cell(r[c], f"{path}: row {ln} column {c}") for c in need]
-                       for ln, r in zip(row_no, rows, strict=True)])
+    units = [ch.n_units for ch in cfg.chains()]
+    cells = []
+    for ln, r in zip(row_no, rows, strict=True):
+        row = []
+        for c, n in zip(need, units, strict=True):
+            got = _counts_cell(r[c], f"{path}: row {ln} column {c}")
+            if len(got) != n:
+                raise CliError(f"{path}: row {ln} column {c} gives {len(got)} count(s) {got} "
+                               f"but chain {c} has {n} units (one count per unit)")
+            row.append(got)
+        cells.append(row)
+    counts = np.array(cells, dtype=np.int64)
     times = None
     if "t" in cols:
         times = np.array([_float_arg(r["t"], f"{path}: row {ln} column t")

@@ -262,8 +262,10 @@ class Assigner:
                         np.all(cnt == np.round(cnt)):
                     cnt = cnt.astype(np.int64)
                 else:
-                    raise PatternError(f"counts[{c}] must be {ch.n_units} integers but is "
-                                       f"{cnt!r}")
+                    got = cnt.tolist() if cnt.dtype != object else list(cnt)
+                    raise PatternError(f"step {self.k}: counts[{c}] must be {ch.n_units} "
+                                       f"integers (one per unit of chain {'AB'[c]}) but is "
+                                       f"{got}")
             for i, u in enumerate(ch.units):
                 n = int(cnt[i])
                 Ni = u.n_motor_units
