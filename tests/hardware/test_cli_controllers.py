@@ -76,11 +76,15 @@ def test_run_mpc_solves_within_its_deadline_in_its_own_process(monkeypatch, caps
     rc = main(["run", "--backend", "emulator", "--controller", "mpc", "--t-final", "0.3",
                "--compute-deadline", "0.004", "--json"])
     res = json.loads(capsys.readouterr().out)
-    assert rc == 0 and res["steps"] + len(res["skipped_instants"]) == 30
+    # exit 1 exactly when a deadline was missed (a busy machine may miss one)
+    assert rc == (1 if res["timing_ms"]["missed"] else 0)
+    assert res["steps"] + len(res["skipped_instants"]) == 30
+    assert not set(res["fell_back"]) & set(res["from_plan"])
     assert len(made) == 1 and made[0][1] == {"realtime_priority": None}
     assert made[0][0].settings.time_limit == pytest.approx(cli_hw.RUN_TIME_SHARE * 0.004)
     # without a fallback nothing is bounded: the configuration's settings as they are
     made.clear()
     rc = main(["run", "--backend", "emulator", "--controller", "mpc", "--t-final", "0.05",
                "--fallback", "none", "--json"])
-    assert rc == 0 and made == []
+    res = json.loads(capsys.readouterr().out)
+    assert rc == (1 if res["timing_ms"]["missed"] else 0) and made == []

@@ -271,3 +271,31 @@ def test_log_that_is_a_folder_is_refused_before_the_run(table_schedule, tmp_path
     assert err == (f"dma-opt execute: error: --log {str(d)!r} is a folder; give a file name (the "
                    "log is a CSV file, appended to when it exists)")
     assert list(d.iterdir()) == []
+
+
+@pytest.mark.parametrize("missed, rc", [(0, 0), (3, 1)])
+def test_run_exits_1_when_a_deadline_was_missed(monkeypatch, capsys, missed, rc):
+    """`run` exits 1, like `execute`, when any step missed its deadline, with a summary line
+    saying how many; 0 otherwise.  The loop runs for real (baseline, in-process emulator); only
+    its count of missed deadlines is set, so the outcome does not depend on the machine."""
+    import dataclasses
+
+    from dma_opt.hardware import executor
+
+    real = executor.run_on_device
+
+    def counted(*a, **kw):
+        run = real(*a, **kw)
+        return dataclasses.replace(run, timing=dataclasses.replace(run.timing, missed=missed))
+
+    monkeypatch.setattr(executor, "run_on_device", counted)
+    capsys.readouterr()
+    assert main(["run", "--backend", "emulator", "--controller", "baseline", "--t-final",
+                 "0.05"]) == rc
+    out, err = capsys.readouterr()
+    assert out.startswith("emulator: ") and "applied the controller's earlier plan" in out
+    if missed:
+        assert f"dma-opt run: {missed} of " in err and "steps missed their deadline" in err
+        assert "(acknowledged more than 10 ms after their instant); exit 1" in err
+    else:
+        assert "missed their deadline" not in err

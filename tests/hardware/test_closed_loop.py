@@ -228,3 +228,77 @@ def test_closed_loop_goes_on_after_a_motor_unit_fails(tmp_path, when):
     text = log.read_text()
     assert "motor unit failed: chain A unit 0 motor unit 0" in text
     assert f"step {first}: counts [6,2,0,0] clipped to [5,2,0,0]" in text
+
+
+class _Planner:
+    """A primary with a plan: pattern ``[k+1, 0, 0, 0]`` at its k-th answer and, as
+    ``plan_ahead``, the next ``ahead`` instants ``[k+2, ...]``, ``[k+3, ...]`` (capped at 6);
+    it hangs at the steps in ``hang`` until ``release`` is set; records the deadlines it got."""
+
+    def __init__(self, hang, release, ahead=2):
+        self.hang, self.release, self.ahead = set(hang), release, ahead
+        self.k, self.deadlines, self.plan_ahead, self.last_info = 0, [], (), None
+
+    def reset(self):
+        self.k = 0
+
+    def step(self, m, deadline=None):
+        self.deadlines.append(deadline)
+        if self.k in self.hang:
+            self.release.wait(10.0)
+        k, self.k = self.k, self.k + 1
+        self.plan_ahead = tuple(np.array([min(k + 1 + i, 6), 0, 0, 0])
+                                for i in range(1, self.ahead + 1))
+        self.last_info = type("Rec", (), {"gap": 0.01 * (k + 1)})()
+        return np.array([min(k + 1, 6), 0, 0, 0])
+
+
+def test_a_late_primary_applies_its_earlier_plan_before_the_fallback(tmp_path):
+    """The primary hangs at step 2 (and is busy at 3, 4, 5): steps 2 and 3 apply its plan of
+    step 1 (patterns 3 and 4, plan ages 1 and 2, its gap 0.02), steps 4 and 5 find it used up
+    and take the fallback's; at step 6 the late answer is in and dropped, the primary answers
+    again (its 4th answer: pattern 4)."""
+    release = threading.Event()
+    primary = _Planner({2}, release)
+
+    def fb_hook(k):
+        if k == 6:  # let the hung call finish, and wait until it has
+            release.set()
+            while primary.k < 3:
+                time.sleep(0.001)
+
+    fallback = _Counts([0, 1, 0, 0], fb_hook)
+    emu = DeviceEmulator(CHAIN, ReturnSpringLoad(), 0.095, lockstep=True, watchdog_timeout=5.0)
+    log = tmp_path / "loop.csv"
+    run = run_on_device(EmulatorBackend(emu, (CHAIN,), ack_timeout=0.5), (CHAIN,), primary, 0.08,
+                        control_period=DT, fallback=fallback, deadline=0.5, overrun="run-late",
+                        log=log)
+    got = [int(s.commanded[0][0]) for s in run.steps]
+    assert got == [1, 2, 3, 4, 0, 0, 4, 5]
+    assert [int(s.commanded[0][1]) for s in run.steps] == [0, 0, 0, 0, 1, 1, 0, 0]
+    assert run.from_plan == [2, 3] and run.fell_back == [4, 5]
+    assert all(d is not None for d in primary.deadlines)  # it takes deadline=: given it
+    import pandas as pd
+
+    df = pd.read_csv(log, comment="#")
+    assert list(df["fallback"]) == [0, 0, 0, 0, 1, 1, 0, 0]
+    assert list(df["plan_age"].fillna(-1).astype(int)) == [0, 0, 1, 2, -1, -1, 0, 0]
+    assert list(df["gap"].round(6).fillna(-1))[:4] == [0.01, 0.02, 0.02, 0.02]
+
+
+def test_the_deadline_a_primary_gets_is_the_step_start_plus_the_deadline_less_the_margin():
+    from dma_opt.sim.protocol import Measurement
+
+    primary = _Planner((), threading.Event())
+    dc = DeadlineController(primary, _Counts([0, 0, 0, 0]), deadline=0.25, margin=0.05)
+    m = Measurement(t=0.0, position=0.09, velocity=None, commanded=(), effective=())
+    try:
+        t0 = time.perf_counter()
+        dc.step(m)
+        t1 = time.perf_counter()
+    finally:
+        dc.close()
+    (due,) = primary.deadlines
+    assert t0 + 0.2 <= due <= t1 + 0.2
+    with pytest.raises(Exception, match="margin must be in"):
+        DeadlineController(primary, _Counts([0, 0, 0, 0]), deadline=0.01, margin=0.01)

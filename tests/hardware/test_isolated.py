@@ -182,3 +182,35 @@ def test_begin_and_poll_step():
 def test_a_refused_realtime_priority_is_an_error_at_construction():
     with pytest.raises(ParameterError, match="realtime priority must be an integer"):
         IsolatedController(_Pid(), realtime_priority=1000)
+
+
+class _Timed:
+    """Takes ``deadline=`` and has a plan: answers ``[k, 0, 0, 0]``, reports the deadline it got
+    as its ``last_info`` and ``[k + 1, ...]``, ``[k + 2, ...]`` as its ``plan_ahead``."""
+
+    def __init__(self):
+        self.k, self.last_info, self.plan_ahead = 0, None, ()
+
+    def reset(self):
+        self.k = 0
+
+    def step(self, m, deadline=None):
+        self.last_info = deadline
+        self.plan_ahead = (np.array([self.k + 1, 0, 0, 0]), np.array([self.k + 2, 0, 0, 0]))
+        self.k += 1
+        return np.array([self.k - 1, 0, 0, 0])
+
+
+def test_the_deadline_goes_to_the_child_and_its_plan_comes_back():
+    ms = _measurements(3)
+    with IsolatedController(_Timed()) as iso:
+        assert iso.takes_deadline
+        assert list(iso.step(ms[0], deadline=123.5)) == [0, 0, 0, 0]
+        assert iso.last_info == 123.5
+        assert [list(p) for p in iso.plan_ahead] == [[1, 0, 0, 0], [2, 0, 0, 0]]
+        iso.step(ms[1])  # no deadline: the child's step gets none
+        assert iso.last_info is None and list(iso.plan_ahead[0]) == [2, 0, 0, 0]
+    with IsolatedController(_baseline()) as iso:  # a controller without deadline= or a plan
+        assert not iso.takes_deadline
+        iso.step(ms[0], deadline=1.0)
+        assert iso.plan_ahead == ()

@@ -569,7 +569,9 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_cmd_run)
 
 
-RUN_TIME_SHARE = 0.6  # of the controller's deadline, the MPC solver's time limit in `run`
+RUN_TIME_SHARE = 1.0  # of the controller's deadline, the MPC solver's time limit in `run` (a
+# cap: the solve stops by the step's own deadline, counted from the measurement; see
+# DeadlineController)
 
 
 class _AllOff:
@@ -595,9 +597,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     _check_link_args(args, cfg)
     steps = _n_steps(args, cfg)
     pl = cfg.plant
-    # with a fallback, the MPC answers within its deadline: its solver stops at RUN_TIME_SHARE of
-    # it with the best plan found, and it runs in its own process, so that a solve that is late
-    # all the same finishes there without holding the loop's interpreter
+    # with a fallback, the MPC answers within its deadline: its anytime search stops shortly
+    # before the step's deadline (counted from the measurement) with the best plan found, and
+    # it runs in its own process, so that a solve that is late all the same finishes there
+    # without holding the loop's interpreter (the step then applies its earlier plan)
     deadline = args.compute_deadline if args.compute_deadline is not None \
         else 0.5 * pl.control_period
     bounded = args.controller == "mpc" and args.fallback != "none"
@@ -629,15 +632,22 @@ def _cmd_run(args: argparse.Namespace) -> int:
             iso.close()
     if args.json:
         print_json({"backend": be.name, "steps": len(run.steps), "x_final_m": float(run.x[-1]),
-                    "fell_back": run.fell_back, "skipped_instants": run.skipped,
+                    "fell_back": run.fell_back, "from_plan": run.from_plan,
+                    "skipped_instants": run.skipped,
                     "motor_unit_failures": [vars(f) for f in run.failures],
                     "clipped_steps": run.clipped,
                     "timing_ms": {k: (v * 1e3 if isinstance(v, float) else v)
                                   for k, v in run.timing.to_dict().items()}})
     else:
         print(f"{be.name}: {len(run.steps)} steps, final position {run.x[-1] * 1e3:.3f} mm, "
-              f"{len(run.fell_back)} fell back; {run.timing.describe()}")
+              f"{len(run.fell_back)} fell back, {len(run.from_plan)} applied the controller's "
+              f"earlier plan; {run.timing.describe()}")
         _print_failures(run.failures, run.clipped)
+    if run.timing.missed:
+        print(f"dma-opt run: {run.timing.missed} of {len(run.steps)} steps missed their deadline "
+              f"(acknowledged more than {run.timing.deadline * 1e3:g} ms after their instant); "
+              "exit 1", file=sys.stderr)
+        return 1
     return 0
 
 

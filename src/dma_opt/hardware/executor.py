@@ -889,7 +889,8 @@ class DeviceRun:
     timing : TimingSummary
         Lateness of the writes.
     fell_back : list of int
-        Steps where the controller missed its deadline and the fallback's pattern was used.
+        Steps where the controller missed its deadline without a plan to go on with, and the
+        fallback's pattern was used.
     t : ndarray
         Measurement times (s).
     x : ndarray
@@ -901,6 +902,9 @@ class DeviceRun:
         Motor units the device reported failed during the run (the run went on without them).
     clipped : list of int
         Steps whose counts exceeded the healthy motor units of a unit and were clipped.
+    from_plan : list of int
+        Steps where the controller missed its deadline and the next step of its last plan in
+        time was applied (:class:`DeadlineController`; the log's ``plan_age`` column).
     """
 
     steps: list[Any] = field(repr=False)
@@ -912,10 +916,12 @@ class DeviceRun:
     skipped: list[int] = field(default_factory=list)
     failures: list[Any] = field(default_factory=list)
     clipped: list[int] = field(default_factory=list)
+    from_plan: list[int] = field(default_factory=list)
 
 
 _CLOSED_COLUMNS = ("step", "instant", "skipped", "planned_s", "started_s", "sent_s", "acked_s",
-                   "device_s", "lateness_s", "ack_s", "position_m", "counts", "fallback", "clipped")
+                   "device_s", "lateness_s", "ack_s", "position_m", "counts", "fallback", "clipped",
+                   "plan_age", "gap")
 
 
 OVERRUN_POLICIES = ("skip", "run-late")
@@ -1013,6 +1019,7 @@ class DevicePlant:
         self.fallback_flags: list[bool] = []
         self.failures: list[Any] = []  # MotorUnitFailure, in the order reported
         self.clipped: list[int] = []  # steps whose counts exceeded the healthy motor units
+        self.from_plan: list[int] = []  # steps that applied an earlier plan of the controller
         self._assigner_state = self.assigner.state()
         self._last_clip: tuple[str, str] | None = None
 
@@ -1129,6 +1136,9 @@ class DevicePlant:
         self._started.append(started)
         fb = bool(self._pending.pop("fallback", False))
         self.fallback_flags.append(fb)
+        age, gap = self._pending.pop("source", (None, None))
+        if age:
+            self.from_plan.append(self._k)
         self.log.append({"step": self._k, "instant": self._instant,
                          "skipped": self._skipped_now, "planned_s": planned - self._t0,
                          "started_s": started,
@@ -1136,7 +1146,7 @@ class DevicePlant:
                          "lateness_s": started - self._t, "ack_s": rec - sent,
                          "position_m": self._pending.get("position_m"),
                          "counts": _counts_text(full), "fallback": int(fb),
-                         "clipped": clipped})
+                         "clipped": clipped, "plan_age": age, "gap": gap})
         self._k += 1
         self._skipped_now = 0
         self._commanded = tuple(full[c, : ch.n_units].sum(axis=-1)
@@ -1178,6 +1188,26 @@ class DevicePlant:
         """The pattern about to be commanded came from the fallback controller."""
         self._pending["fallback"] = True
 
+    def mark_source(self, source: str, plan_age: int, gap: float | None) -> None:
+        """Where the pattern about to be commanded came from (:class:`DeadlineController`):
+        logged as ``plan_age`` (0: the controller's answer for this step; n >= 1: the step of
+        its plan made n steps earlier; empty: the fallback's) and ``gap`` (the relative gap of
+        the plan applied, empty if unknown).
+
+        Parameters
+        ----------
+        source : {"primary", "plan", "fallback"}
+            As :class:`DeadlineController` reports it.
+        plan_age : int
+            Steps since the plan applied was made.
+        gap : float or None
+            Its relative optimality gap.
+        """
+        if source == "fallback":
+            self._pending["source"] = (None, None)
+        else:
+            self._pending["source"] = (int(plan_age), gap)
+
     def finish(self, steps: list[Any]) -> DeviceRun:
         """Switch every solenoid off and return the :class:`DeviceRun`.
 
@@ -1196,7 +1226,8 @@ class DevicePlant:
         return DeviceRun(steps=list(steps), rows=list(self.log.rows), timing=timing,
                          fell_back=fell, t=np.array([s.t for s in steps]),
                          x=np.array([s.x for s in steps]), skipped=list(self.skipped),
-                         failures=list(self.failures), clipped=list(self.clipped))
+                         failures=list(self.failures), clipped=list(self.clipped),
+                         from_plan=list(self.from_plan))
 
 
 class PositionOnlyPlant:
@@ -1311,15 +1342,26 @@ class AssignedController:
 
 
 class DeadlineController:
-    """Run ``primary`` with a deadline per step; when it passes, use ``fallback``'s pattern.
+    """Run ``primary`` with a deadline per step; when it passes, apply the primary's earlier
+    plan, or the ``fallback``'s pattern when it has none.
 
     The primary runs in one worker thread (or, when it has ``begin_step``/``poll_step``, as
     :class:`~dma_opt.hardware.isolated.IsolatedController` has, in its own process, begun
     before the fallback's step); at each step this waits at most ``deadline`` s for its
-    answer.  The fallback is stepped at every step (so its observer sees every measurement) and
-    its pattern is used when the primary is late, or still busy with an earlier step (a late
-    answer is discarded).  :attr:`fell_back` lists those steps.  Call :meth:`close` (or use it as
-    a context manager) to join the worker.
+    answer.  A primary whose ``step`` takes ``deadline=`` (the hybrid MPC: its search is
+    anytime) is told to finish ``margin`` s before the deadline (a :func:`time.perf_counter`
+    time, counted from the start of this step, so the time the measurement took to reach it
+    counts too): it then answers in time with its best plan so far and that plan's gap.
+
+    When the answer is late all the same (the primary's process was preempted on a busy
+    machine, or it is still busy with an earlier late answer, which is then dropped), the step
+    applies the next pattern of the plan of the primary's last answer that was in time
+    (``plan_ahead``: the plan's step for this instant, made one or more steps earlier; every
+    step applied since came from it), recorded in :attr:`from_plan`; only when there is none
+    (no plan yet, the last answer had none, or it is used up) the fallback's pattern is used,
+    recorded in :attr:`fell_back`.  The fallback is stepped at every step (so its observer sees
+    every measurement).  The primary continues from what was applied: the next measurement's
+    ``commanded``.  Call :meth:`close` (or use it as a context manager) to join the worker.
 
     Parameters
     ----------
@@ -1330,20 +1372,52 @@ class DeadlineController:
     on_fallback : callable, optional
         Called with no argument just before a fallback pattern is returned
         (:meth:`DevicePlant.mark_fallback`).
+    margin : float, optional
+        Seconds before the deadline by which a primary that takes ``deadline=`` is to finish
+        its solve, so that its answer (the rest of its step, the pipe from its process) is in
+        by the deadline (default a fifth of the deadline, at most 1 ms; in [0, deadline)).
+    on_source : callable, optional
+        Called every step with ``(source, plan_age, gap)`` just before the pattern is
+        returned: ``source`` is ``"primary"`` (its answer for this step), ``"plan"`` (step
+        ``plan_age`` of its plan made ``plan_age`` steps earlier) or ``"fallback"``; ``gap``
+        is the relative gap of the plan applied (None if unknown)
+        (:meth:`DevicePlant.mark_source`).
+
+    Attributes
+    ----------
+    fell_back : list of int
+        Steps (from 0) whose pattern came from the fallback.
+    from_plan : list of int
+        Steps whose pattern came from an earlier plan of the primary.
     """
 
     def __init__(self, primary: Any, fallback: Any, deadline: float,
-                 on_fallback: Any = None) -> None:
+                 on_fallback: Any = None, *, margin: float | None = None,
+                 on_source: Any = None) -> None:
         if not (math.isfinite(deadline) and deadline > 0):
             raise ParameterError(f"deadline must be > 0 (s) but is {deadline!r}")
+        mg = min(0.2 * deadline, 0.001) if margin is None else margin
+        if not (math.isfinite(mg) and 0 <= mg < deadline):
+            raise ParameterError(f"margin must be in [0, deadline = {deadline}) s but is "
+                                 f"{margin!r}")
+        from dma_opt.hardware.isolated import takes_deadline
+
         self.primary = primary
         self.fallback = fallback
         self.deadline = float(deadline)
+        self.margin = float(mg)
         self.on_fallback = on_fallback
+        self.on_source = on_source
+        self._timed = bool(getattr(primary, "takes_deadline", False)) \
+            if hasattr(primary, "begin_step") else takes_deadline(primary)
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dma-controller")
         self._busy: Any = None
         self.fell_back: list[int] = []
+        self.from_plan: list[int] = []
         self._k = 0
+        self._ahead: list[Any] = []
+        self._ahead_gap: float | None = None
+        self._ahead_age = 0
         self.last_info: Any = None
 
     def reset(self) -> None:
@@ -1351,10 +1425,18 @@ class DeadlineController:
         self.primary.reset()
         self.fallback.reset()
         self.fell_back = []
+        self.from_plan = []
+        self._ahead, self._ahead_gap, self._ahead_age = [], None, 0
         self._k = 0
 
+    def _primary_step(self, measurement: Measurement, due: float) -> Any:
+        if self._timed:
+            return self.primary.step(measurement, deadline=due)
+        return self.primary.step(measurement)
+
     def step(self, measurement: Measurement) -> Any:
-        """The primary's pattern if it answers within the deadline, else the fallback's.
+        """The primary's pattern if it answers within the deadline, else its earlier plan's
+        step for now, else the fallback's.
 
         Parameters
         ----------
@@ -1362,12 +1444,13 @@ class DeadlineController:
             Given to both controllers.
         """
         t_start = time.perf_counter()
+        due = t_start + self.deadline - self.margin
         if hasattr(self.primary, "begin_step"):  # in its own process: no worker thread
-            return self._step_split(measurement, t_start)
+            return self._step_split(measurement, t_start, due)
         fb = self.fallback.step(measurement)
         pattern = None
         if self._busy is None or self._busy.done():
-            self._busy = self._pool.submit(self.primary.step, measurement)
+            self._busy = self._pool.submit(self._primary_step, measurement, due)
             remaining = self.deadline - (time.perf_counter() - t_start)
             try:
                 pattern = self._busy.result(timeout=max(0.0, remaining))
@@ -1376,7 +1459,7 @@ class DeadlineController:
                 pattern = None
         return self._finish(pattern, fb)
 
-    def _step_split(self, measurement: Measurement, t_start: float) -> Any:
+    def _step_split(self, measurement: Measurement, t_start: float, due: float) -> Any:
         """A primary with ``begin_step``/``poll_step`` (:class:`IsolatedController`): begin it,
         step the fallback meanwhile, wait for what is left of the deadline."""
         prim = self.primary
@@ -1384,7 +1467,10 @@ class DeadlineController:
             prim.poll_step(0.0)
         began = not prim.busy
         if began:
-            prim.begin_step(measurement)
+            if self._timed:
+                prim.begin_step(measurement, due)
+            else:
+                prim.begin_step(measurement)
         fb = self.fallback.step(measurement)
         pattern = None
         if began:
@@ -1395,12 +1481,27 @@ class DeadlineController:
 
     def _finish(self, pattern: Any, fb: Any) -> Any:
         info = getattr(self.primary, "last_info", None)
-        if pattern is None:
+        if pattern is not None:  # in time: its plan is the one to go on with if it is late
+            self._ahead = list(getattr(self.primary, "plan_ahead", ()) or ())
+            self._ahead_gap = _gap_of(info)
+            self._ahead_age = 0
+            source, age, gap = "primary", 0, self._ahead_gap
+        elif self._ahead:
+            self._ahead_age += 1
+            pattern = self._ahead.pop(0)
+            self.from_plan.append(self._k)
+            source, age, gap = "plan", self._ahead_age, self._ahead_gap
+            info = {"fallback": "earlier plan", "plan_age": age, "gap": gap,
+                    "primary_info": info}
+        else:
             self.fell_back.append(self._k)
             if self.on_fallback is not None:
                 self.on_fallback()
             pattern = fb
+            source, age, gap = "fallback", 0, None
             info = {"fallback": "deadline", "primary_info": info}
+        if self.on_source is not None:
+            self.on_source(source, age, gap)
         self.last_info = info
         self._k += 1
         return pattern
@@ -1414,6 +1515,15 @@ class DeadlineController:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _gap_of(info: Any) -> float | None:
+    """The relative gap a controller's ``last_info`` reports (an MPC record), else None."""
+    gap = getattr(info, "gap", None)
+    try:
+        return None if gap is None else float(gap)
+    except (TypeError, ValueError):
+        return None
 
 
 def run_on_device(
@@ -1494,7 +1604,8 @@ def run_on_device(
                     f"deadline = {dl} s but it must be below half the device's watchdog "
                     f"({info.watchdog_timeout} s): a controller that takes that long would trip "
                     "the watchdog before the fallback acts")
-            dc = DeadlineController(controller, fallback, dl, on_fallback=plant.mark_fallback)
+            dc = DeadlineController(controller, fallback, dl, on_fallback=plant.mark_fallback,
+                                    on_source=plant.mark_source)
             ctl = dc
         with safe_session(backend, slog), realtime_section(priority=realtime_priority):
             run = run_loop(plant, ctl, t_final, control_period=control_period,

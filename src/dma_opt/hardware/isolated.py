@@ -14,13 +14,17 @@ without slowing the loop.  A late answer is taken at a later step and dropped (t
 state in the child has already moved on with it, exactly as with a thread); until it is in, the
 fallback answers at once.
 
-What crosses the pipe is pickled: the :class:`~dma_opt.sim.protocol.Measurement`, the pattern
-and the controller's ``last_info``, collected in :attr:`IsolatedController.infos`.
+What crosses the pipe is pickled: the :class:`~dma_opt.sim.protocol.Measurement` (and the
+step's deadline, for a controller whose ``step`` takes ``deadline=``), the pattern, the
+controller's ``last_info``, collected in :attr:`IsolatedController.infos`, and its
+``plan_ahead`` (the patterns its plan commands at the next instants, if it has one), kept in
+:attr:`IsolatedController.plan_ahead` for the deadline controller.
 """
 
 from __future__ import annotations
 
 import contextlib
+import inspect
 import multiprocessing
 import os
 from typing import Any, Self
@@ -35,8 +39,25 @@ class ControllerProcessError(DmaOptError, RuntimeError):
     not be sent back as it was (the message names it)."""
 
 
+def takes_deadline(controller: Any) -> bool:
+    """Whether ``controller.step`` accepts ``deadline=`` (a :func:`time.perf_counter` time by
+    which its answer is due, e.g. :meth:`dma_opt.control.mpc.controller.HybridMPC.step`).
+
+    Parameters
+    ----------
+    controller : Controller
+        Any object with ``step``.
+    """
+    try:
+        return "deadline" in inspect.signature(controller.step).parameters
+    except (TypeError, ValueError):  # pragma: no cover - a builtin without a signature
+        return False
+
+
 def _serve(controller: Any, conn: Any, priority: int | None) -> None:
-    """The child: answer ``("step", m)``, ``("reset",)``, ``("close",)`` until closed."""
+    """The child: answer ``("step", m, deadline)``, ``("reset",)``, ``("close",)`` until
+    closed; a step's answer is ``("ok", pattern, (last_info, plan_ahead))``."""
+    timed = takes_deadline(controller)
     if priority is not None:
         from dma_opt.hardware.executor import set_realtime_priority
 
@@ -54,8 +75,11 @@ def _serve(controller: Any, conn: Any, priority: int | None) -> None:
         op = msg[0]
         try:
             if op == "step":
-                out = controller.step(msg[1])
-                conn.send(("ok", out, getattr(controller, "last_info", None)))
+                dl = msg[2] if len(msg) > 2 else None
+                out = controller.step(msg[1], deadline=dl) if timed and dl is not None \
+                    else controller.step(msg[1])
+                conn.send(("ok", out, (getattr(controller, "last_info", None),
+                                       tuple(getattr(controller, "plan_ahead", ())))))
             elif op == "reset":
                 controller.reset()
                 conn.send(("ok", None, None))
@@ -98,6 +122,10 @@ class IsolatedController:
         The controller's ``last_info`` after every answered step, in order.
     last_info : Any
         The latest of them (None before the first).
+    plan_ahead : tuple
+        The controller's ``plan_ahead`` after the latest answered step (empty if it has none).
+    takes_deadline : bool
+        The controller's ``step`` accepts ``deadline=`` (passed on to the child).
 
     Raises
     ------
@@ -119,6 +147,8 @@ class IsolatedController:
         child.close()
         self.infos: list[Any] = []
         self.last_info: Any = None
+        self.plan_ahead: tuple = ()
+        self.takes_deadline = takes_deadline(controller)
         self._closed = False
         self._pending = False
         try:
@@ -173,8 +203,9 @@ class IsolatedController:
         self._receive(None)
         self.infos = []
         self.last_info = None
+        self.plan_ahead = ()
 
-    def begin_step(self, measurement: Any) -> None:
+    def begin_step(self, measurement: Any, deadline: float | None = None) -> None:
         """Send ``measurement`` to the child and return at once (:meth:`poll_step` takes the
         answer): the deadline controller does its fallback's step meanwhile.
 
@@ -182,8 +213,12 @@ class IsolatedController:
         ----------
         measurement : Measurement
             Sent to the child.
+        deadline : float, optional
+            A :func:`time.perf_counter` time (the clock is the machine's monotonic clock, the
+            same in both processes) by which the answer is due; passed to the child
+            controller's ``step`` if it takes ``deadline=`` (:attr:`takes_deadline`).
         """
-        self._send("step", measurement)
+        self._send("step", measurement, deadline)
 
     def poll_step(self, timeout: float | None = 0.0) -> tuple[bool, Any]:
         """``(True, pattern)`` once the answer of :meth:`begin_step` is in (waiting at most
@@ -196,8 +231,9 @@ class IsolatedController:
         """
         done, out, info = self._receive(timeout)
         if done:
-            self.last_info = info
-            self.infos.append(info)
+            self.last_info, ahead = info
+            self.plan_ahead = ahead
+            self.infos.append(self.last_info)
         return done, out
 
     @property
@@ -205,15 +241,17 @@ class IsolatedController:
         """A step was begun and its answer not yet taken."""
         return self._pending
 
-    def step(self, measurement: Any) -> Any:
+    def step(self, measurement: Any, deadline: float | None = None) -> Any:
         """The child controller's pattern for ``measurement`` (waits for it).
 
         Parameters
         ----------
         measurement : Measurement
             Sent to the child.
+        deadline : float, optional
+            As :meth:`begin_step`.
         """
-        self.begin_step(measurement)
+        self.begin_step(measurement, deadline)
         return self.poll_step(None)[1]
 
     def close(self, timeout: float = 5.0) -> None:

@@ -248,3 +248,41 @@ def test_a_reference_jump_past_a_level_builds_no_table_in_a_step() -> None:
     assert (0.042, 0.048) in prepared and None not in prepared
     run_closed_loop(ch, load, ctl, 0.043, 0.0, 0.15)
     assert set(ctl.solver._cut_tables) == prepared  # nothing built inside a step
+
+
+def test_it_continues_from_the_pattern_the_plant_reports_as_commanded() -> None:
+    """When another pattern than the MPC's last answer was applied (a fallback's, a real-time
+    loop's earlier plan), the next measurement's ``commanded`` says so and the MPC continues
+    from it: with a minimum dwell of 3 it must hold that pattern (a change just happened), so
+    its next answer is that pattern, whatever it had planned itself."""
+    ch, load = default_chain(), ReturnSpringLoad()
+    ctl = HybridMPC(ch, load, SETTINGS)
+    zero = np.zeros(4, dtype=np.int64)
+    p0 = ctl.step(Measurement(t=0.0, position=0.092, velocity=0.0, commanded=(zero,)))
+    assert len(ctl.plan_ahead) == SETTINGS.horizon - 1
+    other = np.array([2, 2, 2, 0])
+    assert not np.array_equal(np.sort(p0), np.sort(other))
+    p1 = ctl.step(Measurement(t=0.01, position=0.092, velocity=0.0, commanded=(other,)))
+    assert ctl.records[-1].fallback == "" and ctl.records[-1].status != "infeasible"
+    assert np.array_equal(p1, other)
+    # its own answer reported back changes nothing: the plan ahead is followed as made
+    ahead = ctl.plan_ahead
+    p2 = ctl.step(Measurement(t=0.02, position=0.092, velocity=0.0, commanded=(p1,)))
+    assert np.array_equal(p2, other) and np.array_equal(np.sort(ahead[0][0]), np.sort(p2))
+
+
+def test_deadline_in_the_past_answers_with_the_first_incumbent() -> None:
+    import time
+
+    ch, load = default_chain(), ReturnSpringLoad()
+    ctl = HybridMPC(ch, load, MPCSettings(horizon=6))
+    m = Measurement(t=0.0, position=0.095, velocity=0.0, commanded=(np.zeros(4, int),))
+    ctl.step(m)
+    full = ctl.records[-1]
+    ctl.reset()
+    ctl.step(m, deadline=time.perf_counter() - 1.0)
+    rec = ctl.records[-1]
+    assert full.status == "optimal"
+    assert rec.status == "time_limit" and rec.fallback == "" and rec.nodes < full.nodes
+    assert rec.objective >= full.objective - 1e-12 and rec.bound <= full.objective + 1e-12
+    assert rec.gap == pytest.approx((rec.objective - rec.bound) / rec.objective)

@@ -313,3 +313,25 @@ def test_make_solver_and_bad_input() -> None:
         with pytest.raises(ValueError, match=r"reference = .* \[x_min, x_max\] = \[0.076, 0.1\]"):
             MPCSettings(reference=bad)
     assert MPCSettings(reference=0.076).reference == 0.076  # the bounds themselves are allowed
+
+
+def test_a_deadline_stops_the_search_with_its_incumbent_and_an_honest_gap() -> None:
+    """``solve(deadline=)``: a deadline already past stops the search at its first clock read
+    with the incumbent it has (priced exactly, its gap against its own bound); a deadline far
+    ahead changes nothing (the same plan, objective and node count as without one)."""
+    import time
+
+    st = MPCSettings(horizon=6)
+    pr = MPCProblem(DEFAULT, st, 0.095, 0.0, (np.zeros(4, dtype=int),))
+    solver = SearchSolver(DEFAULT, st)
+    full = solver.solve(pr)
+    late = solver.solve(pr, deadline=time.perf_counter() - 1.0)
+    assert late.status == "time_limit" and late.nodes < full.nodes
+    assert late.plan.shape[0] == 6  # the first incumbent (cheap plans) is in before the search
+    ev = evaluate_plan(pr, [tuple(p) for p in late.plan])
+    assert ev.feasible and ev.objective == pytest.approx(late.objective, rel=1e-12)
+    assert late.objective >= full.objective - 1e-9 and late.bound <= full.objective + 1e-9
+    assert late.gap == pytest.approx((late.objective - late.bound) / late.objective)
+    ahead = solver.solve(pr, deadline=time.perf_counter() + 600.0)
+    assert ahead.status == full.status and ahead.nodes == full.nodes
+    assert ahead.objective == full.objective and np.array_equal(ahead.plan, full.plan)

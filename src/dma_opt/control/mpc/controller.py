@@ -556,8 +556,63 @@ class HybridMPC:
             out.append(fire)
         return tuple(out) if any(r.any() for r in out) else None
 
-    def step(self, measurement: Measurement) -> np.ndarray | tuple[np.ndarray, ...]:
-        """One control instant (module docstring steps 1-5); returns the pattern (or pair)."""
+    @property
+    def plan_ahead(self) -> tuple[tuple[np.ndarray, ...], ...]:
+        """The patterns the current plan commands at the next instants, one control period
+        apart (its steps 1, 2, ... after the pattern just returned), each ordered to toggle the
+        fewest solenoids from the one before; empty without a plan (a fallback, a re-fire, or
+        before the first step).
+
+        A real-time loop whose controller misses a compute deadline applies the next of them
+        (the plan's step for that instant, made one step earlier), as long as every step
+        applied since came from the same plan; :meth:`step` then continues from the pattern the
+        plant reports as commanded.
+        """
+        if self._plan is None or self._previous is None:
+            return ()
+        from dma_opt.control.quantize import align_pattern
+
+        out, prev = [], self._previous
+        for row in self._plan[1:]:
+            pats = tuple(align_pattern(pv, np.asarray(p, dtype=np.int64)[: ch.n_units],
+                                       ch.identical)
+                         for pv, p, ch in zip(prev, row, self.chains, strict=True))
+            out.append(pats)
+            prev = pats
+        return tuple(out)
+
+    def _sync_commanded(self, commanded: tuple[np.ndarray, ...]) -> None:
+        """Continue from the pattern the plant reports as commanded when it is not the one this
+        controller returned last (a fallback controller's, an earlier plan's step, a clip to
+        the healthy motor units): it is what acts, what the observer must predict with and
+        what the dwell counts from."""
+        applied = tuple(np.asarray(p, dtype=np.int64)[: ch.n_units]
+                        for p, ch in zip(commanded, self.chains, strict=True))
+        if all(np.array_equal(a, b) for a, b in zip(applied, self._previous, strict=True)):
+            return
+        self._previous = applied
+        if self.options.delay_steps > 0 and self._queue:
+            self._queue[-1] = applied  # the command in flight is the applied one
+        self._held = 1  # a change of pattern at the last instant, as far as this knows
+        self._plan = None  # the shifted plan assumed its own first step
+
+    def step(self, measurement: Measurement, *,
+             deadline: float | None = None) -> np.ndarray | tuple[np.ndarray, ...]:
+        """One control instant (module docstring steps 1-5); returns the pattern (or pair).
+
+        Parameters
+        ----------
+        measurement : Measurement
+            Position (and velocity, effective patterns, when the plant measures them) and the
+            pattern(s) commanded at the previous instant: when those differ from what this
+            controller returned last (another controller's pattern was applied), it continues
+            from them.
+        deadline : float, optional
+            A :func:`time.perf_counter` time at which the solve stops with its best plan so
+            far (its incumbent and gap, recorded), the earlier of it and ``time_limit``: a
+            real-time loop's compute deadline, counted from the measurement rather than from
+            the solve's start.
+        """
         s = self.settings
         x = float(measurement.position)
         if not math.isfinite(x):
@@ -572,6 +627,8 @@ class HybridMPC:
             else:
                 self._previous = tuple(np.zeros(ch.n_units, dtype=np.int64) for ch in self.chains)
             self._initial = self._previous
+        elif measurement.commanded:
+            self._sync_commanded(measurement.commanded)
         # the pattern the plant has now (it acts over the next step): measured where the plant
         # senses its motor units (the simulator does); otherwise, as the delay model has it, the
         # command issued delay_steps instants ago (the oldest in flight), or the pattern the
@@ -632,7 +689,8 @@ class HybridMPC:
         warm = None
         if self._plan is not None and len(self._plan) == T:
             warm = np.concatenate([self._plan[1:], self._plan[-1:]], axis=0)
-        result: MPCResult = self.solver.solve(problem, warm)
+        result: MPCResult = (self.solver.solve(problem, warm) if deadline is None
+                             else self.solver.solve(problem, warm, deadline=deadline))
         fallback = ""
         if result.plan.shape[0] > 0:
             pats = tuple(np.asarray(p, dtype=np.int64) for p in result.plan[0])

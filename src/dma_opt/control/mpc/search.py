@@ -682,7 +682,8 @@ class SearchSolver:
         return float(J), states, msg
 
     # --- the solve ---------------------------------------------------------------------------
-    def solve(self, problem: MPCProblem, warm_start: np.ndarray | None = None) -> MPCResult:
+    def solve(self, problem: MPCProblem, warm_start: np.ndarray | None = None, *,
+              deadline: float | None = None) -> MPCResult:
         """Solve one instance to the settings' ``mip_gap`` (or until ``time_limit``).
 
         Parameters
@@ -692,6 +693,11 @@ class SearchSolver:
             and reference are its data.
         warm_start : ndarray, shape (T, n_chains, P), optional
             A complete plan; if feasible it is the first incumbent.
+        deadline : float, optional
+            A :func:`time.perf_counter` time at which the search stops with its incumbent
+            whatever the settings' ``time_limit`` (the earlier of the two counts: the limit is
+            ``min(time_limit, deadline - start)``); a real-time loop's end of the compute
+            window.  A deadline already past stops the search at its first clock read.
 
         Returns
         -------
@@ -712,16 +718,21 @@ class SearchSolver:
         self._check(problem)
         self._warmup()
         t0 = time.perf_counter()
+        tl = float(self.settings.time_limit) if self.settings.time_limit is not None else 0.0
+        if deadline is not None:
+            left = max(float(deadline) - t0, 1e-9)  # > 0: 0 would mean "no limit"
+            tl = left if tl == 0.0 else min(tl, left)
         state = self._state(problem)
-        result = self._solve_hard(problem, warm_start, state, t0)
+        result = self._solve_hard(problem, warm_start, state, t0, tl)
         if self.settings.window == "soft" and result.plan.shape[0] == 0 \
                 and result.status in ("infeasible", "time_limit", "node_limit"):
-            return self._solve_soft(problem, warm_start, state, t0, result)
+            return self._solve_soft(problem, warm_start, state, t0, result, tl)
         return result
 
     def _solve_hard(self, problem: MPCProblem, warm_start: np.ndarray | None, state,
-                    t0: float) -> MPCResult:
-        """The search of the hard window (module docstring, Method); ``t0``: the solve's start."""
+                    t0: float, tl: float) -> MPCResult:
+        """The search of the hard window (module docstring, Method); ``t0``: the solve's start,
+        ``tl``: its time limit in s from ``t0`` (0: none)."""
         from . import _kernels as K
 
         s = self.settings
@@ -787,7 +798,6 @@ class SearchSolver:
                          f"(the relaxation of the whole horizon, {self._root_value:.4g}, exceeds "
                          f"the cost of any feasible plan, {cutoff:.4g})"),
                 solver=self.name)
-        tl = float(s.time_limit) if s.time_limit is not None else 0.0
         # keep a hair below mip_gap so round-off never reports a gap above it
         gap_eff = 0.999 * s.mip_gap
         with interrupt.deferred():  # Ctrl-C/SIGTERM: the kernel polls, stops, and this raises
@@ -887,7 +897,7 @@ class SearchSolver:
         return best, val, bound, nodes, status, rej, deepest
 
     def _solve_soft(self, problem: MPCProblem, warm_start: np.ndarray | None, state, t0: float,
-                    hard: MPCResult) -> MPCResult:
+                    hard: MPCResult, tl: float) -> MPCResult:
         """The lexicographic search of the soft window, after a hard search ``hard`` without a
         plan (module docstring, Soft window)."""
         from . import _kernels as K
@@ -908,7 +918,6 @@ class SearchSolver:
                 if code == 0:
                     inc_seq, inc_val, inc_v = ws, float(J), float(V)
         GR, CE = self._depth_tables(problem)
-        tl = float(s.time_limit) if s.time_limit is not None else 0.0
         cuts = K.KCuts(self._xg, self._vg, self._lg, GR, CE, self.use_cuts)
         limits = K.KLimits(inc_seq, float(inc_val), float(0.999 * s.mip_gap), tl,
                            int(self.node_limit or 0), self.dominance, t0,

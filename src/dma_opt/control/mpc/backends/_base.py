@@ -84,7 +84,8 @@ class MIPSolverBase:
         raise NotImplementedError
 
     # --- the contract ------------------------------------------------------------------------
-    def solve(self, problem: MPCProblem, warm_start: np.ndarray | None = None) -> MPCResult:
+    def solve(self, problem: MPCProblem, warm_start: np.ndarray | None = None, *,
+              deadline: float | None = None) -> MPCResult:
         """Solve one instance: update the data (state, previous, held, reference), re-solve.
 
         Parameters
@@ -95,6 +96,10 @@ class MIPSolverBase:
         warm_start : ndarray, shape (T, n_chains, P), optional
             A complete feasible plan, passed to the solver as a start solution (ignored, with a
             remark in the message, if it is infeasible for this problem).
+        deadline : float, optional
+            A :func:`time.perf_counter` time by which the solver stops with its best plan: its
+            time limit is the earlier of the settings' ``time_limit`` and what is left until
+            then.
 
         Returns
         -------
@@ -121,6 +126,8 @@ class MIPSolverBase:
                 notes.append("warm start ignored: the plan is infeasible for this problem")
         # no time limit in the settings: the budget's default, so no solve runs unbounded
         tl = s.time_limit if s.time_limit is not None else budget.current().mip_time_limit
+        if deadline is not None:  # the earlier of the two; a solver needs a positive limit
+            tl = min(tl, max(float(deadline) - time.perf_counter(), 1e-4))
         raw = self._run(bounds, start, tl, s.mip_gap)
         result = self._result(problem, raw, t0, notes)
         if result.status == "infeasible":
