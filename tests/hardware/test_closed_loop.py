@@ -238,12 +238,14 @@ class _Planner:
     def __init__(self, hang, release, ahead=2):
         self.hang, self.release, self.ahead = set(hang), release, ahead
         self.k, self.deadlines, self.plan_ahead, self.last_info = 0, [], (), None
+        self.applied = []
 
     def reset(self):
         self.k = 0
 
-    def step(self, m, deadline=None):
+    def step(self, m, deadline=None, applied=None):
         self.deadlines.append(deadline)
+        self.applied.append(None if applied is None else [int(n) for n in applied])
         if self.k in self.hang:
             self.release.wait(10.0)
         k, self.k = self.k, self.k + 1
@@ -278,6 +280,8 @@ def test_a_late_primary_applies_its_earlier_plan_before_the_fallback(tmp_path):
     assert [int(s.commanded[0][1]) for s in run.steps] == [0, 0, 0, 0, 1, 1, 0, 0]
     assert run.from_plan == [2, 3] and run.fell_back == [4, 5]
     assert all(d is not None for d in primary.deadlines)  # it takes deadline=: given it
+    # told at its next step what was applied instead of its answer: step 5's fallback pattern
+    assert primary.applied == [None, None, None, [0, 1, 0, 0], None]
     import pandas as pd
 
     df = pd.read_csv(log, comment="#")

@@ -194,8 +194,8 @@ class _Timed:
     def reset(self):
         self.k = 0
 
-    def step(self, m, deadline=None):
-        self.last_info = deadline
+    def step(self, m, deadline=None, applied=None):
+        self.last_info = deadline if applied is None else (deadline, list(applied))
         self.plan_ahead = (np.array([self.k + 1, 0, 0, 0]), np.array([self.k + 2, 0, 0, 0]))
         self.k += 1
         return np.array([self.k - 1, 0, 0, 0])
@@ -210,7 +210,9 @@ def test_the_deadline_goes_to_the_child_and_its_plan_comes_back():
         assert [list(p) for p in iso.plan_ahead] == [[1, 0, 0, 0], [2, 0, 0, 0]]
         iso.step(ms[1])  # no deadline: the child's step gets none
         assert iso.last_info is None and list(iso.plan_ahead[0]) == [2, 0, 0, 0]
+        iso.step(ms[2], deadline=7.0, applied=np.array([0, 1, 0, 0]))
+        assert iso.takes_applied and iso.last_info == (7.0, [0, 1, 0, 0])
     with IsolatedController(_baseline()) as iso:  # a controller without deadline= or a plan
-        assert not iso.takes_deadline
-        iso.step(ms[0], deadline=1.0)
+        assert not iso.takes_deadline and not iso.takes_applied
+        iso.step(ms[0], deadline=1.0, applied=np.zeros(4, dtype=int))
         assert iso.plan_ahead == ()

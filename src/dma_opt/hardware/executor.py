@@ -1360,8 +1360,9 @@ class DeadlineController:
     step applied since came from it), recorded in :attr:`from_plan`; only when there is none
     (no plan yet, the last answer had none, or it is used up) the fallback's pattern is used,
     recorded in :attr:`fell_back`.  The fallback is stepped at every step (so its observer sees
-    every measurement).  The primary continues from what was applied: the next measurement's
-    ``commanded``.  Call :meth:`close` (or use it as a context manager) to join the worker.
+    every measurement).  A primary whose ``step`` takes ``applied=`` is told, at its next step,
+    what was applied instead of its answer, and continues from it.  Call :meth:`close` (or use
+    it as a context manager) to join the worker.
 
     Parameters
     ----------
@@ -1400,7 +1401,7 @@ class DeadlineController:
         if not (math.isfinite(mg) and 0 <= mg < deadline):
             raise ParameterError(f"margin must be in [0, deadline = {deadline}) s but is "
                                  f"{margin!r}")
-        from dma_opt.hardware.isolated import takes_deadline
+        from dma_opt.hardware.isolated import takes_deadline, takes_keyword
 
         self.primary = primary
         self.fallback = fallback
@@ -1408,8 +1409,12 @@ class DeadlineController:
         self.margin = float(mg)
         self.on_fallback = on_fallback
         self.on_source = on_source
-        self._timed = bool(getattr(primary, "takes_deadline", False)) \
-            if hasattr(primary, "begin_step") else takes_deadline(primary)
+        split = hasattr(primary, "begin_step")
+        self._timed = bool(getattr(primary, "takes_deadline", False)) if split \
+            else takes_deadline(primary)
+        self._told = bool(getattr(primary, "takes_applied", False)) if split \
+            else takes_keyword(primary, "applied")
+        self._other: Any = None  # the last step's pattern when it was not the primary's
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dma-controller")
         self._busy: Any = None
         self.fell_back: list[int] = []
@@ -1427,12 +1432,21 @@ class DeadlineController:
         self.fell_back = []
         self.from_plan = []
         self._ahead, self._ahead_gap, self._ahead_age = [], None, 0
+        self._other = None
         self._k = 0
 
-    def _primary_step(self, measurement: Measurement, due: float) -> Any:
+    def _keywords(self, due: float) -> dict[str, Any]:
+        """``deadline=`` and ``applied=`` for a primary that takes them (``applied`` once)."""
+        kw: dict[str, Any] = {}
         if self._timed:
-            return self.primary.step(measurement, deadline=due)
-        return self.primary.step(measurement)
+            kw["deadline"] = due
+        if self._told and self._other is not None:
+            kw["applied"] = self._other
+        self._other = None
+        return kw
+
+    def _primary_step(self, measurement: Measurement, kw: dict[str, Any]) -> Any:
+        return self.primary.step(measurement, **kw)
 
     def step(self, measurement: Measurement) -> Any:
         """The primary's pattern if it answers within the deadline, else its earlier plan's
@@ -1450,7 +1464,8 @@ class DeadlineController:
         fb = self.fallback.step(measurement)
         pattern = None
         if self._busy is None or self._busy.done():
-            self._busy = self._pool.submit(self._primary_step, measurement, due)
+            self._busy = self._pool.submit(self._primary_step, measurement,
+                                           self._keywords(due))
             remaining = self.deadline - (time.perf_counter() - t_start)
             try:
                 pattern = self._busy.result(timeout=max(0.0, remaining))
@@ -1467,10 +1482,8 @@ class DeadlineController:
             prim.poll_step(0.0)
         began = not prim.busy
         if began:
-            if self._timed:
-                prim.begin_step(measurement, due)
-            else:
-                prim.begin_step(measurement)
+            kw = self._keywords(due)
+            prim.begin_step(measurement, kw.get("deadline"), kw.get("applied"))
         fb = self.fallback.step(measurement)
         pattern = None
         if began:
@@ -1500,6 +1513,8 @@ class DeadlineController:
             pattern = fb
             source, age, gap = "fallback", 0, None
             info = {"fallback": "deadline", "primary_info": info}
+        if source != "primary":
+            self._other = pattern  # told to the primary at its next step
         if self.on_source is not None:
             self.on_source(source, age, gap)
         self.last_info = info

@@ -39,25 +39,40 @@ class ControllerProcessError(DmaOptError, RuntimeError):
     not be sent back as it was (the message names it)."""
 
 
+def takes_keyword(controller: Any, name: str) -> bool:
+    """Whether ``controller.step`` accepts the keyword ``name``: ``deadline`` (a
+    :func:`time.perf_counter` time by which its answer is due) or ``applied`` (what was applied
+    at the previous instant instead of its answer), as
+    :meth:`dma_opt.control.mpc.controller.HybridMPC.step` does.
+
+    Parameters
+    ----------
+    controller : Controller
+        Any object with ``step``.
+    name : str
+        The keyword.
+    """
+    try:
+        return name in inspect.signature(controller.step).parameters
+    except (TypeError, ValueError):  # pragma: no cover - a builtin without a signature
+        return False
+
+
 def takes_deadline(controller: Any) -> bool:
-    """Whether ``controller.step`` accepts ``deadline=`` (a :func:`time.perf_counter` time by
-    which its answer is due, e.g. :meth:`dma_opt.control.mpc.controller.HybridMPC.step`).
+    """Whether ``controller.step`` accepts ``deadline=`` (:func:`takes_keyword`).
 
     Parameters
     ----------
     controller : Controller
         Any object with ``step``.
     """
-    try:
-        return "deadline" in inspect.signature(controller.step).parameters
-    except (TypeError, ValueError):  # pragma: no cover - a builtin without a signature
-        return False
+    return takes_keyword(controller, "deadline")
 
 
 def _serve(controller: Any, conn: Any, priority: int | None) -> None:
-    """The child: answer ``("step", m, deadline)``, ``("reset",)``, ``("close",)`` until
-    closed; a step's answer is ``("ok", pattern, (last_info, plan_ahead))``."""
-    timed = takes_deadline(controller)
+    """The child: answer ``("step", m, deadline, applied)``, ``("reset",)``, ``("close",)``
+    until closed; a step's answer is ``("ok", pattern, (last_info, plan_ahead))``."""
+    keys = [k for k in ("deadline", "applied") if takes_keyword(controller, k)]
     if priority is not None:
         from dma_opt.hardware.executor import set_realtime_priority
 
@@ -75,9 +90,9 @@ def _serve(controller: Any, conn: Any, priority: int | None) -> None:
         op = msg[0]
         try:
             if op == "step":
-                dl = msg[2] if len(msg) > 2 else None
-                out = controller.step(msg[1], deadline=dl) if timed and dl is not None \
-                    else controller.step(msg[1])
+                given = dict(zip(("deadline", "applied"), msg[2:], strict=False))
+                kw = {k: given[k] for k in keys if given.get(k) is not None}
+                out = controller.step(msg[1], **kw)
                 conn.send(("ok", out, (getattr(controller, "last_info", None),
                                        tuple(getattr(controller, "plan_ahead", ())))))
             elif op == "reset":
@@ -124,8 +139,9 @@ class IsolatedController:
         The latest of them (None before the first).
     plan_ahead : tuple
         The controller's ``plan_ahead`` after the latest answered step (empty if it has none).
-    takes_deadline : bool
-        The controller's ``step`` accepts ``deadline=`` (passed on to the child).
+    takes_deadline, takes_applied : bool
+        The controller's ``step`` accepts ``deadline=`` / ``applied=`` (passed on to the
+        child).
 
     Raises
     ------
@@ -149,6 +165,7 @@ class IsolatedController:
         self.last_info: Any = None
         self.plan_ahead: tuple = ()
         self.takes_deadline = takes_deadline(controller)
+        self.takes_applied = takes_keyword(controller, "applied")
         self._closed = False
         self._pending = False
         try:
@@ -205,7 +222,8 @@ class IsolatedController:
         self.last_info = None
         self.plan_ahead = ()
 
-    def begin_step(self, measurement: Any, deadline: float | None = None) -> None:
+    def begin_step(self, measurement: Any, deadline: float | None = None,
+                   applied: Any = None) -> None:
         """Send ``measurement`` to the child and return at once (:meth:`poll_step` takes the
         answer): the deadline controller does its fallback's step meanwhile.
 
@@ -217,8 +235,11 @@ class IsolatedController:
             A :func:`time.perf_counter` time (the clock is the machine's monotonic clock, the
             same in both processes) by which the answer is due; passed to the child
             controller's ``step`` if it takes ``deadline=`` (:attr:`takes_deadline`).
+        applied : pattern, optional
+            What was applied at the previous instant instead of the controller's answer;
+            passed on if its ``step`` takes ``applied=`` (:attr:`takes_applied`).
         """
-        self._send("step", measurement, deadline)
+        self._send("step", measurement, deadline, applied)
 
     def poll_step(self, timeout: float | None = 0.0) -> tuple[bool, Any]:
         """``(True, pattern)`` once the answer of :meth:`begin_step` is in (waiting at most
@@ -241,17 +262,17 @@ class IsolatedController:
         """A step was begun and its answer not yet taken."""
         return self._pending
 
-    def step(self, measurement: Any, deadline: float | None = None) -> Any:
+    def step(self, measurement: Any, deadline: float | None = None, applied: Any = None) -> Any:
         """The child controller's pattern for ``measurement`` (waits for it).
 
         Parameters
         ----------
         measurement : Measurement
             Sent to the child.
-        deadline : float, optional
+        deadline, applied : optional
             As :meth:`begin_step`.
         """
-        self.begin_step(measurement, deadline)
+        self.begin_step(measurement, deadline, applied)
         return self.poll_step(None)[1]
 
     def close(self, timeout: float = 5.0) -> None:

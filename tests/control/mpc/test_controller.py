@@ -250,11 +250,13 @@ def test_a_reference_jump_past_a_level_builds_no_table_in_a_step() -> None:
     assert set(ctl.solver._cut_tables) == prepared  # nothing built inside a step
 
 
-def test_it_continues_from_the_pattern_the_plant_reports_as_commanded() -> None:
-    """When another pattern than the MPC's last answer was applied (a fallback's, a real-time
-    loop's earlier plan), the next measurement's ``commanded`` says so and the MPC continues
-    from it: with a minimum dwell of 3 it must hold that pattern (a change just happened), so
-    its next answer is that pattern, whatever it had planned itself."""
+def test_it_continues_from_a_pattern_applied_instead_of_its_answer() -> None:
+    """When another pattern than the MPC's last answer was applied (a real-time loop's fallback
+    or earlier plan step), ``step(..., applied=)`` says so and the MPC continues from it: with a
+    minimum dwell of 3 it must hold that pattern (a change just happened), so its next answer
+    is that pattern, whatever it had planned itself.  The plant's ``commanded`` alone changes
+    nothing (a plant reports commands without its failed motor units, which the MPC's re-fire
+    logic must see as they were)."""
     ch, load = default_chain(), ReturnSpringLoad()
     ctl = HybridMPC(ch, load, SETTINGS)
     zero = np.zeros(4, dtype=np.int64)
@@ -262,13 +264,19 @@ def test_it_continues_from_the_pattern_the_plant_reports_as_commanded() -> None:
     assert len(ctl.plan_ahead) == SETTINGS.horizon - 1
     other = np.array([2, 2, 2, 0])
     assert not np.array_equal(np.sort(p0), np.sort(other))
-    p1 = ctl.step(Measurement(t=0.01, position=0.092, velocity=0.0, commanded=(other,)))
+    p1 = ctl.step(Measurement(t=0.01, position=0.092, velocity=0.0, commanded=(other,)),
+                  applied=other)
     assert ctl.records[-1].fallback == "" and ctl.records[-1].status != "infeasible"
     assert np.array_equal(p1, other)
-    # its own answer reported back changes nothing: the plan ahead is followed as made
+    # its own answer applied: the plan ahead is followed as made
     ahead = ctl.plan_ahead
     p2 = ctl.step(Measurement(t=0.02, position=0.092, velocity=0.0, commanded=(p1,)))
     assert np.array_equal(p2, other) and np.array_equal(np.sort(ahead[0][0]), np.sort(p2))
+    # without applied=, the same measurement leaves the MPC on its own answer p0
+    ctl.reset()
+    q0 = ctl.step(Measurement(t=0.0, position=0.092, velocity=0.0, commanded=(zero,)))
+    q1 = ctl.step(Measurement(t=0.01, position=0.092, velocity=0.0, commanded=(other,)))
+    assert np.array_equal(q0, p0) and not np.array_equal(np.sort(q1), np.sort(other))
 
 
 def test_deadline_in_the_past_answers_with_the_first_incumbent() -> None:

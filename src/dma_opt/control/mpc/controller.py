@@ -565,8 +565,7 @@ class HybridMPC:
 
         A real-time loop whose controller misses a compute deadline applies the next of them
         (the plan's step for that instant, made one step earlier), as long as every step
-        applied since came from the same plan; :meth:`step` then continues from the pattern the
-        plant reports as commanded.
+        applied since came from the same plan, and tells :meth:`step` (``applied=``).
         """
         if self._plan is None or self._previous is None:
             return ()
@@ -581,13 +580,18 @@ class HybridMPC:
             prev = pats
         return tuple(out)
 
-    def _sync_commanded(self, commanded: tuple[np.ndarray, ...]) -> None:
-        """Continue from the pattern the plant reports as commanded when it is not the one this
-        controller returned last (a fallback controller's, an earlier plan's step, a clip to
-        the healthy motor units): it is what acts, what the observer must predict with and
-        what the dwell counts from."""
-        applied = tuple(np.asarray(p, dtype=np.int64)[: ch.n_units]
-                        for p, ch in zip(commanded, self.chains, strict=True))
+    def _sync_applied(self, patterns: Any) -> None:
+        """Continue from ``patterns``, applied at the last instant instead of this controller's
+        answer (a fallback controller's, an earlier plan's step): it is what acts, what the
+        observer must predict with and what the dwell counts from."""
+        raw = patterns if isinstance(patterns, (tuple, list)) else (patterns,)
+        applied = []
+        for p, ch in zip(raw, self.chains, strict=True):
+            a = np.asarray(p)
+            if a.dtype == bool and a.ndim == 2:  # masks: their counts
+                a = a.sum(axis=-1)
+            applied.append(np.asarray(a, dtype=np.int64)[: ch.n_units])
+        applied = tuple(applied)
         if all(np.array_equal(a, b) for a, b in zip(applied, self._previous, strict=True)):
             return
         self._previous = applied
@@ -596,22 +600,25 @@ class HybridMPC:
         self._held = 1  # a change of pattern at the last instant, as far as this knows
         self._plan = None  # the shifted plan assumed its own first step
 
-    def step(self, measurement: Measurement, *,
-             deadline: float | None = None) -> np.ndarray | tuple[np.ndarray, ...]:
+    def step(self, measurement: Measurement, *, deadline: float | None = None,
+             applied: Any = None) -> np.ndarray | tuple[np.ndarray, ...]:
         """One control instant (module docstring steps 1-5); returns the pattern (or pair).
 
         Parameters
         ----------
         measurement : Measurement
             Position (and velocity, effective patterns, when the plant measures them) and the
-            pattern(s) commanded at the previous instant: when those differ from what this
-            controller returned last (another controller's pattern was applied), it continues
-            from them.
+            pattern(s) commanded at the previous instant.
         deadline : float, optional
             A :func:`time.perf_counter` time at which the solve stops with its best plan so
             far (its incumbent and gap, recorded), the earlier of it and ``time_limit``: a
             real-time loop's compute deadline, counted from the measurement rather than from
             the solve's start.
+        applied : pattern or tuple of patterns, optional
+            What was applied at the previous instant when it was not this controller's answer
+            (a real-time loop's fallback or earlier plan step, counts or masks per chain): the
+            controller continues from it (its dwell counter, its observer, the commands in
+            flight), not from its own discarded answer.
         """
         s = self.settings
         x = float(measurement.position)
@@ -627,8 +634,8 @@ class HybridMPC:
             else:
                 self._previous = tuple(np.zeros(ch.n_units, dtype=np.int64) for ch in self.chains)
             self._initial = self._previous
-        elif measurement.commanded:
-            self._sync_commanded(measurement.commanded)
+        if applied is not None:
+            self._sync_applied(applied)
         # the pattern the plant has now (it acts over the next step): measured where the plant
         # senses its motor units (the simulator does); otherwise, as the delay model has it, the
         # command issued delay_steps instants ago (the oldest in flight), or the pattern the
