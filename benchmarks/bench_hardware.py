@@ -12,17 +12,19 @@ deadline is a step acknowledged later than its planned time plus one control per
     difference);
   - ``serial -> emulator process``: pyserial over a pseudo-terminal to ``dma-opt emulator`` in a
     separate process (COBS + CRC-32 frames, one acknowledged SET_PATTERN per step);
-  - ``serial -> emulator thread``: the same with the emulator in this process (shares the GIL);
-  each with the executor's wait as it is (a 0.1 ms fair-scheduler slice requested; sleep, then
-  spin the last 0.3 ms, 0.5 ms under SCHED_FIFO) and, as the baseline, the previous wait (no
-  slice request; spin the last 2 ms whatever the policy);
+  - the same under SCHED_FIFO (host loop and emulator process);
 * closed loop, 100 Hz, ``--closed-seconds`` s: measure (MEASURE), hybrid MPC (horizon 10, exact
-  search with a solver time limit, deadline 5 ms with the baseline as fallback), assign, write
-  (SET_PATTERN), on the emulator process in real time: the MPC in a worker thread of the loop's
-  process with a 4 ms limit (with the previous wait: the baseline, what was run before; and
-  with the wait as it is), and in its own process
-  (:class:`dma_opt.hardware.isolated.IsolatedController`) with a 3 ms limit; and the baseline
-  controller alone.
+  search, in its own process, :class:`dma_opt.hardware.isolated.IsolatedController`), assign,
+  write (SET_PATTERN), on the emulator process in real time, compute deadline 5 ms with the
+  baseline as fallback:
+  - ``previous`` (the baseline of this comparison): the MPC as ``dma-opt run`` ran it before,
+    its solver limited to 3 ms from the solve's own start, the fallback's pattern on any late
+    answer (the MPC is wrapped so that it takes no deadline and offers no plan ahead);
+  - ``anytime``: as ``dma-opt run`` runs it now: the search stops a margin (1 ms) before the
+    step's deadline, counted from the measurement, with its best plan and gap; a late answer
+    applies the next step of the last plan in time; the fallback only without one;
+  - the same under SCHED_FIFO (host loop, MPC's process just below it, emulator process);
+  - the baseline controller alone.
 
 Every variant of a comparison runs in this process, interleaved: each row is ``--rounds`` runs
 of a ``1/rounds`` share of its length, in rotation with the other rows of its group, pooled, so
@@ -35,7 +37,7 @@ on a shared machine the scheduler, not the code, sets the tail.
 from __future__ import annotations
 
 import argparse
-import functools
+import math
 import os
 import platform
 import signal
@@ -46,15 +48,13 @@ from pathlib import Path
 import numpy as np
 
 from dma_opt.errors import DmaOptError
-from dma_opt.hardware import executor, schedule_from_counts
-from dma_opt.hardware.backends import DryRunBackend, EmulatorBackend, SerialBackend
-from dma_opt.hardware.emulator import DeviceEmulator
-from dma_opt.hardware.executor import Clock, execute_schedule, run_on_device
+from dma_opt.hardware import schedule_from_counts
+from dma_opt.hardware.backends import DryRunBackend, SerialBackend
+from dma_opt.hardware.executor import execute_schedule, run_on_device
 from dma_opt.hardware.isolated import IsolatedController
 from dma_opt.model import default_chain
 from dma_opt.model.loads import ReturnSpringLoad
 
-_section = executor.realtime_section
 CHAIN = default_chain()
 LOAD = ReturnSpringLoad()
 DT = 0.01
@@ -120,6 +120,8 @@ def main(argv: list[str] | None = None) -> int:
     R = max(1, int(args.rounds))
     rt = args.realtime_priority
     load0 = os.getloadavg()
+    n_open, n_closed = 3, 4
+    est = (args.seconds * n_open + args.closed_seconds * n_closed) * 1.1 + 12 * R
     lines = [
         "# Hardware timing: open-loop playback and closed-loop MPC at 100 Hz",
         "",
@@ -128,24 +130,22 @@ def main(argv: list[str] | None = None) -> int:
          f"{load0[2]:.2f} (1 / 5 / 15 min)."),
         (f"Regenerate: `.venv/bin/python benchmarks/bench_hardware.py --seconds {args.seconds:g} "
          f"--closed-seconds {args.closed_seconds:g} --rounds {R} --ack-timeout "
-         f"{args.ack_timeout:g}` (about {8.5 * args.seconds + 4.5 * args.closed_seconds + 30 * R:.0f} s)."),
+         f"{args.ack_timeout:g}` (about {est:.0f} s)."),
         "",
         ("Lateness = send time - planned time (ms; closed loop: the step's start, its MEASURE "
          "request); ack = write sent to acknowledged (ms); missed = steps whose write was "
          "acknowledged more than one control period (10 ms) after their planned time; skipped "
          "(closed loop) = control instants the overrun policy skipped because the previous "
-         "step ended more than 1 ms past them (nothing written for them; not in 'steps'). "
-         "'previous wait' rows: the executor's wait before this change (no slice request, "
-         "spin the last 2 ms whatever the policy), the baseline of the row below it; the "
-         "others use the wait as it is (a 0.1 ms fair-scheduler slice requested, spin the last "
-         "0.3 ms; 0.5 ms under SCHED_FIFO). SCHED_FIFO rows: the host loop "
+         "step ended more than 1 ms past them (nothing written for them; not in 'steps'); "
+         "fell back = steps that applied the baseline's pattern; earlier plan = steps that "
+         "applied the next step of the MPC's last plan in time. SCHED_FIFO rows: the host loop "
          f"under the real-time policy at priority {rt}, the MPC's process at {max(1, rt - 1)}, "
          f"the emulator process at {max(1, rt - 5)}. "
          f"Each row pools {R} interleaved runs of 1/{R} of its length (see the script)."),
         "",
         ("| run | steps | lateness median | p90 | p99 | p99.9 | max | ack median | ack p99 | "
-         "missed | skipped |"),
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+         "missed | skipped | fell back | earlier plan |"),
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     print("\n".join(lines), flush=True)
 
@@ -154,51 +154,26 @@ def main(argv: list[str] | None = None) -> int:
         print(line, flush=True)
 
     sched = _schedule(args.seconds / R)
-
-    def previous(fn):
-        """The executor as it was before: no fair-scheduler slice request in the timed loop
-        (``realtime_section(latency_slice=None)``), and the 2 ms spin (``Clock(spin=0.002)``,
-        given by the rows)."""
-        def run():
-            executor.realtime_section = functools.partial(_section, latency_slice=None)
-            try:
-                return fn()
-            finally:
-                executor.realtime_section = _section
-        return run
-
     emu_prio = ("--realtime-priority", str(max(1, rt - 5)))
-    old_wait = 0.002  # the previous Clock: spin the last 2 ms under any policy
 
-    def open_emu(spin, prio=None):
+    def open_emu(prio=None):
         def run():
             emu = EmulatorProcess(*(() if prio is None else emu_prio))
             try:
                 return execute_schedule(sched, SerialBackend(emu.port, CHAIN,
                                                              ack_timeout=args.ack_timeout),
-                                        clock=Clock(spin=spin), realtime_priority=prio)
+                                        realtime_priority=prio)
             finally:
                 emu.close()
         return run
 
-    def open_dry(spin, prio=None):
-        return lambda: execute_schedule(sched, DryRunBackend(CHAIN), clock=Clock(spin=spin),
-                                        realtime_priority=prio)
-
-    def open_thread(spin):
-        return lambda: execute_schedule(
-            sched, EmulatorBackend(DeviceEmulator(CHAIN, LOAD, 0.095), CHAIN,
-                                   ack_timeout=args.ack_timeout), clock=Clock(spin=spin))
+    def open_dry(prio=None):
+        return lambda: execute_schedule(sched, DryRunBackend(CHAIN), realtime_priority=prio)
 
     open_rows = [
-        ("open loop, dry-run, previous wait (baseline)", previous(open_dry(old_wait))),
-        ("open loop, dry-run (host clock only)", open_dry(None)),
-        ("open loop, dry-run, SCHED_FIFO", open_dry(None, rt)),
-        ("open loop, serial -> emulator process, previous wait (baseline)",
-         previous(open_emu(old_wait))),
-        ("open loop, serial -> emulator process", open_emu(None)),
-        ("open loop, serial -> emulator process, SCHED_FIFO", open_emu(None, rt)),
-        ("open loop, serial -> emulator thread (same process)", open_thread(None)),
+        ("open loop, dry-run (host clock only)", open_dry()),
+        ("open loop, serial -> emulator process", open_emu()),
+        ("open loop, serial -> emulator process, SCHED_FIFO", open_emu(rt)),
     ]
 
     from dma_opt.control.baseline import BaselineController, BaselineSettings
@@ -208,87 +183,122 @@ def main(argv: list[str] | None = None) -> int:
         return BaselineController((CHAIN,), LOAD, BaselineSettings(reference=0.09,
                                                                    control_period=DT))
 
-    # built (and their kernels warmed) before the runs
-    mpc_thread = make_mpc((CHAIN,), LOAD, default_settings(0.09, horizon=10, time_limit=0.004))
-    mpc_proc = make_mpc((CHAIN,), LOAD, default_settings(0.09, horizon=10, time_limit=0.003))
-    mpc_fifo = make_mpc((CHAIN,), LOAD, default_settings(0.09, horizon=10, time_limit=0.003))
-    solve: dict[str, list[float]] = {}
-    fell: dict[str, list[int]] = {}
+    class Previous:
+        """The MPC as ``dma-opt run`` drove it before: no ``deadline=`` (its solver's own
+        3 ms limit from the solve's start) and no plan ahead (a late answer: the fallback)."""
 
-    def closed(key, mpc=None, isolate=False, prio=None, clock=None):
+        def __init__(self, mpc):
+            self.mpc = mpc
+
+        @property
+        def last_info(self):
+            return self.mpc.last_info
+
+        def reset(self):
+            self.mpc.reset()
+
+        def step(self, m):
+            return self.mpc.step(m)
+
+    # built (and their kernels warmed) before the runs
+    mpc_prev = make_mpc((CHAIN,), LOAD, default_settings(0.09, horizon=10, time_limit=0.003))
+    mpc_any = make_mpc((CHAIN,), LOAD, default_settings(0.09, horizon=10, time_limit=0.005))
+    mpc_fifo = make_mpc((CHAIN,), LOAD, default_settings(0.09, horizon=10, time_limit=0.005))
+    solve: dict[str, list[float]] = {}
+    gaps: dict[str, list[float]] = {}
+    xs: dict[str, list[float]] = {}
+    counts: dict[str, list[int]] = {}
+
+    def closed(key, mpc=None, prio=None, wrap=None):
         def run():
             emu = EmulatorProcess("--x0", "0.095", *(() if prio is None else emu_prio))
-            ctl = mpc
-            if isolate:  # under SCHED_FIFO the controller's process is too, just below the loop
-                ctl = IsolatedController(mpc, realtime_priority=None if prio is None
+            ctl = None
+            if mpc is not None:  # under SCHED_FIFO the controller's process is too
+                ctl = IsolatedController(mpc if wrap is None else wrap(mpc),
+                                         realtime_priority=None if prio is None
                                          else max(1, prio - 1))
             try:
                 run = run_on_device(
                     SerialBackend(emu.port, CHAIN, ack_timeout=args.ack_timeout), (CHAIN,),
                     baseline() if ctl is None else ctl, args.closed_seconds / R,
                     control_period=DT, fallback=None if ctl is None else baseline(),
-                    deadline=None if ctl is None else 0.005, realtime_priority=prio,
-                    clock=clock)
+                    deadline=None if ctl is None else 0.005, realtime_priority=prio)
             finally:
                 emu.close()
-                if isolate:
+                if ctl is not None:
                     ctl.close()
-            if mpc is not None:
-                recs = ctl.infos if isolate else list(mpc.records)  # reset at the run's start
+            c = counts.setdefault(key, [0, 0, 0])
+            c[0] += len(run.fell_back)
+            c[1] += len(run.from_plan)
+            c[2] += len(run.steps)
+            xs.setdefault(key, []).append(float(run.x[-1]))
+            if ctl is not None:
+                recs = [r for r in ctl.infos if r is not None]
                 solve.setdefault(key, []).extend(r.solve_time_s * 1e3 for r in recs)
-                f = fell.setdefault(key, [0, 0])
-                f[0] += len(run.fell_back)
-                f[1] += len(run.steps)
+                gaps.setdefault(key, []).extend(r.gap for r in recs if math.isfinite(r.gap))
             return run
         return run
 
     closed_rows = [
-        (("closed loop, MPC in a thread (time limit 4 ms, deadline 5 ms, fallback baseline) "
-          "-> emulator process, previous wait (baseline)"),
-         previous(closed("thread-previous", mpc_thread, clock=Clock(spin=old_wait)))),
-        ("closed loop, MPC in a thread (as above)", closed("thread", mpc_thread)),
-        (("closed loop, MPC in its own process (time limit 3 ms, deadline 5 ms, fallback "
-         "baseline) -> emulator process"), closed("process", mpc_proc, isolate=True)),
-        ("closed loop, MPC in its own process (as above), SCHED_FIFO",
-         closed("process-fifo", mpc_fifo, isolate=True, prio=rt)),
-        ("closed loop, baseline controller -> emulator process", closed("baseline")),
+        (("closed loop, MPC previous (solver limit 3 ms from its start; late: baseline) "
+          "-> emulator process (baseline)"), "previous", closed("previous", mpc_prev,
+                                                               wrap=Previous)),
+        (("closed loop, MPC anytime (stops 1 ms before the 5 ms deadline; late: its earlier "
+          "plan, else baseline) -> emulator process"), "anytime", closed("anytime", mpc_any)),
+        ("closed loop, MPC anytime (as above), SCHED_FIFO", "anytime-fifo",
+         closed("anytime-fifo", mpc_fifo, prio=rt)),
+        ("closed loop, baseline controller -> emulator process", "baseline",
+         closed("baseline")),
     ]
 
     def group(rows) -> None:
         """Run the rows interleaved, R rounds; emit each pooled."""
-        got: dict[str, list] = {name: [] for name, _ in rows}
+        got: dict[str, list] = {row[0]: [] for row in rows}
         failed: dict[str, str] = {}
         for _ in range(R):
-            for name, fn in rows:
+            for name, *_key, fn in rows:
                 if name in failed:
                     continue
                 try:
                     got[name].append(fn())
                 except DmaOptError as exc:  # e.g. the link is lost on a saturated machine
                     failed[name] = str(exc).splitlines()[0]
-        for name, _ in rows:
+        for name, *key in rows:
             if name in failed:
-                emit(f"| {name} | failed: {failed[name]} | | | | | | | | | |")
+                emit(f"| {name} | failed: {failed[name]} | | | | | | | | | | | |")
                 continue
             reps = got[name]
             pooled = [r for rep in reps for r in rep.rows]
-            skipped = sum(rep.timing.skipped for rep in reps) if name.startswith("closed") \
-                else None
-            emit(_row(name, pooled, sum(rep.timing.missed for rep in reps), skipped))
+            closed_row = name.startswith("closed")
+            skipped = sum(rep.timing.skipped for rep in reps) if closed_row else None
+            line = _row(name, pooled, sum(rep.timing.missed for rep in reps), skipped)
+            if closed_row and len(key) == 2:
+                c = counts.get(key[0], [0, 0, 0])
+                line += f" {c[0]} | {c[1]} |"
+            else:
+                line += " - | - |"
+            emit(line)
 
     group(open_rows)
     group(closed_rows)
     load1 = os.getloadavg()
     emit("")
-    for key, label in (("thread-previous", "MPC in a thread, time limit 4 ms, previous wait"),
-                       ("thread", "MPC in a thread, time limit 4 ms"),
-                       ("process", "MPC in its own process, time limit 3 ms"),
-                       ("process-fifo", "the same, SCHED_FIFO")):
+    for key, label in (("previous", "MPC previous"), ("anytime", "MPC anytime"),
+                       ("anytime-fifo", "MPC anytime, SCHED_FIFO"),
+                       ("baseline", "baseline controller")):
+        if key not in counts:
+            continue
+        c = counts[key]
+        text = (f"{label}: {c[0]} of {c[2]} steps fell back to the baseline, {c[1]} applied "
+                f"the MPC's earlier plan; final position per run "
+                f"{', '.join(f'{x * 1e3:.2f}' for x in xs[key])} mm (reference 90 mm)")
         if solve.get(key):
             a = np.array(solve[key])
-            emit(f"{label}: solve time median {np.median(a):.2f} ms, p99 "
-                 f"{np.percentile(a, 99):.2f} ms, max {a.max():.2f} ms over {a.size} answered "
-                 f"steps; {fell[key][0]} of {fell[key][1]} steps fell back to the baseline.")
+            g = np.array(gaps[key]) if gaps.get(key) else np.array([np.nan])
+            text += (f"; solve time median {np.median(a):.2f} ms, p99 {np.percentile(a, 99):.2f}"
+                     f" ms, max {a.max():.2f} ms over {a.size} answers (late ones too); gap "
+                     f"median {np.median(g):.2g}, p99 {np.percentile(g, 99):.2g}")
+        emit(text + ".")
     emit(f"Load average at the end: {load1[0]:.2f} / {load1[1]:.2f} / {load1[2]:.2f}.")
     out = Path(args.out)
     from dma_opt.io import write_text_atomic

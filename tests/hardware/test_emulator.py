@@ -270,6 +270,75 @@ def test_failed_motor_unit_is_assigned_around_and_the_run_goes_on(tmp_path):
     _assert_all_off(emu)
 
 
+def test_a_failure_whose_fault_frame_was_lost_is_learnt_from_the_status_and_the_run_goes_on():
+    """The device fails motor unit 0 of unit 0 after step 9 but its FAULT frame never reaches
+    the host (lost or corrupted on the wire; a device may also refuse first and report after):
+    step 10 names the motor unit, the device refuses it (NACK BAD_MASK), the host asks for the
+    device's STATUS, learns the failure from its failed mask, re-assigns step 10 and goes on,
+    as it does when the FAULT arrives."""
+    from dma_opt.hardware.protocol import FaultCode
+
+    s = _schedule()
+    emu = _emu()
+    real_fault = emu._fault
+
+    def lossy(code, *a):  # the MOTOR_UNIT_FAILED frame is lost on the wire
+        if code is not FaultCode.MOTOR_UNIT_FAILED:
+            real_fault(code, *a)
+
+    emu._fault = lossy
+    be = _Hooked(emu, _fail_at(emu, 9, [(0, 0, 0)]))
+    rep = execute_schedule(s, be)
+    assert [(f.chain, f.unit, f.motor_unit) for f in rep.failures] == [(0, 0, 0)]
+    assert rep.timing.steps == s.n_steps and rep.clipped == [] and be.retransmissions == 0
+    _, later = _set_patterns_after_fault(emu)
+    assert later and not any(h.masks[0, 0, 0] for h in later)
+    assert [r["counts"] for r in rep.rows] == [
+        " ".join(",".join(str(int(n)) for n in ch) for ch in m.sum(axis=-1)) for m in s.masks]
+    _assert_all_off(emu)
+
+
+def test_a_refusal_the_status_does_not_explain_is_a_device_fault():
+    """BAD_MASK with no failed motor unit in the device's STATUS: not a failure the run can go
+    around, so the run stops (every solenoid off) with the refusal."""
+    emu = _emu()
+    real_handle = emu._handle
+
+    def refuses_step_3(msg):  # a device that refuses step 3 for no reason it reports
+        from dma_opt.hardware.protocol import MsgType, NackReason
+
+        if msg.type is MsgType.SET_PATTERN and msg["step"] == 3:
+            emu._send(emu._nack(msg, NackReason.BAD_MASK))
+            return
+        real_handle(msg)
+
+    emu._handle = refuses_step_3
+    with pytest.raises(DeviceFault, match="BAD_MASK"):
+        execute_schedule(_schedule(), EmulatorBackend(emu, CHAIN, ack_timeout=ACK))
+    _assert_all_off(emu)
+
+
+def test_a_timed_failure_is_applied_before_the_first_frame_after_its_time():
+    """``fail_motor_unit_at``: the serving thread fails the motor unit before it handles any
+    frame that arrives at or after its time, so every step planned after it finds it failed."""
+    s = _schedule()
+    emu = _emu()
+    emu.fail_motor_unit_at(0.045, 0, 0, 0)
+    rep = execute_schedule(s, EmulatorBackend(emu, CHAIN, ack_timeout=ACK))
+    assert [(f.chain, f.unit, f.motor_unit) for f in rep.failures] == [(0, 0, 0)]
+    ((c, i, j, t_dev),) = emu.failures_applied
+    assert (c, i, j) == (0, 0, 0)
+    assert t_dev - emu._origin >= 0.045  # not before its time (after the first command)
+    # no state driven after it has the motor unit on; the schedule's counts were all kept
+    later = [h for h in emu.snapshot()[2] if h.cause == "set_pattern" and h.device_time > t_dev]
+    assert later and not any(h.masks[0, 0, 0] for h in later)
+    assert [r["counts"] for r in rep.rows] == [
+        " ".join(",".join(str(int(n)) for n in ch) for ch in m.sum(axis=-1)) for m in s.masks]
+    with pytest.raises(Exception, match="after must be >= 0"):
+        emu.fail_motor_unit_at(-1.0, 0, 0, 0)
+    _assert_all_off(emu)
+
+
 def test_counts_above_the_healthy_motor_units_are_clipped_and_recorded():
     s = _schedule()  # unit 1 asks for 3 motor units in steps 8..15
     emu = _emu()

@@ -747,21 +747,31 @@ def _cmd_emulator(args: argparse.Namespace) -> int:
           f"{', lockstep' if args.lockstep else ''}); Ctrl-C to stop", file=sys.stderr,
           flush=True)
     t_end = math.inf if args.duration is None else time.monotonic() + args.duration
+    # the serving thread fails them at their time (before it handles a frame that arrives
+    # later), not this thread: a busy machine may wake this one late
+    for t_fail, c, i, j in failures:
+        emu.fail_motor_unit_at(t_fail, c, i, j)
+    told = 0
+
+    def tell() -> int:
+        done = list(emu.failures_applied)
+        for c, i, j, t_dev in done[told:]:
+            print(f"dma-opt emulator: chain {'AB'[c]} unit {i} motor unit {j} failed (device "
+                  f"time {t_dev:.6f} s)", file=sys.stderr, flush=True)
+        return len(done)
+
     try:
         while not stop["flag"] and time.monotonic() < t_end:
             time.sleep(0.01 if failures else 0.05)
             if emu.error is not None:
                 raise CliError(f"emulator failed: {emu.error}")
-            while failures and emu.run_time() is not None and emu.run_time() >= failures[0][0]:
-                _, c, i, j = failures.pop(0)
-                emu.fail_motor_unit(c, i, j)
-                print(f"dma-opt emulator: chain {'AB'[c]} unit {i} motor unit {j} failed",
-                      file=sys.stderr, flush=True)
+            told = tell()
     except KeyboardInterrupt:
         pass
     finally:
         emu.stop()
         signal.signal(signal.SIGTERM, old)
+        tell()
     print(f"dma-opt emulator: stopped after {emu.rx_frames} frames, {emu.watchdog_trips} "
           "watchdog trip(s)", file=sys.stderr)
     return 0

@@ -438,6 +438,11 @@ class SerialBackend:
                                 NackReason._value2member_map_ else m["reason"]
                             if reason is NackReason.BAD_MASK and mtype is MsgType.SET_PATTERN:
                                 self._raise_if_failed(fields["mask"], seq)
+                                # a motor unit may have failed without its FAULT having reached
+                                # this host (a frame lost or corrupted on the wire, or a device
+                                # that refuses first and reports after): its STATUS says which
+                                self._learn_failures_from_status()
+                                self._raise_if_failed(fields["mask"], seq)
                             raise DeviceFault(f"{self.name}: device refused {mtype.name} "
                                               f"(seq {seq}): {getattr(reason, 'name', reason)}")
                         self._last_sent, self._last_attempts = sent, attempt
@@ -463,14 +468,26 @@ class SerialBackend:
         if f["code"] == FaultCode.MOTOR_UNIT_FAILED:
             c, i, j = int(f["chain"]), int(f["unit"]), int(f["motor_unit"])
             if c < self.shape[0] and i < self.shape[1] and j < self.shape[2]:
-                fail = MotorUnitFailure(c, i, j, f["device_time_us"] * 1e-6)
-                if not any((g.chain, g.unit, g.motor_unit) == (c, i, j)
-                           for g in self.motor_unit_failures):
-                    self.motor_unit_failures.append(fail)
-                    self._new_failures.append(fail)
-                self._healthy[c, i, j] = False
+                self._record_failure(c, i, j, f["device_time_us"] * 1e-6)
                 return
         self.faults.append(f)
+
+    def _record_failure(self, c: int, i: int, j: int, device_time: float) -> None:
+        """A motor unit the device reports failed: recorded once, never energised again."""
+        if not any((g.chain, g.unit, g.motor_unit) == (c, i, j)
+                   for g in self.motor_unit_failures):
+            fail = MotorUnitFailure(c, i, j, device_time)
+            self.motor_unit_failures.append(fail)
+            self._new_failures.append(fail)
+        self._healthy[c, i, j] = False
+
+    def _learn_failures_from_status(self) -> None:
+        """Ask the device for its STATUS (HELLO) and record every motor unit it reports failed
+        that this host still took for healthy (with the STATUS's device time)."""
+        st = self._request(MsgType.HELLO, {}, want=MsgType.STATUS)
+        failed = unpack_masks(st["failed"], self.shape) & self._healthy
+        for c, i, j in np.argwhere(failed):
+            self._record_failure(int(c), int(i), int(j), st["device_time_us"] * 1e-6)
 
     def take_failures(self) -> list[MotorUnitFailure]:
         """The motor units reported failed since the last call (the executor re-assigns)."""

@@ -234,6 +234,9 @@ class DeviceEmulator:
         self._last_reply = b""
         self._muted = False
         self._pending_failures: list[tuple[int, int, int]] = []
+        self._timed_failures: list[tuple[float, int, int, int]] = []  # (run time, c, i, j)
+        #: Motor units failed during the run, in order: (chain, unit, motor unit, device time).
+        self.failures_applied: list[tuple[int, int, int, float]] = []
 
     # --- lifecycle ------------------------------------------------------------------------------
     @property
@@ -331,6 +334,28 @@ class DeviceEmulator:
             raise ParameterError(f"chain {chain} unit {unit} has no motor unit {motor_unit}")
         with self._lock:
             self._pending_failures.append((chain, unit, motor_unit))
+
+    def fail_motor_unit_at(self, after: float, chain: int, unit: int, motor_unit: int) -> None:
+        """Make a motor unit fail ``after`` s after the first SET_PATTERN or MEASURE
+        (:meth:`run_time`): the serving thread applies it before it handles the first frame
+        that arrives at or after that time (or in its first pass after it, at most a couple of
+        milliseconds later), so a frame planned after that time always finds it failed, however
+        busy the machine.
+
+        Parameters
+        ----------
+        after : float
+            Seconds after the first command (>= 0).
+        chain, unit, motor_unit : int
+            Which motor unit fails.
+        """
+        if not (math.isfinite(after) and after >= 0):
+            raise ParameterError(f"after must be >= 0 (s) but is {after!r}")
+        if not self.valid[chain, unit, motor_unit]:
+            raise ParameterError(f"chain {chain} unit {unit} has no motor unit {motor_unit}")
+        with self._lock:
+            self._timed_failures.append((float(after), chain, unit, motor_unit))
+            self._timed_failures.sort()
 
     # --- the device ------------------------------------------------------------------------------
     def _now(self) -> float:
@@ -512,7 +537,13 @@ class DeviceEmulator:
                     except OSError:
                         data = b""
                 with self._lock:
+                    if self._timed_failures and self._origin is not None:
+                        rt = self._now() - self._origin
+                        while self._timed_failures and self._timed_failures[0][0] <= rt:
+                            _, c, i, j = self._timed_failures.pop(0)
+                            self._pending_failures.append((c, i, j))
                     for c, i, j in self._pending_failures:
+                        self.failures_applied.append((c, i, j, self._now()))
                         self.failed[c, i, j] = True
                         self.flags |= Flag.FAULT
                         self._drive(self.outputs & ~self.failed, "fault")
