@@ -550,10 +550,13 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--controller", choices=["mpc", "baseline"], default="mpc",
                    help="controller (default mpc)")
     p.add_argument("--fallback", choices=["baseline", "all-off", "none"], default="baseline",
-                   help="used when the controller misses its deadline (default baseline)")
+                   help="used when the controller misses its deadline and has no earlier plan "
+                        "to go on with (default baseline)")
     p.add_argument("--compute-deadline", type=float, default=None, metavar="S",
-                   help="seconds the controller may take per step before the fallback answers "
-                        "(default half the control period)")
+                   help="seconds the controller may take per step, from the measurement; the "
+                        "MPC stops its search shortly before with its best plan, a late answer "
+                        "is replaced by its earlier plan, else the fallback's (default half the "
+                        "control period)")
     deprecated_alias(p, "--deadline", "--compute-deadline", "compute_deadline", float)
     p.add_argument("--overrun", choices=["skip", "run-late"], default="skip",
                    help="after a step that ends late: skip the instants it overran and go on "
