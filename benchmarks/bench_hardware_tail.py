@@ -41,23 +41,11 @@ from pathlib import Path
 import numpy as np
 
 from dma_opt.errors import DmaOptError
-from dma_opt.hardware import schedule_from_counts
 from dma_opt.hardware.backends import DryRunBackend, SerialBackend
 from dma_opt.hardware.executor import execute_schedule
-from dma_opt.model import default_chain
-from dma_opt.model.loads import ReturnSpringLoad
 
-CHAIN = default_chain()
-LOAD = ReturnSpringLoad()
-DT = 0.01
-
-
-def _schedule(seconds: float):
-    K = round(seconds / DT)
-    cycle = np.array([[0, 0, 0, 0], [2, 1, 0, 0], [4, 2, 1, 0], [3, 3, 3, 0], [1, 0, 0, 0]])
-    counts = np.repeat(cycle, 3, axis=0)  # 3-step dwell: 30 ms >= the 30 ms switch-on time
-    counts = np.tile(counts, (K // len(counts) + 1, 1))[:K]
-    return schedule_from_counts(CHAIN, LOAD, counts, DT)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_hardware import CHAIN, DT, LOAD, _schedule
 
 
 # --- the device side (run as a subprocess of this script) ---------------------------------------
