@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from _oracle import enumerate_problem
 from test_search import antagonistic, failed_units
+from test_search_hard import GRID, _model, _settings  # the same small instances
 
 from dma_opt.control.mpc._kernels import _atomic_xchg
 from dma_opt.control.mpc.problem import MPCProblem, MPCSettings, evaluate_plan
@@ -24,18 +25,6 @@ from dma_opt.model import default_chain
 from dma_opt.model.loads import ReturnSpringLoad
 from dma_opt.model.pattern_sets import chain_patterns
 from dma_opt.model.prediction import PredictionModel
-
-GRID = (5, 7, 3)
-
-
-def _model() -> PredictionModel:
-    return PredictionModel(default_chain(2), ReturnSpringLoad(return_length=0.060), 0.01)
-
-
-def _settings(**kw) -> MPCSettings:
-    base = {"reference": 0.045, "x_min": 0.038, "x_max": 0.052, "mip_gap": 1e-9}
-    base.update(kw)
-    return MPCSettings(**base)
 
 
 def _instances(model: PredictionModel, st: MPCSettings, seed: bytes, n: int):
