@@ -47,3 +47,29 @@ def test_position_only_loop_holds_the_reference_as_the_sensed_one_does(make) -> 
     # without the effective patterns: the same band (before the fix: 87.1 .. 92.5 mm)
     assert np.abs(blind - 0.090).max() < 0.3e-3
     assert abs(blind.mean() - sensed.mean()) < 0.1e-3
+
+
+LATENCY = 0.006  # s: a device loop's write, after the measurement (its 5 ms compute deadline)
+
+
+def _hybrid_told(latency: float):
+    from dma_opt.control.mpc.controller import HybridMPCOptions
+
+    opts = HybridMPCOptions(control_period=DT, latency=latency)
+    return make_mpc(CFG.chains(), LOAD, CFG.mpc, opts, switch_on_time=CFG.plant.switch_on_time,
+                    switch_off_time=CFG.plant.switch_off_time)
+
+
+def test_a_latency_the_mpc_is_not_told_of_makes_it_limit_cycle_and_telling_it_cures_it() -> None:
+    """The pattern computed from the measurement at t_k reaches the plant at t_k + 6 ms (a
+    device loop).  Not told, the MPC swings by millimetres (the emulator's 86-94 mm); told
+    (``HybridMPCOptions.latency``), it holds the simulator's band again."""
+    def late() -> PositionOnlyPlant:
+        return PositionOnlyPlant(Plant(CHAIN, LOAD, 0.095, 0.0), command_latency=LATENCY,
+                                 control_period=DT)
+
+    untold = _last_positions(late(), _hybrid_told(0.0), t_final=3.0, n=100)
+    told = _last_positions(late(), _hybrid_told(LATENCY), t_final=3.0, n=100)
+    assert np.ptp(untold) > 3e-3  # a limit cycle of several millimetres
+    assert np.abs(told - 0.090).max() < 0.3e-3
+    assert abs(told.mean() - 0.090) < 0.1e-3

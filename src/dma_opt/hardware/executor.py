@@ -927,6 +927,17 @@ _CLOSED_COLUMNS = ("step", "instant", "skipped", "planned_s", "started_s", "sent
 OVERRUN_POLICIES = ("skip", "run-late")
 
 
+def _check_latency(latency: float | None, control_period: float) -> float | None:
+    """``command_latency``: None or a number in [0, control_period)."""
+    if latency is None:
+        return None
+    tau = float(latency)
+    if not (math.isfinite(tau) and 0.0 <= tau < control_period):
+        raise ParameterError(f"command_latency must be in [0, control_period = "
+                             f"{control_period}) s but is {latency!r}")
+    return tau
+
+
 class DevicePlant:
     """A device as a :class:`~dma_opt.sim.protocol.PlantInterface` for :func:`dma_opt.sim.run_loop`.
 
@@ -949,6 +960,16 @@ class DevicePlant:
       delays the following ones until the loop has caught up (a loop slower than its period
       never does).  For comparisons that need every instant (the emulator in lockstep against
       the simulator) on a machine that may be slow.
+
+    When a step's pattern is written (``command_latency``): ``None`` (default) as soon as the
+    controller answers -- a varying part of the period after the measurement, which no
+    discrete-time model contains (the hybrid MPC, which holds 90 mm within 0.1 mm on the
+    simulator, limit-cycled between 86 and 94 mm on the emulator with its 3-10 ms answers);
+    a number ``tau`` in [0, control_period): at ``t_k + tau`` exactly (the host waits for it),
+    the same latency at every step, which a controller can be told of
+    (:class:`~dma_opt.control.mpc.controller.HybridMPCOptions` ``latency``; the same loop on
+    the simulator is :class:`PositionOnlyPlant` with ``command_latency=tau``).  A write that
+    is ready only after ``t_k + tau`` goes at once and its lateness is logged.
 
     Parameters
     ----------
@@ -976,16 +997,22 @@ class DevicePlant:
     t_final : float, optional
         The run's end (s): instants at or after it are never counted as skipped, and waiting
         for it is not a control instant.
+    command_latency : float, optional
+        Seconds after each instant at which its pattern is written (above; default: as soon
+        as the controller answers).  The log's ``lateness_s`` is then the write's lateness
+        after ``t_k + command_latency``; a missed deadline is still counted from ``t_k``.
     """
 
     def __init__(self, backend: Backend, chains: Chain | Sequence[Chain], control_period: float,
                  *, assignment: AssignmentSettings | None = None, log: StepLog | None = None,
                  clock: Clock | None = None, heartbeat_interval: float = 0.025,
                  deadline: float | None = None, overrun: str = "skip",
-                 late_tolerance: float | None = None, t_final: float = math.inf) -> None:
+                 late_tolerance: float | None = None, t_final: float = math.inf,
+                 command_latency: float | None = None) -> None:
         if overrun not in OVERRUN_POLICIES:
             raise ParameterError(f"overrun must be one of {', '.join(OVERRUN_POLICIES)} but is "
                                  f"{overrun!r}")
+        self.command_latency = _check_latency(command_latency, control_period)
         if not (math.isfinite(control_period) and control_period > 0):
             raise ParameterError(f"control_period must be > 0 (s) but is {control_period!r}")
         tol = 0.1 * control_period if late_tolerance is None else late_tolerance
@@ -1116,6 +1143,11 @@ class DevicePlant:
         else:  # counts, or masks naming a motor unit that failed: assigned here
             full, clipped = self._assign(counts)
         planned = self._t0 + self._t
+        t_write = self._t
+        if self.command_latency is not None:  # the same latency at every step: wait for it
+            t_write = self._t + self.command_latency
+            self.clock.wait_until(self._t0 + t_write, self.backend.heartbeat,
+                                  self.heartbeat_interval)
         for _ in range(int(self.assigner.valid.sum()) + 1):  # each retry has one more failure
             try:
                 ack = self.backend.write(self._k, self._t, full)
@@ -1130,10 +1162,12 @@ class DevicePlant:
             self.clipped.append(self._k)
         sent, rec = ack.sent - self._t0, ack.received - self._t0
         started = float(self._pending.get("started", sent))
+        # lateness: of the write after t_k + latency, or without one of the step's start
+        late = started - self._t if self.command_latency is None else sent - t_write
         self._planned.append(self._t)
         self._sent.append(sent)
         self._acked.append(rec)
-        self._started.append(started)
+        self._started.append(self._t + late)
         fb = bool(self._pending.pop("fallback", False))
         self.fallback_flags.append(fb)
         age, gap = self._pending.pop("source", (None, None))
@@ -1143,7 +1177,7 @@ class DevicePlant:
                          "skipped": self._skipped_now, "planned_s": planned - self._t0,
                          "started_s": started,
                          "sent_s": sent, "acked_s": rec, "device_s": ack.device_time,
-                         "lateness_s": started - self._t, "ack_s": rec - sent,
+                         "lateness_s": late, "ack_s": rec - sent,
                          "position_m": self._pending.get("position_m"),
                          "counts": _counts_text(full), "fallback": int(fb),
                          "clipped": clipped, "plan_age": age, "gap": gap})
@@ -1236,20 +1270,33 @@ class PositionOnlyPlant:
     ``measure()`` returns the wrapped plant's measurement without the velocity and without the
     effective patterns (a device senses neither), so the same controller can be run on the
     simulator and on a device with the same information (the emulator-vs-simulator check).
+    With ``command_latency = tau`` a pattern commanded at ``t_k`` reaches the wrapped plant at
+    ``t_k + tau``, as :class:`DevicePlant` with the same ``command_latency`` writes it.
 
     Parameters
     ----------
     plant : PlantInterface
         Usually :class:`dma_opt.sim.Plant`.
+    command_latency : float, optional
+        Seconds from the measurement to the command (default 0), in [0, control_period).
+    control_period : float, optional
+        The control period in s; required with ``command_latency``.
     """
 
-    def __init__(self, plant: Any) -> None:
+    def __init__(self, plant: Any, command_latency: float | None = None,
+                 control_period: float | None = None) -> None:
+        if command_latency is not None:
+            if control_period is None:
+                raise ParameterError("command_latency needs control_period (s)")
+            command_latency = _check_latency(command_latency, float(control_period))
         self.plant = plant
+        self.command_latency = command_latency
+        self._instant = float(plant.t)
 
     @property
     def t(self) -> float:
-        """The wrapped plant's time."""
-        return self.plant.t
+        """The current control instant (the wrapped plant may be ``command_latency`` past it)."""
+        return self._instant
 
     def measure(self) -> Measurement:
         """Position and commanded counts only."""
@@ -1258,7 +1305,7 @@ class PositionOnlyPlant:
                            effective=())
 
     def command(self, patterns: Any, name: str = "pattern") -> tuple[np.ndarray, ...]:
-        """As the wrapped plant.
+        """As the wrapped plant, ``command_latency`` after the instant.
 
         Parameters
         ----------
@@ -1267,6 +1314,8 @@ class PositionOnlyPlant:
         name : str
             What to call ``patterns`` in an error message.
         """
+        if self.command_latency:
+            self.plant.advance(self._instant + self.command_latency)
         return self.plant.command(patterns, name)
 
     def advance(self, t: float) -> None:
@@ -1277,7 +1326,8 @@ class PositionOnlyPlant:
         t : float
             Target time in s.
         """
-        self.plant.advance(t)
+        self._instant = float(t)
+        self.plant.advance(max(float(t), float(self.plant.t)))
 
     def finish(self, steps: list[Any]) -> Any:
         """As the wrapped plant.
@@ -1557,6 +1607,7 @@ def run_on_device(
     overrun: str = "skip",
     late_tolerance: float | None = None,
     realtime_priority: int | None = None,
+    command_latency: float | None = None,
 ) -> DeviceRun:
     """Closed loop on a device: :func:`dma_opt.sim.run_loop` over a :class:`DevicePlant`.
 
@@ -1596,6 +1647,10 @@ def run_on_device(
         How late an instant may start under ``"skip"`` (default a tenth of the period).
     realtime_priority : int, optional
         Run the loop's thread under ``SCHED_FIFO`` at this priority (:func:`realtime_section`).
+    command_latency : float, optional
+        Write each step's pattern this many seconds after its instant (:class:`DevicePlant`),
+        the same at every step, after the controller's ``deadline``; tell the controller
+        (the hybrid MPC's ``HybridMPCOptions(latency=...)``).  Default: as soon as it answers.
 
     Returns
     -------
@@ -1610,10 +1665,15 @@ def run_on_device(
         hb = info.watchdog_timeout / 4 if info.watchdog_timeout else 0.025
         plant = DevicePlant(backend, chains, control_period, assignment=assignment, log=slog,
                             clock=clock, heartbeat_interval=hb, overrun=overrun,
-                            late_tolerance=late_tolerance, t_final=t_final)
+                            late_tolerance=late_tolerance, t_final=t_final,
+                            command_latency=command_latency)
         ctl = controller
         if fallback is not None:
             dl = deadline if deadline is not None else 0.5 * control_period
+            if command_latency is not None and dl >= command_latency:
+                raise ParameterError(
+                    f"deadline = {dl} s but it must be below command_latency = "
+                    f"{command_latency} s: the pattern is written then, the answer must be in")
             if info.watchdog_timeout and dl >= 0.5 * info.watchdog_timeout:
                 raise ParameterError(
                     f"deadline = {dl} s but it must be below half the device's watchdog "

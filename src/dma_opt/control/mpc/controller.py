@@ -17,7 +17,10 @@ pattern``).  At each instant ``t_k``:
 2. **Delay compensation** (``delay_steps = n > 0``): the solenoids act late, so the state is
    predicted ``n`` steps ahead with the commands already issued (a FIFO of the last ``n``
    commands), and the problem is solved from there: the pattern commanded now is the one that acts
-   ``n`` steps later.
+   ``n`` steps later.  With a loop latency ``tau`` (``options.latency``: the pattern computed from
+   the measurement at ``t_k`` reaches the plant at ``t_k + tau``, as on a device), every pattern
+   acts ``tau`` later still: the state is predicted ``tau`` with the pattern acting now, then
+   the ``n`` steps, to ``t_{k+n} + tau``, where the plan's first pattern starts.
 3. **Solve** the canonical problem (:mod:`dma_opt.control.mpc.problem`) from that state with the
    disturbance estimate, the reference over the horizon (a number or a function of time), the
    previous command and how long it has been held (the minimum dwell), warm-started from the
@@ -173,19 +176,28 @@ class DisturbanceObserver:
         self.z = np.zeros(3)
 
     def update(self, position: float, velocity: float | None,
-               acting: tuple[np.ndarray, ...] | None, hold_disturbance: bool = False) -> np.ndarray:
+               acting: tuple[np.ndarray, ...] | None, hold_disturbance: bool = False,
+               then: tuple[tuple[np.ndarray, ...], PredictionModel, PredictionModel] | None
+               = None) -> np.ndarray:
         """Fold in a measurement; ``acting`` is the pattern that acted over the last step.
 
         ``hold_disturbance``: the plant's pattern changed during the last step (a solenoid
         completed a switch between the instants), so the prediction residual is not the
         disturbance's doing: correct position and velocity, keep ``d``.
+        ``then = (after, head, tail)``: ``acting`` acted only over the first ``head.dt`` s of
+        the last step and ``after`` over the remaining ``tail.dt`` s (a loop latency): the
+        prediction is ``head``'s step with ``acting``, then ``tail``'s with ``after``.
         """
         if not self.started:
             self.z = np.array([position, 0.0 if velocity is None else velocity, self.d0])
             self.started = True
             return self.z.copy()
         x, v, d = self.z
-        if acting is not None:
+        if acting is not None and then is not None:
+            after, head, tail = then
+            x, v = head.step(x, v, acting if len(acting) > 1 else acting[0], d)
+            x, v = tail.step(x, v, after if len(after) > 1 else after[0], d)
+        elif acting is not None:
             x, v = self.model.step(x, v, acting if len(acting) > 1 else acting[0], d)
         pred = np.array([x, v, d])[: self.n]
         meas = np.array([position] + ([velocity] if self.measure_velocity else []), dtype=float)
@@ -225,6 +237,14 @@ class HybridMPCOptions:
     delay_steps : int
         Solenoid delay to compensate, in control steps (0: none; :func:`delay_steps_for` gives
         the policy for a plant's solenoid times).
+    latency : float
+        Seconds from the measurement at ``t_k`` to the moment the pattern computed from it
+        reaches the plant, in [0, control_period): a real-time loop's computation and write
+        (a device's host writes at ``t_k + latency``, :class:`dma_opt.hardware.executor.DevicePlant`).
+        The plant then keeps the previous pattern for ``latency`` into every step, so the
+        state is predicted ``latency`` s further (module step 2) and the observer predicts over
+        the two parts of the last step.  0 (default): the pattern acts from ``t_k`` (the
+        simulator's loop).
     fallback : {"quantizer", "all_off"}
         What to command when the solver has no plan: the Method II quantizer of the PD force law
         ``m (-wn^2 (x - r) - 2 zeta wn v)`` (``"quantizer"``), or every motor unit off
@@ -248,6 +268,7 @@ class HybridMPCOptions:
     estimate_disturbance: bool = True
     observer_poles: tuple[float, float, float] = (0.55, 0.5, 0.6)
     delay_steps: int = 0
+    latency: float = 0.0
     fallback: Literal["quantizer", "all_off"] = "quantizer"
     pullout_margin: float = 0.1
     fallback_wn: float = 2 * math.pi * 5.0
@@ -272,6 +293,9 @@ class HybridMPCOptions:
         if not (math.isfinite(self.fallback_zeta) and self.fallback_zeta >= 0):
             raise ParameterError(f"fallback_zeta must be a finite number >= 0 but is "
                                  f"{self.fallback_zeta!r}")
+        if not (math.isfinite(self.latency) and 0.0 <= self.latency < self.control_period):
+            raise ParameterError(f"latency must be in [0, control_period = "
+                                 f"{self.control_period}) s but is {self.latency!r}")
         d = self.delay_steps
         if isinstance(d, bool) or not isinstance(d, (int, np.integer)) or d < 0:
             raise ParameterError(f"delay_steps must be an integer >= 0 but is {d!r}")
@@ -404,6 +428,11 @@ class HybridMPC:
         """Solenoid delay compensated, in control steps (``options.delay_steps``)."""
         return self.options.delay_steps
 
+    @property
+    def _queue_length(self) -> int:
+        """Commands kept: the ``delay_steps`` in flight, one more with a latency."""
+        return self.options.delay_steps + (1 if self.options.latency > 0 else 0)
+
     def _check_reference(self, r: float) -> None:
         s = self.settings
         if not math.isfinite(r) or not (s.x_min <= r <= s.x_max):
@@ -424,6 +453,11 @@ class HybridMPC:
         self.chains = chs
         self.model_chains = tuple(_derated(ch, self.options.pullout_margin) for ch in chs)
         self.model = PredictionModel(self.model_chains, self.load, self.options.control_period)
+        tau = self.options.latency
+        # a loop latency: the first tau of a step (the previous pattern) and the rest
+        self._split = None if tau == 0.0 else (
+            PredictionModel(self.model_chains, self.load, tau),
+            PredictionModel(self.model_chains, self.load, self.options.control_period - tau))
         self.solver = make_solver(self.options.solver, self.model, self.settings,
                                   **self.options.solver_options)
         if hasattr(self.solver, "prepare"):
@@ -471,7 +505,9 @@ class HybridMPC:
         self._initial: tuple[np.ndarray, ...] | None = None
         self._held = HELD_LONG
         self._plan = None
-        self._queue: deque[tuple[np.ndarray, ...]] = deque(maxlen=max(self.delay_steps, 1))
+        # the commands in flight; with a latency also the one acting now (written last step
+        # but one, it acts until this step's command arrives)
+        self._queue: deque[tuple[np.ndarray, ...]] = deque(maxlen=self._queue_length)
         self._reset_rearm()
         self.records: StepRecords = StepRecords()
         self.last_info: MPCStepRecord | None = None
@@ -595,7 +631,7 @@ class HybridMPC:
         if all(np.array_equal(a, b) for a, b in zip(applied, self._previous, strict=True)):
             return
         self._previous = applied
-        if self.options.delay_steps > 0 and self._queue:
+        if self._queue_length > 0 and self._queue:
             self._queue[-1] = applied  # the command in flight is the applied one
         self._held = 1  # a change of pattern at the last instant, as far as this knows
         self._plan = None  # the shifted plan assumed its own first step
@@ -645,8 +681,8 @@ class HybridMPC:
         sensed = bool(measurement.effective)
         if sensed:
             acting = tuple(np.asarray(p, dtype=np.int64) for p in measurement.effective)
-        elif self.options.delay_steps > 0:
-            acting = (self._queue[0] if len(self._queue) == self.options.delay_steps
+        elif self._queue_length > 0:
+            acting = (self._queue[0] if len(self._queue) == self._queue_length
                       else self._initial)
         else:
             acting = self._previous
@@ -670,8 +706,10 @@ class HybridMPC:
         obs = self.observer if vmeas is not None else self._observer_pos
         switched = last is not None and acting is not None and not all(
             np.array_equal(a, b) for a, b in zip(last, acting, strict=True))
+        # with a latency, the pattern acting at the last instant acted for its first tau only
+        then = None if self._split is None or acting is None else (acting, *self._split)
         z = obs.update(x, None if vmeas is None else float(vmeas), last if obs.started else None,
-                       hold_disturbance=switched)
+                       hold_disturbance=switched, then=then)
         self._last_acting = acting
         xh = x
         vh = float(vmeas) if vmeas is not None else float(z[1])
@@ -682,13 +720,17 @@ class HybridMPC:
         # delay compensation: predict with the commands already in flight
         pm = self.model
         xp, vp = xh, vh
-        if self.options.delay_steps > 0:
+        nq = self._queue_length
+        if nq > 0:
             inflight = list(self._queue)
-            while len(inflight) < self.options.delay_steps:
+            while len(inflight) < nq:
                 inflight.insert(0, acting if acting is not None else self._previous)
-            for pats in inflight[-self.options.delay_steps:]:
+            if self._split is not None:  # the pattern acting now, for the latency
+                now = inflight[-nq]
+                xp, vp = self._split[0].step(xp, vp, now if len(now) > 1 else now[0], dh)
+            for pats in inflight[len(inflight) - self.options.delay_steps:]:
                 xp, vp = pm.step(xp, vp, pats if len(pats) > 1 else pats[0], dh)
-        t_eff = t + self.options.delay_steps * dt
+        t_eff = t + self.options.delay_steps * dt + self.options.latency
         T = s.horizon
         ref = np.array([self.reference_at(t_eff + (i + 1) * dt) for i in range(T)])
         problem = MPCProblem(pm, s, float(xp), float(vp), self._previous,
@@ -725,7 +767,7 @@ class HybridMPC:
         if n_rearmed:
             self._held = 1  # the plant's command changed (the dropped units go off)
         self._previous = pats
-        if self.options.delay_steps > 0:
+        if self._queue_length > 0:
             self._queue.append(pats)
         info = MPCStepRecord(
             t=t, x_hat=xh, v_hat=vh, d_hat=dh, x_pred=float(xp), v_pred=float(vp),
