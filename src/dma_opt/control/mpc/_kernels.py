@@ -31,6 +31,8 @@ from numba.extending import intrinsic
 
 from dma_opt import interrupt as _interrupt
 
+from ._kernels_tail import tail_value
+
 
 class KModel(NamedTuple):
     """The prediction model: the load form as arrays and scalars, and the step ``dt``."""
@@ -334,11 +336,12 @@ def evaluate_sequence(seq, model, tab, cost, state):
 
 
 @nb.njit(cache=True, nogil=True)
-def search(model, tab, cost, state, cuts, limits, share):
+def search(model, tab, cost, state, cuts, limits, share, tail):
     """Depth-first branch and bound over joint patterns; see ``search.py`` for the method.
 
     Arguments are the bundles :class:`KModel`, :class:`KTables`, :class:`KCost`,
-    :class:`KState`, :class:`KCuts`, :class:`KLimits`, :class:`KShare`; the horizon is
+    :class:`KState`, :class:`KCuts`, :class:`KLimits`, :class:`KShare` and the tail table
+    :class:`~._kernels_tail.KTail` (its bound and the cuts', the larger one counts); the horizon is
     ``len(state.ref)``.  Releases the GIL: the parts of a split search run in threads.
     Returns ``(best_seq, best_val, bound, nodes, status, rej (T, 5), deepest)`` where ``rej[t]``
     counts children rejected at step ``t`` by position bound, pull-out and dwell, the
@@ -361,6 +364,7 @@ def search(model, tab, cost, state, cuts, limits, share):
     t_start, check_every = limits.t_start, limits.check_every
     cutoff = limits.cutoff
     lookahead = limits.hold_lookahead and min_dwell > 1
+    use_tail = tail.enabled
     sh_inc, claim, part, nparts = share.inc, share.claim, share.part, share.nparts
     levels, width = share.levels, share.width
     split = nparts > 1 and levels >= 1
@@ -525,8 +529,13 @@ def search(model, tab, cost, state, cuts, limits, share):
                 if not ok[j]:
                     continue
                 lb = gs[j]
-                if k > 0 and use_cuts:
-                    lb += _cut_bound(t, xs[j], vs[j], j, JI, LVC, xg, vg, lg, GR, CE, k)
+                if k > 0:
+                    cb = 0.0
+                    if use_cuts:
+                        cb = _cut_bound(t, xs[j], vs[j], j, JI, LVC, xg, vg, lg, GR, CE, k)
+                    if use_tail and t + 1 >= tail.from_step:
+                        cb = max(cb, tail_value(tail, k, xs[j], vs[j], JL[j]))
+                    lb += cb
                 if lookahead and k > 0 and lb < thr:
                     # the steps the dwell forces after this child (the same pattern): their
                     # states and costs are exact, so they enter a second bound (the larger
@@ -570,9 +579,14 @@ def search(model, tab, cost, state, cuts, limits, share):
                             rej[t, dead - 1] += 1
                             continue
                         lbh = gs[j] + acc
-                        if k - h > 0 and use_cuts:
-                            lbh += _cut_bound(t + h, xa, va, j, JI, LVC, xg, vg, lg, GR, CE,
-                                              k - h)
+                        if k - h > 0:
+                            cb = 0.0
+                            if use_cuts:
+                                cb = _cut_bound(t + h, xa, va, j, JI, LVC, xg, vg, lg, GR, CE,
+                                                k - h)
+                            if use_tail and t + 1 + h >= tail.from_step:
+                                cb = max(cb, tail_value(tail, k - h, xa, va, JL[j]))
+                            lbh += cb
                         lb = max(lb, lbh)
                 if lb >= thr:
                     pruned = min(pruned, lb)

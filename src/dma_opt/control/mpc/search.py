@@ -28,6 +28,12 @@ state ``(x_t, v_t)``.  Expanding it evaluates every child pattern at once (compi
    whose forced hold leaves the window or pulls out is removed at once (*hold lookahead*, only
    for children the first bound keeps).  A node whose only child is the held pattern
    evaluates that pattern's force alone.
+   With ``tail_steps = K > 0`` the last ``K`` steps of a tail are also bounded by the *tail
+   value tables* (:mod:`~dma_opt.control.mpc._kernels_tail`): the exact cost-to-go over the
+   finitely many patterns, bounded below over cells of a state grid by interval arithmetic, so
+   valid anywhere in a cell; they price what the cuts cannot, that the force comes in finitely
+   many levels and that a new pattern is held for the dwell.  The larger bound counts, for the
+   child and after its forced hold.
    The relaxation's position window is elastic (priced ``rho`` per metre, see
    :class:`~dma_opt.control.mpc.bounds.TailRelaxation`), so a state the window cannot hold
    gets a large bound instead of no cut.
@@ -98,6 +104,7 @@ from dma_opt.errors import ParameterError, PatternError
 from dma_opt.model.pattern_sets import chain_patterns, toggle_matrix
 from dma_opt.model.prediction import PredictionModel
 
+from . import _kernels_tail as KT
 from .bounds import CutTable, TailRelaxation, build_cut_table, chain_hull, plan_cost_bound
 from .cache import cached_cut_table, cut_table_key
 from .problem import HELD_LONG, MPCProblem, MPCResult, MPCSettings
@@ -205,6 +212,21 @@ class SearchSolver:
         With ``threads > 1``: the free choices (nodes where the dwell allows a change) whose
         child positions name a unit of work; fewer when the claim table, ``n_joint **
         split_levels`` entries, would exceed 4 M.
+    tail_steps : int
+        ``K``: bound the last ``1 .. K`` steps of every tail also by the exact tail value
+        tables of :mod:`~dma_opt.control.mpc._kernels_tail` (module docstring, step 3; the
+        larger of the table and the cuts counts).  0 (the default): off.  At most
+        ``horizon - 1``.  A table is built per constant reference and disturbance bin on first
+        need (inside that solve's time) unless prepared (:meth:`prepare_tail`).
+    tail_grid : tuple of int
+        Cells of the tail tables in position (over the window) and velocity.
+    tail_v_max : float or None
+        Velocity range ``[-v, v]`` of the tail tables (m/s); outside it they bound nothing.
+        None: a fifth of the cut grid's velocity scale
+        (:func:`~dma_opt.control.mpc.bounds.velocity_span`).
+    tail_dist_step : float
+        Width of the disturbance bins of the tail tables (N): a table holds for every
+        disturbance of its bin ``[(n - 1/2) w, (n + 1/2) w]``.
     reachability : bool
         Before the search, bound the window violation of every plan by reachable intervals
         (:meth:`reachability`, microseconds) and report ``infeasible`` at once when it is
@@ -238,6 +260,10 @@ class SearchSolver:
         threads: int = 1,
         serial_nodes: int = 200,
         split_levels: int = 2,
+        tail_steps: int = 0,
+        tail_grid: tuple[int, int] = (256, 112),
+        tail_v_max: float | None = None,
+        tail_dist_step: float = 0.2,
     ) -> None:
         if not isinstance(model, PredictionModel):
             raise ParameterError(f"model must be a PredictionModel but is {type(model).__name__}")
@@ -266,6 +292,23 @@ class SearchSolver:
         self.serial_nodes = int(serial_nodes)
         self.split_levels = int(split_levels)
         self._pool = None  # the worker threads of a split search, started on first need
+        if isinstance(tail_steps, bool) or not isinstance(tail_steps, (int, np.integer)) \
+                or tail_steps < 0:
+            raise ParameterError(f"tail_steps must be an integer >= 0 but is {tail_steps!r}")
+        if len(tail_grid) != 2 or any(int(g) < 1 or int(g) > 32000 for g in tail_grid):
+            raise ParameterError(
+                f"tail_grid must be two cell counts in 1..32000 but is {tail_grid!r}")
+        if tail_v_max is not None and not (np.isfinite(tail_v_max) and tail_v_max > 0.0):
+            raise ParameterError(f"tail_v_max must be > 0 m/s or None but is {tail_v_max!r}")
+        if not (np.isfinite(tail_dist_step) and tail_dist_step > 0.0):
+            raise ParameterError(f"tail_dist_step must be > 0 N but is {tail_dist_step!r}")
+        self.tail_steps = int(min(tail_steps, max(settings.horizon - 1, 0)))
+        self.tail_grid = (int(tail_grid[0]), int(tail_grid[1]))
+        self.tail_dist_step = float(tail_dist_step)
+        self._tail_v_max = tail_v_max
+        self._tails: dict[tuple[float, int], object] = {}
+        #: Wall-clock seconds spent building tail tables (all of them, this solver).
+        self.tail_build_s = 0.0
         s = settings
         self._pats = [chain_patterns(c, s.max_level) for c in model.chains]
         check_search([len(p) for p in self._pats], s.horizon)  # before any table is built
@@ -433,6 +476,79 @@ class SearchSolver:
             GR[t] = g[:, : 2 + nc]
             CE[t] = best.const[k - 1] + g[:, 2 + nc] * rlo + g[:, 3 + nc] * rhi + g[:, 4 + nc] * d
         return GR, CE
+
+    # --- tail tables -------------------------------------------------------------------------
+    def _tail_key(self, reference: float, disturbance: float) -> tuple[float, int]:
+        """(reference, disturbance bin): bin ``n`` holds ``[(n - 1/2) w, (n + 1/2) w]``."""
+        return (float(reference), int(np.floor(float(disturbance) / self.tail_dist_step + 0.5)))
+
+    def tail_table(self, reference: float, disturbance: float):
+        """The tail table (:class:`~._kernels_tail.KTail`) for a constant reference and the
+        disturbance bin holding ``disturbance``, built on first need.
+
+        Parameters
+        ----------
+        reference : float
+            The reference over the tail steps (m).
+        disturbance : float
+            A disturbance (N); the table holds for every disturbance of its bin, ``[(n - 1/2)
+            w, (n + 1/2) w]`` with ``w = tail_dist_step``.
+        """
+        from . import _kernels_tail as KT
+
+        if self.tail_steps == 0:
+            return KT.disabled_tail()
+        self.prepare_tail(reference, disturbance)
+        return self._tails[self._tail_key(reference, disturbance)]
+
+    def prepare_tail(self, reference: float, disturbance: float) -> float:
+        """Build the tail table for a constant reference and the disturbance bin holding
+        ``disturbance`` ahead of time (else it is built on first need, inside that solve's
+        time).
+
+        Returns the build time in s (0 if built already or the tables are off).
+
+        Parameters
+        ----------
+        reference : float
+            The reference over the tail steps (m).
+        disturbance : float
+            A disturbance (N): the bin that holds it is built.
+        """
+        if self.tail_steps == 0:
+            return 0.0
+        key = self._tail_key(reference, disturbance)
+        if key in self._tails:
+            return 0.0
+        from . import _kernels_tail as KT
+        from .bounds import velocity_span
+
+        t0 = time.perf_counter()
+        vmax = self._tail_v_max
+        if vmax is None:
+            vmax = velocity_span(self.model, self.settings) / 5.0
+        w = self.tail_dist_step
+        lo = (key[1] - 0.5) * w
+        self._tails[key] = KT.make_tail(self._kmodel, self._ktab, self._kcost, key[0], lo,
+                                        lo + w, self.tail_steps, self.tail_grid[0],
+                                        self.tail_grid[1], float(vmax), 0)
+        dt_ = time.perf_counter() - t0
+        self.tail_build_s += dt_
+        return dt_
+
+    def _tail_for(self, problem: MPCProblem):
+        """The tail table of this problem (reference constant from some step to the end)."""
+        from . import _kernels_tail as KT
+
+        if self.tail_steps == 0:
+            return KT.disabled_tail()
+        ref = np.asarray(problem.reference, dtype=float)
+        r = float(ref[-1])
+        same = ref == r
+        first = len(ref)
+        while first > 0 and same[first - 1]:
+            first -= 1
+        return self.tail_table(r, float(problem.disturbance))._replace(from_step=int(first))
 
     # --- helpers -----------------------------------------------------------------------------
     @property
@@ -630,7 +746,8 @@ class SearchSolver:
         limits = K.KLimits(np.full(T, -1, dtype=np.int64), np.inf, float(s.mip_gap), 1e-300, 1,
                            self.dominance, time.perf_counter(), 1, np.inf,
                            self.hold_lookahead)
-        K.search(self._kmodel, self._ktab, self._kcost, state, cuts, limits, K.serial_share())
+        K.search(self._kmodel, self._ktab, self._kcost, state, cuts, limits, K.serial_share(),
+                 KT.disabled_tail())
         K.cheap_incumbent(self._kmodel, self._ktab, self._kcost, state, _PD_GAINS, 1)
         K.beam_incumbent(self._kmodel, self._ktab, self._kcost, state, cuts, 1)
         self.reachability(MPCProblem(self.model, s, float(s.x_min), 0.0,
@@ -802,7 +919,8 @@ class SearchSolver:
         gap_eff = 0.999 * s.mip_gap
         with interrupt.deferred():  # Ctrl-C/SIGTERM: the kernel polls, stops, and this raises
             best, val, bound, nodes, status, rej, deepest = self._search(
-                state, cuts, inc_seq, float(inc_val), float(gap_eff), tl, t0, cutoff)
+                state, cuts, inc_seq, float(inc_val), float(gap_eff), tl, t0, cutoff,
+                self._tail_for(problem))
         elapsed = time.perf_counter() - t0
         self.last_expansions = rej[:, 3].copy()
         P = max(p.shape[1] for p in self._pats)
@@ -836,7 +954,7 @@ class SearchSolver:
                          solver=self.name)
 
     def _search(self, state, cuts, inc_seq: np.ndarray, inc_val: float, gap: float, tl: float,
-                t0: float, cutoff: float):
+                t0: float, cutoff: float, tail):
         """The branch and bound of :func:`~._kernels.search`, in ``self.threads`` threads.
 
         In one thread: one kernel call.  With more, the search first runs ``serial_nodes``
@@ -857,11 +975,11 @@ class SearchSolver:
                              self.hold_lookahead)
 
         if self.threads == 1:
-            return K.search(*args, limits(inc_seq, inc_val, node_limit), K.serial_share())
+            return K.search(*args, limits(inc_seq, inc_val, node_limit), K.serial_share(), tail)
         n1 = self.serial_nodes if node_limit == 0 else min(self.serial_nodes, node_limit)
         out = None
         if n1 > 0:
-            out = K.search(*args, limits(inc_seq, inc_val, n1), K.serial_share())
+            out = K.search(*args, limits(inc_seq, inc_val, n1), K.serial_share(), tail)
             best, val, _bound, nodes, status, rej, deepest = out
             if status != K.STATUS_NODES or (node_limit and nodes >= node_limit):
                 return out  # finished (or stopped by time, a signal, the solver's node limit)
@@ -879,9 +997,9 @@ class SearchSolver:
 
             self._pool = ThreadPoolExecutor(max_workers=P - 1, thread_name_prefix="dma-search")
         futs = [self._pool.submit(K.search, *args, lim,
-                                  K.KShare(shared, claim, p, P, self._levels, width))
+                                  K.KShare(shared, claim, p, P, self._levels, width), tail)
                 for p in range(1, P)]
-        outs = [K.search(*args, lim, K.KShare(shared, claim, 0, P, self._levels, width))]
+        outs = [K.search(*args, lim, K.KShare(shared, claim, 0, P, self._levels, width), tail)]
         outs += [f.result() for f in futs]
         k = int(np.argmin([o[1] for o in outs]))
         best, val = outs[k][0], outs[k][1]
