@@ -34,6 +34,7 @@ plain loop's (timing columns aside).
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import platform
 import shutil
@@ -89,12 +90,13 @@ sys.stdout.flush()
 sys.stdin.readline()  # both start together
 t0 = time.perf_counter()
 res = plain_loop(runs[int(sys.argv[1])::2])
-print(json.dumps([time.perf_counter() - t0, sum(r.row["setup_s"] + r.row["run_s"] for r in res)]))
+print(json.dumps([time.perf_counter() - t0, sum(r.row["setup_s"] + r.row["run_s"] for r in res),
+                  sum(r.row["cpu_s"] for r in res)]))
 """
 
 
-def _two_plain_loops(n_x0: int, repeats: int, t_final: float) -> list[tuple[float, float]]:
-    """The runs split over two plain-loop processes started together: [(wall, own time)] each."""
+def _two_plain_loops(n_x0: int, repeats: int, t_final: float) -> list[tuple[float, float, float]]:
+    """The runs split over two plain-loop processes started together: [(wall, own time, CPU)]."""
     import json
     import subprocess
 
@@ -114,8 +116,8 @@ def _two_plain_loops(n_x0: int, repeats: int, t_final: float) -> list[tuple[floa
         text, _ = p.communicate(timeout=3600)
         if p.returncode:
             raise RuntimeError(f"a plain-loop process failed ({p.returncode})")
-        wall, own = json.loads(text.strip().splitlines()[-1])
-        out.append((float(wall), float(own)))
+        wall, own, cpu = json.loads(text.strip().splitlines()[-1])
+        out.append((float(wall), float(own), float(cpu)))
     return out
 
 
@@ -125,6 +127,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--serial", action="store_true", help="also time the serial engine")
     ap.add_argument("--out", default="results/studies/bench_study.md")
     args = ap.parse_args(argv)
+
+    import resource
 
     import pandas as pd
 
@@ -149,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
     except ImportError:
         have_dask = False
     tmp = Path(tempfile.mkdtemp(prefix="bench_study_"))
-    rows = []  # (engine, workers, wall, sum of the runs' own times)
+    rows = []  # (engine, workers, wall, sum of the runs' own times, their CPU, study process CPU)
     results = {}
     drop = list(TIMING_COLUMNS)
     try:
@@ -161,10 +165,11 @@ def main(argv: list[str] | None = None) -> int:
         others = {"plain loop (baseline)": ((c1[1] - c0[1]) - (c1[0] - c0[0])) / t_plain}
         plain_df = pd.DataFrame([r.row for r in plain])
         own_plain = float((plain_df["setup_s"] + plain_df["run_s"]).sum())
-        rows.append(("plain loop (baseline)", 1, t_plain, own_plain))
+        rows.append(("plain loop (baseline)", 1, t_plain, own_plain,
+                     float(plain_df["cpu_s"].sum()), float("nan")))
         print(f"plain loop: {t_plain:.1f} s", file=sys.stderr, flush=True)
         ceiling = _two_plain_loops(n_x0, repeats, t_final)
-        print(f"two plain loops at once: {max(w for w, _ in ceiling):.1f} s", file=sys.stderr,
+        print(f"two plain loops at once: {max(w for w, *_ in ceiling):.1f} s", file=sys.stderr,
               flush=True)
         cases = ([("serial", 1)] if args.serial else []) + [("local", 1), ("local", 2)]
         if have_dask:
@@ -172,17 +177,21 @@ def main(argv: list[str] | None = None) -> int:
         for engine, w in cases:
             out = tmp / f"{engine}{w}"
             c0 = _cpu_marks()
+            s0 = resource.getrusage(resource.RUSAGE_SELF)
             t0 = time.perf_counter()
             o = run_study(spec, out, engine=engine, workers=w, progress=False)
             wall = time.perf_counter() - t0
+            s1 = resource.getrusage(resource.RUSAGE_SELF)
             c1 = _cpu_marks()
+            study_cpu = (s1.ru_utime + s1.ru_stime) - (s0.ru_utime + s0.ru_stime)
             others[(engine, w)] = ((c1[1] - c0[1]) - (c1[0] - c0[0])) / wall
             if o.n_run != n or o.n_failed:
                 print(f"{engine} x{w}: {o.n_run} runs, {o.n_failed} failed", file=sys.stderr)
                 return 1
             df = load_runs(out)
             results[(engine, w)] = df
-            rows.append((engine, w, wall, float((df["setup_s"] + df["run_s"]).sum())))
+            rows.append((engine, w, wall, float((df["setup_s"] + df["run_s"]).sum()),
+                         float(df["cpu_s"].sum()), study_cpu))
             print(f"{engine} x{w}: {wall:.1f} s", file=sys.stderr, flush=True)
 
         def canon(df):
@@ -196,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
     load1 = os.getloadavg()
     total = time.perf_counter() - t_start
     run_mean = own_plain / n
-    one = {e: wall for e, w, wall, _ in rows if w == 1}
+    one = {e: wall for e, w, wall, *_ in rows if w == 1}
     lines = [
         f"# Study engines: {n} closed-loop runs of the hybrid MPC (T = 10, {t_final} s each)", "",
         (f"{platform.platform()}, Python {platform.python_version()}, {os.cpu_count()} CPUs; "
@@ -210,26 +219,34 @@ def main(argv: list[str] | None = None) -> int:
          "include the workers' start-up and first table load.  % of a run of 1 s.  *Other "
          "processes*: CPU the rest of the machine used during the row (busy CPU seconds of the "
          "machine minus this process tree's, over the row's wall time, in cores of the "
-         f"{os.cpu_count()}): the engines cannot use what they take."),
+         f"{os.cpu_count()}): the engines cannot use what they take.  *CPU of a run*: the "
+         "worker process's CPU time over the run (its `cpu_s`), mean; a run whose time is well "
+         "above it waited for a CPU (or, in a Dask worker, for the GIL).  *Study process*: CPU "
+         "of the process that called `run_study` (the store's writes, the pool's or the "
+         "client's threads, and for Dask the scheduler and the nannies), per run."),
         "",
         ("| engine | workers | wall (s) | runs/s | speed-up vs 1 worker | overhead per run (ms) |"
          " overhead per 1 s run | engine part per run (ms) | mean run in the workers (ms) |"
-         " other processes (cores) |"),
-        "|---|---|---|---|---|---|---|---|---|---|",
+         " CPU of a run (ms) | study process CPU per run (ms) | other processes (cores) |"),
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for e, w, wall, own in rows:
+    for e, w, wall, own, cpu, study_cpu in rows:
         over = (wall * w - t_plain) / n
         eng = (wall * w - own) / n
         sp = f"{one[e] / wall:.2f}x" if e in one else "-"
         lines.append(f"| {e} | {w} | {wall:.1f} | {n / wall:.3f} | {sp} | {over * 1e3:+.0f} | "
                      f"{over * 100:+.1f} % | {eng * 1e3:+.0f} | {own / n * 1e3:.0f} | "
-                     f"{others[e if e.startswith('plain') else (e, w)]:.2f} |")
-    c_wall = max(w for w, _ in ceiling)
+                     f"{cpu / n * 1e3:.0f} | "
+                     + ("-" if math.isnan(study_cpu) else f"{study_cpu / n * 1e3:.1f}")
+                     + f" | {others[e if e.startswith('plain') else (e, w)]:.2f} |")
+    c_wall = max(w for w, *_ in ceiling)
     lines += ["", (f"**The machine's ceiling.** The same {n} runs as two plain loops in two "
                    "processes at once (runs 0, 2, 4, ... and 1, 3, 5, ..., each process after its "
                    f"own warm-up run; no engine, no store): {c_wall:.1f} s for the slower half "
-                   f"({', '.join(f'{w:.1f} s' for w, _ in ceiling)}), a mean run of "
-                   f"{sum(o for _, o in ceiling) / n * 1e3:.0f} ms.  Speed-up over the plain loop "
+                   f"({', '.join(f'{w:.1f} s' for w, *_ in ceiling)}), a mean run of "
+                   f"{sum(o for _, o, _ in ceiling) / n * 1e3:.0f} ms "
+                   f"(CPU {sum(c for *_, c in ceiling) / n * 1e3:.0f} ms).  "
+                   "Speed-up over the plain loop "
                    f"{t_plain / c_wall:.2f}x: what two CPUs of this machine give this workload, "
                    "the most any engine at 2 workers can reach.")]
     ok = all(identical.values())

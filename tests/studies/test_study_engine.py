@@ -33,6 +33,9 @@ def test_baseline_run_equals_the_hand_built_loop(spec_dict):
     for k, v in m.items():  # bit for bit (nan where the metric is undefined)
         assert res.row[k] == v or (math.isnan(v) and math.isnan(res.row[k])), k
     assert res.row["steps"] == 50
+    # the run's own resource use: CPU time, minor page faults, preemptions (this process's)
+    assert 0 < res.row["cpu_s"] < 60 and res.row["page_faults"] >= 0
+    assert res.row["preempted"] >= 0 and float(res.row["preempted"]).is_integer()
     steps = res.steps
     assert len(steps) == 50 and list(steps["t"]) == [s.t for s in traj.steps]
     assert list(steps["level"]) == [int(np.sum(s.commanded[0])) for s in traj.steps]
@@ -197,3 +200,18 @@ def test_linear_mpc_peer_bad_settings(spec_dict):
                                  "options": {"fallback": "all_off"}}]
     with pytest.raises(ConfigError, match="'options.fallback' of a linear_mpc"):
         spec_from_dict(spec_dict, "spec.toml")
+
+
+def test_cpu_time_of_a_run_is_the_processes_cpu_over_it(monkeypatch, spec_dict):
+    """cpu_s, page_faults and preempted are differences of getrusage taken around the run."""
+    import resource
+    from types import SimpleNamespace
+
+    from dma_opt.studies import engine
+
+    marks = iter([SimpleNamespace(ru_utime=1.0, ru_stime=0.5, ru_minflt=100, ru_nivcsw=7),
+                  SimpleNamespace(ru_utime=1.25, ru_stime=0.75, ru_minflt=140, ru_nivcsw=10)])
+    monkeypatch.setattr(resource, "getrusage", lambda who: next(marks))
+    res = engine.execute_run(spec_from_dict(spec_dict).runs()[0], cache={})
+    assert res.row["status"] == "ok", res.row["error"]
+    assert (res.row["cpu_s"], res.row["page_faults"], res.row["preempted"]) == (0.5, 40.0, 3.0)

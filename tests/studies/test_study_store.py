@@ -259,12 +259,16 @@ def test_local_pool_workers_get_one_math_thread_and_the_caller_env_is_restored(m
 
 
 def _worker_env() -> dict:
-    return {k: os.environ.get(k) for k in ("MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS")}
+    import dask
+
+    return {**{k: os.environ.get(k) for k in ("MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS")},
+            "tick": dask.config.get("distributed.admin.tick.interval")}
 
 
 def test_the_engines_dask_workers_keep_glibcs_adaptive_malloc_and_one_math_thread():
     """The nanny's MALLOC_TRIM_THRESHOLD_ is removed (it costs every run thousands of page
-    faults), its math-library thread limits stay, and the caller's Dask config is restored."""
+    faults), its math-library thread limits stay, the servers' diagnostics run at the engine's
+    intervals (in the workers and in the scheduler), and the caller's Dask config is restored."""
     distributed = pytest.importorskip("distributed",
                                       reason="the dask engine needs the [cluster] extra")
     import dask
@@ -275,7 +279,48 @@ def test_the_engines_dask_workers_keep_glibcs_adaptive_malloc_and_one_math_threa
     assert "MALLOC_TRIM_THRESHOLD_" in before  # Dask's default: what the engine takes out
     with local_cluster(1) as cl, distributed.Client(cl) as client:
         env = client.submit(_worker_env, pure=False).result()
+        sched_tick = cl.scheduler._tick_interval
     assert env["MALLOC_TRIM_THRESHOLD_"] is None
     assert str(env["OMP_NUM_THREADS"]) == "1"
+    assert env["tick"] == "1s" and sched_tick == 1.0  # Dask's default: 20 ms
     assert dask.config.get("distributed.nanny.pre-spawn-environ") == before
     assert dask.config.get("distributed.worker.profile.enabled") is True
+    assert dask.config.get("distributed.admin.tick.interval") == "20ms"
+
+
+def test_dask_engine_keeps_a_window_of_results_on_the_workers(spec_dict, tmp_path):
+    """Each task's results leave the workers' memory once the store has them: at most
+    DASK_TASKS_PER_WORKER tasks per worker are submitted and not yet released at any time (a
+    study holding every future to its end keeps all its runs' tables on the workers)."""
+    distributed = pytest.importorskip("distributed",
+                                      reason="the dask engine needs the [cluster] extra")
+    from distributed.diagnostics.plugin import SchedulerPlugin
+
+    from dma_opt.studies.engine import DASK_TASKS_PER_WORKER
+
+    class InMemory(SchedulerPlugin):
+        def __init__(self) -> None:
+            self.keys: set = set()
+            self.most = 0
+            self.finished = 0
+
+        def transition(self, key, start, finish, *args, **kwargs) -> None:
+            if finish == "memory":
+                self.keys.add(key)
+                self.finished += 1
+                self.most = max(self.most, len(self.keys))
+            elif start == "memory":
+                self.keys.discard(key)
+
+    spec_dict["axes"][0]["values"] = [100.0, 105.0, 110.0, 115.0]
+    spec_dict["scenarios"].append({"name": "b", "x0": 0.094})
+    spec = spec_from_dict(spec_dict)  # 4 points x 2 scenarios = 8 runs, 8 one-run tasks
+    plugin = InMemory()
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                                  dashboard_address=None) as cl:
+        cl.scheduler.add_plugin(plugin)
+        o = run_study(spec, tmp_path / "s", engine="dask", scheduler=cl.scheduler_address,
+                      workers=2, progress=False)
+    assert o.n_run == 8 and o.n_failed == 0
+    assert plugin.finished == 8
+    assert 1 <= plugin.most <= DASK_TASKS_PER_WORKER

@@ -37,6 +37,7 @@ the study, as long as the MPC has no time limit (a deadline makes its plans depe
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 import math
@@ -66,7 +67,13 @@ SOLVE_COLUMNS = ("steps", "step_ms_median", "step_ms_p95", "step_ms_max", "solve
                  "solve_ms_p95", "solve_ms_max", "nodes_median", "nodes_max", "gap_max",
                  "optimal_fraction", "fallbacks")
 TIMING_COLUMNS = ("step_ms_median", "step_ms_p95", "step_ms_max", "solve_ms_median",
-                  "solve_ms_p95", "solve_ms_max", "setup_s", "run_s", "worker", "tables_loaded")
+                  "solve_ms_p95", "solve_ms_max", "setup_s", "run_s", "cpu_s", "page_faults",
+                  "preempted", "worker", "tables_loaded")
+"""Columns that depend on the machine and the moment, not on the run: wall-clock times, the
+process's CPU time over the run (``cpu_s``, user + system), its minor page faults
+(``page_faults``) and how often the kernel took the CPU from it (``preempted``, involuntary
+context switches), which worker ran it and how many tables it had to build.  A run whose
+``setup_s + run_s`` is well above its ``cpu_s`` waited for a CPU."""
 
 
 class EngineError(DmaOptError, RuntimeError):
@@ -227,6 +234,16 @@ class _Informed:
         return self.controller.step(measurement)
 
 
+def _usage() -> tuple[float, float, float]:
+    """(CPU seconds, minor page faults, involuntary context switches) of this process so far."""
+    try:
+        import resource
+    except ImportError:  # pragma: no cover - not on Windows
+        return (time.process_time(), math.nan, math.nan)
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return (ru.ru_utime + ru.ru_stime, float(ru.ru_minflt), float(ru.ru_nivcsw))
+
+
 def _stats(steps) -> dict[str, float]:
     wall = np.array([s.wall_time for s in steps], dtype=float) * 1e3
     # typed step records (the MPC's) as mappings; dicts (other controllers) as they are
@@ -323,9 +340,11 @@ def execute_run(run: RunSpec, cache: dict | None = None) -> RunResult:
     row.update({k: math.nan for k in SOLVE_COLUMNS})
     row.update(status="error", error="", n_failed=math.nan, failures="[]",
                worker=f"{socket.gethostname()}:{os.getpid()}", setup_s=math.nan,
-               run_s=math.nan, tables_loaded=math.nan)
+               run_s=math.nan, cpu_s=math.nan, page_faults=math.nan, preempted=math.nan,
+               tables_loaded=math.nan)
     steps_df = None
     t0 = time.perf_counter()
+    use0 = _usage()
     n_tables = _cut_cache_size() + len(cache)
     try:
         cfg = config_from_dict(run.config, f"run {run.run_id}")
@@ -371,6 +390,9 @@ def execute_run(run: RunSpec, cache: dict | None = None) -> RunResult:
         row["error"] = f"{type(exc).__name__}: {exc}{where}"
         steps_df = None
     row["tables_loaded"] = float(_cut_cache_size() + len(cache) - n_tables)
+    use1 = _usage()
+    row.update(cpu_s=use1[0] - use0[0], page_faults=use1[1] - use0[1],
+               preempted=use1[2] - use0[2])
     return RunResult(run.run_id, row, steps_df)
 
 
@@ -554,6 +576,12 @@ def _check_scheduler(scheduler: str) -> None:
     _connect(scheduler).close()
 
 
+DASK_CONFIG = {"distributed.worker.profile.enabled": False,
+               "distributed.admin.tick.interval": "1s",
+               "distributed.admin.system-monitor.interval": "5s"}
+"""The Dask configuration under which :func:`local_cluster` starts its cluster (see there)."""
+
+
 def local_cluster(workers: int) -> Any:
     """The Dask ``LocalCluster`` that ``engine="dask"`` starts when no scheduler is given.
 
@@ -568,6 +596,13 @@ def local_cluster(workers: int) -> Any:
       math-library thread limits stay): setting it also turns off glibc's adaptive mmap
       threshold, so every array over 128 KiB is mapped and unmapped again, and a run takes
       8,000-10,000 page faults instead of about 700 (same benchmark).
+    * the event-loop diagnostics of every Dask server (scheduler, nannies, workers) run less
+      often (:data:`DASK_CONFIG`): each wakes its loop every 20 ms to time itself and every
+      0.5 s to read the process's CPU and memory with psutil.  In a study's process, which hosts
+      the scheduler and the nannies, that cost 100-110 ms of CPU per run of 1 s, 40 ms with
+      the engine's settings (``benchmarks/bench_study.py``, the *study process* column): CPU the
+      workers need when there are as many as cores.  They only feed the dashboard (off) and the
+      "event loop was unresponsive" warnings, which still fire.
 
     Parameters
     ----------
@@ -585,11 +620,14 @@ def local_cluster(workers: int) -> Any:
 
     environ = {k: v for k, v in dask.config.get("distributed.nanny.pre-spawn-environ",
                                                 {}).items() if k != "MALLOC_TRIM_THRESHOLD_"}
-    with dask.config.set({"distributed.worker.profile.enabled": False,
-                          "distributed.nanny.pre-spawn-environ": environ}):
+    with dask.config.set({**DASK_CONFIG, "distributed.nanny.pre-spawn-environ": environ}):
         return distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                         dashboard_address=None,
                                         scheduler_kwargs={"dashboard_address": ":0"})
+
+
+DASK_TASKS_PER_WORKER = 3
+"""Tasks the dask engine keeps submitted per worker: one running, the next ones ready."""
 
 
 def _dask(chunks: list[list[RunSpec]], workers: int, scheduler: str | None) -> Iterator[RunResult]:
@@ -603,9 +641,22 @@ def _dask(chunks: list[list[RunSpec]], workers: int, scheduler: str | None) -> I
         cluster = local_cluster(workers)
         client = distributed.Client(cluster)
     try:
-        futs = [client.submit(execute_runs, ch, pure=False) for ch in chunks]
-        for fut in distributed.as_completed(futs):
-            yield from fut.result()
+        # A window of tasks in flight, each future dropped once its results are here: the
+        # scheduler then releases the result from the worker's memory (a future held to the
+        # end keeps every finished run's tables on the workers for the whole study).
+        n_workers = len(client.scheduler_info().get("workers", {})) or workers
+        window = DASK_TASKS_PER_WORKER * max(1, n_workers)
+        todo = iter(chunks)
+        running = distributed.as_completed(
+            [client.submit(execute_runs, ch, pure=False) for ch in itertools.islice(todo, window)])
+        for fut in running:
+            results = fut.result()
+            fut.release()
+            del fut
+            nxt = next(todo, None)
+            if nxt is not None:
+                running.add(client.submit(execute_runs, nxt, pure=False))
+            yield from results
     finally:
         client.close()
         if cluster is not None:
