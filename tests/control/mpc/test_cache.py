@@ -188,3 +188,27 @@ def test_cache_dir_switches(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> 
     monkeypatch.setenv("DMA_OPT_CACHE", "sometimes")
     with pytest.raises(ConfigError, match="DMA_OPT_CACHE"):
         cache_dir()
+
+
+def test_force_tables_are_shared_by_solvers_of_the_same_problem_data(monkeypatch):
+    """A second solver on equal problem data reuses the first one's padded force tables and force
+    envelopes (a study builds one controller per run), and finds the same optimum as a solver that
+    built its own; other chains or another horizon get their own."""
+    monkeypatch.setattr(search_mod, "_PAD_CACHE", {})
+    s1 = SearchSolver(_model(), SETTINGS, cuts=False)
+    s2 = SearchSolver(_model(), SETTINGS, cuts=False)
+    assert s2._BF is s1._BF and s2._TOG is s1._TOG and s2._kreach is s1._kreach
+    other = SearchSolver(_model(stiffness=95.0), SETTINGS, cuts=False)
+    longer = SearchSolver(_model(), replace(SETTINGS, horizon=4), cuts=False)
+    assert other._BF is not s1._BF and not np.array_equal(other._BF, s1._BF)
+    assert longer._kreach is not s1._kreach
+    monkeypatch.setattr(search_mod, "_PAD_CACHE", {})
+    own = SearchSolver(_model(), SETTINGS, cuts=False)
+    assert own._BF is not s1._BF
+    for name in ("_BF", "_BL", "_SL", "_NQ", "_NP", "_ULT", "_LVC", "_TOG"):
+        np.testing.assert_array_equal(getattr(own, name), getattr(s1, name))
+    prob = MPCProblem(s1.model, SETTINGS, 0.094, 0.02, (np.array([2, 1, 1, 0]),))
+    a, b = s2.solve(prob), own.solve(prob)
+    assert a.status == b.status == "optimal"
+    assert a.objective == b.objective
+    assert [p.tolist() for p in a.plan[0]] == [p.tolist() for p in b.plan[0]]

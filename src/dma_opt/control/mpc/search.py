@@ -112,6 +112,11 @@ from .problem import HELD_LONG, MPCProblem, MPCResult, MPCSettings
 __all__ = ["SearchSolver", "SearchTables"]
 
 _CUT_CACHE: dict[tuple, CutTable] = {}
+# the padded force tables and the force envelopes of one model and settings: pure functions of
+# the chains, the load, the period, max_level, pullout and the horizon, read (never written) by
+# the kernels, so every solver of this process on the same problem data shares them (a study's
+# runs build one controller each: 100 ms a run otherwise, an eighth of a 1 s closed loop)
+_PAD_CACHE: dict[tuple, tuple] = {}
 
 # (wn rad/s, zeta) of the PD force laws rolled out for the first incumbent (cheap_incumbent)
 _PD_GAINS = np.array([[2 * np.pi * 3.0, 0.8], [2 * np.pi * 6.0, 0.8], [2 * np.pi * 12.0, 0.8]])
@@ -315,8 +320,13 @@ class SearchSolver:
         for c, p in enumerate(self._pats):
             if len(p) == 0:
                 raise ParameterError(f"chain {c} has no pattern within max_level = {s.max_level}")
+        pad_key = (repr(model.chains), repr(model.load), float(model.dt), s.max_level,
+                   bool(s.pullout), int(s.horizon))
+        shared = _PAD_CACHE.get(pad_key)
+        if shared is None:
+            shared = _pad_tables(model, self._pats, s.pullout)
         (self._BF, self._BL, self._SL, self._NQ, self._NP, self._ULT, self._LVC,
-         self._TOG) = _pad_tables(model, self._pats, s.pullout)
+         self._TOG) = shared[:8]
         self._JI = np.array(list(product(*[range(len(p)) for p in self._pats])), dtype=np.int64)
         self._JL = self._LVC[np.arange(len(model.chains))[None, :], self._JI].sum(axis=1)
         self._index = [
@@ -349,8 +359,11 @@ class SearchSolver:
                               bool(s.pullout), int(s.min_dwell))
         from . import _kernels_soft as KS
 
-        self._kreach = KS.build_reach(model, self._pats, self._BF, self._BL, self._SL, self._NQ,
-                                      s.horizon)
+        if len(shared) == 8:
+            shared = (*shared, KS.build_reach(model, self._pats, self._BF, self._BL, self._SL,
+                                              self._NQ, s.horizon))
+            _PAD_CACHE[pad_key] = shared
+        self._kreach = shared[8]
         self._grid = tuple(int(v) for v in grid)
         #: Where the last cut table came from: "memory" (this process), "disk" (the cache),
         #: "built" (built and stored), "built-uncached" (built, disk cache off or read-only),
