@@ -62,6 +62,8 @@ def test_run_then_report(tmp_path: Path, capsys) -> None:
     md = (out / "report" / "report.md").read_text()
     assert "8 runs = 4 axis points x 1 scenario(s) x 1 controller(s) x 2 repeat(s)" in md
     assert " ± " in md  # spread over the two repeats
+    # axes without a label of their own are named with their unit
+    assert "| unit.stiffness (N/m) |" in md and "| plant.mass (kg) |" in md
 
 
 @pytest.mark.parametrize(("text", "needle"), [
@@ -186,3 +188,17 @@ def test_nothing_to_run_starts_no_engine(tmp_path: Path, monkeypatch) -> None:
     monkeypatch.setitem(engine._ENGINE_FUNCS, "dask", no_engine)
     again = engine.run_study(load_spec(spec), tmp_path / "o", engine="dask", progress=False)
     assert again.n_run == 0 and again.n_skipped == 8
+
+
+def test_every_axis_unit_names_a_key_an_axis_can_take() -> None:
+    from dataclasses import fields
+
+    from dma_opt.studies.spec import KEY_UNITS, Scenario, _known_config_keys, axis_label
+
+    known = _known_config_keys()
+    scenario = {f.name for f in fields(Scenario)}
+    for key in KEY_UNITS:
+        table, name = key.split(".", 1)
+        assert name in (scenario if table == "scenario" else known[table]), key
+    assert axis_label("unit.stiffness") == "unit.stiffness (N/m)"
+    assert axis_label("chain.n_units") == "chain.n_units"

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from dma_opt.io import write_text_atomic
+from dma_opt.studies.spec import axis_label
 from dma_opt.studies.store import load_runs, load_study
 
 __all__ = ["pareto_table", "power_law_slope", "write_report"]
@@ -153,7 +154,9 @@ def _write(info: dict[str, Any], df: Any, out_dir: Path) -> list[Path]:
     files: list[Path] = []
     axes = [a for a in info["axes"] if a["key"] in df.columns]
     keys = [a["key"] for a in axes]
-    labels = {a["key"]: a.get("label") or a["key"] for a in axes}
+    # an axis the spec gave no label of its own is labelled with its key (and unit)
+    labels = {a["key"]: (a["label"] if a.get("label") not in (None, "", a["key"])
+                         else axis_label(a["key"])) for a in axes}
     metrics = list(info["metrics"])
     ok = df[df["status"] == "ok"].copy()
     failed = df[df["status"] != "ok"]
@@ -185,7 +188,8 @@ def _write(info: dict[str, Any], df: Any, out_dir: Path) -> list[Path]:
             [str(r["run_id"]), str(r["controller"]), str(r["scenario"])]
             + [str(r[k]) for k in keys] + [str(r["error"])[:160]]
             for _, r in failed.head(20).iterrows()]
-        lines += _md_table(["run", "controller", "scenario", *keys, "error"], rows) + [""]
+        lines += _md_table(["run", "controller", "scenario", *[labels[k] for k in keys], "error"],
+                           rows) + [""]
     if ok.empty:
         lines += ["No run finished without error."]
         files.append(write_text_atomic(out_dir / "report.md", "\n".join(lines) + "\n"))
@@ -224,7 +228,7 @@ def _write(info: dict[str, Any], df: Any, out_dir: Path) -> list[Path]:
                         cell += " ± " + _fmt(m, float(std))
                     cells.append(cell)
                 rows.append([str(v) for v in pt] + cells)
-            lines += _md_table(group_cols + controllers, rows) + [""]
+            lines += _md_table([labels.get(k, k) for k in group_cols] + controllers, rows) + [""]
     # --- solver statistics
     lines += ["## Solve statistics per controller", "",
               ("Per-step wall time of the controller (all) and of the MPC solve (MPC only): "
@@ -263,7 +267,8 @@ def _write(info: dict[str, Any], df: Any, out_dir: Path) -> list[Path]:
     rows = [[str(r["controller"])] + [str(r[k]) for k in group_cols]
             + [_fmt("radius", r["radius"]), _fmt("", r["toggles_per_second"]),
                _fmt("", r["coil_on_time"])] for _, r in front.iterrows()]
-    lines += _md_table(["controller", *group_cols, "radius (mm)", "toggles/s",
+    lines += _md_table(["controller", *[labels.get(k, k) for k in group_cols], "radius (mm)",
+                        "toggles/s",
                         "coil on-time (coil-s)"], rows) + [""]
     fig = study_pareto_figure(means, annotate=keys[:2], by=by)
     files.append(save_figure(fig, out_dir / "pareto.png", dpi=120))

@@ -92,6 +92,7 @@ __all__ = [
     "RunSpec",
     "Scenario",
     "StudySpec",
+    "axis_label",
     "load_spec",
     "spec_from_dict",
 ]
@@ -733,6 +734,27 @@ def config_tables(cfg: Config) -> dict[str, Any]:
         return v
 
     return strip(cfg.to_dict())
+
+
+KEY_UNITS: dict[str, str] = {
+    "unit.stiffness": "N/m", "unit.rest_active": "m", "unit.rest_inactive": "m",
+    "unit.holding_force": "N",
+    "plant.mass": "kg", "plant.return_stiffness": "N/m", "plant.return_length": "m",
+    "plant.fixture_distance": "m", "plant.gravity": "m/s^2", "plant.damping": "N s/m",
+    "plant.disturbance": "N", "plant.control_period": "s", "plant.switch_on_time": "s",
+    "plant.switch_off_time": "s",
+    "mpc.reference": "m", "mpc.x_min": "m", "mpc.x_max": "m", "mpc.time_limit": "s",
+    "scenario.x0": "m", "scenario.v0": "m/s", "scenario.reference": "m",
+    "scenario.disturbance": "N", "scenario.failure_time": "s", "scenario.position_noise": "m",
+}
+"""SI unit of each axis key that has one (counts, weights, flags and relative spreads have none)."""
+
+
+def axis_label(key: str) -> str:
+    """The label of an axis without its own ``label``: the key and its unit, ``"unit.stiffness
+    (N/m)"``; the key alone where it has no unit (``"chain.n_units"``)."""
+    unit = KEY_UNITS.get(key)
+    return f"{key} ({unit})" if unit else key
 
 
 def _known_config_keys() -> dict[str, set[str]]:
