@@ -215,6 +215,9 @@ def main(argv: list[str] | None = None) -> int:
          f"{t_warm:.1f} s."), "",
         (f"Mean time of one run in the plain loop: {run_mean * 1e3:.0f} ms (setup + closed loop, "
          "as `execute_run` times it).  Overhead per run = (wall x workers - plain loop) / runs; "
+         "against no engine at this worker count, the plain loop is replaced at 2 workers by "
+         "the two plain loops at once (below), so the runs' slowing down when two share the "
+         "machine is not counted against the engine; "
          "its engine part = (wall x workers - the runs' own times in the workers) / runs; both "
          "include the workers' start-up and first table load.  % of a run of 1 s.  *Other "
          "processes*: CPU the rest of the machine used during the row (busy CPU seconds of the "
@@ -226,20 +229,25 @@ def main(argv: list[str] | None = None) -> int:
          "client's threads, and for Dask the scheduler and the nannies), per run."),
         "",
         ("| engine | workers | wall (s) | runs/s | speed-up vs 1 worker | overhead per run (ms) |"
-         " overhead per 1 s run | engine part per run (ms) | mean run in the workers (ms) |"
+         " overhead per 1 s run | overhead per 1 s run vs no engine at this worker count |"
+         " engine part per run (ms) | mean run in the workers (ms) |"
          " CPU of a run (ms) | study process CPU per run (ms) | other processes (cores) |"),
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+    c_wall = max(w for w, *_ in ceiling)
     for e, w, wall, own, cpu, study_cpu in rows:
         over = (wall * w - t_plain) / n
+        # against what the same number of processes do without an engine: the plain loop at 1,
+        # the two plain loops at once at 2
+        base = {1: t_plain, 2: 2 * c_wall}.get(w)
+        vs = "-" if base is None or e.startswith("plain") else f"{(wall * w - base) / n * 100:+.1f} %"
         eng = (wall * w - own) / n
         sp = f"{one[e] / wall:.2f}x" if e in one else "-"
         lines.append(f"| {e} | {w} | {wall:.1f} | {n / wall:.3f} | {sp} | {over * 1e3:+.0f} | "
-                     f"{over * 100:+.1f} % | {eng * 1e3:+.0f} | {own / n * 1e3:.0f} | "
+                     f"{over * 100:+.1f} % | {vs} | {eng * 1e3:+.0f} | {own / n * 1e3:.0f} | "
                      f"{cpu / n * 1e3:.0f} | "
                      + ("-" if math.isnan(study_cpu) else f"{study_cpu / n * 1e3:.1f}")
                      + f" | {others[e if e.startswith('plain') else (e, w)]:.2f} |")
-    c_wall = max(w for w, *_ in ceiling)
     lines += ["", (f"**The machine's ceiling.** The same {n} runs as two plain loops in two "
                    "processes at once (runs 0, 2, 4, ... and 1, 3, 5, ..., each process after its "
                    f"own warm-up run; no engine, no store): {c_wall:.1f} s for the slower half "
