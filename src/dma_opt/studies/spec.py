@@ -751,8 +751,18 @@ KEY_UNITS: dict[str, str] = {
 
 
 def axis_label(key: str) -> str:
-    """The label of an axis without its own ``label``: the key and its unit, ``"unit.stiffness
-    (N/m)"``; the key alone where it has no unit (``"chain.n_units"``)."""
+    """The label of an axis without its own ``label``: the key and its unit.
+
+    Parameters
+    ----------
+    key : str
+        The axis key (``"unit.stiffness"``, ``"scenario.x0"``).
+
+    Returns
+    -------
+    str
+        ``"unit.stiffness (N/m)"``; the key alone where it has no unit (``"chain.n_units"``).
+    """
     unit = KEY_UNITS.get(key)
     return f"{key} ({unit})" if unit else key
 
