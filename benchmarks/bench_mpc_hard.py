@@ -46,6 +46,11 @@ plans (default), a beam search of width 16 added, and the optimum as warm start 
 Memory: the chain hull of two failed_varied chains built from every pattern's points (the
 construction before) and from the per-level force envelope (now), peak traced allocation.
 
+Tail value tables: on the three cells with targets, the same instances without the tables
+(``tail_steps = 0``, the search before them) and with them (the default), interleaved; every
+table the instances need is built before their solves and its build time reported (in the main
+table too: each cell's solver builds its tables before its first solve, outside any solve time).
+
 Anytime: the same cold instances solved with 2, 5 and 10 ms deadlines; the distribution of the
 proven gap (and how many solves end with no plan at all).
 
@@ -54,8 +59,8 @@ over two (``SearchSolver(threads=2)``), interleaved, with the process's CPU time
 (whether the second core was free).
 
 Closed loop: :class:`HybridMPC` on the exact plant (the study's controller: dwell 3, delay
-compensation, disturbance estimate) at T = 10 and 20 from 95 mm (T = 20 also with the search in two
-threads), the antagonistic pair with
+compensation, disturbance estimate) at T = 10 and 20 from 95 mm (T = 20 also without the tail
+value tables, and with the search in two threads), the antagonistic pair with
 a -1 N disturbance at T = 10, and the unreachable reference of Fig. 12 (-1.5 N, 3 s) with the
 hard and the soft window (the hard one falls back on the steps it proves infeasible): per-step
 solve time, statuses, fallbacks.
@@ -336,6 +341,7 @@ class Solvers:
     def __init__(self) -> None:
         self._cache: dict = {}
         self.build_s: dict = {}
+        self.tail_s: list = []  # (cell, T, dwell, s) per tail table built
 
     def get(self, inst: Instance, label: str = "") -> SearchSolver:
         key = inst.key
@@ -350,6 +356,11 @@ class Solvers:
         s = self._cache[key]
         if inst.prepare:
             s.prepare(inst.prepare)
+        pr = inst.problem
+        ref = np.asarray(pr.reference, dtype=float)
+        built = s.prepare_tail(float(ref[-1]), float(pr.disturbance))
+        if built > 0.0:
+            self.tail_s.append((label, pr.settings.horizon, pr.settings.min_dwell, built))
         return s
 
     def clear(self) -> None:
@@ -533,6 +544,8 @@ def closed_loop_rows(steps: int, quick: bool, only_return: bool = False,
     chain = default_chain()
     cases = [("return 95->90 mm", ReturnSpringLoad(), (chain,), 0.095, 0.090, 0.0, 10, "hard"),
              ("return 95->90 mm", ReturnSpringLoad(), (chain,), 0.095, 0.090, 0.0, 20, "hard"),
+             ("return 95->90 mm, without tail tables", ReturnSpringLoad(), (chain,), 0.095,
+              0.090, 0.0, 20, "hard"),
              ("return 95->90 mm, search in 2 threads", ReturnSpringLoad(), (chain,), 0.095,
               0.090, 0.0, 20, "hard"),
              ("pair 90->95 mm, d = -1 N", AntagonisticLoad(), (chain, chain), 0.090, 0.095,
@@ -542,11 +555,13 @@ def closed_loop_rows(steps: int, quick: bool, only_return: bool = False,
              ("Fig. 12 95->90 mm, d = -1.5 N, soft window", ReturnSpringLoad(), (chain,), 0.095,
               0.090, -1.5, 10, "soft")]
     if only_return:
-        cases = cases[:3]
+        cases = cases[:4]
     for name, load, chains, x0, ref, d, T, window in cases:
         reset_peak_rss()
         t0 = time.perf_counter()
-        opts = HybridMPCOptions(solver_options={"threads": 2}) if "2 threads" in name else None
+        opts = HybridMPCOptions(solver_options={"threads": 2}) if "2 threads" in name else (
+            HybridMPCOptions(solver_options={"tail_steps": 0}) if "without tail" in name
+            else None)
         ctl = make_mpc(chains, load, default_settings(ref, T, 1.0, window=window), opts)
         build = time.perf_counter() - t0
         n_steps = 300 if name.startswith("Fig. 12") else steps  # the study's 3 s
@@ -639,6 +654,45 @@ def hold_rows(insts: list[Instance], solvers: Solvers) -> list[str]:
                     f"{np.median(t):.2f} | {_pct(t, 95):.2f} | {t.max():.1f} | "
                     f"{sum(r.nodes for r in rs)} | "
                     f"{sum(r.status in ('optimal', 'infeasible') for r in rs)} | "
+                    f"{'all equal' if differ == 0 else f'{differ} differ'} |")
+        print(rows[-1], flush=True)
+    return rows
+
+
+def tail_rows(insts: list[Instance], solvers: Solvers) -> list[str]:
+    """The same instances without and with the tail value tables (``tail_steps``), interleaved
+    per instance, sharing the solver's cut tables; the tables of every instance's disturbance
+    bin are built before (their build time is a column, never part of a solve)."""
+    on = solvers.get(insts[0], "cold")
+    for inst in insts:
+        pr = inst.problem
+        on.prepare_tail(float(np.asarray(pr.reference)[-1]), float(pr.disturbance))
+    t_build = on.tail_build_s
+    off = copy.copy(on)
+    off.tail_steps = 0
+    res: dict[str, list] = {"without": [], "with": []}
+    differ = 0
+    for inst in insts:
+        b = off.solve(inst.problem)
+        a = on.solve(inst.problem)
+        res["without"].append(b)
+        res["with"].append(a)
+        if a.status == b.status == "optimal" and \
+                abs(a.objective - b.objective) > 2e-4 * max(abs(b.objective), 1e-9):
+            differ += 1
+    st = insts[0].problem.settings
+    n_tab = len(on._tails)
+    rows = []
+    for name, rs in res.items():
+        t = np.array([r.solve_time_s * 1e3 for r in rs])
+        gaps = [r.gap for r in rs if math.isfinite(r.gap)]
+        tables = (f"K = {on.tail_steps}, {n_tab} tables, {t_build:.1f} s" if name == "with"
+                  else "")
+        rows.append(f"| T={st.horizon} dwell={st.min_dwell} | {name} | {tables} | {len(rs)} | "
+                    f"{np.median(t):.2f} | {_pct(t, 95):.2f} | {t.max():.1f} | "
+                    f"{sum(r.nodes for r in rs)} | "
+                    f"{sum(r.status in ('optimal', 'infeasible') for r in rs)} | "
+                    f"{max(gaps, default=math.nan):.2g} | "
                     f"{'all equal' if differ == 0 else f'{differ} differ'} |")
         print(rows[-1], flush=True)
     return rows
@@ -813,10 +867,12 @@ def main() -> None:
     proof_cells: list = []
     incumbent_lines: list[str] = []
     hold_lines: list[str] = []
+    tail_lines: list[str] = []
     thread_lines: list[str] = []
     peaks: list[float] = []  # every cell's and closed loop's own peak RSS
     memory_lines: list[str] = []
     varied_chains: list = []
+    tail_built: list = []  # tail tables of cleared solvers (solvers.tail_s is per cell)
 
     def write(done: bool) -> list[str]:
         """The tables so far (rewritten after every part, so a stopped run keeps its results)."""
@@ -844,6 +900,13 @@ def main() -> None:
                        "settings; not part of any solve time):"), ""]
         lines.append("; ".join(f"{k[0]} T={k[1]} dwell={k[2]}: {b:.1f} s"
                                for k, b in solvers.build_s.items()))
+        tails = solvers.tail_s + tail_built
+        if tails:
+            tb = np.array([b for *_, b in tails])
+            lines += ["", (f"Tail value tables (one per actuator, settings, reference and "
+                           f"disturbance bin; not part of any solve time): {len(tb)} built, "
+                           f"median {np.median(tb):.2f} s, max {tb.max():.2f} s, total "
+                           f"{tb.sum():.1f} s.")]
         lines += ["", "## Anytime: proven gap at a deadline (cold states)", "",
                   ("| cell | deadline ms | n | gap median | gap p95 | gap max | proven (gap <= "
                    "1e-4) | no plan | max ms |"), "|---|---|---|---|---|---|---|---|---|"]
@@ -865,6 +928,17 @@ def main() -> None:
                   ("| cell | hold lookahead | n | median ms | p95 ms | max ms | nodes (sum) | "
                    "proven | optima |"), "|---|---|---|---|---|---|---|---|---|"]
         lines += hold_lines
+        lines += ["", "## Tail value tables: without and with (same instances, interleaved)", "",
+                  ("`tail_steps = K` (the default, see the solver builds): the last K steps of "
+                   "every tail are bounded also by exact tail value tables, the cost-to-go over "
+                   "the finitely many patterns bounded below per cell of a state grid by interval "
+                   "arithmetic (docs/mpc.md); `tail_steps = 0` is the search before them, the "
+                   "same solver and cut tables otherwise. The tables of every instance's "
+                   "disturbance bin are built before the solves (build column: all of them)."),
+                  "",
+                  ("| cell | tail tables | build | n | median ms | p95 ms | max ms | nodes (sum) | "
+                   "proven | largest gap | optima |"), "|---|---|---|---|---|---|---|---|---|---|---|"]
+        lines += tail_lines
         lines += ["", ("## Both cores: the search in one thread and split over two (same "
                        "instances, interleaved)"), "",
                   ("`threads=2`: after 200 node expansions in one thread (most solves end "
@@ -925,7 +999,10 @@ def main() -> None:
             incumbent_lines.extend(incumbent_rows(insts, solvers))
             if r.dwell > 1:
                 hold_lines.extend(hold_rows(insts, solvers))
+            tail_lines.extend(tail_rows(insts, solvers))
             thread_lines.extend(thread_rows(insts, solvers))
+        tail_built.extend(solvers.tail_s)
+        solvers.tail_s = []
         solvers.clear()
         write(False)
         print(f"{name} T={r.T} dwell={r.dwell}: median {np.median(r.times_ms):.1f} ms, "

@@ -162,7 +162,7 @@ def test_tables_keep_the_optimum_at_longer_horizons(dwell: int) -> None:
     small instances need hundreds of nodes) the tables prune some."""
     model = two_units()
     st_ = small_settings(horizon=7, min_dwell=dwell, mip_gap=1e-7)
-    plain = SearchSolver(model, st_, grid=GRID)
+    plain = SearchSolver(model, st_, grid=GRID, tail_steps=0)
     tabled = SearchSolver(model, st_, grid=GRID, tail_steps=6, tail_grid=(64, 32),
                           tail_v_max=V_MAX)
     from test_search import random_problem
@@ -185,11 +185,13 @@ def test_tail_options_are_validated() -> None:
     model, st_ = two_units(), small_settings(horizon=3)
     for kw, word in (({"tail_steps": -1}, "tail_steps"), ({"tail_steps": 1.5}, "tail_steps"),
                      ({"tail_grid": (0, 4)}, "tail_grid"), ({"tail_v_max": 0.0}, "tail_v_max"),
-                     ({"tail_dist_step": -0.1}, "tail_dist_step")):
+                     ({"tail_dist_step": -0.1}, "tail_dist_step"),
+                     ({"tail_grid": (4, 40000)}, "tail_grid")):
         with pytest.raises(ParameterError, match=word):
             SearchSolver(model, st_, grid=GRID, **kw)
-    off = SearchSolver(model, st_, grid=GRID)
+    off = SearchSolver(model, st_, grid=GRID, tail_steps=0)
     assert not off.tail_table(0.045, 0.0).enabled
+    assert SearchSolver(model, st_, grid=GRID).tail_steps == 2  # on by default, <= horizon - 1
     on = SearchSolver(model, st_, grid=GRID, tail_steps=5, tail_grid=(8, 4))
     assert on.tail_steps == 2  # at most horizon - 1
     tab = on.tail_table(0.045, 0.05)
@@ -198,3 +200,20 @@ def test_tail_options_are_validated() -> None:
     assert on.tail_table(0.045, 0.11) is not tab
     # outside the grid's velocity range the table bounds nothing
     assert KT.tail_value(tab, 1, 0.045, 10.0, 0) == 0.0
+
+
+def test_a_table_built_in_the_background_serves_later_solves() -> None:
+    model = two_units()
+    st_ = small_settings(horizon=3, mip_gap=1e-9)
+    solver = SearchSolver(model, st_, grid=GRID, tail_grid=(32, 16), tail_v_max=V_MAX,
+                          tail_background=True)
+    pr = MPCProblem(model, st_, 0.047, 0.02, (np.array([2, 1]),), disturbance=0.05)
+    first = solver.solve(pr)  # the cuts alone: the table is being built
+    solver._tail_pool.shutdown(wait=True)
+    assert len(solver._tails) == 1 and not solver._tail_pending
+    second = solver.solve(pr)
+    assert second.status == first.status == "optimal"
+    assert second.objective == pytest.approx(first.objective, rel=1e-9)
+    from test_search import check_against_oracle
+
+    check_against_oracle(solver, pr)

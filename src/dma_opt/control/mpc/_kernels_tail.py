@@ -73,7 +73,7 @@ class KTail(NamedTuple):
     steps into the horizon (where the reference is the table's constant).
     """
 
-    W: np.ndarray  # (K + 1, nx, nv, NL)
+    W: np.ndarray  # (K + 1, nx, nv, NL) float32
     x0: float  # first x edge
     dx: float
     v0: float  # first v edge
@@ -84,13 +84,13 @@ class KTail(NamedTuple):
 
 def disabled_tail() -> KTail:
     """A :class:`KTail` that bounds nothing (the search then uses its cuts alone)."""
-    return KTail(np.zeros((1, 1, 1, 1)), 0.0, 1.0, 0.0, 1.0, 1 << 30, False)
+    return KTail(np.zeros((1, 1, 1, 1), dtype=np.float32), 0.0, 1.0, 0.0, 1.0, 1 << 30, False)
 
 
 @nb.njit(cache=True, inline="always")
 def tail_value(tt, k, x, v, level):
     """``W_k`` at the cell holding ``(x, v)`` for a previous level (0 outside the table)."""
-    W = tt.W
+    W = tt.W  # float32 (make_tail) or float64
     if k <= 0 or k >= W.shape[0]:
         return 0.0
     fa = (x - tt.x0) / tt.dx
@@ -112,7 +112,7 @@ def tail_value(tt, k, x, v, level):
             return 0.0
     if level < 0 or level >= W.shape[3]:
         return 0.0
-    return W[k, a, b, level]
+    return float(W[k, a, b, level])
 
 
 @nb.njit(cache=True, inline="always")
@@ -178,7 +178,7 @@ def _rest(Wk, idx, j, level):
     return best
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def build_tail(K, nx, nv, xlo_g, xhi_g, vmax, alpha, beta, signs, BF, BL, SL, NQ, ULT, JI, JL,
                A00, A01, A10, A11, b0, b1, s0, dlo, dhi, qx, qv, rl, rt, quad, r, xmin, xmax,
                pullout, min_dwell, NL, cell_scale):
@@ -406,5 +406,10 @@ def make_tail(kmodel, ktab, kcost, reference: float, d_lo: float, d_hi: float, s
                    float(kcost.qv), float(kcost.rl), float(kcost.rt), bool(kcost.quad),
                    float(reference), float(kcost.xmin), float(kcost.xmax), bool(kcost.pullout),
                    int(kcost.min_dwell), n_levels, float(cell_scale))
-    return KTail(W, x_lo, (x_hi - x_lo) / nx, -float(v_max), 2.0 * float(v_max) / nv,
+    # stored in single precision, each value moved one unit in the last place down after the
+    # rounding to nearest (at most half a unit off): still a lower bound, half the memory
+    W32 = np.nextafter(W.astype(np.float32), np.float32(-np.inf))
+    W32[np.isinf(W)] = np.inf
+    W32[W == 0.0] = 0.0
+    return KTail(W32, x_lo, (x_hi - x_lo) / nx, -float(v_max), 2.0 * float(v_max) / nv,
                  int(from_step), True)

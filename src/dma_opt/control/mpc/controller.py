@@ -472,6 +472,13 @@ class HybridMPC:
             if self._ref_is_function and not levels:
                 ivs.append(None)
             self.solver.prepare(ivs)
+        if hasattr(self.solver, "prepare_tail") and self.solver.tail_steps > 0:
+            # the tail value tables of the reference levels without a disturbance are built
+            # here; a table for another disturbance bin (the estimate moves) is built in the
+            # background, so no control step waits for one
+            for r in sorted(set(self.options.reference_levels)) or [self.settings.reference]:
+                self.solver.prepare_tail(float(r), 0.0)
+            self.solver.tail_background = True
         if hasattr(self.solver, "warmup"):
             self.solver.warmup()
         if hasattr(self.solver, "prepare_root"):

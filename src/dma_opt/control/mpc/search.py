@@ -122,6 +122,15 @@ _PAD_CACHE: dict[tuple, tuple] = {}
 _PD_GAINS = np.array([[2 * np.pi * 3.0, 0.8], [2 * np.pi * 6.0, 0.8], [2 * np.pi * 12.0, 0.8]])
 # every constant plan is tried as a first incumbent up to this many joint patterns
 _MAX_CONSTANT = 2500
+TAIL_STEPS = 9
+"""Default ``tail_steps`` (capped at ``horizon - 1``) of :class:`SearchSolver`."""
+TAIL_MAX_TABLES = 8
+"""A solver builds at most this many tail tables (one per reference and disturbance bin; about
+40 MB each for the default actuator); beyond it, a tail with a new reference or bin has the cuts
+alone."""
+TAIL_MAX_JOINT = 512
+"""By default the tail tables are built only up to this many joint patterns (their build time
+grows with the number of patterns: about 1-2 s for the default actuator's 210)."""
 
 
 @dataclass(frozen=True)
@@ -217,12 +226,14 @@ class SearchSolver:
         With ``threads > 1``: the free choices (nodes where the dwell allows a change) whose
         child positions name a unit of work; fewer when the claim table, ``n_joint **
         split_levels`` entries, would exceed 4 M.
-    tail_steps : int
+    tail_steps : int or None
         ``K``: bound the last ``1 .. K`` steps of every tail also by the exact tail value
         tables of :mod:`~dma_opt.control.mpc._kernels_tail` (module docstring, step 3; the
-        larger of the table and the cuts counts).  0 (the default): off.  At most
+        larger of the table and the cuts counts); 0: off.  None (the default):
+        :data:`TAIL_STEPS` up to :data:`TAIL_MAX_JOINT` joint patterns, else off.  At most
         ``horizon - 1``.  A table is built per constant reference and disturbance bin on first
-        need (inside that solve's time) unless prepared (:meth:`prepare_tail`).
+        need (inside that solve's time) unless prepared (:meth:`prepare_tail`) or built in the
+        background.
     tail_grid : tuple of int
         Cells of the tail tables in position (over the window) and velocity.
     tail_v_max : float or None
@@ -232,6 +243,10 @@ class SearchSolver:
     tail_dist_step : float
         Width of the disturbance bins of the tail tables (N): a table holds for every
         disturbance of its bin ``[(n - 1/2) w, (n + 1/2) w]``.
+    tail_background : bool
+        A missing tail table is built in a worker thread and the solves use the cuts alone
+        until it is ready (True; for a controller, whose steps must not wait a second for a
+        table), instead of inside the solve that first needs it (False, the default).
     reachability : bool
         Before the search, bound the window violation of every plan by reachable intervals
         (:meth:`reachability`, microseconds) and report ``infeasible`` at once when it is
@@ -265,10 +280,11 @@ class SearchSolver:
         threads: int = 1,
         serial_nodes: int = 200,
         split_levels: int = 2,
-        tail_steps: int = 0,
+        tail_steps: int | None = None,
         tail_grid: tuple[int, int] = (256, 112),
         tail_v_max: float | None = None,
         tail_dist_step: float = 0.2,
+        tail_background: bool = False,
     ) -> None:
         if not isinstance(model, PredictionModel):
             raise ParameterError(f"model must be a PredictionModel but is {type(model).__name__}")
@@ -297,9 +313,11 @@ class SearchSolver:
         self.serial_nodes = int(serial_nodes)
         self.split_levels = int(split_levels)
         self._pool = None  # the worker threads of a split search, started on first need
-        if isinstance(tail_steps, bool) or not isinstance(tail_steps, (int, np.integer)) \
-                or tail_steps < 0:
-            raise ParameterError(f"tail_steps must be an integer >= 0 but is {tail_steps!r}")
+        if tail_steps is not None and (isinstance(tail_steps, bool)
+                                       or not isinstance(tail_steps, (int, np.integer))
+                                       or tail_steps < 0):
+            raise ParameterError(
+                f"tail_steps must be an integer >= 0 or None but is {tail_steps!r}")
         if len(tail_grid) != 2 or any(int(g) < 1 or int(g) > 32000 for g in tail_grid):
             raise ParameterError(
                 f"tail_grid must be two cell counts in 1..32000 but is {tail_grid!r}")
@@ -307,7 +325,9 @@ class SearchSolver:
             raise ParameterError(f"tail_v_max must be > 0 m/s or None but is {tail_v_max!r}")
         if not (np.isfinite(tail_dist_step) and tail_dist_step > 0.0):
             raise ParameterError(f"tail_dist_step must be > 0 N but is {tail_dist_step!r}")
-        self.tail_steps = int(min(tail_steps, max(settings.horizon - 1, 0)))
+        self.tail_background = bool(tail_background)
+        self._tail_pending: set = set()
+        self._tail_pool = None
         self.tail_grid = (int(tail_grid[0]), int(tail_grid[1]))
         self.tail_dist_step = float(tail_dist_step)
         self._tail_v_max = tail_v_max
@@ -329,6 +349,9 @@ class SearchSolver:
          self._TOG) = shared[:8]
         self._JI = np.array(list(product(*[range(len(p)) for p in self._pats])), dtype=np.int64)
         self._JL = self._LVC[np.arange(len(model.chains))[None, :], self._JI].sum(axis=1)
+        if tail_steps is None:  # the default: on where a table builds in about a second
+            tail_steps = TAIL_STEPS if len(self._JI) <= TAIL_MAX_JOINT else 0
+        self.tail_steps = int(min(tail_steps, max(s.horizon - 1, 0)))
         self._index = [
             {tuple(int(v) for v in row): i for i, row in enumerate(p)} for p in self._pats
         ]
@@ -561,7 +584,36 @@ class SearchSolver:
         first = len(ref)
         while first > 0 and same[first - 1]:
             first -= 1
-        return self.tail_table(r, float(problem.disturbance))._replace(from_step=int(first))
+        d = float(problem.disturbance)
+        key = self._tail_key(r, d)
+        tab = self._tails.get(key)
+        if tab is None:
+            if len(self._tails) + len(self._tail_pending) >= TAIL_MAX_TABLES:
+                return KT.disabled_tail()  # a reference that moves every step: no more tables
+            if self.tail_background:
+                self._build_in_background(r, d, key)
+                return KT.disabled_tail()  # this solve: the cuts alone
+            tab = self.tail_table(r, d)
+        return tab._replace(from_step=int(first))
+
+    def _build_in_background(self, reference: float, disturbance: float, key) -> None:
+        """Start building a missing tail table in a worker thread (the kernel releases the GIL);
+        solves use it once it is in ``self._tails``."""
+        if key in self._tail_pending:
+            return
+        self._tail_pending.add(key)
+        if self._tail_pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._tail_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dma-tail")
+
+        def work() -> None:
+            try:
+                self.prepare_tail(reference, disturbance)
+            finally:
+                self._tail_pending.discard(key)
+
+        self._tail_pool.submit(work)
 
     # --- helpers -----------------------------------------------------------------------------
     @property
