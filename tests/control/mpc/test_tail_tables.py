@@ -186,13 +186,14 @@ def test_tail_options_are_validated() -> None:
     for kw, word in (({"tail_steps": -1}, "tail_steps"), ({"tail_steps": 1.5}, "tail_steps"),
                      ({"tail_grid": (0, 4)}, "tail_grid"), ({"tail_v_max": 0.0}, "tail_v_max"),
                      ({"tail_dist_step": -0.1}, "tail_dist_step"),
-                     ({"tail_grid": (4, 40000)}, "tail_grid")):
+                     ({"tail_grid": (4, 512)}, "tail_grid")):
         with pytest.raises(ParameterError, match=word):
             SearchSolver(model, st_, grid=GRID, **kw)
     off = SearchSolver(model, st_, grid=GRID, tail_steps=0)
     assert not off.tail_table(0.045, 0.0).enabled
     assert SearchSolver(model, st_, grid=GRID).tail_steps == 2  # on by default, <= horizon - 1
-    on = SearchSolver(model, st_, grid=GRID, tail_steps=5, tail_grid=(8, 4))
+    on = SearchSolver(model, st_, grid=GRID, tail_steps=5, tail_grid=(8, 4),
+                      tail_dist_step=0.2)
     assert on.tail_steps == 2  # at most horizon - 1
     tab = on.tail_table(0.045, 0.05)
     assert tab.W.shape[:3] == (3, 8, 4)

@@ -73,7 +73,7 @@ class KTail(NamedTuple):
     steps into the horizon (where the reference is the table's constant).
     """
 
-    W: np.ndarray  # (K + 1, nx, nv, NL) float32
+    W: np.ndarray  # (K + 1, nx, nv, NL) float32, rounded down from the double-precision values
     x0: float  # first x edge
     dx: float
     v0: float  # first v edge
@@ -90,7 +90,7 @@ def disabled_tail() -> KTail:
 @nb.njit(cache=True, inline="always")
 def tail_value(tt, k, x, v, level):
     """``W_k`` at the cell holding ``(x, v)`` for a previous level (0 outside the table)."""
-    W = tt.W  # float32 (make_tail) or float64
+    W = tt.W  # float32, every value rounded down
     if k <= 0 or k >= W.shape[0]:
         return 0.0
     fa = (x - tt.x0) / tt.dx
@@ -147,35 +147,49 @@ def _dist2(lo, hi, r, quad):
 
 
 @nb.njit(cache=True, inline="always")
-def _box_index(x0, dx, nx, v0, dv, nv, xlo, xhi, vlo, vhi, out, j):
-    """The cells a box meets, into ``out[j] = (a0, a1, b0, b1)``; ``a0 = -2``: the box leaves
-    the grid's velocity range (nothing known there)."""
+def _box_index(x0, dx, nx, v0, dv, nv, xlo, xhi, vlo, vhi):
+    """The cells a box meets, packed ``a0 | da << 9 | b0 << 14 | db << 23`` (at most 511 cells
+    per axis, spans up to 31); ``-1``: the box leaves the grid's velocity range or spans more
+    cells than that (nothing known, the rest is bounded by 0)."""
     # a box end within round-off of an edge counts both cells it touches (cells are closed)
     fa0 = (xlo - x0) / dx - 1e-7
     fa1 = (xhi - x0) / dx + 1e-7
     fb0 = (vlo - v0) / dv - 1e-7
     fb1 = (vhi - v0) / dv + 1e-7
     if fb0 < -1e-6 or fb1 > nv + 1e-6:
-        out[j, 0] = -2
-        return
-    out[j, 0] = min(max(int(np.floor(fa0)), 0), nx - 1)
-    out[j, 1] = min(max(int(np.floor(fa1)), 0), nx - 1)
-    out[j, 2] = min(max(int(np.floor(fb0)), 0), nv - 1)
-    out[j, 3] = min(max(int(np.floor(fb1)), 0), nv - 1)
+        return -1
+    a0 = min(max(int(np.floor(fa0)), 0), nx - 1)
+    a1 = min(max(int(np.floor(fa1)), 0), nx - 1)
+    b0 = min(max(int(np.floor(fb0)), 0), nv - 1)
+    b1 = min(max(int(np.floor(fb1)), 0), nv - 1)
+    if a1 - a0 > 31 or b1 - b0 > 31:
+        return -1
+    return a0 | ((a1 - a0) << 9) | (b0 << 14) | ((b1 - b0) << 23)
 
 
 @nb.njit(cache=True, inline="always")
-def _rest(Wk, idx, j, level):
-    """Least ``Wk[a, b, level]`` over the cells ``idx[j]`` (0 where unknown)."""
-    a0 = idx[j, 0]
-    if a0 == -2:
+def _rest(Wk, code, level):
+    """Least ``Wk[a, b, level]`` over the cells of a packed box (0 where unknown)."""
+    if code < 0:
         return 0.0
+    a0 = code & 511
+    a1 = a0 + ((code >> 9) & 31)
+    b0 = (code >> 14) & 511
+    b1 = b0 + ((code >> 23) & 31)
     best = np.inf
-    for a in range(a0, idx[j, 1] + 1):
-        for b in range(idx[j, 2], idx[j, 3] + 1):
-            v = Wk[a, b, level]
-            best = min(best, v)
+    for a in range(a0, a1 + 1):
+        for b in range(b0, b1 + 1):
+            best = min(best, float(Wk[a, b, level]))
     return best
+
+
+@nb.njit(cache=True, inline="always")
+def _down32(val):
+    """The largest float32 not above ``val`` (a lower bound stays one in single precision)."""
+    f = np.float32(val)
+    if np.float64(f) > val:
+        f = np.nextafter(f, np.float32(-np.inf))
+    return f
 
 
 @nb.njit(cache=True, nogil=True)
@@ -188,17 +202,18 @@ def build_tail(K, nx, nv, xlo_g, xhi_g, vmax, alpha, beta, signs, BF, BL, SL, NQ
     ``D``-step hold box are computed once (as the cells they meet) and every ``k`` reads them.
     For ``k < D`` the hold is relaxed to one step (fewer constraints: still a lower bound).
     """
-    W = np.zeros((K + 1, nx, nv, NL))
+    W = np.zeros((K + 1, nx, nv, NL), dtype=np.float32)
     dx = (xhi_g - xlo_g) / nx
     dv = 2.0 * vmax / nv
     v0g = -vmax
     Jn = JI.shape[0]
     nc = JI.shape[1]
     hd = min_dwell if (min_dwell > 1 and K >= min_dwell) else 1
-    C1 = np.full((nx, nv, Jn), np.inf)  # one-step cost bound (inf: infeasible from the cell)
-    I1 = np.zeros((nx, nv, Jn, 4), dtype=np.int16)
-    CD = np.full((nx, nv, Jn), np.inf)  # hd-step hold cost bound
-    ID = np.zeros((nx, nv, Jn, 4), dtype=np.int16)
+    # single precision, rounded down: (cells x patterns) arrays are the build's memory
+    C1 = np.full((nx, nv, Jn), np.inf, dtype=np.float32)  # one-step cost (inf: infeasible)
+    I1 = np.zeros((nx, nv, Jn), dtype=np.int32)  # the cells it reaches (_box_index)
+    CD = np.full((nx, nv, Jn), np.inf, dtype=np.float32)  # hd-step hold cost
+    ID = np.zeros((nx, nv, Jn), dtype=np.int32)
     ulo = np.zeros(Jn)
     uhi = np.zeros(Jn)
     rowok = np.zeros(Jn, dtype=np.bool_)
@@ -238,8 +253,6 @@ def build_tail(K, nx, nv, xlo_g, xhi_g, vmax, alpha, beta, signs, BF, BL, SL, NQ
             if cell_scale != 1.0:
                 vm = 0.5 * (va + vb)
                 va, vb = vm - cell_scale * (vm - va), vm + cell_scale * (vb - vm)
-            i1 = I1[a, b]
-            iD = ID[a, b]
             for j in range(Jn):
                 if not rowok[j]:
                     continue
@@ -270,13 +283,14 @@ def build_tail(K, nx, nv, xlo_g, xhi_g, vmax, alpha, beta, signs, BF, BL, SL, NQ
                             bad = True
                     if bad:
                         continue
-                C1[a, b, j] = qx * _dist2(nxl, nxh, r, quad) + qv * _dist2(nvl, nvh, 0.0, quad) \
+                c1 = qx * _dist2(nxl, nxh, r, quad) + qv * _dist2(nvl, nvh, 0.0, quad) \
                     + rl * JL[j]
-                _box_index(xlo_g, dx, nx, v0g, dv, nv, nxl, nxh, nvl, nvh, i1, j)
+                C1[a, b, j] = _down32(c1)
+                I1[a, b, j] = _box_index(xlo_g, dx, nx, v0g, dv, nv, nxl, nxh, nvl, nvh)
                 if hd > 1:
                     # the rest of the hold, the same interval step with the forces bounded
                     # over each box's positions
-                    cst = C1[a, b, j] + rl * JL[j] * (hd - 1)
+                    cst = c1 + rl * JL[j] * (hd - 1)
                     ok = True
                     for _ in range(hd - 1):
                         if cell_scale != 1.0:
@@ -330,8 +344,8 @@ def build_tail(K, nx, nv, xlo_g, xhi_g, vmax, alpha, beta, signs, BF, BL, SL, NQ
                         cst += qx * _dist2(yl, yh, r, quad) + qv * _dist2(ul, uh, 0.0, quad)
                         nxl, nxh, nvl, nvh = yl, yh, ul, uh
                     if ok:
-                        CD[a, b, j] = cst
-                        _box_index(xlo_g, dx, nx, v0g, dv, nv, nxl, nxh, nvl, nvh, iD, j)
+                        CD[a, b, j] = _down32(cst)
+                        ID[a, b, j] = _box_index(xlo_g, dx, nx, v0g, dv, nv, nxl, nxh, nvl, nvh)
     m1 = np.empty(NL)
     md = np.empty(NL)
     for k in range(1, K + 1):
@@ -340,27 +354,24 @@ def build_tail(K, nx, nv, xlo_g, xhi_g, vmax, alpha, beta, signs, BF, BL, SL, NQ
             for b in range(nv):
                 m1[:] = np.inf
                 md[:] = np.inf
-                i1 = I1[a, b]
-                iD = ID[a, b]
                 for j in range(Jn):
-                    c1 = C1[a, b, j]
+                    c1 = np.float64(C1[a, b, j])
                     if c1 == np.inf:
                         continue
                     L = JL[j]
-                    val = c1 + _rest(W[k - 1], i1, j, L)
+                    val = c1 + _rest(W[k - 1], I1[a, b, j], L)
                     m1[L] = min(m1[L], val)
                     if h > 1:
-                        cd = CD[a, b, j]
+                        cd = np.float64(CD[a, b, j])
                         if cd == np.inf:
                             continue
-                        val = cd + _rest(W[k - h], iD, j, L)
+                        val = cd + _rest(W[k - h], ID[a, b, j], L)
                     md[L] = min(md[L], val)
                 for l in range(NL):
                     best = m1[l]
                     for L in range(NL):
-                        cand = md[L] + rt * abs(l - L)
-                        best = min(best, cand)
-                    W[k, a, b, l] = best
+                        best = min(best, md[L] + rt * abs(l - L))
+                    W[k, a, b, l] = _down32(best)
     return W
 
 def make_tail(kmodel, ktab, kcost, reference: float, d_lo: float, d_hi: float, steps: int,
@@ -406,10 +417,5 @@ def make_tail(kmodel, ktab, kcost, reference: float, d_lo: float, d_hi: float, s
                    float(kcost.qv), float(kcost.rl), float(kcost.rt), bool(kcost.quad),
                    float(reference), float(kcost.xmin), float(kcost.xmax), bool(kcost.pullout),
                    int(kcost.min_dwell), n_levels, float(cell_scale))
-    # stored in single precision, each value moved one unit in the last place down after the
-    # rounding to nearest (at most half a unit off): still a lower bound, half the memory
-    W32 = np.nextafter(W.astype(np.float32), np.float32(-np.inf))
-    W32[np.isinf(W)] = np.inf
-    W32[W == 0.0] = 0.0
-    return KTail(W32, x_lo, (x_hi - x_lo) / nx, -float(v_max), 2.0 * float(v_max) / nv,
+    return KTail(W, x_lo, (x_hi - x_lo) / nx, -float(v_max), 2.0 * float(v_max) / nv,
                  int(from_step), True)

@@ -283,7 +283,7 @@ class SearchSolver:
         tail_steps: int | None = None,
         tail_grid: tuple[int, int] = (256, 112),
         tail_v_max: float | None = None,
-        tail_dist_step: float = 0.2,
+        tail_dist_step: float = 0.05,
         tail_background: bool = False,
     ) -> None:
         if not isinstance(model, PredictionModel):
@@ -318,9 +318,9 @@ class SearchSolver:
                                        or tail_steps < 0):
             raise ParameterError(
                 f"tail_steps must be an integer >= 0 or None but is {tail_steps!r}")
-        if len(tail_grid) != 2 or any(int(g) < 1 or int(g) > 32000 for g in tail_grid):
+        if len(tail_grid) != 2 or any(int(g) < 1 or int(g) > 511 for g in tail_grid):
             raise ParameterError(
-                f"tail_grid must be two cell counts in 1..32000 but is {tail_grid!r}")
+                f"tail_grid must be two cell counts in 1..511 but is {tail_grid!r}")
         if tail_v_max is not None and not (np.isfinite(tail_v_max) and tail_v_max > 0.0):
             raise ParameterError(f"tail_v_max must be > 0 m/s or None but is {tail_v_max!r}")
         if not (np.isfinite(tail_dist_step) and tail_dist_step > 0.0):
