@@ -609,6 +609,13 @@ class SearchSolver:
 
         def work() -> None:
             try:
+                try:  # the lowest priority (Linux: per thread): the control steps come first
+                    import os
+                    import threading
+
+                    os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
+                except (AttributeError, OSError):
+                    pass
                 self.prepare_tail(reference, disturbance)
             finally:
                 self._tail_pending.discard(key)
