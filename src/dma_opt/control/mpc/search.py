@@ -259,7 +259,9 @@ class SearchSolver:
     actuator at T = 10); tables are cached per (model, settings) inside the process and on disk
     (:mod:`dma_opt.control.mpc.cache`), so later processes read them in milliseconds.  The numba
     kernels compile once per machine (about 12 s, ``cache=True``); the first solve runs a warm-up
-    call that is excluded from every reported solve time.
+    call that is excluded from every reported solve time.  A tail value table (``tail_steps``) takes 0.7-1.5 s for
+    the default actuator and is kept in memory only (about 30 MB each, at most
+    :data:`TAIL_MAX_TABLES`).
     """
 
     name = "search"
