@@ -288,39 +288,48 @@ def test_the_engines_dask_workers_keep_glibcs_adaptive_malloc_and_one_math_threa
     assert dask.config.get("distributed.admin.tick.interval") == "20ms"
 
 
-def test_dask_engine_keeps_a_window_of_results_on_the_workers(spec_dict, tmp_path):
-    """Each task's results leave the workers' memory once the store has them: at most
-    DASK_TASKS_PER_WORKER tasks per worker are submitted and not yet released at any time (a
-    study holding every future to its end keeps all its runs' tables on the workers)."""
+@pytest.mark.parametrize("n_workers", [1, 2])
+def test_dask_engine_keeps_a_window_of_tasks_per_worker(spec_dict, tmp_path, n_workers):
+    """At most DASK_TASKS_PER_WORKER tasks per worker thread of the cluster are submitted and
+    not yet released at any time, a larger cluster gets a larger window, and each task's
+    results leave the workers' memory once the store has them (a study holding every future to
+    its end keeps all its runs' results on the workers)."""
     distributed = pytest.importorskip("distributed",
                                       reason="the dask engine needs the [cluster] extra")
     from distributed.diagnostics.plugin import SchedulerPlugin
 
     from dma_opt.studies.engine import DASK_TASKS_PER_WORKER
 
-    class InMemory(SchedulerPlugin):
+    class Tasks(SchedulerPlugin):
         def __init__(self) -> None:
-            self.keys: set = set()
-            self.most = 0
-            self.finished = 0
+            self.alive: set = set()  # submitted and not yet forgotten
+            self.memory: set = set()
+            self.most_alive = self.most_memory = self.finished = 0
 
         def transition(self, key, start, finish, *args, **kwargs) -> None:
+            if start == "released" and finish != "forgotten":
+                self.alive.add(key)
+            if finish == "forgotten":
+                self.alive.discard(key)
             if finish == "memory":
-                self.keys.add(key)
+                self.memory.add(key)
                 self.finished += 1
-                self.most = max(self.most, len(self.keys))
             elif start == "memory":
-                self.keys.discard(key)
+                self.memory.discard(key)
+            self.most_alive = max(self.most_alive, len(self.alive))
+            self.most_memory = max(self.most_memory, len(self.memory))
 
     spec_dict["axes"][0]["values"] = [100.0, 105.0, 110.0, 115.0]
     spec_dict["scenarios"].append({"name": "b", "x0": 0.094})
     spec = spec_from_dict(spec_dict)  # 4 points x 2 scenarios = 8 runs, 8 one-run tasks
-    plugin = InMemory()
-    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+    plugin = Tasks()
+    with distributed.LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=False,
                                   dashboard_address=None) as cl:
         cl.scheduler.add_plugin(plugin)
         o = run_study(spec, tmp_path / "s", engine="dask", scheduler=cl.scheduler_address,
                       workers=2, progress=False)
     assert o.n_run == 8 and o.n_failed == 0
     assert plugin.finished == 8
-    assert 1 <= plugin.most <= DASK_TASKS_PER_WORKER
+    window = DASK_TASKS_PER_WORKER * n_workers
+    assert window - DASK_TASKS_PER_WORKER < plugin.most_alive <= window
+    assert 1 <= plugin.most_memory <= window

@@ -37,7 +37,6 @@ the study, as long as the MPC has no time limit (a deadline makes its plans depe
 
 from __future__ import annotations
 
-import itertools
 import json
 import logging
 import math
@@ -627,7 +626,7 @@ def local_cluster(workers: int) -> Any:
 
 
 DASK_TASKS_PER_WORKER = 3
-"""Tasks the dask engine keeps submitted per worker: one running, the next ones ready."""
+"""Tasks the dask engine keeps submitted per worker thread: one running, the next ones ready."""
 
 
 def _dask(chunks: list[list[RunSpec]], workers: int, scheduler: str | None) -> Iterator[RunResult]:
@@ -641,21 +640,31 @@ def _dask(chunks: list[list[RunSpec]], workers: int, scheduler: str | None) -> I
         cluster = local_cluster(workers)
         client = distributed.Client(cluster)
     try:
-        # A window of tasks in flight, each future dropped once its results are here: the
-        # scheduler then releases the result from the worker's memory (a future held to the
-        # end keeps every finished run's tables on the workers for the whole study).
-        n_workers = len(client.scheduler_info().get("workers", {})) or workers
-        window = DASK_TASKS_PER_WORKER * max(1, n_workers)
+        # A window of tasks in flight, DASK_TASKS_PER_WORKER per worker thread the cluster has
+        # now (a cluster that scales up gets more), each future dropped once its results are
+        # here: the scheduler then releases the result from the worker's memory (a future held
+        # to the end keeps every finished run's tables on the workers for the whole study).
         todo = iter(chunks)
-        running = distributed.as_completed(
-            [client.submit(execute_runs, ch, pure=False) for ch in itertools.islice(todo, window)])
+        running = distributed.as_completed()
+        in_flight = 0
+
+        def fill() -> None:
+            nonlocal in_flight
+            window = DASK_TASKS_PER_WORKER * max(1, sum(client.nthreads().values()))
+            while in_flight < window:
+                nxt = next(todo, None)
+                if nxt is None:
+                    return
+                running.add(client.submit(execute_runs, nxt, pure=False))
+                in_flight += 1
+
+        fill()
         for fut in running:
             results = fut.result()
             fut.release()
             del fut
-            nxt = next(todo, None)
-            if nxt is not None:
-                running.add(client.submit(execute_runs, nxt, pure=False))
+            in_flight -= 1
+            fill()
             yield from results
     finally:
         client.close()
