@@ -50,8 +50,18 @@ def test_mpc_run_equals_the_hand_built_loop(spec_dict):
     assert res.row["status"] == "ok", res.row["error"]
     cfg = config_from_dict({"mpc": {"horizon": 2, "r_toggle": 0.05}})
     import dataclasses
+
+    from dma_opt.control.mpc import HybridMPCOptions
+
     s = dataclasses.replace(cfg.mpc, reference=0.090)
-    ctl = make_mpc(cfg.chains(), cfg.load(), s)
+    # a study's MPC builds a missing tail table inside the solve that needs it (reproducible)
+    ctl = make_mpc(cfg.chains(), cfg.load(), s,
+                   HybridMPCOptions(solver_options={"tail_background": False}))
+    assert ctl.solver.tail_background is False
+    assert make_mpc(cfg.chains(), cfg.load(), s).solver.tail_background is True  # a device's
+    study_ctl = ctl_mod.build_controller(run.controller, cfg, run.scenario, cfg.chains(),
+                                         cfg.load(), {})
+    assert study_ctl.solver.tail_background is False
     traj = run_closed_loop(cfg.chain(), cfg.load(), ctl, 0.095, 0.0, 0.5, sample_dt=1e-3)
     m = trajectory_metrics(traj, 0.090, window=0.2)
     assert res.row["radius"] == m.radius and res.row["toggles"] == m.toggles

@@ -184,7 +184,14 @@ def _build_mpc(spec: ControllerSpec, cfg: Config, sc: Scenario, chains, load, ca
     opts = _mpc_options(spec, cfg, where)
     p = cfg.plant
     ref = opts.pop("reference", None)
-    options = HybridMPCOptions(control_period=p.control_period, **opts)
+    # a study's plans must not depend on the clock: the search's tail tables for a new
+    # disturbance bin are built inside the solve that needs them, not in a background thread
+    # whose finishing time would decide which solves use them (a spec may still ask for it)
+    solver_options = dict(opts.pop("solver_options", {}))
+    if opts["solver"] == "search":
+        solver_options.setdefault("tail_background", False)
+    options = HybridMPCOptions(control_period=p.control_period, solver_options=solver_options,
+                               **opts)
     if "delay_steps" in opts:
         return HybridMPC(tuple(chains), load, s, options, reference=ref)
     return make_mpc(tuple(chains), load, s, options, switch_on_time=p.switch_on_time,

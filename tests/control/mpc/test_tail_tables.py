@@ -218,3 +218,31 @@ def test_a_table_built_in_the_background_serves_later_solves() -> None:
     from test_search import check_against_oracle
 
     check_against_oracle(solver, pr)
+
+
+def test_tail_tables_are_shared_by_the_solvers_of_a_process(monkeypatch):
+    """A second solver on the same problem data takes the first one's table (a study builds one
+    controller per run) and finds the same optimum as one that built its own; other settings or
+    another disturbance bin get their own table; each solver counts only the tables it used."""
+    from dma_opt.control.mpc import search as search_mod
+
+    monkeypatch.setattr(search_mod, "_TAIL_CACHE", {})
+    model, st_ = two_units(), small_settings(horizon=3)
+    kw = {"grid": GRID, "tail_steps": 2, "tail_grid": (8, 4), "tail_dist_step": 0.2}
+    a = SearchSolver(model, st_, **kw)
+    b = SearchSolver(two_units(), st_, **kw)
+    assert b.tail_table(0.045, 0.0) is a.tail_table(0.045, 0.0)
+    assert len(b._tails) == 1 and len(a._tails) == 1
+    assert a.tail_table(0.045, 0.3) is not a.tail_table(0.045, 0.0)
+    assert len(b._tails) == 1  # a's second table is not b's
+    dwell = SearchSolver(model, small_settings(horizon=3, min_dwell=2), **kw)
+    assert dwell.tail_table(0.045, 0.0) is not a.tail_table(0.045, 0.0)
+    monkeypatch.setattr(search_mod, "_TAIL_CACHE", {})
+    own = SearchSolver(two_units(), st_, **kw)
+    mine = own.tail_table(0.045, 0.0)
+    assert mine is not a.tail_table(0.045, 0.0)
+    np.testing.assert_array_equal(mine.W, a.tail_table(0.045, 0.0).W)
+    prev = tuple(np.zeros(ch.n_units, dtype=np.int64) for ch in model.chains)
+    prob = MPCProblem(model, st_, 0.046, 0.01, prev)
+    ra, ro = b.solve(prob), own.solve(prob)
+    assert ra.status == ro.status == "optimal" and ra.objective == ro.objective

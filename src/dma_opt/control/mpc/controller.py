@@ -478,7 +478,11 @@ class HybridMPC:
             # background, so no control step waits for one
             for r in sorted(set(self.options.reference_levels)) or [self.settings.reference]:
                 self.solver.prepare_tail(float(r), 0.0)
-            self.solver.tail_background = True
+            # unless asked otherwise: solver_options={"tail_background": False} builds a
+            # missing table inside the solve that needs it, so the plans never depend on when a
+            # background build finished (reproducible runs: the studies)
+            if "tail_background" not in self.options.solver_options:
+                self.solver.tail_background = True
         if hasattr(self.solver, "warmup"):
             self.solver.warmup()
         if hasattr(self.solver, "prepare_root"):

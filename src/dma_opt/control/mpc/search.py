@@ -117,6 +117,12 @@ _CUT_CACHE: dict[tuple, CutTable] = {}
 # the kernels, so every solver of this process on the same problem data shares them (a study's
 # runs build one controller each: 100 ms a run otherwise, an eighth of a 1 s closed loop)
 _PAD_CACHE: dict[tuple, tuple] = {}
+# the tail value tables, likewise pure functions of the problem data (model, settings, tail
+# parameters, reference, disturbance bin): shared by the solvers of this process, so a study's
+# runs, one controller each, build each table once per worker instead of once per run (2 s a
+# run).  Each solver still counts the tables it uses itself (TAIL_MAX_TABLES), so what a solve
+# does never depends on what other solvers of the process built before.
+_TAIL_CACHE: dict[tuple, object] = {}
 
 # (wn rad/s, zeta) of the PD force laws rolled out for the first incumbent (cheap_incumbent)
 _PD_GAINS = np.array([[2 * np.pi * 3.0, 0.8], [2 * np.pi * 6.0, 0.8], [2 * np.pi * 12.0, 0.8]])
@@ -567,9 +573,17 @@ class SearchSolver:
             vmax = velocity_span(self.model, self.settings) / 5.0
         w = self.tail_dist_step
         lo = (key[1] - 0.5) * w
-        self._tails[key] = KT.make_tail(self._kmodel, self._ktab, self._kcost, key[0], lo,
-                                        lo + w, self.tail_steps, self.tail_grid[0],
-                                        self.tail_grid[1], float(vmax), 0)
+        m = self.model
+        s_key = dataclasses.replace(self.settings, time_limit=None, mip_gap=0.0)
+        shared_key = (repr(m.chains), repr(m.load), float(m.dt), s_key, self.tail_steps,
+                      self.tail_grid, float(vmax), w, key)
+        tab = _TAIL_CACHE.get(shared_key)
+        if tab is None:
+            tab = KT.make_tail(self._kmodel, self._ktab, self._kcost, key[0], lo, lo + w,
+                               self.tail_steps, self.tail_grid[0], self.tail_grid[1],
+                               float(vmax), 0)
+            _TAIL_CACHE[shared_key] = tab
+        self._tails[key] = tab
         dt_ = time.perf_counter() - t0
         self.tail_build_s += dt_
         return dt_
