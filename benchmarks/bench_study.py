@@ -5,10 +5,12 @@ Run:  .venv/bin/python benchmarks/bench_study.py [--quick] [--serial] [--out res
 The study: the default actuator (4 units of 6) on the return spring, the hybrid MPC of the
 studies (horizon 10, exact search, no time limit so every engine computes the same plans), 40
 start positions from 0.093 m to 0.097 m x 5 repeats with 10 um of position noise (each repeat
-its own seed): 200 runs of 2.5 s of closed loop (250 control steps), about one second of
+its own seed): 200 runs of 5 s of closed loop (500 control steps), about one second of
 computation each on an idle core, the run length the overhead target is stated for.
 The MPC's cut tables are built (or read from the disk cache) once in this process before the
-clock starts; the workers load them on their first run, which is counted as engine overhead.
+clock starts; the workers load them on their first run, and every process (the plain loops' too)
+builds the search's tail tables of the disturbance bins its runs meet once, inside the run that
+first needs one: both count in the runs' own times.
 
 Rows, in one process, one after the other:
 
@@ -136,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     from dma_opt.studies.spec import spec_from_dict
     from dma_opt.studies.store import load_runs
 
-    n_x0, repeats, t_final = (6, 2, 0.5) if args.quick else (40, 5, 2.5)
+    n_x0, repeats, t_final = (6, 2, 0.5) if args.quick else (40, 5, 5.0)
     spec = spec_from_dict(spec_dict(n_x0, repeats, t_final))
     runs = spec.runs()
     n = len(runs)
