@@ -22,7 +22,8 @@ Rows, in one process, one after the other:
 * two plain loops at once: the runs split over two processes that each run their half as the
   plain loop does, started together after their own warm-up (no engine): what two CPUs of this
   machine give this workload, the ceiling of any engine at 2 workers;
-* local pool and Dask LocalCluster at 1 and 2 workers (start-up of the workers included).
+* local pool and Dask LocalCluster at 1 and 2 workers (start-up of the workers included), and
+  Dask at 2 workers with its servers' diagnostics at Dask's defaults (the engine slows them).
 
 Columns: wall time, runs per second, speed-up over the same engine at 1 worker, the engine's
 overhead per run ``(wall x workers - plain loop) / runs`` (everything a worker spends beyond the
@@ -36,6 +37,7 @@ plain loop's (timing columns aside).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import platform
@@ -123,6 +125,29 @@ def _two_plain_loops(n_x0: int, repeats: int, t_final: float) -> list[tuple[floa
     return out
 
 
+DASK_DEFAULTS = "dask, Dask's default intervals"
+"""The row of the Dask engine with its servers' diagnostics at Dask's defaults (tick 20 ms,
+system monitor 0.5 s) instead of the engine's (:data:`dma_opt.studies.engine.DASK_CONFIG`)."""
+
+
+@contextlib.contextmanager
+def _dask_default_intervals(on: bool):
+    """While on: the engine's LocalCluster keeps Dask's default diagnostics intervals."""
+    if not on:
+        yield
+        return
+    from dma_opt.studies import engine
+
+    saved = engine.DASK_CONFIG
+    engine.DASK_CONFIG = {k: v for k, v in saved.items()
+                          if k not in ("distributed.admin.tick.interval",
+                                       "distributed.admin.system-monitor.interval")}
+    try:
+        yield
+    finally:
+        engine.DASK_CONFIG = saved
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="12 runs of 0.5 s (smoke run, not written)")
@@ -173,28 +198,30 @@ def main(argv: list[str] | None = None) -> int:
         ceiling = _two_plain_loops(n_x0, repeats, t_final)
         print(f"two plain loops at once: {max(w for w, *_ in ceiling):.1f} s", file=sys.stderr,
               flush=True)
-        cases = ([("serial", 1)] if args.serial else []) + [("local", 1), ("local", 2)]
+        cases = ([("serial", "serial", 1)] if args.serial else []) + [
+            ("local", "local", 1), ("local", "local", 2)]
         if have_dask:
-            cases += [("dask", 1), ("dask", 2)]
-        for engine, w in cases:
-            out = tmp / f"{engine}{w}"
+            cases += [("dask", "dask", 1), ("dask", "dask", 2), (DASK_DEFAULTS, "dask", 2)]
+        for label, engine, w in cases:
+            out = tmp / f"{len(rows)}{engine}{w}"
             c0 = _cpu_marks()
             s0 = resource.getrusage(resource.RUSAGE_SELF)
             t0 = time.perf_counter()
-            o = run_study(spec, out, engine=engine, workers=w, progress=False)
+            with _dask_default_intervals(label == DASK_DEFAULTS):
+                o = run_study(spec, out, engine=engine, workers=w, progress=False)
             wall = time.perf_counter() - t0
             s1 = resource.getrusage(resource.RUSAGE_SELF)
             c1 = _cpu_marks()
             study_cpu = (s1.ru_utime + s1.ru_stime) - (s0.ru_utime + s0.ru_stime)
-            others[(engine, w)] = ((c1[1] - c0[1]) - (c1[0] - c0[0])) / wall
+            others[(label, w)] = ((c1[1] - c0[1]) - (c1[0] - c0[0])) / wall
             if o.n_run != n or o.n_failed:
-                print(f"{engine} x{w}: {o.n_run} runs, {o.n_failed} failed", file=sys.stderr)
+                print(f"{label} x{w}: {o.n_run} runs, {o.n_failed} failed", file=sys.stderr)
                 return 1
             df = load_runs(out)
-            results[(engine, w)] = df
-            rows.append((engine, w, wall, float((df["setup_s"] + df["run_s"]).sum()),
+            results[(label, w)] = df
+            rows.append((label, w, wall, float((df["setup_s"] + df["run_s"]).sum()),
                          float(df["cpu_s"].sum()), study_cpu))
-            print(f"{engine} x{w}: {wall:.1f} s", file=sys.stderr, flush=True)
+            print(f"{label} x{w}: {wall:.1f} s", file=sys.stderr, flush=True)
 
         def canon(df):
             cols = [c for c in df.columns if c not in drop]
