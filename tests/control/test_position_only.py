@@ -73,3 +73,35 @@ def test_a_latency_the_mpc_is_not_told_of_makes_it_limit_cycle_and_telling_it_cu
     assert np.ptp(untold) > 3e-3  # a limit cycle of several millimetres
     assert np.abs(told - 0.090).max() < 0.3e-3
     assert abs(told.mean() - 0.090) < 0.1e-3
+
+
+def test_an_instant_the_mpc_missed_is_accounted_for_with_the_pattern_applied_there() -> None:
+    """Stepped at t = 0 and again at 2 dt, told that [3, 3, 1, 0] was applied at dt (it was
+    busy then): the commands in flight are then that pattern and the new answer (delay 2),
+    the observer predicted over both periods, and the dwell counts from dt.  Not told, it took
+    the 2 dt since its last step for one period: its commands in flight were its own answer
+    at 0 and the new one, one instant out of step with the plant."""
+    from dma_opt.sim.protocol import Measurement
+
+    applied = np.array([3, 3, 1, 0])
+
+    def run(missed):
+        mpc = _hybrid_told(0.0)
+        assert mpc.delay_steps == 2
+        mpc.reset()
+        zero = (np.zeros(4, dtype=np.int64),)
+        first = mpc.step(Measurement(t=0.0, position=0.095, velocity=None, commanded=zero,
+                                       effective=()))
+        mpc.step(Measurement(t=2 * DT, position=0.0948, velocity=None, commanded=zero,
+                             effective=()), missed=missed)
+        return mpc, first
+
+    told, first = run([(DT, applied)])
+    q = [tuple(int(v) for v in p[0]) for p in told._queue]
+    assert q[0] == tuple(applied)
+    assert len(q) == 2 and told._k == 3  # three instants: 0, dt (missed), 2 dt
+    untold, first_u = run(())
+    assert np.array_equal(first, first_u)
+    qu = [tuple(int(v) for v in p[0]) for p in untold._queue]
+    assert qu[0] == tuple(int(v) for v in first)  # its answer at 0, held at dt
+    assert untold._k == 3

@@ -28,9 +28,10 @@ CHAIN = default_chain()
 DT = 0.01
 
 
-def _compare(chains, load, make_controller, x0, t_final):
+def _compare(chains, load, make_controller, x0, t_final, latency=None):
     ch = chains if len(chains) > 1 else chains[0]
-    sim = run_loop(PositionOnlyPlant(Plant(ch, load, x0, 0.0)),
+    sim = run_loop(PositionOnlyPlant(Plant(ch, load, x0, 0.0), command_latency=latency,
+                                     control_period=DT),
                    AssignedController(make_controller(), chains, DT), t_final, control_period=DT,
                    measure_velocity=False)
     # no deadline here: a slow step (busy CI machine) must not trip the watchdog, nor skip an
@@ -38,7 +39,7 @@ def _compare(chains, load, make_controller, x0, t_final):
     emu = DeviceEmulator(ch, load, x0, lockstep=True, watchdog_timeout=30.0)
     dev = run_on_device(EmulatorBackend(emu, chains, ack_timeout=0.5), chains,
                         AssignedController(make_controller(), chains, DT), t_final,
-                        control_period=DT, overrun="run-late")
+                        control_period=DT, overrun="run-late", command_latency=latency)
     assert dev.skipped == []
     assert len(dev.steps) == len(sim.steps) == round(t_final / DT)
     xs = np.array([s.x for s in sim.steps])
@@ -59,10 +60,14 @@ def _compare(chains, load, make_controller, x0, t_final):
     return sim, dev
 
 
-def test_baseline_on_emulator_matches_simulator():
+@pytest.mark.parametrize("latency", [None, 0.006])
+def test_baseline_on_emulator_matches_simulator(latency):
+    """Also with every pattern written 6 ms after its instant: the emulator applies it then
+    (the frame's time), as the simulator's PositionOnlyPlant(command_latency=...) does."""
     load = ReturnSpringLoad()
     bs = BaselineSettings(reference=0.09, control_period=DT)
-    sim, _ = _compare((CHAIN,), load, lambda: BaselineController((CHAIN,), load, bs), 0.095, 0.4)
+    sim, _ = _compare((CHAIN,), load, lambda: BaselineController((CHAIN,), load, bs), 0.095, 0.4,
+                      latency)
     assert len({tuple(s.commanded[0]) for s in sim.steps}) > 3  # the loop really switched
 
 
@@ -74,12 +79,15 @@ def test_antagonistic_baseline_on_emulator_matches_simulator():
 
 
 @pytest.mark.slow
-def test_mpc_on_emulator_matches_simulator():
+@pytest.mark.parametrize("latency", [None, 0.006])
+def test_mpc_on_emulator_matches_simulator(latency):
+    from dma_opt.control.mpc.controller import HybridMPCOptions
     from dma_opt.studies.mpc_study import default_settings, make_mpc
 
     load = ReturnSpringLoad()
     s = default_settings(0.09, horizon=5)
-    _compare((CHAIN,), load, lambda: make_mpc((CHAIN,), load, s), 0.095, 0.2)
+    opts = HybridMPCOptions(control_period=DT, latency=latency or 0.0)
+    _compare((CHAIN,), load, lambda: make_mpc((CHAIN,), load, s, opts), 0.095, 0.2, latency)
 
 
 class _Counts:
@@ -300,3 +308,33 @@ def test_the_deadline_a_primary_gets_is_the_step_start_plus_the_deadline_less_th
     assert t0 + 0.2 <= due <= t1 + 0.2
     with pytest.raises(Exception, match="margin must be in"):
         DeadlineController(primary, _Counts([0, 0, 0, 0]), deadline=0.01, margin=0.01)
+
+
+class _PlannerMissed(_Planner):
+    """A :class:`_Planner` that also takes ``missed=`` (the instants it was busy at)."""
+
+    def __init__(self, hang, release, ahead=2):
+        super().__init__(hang, release, ahead)
+        self.missed = []
+
+    def step(self, m, deadline=None, applied=None, missed=()):
+        self.missed.append([(round(t / DT), [int(n) for n in p]) for t, p in missed])
+        return super().step(m, deadline=deadline, applied=applied)
+
+
+def test_a_primary_that_takes_missed_is_told_each_instant_it_was_busy_at():
+    """Hung at step 2 until step 6: told, when begun again, what was applied at its own late
+    step (its plan's 3) and, instant by instant, what was applied while it was busy (plan 4,
+    then the fallback's)."""
+    release = threading.Event()
+    primary = _PlannerMissed({2}, release)
+    fallback = _Counts([0, 1, 0, 0], lambda k: release.set() if k == 6 else None)
+    emu = DeviceEmulator(CHAIN, ReturnSpringLoad(), 0.095, lockstep=True, watchdog_timeout=5.0)
+    run = run_on_device(EmulatorBackend(emu, (CHAIN,), ack_timeout=0.5), (CHAIN,), primary, 0.12,
+                        control_period=DT, fallback=fallback, deadline=0.5, overrun="run-late")
+    assert [int(s.commanded[0][0]) for s in run.steps][:6] == [1, 2, 3, 4, 0, 0]
+    assert primary.applied[:3] == [None, None, None]
+    assert primary.applied[3] == [3, 0, 0, 0]  # at its own (late) step 2
+    busy = primary.missed[3]  # the instants 3.. it missed, in order, before it was begun
+    assert busy[:3] == [(3, [4, 0, 0, 0]), (4, [0, 1, 0, 0]), (5, [0, 1, 0, 0])]
+    assert [k for k, _ in busy] == list(range(3, 3 + len(busy)))

@@ -224,3 +224,33 @@ def test_realtime_section_asks_for_a_short_slice_and_gives_it_back():
         _sched_attr(before)
     with pytest.raises(ParameterError, match="spin must be >= 0"):
         Clock(spin=-1.0)
+
+
+def test_a_command_latency_writes_every_pattern_that_long_after_its_instant():
+    """command_latency = 6 ms: every write is sent at t_k + 6 ms exactly, whatever the
+    controller took (1 or 4 ms), and its lateness is counted from there."""
+    clock = VirtualClock()
+    be = SensorBackend(clock)
+    run = run_on_device(be, (CHAIN,), Spender(clock, lambda k: 0.004 if k % 2 else 0.001), 0.1,
+                        control_period=DT, clock=clock, command_latency=0.006)
+    assert [t for _, t in be.writes] == pytest.approx([k * DT + 0.006 for k in range(10)],
+                                                      abs=1e-12)
+    sent = np.array([r["sent_s"] for r in run.rows])
+    np.testing.assert_allclose(sent, 0.006 + DT * np.arange(10), atol=1e-9)
+    assert all(abs(r["lateness_s"]) < 1e-9 for r in run.rows)
+    assert run.timing.missed == 0 and run.skipped == []
+    # a step whose controller takes 8 ms writes at once, 2 ms late; still no missed deadline
+    clock = VirtualClock()
+    be = SensorBackend(clock)
+    run = run_on_device(be, (CHAIN,), Spender(clock, lambda k: 0.008 if k == 3 else 0.001),
+                        0.1, control_period=DT, clock=clock, command_latency=0.006)
+    assert run.rows[3]["lateness_s"] == pytest.approx(0.002, abs=1e-9)
+    assert run.timing.missed == 0 and run.skipped == []
+    assert [r["lateness_s"] for r in run.rows[4:]] == pytest.approx([0.0] * 6, abs=1e-9)
+
+
+def test_a_command_latency_outside_the_period_is_refused():
+    clock = VirtualClock()
+    for bad in (-0.001, DT, math.nan):
+        with pytest.raises(ParameterError, match="command_latency must be in"):
+            DevicePlant(SensorBackend(clock), CHAIN, DT, clock=clock, command_latency=bad)

@@ -130,9 +130,10 @@ def _n_steps(args: argparse.Namespace, cfg: Any) -> int:
 
 
 def _controller(name: str, cfg: Any, solver: str | None = None,
-                time_limit: float | None = None):
+                time_limit: float | None = None, latency: float = 0.0):
     """Build the controller (the CLI builds optimizers; dma_opt.hardware never does); with
-    ``time_limit``, the MPC's solves stop there at the latest."""
+    ``time_limit``, the MPC's solves stop there at the latest; ``latency``: the MPC is told
+    that its pattern reaches the plant that long after the measurement."""
     chains, load, pl = cfg.chains(), cfg.load(), cfg.plant
     if name == "mpc":
         from dma_opt.control.mpc.controller import HybridMPCOptions, make_mpc
@@ -140,7 +141,8 @@ def _controller(name: str, cfg: Any, solver: str | None = None,
         ms = cfg.mpc
         if time_limit is not None and (ms.time_limit is None or ms.time_limit > time_limit):
             ms = dataclasses.replace(ms, time_limit=time_limit)
-        opts = HybridMPCOptions(solver=solver or cfg.mpc_solver, control_period=pl.control_period)
+        opts = HybridMPCOptions(solver=solver or cfg.mpc_solver, control_period=pl.control_period,
+                                latency=latency)
         ctl = make_mpc(chains, load, ms, opts, switch_on_time=pl.switch_on_time,
                        switch_off_time=pl.switch_off_time)
         settings = {"solver": solver or cfg.mpc_solver, **dataclasses.asdict(ms)}
@@ -558,6 +560,13 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
                         "is replaced by its earlier plan, else the fallback's (default half the "
                         "control period)")
     deprecated_alias(p, "--deadline", "--compute-deadline", "compute_deadline", float)
+    p.add_argument("--command-latency", default="auto", metavar="S|auto|none",
+                   help="write every step's pattern this many seconds after its instant, the "
+                        "same at every step, and tell the MPC (its model then matches the "
+                        "device); the compute deadline then counts from the instant. 'auto' "
+                        f"(default): {COMMAND_LATENCY_SHARE:g} of the control period for the "
+                        "MPC with a fallback, else 'none': write as soon as the controller "
+                        "answers")
     p.add_argument("--overrun", choices=["skip", "run-late"], default="skip",
                    help="after a step that ends late: skip the instants it overran and go on "
                         "on the period grid (default), or run every instant late")
@@ -571,6 +580,10 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     _assignment_args(p)
     p.set_defaults(func=_cmd_run)
 
+
+COMMAND_LATENCY_SHARE = 0.6  # of the control period: `run`'s default write time for the MPC
+# (6 ms at 10 ms: its compute deadline 7/8 of it from the instant leaves the search about 3
+# to 4 ms; results/hardware/bench_hardware.md)
 
 RUN_TIME_SHARE = 1.0  # of the controller's deadline, the MPC solver's time limit in `run` (a
 # cap: the solve stops by the step's own deadline, counted from the measurement; see
@@ -592,6 +605,19 @@ class _AllOff:
         return pats if len(pats) > 1 else pats[0]
 
 
+def _command_latency(text: str, bounded: bool, control_period: float) -> float | None:
+    """``--command-latency``: seconds, or None (write as soon as the controller answers)."""
+    if text == "auto":
+        return COMMAND_LATENCY_SHARE * control_period if bounded else None
+    if text == "none":
+        return None
+    tau = _float_arg(text, "--command-latency")
+    if not (math.isfinite(tau) and 0 <= tau < control_period):
+        raise CliError(f"--command-latency must be 'auto', 'none' or seconds in [0, the control "
+                       f"period {control_period:g}) but is {text}")
+    return tau
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from dma_opt.hardware.executor import run_on_device
 
@@ -604,11 +630,19 @@ def _cmd_run(args: argparse.Namespace) -> int:
     # before the step's deadline (counted from the measurement) with the best plan found, and
     # it runs in its own process, so that a solve that is late all the same finishes there
     # without holding the loop's interpreter (the step then applies its earlier plan)
-    deadline = args.compute_deadline if args.compute_deadline is not None \
-        else 0.5 * pl.control_period
     bounded = args.controller == "mpc" and args.fallback != "none"
+    latency = _command_latency(args.command_latency, bounded, pl.control_period)
+    if args.compute_deadline is not None:
+        deadline = args.compute_deadline
+    else:
+        deadline = 0.5 * pl.control_period if latency is None else 0.875 * latency
+    if latency is not None and args.fallback != "none" and not deadline < latency:
+        raise CliError(f"--compute-deadline = {deadline:g} s must be below --command-latency "
+                       f"= {latency:g} s (the pattern is written then)")
     ctl, _ = _controller(args.controller, cfg, args.solver,
-                         time_limit=RUN_TIME_SHARE * deadline if bounded else None)
+                         time_limit=RUN_TIME_SHARE * deadline if bounded else None,
+                         latency=0.0 if latency is None or args.controller != "mpc"
+                         else latency)
     fb = None
     if args.fallback == "baseline":
         fb, _ = _controller("baseline", cfg)
@@ -627,7 +661,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
                             control_period=pl.control_period, assignment=_assignment(args, cfg),
                             fallback=fb, deadline=args.compute_deadline, log=args.log,
                             overrun=args.overrun, late_tolerance=args.late_tolerance,
-                            realtime_priority=args.realtime_priority)
+                            realtime_priority=args.realtime_priority,
+                            command_latency=latency)
     except KeyboardInterrupt as exc:
         return _interrupted("run", exc)
     finally:

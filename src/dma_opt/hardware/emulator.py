@@ -220,7 +220,8 @@ class DeviceEmulator:
         self._plant_inbox: collections.deque[tuple[float, tuple[np.ndarray, ...]]] = \
             collections.deque()
         self._plant_wake = threading.Event()
-        self._sample = (0.0, float(self.plant.x))  # (device time, position), replaced whole
+        # (device time, position, velocity), replaced whole
+        self._sample: tuple[float | None, float, float] = (None, float(self.plant.x), 0.0)
         self._master: int | None = None
         self._slave: int | None = None
         self._port = ""
@@ -367,9 +368,16 @@ class DeviceEmulator:
             self.plant.advance(t_plant)
 
     def _position(self) -> float:
+        """The sensor, sampled now: lockstep, the plant's position; real time, the plant
+        thread's latest sample carried to now with its velocity (it is at most a plant tick
+        old: without this the position read was on average half a tick, 0.5 ms, in the
+        past, a latency the host's controller is not told of)."""
         if not self.sensor:
             return math.nan
-        return float(self.plant.x) if self.lockstep else self._sample[1]
+        if self.lockstep:
+            return float(self.plant.x)
+        t_s, x, v = self._sample
+        return x if t_s is None else x + v * max(0.0, self._now() - t_s)
 
     def _drive(self, masks: np.ndarray, cause: str) -> None:
         """Set the outputs (caller holds the lock); the plant gets them now (lockstep, after
@@ -431,7 +439,7 @@ class DeviceEmulator:
                 end = time.perf_counter() + self.faults.plant_work
                 while time.perf_counter() < end:  # a slow integration, holding the GIL
                     pass
-            self._sample = (origin + plant.t, float(plant.x))
+            self._sample = (origin + plant.t, float(plant.x), float(plant.v))
 
     def _send(self, frame: bytes) -> None:
         f = self.faults

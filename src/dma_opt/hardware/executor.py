@@ -1065,6 +1065,10 @@ class DevicePlant:
         """The current control instant (s since the run start)."""
         return self._t
 
+    def instant_clock(self) -> float:
+        """The clock's time (:meth:`Clock.now`) of the current control instant."""
+        return self._t0 + self._t
+
     def advance(self, t: float) -> None:
         """Go to the control instant ``t``: under ``"skip"`` a later instant on the grid if
         ``t`` has passed by more than ``late_tolerance`` (class docstring); then wait on the
@@ -1150,7 +1154,7 @@ class DevicePlant:
                                   self.heartbeat_interval)
         for _ in range(int(self.assigner.valid.sum()) + 1):  # each retry has one more failure
             try:
-                ack = self.backend.write(self._k, self._t, full)
+                ack = self.backend.write(self._k, t_write, full)
                 break
             except MotorUnitFailed as exc:  # failed since the measurement: re-assign, again
                 self._take_failures(exc.units)
@@ -1411,7 +1415,9 @@ class DeadlineController:
     (no plan yet, the last answer had none, or it is used up) the fallback's pattern is used,
     recorded in :attr:`fell_back`.  The fallback is stepped at every step (so its observer sees
     every measurement).  A primary whose ``step`` takes ``applied=`` is told, at its next step,
-    what was applied instead of its answer, and continues from it.  Call :meth:`close` (or use
+    what was applied instead of its answer, and continues from it; one whose ``step`` takes
+    ``missed=`` is told the instants it was not stepped at (still busy), each with the
+    pattern applied there (:meth:`~dma_opt.control.mpc.controller.HybridMPC.step`).  Call :meth:`close` (or use
     it as a context manager) to join the worker.
 
     Parameters
@@ -1433,6 +1439,11 @@ class DeadlineController:
         ``plan_age`` of its plan made ``plan_age`` steps earlier) or ``"fallback"``; ``gap``
         is the relative gap of the plan applied (None if unknown)
         (:meth:`DevicePlant.mark_source`).
+    step_start : callable, optional
+        Returns the :func:`time.perf_counter` time each step's ``deadline`` counts from
+        (default: when :meth:`step` is called).  A loop that writes at a fixed time after its
+        control instant counts from the instant (:func:`run_on_device` with
+        ``command_latency``), so that the time the measurement took is within the budget.
 
     Attributes
     ----------
@@ -1444,7 +1455,7 @@ class DeadlineController:
 
     def __init__(self, primary: Any, fallback: Any, deadline: float,
                  on_fallback: Any = None, *, margin: float | None = None,
-                 on_source: Any = None) -> None:
+                 on_source: Any = None, step_start: Any = None) -> None:
         if not (math.isfinite(deadline) and deadline > 0):
             raise ParameterError(f"deadline must be > 0 (s) but is {deadline!r}")
         mg = min(0.2 * deadline, 0.001) if margin is None else margin
@@ -1459,11 +1470,15 @@ class DeadlineController:
         self.margin = float(mg)
         self.on_fallback = on_fallback
         self.on_source = on_source
+        self.step_start = step_start
         split = hasattr(primary, "begin_step")
         self._timed = bool(getattr(primary, "takes_deadline", False)) if split \
             else takes_deadline(primary)
         self._told = bool(getattr(primary, "takes_applied", False)) if split \
             else takes_keyword(primary, "applied")
+        self._told_missed = bool(getattr(primary, "takes_missed", False)) if split \
+            else takes_keyword(primary, "missed")
+        self._missed: list[tuple[float, Any]] = []  # (t, pattern) while the primary was busy
         self._other: Any = None  # the last step's pattern when it was not the primary's
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dma-controller")
         self._busy: Any = None
@@ -1483,6 +1498,7 @@ class DeadlineController:
         self.from_plan = []
         self._ahead, self._ahead_gap, self._ahead_age = [], None, 0
         self._other = None
+        self._missed = []
         self._k = 0
 
     def _keywords(self, due: float) -> dict[str, Any]:
@@ -1492,7 +1508,10 @@ class DeadlineController:
             kw["deadline"] = due
         if self._told and self._other is not None:
             kw["applied"] = self._other
+        if self._told_missed and self._missed:
+            kw["missed"] = list(self._missed)
         self._other = None
+        self._missed = []
         return kw
 
     def _primary_step(self, measurement: Measurement, kw: dict[str, Any]) -> Any:
@@ -1507,13 +1526,14 @@ class DeadlineController:
         measurement : Measurement
             Given to both controllers.
         """
-        t_start = time.perf_counter()
+        t_start = time.perf_counter() if self.step_start is None else float(self.step_start())
         due = t_start + self.deadline - self.margin
         if hasattr(self.primary, "begin_step"):  # in its own process: no worker thread
             return self._step_split(measurement, t_start, due)
         fb = self.fallback.step(measurement)
         pattern = None
-        if self._busy is None or self._busy.done():
+        began = self._busy is None or self._busy.done()
+        if began:
             self._busy = self._pool.submit(self._primary_step, measurement,
                                            self._keywords(due))
             remaining = self.deadline - (time.perf_counter() - t_start)
@@ -1522,7 +1542,7 @@ class DeadlineController:
                 self._busy = None
             except TimeoutError:
                 pattern = None
-        return self._finish(pattern, fb)
+        return self._finish(pattern, fb, float(measurement.t), began)
 
     def _step_split(self, measurement: Measurement, t_start: float, due: float) -> Any:
         """A primary with ``begin_step``/``poll_step`` (:class:`IsolatedController`): begin it,
@@ -1533,16 +1553,17 @@ class DeadlineController:
         began = not prim.busy
         if began:
             kw = self._keywords(due)
-            prim.begin_step(measurement, kw.get("deadline"), kw.get("applied"))
+            prim.begin_step(measurement, kw.get("deadline"), kw.get("applied"),
+                            kw.get("missed", ()))
         fb = self.fallback.step(measurement)
         pattern = None
         if began:
             done, out = prim.poll_step(self.deadline - (time.perf_counter() - t_start))
             if done:
                 pattern = out
-        return self._finish(pattern, fb)
+        return self._finish(pattern, fb, float(measurement.t), began)
 
-    def _finish(self, pattern: Any, fb: Any) -> Any:
+    def _finish(self, pattern: Any, fb: Any, t: float, began: bool) -> Any:
         info = getattr(self.primary, "last_info", None)
         if pattern is not None:  # in time: its plan is the one to go on with if it is late
             self._ahead = list(getattr(self.primary, "plan_ahead", ()) or ())
@@ -1563,8 +1584,10 @@ class DeadlineController:
             pattern = fb
             source, age, gap = "fallback", 0, None
             info = {"fallback": "deadline", "primary_info": info}
-        if source != "primary":
-            self._other = pattern  # told to the primary at its next step
+        if not began and self._told_missed:  # the primary was busy: told of this instant
+            self._missed.append((t, pattern))
+        elif source != "primary":  # told at its next step (without missed=: the latest)
+            self._other = pattern
         if self.on_source is not None:
             self.on_source(source, age, gap)
         self.last_info = info
@@ -1634,7 +1657,9 @@ def run_on_device(
         Used when ``controller`` misses ``deadline`` (requires ``deadline``).
     deadline : float, optional
         Seconds the controller may take per step (default: no deadline without a fallback,
-        half the control period with one).
+        half the control period with one, ``7/8 command_latency`` with a ``command_latency``),
+        counted from its call, or with a ``command_latency`` from the control instant (so the
+        measurement's round trip is within it); it must end before ``command_latency``.
     log : path-like, optional
         Per-step CSV log, appended and flushed.
     clock : Clock, optional
@@ -1669,7 +1694,8 @@ def run_on_device(
                             command_latency=command_latency)
         ctl = controller
         if fallback is not None:
-            dl = deadline if deadline is not None else 0.5 * control_period
+            dl = deadline if deadline is not None else (
+                0.5 * control_period if command_latency is None else 0.875 * command_latency)
             if command_latency is not None and dl >= command_latency:
                 raise ParameterError(
                     f"deadline = {dl} s but it must be below command_latency = "
@@ -1680,7 +1706,9 @@ def run_on_device(
                     f"({info.watchdog_timeout} s): a controller that takes that long would trip "
                     "the watchdog before the fallback acts")
             dc = DeadlineController(controller, fallback, dl, on_fallback=plant.mark_fallback,
-                                    on_source=plant.mark_source)
+                                    on_source=plant.mark_source,
+                                    step_start=None if command_latency is None
+                                    else plant.instant_clock)
             ctl = dc
         with safe_session(backend, slog), realtime_section(priority=realtime_priority):
             run = run_loop(plant, ctl, t_final, control_period=control_period,

@@ -72,7 +72,7 @@ def takes_deadline(controller: Any) -> bool:
 def _serve(controller: Any, conn: Any, priority: int | None) -> None:
     """The child: answer ``("step", m, deadline, applied)``, ``("reset",)``, ``("close",)``
     until closed; a step's answer is ``("ok", pattern, (last_info, plan_ahead))``."""
-    keys = [k for k in ("deadline", "applied") if takes_keyword(controller, k)]
+    keys = [k for k in ("deadline", "applied", "missed") if takes_keyword(controller, k)]
     if priority is not None:
         from dma_opt.hardware.executor import set_realtime_priority
 
@@ -90,8 +90,9 @@ def _serve(controller: Any, conn: Any, priority: int | None) -> None:
         op = msg[0]
         try:
             if op == "step":
-                given = dict(zip(("deadline", "applied"), msg[2:], strict=False))
-                kw = {k: given[k] for k in keys if given.get(k) is not None}
+                given = dict(zip(("deadline", "applied", "missed"), msg[2:], strict=False))
+                kw = {k: given[k] for k in keys if given.get(k) is not None
+                      and not (k == "missed" and not given[k])}
                 out = controller.step(msg[1], **kw)
                 conn.send(("ok", out, (getattr(controller, "last_info", None),
                                        tuple(getattr(controller, "plan_ahead", ())))))
@@ -139,9 +140,9 @@ class IsolatedController:
         The latest of them (None before the first).
     plan_ahead : tuple
         The controller's ``plan_ahead`` after the latest answered step (empty if it has none).
-    takes_deadline, takes_applied : bool
-        The controller's ``step`` accepts ``deadline=`` / ``applied=`` (passed on to the
-        child).
+    takes_deadline, takes_applied, takes_missed : bool
+        The controller's ``step`` accepts ``deadline=`` / ``applied=`` / ``missed=`` (passed
+        on to the child).
 
     Raises
     ------
@@ -166,6 +167,7 @@ class IsolatedController:
         self.plan_ahead: tuple = ()
         self.takes_deadline = takes_deadline(controller)
         self.takes_applied = takes_keyword(controller, "applied")
+        self.takes_missed = takes_keyword(controller, "missed")
         self._closed = False
         self._pending = False
         try:
@@ -223,7 +225,7 @@ class IsolatedController:
         self.plan_ahead = ()
 
     def begin_step(self, measurement: Any, deadline: float | None = None,
-                   applied: Any = None) -> None:
+                   applied: Any = None, missed: Any = ()) -> None:
         """Send ``measurement`` to the child and return at once (:meth:`poll_step` takes the
         answer): the deadline controller does its fallback's step meanwhile.
 
@@ -238,8 +240,11 @@ class IsolatedController:
         applied : pattern, optional
             What was applied at the previous instant instead of the controller's answer;
             passed on if its ``step`` takes ``applied=`` (:attr:`takes_applied`).
+        missed : sequence of (t, pattern), optional
+            The instants the controller was not stepped at, with what was applied there;
+            passed on if its ``step`` takes ``missed=`` (:attr:`takes_missed`).
         """
-        self._send("step", measurement, deadline, applied)
+        self._send("step", measurement, deadline, applied, tuple(missed))
 
     def poll_step(self, timeout: float | None = 0.0) -> tuple[bool, Any]:
         """``(True, pattern)`` once the answer of :meth:`begin_step` is in (waiting at most
@@ -262,17 +267,18 @@ class IsolatedController:
         """A step was begun and its answer not yet taken."""
         return self._pending
 
-    def step(self, measurement: Any, deadline: float | None = None, applied: Any = None) -> Any:
+    def step(self, measurement: Any, deadline: float | None = None, applied: Any = None,
+             missed: Any = ()) -> Any:
         """The child controller's pattern for ``measurement`` (waits for it).
 
         Parameters
         ----------
         measurement : Measurement
             Sent to the child.
-        deadline, applied : optional
+        deadline, applied, missed : optional
             As :meth:`begin_step`.
         """
-        self.begin_step(measurement, deadline, applied)
+        self.begin_step(measurement, deadline, applied, missed)
         return self.poll_step(None)[1]
 
     def close(self, timeout: float = 5.0) -> None:

@@ -175,6 +175,30 @@ class DisturbanceObserver:
         self.started = False
         self.z = np.zeros(3)
 
+    def predict(self, acting: tuple[np.ndarray, ...],
+                then: tuple[tuple[np.ndarray, ...], PredictionModel, PredictionModel] | None
+                = None) -> None:
+        """One step ahead without a measurement (an instant the controller was not stepped
+        at): ``x, v`` predicted as in :meth:`update` (``acting``, ``then``), ``d`` kept.
+
+        Parameters
+        ----------
+        acting : tuple of ndarray
+            The pattern that acted over the step (over its first part, with ``then``).
+        then : tuple, optional
+            As :meth:`update`'s.
+        """
+        if not self.started:
+            return
+        x, v, d = self.z
+        if then is not None:
+            after, head, tail = then
+            x, v = head.step(x, v, acting if len(acting) > 1 else acting[0], d)
+            x, v = tail.step(x, v, after if len(after) > 1 else after[0], d)
+        else:
+            x, v = self.model.step(x, v, acting if len(acting) > 1 else acting[0], d)
+        self.z = np.array([x, v, d])
+
     def update(self, position: float, velocity: float | None,
                acting: tuple[np.ndarray, ...] | None, hold_disturbance: bool = False,
                then: tuple[tuple[np.ndarray, ...], PredictionModel, PredictionModel] | None
@@ -514,6 +538,7 @@ class HybridMPC:
         self._previous: tuple[np.ndarray, ...] | None = None
         self._last_acting: tuple[np.ndarray, ...] | None = None
         self._initial: tuple[np.ndarray, ...] | None = None
+        self._t_last: float | None = None  # the instant of the last step
         self._held = HELD_LONG
         self._plan = None
         # the commands in flight; with a latency also the one acting now (written last step
@@ -627,18 +652,53 @@ class HybridMPC:
             prev = pats
         return tuple(out)
 
-    def _sync_applied(self, patterns: Any) -> None:
-        """Continue from ``patterns``, applied at the last instant instead of this controller's
-        answer (a fallback controller's, an earlier plan's step): it is what acts, what the
-        observer must predict with and what the dwell counts from."""
+    def _as_counts(self, patterns: Any) -> tuple[np.ndarray, ...]:
+        """Counts per unit, one array per chain, from counts or masks (a pattern or a tuple)."""
         raw = patterns if isinstance(patterns, (tuple, list)) else (patterns,)
-        applied = []
+        out = []
         for p, ch in zip(raw, self.chains, strict=True):
             a = np.asarray(p)
             if a.dtype == bool and a.ndim == 2:  # masks: their counts
                 a = a.sum(axis=-1)
-            applied.append(np.asarray(a, dtype=np.int64)[: ch.n_units])
-        applied = tuple(applied)
+            out.append(np.asarray(a, dtype=np.int64)[: ch.n_units])
+        return tuple(out)
+
+    def _acting_now(self) -> tuple[np.ndarray, ...] | None:
+        """Without sensing: the pattern the plant has now by the delay model (the oldest
+        command in flight, or the start pattern), or the last command without a delay."""
+        if self._queue_length > 0:
+            return (self._queue[0] if len(self._queue) == self._queue_length
+                    else self._initial)
+        return self._previous
+
+    def _coast(self, pattern: Any) -> None:
+        """An instant this controller was not stepped at (a real-time loop's busy or skipped
+        instant): ``pattern`` (None: the plant held the last one) was applied there.  The
+        observer predicts over the step without a measurement; the dwell counter and the
+        commands in flight take the pattern, as if this controller had commanded it."""
+        acting = self._acting_now()
+        last = self._last_acting if self._last_acting is not None else acting
+        if acting is not None and last is not None:
+            then = None if self._split is None else (acting, *self._split)
+            for obs in (self.observer, self._observer_pos):
+                obs.predict(last, then)
+        self._last_acting = acting
+        pats = self._previous if pattern is None else self._as_counts(pattern)
+        same = all(np.array_equal(np.sort(a), np.sort(b)) if ch.identical
+                   else np.array_equal(a, b)
+                   for a, b, ch in zip(pats, self._previous, self.chains, strict=True))
+        self._held = self._held + 1 if same else 1
+        self._previous = pats
+        if self._queue_length > 0:
+            self._queue.append(pats)
+        self._plan = None  # made for an earlier instant
+        self._k += 1
+
+    def _sync_applied(self, patterns: Any) -> None:
+        """Continue from ``patterns``, applied at the last instant instead of this controller's
+        answer (a fallback controller's, an earlier plan's step): it is what acts, what the
+        observer must predict with and what the dwell counts from."""
+        applied = self._as_counts(patterns)
         if all(np.array_equal(a, b) for a, b in zip(applied, self._previous, strict=True)):
             return
         self._previous = applied
@@ -648,7 +708,8 @@ class HybridMPC:
         self._plan = None  # the shifted plan assumed its own first step
 
     def step(self, measurement: Measurement, *, deadline: float | None = None,
-             applied: Any = None) -> np.ndarray | tuple[np.ndarray, ...]:
+             applied: Any = None, missed: Sequence[tuple[float, Any]] = ()
+             ) -> np.ndarray | tuple[np.ndarray, ...]:
         """One control instant (module docstring steps 1-5); returns the pattern (or pair).
 
         Parameters
@@ -666,6 +727,15 @@ class HybridMPC:
             (a real-time loop's fallback or earlier plan step, counts or masks per chain): the
             controller continues from it (its dwell counter, its observer, the commands in
             flight), not from its own discarded answer.
+        missed : sequence of (t, pattern), optional
+            The instants since the last step at which this controller was not stepped (a
+            real-time loop's controller still busy), each with the pattern applied there.
+            Every control instant between the last step and ``measurement.t`` is accounted
+            for in order -- those not listed (skipped by the loop: nothing written) with the
+            pattern held -- before this step: the observer predicts over them and the dwell
+            counter and the commands in flight advance, so the delay model stays aligned
+            with the plant's time.  Without this, a step after missed instants predicted one
+            period for several, and the loop on a device swung by millimetres.
         """
         s = self.settings
         x = float(measurement.position)
@@ -683,6 +753,15 @@ class HybridMPC:
             self._initial = self._previous
         if applied is not None:
             self._sync_applied(applied)
+        t = float(measurement.t)
+        dt = self.options.control_period
+        if self._t_last is not None:
+            n = round((t - self._t_last) / dt)
+            if n > 1:
+                by_k = {round((float(tq) - self._t_last) / dt): q for tq, q in missed}
+                for i in range(1, n):
+                    self._coast(by_k.get(i))
+        self._t_last = t
         # the pattern the plant has now (it acts over the next step): measured where the plant
         # senses its motor units (the simulator does); otherwise, as the delay model has it, the
         # command issued delay_steps instants ago (the oldest in flight), or the pattern the
@@ -692,11 +771,8 @@ class HybridMPC:
         sensed = bool(measurement.effective)
         if sensed:
             acting = tuple(np.asarray(p, dtype=np.int64) for p in measurement.effective)
-        elif self._queue_length > 0:
-            acting = (self._queue[0] if len(self._queue) == self._queue_length
-                      else self._initial)
         else:
-            acting = self._previous
+            acting = self._acting_now()
         # motor units the plant dropped (a latch failure or a pull-out) stay inactive while their
         # command stays on: once the pattern has been held past the switch-on time, a unit whose
         # effective count is below its command is taken at its effective count, and commanded
@@ -726,8 +802,6 @@ class HybridMPC:
         vh = float(vmeas) if vmeas is not None else float(z[1])
         opts = self.options
         dh = float(z[2]) + opts.disturbance if opts.estimate_disturbance else opts.disturbance
-        t = float(measurement.t)
-        dt = self.options.control_period
         # delay compensation: predict with the commands already in flight
         pm = self.model
         xp, vp = xh, vh
