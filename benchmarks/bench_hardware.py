@@ -217,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
     R = max(1, int(args.rounds))
     rt = args.realtime_priority
     load0 = os.getloadavg()
-    n_open, n_closed = 3, 4
+    n_open, n_closed = 3, 4  # (plus the simulator's loops, about 20 s)
     sampler = CpuSampler()
     est = (args.seconds * n_open + args.closed_seconds * n_closed) * 1.1 + 12 * R
     lines = [
@@ -231,8 +231,10 @@ def main(argv: list[str] | None = None) -> int:
          f"{args.ack_timeout:g}` (about {est:.0f} s)."),
         "",
         ("Lateness = send time - planned time (ms; closed loop: the step's start, its MEASURE "
-         "request); ack = write sent to acknowledged (ms); missed = steps whose write was "
-         "acknowledged more than one control period (10 ms) after their planned time; skipped "
+         "request; closed loop written at a fixed 6 ms: the write's send time - (its instant + "
+         "6 ms)); ack = write sent to acknowledged (ms); missed = steps whose write was "
+         "acknowledged more than one control period (10 ms) after their planned time (closed "
+         "loop: after their control instant, also when written at 6 ms); skipped "
          "(closed loop) = control instants the overrun policy skipped because the previous "
          "step ended more than 1 ms past them (nothing written for them; not in 'steps'); "
          "fell back = steps that applied the baseline's pattern; earlier plan = steps that "

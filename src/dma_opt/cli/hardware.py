@@ -558,7 +558,8 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
                    help="seconds the controller may take per step, from the measurement; the "
                         "MPC stops its search shortly before with its best plan, a late answer "
                         "is replaced by its earlier plan, else the fallback's (default half the "
-                        "control period)")
+                        "control period; with a command latency 7/8 of it, counted from the "
+                        "instant)")
     deprecated_alias(p, "--deadline", "--compute-deadline", "compute_deadline", float)
     p.add_argument("--command-latency", default="auto", metavar="S|auto|none",
                    help="write every step's pattern this many seconds after its instant, the "
