@@ -597,10 +597,11 @@ def local_cluster(workers: int) -> Any:
       8,000-10,000 page faults instead of about 700 (same benchmark).
     * the event-loop diagnostics of every Dask server (scheduler, nannies, workers) run less
       often (:data:`DASK_CONFIG`): each wakes its loop every 20 ms to time itself and every
-      0.5 s to read the process's CPU and memory with psutil.  In a study's process, which hosts
-      the scheduler and the nannies, that cost 100-110 ms of CPU per run of 1 s, 40 ms with
-      the engine's settings (``benchmarks/bench_study.py``, the *study process* column): CPU the
-      workers need when there are as many as cores.  They only feed the dashboard (off) and the
+      0.5 s to read the process's CPU and memory with psutil.  At two workers on two cores
+      the study's process, which hosts the scheduler and the nannies, used 27 ms of CPU per run
+      of about 0.8 s with Dask's defaults and 20 ms with the engine's settings, and the
+      study's overhead per run fell from 13.5 % to 11.4 % of a second
+      (``results/studies/bench_study.md``).  They only feed the dashboard (off) and the
       "event loop was unresponsive" warnings, which still fire.
 
     Parameters
