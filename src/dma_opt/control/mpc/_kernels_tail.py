@@ -192,6 +192,55 @@ def _down32(val):
     return f
 
 
+@nb.njit(cache=True, inline="always")
+def _forces(j, xa, xb, nc, alpha, beta, signs, BF, BL, SL, NQ, JI):
+    """Least and largest summed signed chain force of joint pattern ``j`` over positions
+    ``[xa, xb]``, and the least chain length of each chain there (for the pull-out check)."""
+    lo = 0.0
+    hi = 0.0
+    for c in range(nc):
+        i = JI[j, c]
+        La = alpha[c] + beta[c] * xa
+        Lb = alpha[c] + beta[c] * xb
+        L_lo = max(min(La, Lb), 0.0)
+        L_hi = max(max(La, Lb), 0.0)
+        f_lo, f_hi = _fmin_fmax(L_lo, L_hi, BF[c, i], BL[c, i], SL[c, i], NQ[c, i])
+        if signs[c] >= 0:
+            lo += signs[c] * f_lo
+            hi += signs[c] * f_hi
+        else:
+            lo += signs[c] * f_hi
+            hi += signs[c] * f_lo
+    return lo, hi
+
+
+@nb.njit(cache=True, inline="always")
+def _pulls_out(j, xl, xh, nc, alpha, beta, ULT, JI):
+    """Whether some chain of joint pattern ``j`` is beyond its ultimate length everywhere on
+    positions ``[xl, xh]`` (its least length there exceeds it)."""
+    for c in range(nc):
+        La = alpha[c] + beta[c] * xl
+        Lb = alpha[c] + beta[c] * xh
+        if max(min(La, Lb), 0.0) > ULT[c, JI[j, c]] + 1e-12:
+            return True
+    return False
+
+
+@nb.njit(cache=True, inline="always")
+def _step_box(xa, xb, va, vb, w_lo, w_hi, A00, A01, A10, A11, b0, b1, xmin, xmax):
+    """The box of next states from the box ``[xa, xb] x [va, vb]`` under a force in
+    ``[w_lo, w_hi]`` (exact for the linear step, widened by TAIL_TOL for round-off), its
+    position clipped to the window; ``xl > xh`` when it leaves the window."""
+    xl = min(A00 * xa, A00 * xb) + min(A01 * va, A01 * vb) + min(b0 * w_lo, b0 * w_hi)
+    xh = max(A00 * xa, A00 * xb) + max(A01 * va, A01 * vb) + max(b0 * w_lo, b0 * w_hi)
+    vl = min(A10 * xa, A10 * xb) + min(A11 * va, A11 * vb) + min(b1 * w_lo, b1 * w_hi)
+    vh = max(A10 * xa, A10 * xb) + max(A11 * va, A11 * vb) + max(b1 * w_lo, b1 * w_hi)
+    tol_x = TAIL_TOL * (1.0 + abs(xl) + abs(xh))
+    tol_v = TAIL_TOL * (1.0 + abs(vl) + abs(vh))
+    return (max(xl - tol_x, xmin - 1e-12), min(xh + tol_x, xmax + 1e-12), vl - tol_v,
+            vh + tol_v)
+
+
 @nb.njit(cache=True, nogil=True)
 def build_tail(K, nx, nv, xlo_g, xhi_g, vmax, alpha, beta, signs, BF, BL, SL, NQ, ULT, JI, JL,
                A00, A01, A10, A11, b0, b1, s0, dlo, dhi, qx, qv, rl, rt, quad, r, xmin, xmax,
@@ -227,26 +276,8 @@ def build_tail(K, nx, nv, xlo_g, xhi_g, vmax, alpha, beta, signs, BF, BL, SL, NQ
             xa, xb = xm - cell_scale * (xm - xa), xm + cell_scale * (xb - xm)
         # the chain forces over the row's positions (they depend on x only)
         for j in range(Jn):
-            rowok[j] = True
-            lo = 0.0
-            hi = 0.0
-            for c in range(nc):
-                i = JI[j, c]
-                La = alpha[c] + beta[c] * xa
-                Lb = alpha[c] + beta[c] * xb
-                L_lo = max(min(La, Lb), 0.0)
-                L_hi = max(max(La, Lb), 0.0)
-                if pullout and L_lo > ULT[c, i] + 1e-12:
-                    rowok[j] = False
-                f_lo, f_hi = _fmin_fmax(L_lo, L_hi, BF[c, i], BL[c, i], SL[c, i], NQ[c, i])
-                if signs[c] >= 0:
-                    lo += signs[c] * f_lo
-                    hi += signs[c] * f_hi
-                else:
-                    lo += signs[c] * f_hi
-                    hi += signs[c] * f_lo
-            ulo[j] = lo
-            uhi[j] = hi
+            rowok[j] = not (pullout and _pulls_out(j, xa, xb, nc, alpha, beta, ULT, JI))
+            ulo[j], uhi[j] = _forces(j, xa, xb, nc, alpha, beta, signs, BF, BL, SL, NQ, JI)
         for b in range(nv):
             va = v0g + b * dv - 1e-9 * dv
             vb = v0g + (b + 1) * dv + 1e-9 * dv
@@ -256,33 +287,13 @@ def build_tail(K, nx, nv, xlo_g, xhi_g, vmax, alpha, beta, signs, BF, BL, SL, NQ
             for j in range(Jn):
                 if not rowok[j]:
                     continue
-                w_lo = s0 + dlo + ulo[j]
-                w_hi = s0 + dhi + uhi[j]
-                nxl = min(A00 * xa, A00 * xb) + min(A01 * va, A01 * vb) \
-                    + min(b0 * w_lo, b0 * w_hi)
-                nxh = max(A00 * xa, A00 * xb) + max(A01 * va, A01 * vb) \
-                    + max(b0 * w_lo, b0 * w_hi)
-                nvl = min(A10 * xa, A10 * xb) + min(A11 * va, A11 * vb) \
-                    + min(b1 * w_lo, b1 * w_hi)
-                nvh = max(A10 * xa, A10 * xb) + max(A11 * va, A11 * vb) \
-                    + max(b1 * w_lo, b1 * w_hi)
-                tol_x = TAIL_TOL * (1.0 + abs(nxl) + abs(nxh))
-                tol_v = TAIL_TOL * (1.0 + abs(nvl) + abs(nvh))
-                nxl = max(nxl - tol_x, xmin - 1e-12)
-                nxh = min(nxh + tol_x, xmax + 1e-12)
-                nvl -= tol_v
-                nvh += tol_v
+                nxl, nxh, nvl, nvh = _step_box(xa, xb, va, vb, s0 + dlo + ulo[j],
+                                               s0 + dhi + uhi[j], A00, A01, A10, A11, b0, b1,
+                                               xmin, xmax)
                 if nxl > nxh:
                     continue
-                if pullout:
-                    bad = False
-                    for c in range(nc):
-                        La = alpha[c] + beta[c] * nxl
-                        Lb = alpha[c] + beta[c] * nxh
-                        if max(min(La, Lb), 0.0) > ULT[c, JI[j, c]] + 1e-12:
-                            bad = True
-                    if bad:
-                        continue
+                if pullout and _pulls_out(j, nxl, nxh, nc, alpha, beta, ULT, JI):
+                    continue
                 c1 = qx * _dist2(nxl, nxh, r, quad) + qv * _dist2(nvl, nvh, 0.0, quad) \
                     + rl * JL[j]
                 C1[a, b, j] = _down32(c1)
@@ -298,49 +309,15 @@ def build_tail(K, nx, nv, xlo_g, xhi_g, vmax, alpha, beta, signs, BF, BL, SL, NQ
                             vm = 0.5 * (nvl + nvh)
                             nxl, nxh = xm - cell_scale * (xm - nxl), xm + cell_scale * (nxh - xm)
                             nvl, nvh = vm - cell_scale * (vm - nvl), vm + cell_scale * (nvh - vm)
-                        lo = 0.0
-                        hi = 0.0
-                        for c in range(nc):
-                            i = JI[j, c]
-                            La = alpha[c] + beta[c] * nxl
-                            Lb = alpha[c] + beta[c] * nxh
-                            L_lo = max(min(La, Lb), 0.0)
-                            L_hi = max(max(La, Lb), 0.0)
-                            f_lo, f_hi = _fmin_fmax(L_lo, L_hi, BF[c, i], BL[c, i], SL[c, i],
-                                                    NQ[c, i])
-                            if signs[c] >= 0:
-                                lo += signs[c] * f_lo
-                                hi += signs[c] * f_hi
-                            else:
-                                lo += signs[c] * f_hi
-                                hi += signs[c] * f_lo
-                        w_lo = s0 + dlo + lo
-                        w_hi = s0 + dhi + hi
-                        yl = min(A00 * nxl, A00 * nxh) + min(A01 * nvl, A01 * nvh) \
-                            + min(b0 * w_lo, b0 * w_hi)
-                        yh = max(A00 * nxl, A00 * nxh) + max(A01 * nvl, A01 * nvh) \
-                            + max(b0 * w_lo, b0 * w_hi)
-                        ul = min(A10 * nxl, A10 * nxh) + min(A11 * nvl, A11 * nvh) \
-                            + min(b1 * w_lo, b1 * w_hi)
-                        uh = max(A10 * nxl, A10 * nxh) + max(A11 * nvl, A11 * nvh) \
-                            + max(b1 * w_lo, b1 * w_hi)
-                        tol_x = TAIL_TOL * (1.0 + abs(yl) + abs(yh))
-                        tol_v = TAIL_TOL * (1.0 + abs(ul) + abs(uh))
-                        yl = max(yl - tol_x, xmin - 1e-12)
-                        yh = min(yh + tol_x, xmax + 1e-12)
-                        ul -= tol_v
-                        uh += tol_v
-                        if yl > yh:
+                        lo, hi = _forces(j, nxl, nxh, nc, alpha, beta, signs, BF, BL, SL, NQ,
+                                         JI)
+                        yl, yh, ul, uh = _step_box(nxl, nxh, nvl, nvh, s0 + dlo + lo,
+                                                   s0 + dhi + hi, A00, A01, A10, A11, b0, b1,
+                                                   xmin, xmax)
+                        if yl > yh or (pullout and _pulls_out(j, yl, yh, nc, alpha, beta, ULT,
+                                                              JI)):
                             ok = False
                             break
-                        if pullout:
-                            for c in range(nc):
-                                La = alpha[c] + beta[c] * yl
-                                Lb = alpha[c] + beta[c] * yh
-                                if max(min(La, Lb), 0.0) > ULT[c, JI[j, c]] + 1e-12:
-                                    ok = False
-                            if not ok:
-                                break
                         cst += qx * _dist2(yl, yh, r, quad) + qv * _dist2(ul, uh, 0.0, quad)
                         nxl, nxh, nvl, nvh = yl, yh, ul, uh
                     if ok:
