@@ -11,6 +11,7 @@ built from boxes shrunk towards the cell centres (an interpolation, not a bound)
 from __future__ import annotations
 
 import functools
+from collections import OrderedDict
 
 import numpy as np
 import pytest
@@ -226,7 +227,7 @@ def test_tail_tables_are_shared_by_the_solvers_of_a_process(monkeypatch):
     another disturbance bin get their own table; each solver counts only the tables it used."""
     from dma_opt.control.mpc import search as search_mod
 
-    monkeypatch.setattr(search_mod, "_TAIL_CACHE", {})
+    monkeypatch.setattr(search_mod, "_TAIL_CACHE", OrderedDict())
     model, st_ = two_units(), small_settings(horizon=3)
     kw = {"grid": GRID, "tail_steps": 2, "tail_grid": (8, 4), "tail_dist_step": 0.2}
     a = SearchSolver(model, st_, **kw)
@@ -237,7 +238,7 @@ def test_tail_tables_are_shared_by_the_solvers_of_a_process(monkeypatch):
     assert len(b._tails) == 1  # a's second table is not b's
     dwell = SearchSolver(model, small_settings(horizon=3, min_dwell=2), **kw)
     assert dwell.tail_table(0.045, 0.0) is not a.tail_table(0.045, 0.0)
-    monkeypatch.setattr(search_mod, "_TAIL_CACHE", {})
+    monkeypatch.setattr(search_mod, "_TAIL_CACHE", OrderedDict())
     own = SearchSolver(two_units(), st_, **kw)
     mine = own.tail_table(0.045, 0.0)
     assert mine is not a.tail_table(0.045, 0.0)
@@ -246,3 +247,25 @@ def test_tail_tables_are_shared_by_the_solvers_of_a_process(monkeypatch):
     prob = MPCProblem(model, st_, 0.046, 0.01, prev)
     ra, ro = b.solve(prob), own.solve(prob)
     assert ra.status == ro.status == "optimal" and ra.objective == ro.objective
+
+
+def test_the_shared_tail_tables_keep_the_most_recently_used(monkeypatch):
+    """The process keeps at most TAIL_CACHE_TABLES tables, the least recently used dropped
+    first; a solver keeps the tables it took."""
+    from dma_opt.control.mpc import search as search_mod
+
+    monkeypatch.setattr(search_mod, "_TAIL_CACHE", OrderedDict())
+    monkeypatch.setattr(search_mod, "TAIL_CACHE_TABLES", 2)
+    kw = {"grid": GRID, "tail_steps": 2, "tail_grid": (8, 4), "tail_dist_step": 0.2}
+    a = SearchSolver(two_units(), small_settings(horizon=3), **kw)
+    t0 = a.tail_table(0.045, 0.0)
+    t1 = a.tail_table(0.045, 0.2)
+    b = SearchSolver(two_units(), small_settings(horizon=3), **kw)
+    assert b.tail_table(0.045, 0.0) is t0  # a hit: now the most recently used
+    a.tail_table(0.045, 0.4)  # a third table: the least recently used (d = 0.2) is dropped
+    assert len(search_mod._TAIL_CACHE) == 2
+    c = SearchSolver(two_units(), small_settings(horizon=3), **kw)
+    assert c.tail_table(0.045, 0.0) is t0
+    assert c.tail_table(0.045, 0.2) is not t1  # built again
+    np.testing.assert_array_equal(c.tail_table(0.045, 0.2).W, t1.W)
+    assert len(a._tails) == 3  # a solver keeps its own

@@ -91,6 +91,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 from itertools import product
@@ -121,8 +122,11 @@ _PAD_CACHE: dict[tuple, tuple] = {}
 # parameters, reference, disturbance bin): shared by the solvers of this process, so a study's
 # runs, one controller each, build each table once per worker instead of once per run (2 s a
 # run).  Each solver still counts the tables it uses itself (TAIL_MAX_TABLES), so what a solve
-# does never depends on what other solvers of the process built before.
-_TAIL_CACHE: dict[tuple, object] = {}
+# does never depends on what other solvers of the process built before.  At most
+# TAIL_CACHE_TABLES are kept, the least recently used dropped first (a table of the default
+# actuator is about 30 MB; a sweep over many actuators must not keep them all).
+_TAIL_CACHE: OrderedDict[tuple, object] = OrderedDict()
+TAIL_CACHE_TABLES = 8
 
 # (wn rad/s, zeta) of the PD force laws rolled out for the first incumbent (cheap_incumbent)
 _PD_GAINS = np.array([[2 * np.pi * 3.0, 0.8], [2 * np.pi * 6.0, 0.8], [2 * np.pi * 12.0, 0.8]])
@@ -583,6 +587,13 @@ class SearchSolver:
                                self.tail_steps, self.tail_grid[0], self.tail_grid[1],
                                float(vmax), 0)
             _TAIL_CACHE[shared_key] = tab
+            while len(_TAIL_CACHE) > TAIL_CACHE_TABLES:
+                _TAIL_CACHE.popitem(last=False)
+        else:
+            try:
+                _TAIL_CACHE.move_to_end(shared_key)
+            except KeyError:  # dropped meanwhile by another thread's build: this solver has it
+                pass
         self._tails[key] = tab
         dt_ = time.perf_counter() - t0
         self.tail_build_s += dt_
