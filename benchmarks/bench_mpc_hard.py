@@ -630,12 +630,9 @@ def incumbent_rows(insts: list[Instance], solvers: Solvers) -> list[str]:
     return rows
 
 
-def hold_rows(insts: list[Instance], solvers: Solvers) -> list[str]:
-    """The same instances without and with the hold lookahead (``hold_lookahead``), interleaved
-    per instance, sharing the solver's cut tables."""
-    on = solvers.get(insts[0], "cold")
-    off = copy.copy(on)
-    off.hold_lookahead = False
+def _without_with(insts: list[Instance], off, on) -> tuple[dict[str, list], int]:
+    """Each instance solved without, then with, a search feature (interleaved, so both see the
+    same machine): the results per side and how many proven optima differ by more than the gap."""
     res: dict[str, list] = {"without": [], "with": []}
     differ = 0
     for inst in insts:
@@ -646,6 +643,16 @@ def hold_rows(insts: list[Instance], solvers: Solvers) -> list[str]:
         if a.status == b.status == "optimal" and \
                 abs(a.objective - b.objective) > 2e-4 * max(abs(b.objective), 1e-9):
             differ += 1
+    return res, differ
+
+
+def hold_rows(insts: list[Instance], solvers: Solvers) -> list[str]:
+    """The same instances without and with the hold lookahead (``hold_lookahead``), interleaved
+    per instance, sharing the solver's cut tables."""
+    on = solvers.get(insts[0], "cold")
+    off = copy.copy(on)
+    off.hold_lookahead = False
+    res, differ = _without_with(insts, off, on)
     st = insts[0].problem.settings
     rows = []
     for name, rs in res.items():
@@ -670,16 +677,7 @@ def tail_rows(insts: list[Instance], solvers: Solvers) -> list[str]:
     t_build = on.tail_build_s
     off = copy.copy(on)
     off.tail_steps = 0
-    res: dict[str, list] = {"without": [], "with": []}
-    differ = 0
-    for inst in insts:
-        b = off.solve(inst.problem)
-        a = on.solve(inst.problem)
-        res["without"].append(b)
-        res["with"].append(a)
-        if a.status == b.status == "optimal" and \
-                abs(a.objective - b.objective) > 2e-4 * max(abs(b.objective), 1e-9):
-            differ += 1
+    res, differ = _without_with(insts, off, on)
     st = insts[0].problem.settings
     n_tab = len(on._tails)
     rows = []
