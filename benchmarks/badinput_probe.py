@@ -374,12 +374,11 @@ class Worker:
         self.p: subprocess.Popen | None = None
 
     def start(self) -> None:
-        def cap() -> None:
-            resource.setrlimit(resource.RLIMIT_AS, (MEM_CAP, MEM_CAP))
-
+        # the worker caps its own address space first thing (a preexec_fn is unsafe in a
+        # process with threads)
         env = {**os.environ, "PYTHONPATH": str(SRC)}
         self.p = subprocess.Popen([sys.executable, __file__, "--worker"], stdin=subprocess.PIPE,
-                                  stdout=subprocess.PIPE, text=True, env=env, preexec_fn=cap,
+                                  stdout=subprocess.PIPE, text=True, env=env,
                                   stderr=subprocess.DEVNULL)
 
     def ask(self, req: dict, timeout: float) -> dict | None:
@@ -516,6 +515,7 @@ def main() -> int:
                     help="re-render probe.md from probe.json (classes recomputed, nothing rerun)")
     a = ap.parse_args()
     if a.worker:
+        resource.setrlimit(resource.RLIMIT_AS, (MEM_CAP, MEM_CAP))
         worker()
         return 0
     if a.reclassify:
@@ -624,15 +624,15 @@ def render(a, records: list[dict], api: list[dict], sig_rows: list[dict], load, 
                 f"{elapsed:.0f} s, hang limit {a.timeout:g} s, memory cap "
                 f"{MEM_CAP / 1024**3:g} GiB.")
     md = ["# Bad-input probe", "", head, "",
-          "Targets: 0 tracebacks, 0 hangs, 0 memory blow-ups, 0 silent acceptances, 0 partial "
-          "outputs, every error one line.", "",
+          ("Targets: 0 tracebacks, 0 hangs, 0 memory blow-ups, 0 silent acceptances, 0 partial "
+          "outputs, every error one line."), "",
           "## Command line (options and configuration keys)", "",
           *table(records, "area", cli_cols), "",
           "## Python API", "", *table(api, "area", api_cols), ""]
     if sig_rows:
         md += ["## Signals during long commands", "",
-               "| command | signal | into | exit | s to exit | stderr lines | traceback | "
-               "output set whole | hidden leftover |", "|---|---|---|---:|---:|---:|---|---|---|"]
+               ("| command | signal | into | exit | s to exit | stderr lines | traceback | "
+               "output set whole | hidden leftover |"), "|---|---|---|---:|---:|---:|---|---|---|"]
         for r in sig_rows:
             md.append(f"| {r['command']} | {r['signal']} | {r['into']} | {r['exit']} | "
                       f"{r['seconds_to_exit']} | {r['stderr_lines']} | {r['traceback']} | "

@@ -101,16 +101,16 @@ def main(argv: list[str] | None = None) -> int:
     lines = [
         "# Exact simulator vs solve_ivp (10 s trajectories, two units of six, return spring)",
         "",
-        f"Machine: {platform.processor() or platform.machine()}, Python {platform.python_version()},"
-        f" NumPy {np.__version__}.  Regenerate: `.venv/bin/python benchmarks/bench_sim.py`.",
+        (f"Machine: {platform.processor() or platform.machine()}, Python {platform.python_version()},"
+        f" NumPy {np.__version__}.  Regenerate: `.venv/bin/python benchmarks/bench_sim.py`."),
         "",
-        "Max error: max |x - x_ref| (m) on a 10 ms grid against solve_ivp DOP853 rtol 1e-13 "
+        ("Max error: max |x - x_ref| (m) on a 10 ms grid against solve_ivp DOP853 rtol 1e-13 "
         "atol 1e-16 restarted at every kink.  Times: seconds per 10 s trajectory (best of 3 for "
-        "the exact simulator, one run for solve_ivp).  solve_ivp: rtol 1e-9, atol 1e-12.",
+        "the exact simulator, one run for solve_ivp).  solve_ivp: rtol 1e-9, atol 1e-12."),
         "",
-        "| pattern | class changes | exact: time | exact: error | RK45+events: time | error "
+        ("| pattern | class changes | exact: time | exact: error | RK45+events: time | error "
         "| DOP853+events: time | error | RK45 no events: time | error | speed-up vs best "
-        "solve_ivp at <= error | reference (DOP853 1e-13) time |",
+        "solve_ivp at <= error | reference (DOP853 1e-13) time |"),
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
@@ -125,25 +125,25 @@ def main(argv: list[str] | None = None) -> int:
         )
     lines += [
         "",
-        "Speed-up: the fastest solve_ivp variant whose error is not smaller than the exact "
+        ("Speed-up: the fastest solve_ivp variant whose error is not smaller than the exact "
         "simulator's, divided by the exact simulator's time (every solve_ivp variant is less "
         "accurate here, so this is the fastest of the three).  The exact simulator's error is "
         "at the level of the reference's own accuracy (rtol 1e-13 over 10 s): the column bounds "
-        "the reference as much as the simulator.",
+        "the reference as much as the simulator."),
         "",
-        f"## Batched: {B} trajectories of 10 s (random patterns of two units of six, random "
-        "initial states, 10 ms output grid)",
+        (f"## Batched: {B} trajectories of 10 s (random patterns of two units of six, random "
+        "initial states, 10 ms output grid)"),
         "",
         "| method | wall time (s) | per trajectory (ms) | max deviation from scalar exact (m) |",
         "|---|---|---|---|",
-        f"| simulate_batch (NumPy, vectorised over trajectories) | {t_b:.2f} | "
-        f"{1e3 * t_b / B:.3f} | {err_b:.1e} (on {n_s} trajectories) |",
-        f"| scalar exact simulate, one by one (extrapolated from {n_s}) | "
-        f"{t_scalar_each * B:.1f} | {1e3 * t_scalar_each:.3f} | - |",
+        (f"| simulate_batch (NumPy, vectorised over trajectories) | {t_b:.2f} | "
+        f"{1e3 * t_b / B:.3f} | {err_b:.1e} (on {n_s} trajectories) |"),
+        (f"| scalar exact simulate, one by one (extrapolated from {n_s}) | "
+        f"{t_scalar_each * B:.1f} | {1e3 * t_scalar_each:.3f} | - |"),
         "",
-        f"Batched run: {res_b.n_iterations} vectorised iterations, "
+        (f"Batched run: {res_b.n_iterations} vectorised iterations, "
         f"{int(res_b.n_crossings.sum())} class changes and {int(res_b.n_pullouts.sum())} "
-        "pull-outs in total.",
+        "pull-outs in total."),
     ]
     text = "\n".join(lines) + "\n"
     print(text)
