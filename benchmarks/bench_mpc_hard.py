@@ -85,6 +85,10 @@ from pathlib import Path
 
 import numpy as np
 
+# the tail tables' build times are part of what this benchmark reports: build them, do not read
+# them from the disk cache that an earlier run (or any MPC of this machine) filled
+os.environ["DMA_OPT_TAIL_CACHE_MB"] = "0"
+
 from dma_opt.control.mpc.problem import MPCProblem, MPCResult, MPCSettings, evaluate_plan
 from dma_opt.control.mpc.search import SearchSolver
 from dma_opt.errors import MissingExtraError

@@ -47,8 +47,10 @@ from dma_opt.errors import ConfigError
 
 from .bounds import CutTable
 
-__all__ = ["CACHE_VERSION", "cache_dir", "cached_cut_table", "cut_table_key", "load_cut_table",
-           "save_cut_table"]
+__all__ = ["CACHE_VERSION", "TAIL_CACHE_MB", "TAIL_CACHE_VERSION", "cache_dir", "cached_cut_table",
+           "cached_tail_table", "cut_table_key", "evict_tail_tables", "load_cut_table",
+           "load_tail_table", "save_cut_table", "save_tail_table", "tail_cache_bytes",
+           "tail_cache_dir", "tail_table_key"]
 
 CACHE_VERSION = 1
 """Format version of the cache files; bump it when :class:`CutTable` or the file layout changes."""
@@ -257,6 +259,273 @@ def cached_cut_table(key: str, build: Callable[[], CutTable]) -> tuple[CutTable,
         return tab, "built-partial"
     try:
         save_cut_table(tab, key, folder)
+    except OSError:  # read-only or full cache folder: the table is still correct, just not kept
+        return tab, "built-uncached"
+    return tab, "built"
+
+
+# --- tail value tables ---------------------------------------------------------------------
+# The search's tail tables (:class:`~dma_opt.control.mpc._kernels_tail.KTail`, 0.7-1.5 s and
+# about 30 MB each for the default actuator) are kept on disk too, beside the cut tables, so
+# that a new process (a study's worker, a `dma-opt mpc run`) reads them instead of building
+# them.  They are larger than the cut tables and one is built per reference and disturbance bin,
+# so their folder is bounded: after each write the least recently used files (by modification
+# time, which a read refreshes) are removed until the folder holds at most
+# ``$DMA_OPT_TAIL_CACHE_MB`` megabytes (default :data:`TAIL_CACHE_MB`); ``0`` turns the tail
+# tables' disk cache off (``DMA_OPT_CACHE=off`` turns off both).
+
+TAIL_CACHE_VERSION = 1
+"""Format version of the tail-table files."""
+
+TAIL_CACHE_MB = 512
+"""Default bound of the tail tables' disk folder in MB (about 16 tables of the default
+actuator); ``$DMA_OPT_TAIL_CACHE_MB`` overrides it."""
+
+
+def tail_cache_bytes() -> int:
+    """The size bound of the tail tables' disk folder in bytes (0: that cache is off).
+
+    Raises
+    ------
+    ConfigError
+        ``DMA_OPT_TAIL_CACHE_MB`` is not a non-negative number.
+    """
+    raw = os.environ.get("DMA_OPT_TAIL_CACHE_MB")
+    if raw is None or not raw.strip():
+        return TAIL_CACHE_MB << 20
+    try:
+        mb = float(raw)
+    except ValueError:
+        mb = float("nan")
+    if not (mb >= 0.0) or mb == float("inf"):
+        raise ConfigError(f"DMA_OPT_TAIL_CACHE_MB must be a number of megabytes >= 0 "
+                          f"(0 turns the tail tables' disk cache off) but is {raw!r}")
+    return int(mb * (1 << 20))
+
+
+def tail_cache_dir() -> Path | None:
+    """The folder of the tail tables, or None when their disk cache is off.
+
+    Returns
+    -------
+    pathlib.Path or None
+        The sub-folder ``tails-v<TAIL_CACHE_VERSION>`` next to :func:`cache_dir`; None when
+        ``DMA_OPT_CACHE`` is off or ``DMA_OPT_TAIL_CACHE_MB`` is 0.
+    """
+    cuts = cache_dir()
+    if cuts is None or tail_cache_bytes() == 0:
+        return None
+    return cuts.parent / f"tails-v{TAIL_CACHE_VERSION}"
+
+
+def _sources_hash(*modules: Any) -> str:
+    h = hashlib.sha256()
+    for mod in modules:
+        h.update(Path(mod.__file__).read_bytes())
+    return h.hexdigest()[:16]
+
+
+def tail_table_key(model: Any, settings: Any, patterns: Sequence[np.ndarray], steps: int,
+                   grid: tuple[int, int], v_max: float, d_step: float,
+                   key: tuple[float, int]) -> str:
+    """The canonical text of everything a tail table depends on (its cache key before hashing).
+
+    Parameters
+    ----------
+    model : PredictionModel
+        Prediction model (chains, load, ``dt``).
+    settings : MPCSettings
+        MPC settings; every field but ``time_limit`` and ``mip_gap`` enters the key.
+    patterns : sequence of ndarray
+        Candidate patterns of each chain.
+    steps : int
+        Tail steps ``K`` of the table.
+    grid : tuple of int
+        Cells in position and velocity.
+    v_max : float
+        Velocity half-range of the grid (m/s).
+    d_step : float
+        Width of a disturbance bin (N).
+    key : tuple
+        ``(reference, disturbance bin)``.
+
+    Returns
+    -------
+    str
+        One line per ingredient; equal texts mean equal tables.  The source of the modules that
+        compute a table (the tail kernel, the search kernels and the search, which assembles
+        their inputs) is hashed in, so a code change is a different file.
+    """
+    import dma_opt
+
+    from . import _kernels, _kernels_tail, search
+
+    kept = {f.name: getattr(settings, f.name) for f in fields(settings)
+            if f.name not in ("time_limit", "mip_gap")}
+    pats = "|".join(hashlib.sha256(np.ascontiguousarray(p, dtype=np.int64).tobytes()
+                                   + repr(np.shape(p)).encode()).hexdigest()[:16]
+                    for p in patterns)
+    lines = [
+        f"tail_cache_version={TAIL_CACHE_VERSION}",
+        f"dma_opt={dma_opt.__version__}",
+        f"sources={_sources_hash(_kernels_tail, _kernels, search)}",
+        f"numpy={np.__version__}",
+        f"chains={model.chains!r}",
+        f"load={model.load!r}",
+        f"dt={float(model.dt)!r}",
+        f"settings={kept!r}",
+        f"patterns={pats}",
+        f"steps={int(steps)}",
+        f"grid={tuple(int(g) for g in grid)!r}",
+        f"v_max={float(v_max)!r}",
+        f"d_step={float(d_step)!r}",
+        f"key={(float(key[0]), int(key[1]))!r}",
+    ]
+    return "\n".join(lines)
+
+
+_TAIL_FIELDS = ("x0", "dx", "v0", "dv")
+
+
+def save_tail_table(table: Any, key: str, folder: Path) -> Path:
+    """Write a tail table under ``folder`` atomically, then bound the folder's size.
+
+    Parameters
+    ----------
+    table : KTail
+        The table (its ``from_step`` is not stored: the search sets it per problem).
+    key : str
+        Its key text (:func:`tail_table_key`).
+    folder : pathlib.Path
+        The tail tables' folder; created if missing.
+
+    Returns
+    -------
+    pathlib.Path
+        The file written.
+    """
+    import io as _io
+
+    from dma_opt.io import write_bytes_atomic
+
+    buf = _io.BytesIO()
+    np.savez(buf, key=np.array(key), version=np.array(TAIL_CACHE_VERSION),
+             W=np.ascontiguousarray(table.W, dtype=np.float32),
+             **{name: np.array(float(getattr(table, name))) for name in _TAIL_FIELDS})
+    path = write_bytes_atomic(_path_for(key, folder), buf.getvalue())
+    evict_tail_tables(folder, tail_cache_bytes(), keep=path)
+    return path
+
+
+def load_tail_table(key: str, folder: Path) -> Any | None:
+    """Read the tail table stored for ``key``, or None if there is none or it cannot be trusted.
+
+    A read refreshes the file's modification time (the folder's least-recently-used order).
+
+    Parameters
+    ----------
+    key : str
+        Key text (:func:`tail_table_key`).
+    folder : pathlib.Path
+        The tail tables' folder.
+
+    Returns
+    -------
+    KTail or None
+        The table (``from_step`` 0); None when the file is missing, unreadable, of another
+        format version or key, or its values are not a float32 array of four dimensions with
+        entries in ``[0, inf]`` (``inf``: no pattern is feasible from the cell) and ``W[0] = 0``.
+    """
+    from ._kernels_tail import KTail
+
+    path = _path_for(key, folder)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if int(z["version"]) != TAIL_CACHE_VERSION or str(z["key"]) != key:
+                return None
+            W = np.array(z["W"])
+            vals = {name: float(z[name]) for name in _TAIL_FIELDS}
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+        return None
+    if (W.dtype != np.float32 or W.ndim != 4 or min(W.shape) < 1 or np.isnan(W).any()
+            or (W < 0).any() or W[0].any()
+            or not all(np.isfinite(v) for v in vals.values())
+            or not (vals["dx"] > 0 and vals["dv"] > 0)):
+        return None
+    try:
+        os.utime(path)
+    except OSError:  # removed meanwhile by another process's eviction, or read-only: still valid
+        pass
+    return KTail(W, vals["x0"], vals["dx"], vals["v0"], vals["dv"], 0, True)
+
+
+def evict_tail_tables(folder: Path, max_bytes: int, keep: Path | None = None) -> list[Path]:
+    """Remove the least recently used tail tables until ``folder`` holds at most ``max_bytes``.
+
+    Parameters
+    ----------
+    folder : pathlib.Path
+        The tail tables' folder.
+    max_bytes : int
+        The bound.
+    keep : pathlib.Path, optional
+        A file never removed (the one just written), even if it alone exceeds the bound.
+
+    Returns
+    -------
+    list of pathlib.Path
+        The files removed, oldest first.  Files another process removes meanwhile are skipped.
+    """
+    entries = []
+    for p in folder.glob("*.npz"):
+        try:
+            st = p.stat()
+        except OSError:
+            continue
+        entries.append((st.st_mtime, p.name, p, st.st_size))
+    entries.sort()
+    total = sum(e[3] for e in entries)
+    removed = []
+    for _, _, p, size in entries:
+        if total <= max_bytes:
+            break
+        if keep is not None and p == keep:
+            continue
+        try:
+            p.unlink()
+        except OSError:
+            continue
+        total -= size
+        removed.append(p)
+    return removed
+
+
+def cached_tail_table(key: str, build: Callable[[], Any]) -> tuple[Any, str]:
+    """The tail table for ``key`` from the disk cache, else ``build()`` stored for later processes.
+
+    Parameters
+    ----------
+    key : str
+        Key text (:func:`tail_table_key`).
+    build : callable
+        Builds the table when the cache has no trustworthy copy.
+
+    Returns
+    -------
+    table : KTail
+        The table.
+    origin : {"disk", "built", "built-uncached"}
+        Read from the cache; built and stored; built with the cache off or not writable.
+    """
+    folder = tail_cache_dir()
+    if folder is None:
+        return build(), "built-uncached"
+    tab = load_tail_table(key, folder)
+    if tab is not None:
+        return tab, "disk"
+    tab = build()
+    try:
+        save_tail_table(tab, key, folder)
     except OSError:  # read-only or full cache folder: the table is still correct, just not kept
         return tab, "built-uncached"
     return tab, "built"

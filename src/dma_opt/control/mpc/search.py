@@ -107,7 +107,7 @@ from dma_opt.model.prediction import PredictionModel
 
 from . import _kernels_tail as KT
 from .bounds import CutTable, TailRelaxation, build_cut_table, chain_hull, plan_cost_bound
-from .cache import cached_cut_table, cut_table_key
+from .cache import cached_cut_table, cached_tail_table, cut_table_key, tail_table_key
 from .problem import HELD_LONG, MPCProblem, MPCResult, MPCSettings
 
 __all__ = ["SearchSolver", "SearchTables"]
@@ -344,8 +344,11 @@ class SearchSolver:
         self.tail_dist_step = float(tail_dist_step)
         self._tail_v_max = tail_v_max
         self._tails: dict[tuple[float, int], object] = {}
-        #: Wall-clock seconds spent building tail tables (all of them, this solver).
+        #: Wall-clock seconds spent building or reading tail tables (all of them, this solver).
         self.tail_build_s = 0.0
+        #: Where the last tail table came from: "memory" (this process), "disk" (the cache),
+        #: "built" (built and stored), "built-uncached" (built, disk cache off or read-only).
+        self.tail_origin = "memory"
         s = settings
         self._pats = [chain_patterns(c, s.max_level) for c in model.chains]
         check_search([len(p) for p in self._pats], s.horizon)  # before any table is built
@@ -582,14 +585,17 @@ class SearchSolver:
         shared_key = (repr(m.chains), repr(m.load), float(m.dt), s_key, self.tail_steps,
                       self.tail_grid, float(vmax), w, key)
         tab = _TAIL_CACHE.get(shared_key)
-        if tab is None:
-            tab = KT.make_tail(self._kmodel, self._ktab, self._kcost, key[0], lo, lo + w,
-                               self.tail_steps, self.tail_grid[0], self.tail_grid[1],
-                               float(vmax), 0)
+        if tab is None:  # not in this process: the disk cache (cache.py), else build and store
+            disk_key = tail_table_key(m, self.settings, self._pats, self.tail_steps,
+                                      self.tail_grid, float(vmax), w, key)
+            tab, self.tail_origin = cached_tail_table(disk_key, lambda: KT.make_tail(
+                self._kmodel, self._ktab, self._kcost, key[0], lo, lo + w, self.tail_steps,
+                self.tail_grid[0], self.tail_grid[1], float(vmax), 0))
             _TAIL_CACHE[shared_key] = tab
             while len(_TAIL_CACHE) > TAIL_CACHE_TABLES:
                 _TAIL_CACHE.popitem(last=False)
         else:
+            self.tail_origin = "memory"
             try:
                 _TAIL_CACHE.move_to_end(shared_key)
             except KeyError:  # dropped meanwhile by another thread's build: this solver has it
