@@ -7,10 +7,13 @@ studies (horizon 10, exact search, no time limit so every engine computes the sa
 start positions from 0.093 m to 0.097 m x 5 repeats with 10 um of position noise (each repeat
 its own seed): 200 runs of 5 s of closed loop (500 control steps), about one second of
 computation each on an idle core, the run length the overhead target is stated for.
-The MPC's cut tables are built (or read from the disk cache) once in this process before the
-clock starts; the workers load them on their first run, and every process (the plain loops' too)
-builds the search's tail tables of the disturbance bins its runs meet once, inside the run that
-first needs one: both count in the runs' own times.
+The MPC's cut tables and the search's tail tables of the disturbance bins that the first run
+meets are built, or read from the disk cache, in this process's warm-up run before the clock
+starts, which leaves them in the disk cache; a bin first met by a later run is built by the
+process that meets it and stored.  Every other process (the workers, the plain loops' halves)
+reads the stored tables in the first run that needs each, and that counts in the runs' own
+times: a study on a machine where the MPC has run before (on a new machine the first study's
+workers build the tables instead, 0.7-1.5 s a tail table).
 
 Rows, in one process, one after the other:
 
