@@ -7,13 +7,13 @@ studies (horizon 10, exact search, no time limit so every engine computes the sa
 start positions from 0.093 m to 0.097 m x 5 repeats with 10 um of position noise (each repeat
 its own seed): 200 runs of 5 s of closed loop (500 control steps), about one second of
 computation each on an idle core, the run length the overhead target is stated for.
-The MPC's cut tables and the search's tail tables of the disturbance bins that the first run
-meets are built, or read from the disk cache, in this process's warm-up run before the clock
-starts, which leaves them in the disk cache; a bin first met by a later run is built by the
-process that meets it and stored.  Every other process (the workers, the plain loops' halves)
-reads the stored tables in the first run that needs each, and that counts in the runs' own
-times: a study on a machine where the MPC has run before (on a new machine the first study's
-workers build the tables instead, 0.7-1.5 s a tail table).
+Before any row, the whole study runs once in this process, untimed: it loads the compiled
+kernels and leaves every table the runs meet (the MPC's cut tables and the search's tail tables
+of each disturbance bin) in the disk cache, so every row starts from the same cache, as a study
+does on a machine where the same actuator's MPC has run before.  Every other process (the
+workers, the plain loops' halves) reads the stored tables in the first run that needs each, and
+that counts in the runs' own times.  On a new machine the first study's workers build the tables
+instead (0.7-1.5 s a tail table).
 
 Rows, in one process, one after the other:
 
@@ -162,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import pandas as pd
 
-    from dma_opt.studies.engine import TIMING_COLUMNS, execute_run, plain_loop, run_study
+    from dma_opt.studies.engine import TIMING_COLUMNS, plain_loop, run_study
     from dma_opt.studies.spec import spec_from_dict
     from dma_opt.studies.store import load_runs
 
@@ -172,9 +172,11 @@ def main(argv: list[str] | None = None) -> int:
     n = len(runs)
     load0 = os.getloadavg()
     t_start = time.perf_counter()
-    # warm: imports and this process's tables (the MPC's cut tables, from the disk cache if there)
+    # warm: imports, this process's tables, and every table the study's runs meet on disk (the
+    # whole study once, untimed), so that every row starts from the same disk cache: the first
+    # row to meet a disturbance bin would otherwise pay its build and the later ones not
     t0 = time.perf_counter()
-    execute_run(runs[0])
+    plain_loop(runs)
     t_warm = time.perf_counter() - t0
     try:
         import distributed  # noqa: F401
@@ -185,6 +187,10 @@ def main(argv: list[str] | None = None) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="bench_study_"))
     rows = []  # (engine, workers, wall, sum of the runs' own times, their CPU, study process CPU)
     results = {}
+    # per row: a worker's slowest run beyond the row's median run, mean over the workers (its
+    # first run, which loads the imports, kernels and tables the plain loop loaded before its
+    # clock started)
+    warmups: dict = {}
     drop = list(TIMING_COLUMNS)
     try:
         c0 = _cpu_marks()
@@ -224,6 +230,9 @@ def main(argv: list[str] | None = None) -> int:
             results[(label, w)] = df
             rows.append((label, w, wall, float((df["setup_s"] + df["run_s"]).sum()),
                          float(df["cpu_s"].sum()), study_cpu))
+            own_t = df["setup_s"] + df["run_s"]
+            warmups[(label, w)] = float((own_t.groupby(df["worker"]).max()
+                                         - own_t.median()).mean())
             print(f"{label} x{w}: {wall:.1f} s", file=sys.stderr, flush=True)
 
         def canon(df):
@@ -243,8 +252,8 @@ def main(argv: list[str] | None = None) -> int:
         (f"{platform.platform()}, Python {platform.python_version()}, {os.cpu_count()} CPUs; "
          f"load average before {load0[0]:.2f} / {load0[1]:.2f} / {load0[2]:.2f}, "
          f"after {load1[0]:.2f} / {load1[1]:.2f} / {load1[2]:.2f} (1 / 5 / 15 min).  "
-         f"Whole benchmark {total / 60:.1f} min; warm-up run (tables into this process) "
-         f"{t_warm:.1f} s."), "",
+         f"Whole benchmark {total / 60:.1f} min; warm-up (the study once in this process, "
+         f"untimed: every table on disk) {t_warm:.1f} s."), "",
         (f"Mean time of one run in the plain loop: {run_mean * 1e3:.0f} ms (setup + closed loop, "
          "as `execute_run` times it).  Overhead per run = (wall x workers - plain loop) / runs; "
          "against no engine at this worker count, the plain loop is replaced at 2 workers by "
@@ -258,13 +267,17 @@ def main(argv: list[str] | None = None) -> int:
          "worker process's CPU time over the run (its `cpu_s`), mean; a run whose time is well "
          "above it waited for a CPU (or, in a Dask worker, for the GIL).  *Study process*: CPU "
          "of the process that called `run_study` (the store's writes, the pool's or the "
-         "client's threads, and for Dask the scheduler and the nannies), per run."),
+         "client's threads, and for Dask the scheduler and the nannies), per run.  *A worker's "
+         "first run beyond the median run*: each worker's slowest run (its first, which loads "
+         "the imports, the compiled kernels and the tables that the plain loop loaded before "
+         "its clock started) minus the row's median run, mean over the workers."),
         "",
         ("| engine | workers | wall (s) | runs/s | speed-up vs 1 worker | overhead per run (ms) |"
          " overhead per 1 s run | overhead per 1 s run vs no engine at this worker count |"
          " engine part per run (ms) | mean run in the workers (ms) |"
-         " CPU of a run (ms) | study process CPU per run (ms) | other processes (cores) |"),
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+         " CPU of a run (ms) | study process CPU per run (ms) | other processes (cores) |"
+         " a worker's first run beyond the median run (s) |"),
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     c_wall = max(w for w, *_ in ceiling)
     for e, w, wall, own, cpu, study_cpu in rows:
@@ -279,7 +292,8 @@ def main(argv: list[str] | None = None) -> int:
                      f"{over * 100:+.1f} % | {vs} | {eng * 1e3:+.0f} | {own / n * 1e3:.0f} | "
                      f"{cpu / n * 1e3:.0f} | "
                      + ("-" if math.isnan(study_cpu) else f"{study_cpu / n * 1e3:.1f}")
-                     + f" | {others[e if e.startswith('plain') else (e, w)]:.2f} |")
+                     + f" | {others[e if e.startswith('plain') else (e, w)]:.2f} | "
+                     + (f"{warmups[(e, w)]:.2f} |" if (e, w) in warmups else "- |"))
     lines += ["", (f"**The machine's ceiling.** The same {n} runs as two plain loops in two "
                    "processes at once (runs 0, 2, 4, ... and 1, 3, 5, ..., each process after its "
                    f"own warm-up run; no engine, no store): {c_wall:.1f} s for the slower half "
