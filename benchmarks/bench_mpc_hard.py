@@ -60,7 +60,10 @@ over two (``SearchSolver(threads=2)``), interleaved, with the process's CPU time
 
 Closed loop: :class:`HybridMPC` on the exact plant (the study's controller: dwell 3, delay
 compensation, disturbance estimate) at T = 10 and 20 from 95 mm (T = 20 also without the tail
-value tables, and with the search in two threads), the antagonistic pair with
+value tables, and with the search in two threads), each loop starting with no tail table in the
+process: built in the loop (at construction for no disturbance, in the background for the other
+disturbance bins: the first run on a machine), or, in the rows "from the disk cache", read from
+it (the same loop run once before, untimed: every later run on a machine); the antagonistic pair with
 a -1 N disturbance at T = 10, and the unreachable reference of Fig. 12 (-1.5 N, 3 s) with the
 hard and the soft window (the hard one falls back on the steps it proves infeasible): per-step
 solve time, statuses, fallbacks.
@@ -552,6 +555,10 @@ def closed_loop_rows(steps: int, quick: bool, only_return: bool = False,
               0.090, 0.0, 20, "hard"),
              ("return 95->90 mm, search in 2 threads", ReturnSpringLoad(), (chain,), 0.095,
               0.090, 0.0, 20, "hard"),
+             ("return 95->90 mm, tail tables from the disk cache", ReturnSpringLoad(), (chain,),
+              0.095, 0.090, 0.0, 20, "hard"),
+             ("return 95->90 mm, tail tables from the disk cache, search in 2 threads",
+              ReturnSpringLoad(), (chain,), 0.095, 0.090, 0.0, 20, "hard"),
              ("pair 90->95 mm, d = -1 N", AntagonisticLoad(), (chain, chain), 0.090, 0.095,
               -1.0, 5 if quick else 10, "hard"),
              ("Fig. 12 95->90 mm, d = -1.5 N, hard window", ReturnSpringLoad(), (chain,), 0.095,
@@ -559,28 +566,76 @@ def closed_loop_rows(steps: int, quick: bool, only_return: bool = False,
              ("Fig. 12 95->90 mm, d = -1.5 N, soft window", ReturnSpringLoad(), (chain,), 0.095,
               0.090, -1.5, 10, "soft")]
     if only_return:
-        cases = cases[:4]
-    for name, load, chains, x0, ref, d, T, window in cases:
-        reset_peak_rss()
-        t0 = time.perf_counter()
-        opts = HybridMPCOptions(solver_options={"threads": 2}) if "2 threads" in name else (
-            HybridMPCOptions(solver_options={"tail_steps": 0}) if "without tail" in name
-            else None)
-        ctl = make_mpc(chains, load, default_settings(ref, T, 1.0, window=window), opts)
-        build = time.perf_counter() - t0
-        n_steps = 300 if name.startswith("Fig. 12") else steps  # the study's 3 s
-        run_closed_loop(chains if len(chains) > 1 else chains[0], load, ctl, x0, 0.0,
-                        n_steps * DT - DT / 2, disturbance=d)
-        s = solve_stats(ctl.records)
-        rows.append(f"| {name} | {T} | {s['steps']} | {s['solve_ms_median']:.2f} | "
-                    f"{s['solve_ms_p95']:.2f} | {s['solve_ms_max']:.1f} | {s['nodes_median']:.0f} | "
-                    f"{s['gap_max']:.2g} | {s['statuses']} | {s['fallbacks']} | {build:.1f} | "
-                    f"{cell_peak_rss_mib():.0f} | "
-                    f"{_loop_note(name, T, s['solve_ms_median'], s['solve_ms_p95'])} |")
-        if peaks is not None:
-            peaks.append(cell_peak_rss_mib())
-        print(rows[-1], flush=True)
+        cases = cases[:6]
+    from dma_opt.control.mpc import search as search_mod
+
+    saved_dir = os.environ.get("DMA_OPT_CACHE_DIR")
+    disk = _tail_disk_cache()
+    try:
+        for name, load, chains, x0, ref, d, T, window in cases:
+            from_disk = "from the disk cache" in name
+
+            def loop(load=load, chains=chains, x0=x0, ref=ref, d=d, T=T, window=window,
+                     name=name):
+                # every loop starts with no tail table in this process (the rows before must
+                # not hand it theirs): built in the loop, or read from the disk cache
+                search_mod._TAIL_CACHE.clear()
+                t0 = time.perf_counter()
+                opts = HybridMPCOptions(solver_options={"threads": 2}) if "2 threads" in name \
+                    else (HybridMPCOptions(solver_options={"tail_steps": 0})
+                          if "without tail" in name else None)
+                ctl = make_mpc(chains, load, default_settings(ref, T, 1.0, window=window), opts)
+                build = time.perf_counter() - t0
+                n_steps = 300 if name.startswith("Fig. 12") else steps  # the study's 3 s
+                run_closed_loop(chains if len(chains) > 1 else chains[0], load, ctl, x0, 0.0,
+                                n_steps * DT - DT / 2, disturbance=d)
+                return ctl, build
+
+            if from_disk:
+                os.environ["DMA_OPT_TAIL_CACHE_MB"] = str(TAIL_DISK_MB)
+                loop()  # the same loop once, untimed: every table it meets is stored
+            reset_peak_rss()
+            try:
+                ctl, build = loop()
+            finally:
+                os.environ["DMA_OPT_TAIL_CACHE_MB"] = "0"
+            s = solve_stats(ctl.records)
+            rows.append(f"| {name} | {T} | {s['steps']} | {s['solve_ms_median']:.2f} | "
+                        f"{s['solve_ms_p95']:.2f} | {s['solve_ms_max']:.1f} | "
+                        f"{s['nodes_median']:.0f} | {s['gap_max']:.2g} | {s['statuses']} | "
+                        f"{s['fallbacks']} | {build:.1f} | {cell_peak_rss_mib():.0f} | "
+                        f"{_loop_note(name, T, s['solve_ms_median'], s['solve_ms_p95'])} |")
+            if peaks is not None:
+                peaks.append(cell_peak_rss_mib())
+            print(rows[-1], flush=True)
+    finally:
+        disk.cleanup()
+        if saved_dir is None:
+            os.environ.pop("DMA_OPT_CACHE_DIR", None)
+        else:
+            os.environ["DMA_OPT_CACHE_DIR"] = saved_dir
     return rows
+
+
+TAIL_DISK_MB = 512
+
+
+def _tail_disk_cache():
+    """A temporary cache folder for the "from the disk cache" rows: its cut tables are the
+    user's (a link to the same folder), its tail tables start empty (this benchmark builds them
+    everywhere else).  Returns the TemporaryDirectory; while it lives, DMA_OPT_CACHE_DIR names
+    it."""
+    import tempfile
+
+    from dma_opt.control.mpc.cache import cache_dir
+
+    tmp = tempfile.TemporaryDirectory(prefix="bench_mpc_hard_tails_")
+    cuts = cache_dir()
+    if cuts is not None:
+        cuts.mkdir(parents=True, exist_ok=True)
+        os.symlink(cuts, Path(tmp.name) / cuts.name)
+    os.environ["DMA_OPT_CACHE_DIR"] = tmp.name
+    return tmp
 
 
 INCUMBENT_VARIANTS = ("dive only", "cheap plans (default)", "cheap + beam 16",
