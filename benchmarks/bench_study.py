@@ -128,6 +128,27 @@ def _two_plain_loops(n_x0: int, repeats: int, t_final: float) -> list[tuple[floa
     return out
 
 
+def _split(df, u0: float, u1: float) -> dict:
+    """Where the workers' time went in one row: per worker, start-up (study start to its first
+    run), idle at the end (its last run's end to the study's end), and between runs (a run's
+    end to the next run's start), in s, the last in ms per run; and the mean run and CPU of a
+    run in ms with each worker's first run left out."""
+    import numpy as np
+
+    startup, idle, gaps, own_rest, cpu_rest = [], [], 0.0, [], []
+    for _, g in df.sort_values("started_at").groupby("worker"):
+        st = g["started_at"].to_numpy()
+        own = (g["setup_s"] + g["run_s"]).to_numpy()
+        startup.append(st[0] - u0)
+        idle.append(u1 - (st[-1] + own[-1]))
+        gaps += float(np.sum(st[1:] - (st[:-1] + own[:-1])))
+        own_rest.extend(own[1:])
+        cpu_rest.extend(g["cpu_s"].to_numpy()[1:])
+    return {"startup": float(np.mean(startup)), "idle": float(np.mean(idle)),
+            "gap": gaps / len(df) * 1e3, "run": float(np.mean(own_rest)) * 1e3,
+            "cpu": float(np.mean(cpu_rest)) * 1e3}
+
+
 DASK_DEFAULTS = "dask, Dask's default intervals"
 """The row of the Dask engine with its servers' diagnostics at Dask's defaults (tick 20 ms,
 system monitor 0.5 s) instead of the engine's (:data:`dma_opt.studies.engine.DASK_CONFIG`)."""
@@ -191,16 +212,20 @@ def main(argv: list[str] | None = None) -> int:
     # first run, which loads the imports, kernels and tables the plain loop loaded before its
     # clock started)
     warmups: dict = {}
+    splits: dict = {}  # per row: where the workers' time went (_split)
     drop = list(TIMING_COLUMNS)
     try:
         c0 = _cpu_marks()
+        u0 = time.time()
         t0 = time.perf_counter()
         plain = plain_loop(runs)
         t_plain = time.perf_counter() - t0
+        u1 = time.time()
         c1 = _cpu_marks()
         others = {"plain loop (baseline)": ((c1[1] - c0[1]) - (c1[0] - c0[0])) / t_plain}
         plain_df = pd.DataFrame([r.row for r in plain])
         own_plain = float((plain_df["setup_s"] + plain_df["run_s"]).sum())
+        splits["plain"] = _split(plain_df, u0, u1)
         rows.append(("plain loop (baseline)", 1, t_plain, own_plain,
                      float(plain_df["cpu_s"].sum()), float("nan")))
         print(f"plain loop: {t_plain:.1f} s", file=sys.stderr, flush=True)
@@ -215,10 +240,12 @@ def main(argv: list[str] | None = None) -> int:
             out = tmp / f"{len(rows)}{engine}{w}"
             c0 = _cpu_marks()
             s0 = resource.getrusage(resource.RUSAGE_SELF)
+            u0 = time.time()
             t0 = time.perf_counter()
             with _dask_default_intervals(label == DASK_DEFAULTS):
                 o = run_study(spec, out, engine=engine, workers=w, progress=False)
             wall = time.perf_counter() - t0
+            u1 = time.time()
             s1 = resource.getrusage(resource.RUSAGE_SELF)
             c1 = _cpu_marks()
             study_cpu = (s1.ru_utime + s1.ru_stime) - (s0.ru_utime + s0.ru_stime)
@@ -233,6 +260,7 @@ def main(argv: list[str] | None = None) -> int:
             own_t = df["setup_s"] + df["run_s"]
             warmups[(label, w)] = float((own_t.groupby(df["worker"]).max()
                                          - own_t.median()).mean())
+            splits[(label, w)] = _split(df, u0, u1)
             print(f"{label} x{w}: {wall:.1f} s", file=sys.stderr, flush=True)
 
         def canon(df):
@@ -294,6 +322,35 @@ def main(argv: list[str] | None = None) -> int:
                      + ("-" if math.isnan(study_cpu) else f"{study_cpu / n * 1e3:.1f}")
                      + f" | {others[e if e.startswith('plain') else (e, w)]:.2f} | "
                      + (f"{warmups[(e, w)]:.2f} |" if (e, w) in warmups else "- |"))
+    pl = splits["plain"]
+    lines += ["", ("**Where the time of a worker goes** (from each run's `started_at`, `setup_s + "
+              "run_s` and `worker`): *start-up*, from the study's start to the worker's first run; "
+              "*first run beyond the median run*, as above; *between runs*, from the end of a run's "
+              "own time to the start of the worker's next run (the run's metrics, the result's "
+              "trip to the study process, the next task's arrival), per run, and beyond the plain "
+              "loop's between-runs time (its metrics alone): the engine's cost that grows with the "
+              "number of runs; *idle at the end*, from the worker's last run to the study's end; "
+              "*runs beyond the plain loop's*, the mean run (first runs left out) minus the plain "
+              "loop's, with the CPU of a run likewise: the runs themselves going slower, where the "
+              "CPU column tells a run that did more work (or ran on a slower moment of a shared "
+              "machine) from one that waited."), "",
+              ("| engine | workers | start-up per worker (s) | first run beyond the median (s) "
+               "| idle at the end per worker (s) | between runs (ms per run) | between runs "
+               "beyond the plain loop's (ms per run; % of a 1 s run) | runs beyond the plain "
+               "loop's (ms) | CPU of a run beyond the plain loop's (ms) | fixed cost of the "
+               "study per worker (s) |"),
+              "|---|---|---|---|---|---|---|---|---|---|",
+              (f"| plain loop (baseline) | 1 | {pl['startup']:.2f} | - | {pl['idle']:.2f} | "
+               f"{pl['gap']:.1f} | - | - | - | - |")]
+    for e, w, *_ in rows:
+        if (e, w) not in splits:
+            continue
+        sp = splits[(e, w)]
+        extra = sp["gap"] - pl["gap"]
+        lines.append(f"| {e} | {w} | {sp['startup']:.2f} | {warmups[(e, w)]:.2f} | "
+                     f"{sp['idle']:.2f} | {sp['gap']:.1f} | {extra:+.1f} ({extra / 10:+.1f} %) | "
+                     f"{sp['run'] - pl['run']:+.0f} | {sp['cpu'] - pl['cpu']:+.0f} | "
+                     f"{sp['startup'] + warmups[(e, w)] + sp['idle']:.1f} |")
     lines += ["", (f"**The machine's ceiling.** The same {n} runs as two plain loops in two "
                    "processes at once (runs 0, 2, 4, ... and 1, 3, 5, ..., each process after its "
                    f"own warm-up run; no engine, no store): {c_wall:.1f} s for the slower half "

@@ -67,8 +67,9 @@ SOLVE_COLUMNS = ("steps", "step_ms_median", "step_ms_p95", "step_ms_max", "solve
                  "optimal_fraction", "fallbacks")
 TIMING_COLUMNS = ("step_ms_median", "step_ms_p95", "step_ms_max", "solve_ms_median",
                   "solve_ms_p95", "solve_ms_max", "setup_s", "run_s", "cpu_s", "page_faults",
-                  "preempted", "worker", "tables_loaded")
-"""Columns that depend on the machine and the moment, not on the run: wall-clock times, the
+                  "preempted", "worker", "tables_loaded", "started_at")
+"""Columns that depend on the machine and the moment, not on the run: wall-clock times (and
+``started_at``, the Unix time the run started on its worker), the
 process's CPU time over the run (``cpu_s``, user + system), its minor page faults
 (``page_faults``) and how often the kernel took the CPU from it (``preempted``, involuntary
 context switches), which worker ran it and how many tables it had to build.  A run whose
@@ -340,7 +341,7 @@ def execute_run(run: RunSpec, cache: dict | None = None) -> RunResult:
     row.update(status="error", error="", n_failed=math.nan, failures="[]",
                worker=f"{socket.gethostname()}:{os.getpid()}", setup_s=math.nan,
                run_s=math.nan, cpu_s=math.nan, page_faults=math.nan, preempted=math.nan,
-               tables_loaded=math.nan)
+               tables_loaded=math.nan, started_at=time.time())
     steps_df = None
     t0 = time.perf_counter()
     use0 = _usage()
