@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 
 import pytest
 
@@ -229,20 +230,26 @@ BAD_VALUES = [
     (["schedule", "export", "--out", "s.json", "--x0", "95"], "--x0 = 95 m is beyond any length"),
     (["schedule", "show", NOWHERE, "--rows", "-1"], "--rows must be a number of steps >= 0"),
     (["execute", "--backend", "dry-run", "--ack-deadline", "-1", NOWHERE],
-     "--ack-deadline must be > 0 (s) but is -1"),
+     "--ack-deadline must be a finite time > 0 (s) but is -1"),
     (["execute", "--backend", "dry-run", "--ack-timeout", "0", NOWHERE],
-     "--ack-timeout must be > 0 (s) but is 0"),
+     "--ack-timeout must be a finite time > 0 (s) but is 0"),
     (["execute", "--backend", "dry-run", "--retries", "-1", NOWHERE],
      "--retries must be an integer >= 0 but is -1"),
     (["run", "--backend", "dry-run", "--compute-deadline", "0"],
-     "--compute-deadline must be > 0 (s) but is 0"),
+     "--compute-deadline must be a finite time > 0 (s) but is 0"),
+    (["run", "--backend", "dry-run", "--compute-deadline", "inf"],
+     "--compute-deadline must be a finite time > 0 (s) but is inf"),
+    (["execute", "--backend", "dry-run", "--ack-timeout", "inf", NOWHERE],
+     "--ack-timeout must be a finite time > 0 (s) but is inf"),
+    (["emulator", "--watchdog", "inf", "--duration", "0"],
+     "--watchdog must be a finite time > 0 (s) but is inf"),
     (["run", "--backend", "dry-run", "--late-tolerance", "0.5"],
      "--late-tolerance must be in [0, 0.01) s (below the control period) but is 0.5"),
     (["run", "--backend", "dry-run", "--t-final", "0"], "--t-final must be > 0 (seconds) but is 0"),
-    (["emulator", "--watchdog", "-1", "--duration", "0"], "--watchdog must be > 0 (s) but is -1"),
+    (["emulator", "--watchdog", "-1", "--duration", "0"], "--watchdog must be a finite time > 0 (s) but is -1"),
     (["emulator", "--drop-every", "-1", "--duration", "0"],
      "--drop-every must be an integer >= 0 but is -1"),
-    (["emulator", "--duration", "-1"], "--duration must be >= 0 (s) but is -1"),
+    (["emulator", "--duration", "-1"], "--duration must be a finite time >= 0 (s) but is -1"),
     (["emulator", "--mute-after", "-1", "--duration", "0"],
      "--mute-after must be a number of frames >= 0 but is -1"),
     (["emulator", "--realtime-priority", "0", "--duration", "0"],
@@ -312,7 +319,7 @@ def test_deadline_is_two_names_and_the_old_spelling_warns(
     assert main(["run", "--backend", "dry-run", "--deadline", "-1"]) == 2
     err = capsys.readouterr().err
     assert len(err.splitlines()) == 1
-    assert "--compute-deadline must be > 0" in err and "--deadline is deprecated" in err
+    assert "--compute-deadline must be a finite time > 0" in err and "--deadline is deprecated" in err
     # a result: the warning after it on stderr, and in the JSON
     pytest.importorskip("serial")
     sched = tmp_path / "s.json"
@@ -326,6 +333,41 @@ def test_deadline_is_two_names_and_the_old_spelling_warns(
     assert obj["warnings"] == [("--deadline is deprecated (it meant different things in "
                                "different commands); use --ack-deadline")]
     assert err == "dma-opt execute: warning: " + obj["warnings"][0] + "\n"
+
+
+def test_errors_found_once_the_device_is_open_name_the_flag(
+        tmp_path, monkeypatch, capsys: pytest.CaptureFixture[str]) -> None:
+    """The watchdog, hardware timing and the scheduler's permission are known only once the
+    device is open, in the library, which names its own arguments (``deadline = 0.06 s``); the
+    user typed ``--compute-deadline``, ``--buffered``, ``--realtime-priority``."""
+    pytest.importorskip("serial")
+    pytest.importorskip("cobs")
+    monkeypatch.chdir(tmp_path)
+    # the emulator's watchdog is 0.1 s: a controller allowed 0.06 s would trip it
+    assert main(["run", "--backend", "emulator", "--controller", "baseline", "--t-final",
+                 "0.05", "--command-latency", "none", "--compute-deadline", "0.06"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("dma-opt run: error: --compute-deadline = 0.06 s but it must be "
+                          "below half the device's watchdog (0.1 s)"), err
+    sched = tmp_path / "s.json"
+    assert main(["schedule", "export", "--source", "table", "--table", str(_table(tmp_path)),
+                 "--out", str(sched), "-q"]) == 0
+    capsys.readouterr()
+    assert main(["execute", "--backend", "emulator", "--buffered", str(sched)]) == 2
+    err = capsys.readouterr().err
+    assert err == ("dma-opt execute: error: --buffered needs a backend with hardware timing "
+                   "(nidaq), not emulator\n")
+
+    def refuse(*a):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse, raising=False)
+    monkeypatch.setattr(os, "sched_get_priority_min", lambda p: 1, raising=False)
+    monkeypatch.setattr(os, "sched_get_priority_max", lambda p: 99, raising=False)
+    assert main(["execute", "--backend", "dry-run", "--realtime-priority", "50", str(sched)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("dma-opt execute: error: --realtime-priority 50: the system does not "
+                          "permit SCHED_FIFO"), err
 
 
 def _table(d) -> object:

@@ -35,6 +35,15 @@ _ASSIGNMENT_FLAGS = {"duty_limit": "--duty-limit", "duty_window": "--duty-window
 
 _BACKENDS = "serial:PORT, nidaq:WIRING.toml, emulator or dry-run"
 
+# the library's names for the settings of `execute` and `run` that are only checked once the
+# device is open (the watchdog, hardware timing, the scheduler's permission): the flags a user
+# typed, for flag_names
+_EXECUTE_FLAGS = {"deadline": "--ack-deadline", "buffered output": "--buffered",
+                  "realtime priority": "--realtime-priority"}
+_RUN_FLAGS = {"deadline": "--compute-deadline", "command_latency": "--command-latency",
+              "late_tolerance": "--late-tolerance", "overrun": "--overrun",
+              "realtime priority": "--realtime-priority"}
+
 
 # --- helpers --------------------------------------------------------------------------------------
 def _assignment(args: argparse.Namespace, cfg: Any):
@@ -77,13 +86,13 @@ def _v0(args: argparse.Namespace) -> float:
 def _check_link_args(args: argparse.Namespace, cfg: Any) -> None:
     """The link and timing flags of ``execute`` and ``run``, checked before any device opens."""
     if not (math.isfinite(args.ack_timeout) and args.ack_timeout > 0):
-        raise CliError(f"--ack-timeout must be > 0 (s) but is {args.ack_timeout:g}")
+        raise CliError(f"--ack-timeout must be a finite time > 0 (s) but is {args.ack_timeout:g}")
     if args.retries < 0:
         raise CliError(f"--retries must be an integer >= 0 but is {args.retries}")
     for name in ("ack_deadline", "compute_deadline"):
         v = getattr(args, name, None)
         if v is not None and not (math.isfinite(v) and v > 0):
-            raise CliError(f"--{name.replace('_', '-')} must be > 0 (s) but is {v:g}")
+            raise CliError(f"--{name.replace('_', '-')} must be a finite time > 0 (s) but is {v:g}")
     lt = getattr(args, "late_tolerance", None)
     cp = cfg.plant.control_period
     if lt is not None and not (math.isfinite(lt) and 0 <= lt < cp):
@@ -516,11 +525,13 @@ def _cmd_execute(args: argparse.Namespace) -> int:
             raise CliError("--reset applies to serial backends")
         be.reset_device()
     try:
-        rep = execute_schedule(sched, be, chains=cfg.chains(), load=cfg.load(), log=args.log,
-                               deadline=args.ack_deadline, buffered=args.buffered,
-                               switch_on_time=cfg.plant.switch_on_time,
-                               switch_off_time=cfg.plant.switch_off_time,
-                               realtime_priority=args.realtime_priority)
+        with flag_names(_EXECUTE_FLAGS):
+            rep = execute_schedule(sched, be, chains=cfg.chains(), load=cfg.load(),
+                                   log=args.log, deadline=args.ack_deadline,
+                                   buffered=args.buffered,
+                                   switch_on_time=cfg.plant.switch_on_time,
+                                   switch_off_time=cfg.plant.switch_off_time,
+                                   realtime_priority=args.realtime_priority)
     except KeyboardInterrupt as exc:
         return _interrupted("execute", exc)
     if args.json:
@@ -652,18 +663,20 @@ def _cmd_run(args: argparse.Namespace) -> int:
     be = _backend(args.backend, cfg, args)
     iso = None
     try:
-        if bounded:
-            from dma_opt.hardware.isolated import IsolatedController
+        with flag_names(_RUN_FLAGS):
+            if bounded:
+                from dma_opt.hardware.isolated import IsolatedController
 
-            rp = args.realtime_priority
-            ctl = iso = IsolatedController(ctl, realtime_priority=None if rp is None
-                                           else max(1, rp - 1))
-        run = run_on_device(be, cfg.chains(), ctl, (steps - 0.5) * pl.control_period,
-                            control_period=pl.control_period, assignment=_assignment(args, cfg),
-                            fallback=fb, deadline=args.compute_deadline, log=args.log,
-                            overrun=args.overrun, late_tolerance=args.late_tolerance,
-                            realtime_priority=args.realtime_priority,
-                            command_latency=latency)
+                rp = args.realtime_priority
+                ctl = iso = IsolatedController(ctl, realtime_priority=None if rp is None
+                                               else max(1, rp - 1))
+            run = run_on_device(be, cfg.chains(), ctl, (steps - 0.5) * pl.control_period,
+                                control_period=pl.control_period,
+                                assignment=_assignment(args, cfg), fallback=fb,
+                                deadline=args.compute_deadline, log=args.log,
+                                overrun=args.overrun, late_tolerance=args.late_tolerance,
+                                realtime_priority=args.realtime_priority,
+                                command_latency=latency)
     except KeyboardInterrupt as exc:
         return _interrupted("run", exc)
     finally:
@@ -750,7 +763,7 @@ def _cmd_emulator(args: argparse.Namespace) -> int:
     pl = cfg.plant
     chains = cfg.chains()
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration >= 0):
-        raise CliError(f"--duration must be >= 0 (s) but is {args.duration:g}")
+        raise CliError(f"--duration must be a finite time >= 0 (s) but is {args.duration:g}")
     with flag_names({"drop_rx_every": "--drop-every", "corrupt_tx_every": "--corrupt-every",
                      "delay_tx": "--delay", "mute_after": "--mute-after",
                      "plant_work": "--plant-work", "watchdog_timeout": "--watchdog"}):

@@ -106,7 +106,7 @@ class EmulatorFaults:
         for name in ("delay_tx", "plant_work"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
-                raise ParameterError(f"{name} must be >= 0 (s) but is {v!r}")
+                raise ParameterError(f"{name} must be a finite time >= 0 (s) but is {v!r}")
         if self.mute_after is not None and (int(self.mute_after) != self.mute_after
                                             or self.mute_after < 0):
             raise ParameterError(f"mute_after must be an integer >= 0 or None but is "
@@ -179,7 +179,7 @@ class DeviceEmulator:
 
         self.chains = (chains,) if isinstance(chains, Chain) else tuple(chains)
         if not (math.isfinite(watchdog_timeout) and watchdog_timeout > 0):
-            raise ParameterError(f"watchdog_timeout must be > 0 (s) but is {watchdog_timeout!r}")
+            raise ParameterError(f"watchdog_timeout must be a finite time > 0 (s) but is {watchdog_timeout!r}")
         self.watchdog_timeout = float(watchdog_timeout)
         if not (math.isfinite(plant_tick) and plant_tick > 0):
             raise ParameterError(f"plant_tick must be > 0 (s) but is {plant_tick!r}")
