@@ -112,8 +112,9 @@ def _add_mpc(sub: argparse._SubParsersAction) -> None:
     run = msub.add_parser(
         "run", help="closed loop on the exact plant; trajectory, records, metrics, plots",
         description="Run the hybrid MPC in closed loop on the exact plant (solenoid delays, "
-        "pull-out) and write trajectory.csv, solve_records.csv, metrics.json and "
-        "closed_loop.png to --out.")
+        "pull-out) and write trajectory.csv, records.csv (one row per step: status, objective, "
+        "bound, gap, solve time), metrics.json, closed_loop.png and phase.png to --out (the "
+        "names ClosedLoopResult.save gives them).")
     _config_arg(run)
     _state_args(run, "initial position in m (default: the reference + 5 mm)")
     _t_final_arg(run)

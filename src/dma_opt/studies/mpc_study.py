@@ -154,13 +154,17 @@ def _phase(ax, traj, reference: float, label: str, color: str) -> None:
 
 def write_run(out_dir: Path, traj, ctl: HybridMPC, reference: float, title: str,
               plots: bool = True) -> list[Path]:
-    """Trajectory, per-step solve records, metrics and plots of one closed-loop MPC run."""
+    """Trajectory, per-step solve records, metrics and plots of one closed-loop MPC run.
+
+    The files have the names :meth:`dma_opt.loop.ClosedLoopResult.save` gives the same tables
+    (``trajectory.csv``, ``records.csv``, ``metrics.json``, ``closed_loop.png``, ``phase.png``).
+    """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     files = []
     files.append(write_frame_atomic(column_units(traj.to_frame()), out_dir / "trajectory.csv"))
     files.append(write_frame_atomic(column_units(ctl.records.to_frame()),
-                                    out_dir / "solve_records.csv"))
+                                    out_dir / "records.csv"))
     m = trajectory_metrics(traj, reference, window=min(WINDOW, 0.25 * float(traj.t[-1]) or 0.01))
     from dma_opt.io import keys_with_units
 

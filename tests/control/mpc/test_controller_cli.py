@@ -76,15 +76,38 @@ def test_mpc_run_writes_trajectory_records_and_plot(tmp_path, capsys) -> None:
     assert main(["mpc", "run", "--t-final", "0.12", "--out", str(out), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["steps"] == 12
-    for name in ("trajectory.csv", "solve_records.csv", "metrics.json", "closed_loop.png",
+    for name in ("trajectory.csv", "records.csv", "metrics.json", "closed_loop.png",
                  "phase.png"):
         assert (out / name).is_file()
     import pandas as pd
 
-    rec = pd.read_csv(out / "solve_records.csv")
+    rec = pd.read_csv(out / "records.csv")
     assert len(rec) == 12
     assert set(rec["status"]) <= {"optimal", "time_limit"}
     assert (rec["bound"] <= rec["objective"] + 1e-12).all()
+
+
+def test_mpc_run_and_the_python_api_name_the_records_table_alike(tmp_path, capsys) -> None:
+    """`mpc run` once wrote solve_records.csv where ClosedLoopResult.save writes records.csv
+    for the same table (one row per MPC step): one name, the same columns."""
+    import pandas as pd
+
+    from dma_opt.config import default_config
+    from dma_opt.control.mpc import HybridMPCOptions, make_mpc
+    from dma_opt.loop import closed_loop
+
+    assert main(["mpc", "run", "--t-final", "0.05", "--x0", "0.095", "--no-plots", "--out",
+                 str(tmp_path / "cli"), "-q"]) == 0
+    capsys.readouterr()
+    cfg = default_config()
+    mpc = make_mpc(cfg.chains(), cfg.load(), cfg.mpc,
+                   HybridMPCOptions(control_period=cfg.plant.control_period))
+    closed_loop(mpc, cfg, x0=0.095, t_final=0.05).save(tmp_path / "api", plots=False)
+    cli = {p.name for p in (tmp_path / "cli").iterdir()}
+    api = {p.name for p in (tmp_path / "api").iterdir()}
+    assert "records.csv" in cli & api and not any("solve_records" in n for n in cli | api)
+    a, b = (pd.read_csv(tmp_path / d / "records.csv") for d in ("cli", "api"))
+    assert list(a.columns) == list(b.columns) and len(a) == len(b) == 5
 
 
 def test_demo_function_writes_its_summary(tmp_path) -> None:
@@ -93,7 +116,7 @@ def test_demo_function_writes_its_summary(tmp_path) -> None:
     files = demo(tmp_path, t_final=0.15)
     text = (tmp_path / "summary.md").read_text()
     assert "| return | MPC |" in text and "baseline" in text
-    assert (tmp_path / "return" / "solve_records.csv") in files
+    assert (tmp_path / "return" / "records.csv") in files
 
 
 def test_mpc_step_json_with_a_highs_backend_is_one_clean_object(tmp_path) -> None:
