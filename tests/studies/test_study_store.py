@@ -175,13 +175,37 @@ def _alive(pid: int) -> bool:
 
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
+def _semaphores(pid: int) -> set[int]:
+    """The inodes of the POSIX semaphores ``pid`` has mapped from /dev/shm (the path in its
+    maps is glibc's temporary name, linked to the semaphore's name and removed at creation)."""
+    maps = Path(f"/proc/{pid}/maps").read_text().splitlines()
+    return {int(f[4]) for f in map(str.split, maps)
+            if len(f) > 5 and f[5].startswith("/dev/shm/sem.")}
+
+
+def _named_in_shm(inodes: set[int]) -> list[str]:
+    """The names in /dev/shm of the given inodes."""
+    names = []
+    for p in Path("/dev/shm").iterdir():
+        try:
+            if p.stat().st_ino in inodes:
+                names.append(p.name)
+        except FileNotFoundError:  # another process's, removed meanwhile
+            continue
+    return names
+
+
 def test_sigkill_leaves_no_pool_workers_behind(tmp_path):
+    """Nor its semaphores: the pool's queues hold named ones (spawned workers open them by
+    name); the resource tracker, which outlives the study, unlinks them and says so in its
+    'leaked semaphore objects' warning (docs/studies.md)."""
     spec = _write_spec(tmp_path / "kill.toml", 12)
     out = tmp_path / "s"
     env = {**os.environ, "PYTHONPATH": str(SRC)}
-    proc = subprocess.Popen([sys.executable, "-m", "dma_opt", "study", "run", str(spec), "--out",
-                             str(out), "--engine", "local", "--workers", "2"], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    with open(tmp_path / "stderr.txt", "wb") as err:
+        proc = subprocess.Popen([sys.executable, "-m", "dma_opt", "study", "run", str(spec),
+                                 "--out", str(out), "--engine", "local", "--workers", "2"],
+                                env=env, stdout=subprocess.DEVNULL, stderr=err)
     try:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:  # both workers up and at work
@@ -190,6 +214,8 @@ def test_sigkill_leaves_no_pool_workers_behind(tmp_path):
             time.sleep(0.02)
         kids = _children(proc.pid)
         assert len(kids) >= 2, "the pool's workers were not found"
+        sems = _semaphores(proc.pid)
+        assert len(_named_in_shm(sems)) == len(sems) > 0, "the pool's semaphores were not found"
         proc.send_signal(signal.SIGKILL)
     finally:
         proc.wait()
@@ -201,6 +227,10 @@ def test_sigkill_leaves_no_pool_workers_behind(tmp_path):
         os.kill(k, signal.SIGKILL)
     # the workers (and the resource tracker, which ends when its pipe closes) are gone
     assert not left, f"processes {left} outlived the killed study"
+    assert not _named_in_shm(sems), "the study's semaphores were left in /dev/shm"
+    text = (tmp_path / "stderr.txt").read_text()
+    assert "Traceback" not in text
+    assert f"There appear to be {len(sems)} leaked semaphore objects" in text, text
 
 
 @pytest.mark.slow
