@@ -48,6 +48,25 @@ def test_every_leaf_is_known() -> None:
     assert set(LEAVES) == PRINTS_RESULT | NO_RESULT, sorted(set(LEAVES) ^ (PRINTS_RESULT | NO_RESULT))
 
 
+# capitals in help texts that are no placeholder of the usage: names of things, and the parts
+# of a value's own syntax (--switch velocity:EXT/RET, --backend serial:PORT)
+NOT_PLACEHOLDERS = {"TOML", "JSON", "CSV", "SEA", "MIP", "MPC", "NLP", "CPU", "SIGTERM",
+                    "SCHED_FIFO", "CAP_SYS_NICE", "DMA_OPT_SERVER",
+                    "EXT", "RET", "LEFT", "RIGHT", "PORT", "WIRING"}
+
+
+@pytest.mark.parametrize("name", sorted(LEAVES))
+def test_a_placeholder_in_the_help_is_one_of_the_usage(name: str) -> None:
+    """`study run` said "runs not yet in DIR" above a usage of `--out OUT`: a reader cannot
+    tell what DIR is.  Every capitalised placeholder of a help text names an argument."""
+    import re
+
+    p = LEAVES[name]
+    text = " ".join([p.description or "", *(a.help or "" for a in p._actions)])
+    words = set(re.findall(r"\b[A-Z][A-Z_]{2,}\b", text)) - NOT_PLACEHOLDERS
+    assert not {w for w in words if w not in p.format_usage()}, p.format_usage()
+
+
 @pytest.mark.parametrize("name", sorted(LEAVES))
 def test_subcommand_follows_the_grammar(name: str) -> None:
     p = LEAVES[name]

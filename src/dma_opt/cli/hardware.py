@@ -264,7 +264,9 @@ def _add_schedule(sub: argparse._SubParsersAction) -> None:
                     help="controller of the closed-loop run (default mpc)")
     _t_final_arg(ex, what="simulated time of the closed-loop run in s")
     _state_args(ex, "initial position in m (default: the reference + 5 mm)")
-    ex.add_argument("--table", default=None, help="CSV with columns A[,B][,t] of counts per unit")
+    ex.add_argument("--table", default=None, metavar="CSV",
+                    help="CSV, one row per step: column A (and B) of counts per unit, space-"
+                         "separated or quoted (3 3 1 0 or \"3,3,1,0\"), optionally a column t")
     ex.add_argument("--solver", default=None, help="MPC solver (default [mpc] solver)")
     ex.add_argument("--format", choices=["json", "csv", "parquet", "header"], default=None,
                     help="file format (default from the extension of --out)")

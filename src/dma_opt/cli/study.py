@@ -17,8 +17,8 @@ def _add_study(sub: argparse._SubParsersAction) -> None:
         description="Run a study spec (TOML: [study], [config], [[axes]], [[scenarios]], "
                     "[[controllers]]; see docs/studies.md).  Finished runs in DIR are skipped, "
                     "so the same command resumes a killed study.  Progress on stderr.")
-    run.add_argument("spec", help="study spec file (TOML)")
-    run.add_argument("--out", default=None,
+    run.add_argument("spec", metavar="SPEC", help="study spec file (TOML)")
+    run.add_argument("--out", default=None, metavar="DIR",
                      help="results folder (created; reused to resume); required unless --check")
     run.add_argument("--engine", choices=["local", "dask", "serial"], default=None,
                      help="local process pool (default), dask (a LocalCluster, or --scheduler), "
@@ -26,11 +26,11 @@ def _add_study(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--scheduler", default=None, metavar="ADDRESS",
                      help="address of a running Dask scheduler, e.g. tcp://10.0.0.1:8786 "
                           "(implies --engine dask)")
-    run.add_argument("--workers", type=int, default=None,
+    run.add_argument("--workers", type=int, default=None, metavar="N",
                      help="worker processes (default: the CPU count)")
     run.add_argument("--retry-failed", action="store_true",
                      help="run again the runs stored with an error")
-    run.add_argument("--max-runs", type=int, default=None,
+    run.add_argument("--max-runs", type=int, default=None, metavar="N",
                      help="run at most this many missing runs now (the rest stay for later)")
     run.add_argument("--check", action="store_true",
                      help="validate the spec and print how many runs it has; run nothing")
@@ -40,8 +40,10 @@ def _add_study(sub: argparse._SubParsersAction) -> None:
                           description="Write DIR/report/: report.md (tables per controller), "
                                       "metric-against-axis plots with spread over seeds, heat "
                                       "maps over two axes, Pareto fronts.")
-    rep.add_argument("dir", help="the study's results folder (from 'study run --out')")
-    rep.add_argument("--out", default=None, help="report folder (default DIR/report)")
+    rep.add_argument("dir", metavar="DIR", help="the study's results folder (from 'study run "
+                     "--out')")
+    rep.add_argument("--out", default=None, metavar="FOLDER",
+                     help="report folder (default DIR/report)")
     rep.add_argument("--json", action="store_true",
                      help="print the files written as one JSON object (default: one per line)")
     rep.set_defaults(func=_cmd_study_report)
