@@ -51,7 +51,7 @@ def _assignment(args: argparse.Namespace, cfg: Any):
 
     ft = args.force_tolerance
     if ft is not None and not (math.isfinite(ft) and ft >= 0):
-        raise CliError(f"--force-tolerance must be a force >= 0 in N but is {ft:g}")
+        raise CliError(f"--force-tolerance must be a finite force >= 0 in N but is {ft:g}")
     with flag_names(_ASSIGNMENT_FLAGS):
         return AssignmentSettings(duty_limit=args.duty_limit, duty_window=args.duty_window,
                                   force_tolerance=args.force_tolerance,
@@ -79,8 +79,11 @@ def _x0(args: argparse.Namespace, cfg: Any) -> float:
     return min(s.x_max, s.reference + 0.005)
 
 
-def _v0(args: argparse.Namespace) -> float:
-    return _float_arg(getattr(args, "v0", "0"), "--v0")
+def _v0(args: argparse.Namespace, cfg: Any) -> float:
+    from dma_opt.model.ranges import check_velocity
+
+    return check_velocity(cfg.chains(), cfg.load(), _float_arg(getattr(args, "v0", "0"), "--v0"),
+                          "--v0")
 
 
 def _check_link_args(args: argparse.Namespace, cfg: Any) -> None:
@@ -317,7 +320,7 @@ def _cmd_schedule_export(args: argparse.Namespace) -> int:
         model = PredictionModel(chains, load, pl.control_period)
         prev = tuple(np.zeros(c.n_units, dtype=np.int64) for c in chains)
         solver = make_solver(args.solver or cfg.mpc_solver, model, cfg.mpc)
-        res = solver.solve(MPCProblem(model, cfg.mpc, _x0(args, cfg), _v0(args), prev,
+        res = solver.solve(MPCProblem(model, cfg.mpc, _x0(args, cfg), _v0(args, cfg), prev,
                                       disturbance=pl.disturbance))
         sched = schedule_from_plan(chains, load, res, pl.control_period,
                                    switch_on_time=pl.switch_on_time,
@@ -331,7 +334,7 @@ def _cmd_schedule_export(args: argparse.Namespace) -> int:
         ctl, settings = _controller(args.controller, cfg, args.solver)
         x0 = _x0(args, cfg)
         tf = (steps - 0.5) * pl.control_period
-        traj = run_closed_loop(chains if len(chains) > 1 else chains[0], load, ctl, x0, _v0(args),
+        traj = run_closed_loop(chains if len(chains) > 1 else chains[0], load, ctl, x0, _v0(args, cfg),
                                tf,
                                control_period=pl.control_period, disturbance=pl.disturbance,
                                switch_on_time=pl.switch_on_time,
@@ -451,7 +454,7 @@ def _backend(spec: str, cfg: Any, args: argparse.Namespace, x0: float | None = N
 
         pl = cfg.plant
         emu = DeviceEmulator(chains if len(chains) > 1 else chains[0], cfg.load(),
-                             _x0(args, cfg) if x0 is None else x0, _v0(args),
+                             _x0(args, cfg) if x0 is None else x0, _v0(args, cfg),
                              disturbance=pl.disturbance,
                              switch_on_time=pl.switch_on_time,
                              switch_off_time=pl.switch_off_time)
@@ -774,7 +777,7 @@ def _cmd_emulator(args: argparse.Namespace) -> int:
                                 mute_after=args.mute_after, plant_work=args.plant_work)
         failures = _parse_failures(args.fail_motor_unit, chains)
         emu = DeviceEmulator(chains if len(chains) > 1 else chains[0], cfg.load(),
-                             _x0(args, cfg), _v0(args), disturbance=pl.disturbance,
+                             _x0(args, cfg), _v0(args, cfg), disturbance=pl.disturbance,
                              switch_on_time=pl.switch_on_time,
                              switch_off_time=pl.switch_off_time, watchdog_timeout=args.watchdog,
                              lockstep=args.lockstep, faults=faults, sensor=not args.no_sensor)
