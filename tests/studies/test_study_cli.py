@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 from pathlib import Path
 
@@ -89,6 +90,14 @@ def test_bad_arguments(tmp_path: Path, capsys) -> None:
     assert main(["study", "run", str(spec), "--out", str(tmp_path / "o"), "--engine", "local",
                  "--scheduler", "tcp://127.0.0.1:9"]) == 2
     assert "--scheduler needs --engine dask" in capsys.readouterr().err
+    if importlib.util.find_spec("distributed") is not None:  # not an address: named, and why
+        assert main(["study", "run", str(spec), "--out", str(tmp_path / "o"), "--scheduler",
+                     "foo"]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("dma-opt study run: error: --scheduler must be a Dask "
+                              "scheduler's address such as tcp://10.0.0.1:8786 but is 'foo' ("), err
+        assert len(err.splitlines()) == 1
+        assert not (tmp_path / "o").exists()
     assert main(["study", "run", str(spec), "--out", str(tmp_path / "o"), "--workers",
                  "0"]) == 2
     assert "--workers must be >= 1" in capsys.readouterr().err

@@ -568,6 +568,9 @@ def _connect(scheduler: str) -> Any:
     except (OSError, TimeoutError) as exc:
         raise EngineError(f"--scheduler {scheduler!r}: no Dask scheduler answered within 5 s "
                           f"({type(exc).__name__}: {exc})") from None
+    except ValueError as exc:  # not an address: "missing port number in address 'foo'"
+        raise EngineError(f"--scheduler must be a Dask scheduler's address such as "
+                          f"tcp://10.0.0.1:8786 but is {scheduler!r} ({exc})") from None
 
 
 def _check_scheduler(scheduler: str) -> None:
