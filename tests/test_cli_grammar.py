@@ -48,6 +48,13 @@ def test_every_leaf_is_known() -> None:
     assert set(LEAVES) == PRINTS_RESULT | NO_RESULT, sorted(set(LEAVES) ^ (PRINTS_RESULT | NO_RESULT))
 
 
+@pytest.mark.parametrize("name", sorted(LEAVES))
+def test_no_help_shows_an_empty_default(name: str) -> None:
+    """`emulator --fail-motor-unit` said "repeatable (default: [])": Python's spelling of none."""
+    text = LEAVES[name].format_help()
+    assert "(default: [])" not in text and "(default: ())" not in text
+
+
 # capitals in help texts that are no placeholder of the usage: names of things, and the parts
 # of a value's own syntax (--switch velocity:EXT/RET, --backend serial:PORT)
 NOT_PLACEHOLDERS = {"TOML", "JSON", "CSV", "SEA", "MIP", "MPC", "NLP", "CPU", "SIGTERM",

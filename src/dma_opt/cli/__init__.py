@@ -139,7 +139,8 @@ class _HelpFormatter(argparse.HelpFormatter):
         text = action.help or ""
         d = action.default
         if ("%(default)" in text or "default" in text.lower() or d is None or d is False
-                or d is argparse.SUPPRESS or action.required or not action.option_strings):
+                or d is argparse.SUPPRESS or action.required or not action.option_strings
+                or (isinstance(d, (list, tuple)) and not d)):  # a repeatable option, not given
             return text
         return text + " (default: %(default)s)"
 
