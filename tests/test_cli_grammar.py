@@ -99,6 +99,7 @@ def test_subcommand_follows_the_grammar(name: str) -> None:
     help_text = p.format_help()
     for a in p._actions:  # a default worth stating is stated
         if (a.option_strings and a.default not in (None, False, argparse.SUPPRESS)
+                and a.default != []  # a repeatable option given none: nothing to state
                 and not a.required and a.dest not in ("help", "version")):
             assert "default" in (a.help or "") or f"(default: {a.default})" in help_text, \
                 f"{name} {a.option_strings} hides its default {a.default!r}"
