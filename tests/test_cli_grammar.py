@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 
 import pytest
 
@@ -48,6 +49,32 @@ def test_every_leaf_is_known() -> None:
 
 
 @pytest.mark.parametrize("name", sorted(LEAVES))
+def test_no_help_shows_an_empty_default(name: str) -> None:
+    """`emulator --fail-motor-unit` said "repeatable (default: [])": Python's spelling of none."""
+    text = LEAVES[name].format_help()
+    assert "(default: [])" not in text and "(default: ())" not in text
+
+
+# capitals in help texts that are no placeholder of the usage: names of things, and the parts
+# of a value's own syntax (--switch velocity:EXT/RET, --backend serial:PORT)
+NOT_PLACEHOLDERS = {"TOML", "JSON", "CSV", "SEA", "MIP", "MPC", "NLP", "CPU", "SIGTERM",
+                    "SCHED_FIFO", "CAP_SYS_NICE", "DMA_OPT_SERVER",
+                    "EXT", "RET", "LEFT", "RIGHT", "PORT", "WIRING"}
+
+
+@pytest.mark.parametrize("name", sorted(LEAVES))
+def test_a_placeholder_in_the_help_is_one_of_the_usage(name: str) -> None:
+    """`study run` said "runs not yet in DIR" above a usage of `--out OUT`: a reader cannot
+    tell what DIR is.  Every capitalised placeholder of a help text names an argument."""
+    import re
+
+    p = LEAVES[name]
+    text = " ".join([p.description or "", *(a.help or "" for a in p._actions)])
+    words = set(re.findall(r"\b[A-Z][A-Z_]{2,}\b", text)) - NOT_PLACEHOLDERS
+    assert not {w for w in words if w not in p.format_usage()}, p.format_usage()
+
+
+@pytest.mark.parametrize("name", sorted(LEAVES))
 def test_subcommand_follows_the_grammar(name: str) -> None:
     p = LEAVES[name]
     opts = {o for a in p._actions for o in a.option_strings}
@@ -72,6 +99,7 @@ def test_subcommand_follows_the_grammar(name: str) -> None:
     help_text = p.format_help()
     for a in p._actions:  # a default worth stating is stated
         if (a.option_strings and a.default not in (None, False, argparse.SUPPRESS)
+                and a.default != []  # a repeatable option given none: nothing to state
                 and not a.required and a.dest not in ("help", "version")):
             assert "default" in (a.help or "") or f"(default: {a.default})" in help_text, \
                 f"{name} {a.option_strings} hides its default {a.default!r}"
@@ -225,24 +253,38 @@ BAD_VALUES = [
     (["schedule", "export", "--out", "s.json", "--duty-window", "0"],
      "--duty-window must be an integer >= 1 but is 0"),
     (["schedule", "export", "--out", "s.json", "--force-tolerance", "-1"],
-     "--force-tolerance must be a force >= 0 in N but is -1"),
+     "--force-tolerance must be a finite force >= 0 in N but is -1"),
+    (["schedule", "export", "--out", "s.json", "--force-tolerance", "inf"],
+     "--force-tolerance must be a finite force >= 0 in N but is inf"),
+    (["schedule", "export", "--out", "s.json", "--controller", "baseline", "--v0", "100"],
+     "--v0 = 100 m/s is beyond any speed this actuator and load can reach"),
+    (["run", "--backend", "emulator", "--controller", "baseline", "--v0", "100"],
+     "--v0 = 100 m/s is beyond any speed this actuator and load can reach"),
+    (["emulator", "--v0", "100", "--duration", "0"],
+     "--v0 = 100 m/s is beyond any speed this actuator and load can reach"),
     (["schedule", "export", "--out", "s.json", "--x0", "95"], "--x0 = 95 m is beyond any length"),
     (["schedule", "show", NOWHERE, "--rows", "-1"], "--rows must be a number of steps >= 0"),
     (["execute", "--backend", "dry-run", "--ack-deadline", "-1", NOWHERE],
-     "--ack-deadline must be > 0 (s) but is -1"),
+     "--ack-deadline must be a finite time > 0 (s) but is -1"),
     (["execute", "--backend", "dry-run", "--ack-timeout", "0", NOWHERE],
-     "--ack-timeout must be > 0 (s) but is 0"),
+     "--ack-timeout must be a finite time > 0 (s) but is 0"),
     (["execute", "--backend", "dry-run", "--retries", "-1", NOWHERE],
      "--retries must be an integer >= 0 but is -1"),
     (["run", "--backend", "dry-run", "--compute-deadline", "0"],
-     "--compute-deadline must be > 0 (s) but is 0"),
+     "--compute-deadline must be a finite time > 0 (s) but is 0"),
+    (["run", "--backend", "dry-run", "--compute-deadline", "inf"],
+     "--compute-deadline must be a finite time > 0 (s) but is inf"),
+    (["execute", "--backend", "dry-run", "--ack-timeout", "inf", NOWHERE],
+     "--ack-timeout must be a finite time > 0 (s) but is inf"),
+    (["emulator", "--watchdog", "inf", "--duration", "0"],
+     "--watchdog must be a finite time > 0 (s) but is inf"),
     (["run", "--backend", "dry-run", "--late-tolerance", "0.5"],
      "--late-tolerance must be in [0, 0.01) s (below the control period) but is 0.5"),
     (["run", "--backend", "dry-run", "--t-final", "0"], "--t-final must be > 0 (seconds) but is 0"),
-    (["emulator", "--watchdog", "-1", "--duration", "0"], "--watchdog must be > 0 (s) but is -1"),
+    (["emulator", "--watchdog", "-1", "--duration", "0"], "--watchdog must be a finite time > 0 (s) but is -1"),
     (["emulator", "--drop-every", "-1", "--duration", "0"],
      "--drop-every must be an integer >= 0 but is -1"),
-    (["emulator", "--duration", "-1"], "--duration must be >= 0 (s) but is -1"),
+    (["emulator", "--duration", "-1"], "--duration must be a finite time >= 0 (s) but is -1"),
     (["emulator", "--mute-after", "-1", "--duration", "0"],
      "--mute-after must be a number of frames >= 0 but is -1"),
     (["emulator", "--realtime-priority", "0", "--duration", "0"],
@@ -312,7 +354,7 @@ def test_deadline_is_two_names_and_the_old_spelling_warns(
     assert main(["run", "--backend", "dry-run", "--deadline", "-1"]) == 2
     err = capsys.readouterr().err
     assert len(err.splitlines()) == 1
-    assert "--compute-deadline must be > 0" in err and "--deadline is deprecated" in err
+    assert "--compute-deadline must be a finite time > 0" in err and "--deadline is deprecated" in err
     # a result: the warning after it on stderr, and in the JSON
     pytest.importorskip("serial")
     sched = tmp_path / "s.json"
@@ -326,6 +368,41 @@ def test_deadline_is_two_names_and_the_old_spelling_warns(
     assert obj["warnings"] == [("--deadline is deprecated (it meant different things in "
                                "different commands); use --ack-deadline")]
     assert err == "dma-opt execute: warning: " + obj["warnings"][0] + "\n"
+
+
+def test_errors_found_once_the_device_is_open_name_the_flag(
+        tmp_path, monkeypatch, capsys: pytest.CaptureFixture[str]) -> None:
+    """The watchdog, hardware timing and the scheduler's permission are known only once the
+    device is open, in the library, which names its own arguments (``deadline = 0.06 s``); the
+    user typed ``--compute-deadline``, ``--buffered``, ``--realtime-priority``."""
+    pytest.importorskip("serial")
+    pytest.importorskip("cobs")
+    monkeypatch.chdir(tmp_path)
+    # the emulator's watchdog is 0.1 s: a controller allowed 0.06 s would trip it
+    assert main(["run", "--backend", "emulator", "--controller", "baseline", "--t-final",
+                 "0.05", "--command-latency", "none", "--compute-deadline", "0.06"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("dma-opt run: error: --compute-deadline = 0.06 s but it must be "
+                          "below half the device's watchdog (0.1 s)"), err
+    sched = tmp_path / "s.json"
+    assert main(["schedule", "export", "--source", "table", "--table", str(_table(tmp_path)),
+                 "--out", str(sched), "-q"]) == 0
+    capsys.readouterr()
+    assert main(["execute", "--backend", "emulator", "--buffered", str(sched)]) == 2
+    err = capsys.readouterr().err
+    assert err == ("dma-opt execute: error: --buffered needs a backend with hardware timing "
+                   "(nidaq), not emulator\n")
+
+    def refuse(*a):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse, raising=False)
+    monkeypatch.setattr(os, "sched_get_priority_min", lambda p: 1, raising=False)
+    monkeypatch.setattr(os, "sched_get_priority_max", lambda p: 99, raising=False)
+    assert main(["execute", "--backend", "dry-run", "--realtime-priority", "50", str(sched)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("dma-opt execute: error: --realtime-priority 50: the system does not "
+                          "permit SCHED_FIFO"), err
 
 
 def _table(d) -> object:

@@ -35,6 +35,15 @@ _ASSIGNMENT_FLAGS = {"duty_limit": "--duty-limit", "duty_window": "--duty-window
 
 _BACKENDS = "serial:PORT, nidaq:WIRING.toml, emulator or dry-run"
 
+# the library's names for the settings of `execute` and `run` that are only checked once the
+# device is open (the watchdog, hardware timing, the scheduler's permission): the flags a user
+# typed, for flag_names
+_EXECUTE_FLAGS = {"deadline": "--ack-deadline", "buffered output": "--buffered",
+                  "realtime priority": "--realtime-priority"}
+_RUN_FLAGS = {"deadline": "--compute-deadline", "command_latency": "--command-latency",
+              "late_tolerance": "--late-tolerance", "overrun": "--overrun",
+              "realtime priority": "--realtime-priority"}
+
 
 # --- helpers --------------------------------------------------------------------------------------
 def _assignment(args: argparse.Namespace, cfg: Any):
@@ -42,7 +51,7 @@ def _assignment(args: argparse.Namespace, cfg: Any):
 
     ft = args.force_tolerance
     if ft is not None and not (math.isfinite(ft) and ft >= 0):
-        raise CliError(f"--force-tolerance must be a force >= 0 in N but is {ft:g}")
+        raise CliError(f"--force-tolerance must be a finite force >= 0 in N but is {ft:g}")
     with flag_names(_ASSIGNMENT_FLAGS):
         return AssignmentSettings(duty_limit=args.duty_limit, duty_window=args.duty_window,
                                   force_tolerance=args.force_tolerance,
@@ -70,20 +79,23 @@ def _x0(args: argparse.Namespace, cfg: Any) -> float:
     return min(s.x_max, s.reference + 0.005)
 
 
-def _v0(args: argparse.Namespace) -> float:
-    return _float_arg(getattr(args, "v0", "0"), "--v0")
+def _v0(args: argparse.Namespace, cfg: Any) -> float:
+    from dma_opt.model.ranges import check_velocity
+
+    return check_velocity(cfg.chains(), cfg.load(), _float_arg(getattr(args, "v0", "0"), "--v0"),
+                          "--v0")
 
 
 def _check_link_args(args: argparse.Namespace, cfg: Any) -> None:
     """The link and timing flags of ``execute`` and ``run``, checked before any device opens."""
     if not (math.isfinite(args.ack_timeout) and args.ack_timeout > 0):
-        raise CliError(f"--ack-timeout must be > 0 (s) but is {args.ack_timeout:g}")
+        raise CliError(f"--ack-timeout must be a finite time > 0 (s) but is {args.ack_timeout:g}")
     if args.retries < 0:
         raise CliError(f"--retries must be an integer >= 0 but is {args.retries}")
     for name in ("ack_deadline", "compute_deadline"):
         v = getattr(args, name, None)
         if v is not None and not (math.isfinite(v) and v > 0):
-            raise CliError(f"--{name.replace('_', '-')} must be > 0 (s) but is {v:g}")
+            raise CliError(f"--{name.replace('_', '-')} must be a finite time > 0 (s) but is {v:g}")
     lt = getattr(args, "late_tolerance", None)
     cp = cfg.plant.control_period
     if lt is not None and not (math.isfinite(lt) and 0 <= lt < cp):
@@ -255,7 +267,9 @@ def _add_schedule(sub: argparse._SubParsersAction) -> None:
                     help="controller of the closed-loop run (default mpc)")
     _t_final_arg(ex, what="simulated time of the closed-loop run in s")
     _state_args(ex, "initial position in m (default: the reference + 5 mm)")
-    ex.add_argument("--table", default=None, help="CSV with columns A[,B][,t] of counts per unit")
+    ex.add_argument("--table", default=None, metavar="CSV",
+                    help="CSV, one row per step: column A (and B) of counts per unit, space-"
+                         "separated or quoted (3 3 1 0 or \"3,3,1,0\"), optionally a column t")
     ex.add_argument("--solver", default=None, help="MPC solver (default [mpc] solver)")
     ex.add_argument("--format", choices=["json", "csv", "parquet", "header"], default=None,
                     help="file format (default from the extension of --out)")
@@ -306,7 +320,7 @@ def _cmd_schedule_export(args: argparse.Namespace) -> int:
         model = PredictionModel(chains, load, pl.control_period)
         prev = tuple(np.zeros(c.n_units, dtype=np.int64) for c in chains)
         solver = make_solver(args.solver or cfg.mpc_solver, model, cfg.mpc)
-        res = solver.solve(MPCProblem(model, cfg.mpc, _x0(args, cfg), _v0(args), prev,
+        res = solver.solve(MPCProblem(model, cfg.mpc, _x0(args, cfg), _v0(args, cfg), prev,
                                       disturbance=pl.disturbance))
         sched = schedule_from_plan(chains, load, res, pl.control_period,
                                    switch_on_time=pl.switch_on_time,
@@ -320,7 +334,7 @@ def _cmd_schedule_export(args: argparse.Namespace) -> int:
         ctl, settings = _controller(args.controller, cfg, args.solver)
         x0 = _x0(args, cfg)
         tf = (steps - 0.5) * pl.control_period
-        traj = run_closed_loop(chains if len(chains) > 1 else chains[0], load, ctl, x0, _v0(args),
+        traj = run_closed_loop(chains if len(chains) > 1 else chains[0], load, ctl, x0, _v0(args, cfg),
                                tf,
                                control_period=pl.control_period, disturbance=pl.disturbance,
                                switch_on_time=pl.switch_on_time,
@@ -440,7 +454,7 @@ def _backend(spec: str, cfg: Any, args: argparse.Namespace, x0: float | None = N
 
         pl = cfg.plant
         emu = DeviceEmulator(chains if len(chains) > 1 else chains[0], cfg.load(),
-                             _x0(args, cfg) if x0 is None else x0, _v0(args),
+                             _x0(args, cfg) if x0 is None else x0, _v0(args, cfg),
                              disturbance=pl.disturbance,
                              switch_on_time=pl.switch_on_time,
                              switch_off_time=pl.switch_off_time)
@@ -516,11 +530,13 @@ def _cmd_execute(args: argparse.Namespace) -> int:
             raise CliError("--reset applies to serial backends")
         be.reset_device()
     try:
-        rep = execute_schedule(sched, be, chains=cfg.chains(), load=cfg.load(), log=args.log,
-                               deadline=args.ack_deadline, buffered=args.buffered,
-                               switch_on_time=cfg.plant.switch_on_time,
-                               switch_off_time=cfg.plant.switch_off_time,
-                               realtime_priority=args.realtime_priority)
+        with flag_names(_EXECUTE_FLAGS):
+            rep = execute_schedule(sched, be, chains=cfg.chains(), load=cfg.load(),
+                                   log=args.log, deadline=args.ack_deadline,
+                                   buffered=args.buffered,
+                                   switch_on_time=cfg.plant.switch_on_time,
+                                   switch_off_time=cfg.plant.switch_off_time,
+                                   realtime_priority=args.realtime_priority)
     except KeyboardInterrupt as exc:
         return _interrupted("execute", exc)
     if args.json:
@@ -652,18 +668,20 @@ def _cmd_run(args: argparse.Namespace) -> int:
     be = _backend(args.backend, cfg, args)
     iso = None
     try:
-        if bounded:
-            from dma_opt.hardware.isolated import IsolatedController
+        with flag_names(_RUN_FLAGS):
+            if bounded:
+                from dma_opt.hardware.isolated import IsolatedController
 
-            rp = args.realtime_priority
-            ctl = iso = IsolatedController(ctl, realtime_priority=None if rp is None
-                                           else max(1, rp - 1))
-        run = run_on_device(be, cfg.chains(), ctl, (steps - 0.5) * pl.control_period,
-                            control_period=pl.control_period, assignment=_assignment(args, cfg),
-                            fallback=fb, deadline=args.compute_deadline, log=args.log,
-                            overrun=args.overrun, late_tolerance=args.late_tolerance,
-                            realtime_priority=args.realtime_priority,
-                            command_latency=latency)
+                rp = args.realtime_priority
+                ctl = iso = IsolatedController(ctl, realtime_priority=None if rp is None
+                                               else max(1, rp - 1))
+            run = run_on_device(be, cfg.chains(), ctl, (steps - 0.5) * pl.control_period,
+                                control_period=pl.control_period,
+                                assignment=_assignment(args, cfg), fallback=fb,
+                                deadline=args.compute_deadline, log=args.log,
+                                overrun=args.overrun, late_tolerance=args.late_tolerance,
+                                realtime_priority=args.realtime_priority,
+                                command_latency=latency)
     except KeyboardInterrupt as exc:
         return _interrupted("run", exc)
     finally:
@@ -750,7 +768,7 @@ def _cmd_emulator(args: argparse.Namespace) -> int:
     pl = cfg.plant
     chains = cfg.chains()
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration >= 0):
-        raise CliError(f"--duration must be >= 0 (s) but is {args.duration:g}")
+        raise CliError(f"--duration must be a finite time >= 0 (s) but is {args.duration:g}")
     with flag_names({"drop_rx_every": "--drop-every", "corrupt_tx_every": "--corrupt-every",
                      "delay_tx": "--delay", "mute_after": "--mute-after",
                      "plant_work": "--plant-work", "watchdog_timeout": "--watchdog"}):
@@ -759,7 +777,7 @@ def _cmd_emulator(args: argparse.Namespace) -> int:
                                 mute_after=args.mute_after, plant_work=args.plant_work)
         failures = _parse_failures(args.fail_motor_unit, chains)
         emu = DeviceEmulator(chains if len(chains) > 1 else chains[0], cfg.load(),
-                             _x0(args, cfg), _v0(args), disturbance=pl.disturbance,
+                             _x0(args, cfg), _v0(args, cfg), disturbance=pl.disturbance,
                              switch_on_time=pl.switch_on_time,
                              switch_off_time=pl.switch_off_time, watchdog_timeout=args.watchdog,
                              lockstep=args.lockstep, faults=faults, sensor=not args.no_sensor)
