@@ -42,7 +42,10 @@ def test_return_spring_matches_solve_ivp(pattern):
     tf = 3.0
     tr = simulate(CH2, SPRING, pattern, 0.0455, 0.15, tf, sample_dt=DT)
     te, x, v = samples(tr, tf)
-    ref = reference_simulate(CH2, SPRING, pattern, 0.0455, 0.15, tf, te)
+    # the oracle tighter than reference_simulate's default (rtol 1e-12): with SciPy 1.17's
+    # DOP853 that default drifts to 1.8e-9 s in the tenth kink time of [6, 0] (4e-12 at this
+    # rtol, 4e-14 at 3e-14), so it, not the exact simulator, limited the comparison
+    ref = reference_simulate(CH2, SPRING, pattern, 0.0455, 0.15, tf, te, rtol=1e-13, atol=1e-16)
     assert n_kinks(tr) >= 10
     assert np.abs(x - ref.x).max() < 1e-8
     assert np.abs(v - ref.v).max() < 1e-7
