@@ -184,3 +184,92 @@ def test_pruning_by_the_bound_returns_the_unpruned_optimum(length_frac, f_lo, wi
             if ev.ratio == 0.0 or (bf_max is not None and ev.blocked_force > bf_max):
                 continue
             assert _score(ev.ratio, ev.max_gap) >= best
+
+
+@settings(max_examples=40, deadline=None, derandomize=True)
+@given(P=st.integers(1, 5), N=st.integers(1, 8), la=st.floats(0.012, 0.025), t=st.floats(0.001, 0.008),
+       frac=st.floats(0.0, 1.1), margin=st.floats(0.0, 0.002), seed=st.integers(0, 2**16))
+def test_histogram_closed_form_equals_the_exact_model_on_random_chains(P, N, la, t, frac, margin, seed) -> None:
+    # the enumeration's law in histogram form (every pattern's breakpoints in the one set q t)
+    # against dma_opt.model.Chain's tables on every pattern of random chains: force and
+    # right-derivative stiffness at random lengths and 1 nm either side of every exact
+    # breakpoint, and the profile's force, stiffness and largest active-lobe load
+    from dma_opt.design.stiffness import _closed_form, _unit_profile
+
+    rng = np.random.default_rng(seed)
+    spec = spec_from_dict({"design": {"stiffness": "shared", "n_units": [P], "n_motor_units": [N],
+                                      "rest_active": la, "stroke": t},
+                           "stiffness_range": {"length": P * (la + frac * t), "force_window": [0.1, 1.0],
+                                               "pullout_margin": margin}})
+    pats = enumerate_patterns(N, P)
+    tab = _chain(Architecture(P, 1, N), spec, 1.0).table(pats)
+    bl = tab.breaks_length[np.isfinite(tab.breaks_length)]
+    lengths = np.unique(np.concatenate([bl - 1e-9, bl + 1e-9, rng.uniform(P * la * 0.97, P * (la + t) * 1.1, 15)]))
+    f, s = _closed_form(pats, N, la, t, lengths)
+    np.testing.assert_allclose(f, tab.force(lengths), rtol=1e-11, atol=1e-13)
+    np.testing.assert_allclose(s, tab.stiffness(lengths), rtol=1e-11, atol=1e-13)
+    _, phi, kap, lam = _unit_profile(spec, P, N)
+    L = spec.stiffness_range.length
+    np.testing.assert_allclose(phi, tab.force(L), rtol=1e-11, atol=1e-13)
+    np.testing.assert_allclose(kap, tab.stiffness(L), rtol=1e-11, atol=1e-13)
+    lf = np.where(tab.active, tab.lobe_forces(L + margin), 0.0).reshape(len(pats), -1).max(axis=1)
+    np.testing.assert_allclose(lam, lf, rtol=1e-11, atol=1e-13)
+
+
+@settings(max_examples=15, deadline=None, derandomize=True)
+@given(length_frac=st.floats(0.2, 0.9), f_lo=st.floats(0.05, 0.6), width=st.floats(1.5, 6.0),
+       margin=st.floats(0.0, 0.001), hold=st.floats(0.3, 0.8), n_list=st.sampled_from([[3, 4], [4, 6], [2, 5]]),
+       n_units=st.integers(2, 4))
+def test_every_enumerated_optimum_is_what_the_exact_model_gives_in_its_interval(
+        length_frac, f_lo, width, margin, hold, n_list, n_units) -> None:
+    # the enumeration's ratio and largest ln-gap of every integer choice (from its boolean matrix
+    # of available patterns) are those of the exact model (its own tables, evaluate_range) at
+    # three stiffness values inside the interval it reports
+    la, t = 0.019, 0.004
+    spec = spec_from_dict({"design": {"stiffness": "shared", "n_units": [n_units], "n_chains": [1, 2],
+                                      "n_motor_units": n_list, "stiffness_bounds": [50.0, 200.0],
+                                      "holding_force": hold},
+                           "stiffness_range": {"length": n_units * (la + length_frac * t),
+                                               "force_window": [f_lo, f_lo * width], "pullout_margin": margin}})
+    try:
+        res = stiffness_range_design(spec, prune=False)
+    except InfeasibleError:
+        return
+    for row in res.candidates:
+        if row["status"] != "feasible":
+            continue
+        lo, hi = row["k_interval"]
+        for k in np.geomspace(lo, hi, 5)[1:-1]:
+            ev = evaluate_range(spec, row["architecture"], float(k))
+            assert ev.ratio == pytest.approx(row["ratio"], rel=1e-9)
+            assert ev.max_gap == pytest.approx(row["max_gap"], rel=1e-9)
+
+
+@settings(max_examples=60, deadline=None, derandomize=True)
+@given(rows=st.integers(1, 12), cols=st.integers(1, 15), density=st.floats(0.05, 1.0),
+       ties=st.booleans(), seed=st.integers(0, 2**16))
+def test_row_gaps_equal_a_plain_loop(rows, cols, density, ties, seed) -> None:
+    # the vectorised largest ln-gap per row against the definition, row by row; rows whose
+    # values jump above the previous row's (where a step across rows would count) included
+    from dma_opt.design.stiffness import _row_gaps
+
+    rng = np.random.default_rng(seed)
+    av = rng.random((rows, cols)) < density
+    av[np.arange(rows), rng.integers(0, cols, rows)] = True  # every row has one
+    lk = np.sort(rng.uniform(0.0, 3.0, cols))
+    if ties:
+        lk = np.round(lk, 1)  # equal values are one level
+    want = []
+    for r in range(rows):
+        vals = lk[av[r]]
+        d = np.diff(vals)
+        g = float(d.max()) if d.size else 0.0
+        want.append(g if g > 1e-12 else np.inf)
+    np.testing.assert_array_equal(_row_gaps(av, lk), want)
+    # disjoint rows in increasing order: the second row's first value is above the first's last
+    if cols >= 4:
+        av2 = np.zeros((2, cols), dtype=bool)
+        av2[0, :2] = True
+        av2[1, -2:] = True
+        lk2 = np.arange(cols, dtype=float) * np.array([1.0] + [3.0] * (cols - 1))
+        np.testing.assert_array_equal(_row_gaps(av2, lk2), [lk2[1] - lk2[0], lk2[-1] - lk2[-2]])

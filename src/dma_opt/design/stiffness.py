@@ -199,8 +199,8 @@ def evaluate_range(spec: DesignSpec, arch: Architecture, k: float) -> RangeEvalu
     return RangeEvaluation(pats, F, K, ult, avail, ratio, gap, n, bf)
 
 
-def _closed_form(pats: np.ndarray, N: int, la: float, t: float, lengths: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray]:
+def _closed_form(pats: np.ndarray, N: int, la: float, t: float, lengths: np.ndarray,
+                 hist: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     r"""Force and stiffness of every pattern of one chain of identical units with lobe stiffness 1.
 
     Unit ``i`` with ``M_i`` of ``N`` lobes active carries force ``F`` at length
@@ -210,6 +210,13 @@ def _closed_form(pats: np.ndarray, N: int, la: float, t: float, lengths: np.ndar
     ``F(L)`` is found on the segment whose breakpoint lengths enclose ``L`` (slack, force 0,
     below the first).  Vectorised over patterns and lengths; tested against
     :class:`dma_opt.model.Chain`.
+
+    A unit's law depends only on its count ``M``, so a pattern is its histogram ``c_M`` (units
+    with ``M`` active) and ``L(F) = sum_M c_M g_M(F)``.  Every pattern's breakpoints lie in the
+    one set ``F_q = q t``, ``q = 0 .. N - 1`` (0 and every possible critical force): a breakpoint
+    of another pattern is a point on a straight piece of this one's law, so all patterns share
+    it, and the breakpoint lengths and the compliances right of them are two small matrix
+    products ``c @ g_M(F_q)`` and ``c @ (dg_M/dF)(F_q^+)``.
 
     Parameters
     ----------
@@ -221,36 +228,50 @@ def _closed_form(pats: np.ndarray, N: int, la: float, t: float, lengths: np.ndar
         Active rest length and stroke (m).
     lengths : ndarray, shape (J,)
         Chain lengths (m).
+    hist : ndarray, shape (B, N + 1), optional
+        The patterns' histograms (:func:`_histograms`), when the caller has them.
 
     Returns
     -------
     tuple of ndarray, shape (B, J)
         Force (N) and stiffness (N/m, the right derivative, 0 while slack).
     """
-    M = np.asarray(pats, dtype=float)
-    B = M.shape[0]
-    lo = la + t
-    part = (M > 0) & (M < N)
-    fb = np.concatenate([np.zeros((B, 1)), np.sort(np.where(part, M * t, np.inf), axis=1)], axis=1)
-    fin = np.isfinite(fb)
-    f3 = np.where(fin, fb, 0.0)[:, :, None]  # (B, Q, 1)
-    M3, part3 = M[:, None, :], part[:, None, :]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        line2 = la + f3 / M3
-    line3 = lo + (f3 - M3 * t) / N
-    g = np.where(M3 == 0, lo + f3 / N, np.where(M3 >= N, la + f3 / N, np.minimum(line2, line3)))
-    lb = np.where(fin, g.sum(axis=2), np.inf)  # (B, Q) breakpoint lengths
-    # compliance right of each breakpoint: Class II (1 / M_i) while F < M_i t, else 1 / N
-    with np.errstate(divide="ignore"):
-        comp = np.where(part3 & (f3 < M3 * t), 1.0 / M3, 1.0 / N).sum(axis=2)
-    slope = 1.0 / comp  # (B, Q)
+    if hist is None:
+        hist = _histograms(pats, N)
+    fq, lb, comp = _shared_breakpoints(hist, N, la, t)
     x = np.asarray(lengths, dtype=float)
     seg = (lb[:, :, None] <= x[None, None, :]).sum(axis=1) - 1  # (B, J); -1 while slack
     q = np.maximum(seg, 0)
-    rows = np.arange(B)[:, None]
-    force = np.where(seg < 0, 0.0, fb[rows, q] + slope[rows, q] * (x[None, :] - lb[rows, q]))
-    stiff = np.where(seg < 0, 0.0, slope[rows, q])
+    rows = np.arange(hist.shape[0])[:, None]
+    c = comp[rows, q]
+    force = np.where(seg < 0, 0.0, fq[q] + (x[None, :] - lb[rows, q]) / c)
+    stiff = np.where(seg < 0, 0.0, 1.0 / c)
     return force, stiff
+
+
+def _histograms(pats: np.ndarray, N: int) -> np.ndarray:
+    """``(B, N + 1)`` float: how many units of each pattern have ``M = 0 .. N`` lobes active."""
+    p = np.asarray(pats, dtype=np.int64)
+    B = p.shape[0]
+    idx = (np.arange(B)[:, None] * (N + 1) + p).ravel()
+    return np.bincount(idx, minlength=B * (N + 1)).reshape(B, N + 1).astype(float)
+
+
+def _shared_breakpoints(hist: np.ndarray, N: int, la: float, t: float
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The breakpoints ``F_q = q t`` shared by every pattern (:func:`_closed_form`), the chain
+    length at each, ``(B, N)``, and the chain compliance right of each, ``(B, N)``, for the
+    histograms ``hist`` (B, N + 1) at lobe stiffness 1."""
+    M = np.arange(N + 1.0)[:, None]  # (N+1, 1) unit states
+    fq = t * np.arange(N, dtype=float)  # (N,)
+    lo = la + t
+    # g_M(F) = min(l^a + F / M, l^o + (F - M t) / N); the first line is absent when M = 0 and
+    # both are l^a + F / N when M = N
+    line2 = la + fq / np.where(M > 0, M, 1.0)
+    g = np.minimum(np.where(M > 0, line2, np.inf), lo + (fq - M * t) / N)  # (N+1, N)
+    # compliance right of F_q: 1 / M while a partial unit is in Class II (F < M t), else 1 / N
+    cu = np.where((M > 0) & (M < N) & (fq < M * t), 1.0 / np.where(M > 0, M, 1.0), 1.0 / N)
+    return fq, hist @ g, hist @ cu
 
 
 def _unit_profile(spec: DesignSpec, P: int, N: int):
@@ -266,12 +287,15 @@ def _unit_profile(spec: DesignSpec, P: int, N: int):
     pats = enumerate_patterns(N, P)
     t = spec.stroke
     lp = sr.length + sr.pullout_margin
-    f, s = _closed_form(pats, N, spec.rest_active, t, np.array([sr.length, lp]))
+    hist = _histograms(pats, N)
+    f, s = _closed_form(pats, N, spec.rest_active, t, np.array([sr.length, lp]), hist=hist)
     fp = f[:, 1:2]  # (B, 1) chain force at length + margin
-    M = pats.astype(float)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        load = np.where(M >= N, fp / N, np.minimum(fp / M, t + (fp - M * t) / N))
-    lam = np.where(M > 0, load, 0.0).max(axis=1)
+    # the load is the same for every unit of one count M > 0 and falls as M grows (both lines
+    # do), so the largest is that of the smallest count present: per count, then the largest
+    # over the counts the pattern holds
+    M = np.arange(1.0, N + 1.0)  # (N,)
+    load = np.minimum(fp / M, t + (fp - M * t) / N)  # (B, N); M = N gives F / N
+    lam = np.where(hist[:, 1:] > 0, load, 0.0).max(axis=1)
     return pats, f[:, 0], s[:, 0], lam
 
 
@@ -316,6 +340,46 @@ def _score(ratio: float, gap: float) -> tuple[float, float]:
     return (-round(ratio, 9), round(gap, 9))
 
 
+def _row_gaps(av: np.ndarray, lk: np.ndarray) -> np.ndarray:
+    """Largest step between neighbouring available values of each row of ``av``.
+
+    Parameters
+    ----------
+    av : ndarray of bool, shape (I, n)
+        Available patterns per row; every row has at least one.
+    lk : ndarray, shape (n,)
+        Non-decreasing values (``ln kappa``) of the columns.
+
+    Returns
+    -------
+    ndarray, shape (I,)
+        Per row, the largest ``lk[j] - lk[i]`` over consecutive available columns ``i < j``;
+        equal values (a step below 1e-12) are one level, and a row of a single level has an
+        infinite gap.
+
+    Notes
+    -----
+    The available cells in row-major order are each row's values in increasing order, so the
+    steps between consecutive cells, with each row's first cell given none, are the steps within
+    the rows; one reduction over each row's run of cells takes their largest (no per-cell
+    scatter).
+    """
+    n = av.shape[1]
+    flat = np.flatnonzero(av)
+    v = lk[flat - (flat // n) * n]
+    step = np.empty(v.size)
+    step[:1] = 0.0
+    np.subtract(v[1:], v[:-1], out=step[1:])
+    cnt = np.count_nonzero(av, axis=1)
+    if cnt.min(initial=1) < 1:
+        raise ValueError(f"av must have an available column in every row but row "
+                         f"{int(np.argmin(cnt))} has none")
+    starts = np.concatenate([[0], np.cumsum(cnt)[:-1]])
+    step[starts] = 0.0  # a row's first cell follows the previous row's last: no step
+    gmax = np.maximum.reduceat(step, starts) if starts.size else np.zeros(0)
+    return np.where(gmax > 1e-12, gmax, np.inf)
+
+
 def _best_k(spec: DesignSpec, arch: Architecture, prof: _Profile | None = None
             ) -> tuple[tuple | None, int]:
     """Best (score, k interval) over the lobe stiffness box, by enumerating the breakpoints.
@@ -349,14 +413,14 @@ def _best_k(spec: DesignSpec, arch: Architecture, prof: _Profile | None = None
     f_lo, f_hi = sr.force_window
     with np.errstate(divide="ignore"):
         arr = np.concatenate([f_lo / phi, f_hi / phi, spec.holding_force / lam])
-    bps = [k_lo, k_hi, *arr[np.isfinite(arr) & (arr > k_lo) & (arr < k_hi)].tolist()]
+    ends = [k_lo, k_hi]
     c = spec.constraints
     bf_unit = C * N * spec.stroke  # blocked force of the bundle per unit of k (identical units)
     if c.blocked_force_min is not None:
-        bps.append(min(max(c.blocked_force_min / bf_unit, k_lo), k_hi))
+        ends.append(min(max(c.blocked_force_min / bf_unit, k_lo), k_hi))
     if c.blocked_force_max is not None:
-        bps.append(min(max(c.blocked_force_max / bf_unit, k_lo), k_hi))
-    bps = np.unique(bps)
+        ends.append(min(max(c.blocked_force_max / bf_unit, k_lo), k_hi))
+    bps = np.unique(np.concatenate([ends, arr[np.isfinite(arr) & (arr > k_lo) & (arr < k_hi)]]))
     n_int = len(bps) - 1
     n = kp.size
     if n == 0:  # no pattern is taut at the operating length
@@ -391,15 +455,7 @@ def _best_k(spec: DesignSpec, arch: Architecture, prof: _Profile | None = None
     rr = np.round(ratio, 9)
     keep &= rr == rr[keep].max()
     av, cand = avail[keep], rows[keep]
-    # largest ln-gap between neighbouring available values, from the available cells in row-major
-    # order (within a row in increasing stiffness): the steps between consecutive cells of a row;
-    # equal values (a step below 1e-12) are one level, and a single level has an infinite gap
-    r, col = np.nonzero(av)
-    step = np.diff(lk[col])
-    same = r[1:] == r[:-1]
-    gmax = np.zeros(cand.size)
-    np.maximum.at(gmax, r[1:][same], step[same])
-    gap = np.where(gmax > 1e-12, gmax, np.inf)
+    gap = _row_gaps(av, lk)
     width = np.log(b[cand] / a[cand])
     # ratios and gaps equal to rounding (the same pattern ratios met in several intervals) tie,
     # and the widest interval wins (the most margin in k)
