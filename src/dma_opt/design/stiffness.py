@@ -239,8 +239,12 @@ def _closed_form(pats: np.ndarray, N: int, la: float, t: float, lengths: np.ndar
     if hist is None:
         hist = _histograms(pats, N)
     fq, lb, comp = _shared_breakpoints(hist, N, la, t)
-    x = np.asarray(lengths, dtype=float)
-    seg = (lb[:, :, None] <= x[None, None, :]).sum(axis=1) - 1  # (B, J); -1 while slack
+    x = np.asarray(lengths, dtype=float).ravel()
+    # (B, J): the last breakpoint at or below each length (-1 while slack), one length at a time
+    # (a count over the short axis per length is cheaper than one sum over a (B, N, J) array)
+    seg = np.empty((hist.shape[0], x.size), dtype=np.intp)
+    for j, xj in enumerate(x):
+        seg[:, j] = np.count_nonzero(lb <= xj, axis=1) - 1
     q = np.maximum(seg, 0)
     rows = np.arange(hist.shape[0])[:, None]
     c = comp[rows, q]
