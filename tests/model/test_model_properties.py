@@ -300,3 +300,16 @@ def test_chain_patterns_and_toggle_matrix():
             assert tm[i, j] == best
     hs = hp[::97]
     assert np.array_equal(toggle_matrix(het, hs), np.abs(hs[:, None] - hs[None]).sum(-1))
+
+
+@pytest.mark.parametrize("N, P", [(0, 1), (0, 3), (1, 1), (1, 5), (3, 2), (4, 4), (6, 4), (8, 4), (2, 7), (5, 3)])
+def test_identical_unit_patterns_equal_the_sorted_multisets(N, P):
+    # the patterns of identical units read in the order they are generated equal the multisets
+    # as non-increasing tuples, lexicographically sorted, built independently; with a level too
+    want = sorted({tuple(sorted(t, reverse=True)) for t in itertools.product(range(N + 1), repeat=P)})
+    pats = enumerate_patterns(N, P)
+    assert pats.dtype == np.int64 and pats.shape == (len(want), P) and pats.flags.c_contiguous
+    assert [tuple(r) for r in pats.tolist()] == want
+    for lv in {0, N * P // 2, N * P, N * P + 1}:
+        got = enumerate_patterns(N, P, level=lv)
+        assert [tuple(r) for r in got.tolist()] == [w for w in want if sum(w) == lv]

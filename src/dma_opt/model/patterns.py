@@ -96,8 +96,16 @@ def enumerate_patterns(
         if ordered:
             pats = np.array(list(itertools.product(range(N + 1), repeat=P)), dtype=np.int64)
         else:
+            # the multisets as non-increasing tuples: combinations of (N, ..., 0) come in
+            # decreasing lexicographic order, so reversed they are already sorted (no lexsort);
+            # read straight into an array (no list of tuples)
             combos = itertools.combinations_with_replacement(range(N, -1, -1), P)
-            pats = np.array(list(combos), dtype=np.int64)
+            n = comb(N + P, P)
+            flat = np.fromiter(itertools.chain.from_iterable(combos), dtype=np.int64, count=n * P)
+            pats = np.ascontiguousarray(flat.reshape(n, P)[::-1])
+            if level is not None:
+                pats = pats[pats.sum(axis=1) == _positive_int("level", level, 0)]
+            return pats
     pats = pats.reshape(-1, pats.shape[-1] if pats.ndim == 2 else 0)
     if level is not None:
         lv = _positive_int("level", level, 0)
