@@ -273,3 +273,31 @@ def test_row_gaps_equal_a_plain_loop(rows, cols, density, ties, seed) -> None:
         av2[1, -2:] = True
         lk2 = np.arange(cols, dtype=float) * np.array([1.0] + [3.0] * (cols - 1))
         np.testing.assert_array_equal(_row_gaps(av2, lk2), [lk2[1] - lk2[0], lk2[-1] - lk2[-2]])
+
+
+@pytest.mark.parametrize("width, hold", [(1.5, 0.5), (2.0, 0.375)])
+def test_breakpoints_equal_up_to_rounding_are_one(width, hold) -> None:
+    # round numbers make breakpoints equal in exact arithmetic (a pattern entering the force
+    # window at the stiffness where another leaves it); rounded a few ulp apart they bounded
+    # "intervals" of width 1e-16 whose set of patterns exists at no stiffness, where the
+    # enumeration's ratio or gap disagreed with the exact model's (found by the test above).
+    # Now every reported interval is wider than BREAK_RTOL and agrees with the exact model,
+    # and the optimum is two chains of 3 x 4 motor units on [135.417, 138.889] N/m
+    from dma_opt.design.stiffness import BREAK_RTOL
+
+    spec = spec_from_dict({"design": {"stiffness": "shared", "n_units": [3], "n_chains": [1, 2],
+                                      "n_motor_units": [3, 4], "stiffness_bounds": [50.0, 200.0],
+                                      "holding_force": hold},
+                           "stiffness_range": {"length": 3 * (0.019 + 0.5 * 0.004),
+                                               "force_window": [0.5, 0.5 * width], "pullout_margin": 0.0}})
+    res = stiffness_range_design(spec, prune=False)
+    for row in res.candidates:
+        if row["status"] == "feasible":
+            lo, hi = row["k_interval"]
+            assert hi > lo * (1 + BREAK_RTOL)
+            ev = evaluate_range(spec, row["architecture"], float(np.sqrt(lo * hi)))
+            assert ev.ratio == pytest.approx(row["ratio"], rel=1e-9)
+            assert ev.max_gap == pytest.approx(row["max_gap"], rel=1e-9)
+    assert res.design.arch == Architecture(3, 2, 4)
+    assert res.k_interval == pytest.approx((135.41666666666666, 138.88888888888889), rel=1e-12)
+    assert res.evaluation.ratio == pytest.approx(4.0, rel=1e-12)

@@ -44,6 +44,9 @@ from dma_opt.model.chain import Chain
 from dma_opt.model.patterns import enumerate_patterns
 from dma_opt.model.unit import UnitParams
 
+BREAK_RTOL = 1e-9
+"""Relative distance below which two stiffness breakpoints are one (rounding of equal values)."""
+
 
 @dataclass(frozen=True)
 class RangeEvaluation:
@@ -392,6 +395,8 @@ def _best_k(spec: DesignSpec, arch: Architecture, prof: _Profile | None = None
     patterns is fixed, the ratio ``max K / min K`` and the ln-gaps do not depend on ``k`` (they
     are ratios of the ``kappa_p``), and the best interval is the lexicographic minimum of
     ``(-ratio, largest ln-gap)`` (both rounded to 9 decimals), the widest interval among ties.
+    Breakpoints closer than :data:`BREAK_RTOL` (relative) are one: equal values that rounded
+    apart, between which no stiffness has the set of patterns a point there would see.
 
     Parameters
     ----------
@@ -425,11 +430,17 @@ def _best_k(spec: DesignSpec, arch: Architecture, prof: _Profile | None = None
     if c.blocked_force_max is not None:
         ends.append(min(max(c.blocked_force_max / bf_unit, k_lo), k_hi))
     bps = np.unique(np.concatenate([ends, arr[np.isfinite(arr) & (arr > k_lo) & (arr < k_hi)]]))
-    n_int = len(bps) - 1
+    # breakpoints equal in exact arithmetic (one pattern entering the window where another
+    # leaves it) round to values a few ulp apart; the "interval" between them holds a set of
+    # patterns that exists at no stiffness (or at one point only), so a run of breakpoints each
+    # closer than BREAK_RTOL to the one before is one breakpoint, and the intervals lie between
+    # the last of one run and the first of the next
+    far = np.diff(bps) > BREAK_RTOL * bps[1:]
+    a, b = bps[:-1][far], bps[1:][far]
+    n_int = a.size
     n = kp.size
     if n == 0:  # no pattern is taut at the operating length
         return None, n_int
-    a, b = bps[:-1], bps[1:]
     k = np.sqrt(a * b)  # (I,) one stiffness inside each interval
     ok = np.ones(k.size, dtype=bool)
     if c.blocked_force_min is not None:
