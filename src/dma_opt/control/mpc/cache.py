@@ -99,6 +99,13 @@ def _source_hash() -> str:
     return hashlib.sha256(Path(bounds.__file__).read_bytes()).hexdigest()[:16]
 
 
+def _patterns_text(patterns: Sequence[np.ndarray]) -> str:
+    """A short hash per chain of its candidate patterns (values and shape)."""
+    return "|".join(hashlib.sha256(np.ascontiguousarray(p, dtype=np.int64).tobytes()
+                                   + repr(np.shape(p)).encode()).hexdigest()[:16]
+                    for p in patterns)
+
+
 def cut_table_key(model: Any, settings: Any, patterns: Sequence[np.ndarray],
                   grid: tuple[int, int, int], interval: tuple[float, float] | None) -> str:
     """The canonical text of everything a cut table depends on (its cache key before hashing).
@@ -131,9 +138,7 @@ def cut_table_key(model: Any, settings: Any, patterns: Sequence[np.ndarray],
         highs_version = "absent"
     kept = {f.name: getattr(settings, f.name) for f in fields(settings)
             if f.name not in _IGNORED_SETTINGS}
-    pats = "|".join(hashlib.sha256(np.ascontiguousarray(p, dtype=np.int64).tobytes()
-                                   + repr(np.shape(p)).encode()).hexdigest()[:16]
-                    for p in patterns)
+    pats = _patterns_text(patterns)
     lines = [
         f"cache_version={CACHE_VERSION}",
         f"dma_opt={dma_opt.__version__}",
@@ -247,18 +252,26 @@ def cached_cut_table(key: str, build: Callable[[], CutTable]) -> tuple[CutTable,
         Read from the cache; built and stored; built with the cache disabled or not writable;
         built only in part (stopped at a build time limit, not stored).
     """
-    folder = cache_dir()
+    return _cached(cache_dir(), key, build, load_cut_table, save_cut_table,
+                   lambda tab: tab.complete)
+
+
+def _cached(folder: Path | None, key: str, build: Callable[[], Any],
+            load: Callable[[str, Path], Any], save: Callable[[Any, str, Path], Any],
+            complete: Callable[[Any], bool]) -> tuple[Any, str]:
+    """The table for ``key`` read from ``folder``, else ``build()`` and, if ``complete``,
+    stored there (the body of :func:`cached_cut_table` and :func:`cached_tail_table`)."""
     if folder is None:
         tab = build()
-        return tab, "built-uncached" if tab.complete else "built-partial"
-    tab = load_cut_table(key, folder)
+        return tab, "built-uncached" if complete(tab) else "built-partial"
+    tab = load(key, folder)
     if tab is not None:
         return tab, "disk"
     tab = build()
-    if not tab.complete:  # stopped at a build time limit: valid but weaker, never kept
+    if not complete(tab):  # stopped at a build time limit: valid but weaker, never kept
         return tab, "built-partial"
     try:
-        save_cut_table(tab, key, folder)
+        save(tab, key, folder)
     except OSError:  # read-only or full cache folder: the table is still correct, just not kept
         return tab, "built-uncached"
     return tab, "built"
@@ -362,9 +375,7 @@ def tail_table_key(model: Any, settings: Any, patterns: Sequence[np.ndarray], st
 
     kept = {f.name: getattr(settings, f.name) for f in fields(settings)
             if f.name not in ("time_limit", "mip_gap")}
-    pats = "|".join(hashlib.sha256(np.ascontiguousarray(p, dtype=np.int64).tobytes()
-                                   + repr(np.shape(p)).encode()).hexdigest()[:16]
-                    for p in patterns)
+    pats = _patterns_text(patterns)
     lines = [
         f"tail_cache_version={TAIL_CACHE_VERSION}",
         f"dma_opt={dma_opt.__version__}",
@@ -517,15 +528,5 @@ def cached_tail_table(key: str, build: Callable[[], Any]) -> tuple[Any, str]:
     origin : {"disk", "built", "built-uncached"}
         Read from the cache; built and stored; built with the cache off or not writable.
     """
-    folder = tail_cache_dir()
-    if folder is None:
-        return build(), "built-uncached"
-    tab = load_tail_table(key, folder)
-    if tab is not None:
-        return tab, "disk"
-    tab = build()
-    try:
-        save_tail_table(tab, key, folder)
-    except OSError:  # read-only or full cache folder: the table is still correct, just not kept
-        return tab, "built-uncached"
-    return tab, "built"
+    return _cached(tail_cache_dir(), key, build, load_tail_table, save_tail_table,
+                   lambda tab: True)
