@@ -273,6 +273,24 @@ def test_log_that_is_a_folder_is_refused_before_the_run(table_schedule, tmp_path
     assert list(d.iterdir()) == []
 
 
+@pytest.mark.parametrize("command", ["execute", "run"])
+def test_log_that_fails_to_open_names_the_flag(table_schedule, capsys, command):
+    """A --log path the checks before the run let through (its nearest existing folder is
+    writable) but that cannot be created: the error names --log, not a bare errno."""
+    log = "/proc/dma-opt-no-such-dir/log.csv"
+    args = (["execute", "--backend", "dry-run", "--log", log, str(table_schedule)]
+            if command == "execute" else
+            ["run", "--backend", "emulator", "--controller", "baseline", "--t-final", "0.05",
+             "--log", log, "-q"])
+    if not os.access("/proc", os.W_OK):
+        pytest.skip("the pre-check refuses this path for a user who cannot write /proc")
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == (f"dma-opt {command}: error: --log {log!r} cannot be written: No such "
+                       "file or directory (at '/proc/dma-opt-no-such-dir'); no step ran (the "
+                       "device was closed before any pattern was sent)")
+
+
 @pytest.mark.parametrize("missed, rc", [(0, 0), (3, 1)])
 def test_run_exits_1_when_a_deadline_was_missed(monkeypatch, capsys, missed, rc):
     """`run` exits 1, like `execute`, when any step missed its deadline, with a summary line

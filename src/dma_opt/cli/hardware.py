@@ -134,6 +134,20 @@ def _check_common(args: argparse.Namespace) -> None:
             raise CliError(f"--log {log!r}: nothing can be written in {str(par)!r}")
 
 
+def _log_error(log: str | None, exc: OSError) -> None:
+    """Raise a :class:`CliError` naming ``--log`` when ``exc`` is the log file's (the checks
+    before the run cannot foresee every path, e.g. one under /proc).  The executor opens the log
+    right after the device and closes the device when the log fails, before any step."""
+    if not log or exc.filename is None:
+        return
+    where = Path(os.path.abspath(os.fsdecode(exc.filename)))
+    path = Path(os.path.abspath(log))
+    if where == path or where in path.parents:  # the file, or a folder made for it
+        at = "" if where == path else f" (at {str(where)!r})"
+        raise CliError(f"--log {log!r} cannot be written: {exc.strerror or exc}{at}; no step "
+                       "ran (the device was closed before any pattern was sent)") from None
+
+
 def _n_steps(args: argparse.Namespace, cfg: Any) -> int:
     tf = _float_arg(args.t_final, "--t-final")
     if not tf > 0:
@@ -539,6 +553,9 @@ def _cmd_execute(args: argparse.Namespace) -> int:
                                    realtime_priority=args.realtime_priority)
     except KeyboardInterrupt as exc:
         return _interrupted("execute", exc)
+    except OSError as exc:
+        _log_error(args.log, exc)
+        raise
     if args.json:
         print_json({"backend": rep.backend, "schedule": sched.checksum(),
                     "motor_unit_failures": [vars(f) for f in rep.failures],
@@ -684,6 +701,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
                                 command_latency=latency)
     except KeyboardInterrupt as exc:
         return _interrupted("run", exc)
+    except OSError as exc:
+        _log_error(args.log, exc)
+        raise
     finally:
         if iso is not None:
             iso.close()
