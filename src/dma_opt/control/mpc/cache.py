@@ -93,10 +93,12 @@ def cache_dir() -> Path | None:
     return base / f"cuts-v{CACHE_VERSION}"
 
 
-def _source_hash() -> str:
-    from . import bounds
-
-    return hashlib.sha256(Path(bounds.__file__).read_bytes()).hexdigest()[:16]
+def _sources_hash(*modules: Any) -> str:
+    """16 hex digits of the SHA-256 of these modules' source files, in order."""
+    h = hashlib.sha256()
+    for mod in modules:
+        h.update(Path(mod.__file__).read_bytes())
+    return h.hexdigest()[:16]
 
 
 def _patterns_text(patterns: Sequence[np.ndarray]) -> str:
@@ -130,6 +132,8 @@ def cut_table_key(model: Any, settings: Any, patterns: Sequence[np.ndarray],
     """
     import dma_opt
 
+    from . import bounds
+
     try:
         import highspy
 
@@ -142,7 +146,7 @@ def cut_table_key(model: Any, settings: Any, patterns: Sequence[np.ndarray],
     lines = [
         f"cache_version={CACHE_VERSION}",
         f"dma_opt={dma_opt.__version__}",
-        f"bounds_source={_source_hash()}",
+        f"bounds_source={_sources_hash(bounds)}",
         f"highs={highs_version}",
         f"chains={model.chains!r}",
         f"load={model.load!r}",
@@ -331,13 +335,6 @@ def tail_cache_dir() -> Path | None:
     return cuts.parent / f"tails-v{TAIL_CACHE_VERSION}"
 
 
-def _sources_hash(*modules: Any) -> str:
-    h = hashlib.sha256()
-    for mod in modules:
-        h.update(Path(mod.__file__).read_bytes())
-    return h.hexdigest()[:16]
-
-
 def tail_table_key(model: Any, settings: Any, patterns: Sequence[np.ndarray], steps: int,
                    grid: tuple[int, int], v_max: float, d_step: float,
                    key: tuple[float, int]) -> str:
@@ -458,8 +455,9 @@ def load_tail_table(key: str, folder: Path) -> Any | None:
             vals = {name: float(z[name]) for name in _TAIL_FIELDS}
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
         return None
-    if (W.dtype != np.float32 or W.ndim != 4 or min(W.shape) < 1 or np.isnan(W).any()
-            or (W < 0).any() or W[0].any()
+    # one pass: a nan or a negative value fails W >= 0 (+inf, an infeasible cell, passes)
+    if (W.dtype != np.float32 or W.ndim != 4 or min(W.shape) < 1 or not (W >= 0).all()
+            or W[0].any()
             or not all(np.isfinite(v) for v in vals.values())
             or not (vals["dx"] > 0 and vals["dv"] > 0)):
         return None
