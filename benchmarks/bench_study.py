@@ -131,8 +131,10 @@ def _two_plain_loops(n_x0: int, repeats: int, t_final: float) -> list[tuple[floa
 def _split(df, u0: float, u1: float) -> dict:
     """Where the workers' time went in one row: per worker, start-up (study start to its first
     run), idle at the end (its last run's end to the study's end), and between runs (a run's
-    end to the next run's start), in s, the last in ms per run; and the mean run and CPU of a
-    run in ms with each worker's first run left out."""
+    end to the next run's start), in s, the last in ms per run; a worker's slowest run (its
+    first, which loads what the plain loop loaded before its clock started) beyond the row's
+    median run, mean over the workers, in s; and the mean run and CPU of a run in ms with each
+    worker's first run left out."""
     import numpy as np
 
     startup, idle, gaps, own_rest, cpu_rest = [], [], 0.0, [], []
@@ -144,7 +146,9 @@ def _split(df, u0: float, u1: float) -> dict:
         gaps += float(np.sum(st[1:] - (st[:-1] + own[:-1])))
         own_rest.extend(own[1:])
         cpu_rest.extend(g["cpu_s"].to_numpy()[1:])
-    return {"startup": float(np.mean(startup)), "idle": float(np.mean(idle)),
+    own_all = df["setup_s"] + df["run_s"]
+    first = float((own_all.groupby(df["worker"]).max() - own_all.median()).mean())
+    return {"startup": float(np.mean(startup)), "idle": float(np.mean(idle)), "first": first,
             "gap": gaps / len(df) * 1e3, "run": float(np.mean(own_rest)) * 1e3,
             "cpu": float(np.mean(cpu_rest)) * 1e3}
 
@@ -208,10 +212,6 @@ def main(argv: list[str] | None = None) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="bench_study_"))
     rows = []  # (engine, workers, wall, sum of the runs' own times, their CPU, study process CPU)
     results = {}
-    # per row: a worker's slowest run beyond the row's median run, mean over the workers (its
-    # first run, which loads the imports, kernels and tables the plain loop loaded before its
-    # clock started)
-    warmups: dict = {}
     splits: dict = {}  # per row: where the workers' time went (_split)
     drop = list(TIMING_COLUMNS)
     try:
@@ -257,9 +257,6 @@ def main(argv: list[str] | None = None) -> int:
             results[(label, w)] = df
             rows.append((label, w, wall, float((df["setup_s"] + df["run_s"]).sum()),
                          float(df["cpu_s"].sum()), study_cpu))
-            own_t = df["setup_s"] + df["run_s"]
-            warmups[(label, w)] = float((own_t.groupby(df["worker"]).max()
-                                         - own_t.median()).mean())
             splits[(label, w)] = _split(df, u0, u1)
             print(f"{label} x{w}: {wall:.1f} s", file=sys.stderr, flush=True)
 
@@ -321,7 +318,7 @@ def main(argv: list[str] | None = None) -> int:
                      f"{cpu / n * 1e3:.0f} | "
                      + ("-" if math.isnan(study_cpu) else f"{study_cpu / n * 1e3:.1f}")
                      + f" | {others[e if e.startswith('plain') else (e, w)]:.2f} | "
-                     + (f"{warmups[(e, w)]:.2f} |" if (e, w) in warmups else "- |"))
+                     + (f"{splits[(e, w)]['first']:.2f} |" if (e, w) in splits else "- |"))
     pl = splits["plain"]
     lines += ["", ("**Where the time of a worker goes** (from each run's `started_at`, `setup_s + "
               "run_s` and `worker`): *start-up*, from the study's start to the worker's first run; "
@@ -347,10 +344,10 @@ def main(argv: list[str] | None = None) -> int:
             continue
         sp = splits[(e, w)]
         extra = sp["gap"] - pl["gap"]
-        lines.append(f"| {e} | {w} | {sp['startup']:.2f} | {warmups[(e, w)]:.2f} | "
+        lines.append(f"| {e} | {w} | {sp['startup']:.2f} | {sp['first']:.2f} | "
                      f"{sp['idle']:.2f} | {sp['gap']:.1f} | {extra:+.1f} ({extra / 10:+.1f} %) | "
                      f"{sp['run'] - pl['run']:+.0f} | {sp['cpu'] - pl['cpu']:+.0f} | "
-                     f"{sp['startup'] + warmups[(e, w)] + sp['idle']:.1f} |")
+                     f"{sp['startup'] + sp['first'] + sp['idle']:.1f} |")
     lines += ["", (f"**The machine's ceiling.** The same {n} runs as two plain loops in two "
                    "processes at once (runs 0, 2, 4, ... and 1, 3, 5, ..., each process after its "
                    f"own warm-up run; no engine, no store): {c_wall:.1f} s for the slower half "
