@@ -353,8 +353,11 @@ def test_dask_engine_keeps_a_window_of_tasks_per_worker(spec_dict, tmp_path, n_w
     spec_dict["scenarios"].append({"name": "b", "x0": 0.094})
     spec = spec_from_dict(spec_dict)  # 4 points x 2 scenarios = 8 runs, 8 one-run tasks
     plugin = Tasks()
+    # the scheduler's HTTP server on a free port, as the engine's own cluster (local_cluster):
+    # the default 8787 clashes with a cluster of another test running at the same time
     with distributed.LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=False,
-                                  dashboard_address=None) as cl:
+                                  dashboard_address=None,
+                                  scheduler_kwargs={"dashboard_address": ":0"}) as cl:
         cl.scheduler.add_plugin(plugin)
         o = run_study(spec, tmp_path / "s", engine="dask", scheduler=cl.scheduler_address,
                       workers=2, progress=False)
