@@ -75,7 +75,10 @@ def test_run_mpc_solves_within_its_deadline_in_its_own_process(monkeypatch, caps
     monkeypatch.setattr(isolated, "IsolatedController", Spy)
     rc = main(["run", "--backend", "emulator", "--controller", "mpc", "--t-final", "0.3",
                "--compute-deadline", "0.004", "--json"])
-    res = json.loads(capsys.readouterr().out)
+    cap = capsys.readouterr()
+    # a run that ended in an error prints no JSON: say which error (seen twice, under load)
+    assert cap.out, f"exit {rc}, no JSON; stderr: {cap.err[-2000:]}"
+    res = json.loads(cap.out)
     # exit 1 exactly when a deadline was missed (a busy machine may miss one)
     assert rc == (1 if res["timing_ms"]["missed"] else 0)
     assert res["steps"] + len(res["skipped_instants"]) == 30
@@ -86,5 +89,7 @@ def test_run_mpc_solves_within_its_deadline_in_its_own_process(monkeypatch, caps
     made.clear()
     rc = main(["run", "--backend", "emulator", "--controller", "mpc", "--t-final", "0.05",
                "--fallback", "none", "--json"])
-    res = json.loads(capsys.readouterr().out)
+    cap = capsys.readouterr()
+    assert cap.out, f"exit {rc}, no JSON; stderr: {cap.err[-2000:]}"
+    res = json.loads(cap.out)
     assert rc == (1 if res["timing_ms"]["missed"] else 0) and made == []
