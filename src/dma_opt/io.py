@@ -108,7 +108,8 @@ def file_mode() -> int:
     return 0o666 & ~mask
 
 
-def _write_atomic(path: str | os.PathLike[str], write: Callable[[Path], None]) -> Path:
+def _write_atomic(path: str | os.PathLike[str], write: Callable[[Path], None],
+                  fsync: bool = True) -> Path:
     """Call ``write(tmp)`` on a fresh temporary file next to ``path``, then rename it to ``path``.
 
     Parameters
@@ -117,6 +118,9 @@ def _write_atomic(path: str | os.PathLike[str], write: Callable[[Path], None]) -
         Destination; its parent folders are created.
     write : callable
         Writes the whole content to the temporary path it is given (it may reopen the file).
+    fsync : bool
+        Flush the file to the disk before the rename (default): it then survives a power cut
+        as well as a crash.  False for a cache file, which a reader validates and rebuilds.
 
     Returns
     -------
@@ -131,8 +135,9 @@ def _write_atomic(path: str | os.PathLike[str], write: Callable[[Path], None]) -
     try:
         os.chmod(tmp, file_mode())  # mkstemp makes 0o600; a result file follows the umask
         write(tmp)
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
+        if fsync:
+            with open(tmp, "rb+") as fh:
+                os.fsync(fh.fileno())
         os.replace(tmp, p)
     except BaseException:
         tmp.unlink(missing_ok=True)
@@ -158,7 +163,7 @@ def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
     return _write_atomic(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
 
 
-def write_bytes_atomic(path: str | os.PathLike[str], data: bytes) -> Path:
+def write_bytes_atomic(path: str | os.PathLike[str], data: bytes, fsync: bool = True) -> Path:
     """Write ``data`` to ``path`` atomically (temporary file in the same folder, then rename).
 
     Parameters
@@ -167,13 +172,15 @@ def write_bytes_atomic(path: str | os.PathLike[str], data: bytes) -> Path:
         Destination; its parent folders are created.
     data : bytes
         The whole content.
+    fsync : bool
+        Flush to the disk before the rename (default; see :func:`_write_atomic`).
 
     Returns
     -------
     pathlib.Path
         The destination path.
     """
-    return _write_atomic(path, lambda tmp: tmp.write_bytes(data))
+    return _write_atomic(path, lambda tmp: tmp.write_bytes(data), fsync)
 
 
 def to_jsonable(obj: Any) -> Any:

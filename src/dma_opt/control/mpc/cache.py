@@ -420,7 +420,10 @@ def save_tail_table(table: Any, key: str, folder: Path) -> Path:
     np.savez(buf, key=np.array(key), version=np.array(TAIL_CACHE_VERSION),
              W=np.ascontiguousarray(table.W, dtype=np.float32),
              **{name: np.array(float(getattr(table, name))) for name in _TAIL_FIELDS})
-    path = write_bytes_atomic(_path_for(key, folder), buf.getvalue())
+    # no fsync: 30 MB flushed at once stalls the disk for other processes (a real-time loop's
+    # log on the same machine), and a file a crash leaves damaged fails load_tail_table's checks
+    # and is rebuilt
+    path = write_bytes_atomic(_path_for(key, folder), buf.getvalue(), fsync=False)
     evict_tail_tables(folder, tail_cache_bytes(), keep=path)
     return path
 
