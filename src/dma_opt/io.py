@@ -54,6 +54,7 @@ __all__ = [
     "write_bytes_atomic",
     "write_frame_atomic",
     "write_json_atomic",
+    "write_table_atomic",
     "write_text_atomic",
 ]
 
@@ -343,6 +344,26 @@ def write_frame_atomic(
             raise ParameterError(f"write_frame_atomic: float_format applies to csv only, got fmt={fmt!r}")
         return _write_atomic(path, lambda tmp: df.to_parquet(tmp, index=index))
     raise ParameterError(f"write_frame_atomic: fmt must be 'csv' or 'parquet', got {fmt!r}")
+
+
+def write_table_atomic(table: Any, path: str | os.PathLike[str]) -> Path:
+    """Write a pyarrow Table to ``path`` atomically as Parquet (no pandas in between).
+
+    Parameters
+    ----------
+    table : pyarrow.Table
+        The table.
+    path : path-like
+        Destination.
+
+    Returns
+    -------
+    pathlib.Path
+        The destination path.
+    """
+    import pyarrow.parquet as pq
+
+    return _write_atomic(path, lambda tmp: pq.write_table(table, tmp))
 
 
 _UNIT_EXACT = {"t": "s", "x": "m", "v": "m_s", "d": "N", "x0": "m", "v0": "m_s",

@@ -366,3 +366,62 @@ def test_dask_engine_keeps_a_window_of_tasks_per_worker(spec_dict, tmp_path, n_w
     window = DASK_TASKS_PER_WORKER * n_workers
     assert window - DASK_TASKS_PER_WORKER < plugin.most_alive <= window
     assert 1 <= plugin.most_memory <= window
+
+
+def _consolidated_by_pandas(store: StudyStore, tmp_path: Path) -> pd.DataFrame:
+    """``runs.parquet`` as the first store wrote it, read back: every row file read with pandas,
+    ``pd.concat``, written and read with pandas (the oracle of :meth:`StudyStore.consolidate`)."""
+    frames = [pd.read_parquet(store.path / "runs" / f"{rid}.parquet") for rid in store.run_ids
+              if (store.path / "runs" / f"{rid}.parquet").exists()]
+    pd.concat(frames, ignore_index=True).to_parquet(tmp_path / "oracle.parquet", index=False)
+    return pd.read_parquet(tmp_path / "oracle.parquet")
+
+
+def test_consolidated_rows_from_memory_equal_the_files_read_with_pandas(spec_dict, tmp_path):
+    from dma_opt.studies.engine import RunResult
+
+    spec_dict["scenarios"].append({"name": "b", "x0": 0.094})
+    spec_dict["axes"][0]["values"].append(115.0)
+    spec = spec_from_dict(spec_dict)
+    runs = spec.runs()  # 6
+    assert len(runs) == 6
+    base = {"study": "tiny", "controller": "baseline", "radius_m": 1e-4, "toggles": 12,
+            "proven": True, "note": "x", "error": "", "status": "ok", "extra": None}
+    rows = [
+        dict(base, run_id=runs[0].run_id),
+        # an error row: no metrics, an error text, a column the others lack
+        {"run_id": runs[1].run_id, "study": "tiny", "controller": "baseline", "status": "error",
+         "error": "RuntimeError: boom", "only_here": 3.5},
+        dict(base, run_id=runs[2].run_id, radius_m=float("nan"), extra="now a text"),
+        dict(base, run_id=runs[4].run_id, toggles=0, proven=False),
+    ]
+    # a row finished by an earlier version of the store (pandas, with its metadata), which a
+    # resumed study reads from its file
+    legacy = pd.DataFrame([dict(base, run_id=runs[3].run_id, radius_m=2e-4)])
+    legacy.to_parquet(tmp_path / "legacy.parquet", index=False)
+    with StudyStore.open(tmp_path / "s", spec, runs) as store:
+        (tmp_path / "legacy.parquet").rename(store.path / "runs" / f"{runs[3].run_id}.parquet")
+        for row in rows:
+            store.write(RunResult(row["run_id"], row))
+        store.consolidate()
+        new = load_runs(tmp_path / "s")
+        # spec order, the unfinished run (runs[5]) left out
+        assert list(new.run_id) == [r.run_id for r in runs[:5]]
+        pd.testing.assert_frame_equal(new, _consolidated_by_pandas(store, tmp_path))
+        # the toggles column has a null (the error row): a float column, as pandas makes it
+        assert new.toggles.dtype == float and new.toggles.isna().tolist() == [
+            False, True, False, False, False]
+    # a second process (a resume) reads every row from its file and writes the same table
+    with StudyStore.open(tmp_path / "s", spec, runs) as again:
+        again.consolidate()
+        pd.testing.assert_frame_equal(load_runs(tmp_path / "s"), new)
+
+
+def test_consolidated_table_of_a_real_study_equals_the_files_read_with_pandas(spec_dict,
+                                                                             tmp_path):
+    spec_dict["controllers"].append({"name": "mpc", "type": "mpc"})
+    spec = spec_from_dict(spec_dict)
+    run_study(spec, tmp_path / "s", engine="serial", progress=False)
+    with StudyStore.open(tmp_path / "s", spec, spec.runs()) as store:
+        pd.testing.assert_frame_equal(load_runs(tmp_path / "s"),
+                                      _consolidated_by_pandas(store, tmp_path))
