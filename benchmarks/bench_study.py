@@ -15,7 +15,8 @@ workers, the plain loops' halves) reads the stored tables in the first run that 
 that counts in the runs' own times.  On a new machine the first study's workers build the tables
 instead (0.7-1.5 s a tail table).
 
-Rows, in one process, one after the other:
+Rows, in one process, one after the other, in rounds (``--rounds``, default 2): forwards in
+this order, then backwards, so that a machine whose speed drifts moves every row's mean alike:
 
 * plain loop: :func:`dma_opt.studies.engine.plain_loop`, the same 200 runs called one after the
   other in this process (no pool, no store): the baseline;
@@ -49,6 +50,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 
 def spec_dict(n_x0: int, repeats: int, t_final: float) -> dict:
@@ -176,12 +178,31 @@ def _dask_default_intervals(on: bool):
         engine.DASK_CONFIG = saved
 
 
+def _schedule(rows: list, rounds: int) -> list[tuple[int, Any]]:
+    """(round, row) in the order they run: every row once per round, odd rounds backwards.
+
+    Forwards then backwards (ABC CBA ABC ...) puts every row's mean over an even number of
+    rounds at the same mean time: a machine whose speed drifts linearly over the benchmark
+    slows every row's mean alike, and the neighbours compared in a ratio (1 and 2 workers of
+    one engine, the plain loop and its two halves at once) run next to each other each round.
+    """
+    return [(k, row) for k in range(rounds) for row in (rows if k % 2 == 0 else rows[::-1])]
+
+
+def _mean(xs) -> float:
+    return sum(xs) / len(xs)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="12 runs of 0.5 s (smoke run, not written)")
     ap.add_argument("--serial", action="store_true", help="also time the serial engine")
+    ap.add_argument("--rounds", type=int, default=2,
+                    help="times every row runs, forwards then backwards (default 2)")
     ap.add_argument("--out", default="results/studies/bench_study.md")
     args = ap.parse_args(argv)
+    if args.rounds < 1:
+        ap.error(f"--rounds must be an integer >= 1 but is {args.rounds}")
 
     import resource
 
@@ -210,68 +231,83 @@ def main(argv: list[str] | None = None) -> int:
     except ImportError:
         have_dask = False
     tmp = Path(tempfile.mkdtemp(prefix="bench_study_"))
-    rows = []  # (engine, workers, wall, sum of the runs' own times, their CPU, study process CPU)
+    PLAIN, CEIL = "plain loop (baseline)", "two plain loops at once"
+    order = [(PLAIN, "plain", 1), (CEIL, "ceiling", 2)]
+    order += ([("serial", "serial", 1)] if args.serial else []) + [
+        ("local", "local", 1), ("local", "local", 2)]
+    if have_dask:
+        order += [("dask", "dask", 1), ("dask", "dask", 2), (DASK_DEFAULTS, "dask", 2)]
+    # per (label, workers), one dict per round: wall, own (sum of the runs' own times), cpu
+    # (their CPU), study (CPU of this process; NaN for the plain loops), others (cores), split
+    rec: dict = {(lab, w): [] for lab, _, w in order}
     results = {}
-    splits: dict = {}  # per row: where the workers' time went (_split)
+    plain_df = None
     drop = list(TIMING_COLUMNS)
     try:
-        c0 = _cpu_marks()
-        u0 = time.time()
-        t0 = time.perf_counter()
-        plain = plain_loop(runs)
-        t_plain = time.perf_counter() - t0
-        u1 = time.time()
-        c1 = _cpu_marks()
-        others = {"plain loop (baseline)": ((c1[1] - c0[1]) - (c1[0] - c0[0])) / t_plain}
-        plain_df = pd.DataFrame([r.row for r in plain])
-        own_plain = float((plain_df["setup_s"] + plain_df["run_s"]).sum())
-        splits["plain"] = _split(plain_df, u0, u1)
-        rows.append(("plain loop (baseline)", 1, t_plain, own_plain,
-                     float(plain_df["cpu_s"].sum()), float("nan")))
-        print(f"plain loop: {t_plain:.1f} s", file=sys.stderr, flush=True)
-        ceiling = _two_plain_loops(n_x0, repeats, t_final)
-        print(f"two plain loops at once: {max(w for w, *_ in ceiling):.1f} s", file=sys.stderr,
-              flush=True)
-        cases = ([("serial", "serial", 1)] if args.serial else []) + [
-            ("local", "local", 1), ("local", "local", 2)]
-        if have_dask:
-            cases += [("dask", "dask", 1), ("dask", "dask", 2), (DASK_DEFAULTS, "dask", 2)]
-        for label, engine, w in cases:
-            out = tmp / f"{len(rows)}{engine}{w}"
+        for k, (label, engine, w) in _schedule(order, args.rounds):
             c0 = _cpu_marks()
             s0 = resource.getrusage(resource.RUSAGE_SELF)
             u0 = time.time()
             t0 = time.perf_counter()
-            with _dask_default_intervals(label == DASK_DEFAULTS):
-                o = run_study(spec, out, engine=engine, workers=w, progress=False)
-            wall = time.perf_counter() - t0
+            r: dict = {"round": k}
+            if engine == "plain":
+                res = plain_loop(runs)
+                wall = time.perf_counter() - t0
+                df = pd.DataFrame([x.row for x in res])
+                plain_df = df if plain_df is None else plain_df
+            elif engine == "ceiling":
+                halves = _two_plain_loops(n_x0, repeats, t_final)
+                wall = max(h[0] for h in halves)
+                r.update(own=sum(h[1] for h in halves), cpu=sum(h[2] for h in halves),
+                         halves=[h[0] for h in halves])
+                df = None
+            else:
+                out = tmp / f"{k}{engine}{w}{len(rec[(label, w)])}"
+                with _dask_default_intervals(label == DASK_DEFAULTS):
+                    o = run_study(spec, out, engine=engine, workers=w, progress=False)
+                wall = time.perf_counter() - t0
+                if o.n_run != n or o.n_failed:
+                    print(f"{label} x{w}: {o.n_run} runs, {o.n_failed} failed", file=sys.stderr)
+                    return 1
+                df = load_runs(out)
+                results.setdefault((label, w), []).append(df)
+                shutil.rmtree(out, ignore_errors=True)
             u1 = time.time()
             s1 = resource.getrusage(resource.RUSAGE_SELF)
             c1 = _cpu_marks()
-            study_cpu = (s1.ru_utime + s1.ru_stime) - (s0.ru_utime + s0.ru_stime)
-            others[(label, w)] = ((c1[1] - c0[1]) - (c1[0] - c0[0])) / wall
-            if o.n_run != n or o.n_failed:
-                print(f"{label} x{w}: {o.n_run} runs, {o.n_failed} failed", file=sys.stderr)
-                return 1
-            df = load_runs(out)
-            results[(label, w)] = df
-            rows.append((label, w, wall, float((df["setup_s"] + df["run_s"]).sum()),
-                         float(df["cpu_s"].sum()), study_cpu))
-            splits[(label, w)] = _split(df, u0, u1)
-            print(f"{label} x{w}: {wall:.1f} s", file=sys.stderr, flush=True)
+            r["wall"] = wall
+            r["others"] = ((c1[1] - c0[1]) - (c1[0] - c0[0])) / wall
+            r["study"] = (float("nan") if engine in ("plain", "ceiling") else
+                          (s1.ru_utime + s1.ru_stime) - (s0.ru_utime + s0.ru_stime))
+            if df is not None:
+                r["own"] = float((df["setup_s"] + df["run_s"]).sum())
+                r["cpu"] = float(df["cpu_s"].sum())
+                r["split"] = _split(df, u0, u1)
+            rec[(label, w)].append(r)
+            print(f"round {k + 1}: {label} x{w}: {wall:.1f} s", file=sys.stderr, flush=True)
 
         def canon(df):
             cols = [c for c in df.columns if c not in drop]
             return df[cols].sort_values("run_id").reset_index(drop=True)
 
         ref = canon(plain_df)
-        identical = {k: canon(df)[ref.columns].equals(ref) for k, df in results.items()}
+        identical = {key: all(canon(df)[ref.columns].equals(ref) for df in dfs)
+                     for key, dfs in results.items()}
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     load1 = os.getloadavg()
     total = time.perf_counter() - t_start
-    run_mean = own_plain / n
-    one = {e: wall for e, w, wall, *_ in rows if w == 1}
+
+    def m(key, field):
+        return _mean([r[field] for r in rec[key]])
+
+    def msplit(key, field):
+        return _mean([r["split"][field] for r in rec[key]])
+
+    t_plain = m((PLAIN, 1), "wall")
+    c_wall = m((CEIL, 2), "wall")
+    run_mean = m((PLAIN, 1), "own") / n
+    rounds = args.rounds
     lines = [
         f"# Study engines: {n} closed-loop runs of the hybrid MPC (T = 10, {t_final} s each)", "",
         (f"{platform.platform()}, Python {platform.python_version()}, {os.cpu_count()} CPUs; "
@@ -279,13 +315,20 @@ def main(argv: list[str] | None = None) -> int:
          f"after {load1[0]:.2f} / {load1[1]:.2f} / {load1[2]:.2f} (1 / 5 / 15 min).  "
          f"Whole benchmark {total / 60:.1f} min; warm-up (the study once in this process, "
          f"untimed: every table on disk) {t_warm:.1f} s."), "",
+        (f"Every row ran {rounds} time(s), in {rounds} round(s): forwards in the order of the "
+         "table, then backwards, and so on (a machine whose speed drifts steadily over the "
+         "benchmark moves every row's mean alike, and the rows a ratio compares run next to "
+         "each other in every round).  Each figure is the mean over the rounds; the second "
+         "table gives each round's wall time and CPU of a run, the spread to read the means "
+         "against."), "",
         (f"Mean time of one run in the plain loop: {run_mean * 1e3:.0f} ms (setup + closed loop, "
          "as `execute_run` times it).  Overhead per run = (wall x workers - plain loop) / runs; "
          "against no engine at this worker count, the plain loop is replaced at 2 workers by "
-         "the two plain loops at once (below), so the runs' slowing down when two share the "
-         "machine is not counted against the engine; "
-         "its engine part = (wall x workers - the runs' own times in the workers) / runs; both "
-         "include the workers' start-up and first table load.  % of a run of 1 s.  *Other "
+         "the two plain loops at once (the same runs split over two processes started "
+         "together, each after its own warm-up run; no engine, no store), so the runs' slowing "
+         "down when two share the machine is not counted against the engine; "
+         "its engine part = (wall x workers - the runs' own times in the workers) / runs; all "
+         "three include the workers' start-up and first table load.  % of a run of 1 s.  *Other "
          "processes*: CPU the rest of the machine used during the row (busy CPU seconds of the "
          "machine minus this process tree's, over the row's wall time, in cores of the "
          f"{os.cpu_count()}): the engines cannot use what they take.  *CPU of a run*: the "
@@ -304,24 +347,45 @@ def main(argv: list[str] | None = None) -> int:
          " a worker's first run beyond the median run (s) |"),
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    c_wall = max(w for w, *_ in ceiling)
-    for e, w, wall, own, cpu, study_cpu in rows:
+    one = {lab: m((lab, w), "wall") for lab, _, w in order if w == 1}
+    for lab, engine, w in order:
+        key = (lab, w)
+        wall = m(key, "wall")
+        own, cpu, study_cpu = m(key, "own"), m(key, "cpu"), m(key, "study")
         over = (wall * w - t_plain) / n
         # against what the same number of processes do without an engine: the plain loop at 1,
         # the two plain loops at once at 2
         base = {1: t_plain, 2: 2 * c_wall}.get(w)
-        vs = "-" if base is None or e.startswith("plain") else f"{(wall * w - base) / n * 100:+.1f} %"
+        plainish = engine in ("plain", "ceiling")
+        vs = "-" if base is None or plainish else f"{(wall * w - base) / n * 100:+.1f} %"
         eng = (wall * w - own) / n
-        sp = f"{one[e] / wall:.2f}x" if e in one else "-"
-        lines.append(f"| {e} | {w} | {wall:.1f} | {n / wall:.3f} | {sp} | {over * 1e3:+.0f} | "
+        sp = (f"{one[lab] / wall:.2f}x" if lab in one else
+              f"{t_plain / wall:.2f}x (vs the plain loop)" if engine == "ceiling" else "-")
+        first = f"{msplit(key, 'first'):.2f}" if not plainish else "-"
+        lines.append(f"| {lab} | {w} | {wall:.1f} | {n / wall:.3f} | {sp} | {over * 1e3:+.0f} | "
                      f"{over * 100:+.1f} % | {vs} | {eng * 1e3:+.0f} | {own / n * 1e3:.0f} | "
                      f"{cpu / n * 1e3:.0f} | "
                      + ("-" if math.isnan(study_cpu) else f"{study_cpu / n * 1e3:.1f}")
-                     + f" | {others[e if e.startswith('plain') else (e, w)]:.2f} | "
-                     + (f"{splits[(e, w)]['first']:.2f} |" if (e, w) in splits else "- |"))
-    pl = splits["plain"]
+                     + f" | {m(key, 'others'):.2f} | {first} |")
+    lines += ["", ("**Each round.** Wall time in s / CPU of a run in ms, and the speed-up from 1 "
+                   "to 2 workers within the round (the ratio of two neighbours), per round in "
+                   "the order the rounds ran."), "",
+              "| engine | workers | " + " | ".join(f"round {k + 1}" for k in range(rounds))
+              + " |", "|---|---|" + "---|" * rounds]
+    for lab, engine, w in order:
+        cells = []
+        for k, r in enumerate(rec[(lab, w)]):
+            cell = f"{r['wall']:.1f} / {r['cpu'] / n * 1e3:.0f}"
+            if w == 2 and lab in one:
+                cell += f" ({rec[(lab, 1)][k]['wall'] / r['wall']:.2f}x)"
+            elif engine == "ceiling":
+                cell += f" ({rec[(PLAIN, 1)][k]['wall'] / r['wall']:.2f}x)"
+            cells.append(cell)
+        lines.append(f"| {lab} | {w} | " + " | ".join(cells) + " |")
+    pl = {f: msplit((PLAIN, 1), f) for f in ("startup", "idle", "gap", "run", "cpu")}
     lines += ["", ("**Where the time of a worker goes** (from each run's `started_at`, `setup_s + "
-              "run_s` and `worker`): *start-up*, from the study's start to the worker's first run; "
+              "run_s` and `worker`; means over the rounds): *start-up*, from the study's start "
+              "to the worker's first run; "
               "*first run beyond the median run*, as above; *between runs*, from the end of a run's "
               "own time to the start of the worker's next run (the run's metrics, the result's "
               "trip to the study process, the next task's arrival), per run, and beyond the plain "
@@ -337,30 +401,31 @@ def main(argv: list[str] | None = None) -> int:
                "loop's (ms) | CPU of a run beyond the plain loop's (ms) | fixed cost of the "
                "study per worker (s) |"),
               "|---|---|---|---|---|---|---|---|---|---|",
-              (f"| plain loop (baseline) | 1 | {pl['startup']:.2f} | - | {pl['idle']:.2f} | "
+              (f"| {PLAIN} | 1 | {pl['startup']:.2f} | - | {pl['idle']:.2f} | "
                f"{pl['gap']:.1f} | - | - | - | - |")]
-    for e, w, *_ in rows:
-        if (e, w) not in splits:
+    for lab, engine, w in order:
+        if engine in ("plain", "ceiling"):
             continue
-        sp = splits[(e, w)]
+        sp = {f: msplit((lab, w), f) for f in ("startup", "first", "idle", "gap", "run", "cpu")}
         extra = sp["gap"] - pl["gap"]
-        lines.append(f"| {e} | {w} | {sp['startup']:.2f} | {sp['first']:.2f} | "
+        lines.append(f"| {lab} | {w} | {sp['startup']:.2f} | {sp['first']:.2f} | "
                      f"{sp['idle']:.2f} | {sp['gap']:.1f} | {extra:+.1f} ({extra / 10:+.1f} %) | "
                      f"{sp['run'] - pl['run']:+.0f} | {sp['cpu'] - pl['cpu']:+.0f} | "
                      f"{sp['startup'] + sp['first'] + sp['idle']:.1f} |")
-    lines += ["", (f"**The machine's ceiling.** The same {n} runs as two plain loops in two "
-                   "processes at once (runs 0, 2, 4, ... and 1, 3, 5, ..., each process after its "
-                   f"own warm-up run; no engine, no store): {c_wall:.1f} s for the slower half "
-                   f"({', '.join(f'{w:.1f} s' for w, *_ in ceiling)}), a mean run of "
-                   f"{sum(o for _, o, _ in ceiling) / n * 1e3:.0f} ms "
-                   f"(CPU {sum(c for *_, c in ceiling) / n * 1e3:.0f} ms).  "
-                   "Speed-up over the plain loop "
+    ceil = rec[(CEIL, 2)]
+    lines += ["", ("**The machine's ceiling.** The two plain loops at once (runs 0, 2, 4, ... and "
+                   "1, 3, 5, ...): the slower half took "
+                   + ", ".join(f"{r['wall']:.1f} s (halves {' and '.join(f'{h:.1f}' for h in r['halves'])})"
+                               for r in ceil)
+                   + f" in the rounds, a mean run of {m((CEIL, 2), 'own') / n * 1e3:.0f} ms "
+                   f"(CPU {m((CEIL, 2), 'cpu') / n * 1e3:.0f} ms).  Speed-up over the plain loop "
                    f"{t_plain / c_wall:.2f}x: what two CPUs of this machine give this workload, "
                    "the most any engine at 2 workers can reach.")]
     ok = all(identical.values())
     lines += ["", ("Results identical to the plain loop's, bit for bit (every column but the "
-                   "timings): " + ", ".join(f"{e} x{w} {'yes' if v else 'NO'}"
-                                            for (e, w), v in identical.items()) + "."),
+                   "timings), in every round: " + ", ".join(f"{e} x{w} {'yes' if v else 'NO'}"
+                                                           for (e, w), v in identical.items())
+                   + "."),
               "" if have_dask else ("Dask rows skipped: distributed is not installed "
                                     "(pip install 'dma_opt[cluster]').")]
     text = "\n".join(lines).rstrip() + "\n"
