@@ -93,3 +93,31 @@ def test_run_mpc_solves_within_its_deadline_in_its_own_process(monkeypatch, caps
     assert cap.out, f"exit {rc}, no JSON; stderr: {cap.err[-2000:]}"
     res = json.loads(cap.out)
     assert rc == (1 if res["timing_ms"]["missed"] else 0) and made == []
+
+
+def test_a_refused_priority_of_the_mpc_process_names_the_users_value(monkeypatch, capsys):
+    """The MPC's process runs one below the loop (``--realtime-priority 50`` gives it 49); when
+    the system refuses it, the error names the 50 the user typed, and 49 as what was asked."""
+    from dma_opt.cli import hardware as cli_hw
+    from dma_opt.errors import ParameterError
+    from dma_opt.hardware import executor
+
+    asked = []
+
+    def refuse(priority):
+        asked.append(priority)
+        raise ParameterError(f"realtime priority {priority}: the system does not permit "
+                             "SCHED_FIFO to this process")
+
+    # the forked child looks the function up in the module at its start: it sees this one
+    monkeypatch.setattr(executor, "set_realtime_priority", refuse)
+    orig = cli_hw._controller
+    # the baseline stands in for the MPC (no tables to build); the MPC's path is unchanged
+    monkeypatch.setattr(cli_hw, "_controller", lambda name, cfg, *a, **k: orig("baseline", cfg))
+    rc = main(["run", "--backend", "emulator", "--controller", "mpc", "--t-final", "0.05",
+               "--realtime-priority", "50"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert "--realtime-priority 50: the MPC's process runs one below the loop, at 49" in err
+    assert "no step ran" in err
+    assert asked == []  # the refusal came from the child; the loop never asked for its 50

@@ -687,11 +687,20 @@ def _cmd_run(args: argparse.Namespace) -> int:
     try:
         with flag_names(_RUN_FLAGS):
             if bounded:
+                from dma_opt.errors import ParameterError
                 from dma_opt.hardware.isolated import IsolatedController
 
                 rp = args.realtime_priority
-                ctl = iso = IsolatedController(ctl, realtime_priority=None if rp is None
-                                               else max(1, rp - 1))
+                try:
+                    ctl = iso = IsolatedController(ctl, realtime_priority=None if rp is None
+                                                   else max(1, rp - 1))
+                except ParameterError as exc:
+                    if rp is None:
+                        raise
+                    # the child's own message names its priority, one below the user's
+                    raise CliError(f"--realtime-priority {rp}: the MPC's process runs one "
+                                   f"below the loop, at {max(1, rp - 1)}, and was refused "
+                                   f"({exc}); no step ran") from None
             run = run_on_device(be, cfg.chains(), ctl, (steps - 0.5) * pl.control_period,
                                 control_period=pl.control_period,
                                 assignment=_assignment(args, cfg), fallback=fb,
