@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from dma_opt.cli import main
 from dma_opt.io import load_lookup_table
 from dma_opt.model import default_chain
@@ -30,5 +32,13 @@ def test_run_writes_metrics(tmp_path, capsys):
                  "--out", str(tmp_path), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["metrics"]["pullouts"] == 0
-    assert {p.name for p in tmp_path.iterdir()} == {"metrics.json", "steps.csv", "phase.png",
+    assert {p.name for p in tmp_path.iterdir()} == {"metrics.json", "trajectory.csv",
+                                                    "steps.csv", "phase.png",
                                                     "closed_loop.png", "manifest.json"}
+    # the trajectory as `mpc run` writes it: every recorded instant, with units in the names
+    import pandas as pd
+
+    traj = pd.read_csv(tmp_path / "trajectory.csv")
+    assert {"t_s", "x_m", "v_m_s", "kind"} <= set(traj.columns)
+    assert traj.t_s.iloc[0] == 0.0 and traj.t_s.iloc[-1] == pytest.approx(0.5)
+    assert traj.x_m.iloc[0] == pytest.approx(out["x0_m"])

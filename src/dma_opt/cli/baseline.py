@@ -40,7 +40,8 @@ def _add_baseline(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--estimate-disturbance", action="store_true",
                      help="add a disturbance state to the observer (not in the paper)")
     run.add_argument("--out", default=None,
-                     help="folder for metrics.json, steps.csv, phase.png, closed_loop.png")
+                     help="folder for metrics.json, trajectory.csv, steps.csv, phase.png and "
+                     "closed_loop.png (the names `mpc run` and ClosedLoopResult.save give them)")
     _json_arg(run)
     run.set_defaults(func=_cmd_baseline_run)
     tab = bsub.add_parser("table", help="build the Method II lookup table and save it (.npz)")
@@ -108,6 +109,7 @@ def _cmd_baseline_run(args: argparse.Namespace) -> int:
         with out_folder as od:  # the whole folder appears at once, or nothing
             files = [write_json_atomic(out, od / "metrics.json", indent=1,
                                        default=_json_default),
+                     write_frame_atomic(column_units(traj.to_frame()), od / "trajectory.csv"),
                      write_frame_atomic(column_units(traj.steps_frame()), od / "steps.csv")]
             title = f"baseline, Method {args.method}, d = {d:+g} N"
             files.append(save_figure(phase_portrait([(traj, f"Method {args.method}")],
