@@ -176,9 +176,32 @@ def test_mpc_tables_loaded_once_per_group(spec_dict):
     spec_dict["scenarios"].append({"name": "b", "x0": 0.094})
     spec_dict["scenarios"].append({"name": "c", "x0": 0.093, "disturbance": 0.2})
     spec_dict["controllers"] = [{"name": "mpc", "type": "mpc"}]
-    rows = [execute_run(r).row for r in spec_from_dict(spec_dict).runs()]
+    built = []
+    orig = ctl_mod.build_controller
+
+    def spy(*a, **k):
+        built.append(orig(*a, **k))
+        return built[-1]
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(ctl_mod, "build_controller", spy)
+        rows = [execute_run(r).row for r in spec_from_dict(spec_dict).runs()]
     assert all(r["status"] == "ok" for r in rows)
-    assert [r["tables_loaded"] for r in rows] == [1.0, 0.0, 0.0]
+    # the second method: the tables each run's own solver holds at the end (its cut table, and
+    # a tail table per disturbance bin its estimate visited), new ones counted against the
+    # runs before (one actuator and settings, so equal keys are the same shared table)
+    seen: set = set()
+    expected = []
+    for ctl in built:
+        solver = ctl.solver
+        keys = ({("cut", k) for k in solver._cut_tables}
+                | {("tail", k) for k in solver._tails})
+        expected.append(float(len(keys - seen)))
+        seen |= keys
+    assert [r["tables_loaded"] for r in rows] == expected
+    # one cut table and the tail table of the disturbance bin at 0 N for the first run, none
+    # for the second (same bins), and the bins the third's estimate of its 0.2 N went through
+    assert expected[:2] == [2.0, 0.0] and expected[2] >= 1.0
 
 
 def test_linear_mpc_peer_run_equals_the_hand_built_loop(spec_dict):

@@ -102,13 +102,13 @@ class RunResult:
 _WORKER_CACHE: dict[Any, Any] = {}
 
 
-def _cut_cache_size() -> int:
-    try:
-        from dma_opt.control.mpc import search
+def _tables_loaded() -> int:
+    """Solver tables this process has built or read: the MPC search's cut and tail tables (its
+    count of misses; 0 before it is imported), the worker cache's entries added by the caller."""
+    import sys
 
-        return len(getattr(search, "_CUT_CACHE", {}))
-    except ImportError:  # pragma: no cover
-        return 0
+    search = sys.modules.get("dma_opt.control.mpc.search")
+    return 0 if search is None else search.tables_loaded()
 
 
 def _spread_chains(chains, sc, rng: np.random.Generator):
@@ -345,7 +345,7 @@ def execute_run(run: RunSpec, cache: dict | None = None) -> RunResult:
     steps_df = None
     t0 = time.perf_counter()
     use0 = _usage()
-    n_tables = _cut_cache_size() + len(cache)
+    n_tables = _tables_loaded() + len(cache)
     try:
         cfg = config_from_dict(run.config, f"run {run.run_id}")
         sc = run.scenario
@@ -389,7 +389,7 @@ def execute_run(run: RunSpec, cache: dict | None = None) -> RunResult:
         where = f" at {Path(tb[-1].filename).name}:{tb[-1].lineno}" if tb else ""
         row["error"] = f"{type(exc).__name__}: {exc}{where}"
         steps_df = None
-    row["tables_loaded"] = float(_cut_cache_size() + len(cache) - n_tables)
+    row["tables_loaded"] = float(_tables_loaded() + len(cache) - n_tables)
     use1 = _usage()
     row.update(cpu_s=use1[0] - use0[0], page_faults=use1[1] - use0[1],
                preempted=use1[2] - use0[2])

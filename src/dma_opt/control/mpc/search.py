@@ -127,6 +127,19 @@ _PAD_CACHE: dict[tuple, tuple] = {}
 # actuator is about 30 MB; a sweep over many actuators must not keep them all).
 _TAIL_CACHE: OrderedDict[tuple, object] = OrderedDict()
 TAIL_CACHE_TABLES = 8
+# tables this process has built or read from the disk cache (cut and tail tables: every miss
+# of the process-wide caches above), whatever the caches kept since; tables_loaded() reads it
+_LOADED = [0]
+
+
+def tables_loaded() -> int:
+    """Cut and tail tables this process has built or read from the disk cache so far.
+
+    Every solver's miss of the process-wide caches counts once, also for a table those caches
+    later dropped (a study's ``tables_loaded`` column is the difference over one run).
+    """
+    return _LOADED[0]
+
 
 # (wn rad/s, zeta) of the PD force laws rolled out for the first incumbent (cheap_incumbent)
 _PD_GAINS = np.array([[2 * np.pi * 3.0, 0.8], [2 * np.pi * 6.0, 0.8], [2 * np.pi * 12.0, 0.8]])
@@ -454,6 +467,7 @@ class SearchSolver:
             disk_key = cut_table_key(m, s, self._pats, self._grid, interval)
             tab, self.cut_origin = cached_cut_table(disk_key, lambda: build_cut_table(
                 m, s, self._chain_hulls(), self._pats, self._grid, interval=interval))
+            _LOADED[0] += 1
             if tab.complete:  # a table cut short by a build limit serves this solver alone
                 _CUT_CACHE[key] = tab
         self._cut_tables[interval] = tab
@@ -591,6 +605,7 @@ class SearchSolver:
             tab, self.tail_origin = cached_tail_table(disk_key, lambda: KT.make_tail(
                 self._kmodel, self._ktab, self._kcost, key[0], lo, lo + w, self.tail_steps,
                 self.tail_grid[0], self.tail_grid[1], float(vmax), 0))
+            _LOADED[0] += 1
             _TAIL_CACHE[shared_key] = tab
             while len(_TAIL_CACHE) > TAIL_CACHE_TABLES:
                 _TAIL_CACHE.popitem(last=False)
