@@ -1,6 +1,7 @@
 """Benchmark: a study of 200 closed-loop MPC runs on each engine, against a plain loop of the same runs.
 
-Run:  .venv/bin/python benchmarks/bench_study.py [--quick] [--serial] [--out results/studies/bench_study.md]
+Run:  .venv/bin/python benchmarks/bench_study.py [--quick] [--serial] [--dask-defaults] [--rounds N]
+      [--out results/studies/bench_study.md]
 
 The study: the default actuator (4 units of 6) on the return spring, the hybrid MPC of the
 studies (horizon 10, exact search, no time limit so every engine computes the same plans), 40
@@ -15,11 +16,14 @@ workers, the plain loops' halves) reads the stored tables in the first run that 
 that counts in the runs' own times.  On a new machine the first study's workers build the tables
 instead (0.7-1.5 s a tail table).
 
-Rows, in one process, one after the other, in rounds (``--rounds``, default 2): forwards in
-this order, then backwards, so that a machine whose speed drifts moves every row's mean alike:
+Rows, one after the other, in rounds (``--rounds``, default 2): forwards in this order, then
+backwards, so that a machine whose speed drifts moves every row's mean alike:
 
 * plain loop: :func:`dma_opt.studies.engine.plain_loop`, the same 200 runs called one after the
-  other in this process (no pool, no store): the baseline;
+  other in a fresh process, after its own warm-up run (no pool, no store): the baseline.  Not
+  in this process: the same runs here took 5-8 % more CPU each than in a fresh worker, in
+  both rounds of the first run of this design (``bench_study_dask_defaults.md``), which made
+  every engine look faster than no engine;
 * serial (with ``--serial``): :func:`dma_opt.studies.engine.run_study` with
   ``engine="serial"`` (spec expansion, chunking, the store's atomic Parquet writes, progress; no
   other process);
@@ -27,7 +31,8 @@ this order, then backwards, so that a machine whose speed drifts moves every row
   plain loop does, started together after their own warm-up (no engine): what two CPUs of this
   machine give this workload, the ceiling of any engine at 2 workers;
 * local pool and Dask LocalCluster at 1 and 2 workers (start-up of the workers included), and
-  Dask at 2 workers with its servers' diagnostics at Dask's defaults (the engine slows them).
+  with ``--dask-defaults`` Dask at 2 workers with its servers' diagnostics at Dask's defaults
+  (the engine slows them).
 
 Columns: wall time, runs per second, speed-up over the same engine at 1 worker, the engine's
 overhead per run ``(wall x workers - plain loop) / runs`` (everything a worker spends beyond the
@@ -85,7 +90,7 @@ def _cpu_marks() -> tuple[float, float]:
     return own, busy
 
 
-_HALF = r"""
+_LOOP = r"""
 import json, sys, time
 sys.path.insert(0, {bench!r})
 from bench_study import spec_dict
@@ -93,30 +98,39 @@ from dma_opt.studies.engine import execute_run, plain_loop
 from dma_opt.studies.spec import spec_from_dict
 
 runs = spec_from_dict(spec_dict({n_x0}, {repeats}, {t_final})).runs()
-execute_run(runs[0])  # warm: imports and tables, as the plain loop's warm-up
+start, step = int(sys.argv[1]), int(sys.argv[2])
+execute_run(runs[start])  # warm: imports and tables, before the clock starts
 sys.stdout.write("ready\n")
 sys.stdout.flush()
-sys.stdin.readline()  # both start together
+sys.stdin.readline()  # the loops of one row start together
 t0 = time.perf_counter()
-res = plain_loop(runs[int(sys.argv[1])::2])
-print(json.dumps([time.perf_counter() - t0, sum(r.row["setup_s"] + r.row["run_s"] for r in res),
-                  sum(r.row["cpu_s"] for r in res)]))
+res = plain_loop(runs[start::step])
+wall = time.perf_counter() - t0
+keep = ("started_at", "setup_s", "run_s", "cpu_s", "worker")
+print(json.dumps([wall, [{{k: r.row[k] for k in keep}} for r in res]]))
 """
 
 
-def _two_plain_loops(n_x0: int, repeats: int, t_final: float) -> list[tuple[float, float, float]]:
-    """The runs split over two plain-loop processes started together: [(wall, own time, CPU)]."""
+def _plain_loops(n_x0: int, repeats: int, t_final: float,
+                 n: int) -> tuple[float, list[tuple[float, Any]]]:
+    """The runs split over ``n`` fresh processes that each run their share (runs i, i + n,
+    ...) as :func:`plain_loop` does, after their own warm-up run, started together: the Unix
+    time of the start, and [(wall, DataFrame of the runs' timing columns)] per process."""
     import json
     import subprocess
 
-    code = _HALF.format(bench=str(Path(__file__).resolve().parent), n_x0=n_x0, repeats=repeats,
+    import pandas as pd
+
+    code = _LOOP.format(bench=str(Path(__file__).resolve().parent), n_x0=n_x0, repeats=repeats,
                         t_final=t_final)
     env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    procs = [subprocess.Popen([sys.executable, "-c", code, str(i)], stdin=subprocess.PIPE,
-                              stdout=subprocess.PIPE, text=True, env=env) for i in (0, 1)]
+    procs = [subprocess.Popen([sys.executable, "-c", code, str(i), str(n)],
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
+             for i in range(n)]
     for p in procs:
         if p.stdout.readline().strip() != "ready":
             raise RuntimeError("a plain-loop process did not start")
+    go = time.time()
     for p in procs:
         p.stdin.write("go\n")
         p.stdin.flush()
@@ -125,9 +139,9 @@ def _two_plain_loops(n_x0: int, repeats: int, t_final: float) -> list[tuple[floa
         text, _ = p.communicate(timeout=3600)
         if p.returncode:
             raise RuntimeError(f"a plain-loop process failed ({p.returncode})")
-        wall, own, cpu = json.loads(text.strip().splitlines()[-1])
-        out.append((float(wall), float(own), float(cpu)))
-    return out
+        wall, rows = json.loads(text.strip().splitlines()[-1])
+        out.append((float(wall), pd.DataFrame(rows)))
+    return go, out
 
 
 def _split(df, u0: float, u1: float) -> dict:
@@ -197,6 +211,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="12 runs of 0.5 s (smoke run, not written)")
     ap.add_argument("--serial", action="store_true", help="also time the serial engine")
+    ap.add_argument("--dask-defaults", action="store_true",
+                    help="also time Dask at 2 workers with its servers' default diagnostics "
+                    "intervals")
     ap.add_argument("--rounds", type=int, default=2,
                     help="times every row runs, forwards then backwards (default 2)")
     ap.add_argument("--out", default="results/studies/bench_study.md")
@@ -222,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
     # whole study once, untimed), so that every row starts from the same disk cache: the first
     # row to meet a disturbance bin would otherwise pay its build and the later ones not
     t0 = time.perf_counter()
-    plain_loop(runs)
+    warm = plain_loop(runs)  # also the results every engine's must equal
     t_warm = time.perf_counter() - t0
     try:
         import distributed  # noqa: F401
@@ -236,12 +253,14 @@ def main(argv: list[str] | None = None) -> int:
     order += ([("serial", "serial", 1)] if args.serial else []) + [
         ("local", "local", 1), ("local", "local", 2)]
     if have_dask:
-        order += [("dask", "dask", 1), ("dask", "dask", 2), (DASK_DEFAULTS, "dask", 2)]
+        order += [("dask", "dask", 1), ("dask", "dask", 2)]
+        if args.dask_defaults:
+            order.append((DASK_DEFAULTS, "dask", 2))
     # per (label, workers), one dict per round: wall, own (sum of the runs' own times), cpu
     # (their CPU), study (CPU of this process; NaN for the plain loops), others (cores), split
     rec: dict = {(lab, w): [] for lab, _, w in order}
     results = {}
-    plain_df = None
+    plain_df = pd.DataFrame([x.row for x in warm])
     drop = list(TIMING_COLUMNS)
     try:
         for k, (label, engine, w) in _schedule(order, args.rounds):
@@ -250,17 +269,12 @@ def main(argv: list[str] | None = None) -> int:
             u0 = time.time()
             t0 = time.perf_counter()
             r: dict = {"round": k}
-            if engine == "plain":
-                res = plain_loop(runs)
-                wall = time.perf_counter() - t0
-                df = pd.DataFrame([x.row for x in res])
-                plain_df = df if plain_df is None else plain_df
-            elif engine == "ceiling":
-                halves = _two_plain_loops(n_x0, repeats, t_final)
-                wall = max(h[0] for h in halves)
-                r.update(own=sum(h[1] for h in halves), cpu=sum(h[2] for h in halves),
-                         halves=[h[0] for h in halves])
-                df = None
+            if engine in ("plain", "ceiling"):
+                u0, loops = _plain_loops(n_x0, repeats, t_final, w)
+                wall = max(lw for lw, _ in loops)
+                df = pd.concat([d for _, d in loops], ignore_index=True)
+                if engine == "ceiling":
+                    r["halves"] = [lw for lw, _ in loops]
             else:
                 out = tmp / f"{k}{engine}{w}{len(rec[(label, w)])}"
                 with _dask_default_intervals(label == DASK_DEFAULTS):
@@ -272,7 +286,7 @@ def main(argv: list[str] | None = None) -> int:
                 df = load_runs(out)
                 results.setdefault((label, w), []).append(df)
                 shutil.rmtree(out, ignore_errors=True)
-            u1 = time.time()
+            u1 = u0 + wall if engine in ("plain", "ceiling") else time.time()
             s1 = resource.getrusage(resource.RUSAGE_SELF)
             c1 = _cpu_marks()
             r["wall"] = wall
