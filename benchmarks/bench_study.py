@@ -16,7 +16,7 @@ workers, the plain loops' halves) reads the stored tables in the first run that 
 that counts in the runs' own times.  On a new machine the first study's workers build the tables
 instead (0.7-1.5 s a tail table).
 
-Rows, one after the other, in rounds (``--rounds``, default 2): forwards in this order, then
+Rows, one after the other, in rounds (``--rounds``, default 4): forwards in this order, then
 backwards, so that a machine whose speed drifts moves every row's mean alike:
 
 * plain loop: :func:`dma_opt.studies.engine.plain_loop`, the same 200 runs called one after the
@@ -214,8 +214,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dask-defaults", action="store_true",
                     help="also time Dask at 2 workers with its servers' default diagnostics "
                     "intervals")
-    ap.add_argument("--rounds", type=int, default=2,
-                    help="times every row runs, forwards then backwards (default 2)")
+    ap.add_argument("--rounds", type=int, default=4,
+                    help="times every row runs, forwards then backwards (default 4: an even "
+                    "number puts every row's mean at the same mean time)")
     ap.add_argument("--out", default="results/studies/bench_study.md")
     args = ap.parse_args(argv)
     if args.rounds < 1:

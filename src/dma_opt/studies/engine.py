@@ -602,11 +602,11 @@ def local_cluster(workers: int) -> Any:
     * the event-loop diagnostics of every Dask server (scheduler, nannies, workers) run less
       often (:data:`DASK_CONFIG`): each wakes its loop every 20 ms to time itself and every
       0.5 s to read the process's CPU and memory with psutil.  At two workers on two cores
-      the study's process, which hosts the scheduler and the nannies, used 27 ms of CPU per run
-      of about 0.8 s with Dask's defaults and 20 ms with the engine's settings, and the
-      study's overhead per run fell from 13.5 % to 11.4 % of a second
-      (``results/studies/bench_study.md``).  They only feed the dashboard (off) and the
-      "event loop was unresponsive" warnings, which still fire.
+      the study's process, which hosts the scheduler and the nannies, used 26 ms of CPU per run
+      of about 0.9 s with Dask's defaults and 12 ms with the engine's settings (means of two
+      rounds, ``results/studies/bench_study_dask_defaults.md``): CPU the workers cannot use.
+      They only feed the dashboard (off) and the "event loop was unresponsive" warnings,
+      which still fire.
 
     Parameters
     ----------
