@@ -330,9 +330,12 @@ def test_a_primary_that_takes_missed_is_told_each_instant_it_was_busy_at():
     primary = _PlannerMissed({2}, release)
     fallback = _Counts([0, 1, 0, 0], lambda k: release.set() if k == 6 else None)
     emu = DeviceEmulator(CHAIN, ReturnSpringLoad(), 0.095, lockstep=True, watchdog_timeout=5.0)
-    run = run_on_device(EmulatorBackend(emu, (CHAIN,), ack_timeout=0.5), (CHAIN,), primary, 0.12,
+    # 30 steps: released at step 6, the primary is begun again once its late answer is in (step
+    # 7 on an idle machine); a CI clone's loaded machine once ended a 12-step run before that
+    run = run_on_device(EmulatorBackend(emu, (CHAIN,), ack_timeout=0.5), (CHAIN,), primary, 0.3,
                         control_period=DT, fallback=fallback, deadline=0.5, overrun="run-late")
     assert [int(s.commanded[0][0]) for s in run.steps][:6] == [1, 2, 3, 4, 0, 0]
+    assert len(primary.applied) > 3, "the primary was never begun again after its release"
     assert primary.applied[:3] == [None, None, None]
     assert primary.applied[3] == [3, 0, 0, 0]  # at its own (late) step 2
     busy = primary.missed[3]  # the instants 3.. it missed, in order, before it was begun
