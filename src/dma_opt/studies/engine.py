@@ -103,10 +103,9 @@ _WORKER_CACHE: dict[Any, Any] = {}
 
 
 def _tables_loaded() -> int:
-    """Solver tables this process has built or read: the MPC search's cut and tail tables (its
-    count of misses; 0 before it is imported), the worker cache's entries added by the caller."""
-    import sys
-
+    """The MPC search's cut and tail tables this process has built or read from the disk cache
+    (its count of cache misses; 0 before the search is imported).  :func:`execute_run` adds
+    its worker cache's entries (the other controllers' tables)."""
     search = sys.modules.get("dma_opt.control.mpc.search")
     return 0 if search is None else search.tables_loaded()
 
