@@ -21,8 +21,8 @@ backwards, so that a machine whose speed drifts moves every row's mean alike:
 
 * plain loop: :func:`dma_opt.studies.engine.plain_loop`, the same 200 runs called one after the
   other in a fresh process, after its own warm-up run (no pool, no store): the baseline.  Not
-  in this process: the same runs here took 5-8 % more CPU each than in a fresh worker, in
-  both rounds of the first run of this design (``bench_study_dask_defaults.md``), which made
+  in this process: the same runs here took 7-8 % more CPU each than in the local pool's
+  fresh worker, in both rounds of the first run of this design (``bench_study_dask_defaults.md``), which made
   every engine look faster than no engine;
 * serial (with ``--serial``): :func:`dma_opt.studies.engine.run_study` with
   ``engine="serial"`` (spec expansion, chunking, the store's atomic Parquet writes, progress; no
