@@ -68,7 +68,7 @@ class StudyStore:
         self.path = Path(path)
         self.run_ids = run_ids
         self._lock_fh: Any = None
-        self._rows: dict[str, Any] = {}  # run_id -> its row (a pyarrow Table) written here
+        self._rows: dict[str, dict[str, Any]] = {}  # run_id -> its row, written here
         self.replaced: tuple[int, int] | None = None
         """When the folder held another spec of the study: (its runs, runs shared with this one)."""
 
@@ -195,7 +195,8 @@ class StudyStore:
 
         The row is written with pyarrow straight from its dict (a third of the time of a
         one-row DataFrame through pandas, in the study process that the workers share the
-        machine with) and kept in memory for :meth:`consolidate`.
+        machine with), and the dict is kept for :meth:`consolidate` (a dict, not the one-row
+        table: about 50 KB of memory a row, 500 MB for a study of 10,000 runs).
 
         Parameters
         ----------
@@ -208,31 +209,44 @@ class StudyStore:
         if result.steps is not None:
             write_frame_atomic(result.steps, self.path / "steps" / f"run_id={rid}" /
                                "part-0.parquet", "parquet")
-        table = pa.Table.from_pylist([result.row])
-        write_table_atomic(table, self.path / "runs" / f"{rid}.parquet")
-        self._rows[rid] = table
+        write_table_atomic(pa.Table.from_pylist([result.row]),
+                           self.path / "runs" / f"{rid}.parquet")
+        self._rows[rid] = result.row
 
     def consolidate(self):
         """Write ``runs.parquet``: the finished runs of the current spec, in spec order.
 
-        The rows this process wrote come from memory, the others (finished before a resume)
-        from their files; the columns are unified by name as :func:`pandas.concat` does (a
-        column missing from a row is null there, an integer column with nulls becomes float),
-        and the file read back equals the one the rows read with pandas and concatenated give.
+        The rows this process wrote come from memory (each consecutive stretch of them one
+        table, its columns the union of their keys in order of appearance), the others
+        (finished before a resume) from their files; the columns are unified by name as
+        :func:`pandas.concat` does (a column missing from a row is null there, an integer
+        column with nulls becomes float), and the file read back equals the one the rows
+        read with pandas and concatenated give.
         """
         import pyarrow as pa
         import pyarrow.parquet as pq
 
         pd = _pd()
-        tables = []
+        tables: list[Any] = []
+        stretch: list[dict[str, Any]] = []
+
+        def flush() -> None:
+            if stretch:
+                names = list(dict.fromkeys(k for row in stretch for k in row))
+                tables.append(pa.Table.from_pydict({k: [row.get(k) for row in stretch]
+                                                    for k in names}))
+                stretch.clear()
+
         for rid in self.run_ids:
-            t = self._rows.get(rid)
-            if t is None:
-                f = self.path / "runs" / f"{rid}.parquet"
-                if not f.exists():
-                    continue
-                t = pq.read_table(f).replace_schema_metadata(None)  # no pandas index metadata
-            tables.append(t)
+            row = self._rows.get(rid)
+            if row is not None:
+                stretch.append(row)
+                continue
+            f = self.path / "runs" / f"{rid}.parquet"
+            if f.exists():
+                flush()
+                tables.append(pq.read_table(f).replace_schema_metadata(None))  # no pandas index
+        flush()
         if tables:
             df = pa.concat_tables(tables, promote_options="permissive").to_pandas()
         else:
